@@ -105,8 +105,8 @@ def test_step_allocates_no_arrays(disturbance):
         controller.step(y)
         tracemalloc.start()
         before = tracemalloc.take_snapshot()
-        for _ in range(2000):
-            controller.step(y)
+        for k in range(2000):
+            controller.step(y) if k % 3 else controller.predict()
         after = tracemalloc.take_snapshot()
         tracemalloc.stop()
         grown = sum(stat.size_diff for stat in after.compare_to(before, "filename"))
@@ -126,3 +126,61 @@ def test_state_space_realisation_reproduces_step(rng, disturbance, make):
         expected = realisation.Cc @ xi + realisation.Dc @ y
         xi = realisation.Ac @ xi + realisation.Bc @ y
         np.testing.assert_allclose(controller.step(y), expected, rtol=1e-10, atol=1e-13)
+
+
+def _reference_current_estimator(plant, lqg, measurements, dropped):
+    """The LQG equations written out: predict, update (skipped on a dropped frame), control."""
+    x, u, commands = np.zeros(plant.n_states), np.zeros(plant.n_inputs), []
+    for y, drop in zip(measurements, dropped, strict=True):
+        predicted = plant.A @ x + plant.B @ u
+        x = predicted if drop else predicted + lqg.K @ (y - plant.C @ predicted - plant.D @ u)
+        u = lqg.L @ x
+        commands.append(u.copy())
+    return np.array(commands)
+
+
+@pytest.mark.parametrize("delay", [1, 2, 1.3])
+def test_lqg_predict_is_the_kalman_time_update_alone(rng, disturbance, delay):
+    plant = disturbance.with_delay(delay)
+    lqg = tt.LQG(plant)
+    measurements = rng.standard_normal((300, 2))
+    dropped = rng.random(300) < 0.15
+    dropped[[10, 11, 12]] = True  # several in a row
+    expected = _reference_current_estimator(plant, lqg, measurements, dropped)
+    got = np.array([(lqg.predict() if drop else lqg.step(y)).copy() for y, drop in zip(measurements, dropped)])
+    np.testing.assert_allclose(got, expected, rtol=1e-9, atol=1e-12)
+
+
+def test_predict_keeps_lqg_on_the_frame_grid_when_frames_drop():
+    """Closed loop with 5% dropped frames: an LQG told about the drops stays near its optimum.
+
+    Not told, it takes the next measurement for the frame it missed and mistimes its
+    17 Hz and 9 Hz predictions.
+    """
+    fs = 100.0
+    tip = [tt.ar_component([1.8, -0.81], 0.01), tt.vibration_component(17.0, 0.005, 0.02, fs)]
+    tilt = [tt.ar_component([1.7, -0.72], 0.01), tt.vibration_component(9.0, 0.005, 0.02, fs)]
+    plant = tt.disturbance_model([tip, tilt], noise_sigma=[0.002, 0.002], fs=fs).with_delay(1)
+    rng = np.random.default_rng(5)
+    n = 40_000
+    dropped = rng.random(n) < 0.05
+    w = rng.multivariate_normal(np.zeros(plant.n_states), plant.W, size=n, method="eigh")
+    v = rng.standard_normal((n, 2)) * 0.002
+    variances = {}
+    for told in (True, False):
+        lqg = tt.LQG(plant)
+        x, u, residual = np.zeros(plant.n_states), np.zeros(2), np.empty((n, 2))
+        for k in range(n):
+            residual[k] = plant.C @ x
+            if not dropped[k]:
+                u = lqg.step(residual[k] + v[k]).copy()
+            elif told:
+                u = lqg.predict().copy()
+            x = plant.A @ x + plant.B @ u + w[k]
+        variances[told] = residual[1000:].var(axis=0)
+    optimum = tt.predicted_variance(plant, tt.LQG(plant), include_noise=False)
+    # Measured (seed 5): told 1.26 / 1.31 x the no-drop optimum (each drop loses one
+    # measurement update), not told 7.6 / 9.7 x; holding the last command instead of
+    # predicting gave 2.9 / 4.7 x.
+    assert np.all(variances[True] < 0.25 * variances[False])
+    assert np.all(variances[True] < 1.45 * optimum)

@@ -162,10 +162,44 @@ def test_delay_structure_and_impulse_response(disturbance, delay):
     np.testing.assert_array_equal(impulse, expected)
 
 
-@pytest.mark.parametrize("delay", [1.5, -1, "2", True])
+@pytest.mark.parametrize("delay", [-1, "2", True, 0.5, float("nan")])
 def test_bad_delay(disturbance, delay):
-    with pytest.raises(tt.ParameterError, match="delay must be an integer number of frames"):
+    with pytest.raises((tt.ParameterError, tt.NonFiniteError), match="delay must"):
         disturbance.with_delay(delay)
+
+
+@pytest.mark.parametrize("delay", [1.25, 2.6])
+def test_fractional_delay_blends_the_two_neighbouring_commands(disturbance, delay):
+    plant = disturbance.with_delay(delay)
+    d, alpha = int(delay), delay - int(delay)
+    n, m = disturbance.n_states, disturbance.n_inputs
+    assert plant.n_states == n + m * (d + 1) and plant.delay == pytest.approx(delay) and plant.is_strictly_proper
+    x = plant.B @ np.array([0.0, 1.0])
+    impulse = []
+    for _ in range(d + 4):
+        impulse.append(plant.C @ x)
+        x = plant.A @ x
+    expected = np.zeros((d + 4, 2))
+    expected[d - 1, 1], expected[d, 1] = 1.0 - alpha, alpha  # y_{k+d} and y_{k+d+1}
+    np.testing.assert_allclose(np.array(impulse), expected, atol=1e-15)
+    # The mean delay of the impulse response is the delay asked for.
+    lags = np.arange(1, d + 5)
+    assert lags @ np.array(impulse)[:, 1] == pytest.approx(delay)
+
+
+def test_fractional_delay_lqg_is_optimal_between_its_integer_neighbours(disturbance):
+    plant = disturbance.with_delay(1.4)
+    designed = tt.LQG(plant)
+    variance = tt.predicted_variance(plant, designed)
+    for wrong in (1, 2):  # an LQG designed for an integer delay, run on the fractional plant
+        try:
+            mismatched = tt.predicted_variance(plant, tt.LQG(disturbance.with_delay(wrong)))
+        except tt.UnstableClosedLoopError:  # worse still
+            continue
+        assert np.all(variance <= mismatched + 1e-12)
+    lower = tt.predicted_variance(disturbance.with_delay(1), tt.LQG(disturbance.with_delay(1)))
+    upper = tt.predicted_variance(disturbance.with_delay(2), tt.LQG(disturbance.with_delay(2)))
+    assert np.all(lower <= variance + 1e-12) and np.all(variance <= upper + 1e-12)
 
 
 def test_to_python_control(disturbance):

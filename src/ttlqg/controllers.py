@@ -14,6 +14,11 @@ which is what :mod:`ttlqg.analysis` closes around a plant.
 
 ``step`` writes into preallocated buffers and returns a read-only view of one of
 them, valid until the next call: copy it if you keep it longer.
+
+``predict()`` (every controller here has it; the protocol leaves it optional) tells
+a controller that a frame went by without a measurement and returns the command for
+it: a real-time loop that drops a frame calls it, so the controller stays on the frame
+grid and the mirror gets the best command it can have without that frame.
 """
 
 from __future__ import annotations
@@ -107,6 +112,10 @@ class OpenLoop(_Sized):
         """Return zeros, whatever ``y`` is."""
         return self._command
 
+    def predict(self) -> NDArray:
+        """A frame without measurement: still zeros."""
+        return self._command
+
     __call__ = step
 
     def state_space(self) -> ControllerStateSpace:
@@ -170,6 +179,10 @@ class Integrator(_Sized):
         self._u -= self._scaled
         return self._command
 
+    def predict(self) -> NDArray:
+        """A frame without measurement: the last command again (an integrator has no model to predict with)."""
+        return self._command
+
     __call__ = step
 
     def state_space(self) -> ControllerStateSpace:
@@ -212,6 +225,10 @@ class LQG(_Sized):
         F = (I - K C)(A + B L) - K D L,
 
     computed into two preallocated buffers that take turns as input and output.
+
+    :meth:`predict` (a dropped frame, no measurement) is the Kalman time update
+    alone, :math:`\hat x_{k+1} = (A + B L) \hat x_k`, with the command
+    :math:`u_{k+1} = L \hat x_{k+1}`: one more product, into the same buffers.
 
     Parameters
     ----------
@@ -267,6 +284,8 @@ class LQG(_Sized):
             phases.append((source[n : n + p], source, target, command))
         self._phases = tuple(phases)
         self._phase = 0
+        closed = A + B @ self.L
+        self._predictor = check.freeze(np.vstack([closed, self.L @ closed]))
 
     @property
     def state_estimate(self) -> NDArray:
@@ -290,7 +309,12 @@ class LQG(_Sized):
         self._phase ^= 1
         return command
 
-    __call__ = step
+    def predict(self) -> NDArray:
+        """A dropped frame: the time update alone; return the command for that frame (no allocation)."""
+        _, source, target, command = self._phases[self._phase]
+        np.dot(self._predictor, source[: self._n], out=target[: self._n + self._m])
+        self._phase ^= 1
+        return command
 
     def state_space(self) -> ControllerStateSpace:
         """State :math:`\\hat x_{k-1}`: ``Ac = F``, ``Bc = K``, ``Cc = L F``, ``Dc = L K``."""

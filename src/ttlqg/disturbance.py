@@ -184,13 +184,14 @@ class DisturbanceModel:
         """Number of axes."""
         return len(self.axes)
 
-    def to_statespace(self, delay: int = 0) -> StateSpace:
+    def to_statespace(self, delay: float = 0) -> StateSpace:
         """The paper's state-space model, with ``delay`` frames of loop delay.
 
         Parameters
         ----------
-        delay : int, optional
-            Loop delay in frames (0: the undelayed disturbance model).
+        delay : float, optional
+            Loop delay in frames (0: the undelayed disturbance model; fractional delays
+            as in :meth:`ttlqg.StateSpace.with_delay`).
 
         Returns
         -------

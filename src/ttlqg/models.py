@@ -74,9 +74,9 @@ class StateSpace:
         Measurement noise covariance, symmetric positive semi-definite (units squared).
     fs : float, optional
         Sampling frequency in Hz, used by spectral functions when given.
-    delay : int, optional
+    delay : float, optional
         Frames of delay already added by :meth:`with_delay` (for information; the
-        matrices carry the delay). Default 0.
+        matrices carry the delay; fractional when a command lands mid-frame). Default 0.
     n_disturbance_states : int, optional
         How many leading states are disturbance states (the rest are stored commands
         added by :meth:`with_delay`). Defaults to all states.
@@ -98,7 +98,7 @@ class StateSpace:
     W: NDArray
     V: NDArray
     fs: float | None = None
-    delay: int = 0
+    delay: float = 0
     n_disturbance_states: int | None = field(default=None)
 
     def __post_init__(self) -> None:
@@ -117,7 +117,8 @@ class StateSpace:
         W = check.check_covariance(check.as_matrix(self.W, "W", (n, n)), "W")
         V = check.check_covariance(V, "V")
         fs = None if self.fs is None else check.positive(self.fs, "fs")
-        delay = check.frame_count(self.delay, "delay")
+        delay = check.positive(self.delay, "delay", allow_zero=True)
+        delay = int(delay) if float(delay).is_integer() else delay
         n_dist = (
             n
             if self.n_disturbance_states is None
@@ -151,11 +152,11 @@ class StateSpace:
         """True when ``D = 0``, the condition for closing a loop on this model."""
         return not np.any(self.D)
 
-    def with_delay(self, delay: int) -> StateSpace:
+    def with_delay(self, delay: float) -> StateSpace:
         r"""Return the model with ``delay`` frames of loop delay added to its state.
 
-        The new state is :math:`x' = [x_k, u_{k-1}, \dots, u_{k-d}]` (paper, section
-        2.3) and the model becomes
+        For an integer delay ``d`` the new state is :math:`x' = [x_k, u_{k-1}, \dots,
+        u_{k-d}]` (paper, section 2.3) and the model becomes
 
         .. math::
 
@@ -165,31 +166,49 @@ class StateSpace:
         ``B' = [0, I, 0, ...]^T``, ``C' = [C, 0, ..., D]``, ``D' = 0``,
         ``W' = diag(W, 0)``, ``V' = V``.
 
+        A fractional delay ``d + alpha`` (``0 < alpha < 1``) is the blend of its two
+        neighbours, :math:`(1 - \alpha) u_{k-d} + \alpha u_{k-d-1}` in place of
+        :math:`u_{k-d}`: what a sensor sees when a command lands ``alpha`` of the way into
+        an exposure, or when a mirror is still settling (one more command state).
+
         Parameters
         ----------
-        delay : int
-            Delay ``d >= 0`` in frames; ``0`` returns this model unchanged.
+        delay : float
+            Delay ``>= 0`` in frames; ``0`` returns this model unchanged.
 
         Returns
         -------
         StateSpace
-            The augmented model, with ``n_states + n_inputs * delay`` states.
+            The augmented model, with ``n_states + n_inputs * ceil(delay)`` states.
         """
-        d = check.frame_count(delay, "delay")
-        if d == 0:
+        total = check.positive(delay, "delay", allow_zero=True)
+        if total > 1000:
+            raise ParameterError(f"delay must be at most 1000 frames, got {total:g}")
+        d = int(np.floor(total + 1e-9))
+        alpha = total - d if total - d > 1e-9 else 0.0
+        if d == 0 and alpha == 0.0:
             return self
+        if d == 0:
+            raise ParameterError(
+                f"delay must be 0 or >= 1 frame, got {total:g}: a command cannot act on the measurement "
+                "it is computed from"
+            )
+        slots = d + (1 if alpha else 0)
         n, m, p = self.n_states, self.n_inputs, self.n_outputs
-        size = n + m * d
+        size = n + m * slots
         A = np.zeros((size, size))
         A[:n, :n] = self.A
-        A[:n, size - m :] = self.B
-        for i in range(1, d):  # shift register: u_{k-i} moves to the slot of u_{k-i-1}
+        for i in range(1, slots):  # shift register: u_{k-i} moves to the slot of u_{k-i-1}
             A[n + i * m : n + (i + 1) * m, n + (i - 1) * m : n + i * m] = np.eye(m)
         B = np.zeros((size, m))
         B[n : n + m] = np.eye(m)
         C = np.zeros((p, size))
         C[:, :n] = self.C
-        C[:, size - m :] = self.D
+        # u_{k-d} sits in slot d - 1, u_{k-d-1} in slot d.
+        for slot, weight in ((d - 1, 1.0 - alpha), (d, alpha)):
+            if weight:
+                A[:n, n + slot * m : n + (slot + 1) * m] = weight * self.B
+                C[:, n + slot * m : n + (slot + 1) * m] = weight * self.D
         W = np.zeros((size, size))
         W[:n, :n] = self.W
         return StateSpace(
@@ -200,7 +219,7 @@ class StateSpace:
             W,
             self.V,
             fs=self.fs,
-            delay=self.delay + d,
+            delay=self.delay + total,
             n_disturbance_states=self.n_disturbance_states,
         )
 
