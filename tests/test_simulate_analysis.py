@@ -165,3 +165,18 @@ def test_bad_simulation_arguments(vibration_model):
         tt.replay(np.full((100, 2), np.nan), {"ol": tt.OpenLoop()}, 1)
     with pytest.raises(tt.ShapeError, match="at least"):
         tt.prediction_floor(np.zeros((50, 2)), 1)
+
+
+def test_best_integrator_per_axis_is_each_axis_minimum():
+    fs = 100.0
+    slow = [tt.ar_component([1.8, -0.81], 0.01)]
+    fast = [tt.ar_component([1.8, -0.81], 0.001), tt.vibration_component(25.0, 0.02, 0.02, fs)]
+    plant = tt.disturbance_model([slow, fast], noise_sigma=[0.002, 0.01], fs=fs).with_delay(1)
+    grid = np.linspace(0.02, 1.5, 75)
+    common, common_variance = tt.best_integrator(plant, grid)
+    separate, variance = tt.best_integrator(plant, grid, per_axis=True)
+    assert separate.gain[0] > 1.0 > 0.1 > separate.gain[1]  # a slow axis and a vibration-and-noise one
+    for axis in range(2):
+        on_grid = [tt.predicted_variance(plant, tt.Integrator(g))[axis] for g in grid]
+        assert variance[axis] == pytest.approx(min(on_grid), rel=1e-9)
+    assert np.all(variance <= common_variance * (1 + 1e-12)) and variance.sum() < 0.9 * common_variance.sum()

@@ -301,6 +301,7 @@ def best_integrator(
     gains: ArrayLike | None = None,
     *,
     leak: float = 1.0,
+    per_axis: bool = False,
 ) -> tuple[Integrator, NDArray]:
     """The integrator whose predicted total residual variance is lowest over a gain grid.
 
@@ -312,6 +313,9 @@ def best_integrator(
         Candidate gains (same on every axis). Default 200 values in ``(0, 2)``; unstable ones are skipped.
     leak : float, optional
         Leak of every candidate. Default 1.
+    per_axis : bool, optional
+        Choose each axis's gain for that axis's variance (valid when the plant's axes
+        are decoupled, as a disturbance model's are). Default: one gain for all axes.
 
     Returns
     -------
@@ -327,14 +331,21 @@ def best_integrator(
     """
     grid = np.linspace(0.01, 1.99, 200) if gains is None else check.as_finite(gains, "gains").reshape(-1)
     best: tuple[float, Integrator, NDArray] | None = None
+    table = []
     for gain in grid:
         candidate = Integrator(float(gain), leak, n_inputs=plant.n_inputs)
         try:
             variance = predicted_variance(plant, candidate)
         except UnstableClosedLoopError:
             continue
+        table.append((float(gain), variance))
         if best is None or variance.sum() < best[0]:
             best = (float(variance.sum()), candidate, variance)
     if best is None:
         raise UnstableClosedLoopError(f"no gain in gains={grid.tolist()} gives a stable loop")
-    return best[1], best[2]
+    if not per_axis:
+        return best[1], best[2]
+    variances = np.array([variance for _, variance in table])
+    gains = np.array([gain for gain, _ in table])[np.argmin(variances, axis=0)]
+    chosen = Integrator(gains, leak)
+    return chosen, predicted_variance(plant, chosen)

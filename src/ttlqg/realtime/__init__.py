@@ -1,4 +1,4 @@
-"""Real-time experiments on the FAST bench: schedules, the runner, telemetry.
+"""Real-time experiments on the FAST bench: schedules, the runner, telemetry, the measured delay.
 
 Depends on the core and on :mod:`ttlqg.optics`; nothing below depends on it.
 """
@@ -6,6 +6,7 @@ Depends on the core and on :mod:`ttlqg.optics`; nothing below depends on it.
 from __future__ import annotations
 
 from .clock import SCHEDULING_MODES, wait_until
+from .delay import DelayEstimate, StepSequence, estimate_delay
 from .experiment import Experiment
 from .schedules import (
     ImpulseTrain,
@@ -23,6 +24,9 @@ from .telemetry import CLIPPED, DROPPED, NONFINITE, ExperimentResult, Telemetry
 
 __all__ = [
     "Experiment",
+    "DelayEstimate",
+    "StepSequence",
+    "estimate_delay",
     "ExperimentResult",
     "Telemetry",
     "Schedule",

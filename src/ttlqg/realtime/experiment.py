@@ -14,7 +14,10 @@ Two modes:
   (:class:`~ttlqg.optics.SharedBench`) and a disturbance process writes the schedule at
   each frame's exposure start, both on the common clock; the control loop runs in the
   calling process. An iteration whose command lands after the next exposure has begun
-  drops the next frame, so the loop stays on the discrete-time grid (paper, 3.4).
+  drops the next frame, so the loop stays on the discrete-time grid (paper, 3.4). The
+  controller steps over every frame it does not measure with its ``predict()`` where it
+  has one (an LQG's time update, whose command goes to the mirror at once), so its model
+  stays on the frame grid too.
 
 Safety: on a normal end, a controller exception, a non-finite measurement or command,
 SIGINT or SIGTERM, or the death of a process, the mirror goes back to the best flat
@@ -170,9 +173,25 @@ class Experiment:
         period = round(1e9 / self.fs)
         _flat(optics, calibration)
         controller.reset()
+        predict = getattr(controller, "predict", None)  # optional: a frame without measurement
         reason = "completed"
-        skip_until = -1
+        next_frame = 0  # the frame the controller's next step is for
         base = 0 if realtime is not None else None  # offline: rows count from this run's first frame
+
+        def advance(row: int) -> str | None:
+            """Frame ``row`` gets no measurement: the controller predicts over it (or holds)."""
+            if predict is not None:
+                try:
+                    command = predict()
+                except Exception as error:
+                    return f"controller raised {type(error).__name__} at frame {row}: {error}"
+                if not np.all(np.isfinite(command)):
+                    return f"non-finite command at frame {row}"
+                correction[:2] = np.clip(command, -limit, limit)
+            if row < self.n_frames:
+                telemetry.command[row] = correction[:2]
+            return None
+
         try:
             while telemetry.n_done < self.n_frames:
                 if stop["signal"]:
@@ -197,11 +216,16 @@ class Experiment:
                 if k >= self.n_frames:
                     telemetry.n_done = self.n_frames
                     break
-                if k <= skip_until:  # dropped to get back on the grid after a late command
+                if k < next_frame:  # dropped to get back on the grid after a late command
                     telemetry.flags[k] |= DROPPED
                     telemetry.frame[k] = k
                     telemetry.n_done = k + 1
                     continue
+                while next_frame < k:  # frames that went by unseen: the controller steps over them
+                    failure = advance(next_frame)
+                    if failure:
+                        return failure
+                    next_frame += 1
                 wall = time.monotonic_ns()
                 image = frame.image if frame.image.dtype == np.float32 else frame.image.astype(np.float32)
                 measure(image, out=coefficients)
@@ -225,8 +249,16 @@ class Experiment:
                 optics.set_dm("correction", correction)
                 commanded = time.monotonic_ns()
                 self._record(telemetry, k, frame, coefficients, correction, realtime, measured, commanded, wall)
+                next_frame = k + 1
                 if realtime is not None and commanded > frame.exposure_start_ns + period:
-                    skip_until = k + 1  # the command missed frame k + 1: drop it (paper, 3.4)
+                    # The command missed frame k + 1: drop that frame (paper, 3.4), and give
+                    # the mirror the controller's prediction for it now, so frame k + 2
+                    # sees the command it would have had.
+                    failure = advance(k + 1)
+                    if failure:
+                        return failure
+                    optics.set_dm("correction", correction)
+                    next_frame = k + 2
         except Exception as error:
             reason = f"{type(error).__name__}: {error}"
         finally:
