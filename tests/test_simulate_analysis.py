@@ -180,3 +180,16 @@ def test_best_integrator_per_axis_is_each_axis_minimum():
         on_grid = [tt.predicted_variance(plant, tt.Integrator(g))[axis] for g in grid]
         assert variance[axis] == pytest.approx(min(on_grid), rel=1e-9)
     assert np.all(variance <= common_variance * (1 + 1e-12)) and variance.sum() < 0.9 * common_variance.sum()
+
+
+def test_best_integrator_gain_margin_caps_the_gain():
+    fs = 100.0
+    axes = [[tt.ar_component([1.8, -0.81], 0.01), tt.vibration_component(9.0, 0.02, 0.01, fs)]] * 2
+    plant = tt.disturbance_model(axes, noise_sigma=[1e-4, 1e-4], fs=fs).with_delay(1)
+    grid = np.linspace(0.01, 1.99, 100)
+    free, free_variance = tt.best_integrator(plant, grid)
+    robust, variance = tt.best_integrator(plant, grid, gain_margin=2.0)
+    assert free.gain[0] > 1.0  # low noise: the lowest variance sits near the stability limit (g < 2)
+    assert robust.gain[0] <= 1.99 / 2 and np.all(variance >= free_variance)
+    with pytest.raises(tt.ParameterError, match="gain_margin must be >= 1"):
+        tt.best_integrator(plant, grid, gain_margin=0.5)

@@ -302,6 +302,7 @@ def best_integrator(
     *,
     leak: float = 1.0,
     per_axis: bool = False,
+    gain_margin: float = 1.0,
 ) -> tuple[Integrator, NDArray]:
     """The integrator whose predicted total residual variance is lowest over a gain grid.
 
@@ -316,6 +317,10 @@ def best_integrator(
     per_axis : bool, optional
         Choose each axis's gain for that axis's variance (valid when the plant's axes
         are decoupled, as a disturbance model's are). Default: one gain for all axes.
+    gain_margin : float, optional
+        Keep only gains up to the largest stable one on the grid divided by this factor
+        (2 is the usual 6 dB margin that keeps an integrator robust to model errors).
+        Default 1: no margin, the lowest predicted variance whatever the gain.
 
     Returns
     -------
@@ -343,6 +348,16 @@ def best_integrator(
             best = (float(variance.sum()), candidate, variance)
     if best is None:
         raise UnstableClosedLoopError(f"no gain in gains={grid.tolist()} gives a stable loop")
+    margin = check.positive(gain_margin, "gain_margin")
+    if margin < 1.0:
+        raise ParameterError(f"gain_margin must be >= 1, got {margin}")
+    if margin > 1.0:
+        limit = max(gain for gain, _ in table) / margin
+        table = [(gain, variance) for gain, variance in table if gain <= limit + 1e-12]
+        if not table:
+            raise UnstableClosedLoopError(f"no stable gain on the grid is below the margin limit {limit:g}")
+        index = int(np.argmin([variance.sum() for _, variance in table]))
+        best = (float(table[index][1].sum()), Integrator(table[index][0], leak, n_inputs=plant.n_inputs), table[index][1])
     if not per_axis:
         return best[1], best[2]
     variances = np.array([variance for _, variance in table])

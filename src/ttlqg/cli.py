@@ -1,4 +1,4 @@
-"""The ``ttlqg`` command: identify telemetry, replay controllers on it, rebuild pseudo-open-loop.
+"""The ``ttlqg`` command: the demo, identify telemetry, replay controllers on it, pseudo-open-loop, the bench.
 
 Every command exits 0 on success; on bad input it prints one line ``error: ...`` to
 stderr and exits 2 (``--debug`` shows the traceback instead).
@@ -562,6 +562,67 @@ def _print_model(model: DisturbanceModel) -> None:
 
 def _pm(value: float, error: float | None) -> str:
     return f"{value:.4g}" if error is None or not np.isfinite(error) else f"{value:.4g} ± {error:.2g}"
+
+
+@cli.command("demo")
+@click.option("--out", type=click.Path(path_type=Path), default=Path("demo_output"), show_default=True)
+@click.option("--quick", is_flag=True, help="The one-minute version: smaller bench, shorter runs.")
+@click.option(
+    "--n-vibrations",
+    type=str,
+    default="auto",
+    show_default=True,
+    callback=lambda _ctx, _param, value: _vibration_count(value),
+    help="Vibrations per axis to identify, or 'auto' (BIC).",
+)
+@click.option("--ar-order", type=int, default=2, show_default=True, help="AR order of the atmosphere.")
+@click.option("--seed", type=int, default=1, show_default=True, help="Seed of the injected disturbance.")
+@click.option("--closed-loop-seconds", type=float, default=None, help="Seconds per closed-loop run.")
+@click.option("--scheduling", type=click.Choice(["sleep-spin", "spin"]), default="sleep-spin", show_default=True)
+@click.option("--pin-cpus", is_flag=True, help="Pin the bench and the control loop to separate CPUs (Linux).")
+@_reports_errors
+def demo_command(
+    out: Path,
+    quick: bool,
+    n_vibrations: int | str,
+    ar_order: int,
+    seed: int,
+    closed_loop_seconds: float | None,
+    scheduling: str,
+    pin_cpus: bool,
+) -> None:
+    """The paper's experiment on the simulated FAST bench, end to end, with an HTML report."""
+    import time
+
+    from .demo import DemoSettings, run_demo
+
+    options: dict[str, Any] = dict(
+        n_vibrations=n_vibrations, ar_order=ar_order, seed=seed, scheduling=scheduling, pin_cpus=pin_cpus
+    )
+    if closed_loop_seconds is not None:
+        options["closed_loop_seconds"] = closed_loop_seconds
+    settings = DemoSettings.quick_settings(**options) if quick else DemoSettings(**options)
+    start = time.perf_counter()
+    # Plain lines, no spinner: a refresh thread would take the GIL from the real-time loop.
+    demo = run_demo(out, settings, progress=lambda line: _stderr.print(f"[{time.perf_counter() - start:5.1f} s] {line}"))
+    summary = demo.summary()
+    table = Table(title=f"closed loop on the simulated bench ({demo.fs:g} Hz, delay {summary['delay_used_frames']:g})")
+    for column in ("controller", "rms tip", "rms tilt", "achieved/predicted", "dropped", "p50/p99 latency"):
+        table.add_column(column, justify="right")
+    for run in summary["controllers"].values():
+        latency = run["exposure_to_command_frames"]
+        table.add_row(
+            run["name"],
+            f"{run['rms'][0]:.4g}",
+            f"{run['rms'][1]:.4g}",
+            " / ".join(f"{r:.3f}" for r in run["achieved_over_predicted"]),
+            f"{run['dropped']}/{run['frames']}",
+            f"{latency[0]:.2f}/{latency[1]:.2f}",
+        )
+    _stdout.print(table)
+    for key, ok in summary["checks"].items():
+        _stdout.print(f"  {'pass' if ok else 'FAIL'}  {key.replace('_', ' ')}")
+    _stdout.print(f"report: {out / 'report.html'}  ({time.perf_counter() - start:.0f} s)")
 
 
 def main() -> None:

@@ -21,6 +21,7 @@ from .identify import expected_welch_psd, welch_spectrum
 from .models import StateSpace
 from .optics.align import AlignmentResult
 from .optics.linearity import LinearityResult
+from .realtime.delay import DelayEstimate
 from .realtime.telemetry import DROPPED, ExperimentResult
 from .simulate import SimulationResult
 from .spectra import empirical_rejection_transfer, welch_psd
@@ -344,5 +345,92 @@ def plot_delays(result: ExperimentResult) -> Figure:
         axis.set_title(title)
         axis.set_xlabel("delay (frames)")
     axes[0].set_ylabel("count")
+    figure.tight_layout()
+    return figure
+
+
+def plot_closed_loop_psds(
+    residuals: Mapping[str, np.ndarray],
+    fs: float,
+    *,
+    plant: StateSpace | None = None,
+    controllers: Mapping[str, Controller] | None = None,
+    marks: Mapping[int, list[float]] | None = None,
+    title: str = "",
+) -> Figure:
+    """Measured residual PSDs (the paper's Welch) of several runs, with the predicted ones dashed.
+
+    Parameters
+    ----------
+    residuals : mapping of str to ndarray, shape (n_samples, 2)
+        Each run's residual series (uniform in time).
+    fs : float
+        Sampling frequency in Hz.
+    plant : StateSpace, optional
+        With ``controllers``: draw :func:`ttlqg.closed_loop_psd` for each run named in both.
+    controllers : mapping of str to Controller, optional
+        The controllers behind ``residuals``.
+    marks : mapping of int to list of float, optional
+        Frequencies (Hz) to mark with dotted lines, per axis index (injected vibrations).
+    title : str, optional
+        Figure title.
+
+    Returns
+    -------
+    matplotlib.figure.Figure
+    """
+    from .analysis import closed_loop_psd
+
+    n_axes = next(iter(residuals.values())).shape[1]
+    figure, axes = plt.subplots(1, n_axes, figsize=(5.5 * n_axes, 4), squeeze=False)
+    for name, series in residuals.items():
+        freqs, psd = welch_psd(series, fs)
+        predicted = None
+        if plant is not None and controllers is not None and name in controllers:
+            predicted = closed_loop_psd(plant, controllers[name], freqs, fs)
+        for index in range(n_axes):
+            (line,) = axes[0, index].loglog(freqs, psd[:, index], lw=0.9, label=name)
+            if predicted is not None:
+                axes[0, index].loglog(freqs, predicted[:, index], ls="--", lw=0.9, color=line.get_color())
+    for index in range(n_axes):
+        for frequency in (marks or {}).get(index, []):
+            axes[0, index].axvline(frequency, color="0.6", ls=":", lw=0.9)
+        axes[0, index].set_title(_axis_name(index, n_axes) + " (dashed: predicted)")
+        axes[0, index].set_xlabel("frequency (Hz)")
+        axes[0, index].set_ylabel("PSD (units$^2$/Hz)")
+        axes[0, index].legend(fontsize=8)
+    figure.suptitle(title)
+    figure.tight_layout()
+    return figure
+
+
+def plot_delay_response(estimate: DelayEstimate) -> Figure:
+    """The measured command-to-measurement response ``h_j`` per lag, with its centre (the delay).
+
+    Parameters
+    ----------
+    estimate : DelayEstimate
+        From :func:`ttlqg.realtime.estimate_delay`.
+
+    Returns
+    -------
+    matplotlib.figure.Figure
+    """
+    lags = np.arange(estimate.response.shape[0])
+    figure, axis = plt.subplots(figsize=(6, 3.4))
+    for index, offset in ((0, -0.15), (1, 0.15)):
+        axis.bar(
+            lags + offset,
+            estimate.response[:, index],
+            width=0.3,
+            yerr=2 * estimate.response_stderr[:, index],
+            label=f"{AXIS_NAMES[index]} (centre {estimate.per_axis[index]:.3f})",
+        )
+    axis.axvline(estimate.frames, color="k", ls="--", lw=0.9, label=f"delay {estimate.frames:.3f} frames")
+    axis.set_xlabel("lag j (frames)")
+    axis.set_ylabel("response $h_j$")
+    axis.set_xticks(lags)
+    axis.legend(fontsize=8)
+    axis.set_title("measured response to a command, per lag (error bars: 2 sigma)")
     figure.tight_layout()
     return figure

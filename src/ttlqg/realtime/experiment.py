@@ -329,7 +329,7 @@ class Experiment:
                         shared.start_ns,
                         self.fs,
                         times.name,
-                        self.scheduling,
+                        self._disturbance_lead_ns(),
                     ),
                     name="ttlqg-disturbance",
                     daemon=True,
@@ -362,6 +362,18 @@ class Experiment:
             times.unlink()
         return reason
 
+    def _disturbance_lead_ns(self) -> int:
+        """How long before each exposure start the disturbance process writes that frame's value.
+
+        Halfway between the previous image being ready and the exposure: the mirror may
+        move then (no exposure is running), the control loop has usually written its
+        command, and a sleep that overshoots by a few hundred microseconds still lands
+        before the exposure (a late write would show the previous frame's disturbance).
+        """
+        period = round(1e9 / self.fs)
+        gap = period - round(1e9 * (self.config.exposure + self.config.readout_time))
+        return max(min(500_000, period // 4), gap // 2)
+
     def _metadata(self, controller: Controller, started: str) -> dict:
         from .. import __version__
 
@@ -377,6 +389,7 @@ class Experiment:
             "n_frames": self.n_frames,
             "offline": self.offline,
             "scheduling": self.scheduling,
+            "disturbance_lead_ns": self._disturbance_lead_ns(),
             "software_version": __version__,
             "host": platform.node(),
             "start_utc": started,
@@ -426,7 +439,7 @@ def _disturbance_main(
     start_ns: int,
     fs: float,
     times_name: str,
-    scheduling: str,
+    lead: int,
 ) -> None:
     """The disturbance process: frame k's value at its exposure start on the common clock."""
     from multiprocessing import shared_memory
@@ -438,7 +451,7 @@ def _disturbance_main(
     block = shared_memory.SharedMemory(name=times_name)
     arrival = np.ndarray((values.shape[0],), dtype=np.int64, buffer=block.buf)
     period = round(1e9 / fs)
-    lead, margin = min(500_000, period // 4), 0  # sleep only, early enough to absorb its overshoot
+    margin = 0  # sleep only, early enough to absorb its overshoot
     command = np.zeros(len(modes))
     try:
         for k in range(values.shape[0]):

@@ -97,6 +97,21 @@ class ExperimentResult:
         kept = (self.arrays["flags"] & DROPPED) == 0
         return np.sqrt(np.mean(self.residuals[kept] ** 2, axis=0))
 
+    def interpolated_residuals(self) -> NDArray:
+        """Measured tip/tilt with the dropped frames filled by linear interpolation (for spectra).
+
+        A dropped frame has no measurement; a spectrum needs a uniform series. With a few
+        percent of frames dropped the filled values bias the PSD far less than zeros would.
+        """
+        residuals = self.residuals.copy()
+        kept = (self.arrays["flags"] & DROPPED) == 0
+        if kept.all() or not kept.any():
+            return residuals
+        index = np.arange(residuals.shape[0])
+        for axis in range(residuals.shape[1]):
+            residuals[~kept, axis] = np.interp(index[~kept], index[kept], residuals[kept, axis])
+        return residuals
+
     @property
     def n_dropped(self) -> int:
         """Frames flagged as dropped."""

@@ -1,0 +1,483 @@
+"""The paper's experiment (section 4) end to end on the simulated FAST bench: ``ttlqg demo``.
+
+1. Bench start-up: alignment by grid search, calibration, linearity check.
+2. Open-loop acquisition (offline, the paper's 100 s) with an injected atmosphere plus
+   vibrations, and identification of the disturbance model.
+3. The loop delay, measured in real time with a random step sequence
+   (:mod:`ttlqg.realtime.delay`), used in the LQG design.
+4. Closed-loop runs in real time on the same disturbance schedule (a realisation the
+   identification never saw): open loop, integrator (per-axis gains chosen by predicted
+   variance, with a 6 dB gain margin), LQG.
+5. Residual RMS, improvement ratios, predicted vs achieved variance, dropped frames,
+   latency; figures; telemetry files; the model; ``report.html`` (:mod:`ttlqg.report`).
+
+Everything lands in one folder; :func:`run_demo` returns a :class:`DemoResult` that holds
+the numbers the report shows.
+"""
+
+from __future__ import annotations
+
+import datetime
+import json
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from . import __version__
+from .analysis import best_integrator, predicted_variance
+from .controllers import LQG, Controller, Integrator, OpenLoop
+from .disturbance import Atmosphere, AxisModel, DisturbanceModel, Vibration
+from .errors import TtlqgError
+from .identify import identify
+from .models import StateSpace
+from .optics import BenchConfig, Calibration, FastSensor, SimulatedBench, align, calibrate, measure_linearity
+from .optics.align import AlignmentResult
+from .optics.fast import sidelobe_geometry
+from .optics.files import write_calibration
+from .optics.linearity import LinearityResult
+from .realtime import Experiment, NoDisturbance, StepSequence, Stochastic, estimate_delay
+from .realtime.delay import DelayEstimate
+from .realtime.telemetry import DROPPED, ExperimentResult
+from .spectra import empirical_rejection_transfer
+
+__all__ = [
+    "DemoError",
+    "DemoSettings",
+    "DemoResult",
+    "ControllerRun",
+    "injected_disturbance",
+    "measured_mean_square",
+    "run_demo",
+]
+
+CONTROLLER_KEYS = ("openloop", "integrator", "lqg")
+
+
+class DemoError(TtlqgError, RuntimeError):
+    """A stage of the demo failed; the message says which and why."""
+
+
+@dataclass(frozen=True)
+class DemoSettings:
+    """What the demo runs.
+
+    Attributes
+    ----------
+    bench : BenchConfig
+        The simulated bench (SEAL-like 320 x 320 by default; ``quick`` uses 128 x 128).
+    open_loop_seconds : float
+        Open-loop acquisition for identification (offline).
+    closed_loop_seconds : float
+        Each real-time closed-loop run.
+    delay_seconds : float
+        The real-time step-sequence run that measures the delay.
+    settle_seconds : float
+        Start of each closed-loop run left out of the statistics (the loop converging
+        from a zero state onto a disturbance already under way).
+    n_vibrations : int or "auto"
+        Vibrations per axis for :func:`ttlqg.identify` (the paper fixed them to match the
+        injected model; ``"auto"`` chooses by BIC).
+    ar_order : int
+        Order of the atmosphere's AR model.
+    seed : int
+        Seed of the injected disturbance (acquisition ``seed``, closed loop ``seed + 1``).
+    scheduling : {"sleep-spin", "spin"}
+        How the real-time loop waits for its deadlines.
+    pin_cpus : bool
+        Pin the bench and control processes to separate CPUs.
+    quick : bool
+        The short version (about a minute), for tests and a first look.
+    """
+
+    bench: BenchConfig = field(default_factory=BenchConfig)
+    open_loop_seconds: float = 100.0
+    closed_loop_seconds: float = 30.0
+    delay_seconds: float = 5.0
+    settle_seconds: float = 1.0
+    n_vibrations: int | str = "auto"
+    ar_order: int = 2
+    seed: int = 1
+    scheduling: str = "sleep-spin"
+    pin_cpus: bool = False
+    quick: bool = False
+
+    @classmethod
+    def quick_settings(cls, **overrides: Any) -> DemoSettings:
+        """About a minute on two cores: a 128 x 128 bench, 30 s of open loop, 8 s per controller."""
+        values: dict[str, Any] = dict(
+            bench=BenchConfig(pupil_pixels=24, detector_pixels=128),
+            open_loop_seconds=30.0,
+            closed_loop_seconds=8.0,
+            delay_seconds=2.0,
+            settle_seconds=0.5,
+            quick=True,
+        )
+        values.update(overrides)
+        return cls(**values)
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready."""
+        return {
+            "bench": self.bench.to_dict(),
+            "open_loop_seconds": self.open_loop_seconds,
+            "closed_loop_seconds": self.closed_loop_seconds,
+            "delay_seconds": self.delay_seconds,
+            "settle_seconds": self.settle_seconds,
+            "n_vibrations": self.n_vibrations,
+            "ar_order": self.ar_order,
+            "seed": self.seed,
+            "scheduling": self.scheduling,
+            "pin_cpus": self.pin_cpus,
+            "quick": self.quick,
+        }
+
+
+def injected_disturbance(fs: float) -> DisturbanceModel:
+    """The disturbance the demo puts on the mirror: AR(2) atmosphere and vibrations per axis.
+
+    Tip carries the paper's 9 Hz vibration, tilt one at 14 Hz and one at 27 Hz, each
+    axis about 0.03 rad RMS in total: a tenth of the FAST linear range, as the paper's
+    discussion asks of a controlled experiment. No measurement noise: the bench adds its own.
+
+    Parameters
+    ----------
+    fs : float
+        Frame rate in Hz (frequencies above ``0.45 fs`` are left out).
+    """
+    atmosphere = Atmosphere((1.8, -0.81), 0.0012)
+    tip = (Vibration(9.0, 0.02, 0.00225),)
+    tilt = (Vibration(14.0, 0.02, 0.003), Vibration(27.0, 0.03, 0.0043))
+    axes = []
+    for name, vibrations in (("tip", tip), ("tilt", tilt)):
+        kept = tuple(v for v in vibrations if v.frequency < 0.45 * fs)
+        axes.append(AxisModel(atmosphere, kept, 0.0, name=name))
+    return DisturbanceModel(tuple(axes), fs, units="rad rms", config={"injected": True})
+
+
+@dataclass
+class ControllerRun:
+    """One real-time closed-loop run.
+
+    Attributes
+    ----------
+    key : str
+        ``"openloop"``, ``"integrator"`` or ``"lqg"``.
+    controller : Controller
+        What ran.
+    result : ExperimentResult
+        Its telemetry.
+    predicted : ndarray, shape (2,)
+        Predicted measured-residual variance per axis (identified model, measured delay).
+    path : Path
+        The telemetry file.
+    settle : int
+        Leading frames left out of the statistics.
+    """
+
+    key: str
+    controller: Controller
+    result: ExperimentResult
+    predicted: NDArray
+    path: Path
+    settle: int = 0
+
+    @property
+    def residuals(self) -> NDArray:
+        """Measured tip/tilt after the settling frames, dropped frames interpolated (for spectra)."""
+        return self.result.interpolated_residuals()[self.settle :]
+
+    @property
+    def achieved(self) -> NDArray:
+        """Mean square of the measured residual per axis, frames not dropped, after the settling frames."""
+        return measured_mean_square(self.result, self.settle)
+
+    @property
+    def rms(self) -> NDArray:
+        """Square root of :attr:`achieved`."""
+        return np.sqrt(self.achieved)
+
+
+def measured_mean_square(result: ExperimentResult, settle: int = 0) -> NDArray:
+    """Mean square of a run's measured tip/tilt over frames not dropped, from frame ``settle`` on.
+
+    Parameters
+    ----------
+    result : ExperimentResult
+        The run.
+    settle : int, optional
+        Leading frames left out.
+
+    Returns
+    -------
+    ndarray, shape (2,)
+    """
+    kept = (result.arrays["flags"] & DROPPED) == 0
+    kept[:settle] = False
+    return np.mean(result.residuals[kept] ** 2, axis=0)
+
+
+@dataclass
+class DemoResult:
+    """Everything the demo measured (module docstring); :meth:`summary` is the report's table."""
+
+    settings: DemoSettings
+    out: Path
+    alignment: AlignmentResult
+    calibration: Calibration
+    linearity: LinearityResult
+    injected: DisturbanceModel
+    open_loop: ExperimentResult
+    model: DisturbanceModel
+    delay: DelayEstimate
+    delay_run: ExperimentResult
+    plant: StateSpace
+    runs: dict[str, ControllerRun]
+    timings: dict[str, float]
+    started_utc: str
+    figures: dict[str, Path] = field(default_factory=dict)
+
+    @property
+    def fs(self) -> float:
+        """Frame rate in Hz."""
+        return float(self.settings.bench.frame_rate)
+
+    def notch_depths(self) -> list[dict[str, Any]]:
+        """Closed-loop / open-loop PSD (dB) at each injected vibration, per controller."""
+        reference = self.runs["openloop"].residuals
+        rows = []
+        for axis_index, axis in enumerate(self.injected.axes):
+            for vibration in axis.vibrations:
+                row: dict[str, Any] = {"axis": axis.name, "frequency": vibration.frequency}
+                for key in ("integrator", "lqg"):
+                    freqs, ratio = empirical_rejection_transfer(self.runs[key].residuals, reference, self.fs)
+                    near = np.abs(freqs - vibration.frequency) <= max(2 * (freqs[1] - freqs[0]), 0.3)
+                    row[key] = float(10 * np.log10(np.min(ratio[near, axis_index])))
+                rows.append(row)
+        return rows
+
+    def summary(self) -> dict[str, Any]:
+        """The numbers of the report, JSON-ready."""
+        controllers = {}
+        for key, run in self.runs.items():
+            latency = run.result.latency_percentiles()
+            n = int(run.result.arrays["frame"].size)
+            controllers[key] = {
+                "name": run.controller.name,
+                "rms": run.rms.tolist(),
+                "achieved_variance": run.achieved.tolist(),
+                "predicted_variance": run.predicted.tolist(),
+                "achieved_over_predicted": (run.achieved / run.predicted).tolist(),
+                "dropped": run.result.n_dropped,
+                "frames": n,
+                "exposure_to_command_frames": latency["exposure_to_command"],
+                "exposure_to_measurement_frames": latency["exposure_to_measurement"],
+                "file": run.path.name,
+                "reason": run.result.reason,
+            }
+        rms = {key: np.array(value["rms"]) for key, value in controllers.items()}
+        settle = next(iter(self.runs.values())).settle
+        lqg_ratio = {key: (rms[key] / rms["lqg"]).tolist() for key in ("openloop", "integrator")}
+        checks = {
+            "lqg_below_integrator": bool(np.all(rms["lqg"] < rms["integrator"])),
+            "achieved_within_10_percent": bool(
+                all(
+                    np.all(np.abs(np.array(controllers[key]["achieved_over_predicted"]) - 1) <= 0.10)
+                    for key in ("integrator", "lqg")
+                )
+            ),
+        }
+        notches = self.notch_depths()
+        checks["vibrations_notched_by_lqg"] = bool(all(row["lqg"] <= -10.0 for row in notches))
+        return {
+            "software_version": __version__,
+            "started_utc": self.started_utc,
+            "fs": self.fs,
+            "units": "rad rms (mirror command units); variances in rad^2",
+            "axis_names": ["tip", "tilt"],
+            "controllers": controllers,
+            "improvement": {"over_lqg": lqg_ratio},
+            "integrator_gain": np.asarray(self.runs["integrator"].controller.gain).tolist(),
+            "delay": self.delay.to_dict(),
+            "delay_used_frames": float(self.plant.delay),
+            "settle_frames": settle,
+            "checks": checks,
+            "notch_depth_db": notches,
+            "linear_range": self.linearity.linear_range().tolist(),
+            "best_flat": self.calibration.best_flat.tolist(),
+            "timings_s": self.timings,
+            "settings": self.settings.to_dict(),
+        }
+
+
+def run_demo(
+    out: str | Path, settings: DemoSettings | None = None, *, progress: Callable[[str], None] | None = None
+) -> DemoResult:
+    """Run the whole experiment (module docstring) and write its files and report to ``out``.
+
+    Parameters
+    ----------
+    out : str or Path
+        Output folder (created).
+    settings : DemoSettings, optional
+        Default: the full demo.
+    progress : callable, optional
+        Called with a line of text as each stage starts and ends.
+
+    Returns
+    -------
+    DemoResult
+
+    Raises
+    ------
+    DemoError
+        If a stage fails (alignment, calibration, linearity, a run ending early).
+    """
+    settings = settings or DemoSettings()
+    say = progress or (lambda line: None)
+    folder = Path(out)
+    folder.mkdir(parents=True, exist_ok=True)
+    config = settings.bench
+    fs = float(config.frame_rate)
+    started = datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")
+    timings: dict[str, float] = {}
+    clock = time.perf_counter()
+
+    def lap(stage: str) -> None:
+        nonlocal clock
+        now = time.perf_counter()
+        timings[stage] = round(now - clock, 2)
+        clock = now
+
+    # 1. Bench start-up.
+    say(f"bench: {config.detector_pixels} x {config.detector_pixels} detector at {fs:g} Hz; aligning")
+    bench = SimulatedBench(config)
+    geometry = sidelobe_geometry(config)
+    try:
+        alignment = align(bench, geometry)
+        calibration = calibrate(bench, FastSensor(geometry), alignment.best_flat)
+    except TtlqgError as error:
+        raise DemoError(f"bench start-up failed: {error}") from error
+    write_calibration(folder / "calibration.h5", calibration, config)
+    linearity = measure_linearity(bench, calibration)
+    injected = injected_disturbance(fs)
+    _check_linear_range(linearity, injected)
+    lap("bench start-up")
+    say(
+        f"aligned (best flat tip {calibration.best_flat[0]:+.3f}, tilt {calibration.best_flat[1]:+.3f} rad), "
+        f"calibrated, linear range tip/tilt {linearity.linear_range()[0]:.2f}/{linearity.linear_range()[1]:.2f} rad"
+    )
+
+    # 2. Open-loop acquisition and identification.
+    say(f"open loop: {settings.open_loop_seconds:g} s offline acquisition")
+    acquisition = Experiment(
+        Stochastic(injected, seed=settings.seed),
+        settings.open_loop_seconds,
+        config=config,
+        calibration=calibration,
+        verify_alignment=False,
+    )
+    open_loop = _completed(acquisition.run(OpenLoop(2), output=folder / "openloop_acquisition.h5"), "acquisition")
+    data = open_loop.residuals - open_loop.residuals.mean(axis=0)
+    model = identify(data, fs, n_vibrations=settings.n_vibrations, ar_order=settings.ar_order)
+    model = replace(model, units="rad rms")
+    (folder / "model.json").write_text(model.to_json() + "\n", encoding="utf-8")
+    lap("acquisition and identification")
+    found = ", ".join(
+        f"{axis.name}: " + (" ".join(f"{v.frequency:.2f}" for v in axis.vibrations) or "none") + " Hz"
+        for axis in model.axes
+    )
+    say(f"identified vibrations {found}")
+
+    # 3. The loop delay, measured in real time.
+    say(f"delay: {settings.delay_seconds:g} s random step sequence in real time")
+    delay_experiment = _realtime(settings, NoDisturbance(), settings.delay_seconds, calibration)
+    steps = StepSequence(delay_experiment.n_frames, amplitude=0.03, seed=settings.seed)
+    delay_run = _completed(delay_experiment.run(steps, output=folder / "delay_steps.h5"), "delay measurement")
+    delay = estimate_delay(delay_run)
+    used = max(1.0, round(delay.frames, 2))
+    plant = model.to_statespace(delay=used)
+    lap("delay measurement")
+    say(f"measured delay {delay.frames:.3f} +- {delay.stderr:.3f} frames; LQG designed for {used:g}")
+
+    # 4. Closed loop in real time, paired on one schedule.
+    integrator, _ = best_integrator(plant, per_axis=True, gain_margin=2.0)
+    controllers: dict[str, Controller] = {"openloop": OpenLoop(2), "integrator": integrator, "lqg": LQG(plant)}
+    closed = _realtime(settings, Stochastic(injected, seed=settings.seed + 1), settings.closed_loop_seconds, calibration)
+    runs = {}
+    settle = round(settings.settle_seconds * fs)
+    for key, controller in controllers.items():
+        say(f"closed loop: {controller.name}, {settings.closed_loop_seconds:g} s in real time")
+        path = folder / f"closed_loop_{key}.h5"
+        result = _completed(closed.run(controller, output=path), f"the {controller.name} run")
+        run = ControllerRun(key, controller, result, predicted_variance(plant, controller), path, settle)
+        runs[key] = run
+        say(
+            f"  rms tip {run.rms[0]:.4f}, tilt {run.rms[1]:.4f} rad "
+            f"(predicted {np.sqrt(run.predicted[0]):.4f}, {np.sqrt(run.predicted[1]):.4f}); "
+            f"dropped {result.n_dropped}/{result.arrays['frame'].size}"
+        )
+    lap("closed-loop runs")
+
+    demo = DemoResult(
+        settings,
+        folder,
+        alignment,
+        calibration,
+        linearity,
+        injected,
+        open_loop,
+        model,
+        delay,
+        delay_run,
+        plant,
+        runs,
+        timings,
+        started,
+    )
+    from .report import write_figures, write_report
+
+    say("figures and report")
+    demo.figures = write_figures(demo, folder)
+    lap("figures")
+    summary = demo.summary()
+    (folder / "summary.json").write_text(json.dumps(summary, indent=1) + "\n", encoding="utf-8")
+    write_report(demo, folder / "report.html", summary)
+    lap("report")
+    say(f"report written to {folder / 'report.html'}")
+    return demo
+
+
+def _realtime(settings: DemoSettings, schedule: Any, duration: float, calibration: Calibration) -> Experiment:
+    return Experiment(
+        schedule,
+        duration,
+        config=settings.bench,
+        calibration=calibration,
+        offline=False,
+        scheduling=settings.scheduling,
+        verify_alignment=False,
+        pin_cpus=settings.pin_cpus,
+    )
+
+
+def _completed(result: ExperimentResult, what: str) -> ExperimentResult:
+    if not result.completed:
+        raise DemoError(f"{what} ended early: {result.reason}")
+    return result
+
+
+def _check_linear_range(linearity: LinearityResult, injected: DisturbanceModel) -> None:
+    """The injected disturbance must stay well inside the sensor's linear range (4 sigma)."""
+    ranges = linearity.linear_range()
+    for index, axis in enumerate(injected.axes):
+        rms = float(np.sqrt(injected.to_statespace().output_variance()[index]))
+        if 4 * rms > ranges[index]:
+            raise DemoError(
+                f"linearity check failed: the {axis.name} linear range {ranges[index]:.3g} rad is below "
+                f"4 x the injected rms {rms:.3g} rad"
+            )

@@ -1,0 +1,430 @@
+"""The demo's HTML report: one self-contained file (figures embedded as PNG data URIs, no network).
+
+:func:`write_figures` draws every figure of a :class:`~ttlqg.demo.DemoResult` into PNG
+files; :func:`write_report` writes ``report.html``: the summary table first (RMS per
+axis and controller, achieved over predicted variance, dropped frames, latency), the
+checks, then each figure with a caption that says what to look for, the identified and
+injected models, the measured delay, the configuration, software version and run date.
+
+Every number in the summary table is a ``<td>`` carrying ``data-key`` (for example
+``lqg.rms.tip``) and ``data-value`` (full precision), so a test can read the table back
+and compare it with the telemetry files. An inline script counts the figures the browser
+decoded and writes ``data-figures-loaded="n/N"`` on ``<body>``.
+"""
+
+from __future__ import annotations
+
+import base64
+import html
+import platform
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+if TYPE_CHECKING:
+    from .demo import DemoResult
+
+__all__ = ["FIGURES", "write_figures", "write_report"]
+
+AXES = ("tip", "tilt")
+
+# key: (file name, title, caption: what to look for)
+FIGURES: dict[str, tuple[str, str, str]] = {
+    "closed_loop_psd": (
+        "closed_loop_psd.png",
+        "Closed-loop residual PSDs",
+        "Solid: measured (the paper's Welch estimate); dashed: predicted from the identified model and the "
+        "measured delay; dotted: the injected vibrations. Look for the LQG curve lying flat near the noise "
+        "floor where the open loop and the integrator show the vibration peaks, the integrator's overshoot "
+        "above its bandwidth, and each measured curve following its prediction.",
+    ),
+    "rejection": (
+        "rejection.png",
+        "Rejection transfer functions",
+        "Closed-loop over open-loop PSD, measured (solid) and analytic (dashed). Look for the LQG's notches "
+        "at the injected vibrations (dotted lines in the PSD figure) and the two curves agreeing; the "
+        "integrator rejects only below a few hertz and amplifies above.",
+    ),
+    "identification": (
+        "identification.png",
+        "Open-loop PSD and the identified model",
+        "The open-loop acquisition's PSD with the model's expected Welch estimate and each component "
+        "(atmosphere, vibrations, noise). Look for the model tracing the data over the whole band and one "
+        "fitted peak per injected vibration.",
+    ),
+    "time_series": (
+        "time_series.png",
+        "Residual time series",
+        "The first seconds of each closed-loop run on the same disturbance. Look for the LQG residual "
+        "being the smallest and free of the vibration's oscillation.",
+    ),
+    "schedule": (
+        "schedule.png",
+        "Loop schedule (LQG run)",
+        "The paper's schedule figure: exposure start, measurement and DM command of each frame against the "
+        "frame boundaries. Look for each frame's command landing before the next exposure starts (the "
+        "next vertical line): that is a one-frame loop delay.",
+    ),
+    "delays": (
+        "delays.png",
+        "Delay histograms (LQG run)",
+        "The paper's three delay histograms, in frames. Look for exposure-to-command below 1 frame; the tail "
+        "above it is the frames that had to be dropped.",
+    ),
+    "delay_response": (
+        "delay_response.png",
+        "Measured loop delay",
+        "Response of the measurement to a command, per lag, fitted on the random step sequence. Look for the "
+        "response at lag 1 with a small share at lag 2 (the mirror still settling): their centre is the "
+        "fractional delay the LQG was designed for.",
+    ),
+    "linearity": (
+        "linearity.png",
+        "FAST linearity",
+        "Measured against applied amplitude for each mode. Look for the straight part covering the "
+        "injected disturbance (a few tenths of a radian at most) and little cross-talk.",
+    ),
+    "alignment": (
+        "alignment.png",
+        "Alignment grid search",
+        "Fringe power over the coarse and fine tip/tilt grids. Look for one clear maximum inside the grid: "
+        "the best flat.",
+    ),
+}
+
+
+class _Series:
+    """Residuals and RMS of a run, the two attributes the plot functions read."""
+
+    def __init__(self, residuals: np.ndarray, rms: np.ndarray):
+        self.residuals = residuals
+        self.rms = rms
+
+
+def write_figures(demo: DemoResult, folder: Path) -> dict[str, Path]:
+    """Draw every figure of :data:`FIGURES` into ``folder`` as PNG; return their paths."""
+    import matplotlib.pyplot as plt
+
+    from . import plots
+
+    fs = demo.fs
+    series = {key: _Series(run.residuals, run.rms) for key, run in demo.runs.items()}
+    controllers = {key: run.controller for key, run in demo.runs.items()}
+    marks = {i: [v.frequency for v in axis.vibrations] for i, axis in enumerate(demo.injected.axes)}
+    open_loop = demo.open_loop.residuals - demo.open_loop.residuals.mean(axis=0)
+    lqg = demo.runs["lqg"].result
+    figures = {
+        "closed_loop_psd": plots.plot_closed_loop_psds(
+            {key: s.residuals for key, s in series.items()},
+            fs,
+            plant=demo.plant,
+            controllers=controllers,
+            marks=marks,
+            title="closed loop on the simulated bench (real time)",
+        ),
+        "rejection": plots.plot_rejection(
+            series, "openloop", fs, plant=demo.plant, controllers=controllers, title="rejection transfer functions"
+        ),
+        "identification": plots.plot_identification(open_loop, demo.model, title="open-loop acquisition"),
+        "time_series": plots.plot_time_series(
+            series, fs, n_samples=min(300, lqg.residuals.shape[0]), title="residuals, same disturbance"
+        ),
+        "schedule": plots.plot_schedule(lqg, first=_schedule_start(lqg)),
+        "delays": plots.plot_delays(lqg),
+        "delay_response": plots.plot_delay_response(demo.delay),
+        "linearity": plots.plot_linearity(demo.linearity),
+        "alignment": plots.plot_alignment(demo.alignment),
+    }
+    paths = {}
+    for key, figure in figures.items():
+        path = folder / FIGURES[key][0]
+        figure.savefig(path, dpi=100)
+        plt.close(figure)
+        paths[key] = path
+    return paths
+
+
+def _schedule_start(result: Any) -> int:
+    """The first of 20 frames to show: around the first dropped frame if there is one, else frame 100."""
+    from .realtime.telemetry import DROPPED
+
+    n = result.arrays["frame"].size
+    dropped = np.flatnonzero(result.arrays["flags"] & DROPPED)
+    start = int(dropped[0]) - 8 if dropped.size else 100
+    return int(min(max(start, 0), max(n - 20, 0)))
+
+
+def write_report(demo: DemoResult, path: str | Path, summary: dict[str, Any] | None = None) -> Path:
+    """Write the self-contained HTML report of a demo run (module docstring).
+
+    Parameters
+    ----------
+    demo : DemoResult
+        The run, with its figures drawn (:func:`write_figures`).
+    path : str or Path
+        The HTML file.
+    summary : dict, optional
+        ``demo.summary()`` if already computed.
+
+    Returns
+    -------
+    Path
+    """
+    summary = summary or demo.summary()
+    path = Path(path)
+    parts = [
+        _head(demo),
+        _summary_section(summary),
+        _checks_section(summary),
+        _figures_section(demo),
+        _model_section(demo),
+        _delay_section(summary),
+        _configuration_section(demo, summary),
+        _files_section(demo),
+        "</main></body></html>\n",
+    ]
+    path.write_text("\n".join(parts), encoding="utf-8")
+    return path
+
+
+# ---------------------------------------------------------------------------- sections
+
+_STYLE = """
+body { font-family: system-ui, -apple-system, "Segoe UI", sans-serif; margin: 0; color: #1d2125; background: #fafafa; }
+main { max-width: 1150px; margin: 0 auto; padding: 1.2em 2em 4em; }
+h1 { font-size: 1.6em; margin-bottom: 0.2em; } h2 { margin-top: 1.8em; border-bottom: 1px solid #ccd; }
+p.lead { color: #445; margin-top: 0; }
+table { border-collapse: collapse; margin: 0.6em 0; font-size: 0.92em; background: white; }
+th, td { border: 1px solid #ccd; padding: 0.28em 0.6em; text-align: right; }
+th { background: #eef0f4; } td.name, th.name { text-align: left; }
+td.pass { color: #176b2c; font-weight: 600; } td.fail { color: #a31515; font-weight: 600; }
+figure { margin: 1.4em 0; background: white; border: 1px solid #dde; padding: 0.6em; }
+figure img { max-width: 100%; height: auto; display: block; margin: 0 auto; }
+figcaption { font-size: 0.92em; color: #334; margin-top: 0.4em; } figcaption b { color: #111; }
+details { margin: 0.6em 0; } pre { background: #f1f2f5; padding: 0.6em; overflow-x: auto; font-size: 0.85em; }
+.small { font-size: 0.88em; color: #556; }
+"""
+
+_SCRIPT = """
+window.addEventListener("load", function () {
+  var images = document.querySelectorAll("figure img");
+  var loaded = 0;
+  images.forEach(function (img) { if (img.complete && img.naturalWidth > 0) { loaded += 1; } });
+  document.body.setAttribute("data-figures-loaded", loaded + "/" + images.length);
+});
+"""
+
+
+def _head(demo: DemoResult) -> str:
+    s = demo.settings
+    mode = "quick demo" if s.quick else "demo"
+    return (
+        "<!DOCTYPE html>\n<html lang='en'><head><meta charset='utf-8'>"
+        f"<title>ttlqg {mode}: LQG tip-tilt control on the simulated FAST bench</title>"
+        f"<style>{_STYLE}</style><script>{_SCRIPT}</script></head>\n<body><main>"
+        f"<h1>LQG tip-tilt control on the simulated FAST bench</h1>"
+        f"<p class='lead'>ttlqg {html.escape(_version())} {mode}, run {html.escape(demo.started_utc)} on "
+        f"{html.escape(platform.node())}: the experiment of the SEAL paper (section 4) on a "
+        f"{s.bench.detector_pixels}&times;{s.bench.detector_pixels} simulated bench at {demo.fs:g} Hz. "
+        f"Open loop {s.open_loop_seconds:g} s (offline) for identification, then "
+        f"{s.closed_loop_seconds:g} s per controller in real time on the same disturbance, a realisation "
+        "the identification never saw. Units: radians RMS of wavefront phase (mirror command units).</p>"
+    )
+
+
+def _cell(key: str, value: float, text: str | None = None) -> str:
+    shown = text if text is not None else f"{value:.4g}"
+    return f"<td data-key='{key}' data-value='{value!r}'>{shown}</td>"
+
+
+def _summary_section(summary: dict[str, Any]) -> str:
+    rows = []
+    for key, run in summary["controllers"].items():
+        cells = [f"<td class='name'>{html.escape(run['name'])}</td>"]
+        for a, axis in enumerate(AXES):
+            cells.append(_cell(f"{key}.rms.{axis}", run["rms"][a]))
+        for a, axis in enumerate(AXES):
+            cells.append(_cell(f"{key}.predicted_rms.{axis}", float(np.sqrt(run["predicted_variance"][a]))))
+        for a, axis in enumerate(AXES):
+            ratio = run["achieved_over_predicted"][a]
+            cells.append(_cell(f"{key}.achieved_over_predicted.{axis}", ratio, f"{ratio:.3f}"))
+        cells.append(_cell(f"{key}.dropped", run["dropped"], f"{run['dropped']}/{run['frames']}"))
+        latency = run["exposure_to_command_frames"]
+        for name, value in zip(("p50", "p99", "max"), latency, strict=True):
+            cells.append(_cell(f"{key}.latency.{name}", value, f"{value:.2f}"))
+        rows.append("<tr>" + "".join(cells) + "</tr>")
+    improvement = summary["improvement"]["over_lqg"]
+    gain_rows = "".join(
+        f"<tr><td class='name'>{html.escape(summary['controllers'][key]['name'])} / LQG</td>"
+        + "".join(_cell(f"improvement.{key}.{axis}", improvement[key][a], f"{improvement[key][a]:.2f}") for a, axis in enumerate(AXES))
+        + "</tr>"
+        for key in ("openloop", "integrator")
+    )
+    return (
+        "<h2 id='summary'>Summary</h2>"
+        "<table id='summary-table'><thead><tr><th class='name' rowspan='2'>controller</th>"
+        "<th colspan='2'>residual RMS (rad)</th><th colspan='2'>predicted RMS (rad)</th>"
+        "<th colspan='2'>achieved / predicted variance</th><th rowspan='2'>dropped frames</th>"
+        "<th colspan='3'>exposure to command (frames)</th></tr>"
+        "<tr><th>tip</th><th>tilt</th><th>tip</th><th>tilt</th><th>tip</th><th>tilt</th>"
+        "<th>p50</th><th>p99</th><th>max</th></tr></thead><tbody>" + "".join(rows) + "</tbody></table>"
+        "<p class='small'>RMS over the frames not dropped, after the first "
+        f"{summary['settle_frames']} frames of each run (the loop settling), of the measured residual "
+        "(measurement noise included, as the prediction). Predicted: Lyapunov solution of the closed loop on the identified "
+        f"model with the measured delay ({summary['delay_used_frames']:g} frames). Integrator gains "
+        f"{', '.join(f'{g:.2f}' for g in summary['integrator_gain'])} (tip, tilt), chosen per axis by "
+        "predicted variance with a 6 dB gain margin.</p>"
+        "<table id='improvement-table'><thead><tr><th class='name'>RMS ratio</th><th>tip</th><th>tilt</th></tr>"
+        "</thead><tbody>" + gain_rows + "</tbody></table>"
+    )
+
+
+def _checks_section(summary: dict[str, Any]) -> str:
+    labels = {
+        "lqg_below_integrator": "LQG residual RMS below the integrator's on both axes",
+        "achieved_within_10_percent": "achieved variance within 10% of predicted, integrator and LQG, both axes",
+        "vibrations_notched_by_lqg": "every injected vibration rejected by at least 10 dB by the LQG",
+    }
+    rows = "".join(
+        f"<tr><td class='name'>{html.escape(labels[key])}</td>"
+        f"<td class='{'pass' if ok else 'fail'}' data-key='check.{key}'>{'yes' if ok else 'no'}</td></tr>"
+        for key, ok in summary["checks"].items()
+    )
+    notches = "".join(
+        f"<tr><td class='name'>{row['axis']}</td><td>{row['frequency']:g}</td>"
+        + _cell(f"notch.{row['axis']}.{row['frequency']:g}.integrator", row["integrator"], f"{row['integrator']:.1f}")
+        + _cell(f"notch.{row['axis']}.{row['frequency']:g}.lqg", row["lqg"], f"{row['lqg']:.1f}")
+        + "</tr>"
+        for row in summary["notch_depth_db"]
+    )
+    return (
+        "<h2 id='checks'>Checks</h2><table><tbody>" + rows + "</tbody></table>"
+        "<table id='notch-table'><thead><tr><th class='name'>axis</th><th>injected vibration (Hz)</th>"
+        "<th>integrator rejection (dB)</th><th>LQG rejection (dB)</th></tr></thead><tbody>"
+        + notches
+        + "</tbody></table><p class='small'>Rejection: the lowest measured closed-loop over open-loop PSD "
+        "within two bins of the vibration's frequency.</p>"
+    )
+
+
+def _figures_section(demo: DemoResult) -> str:
+    blocks = ["<h2 id='figures'>Figures</h2>"]
+    for number, (key, (name, title, caption)) in enumerate(FIGURES.items(), start=1):
+        figure_path = demo.figures.get(key)
+        if figure_path is None:
+            continue
+        encoded = base64.b64encode(Path(figure_path).read_bytes()).decode("ascii")
+        blocks.append(
+            f"<figure id='figure-{key}'><img alt='{html.escape(title)}' src='data:image/png;base64,{encoded}'>"
+            f"<figcaption><b>Figure {number}. {html.escape(title)}.</b> {html.escape(caption)}</figcaption></figure>"
+        )
+    return "\n".join(blocks)
+
+
+def _pm(value: float, error: float | None, digits: int = 4) -> str:
+    if error is None or not np.isfinite(error):
+        return f"{value:.{digits}g}"
+    return f"{value:.{digits}g} &plusmn; {error:.2g}"
+
+
+def _model_section(demo: DemoResult) -> str:
+    blocks = ["<h2 id='model'>Identified disturbance model</h2>"]
+    cfg = demo.model.config
+    blocks.append(
+        f"<p class='small'>From {cfg.get('n_samples', '?')} open-loop frames, n_vibrations="
+        f"{html.escape(str(demo.settings.n_vibrations))}, AR order {demo.settings.ar_order}; uncertainties are "
+        "one standard error. The injected values are shown beside (the bench's own measurement noise is not "
+        "injected: it is the noise the identification finds).</p>"
+    )
+    for axis, truth in zip(demo.model.axes, demo.injected.axes, strict=True):
+        rows = []
+        for v in axis.vibrations:
+            nearest = min(truth.vibrations, key=lambda t: abs(t.frequency - v.frequency), default=None)
+            injected = (
+                f"{nearest.frequency:g} Hz, {nearest.damping:g}, {nearest.sigma:.4g}"
+                if nearest is not None and abs(nearest.frequency - v.frequency) < 1.0
+                else "&mdash;"
+            )
+            note = "" if v.damping_determined else " (narrower than the PSD resolution)"
+            rows.append(
+                f"<tr><td>{_pm(v.frequency, v.frequency_stderr, 5)}</td><td>{_pm(v.damping, v.damping_stderr)}{note}"
+                f"</td><td>{_pm(v.sigma, v.sigma_stderr)}</td><td>{v.variance(demo.fs) ** 0.5:.4g}</td>"
+                f"<td class='name'>{injected}</td></tr>"
+            )
+        atmosphere = axis.atmosphere
+        atm_text = "none"
+        if atmosphere is not None:
+            errors = atmosphere.coefficients_stderr or (None,) * len(atmosphere.coefficients)
+            coefficients = ", ".join(_pm(c, e) for c, e in zip(atmosphere.coefficients, errors, strict=True))
+            atm_text = f"a = ({coefficients}), sigma = {_pm(atmosphere.sigma, atmosphere.sigma_stderr)}"
+        true_atm = truth.atmosphere
+        true_text = "none" if true_atm is None else f"a = {true_atm.coefficients}, sigma = {true_atm.sigma:g}"
+        fit = "" if axis.fit is None else f" Fit: log-PSD RMS {axis.fit.log_psd_rms:.3f} over {axis.fit.n_bins} bins."
+        blocks.append(
+            f"<h3>{html.escape(axis.name)}</h3><table><thead><tr><th>frequency (Hz)</th><th>damping</th>"
+            "<th>sigma (rad)</th><th>vibration RMS (rad)</th><th class='name'>injected (Hz, damping, sigma)</th>"
+            "</tr></thead><tbody>"
+            + ("".join(rows) or "<tr><td colspan='5'>no vibration found</td></tr>")
+            + "</tbody></table>"
+            f"<p class='small'>Atmosphere AR: {atm_text} (injected {html.escape(true_text)}). Measurement noise "
+            f"sigma {_pm(axis.noise_sigma, axis.noise_sigma_stderr)} rad.{fit}</p>"
+        )
+    return "\n".join(blocks)
+
+
+def _delay_section(summary: dict[str, Any]) -> str:
+    delay = summary["delay"]
+    response = np.array(delay["response"])
+    rows = "".join(
+        f"<tr><td>{j}</td><td>{response[j, 0]:.4f}</td><td>{response[j, 1]:.4f}</td></tr>"
+        for j in range(response.shape[0])
+    )
+    return (
+        "<h2 id='delay'>Loop delay</h2>"
+        f"<p>Measured in real time from a random step sequence: <b data-key='delay.frames' "
+        f"data-value='{delay['frames']!r}'>{delay['frames']:.3f} &plusmn; {delay['stderr']:.3f} frames</b> "
+        f"(tip {delay['per_axis'][0]:.3f}, tilt {delay['per_axis'][1]:.3f}; static gain "
+        f"{delay['gain'][0]:.3f}, {delay['gain'][1]:.3f}). The LQG and the predictions use "
+        f"{summary['delay_used_frames']:g} frames: one whole frame (the command lands before the next "
+        "exposure) plus the share of the response one frame later (the mirror still settling).</p>"
+        "<table><thead><tr><th>lag (frames)</th><th>tip h</th><th>tilt h</th></tr></thead><tbody>"
+        + rows
+        + "</tbody></table>"
+    )
+
+
+def _configuration_section(demo: DemoResult, summary: dict[str, Any]) -> str:
+    import json
+
+    timings = "".join(
+        f"<tr><td class='name'>{html.escape(stage)}</td><td>{seconds:.1f}</td></tr>"
+        for stage, seconds in summary["timings_s"].items()
+    )
+    return (
+        "<h2 id='configuration'>Configuration</h2>"
+        f"<p>ttlqg {html.escape(_version())}, Python {platform.python_version()}, numpy {np.__version__}, "
+        f"run started {html.escape(demo.started_utc)} (UTC) on {html.escape(platform.node())}.</p>"
+        "<table><thead><tr><th class='name'>stage</th><th>seconds</th></tr></thead><tbody>"
+        + timings
+        + "</tbody></table><details><summary>demo settings and bench configuration</summary><pre>"
+        + html.escape(json.dumps(summary["settings"], indent=1))
+        + "</pre></details>"
+    )
+
+
+def _files_section(demo: DemoResult) -> str:
+    names = sorted(p.name for p in demo.out.iterdir() if p.is_file() and p.suffix in (".h5", ".json", ".png"))
+    items = "".join(f"<li><a href='{html.escape(n)}'>{html.escape(n)}</a></li>" for n in names)
+    return (
+        "<h2 id='files'>Files</h2><p class='small'>Beside this report: telemetry (HDF5, "
+        "<code>ttlqg.realtime.ExperimentResult.load</code>), the identified model (JSON, "
+        "<code>DisturbanceModel.from_json</code>), the calibration, <code>summary.json</code> with every "
+        "number above, and PNG copies of the figures.</p><ul>" + items + "</ul>"
+    )
+
+
+def _version() -> str:
+    from . import __version__
+
+    return __version__
