@@ -147,7 +147,8 @@ def test_lqg_predict_is_the_kalman_time_update_alone(rng, disturbance, delay):
     dropped = rng.random(300) < 0.15
     dropped[[10, 11, 12]] = True  # several in a row
     expected = _reference_current_estimator(plant, lqg, measurements, dropped)
-    got = np.array([(lqg.predict() if drop else lqg.step(y)).copy() for y, drop in zip(measurements, dropped)])
+    pairs = zip(measurements, dropped, strict=True)
+    got = np.array([(lqg.predict() if drop else lqg.step(y)).copy() for y, drop in pairs])
     np.testing.assert_allclose(got, expected, rtol=1e-9, atol=1e-12)
 
 

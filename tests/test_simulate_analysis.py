@@ -102,9 +102,9 @@ def test_empirical_rejection_matches_analytic(vibration_model):
     assert np.median(difference_db) < 0.2 and np.percentile(difference_db, 99) < 1.0
 
 
-def test_replay_equals_simulation_on_the_same_noise(vibration_model):
+@pytest.mark.parametrize("delay", [2, 1.3])
+def test_replay_equals_simulation_on_the_same_noise(vibration_model, delay):
     """Closing the loop on a recorded open-loop series is the same as simulating the plant."""
-    delay = 2
     plant = vibration_model.with_delay(delay)
     runs = tt.simulate(plant, {"ol": tt.OpenLoop(), "lqg": tt.LQG(plant)}, 5000, seed=11)
     replayed = tt.replay(runs["ol"].residuals, {"lqg": tt.LQG(plant)}, delay)
@@ -173,7 +173,7 @@ def test_best_integrator_per_axis_is_each_axis_minimum():
     fast = [tt.ar_component([1.8, -0.81], 0.001), tt.vibration_component(25.0, 0.02, 0.02, fs)]
     plant = tt.disturbance_model([slow, fast], noise_sigma=[0.002, 0.01], fs=fs).with_delay(1)
     grid = np.linspace(0.02, 1.5, 75)
-    common, common_variance = tt.best_integrator(plant, grid)
+    _, common_variance = tt.best_integrator(plant, grid)
     separate, variance = tt.best_integrator(plant, grid, per_axis=True)
     assert separate.gain[0] > 1.0 > 0.1 > separate.gain[1]  # a slow axis and a vibration-and-noise one
     for axis in range(2):
@@ -193,3 +193,29 @@ def test_best_integrator_gain_margin_caps_the_gain():
     assert robust.gain[0] <= 1.99 / 2 and np.all(variance >= free_variance)
     with pytest.raises(tt.ParameterError, match="gain_margin must be >= 1"):
         tt.best_integrator(plant, grid, gain_margin=0.5)
+
+
+def test_variance_standard_error_of_an_ar1_is_its_closed_form():
+    phi, sigma, n = 0.9, 0.3, 5000
+    plant = tt.disturbance_model([[tt.ar_component([phi], sigma)]], noise_sigma=[0.0], fs=100.0).with_delay(1)
+    got = tt.variance_standard_error(plant, tt.OpenLoop(1), n)
+    # sum_tau R(tau)^2 for R(tau) = s2 phi^|tau| with s2 = sigma^2 / (1 - phi^2)
+    s2 = sigma**2 / (1 - phi**2)
+    expected = np.sqrt(2 / n * s2**2 * (1 + phi**2) / (1 - phi**2))
+    assert got[0] == pytest.approx(expected, rel=1e-3)
+
+
+def test_variance_standard_error_matches_repeated_runs():
+    """The spread of the mean square over many short closed-loop runs is the predicted standard error."""
+    fs = 100.0
+    axes = [[tt.ar_component([1.8, -0.81], 0.002), tt.vibration_component(9.0, 0.03, 0.003, fs)]]
+    plant = tt.disturbance_model(axes, noise_sigma=[0.002], fs=fs).with_delay(1)
+    integrator = tt.Integrator(0.5, n_inputs=1)
+    n, repeats = 1000, 300
+    squares = [
+        np.mean(tt.simulate(plant, {"i": integrator}, n, seed=seed)["i"].residuals ** 2) for seed in range(repeats)
+    ]
+    predicted = tt.variance_standard_error(plant, integrator, n)[0]
+    # the sample standard deviation of 300 draws is itself known to about 4% (1/sqrt(2 * 300))
+    assert np.std(squares, ddof=1) == pytest.approx(predicted, rel=0.15)
+    assert np.mean(squares) == pytest.approx(tt.predicted_variance(plant, integrator)[0], rel=0.03)

@@ -17,6 +17,7 @@ from .analysis import (
     predicted_variance,
     prediction_floor,
     rejection_transfer,
+    variance_standard_error,
 )
 from .controllers import LQG, Controller, ControllerStateSpace, Integrator, OpenLoop
 from .disturbance import Atmosphere, AxisModel, DisturbanceModel, FitQuality, Vibration
@@ -88,6 +89,7 @@ __all__ = [
     "ClosedLoop",
     "closed_loop",
     "predicted_variance",
+    "variance_standard_error",
     "closed_loop_psd",
     "rejection_transfer",
     "prediction_floor",

@@ -23,6 +23,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+import scipy.integrate
 import scipy.linalg
 from numpy.typing import ArrayLike, NDArray
 
@@ -38,6 +39,7 @@ __all__ = [
     "closed_loop",
     "closed_loop_psd",
     "predicted_variance",
+    "variance_standard_error",
     "prediction_floor",
     "rejection_transfer",
 ]
@@ -227,6 +229,42 @@ def closed_loop_psd(plant: StateSpace, controller: Controller, freqs: ArrayLike,
     return noise_driven_psd(loop.A, loop.C, drive, loop.V, freqs, fs, noise_feed=loop.noise_feed)
 
 
+def variance_standard_error(
+    plant: StateSpace, controller: Controller, n_samples: int, *, n_freqs: int = 16385
+) -> NDArray:
+    r"""Standard error of a residual's mean square measured over ``n_samples`` frames of closed loop.
+
+    For a stationary Gaussian series the mean square of ``N`` samples has variance
+    :math:`(2/N) \sum_\tau R(\tau)^2` (large ``N``), and by Parseval
+    :math:`\sum_\tau R(\tau)^2 = (f_s/2) \int_0^{f_s/2} S(f)^2 df` for the one-sided
+    PSD :math:`S` of :func:`closed_loop_psd`. Lightly damped peaks make it large: a
+    narrow peak holds few independent samples however long the run.
+
+    Parameters
+    ----------
+    plant : StateSpace
+        Strictly proper plant, with ``fs``.
+    controller : Controller
+        The controller.
+    n_samples : int
+        Frames the mean square is taken over.
+    n_freqs : int, optional
+        Points of the frequency grid on ``[0, fs/2]`` (fine enough for peaks a few
+        hundredths of a hertz wide at the default).
+
+    Returns
+    -------
+    ndarray, shape (n_outputs,)
+        In units squared, like :func:`predicted_variance`.
+    """
+    n = check.frame_count(n_samples, "n_samples", minimum=1)
+    fs = _sampling_frequency(plant, None)
+    freqs = np.linspace(0.0, fs / 2, check.frame_count(n_freqs, "n_freqs", minimum=65))
+    psd = closed_loop_psd(plant, controller, freqs, fs)
+    squared_sum = fs / 2 * scipy.integrate.trapezoid(psd**2, freqs, axis=0)
+    return np.sqrt(2.0 * squared_sum / n)
+
+
 def rejection_transfer(plant: StateSpace, controller: Controller, freqs: ArrayLike, fs: float | None = None) -> NDArray:
     """Analytic rejection transfer function: closed-loop PSD / open-loop PSD per output.
 
@@ -357,7 +395,8 @@ def best_integrator(
         if not table:
             raise UnstableClosedLoopError(f"no stable gain on the grid is below the margin limit {limit:g}")
         index = int(np.argmin([variance.sum() for _, variance in table]))
-        best = (float(table[index][1].sum()), Integrator(table[index][0], leak, n_inputs=plant.n_inputs), table[index][1])
+        gain, variance = table[index]
+        best = (float(variance.sum()), Integrator(gain, leak, n_inputs=plant.n_inputs), variance)
     if not per_axis:
         return best[1], best[2]
     variances = np.array([variance for _, variance in table])

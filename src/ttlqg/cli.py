@@ -604,7 +604,11 @@ def demo_command(
     settings = DemoSettings.quick_settings(**options) if quick else DemoSettings(**options)
     start = time.perf_counter()
     # Plain lines, no spinner: a refresh thread would take the GIL from the real-time loop.
-    demo = run_demo(out, settings, progress=lambda line: _stderr.print(f"[{time.perf_counter() - start:5.1f} s] {line}"))
+
+    def progress(line: str) -> None:
+        _stderr.print(f"[{time.perf_counter() - start:5.1f} s] {line}")
+
+    demo = run_demo(out, settings, progress=progress)
     summary = demo.summary()
     table = Table(title=f"closed loop on the simulated bench ({demo.fs:g} Hz, delay {summary['delay_used_frames']:g})")
     for column in ("controller", "rms tip", "rms tilt", "achieved/predicted", "dropped", "p50/p99 latency"):

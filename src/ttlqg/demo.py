@@ -29,8 +29,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from . import __version__
-from .analysis import best_integrator, predicted_variance
-from .controllers import LQG, Controller, Integrator, OpenLoop
+from .analysis import best_integrator, predicted_variance, variance_standard_error
+from .controllers import LQG, Controller, OpenLoop
 from .disturbance import Atmosphere, AxisModel, DisturbanceModel, Vibration
 from .errors import TtlqgError
 from .identify import identify
@@ -43,6 +43,7 @@ from .optics.linearity import LinearityResult
 from .realtime import Experiment, NoDisturbance, StepSequence, Stochastic, estimate_delay
 from .realtime.delay import DelayEstimate
 from .realtime.telemetry import DROPPED, ExperimentResult
+from .simulate import replay
 from .spectra import empirical_rejection_transfer
 
 __all__ = [
@@ -69,7 +70,11 @@ class DemoSettings:
     Attributes
     ----------
     bench : BenchConfig
-        The simulated bench (SEAL-like 320 x 320 by default; ``quick`` uses 128 x 128).
+        The simulated bench: the SEAL-like optics on a 160 x 160 detector (30 pupil
+        pixels) by default, ``quick`` 128 x 128. The 320 x 320 bench takes 6-7 ms of
+        the 10 ms frame to simulate on one core of a 2-core VM, and host stalls then
+        delay its frames often enough to drop 5-17% of them; at 160 x 160 (2 ms) the
+        real-time runs measure the controllers, not the simulator.
     open_loop_seconds : float
         Open-loop acquisition for identification (offline).
     closed_loop_seconds : float
@@ -94,7 +99,7 @@ class DemoSettings:
         The short version (about a minute), for tests and a first look.
     """
 
-    bench: BenchConfig = field(default_factory=BenchConfig)
+    bench: BenchConfig = field(default_factory=lambda: BenchConfig(pupil_pixels=30, detector_pixels=160))
     open_loop_seconds: float = 100.0
     closed_loop_seconds: float = 30.0
     delay_seconds: float = 5.0
@@ -177,6 +182,14 @@ class ControllerRun:
         The telemetry file.
     settle : int
         Leading frames left out of the statistics.
+    predicted_stderr : ndarray, shape (2,) or None
+        Standard error of the achieved mean square about ``predicted`` for a run of this
+        length (:func:`ttlqg.variance_standard_error`): how far one realisation may
+        fall from the prediction by chance.
+    replayed : ndarray, shape (2,) or None
+        The variance the same controller reaches when replayed (:func:`ttlqg.replay`,
+        measured delay) on the paired open-loop run's measurements: the prediction
+        for this realisation of the disturbance, free of its sampling fluctuation.
     """
 
     key: str
@@ -185,6 +198,8 @@ class ControllerRun:
     predicted: NDArray
     path: Path
     settle: int = 0
+    predicted_stderr: NDArray | None = None
+    replayed: NDArray | None = None
 
     @property
     def residuals(self) -> NDArray:
@@ -272,6 +287,9 @@ class DemoResult:
                 "achieved_variance": run.achieved.tolist(),
                 "predicted_variance": run.predicted.tolist(),
                 "achieved_over_predicted": (run.achieved / run.predicted).tolist(),
+                "predicted_variance_stderr": None if run.predicted_stderr is None else run.predicted_stderr.tolist(),
+                "replayed_variance": None if run.replayed is None else run.replayed.tolist(),
+                "achieved_over_replayed": None if run.replayed is None else (run.achieved / run.replayed).tolist(),
                 "dropped": run.result.n_dropped,
                 "frames": n,
                 "exposure_to_command_frames": latency["exposure_to_command"],
@@ -287,6 +305,21 @@ class DemoResult:
             "achieved_within_10_percent": bool(
                 all(
                     np.all(np.abs(np.array(controllers[key]["achieved_over_predicted"]) - 1) <= 0.10)
+                    for key in ("integrator", "lqg")
+                )
+            ),
+            "achieved_within_2_standard_errors": bool(
+                all(
+                    np.all(
+                        np.abs(np.array(controllers[key]["achieved_variance"]) - controllers[key]["predicted_variance"])
+                        <= 2 * np.array(controllers[key]["predicted_variance_stderr"])
+                    )
+                    for key in ("integrator", "lqg")
+                )
+            ),
+            "achieved_within_10_percent_of_replay": bool(
+                all(
+                    np.all(np.abs(np.array(controllers[key]["achieved_over_replayed"]) - 1) <= 0.10)
                     for key in ("integrator", "lqg")
                 )
             ),
@@ -407,7 +440,9 @@ def run_demo(
     # 4. Closed loop in real time, paired on one schedule.
     integrator, _ = best_integrator(plant, per_axis=True, gain_margin=2.0)
     controllers: dict[str, Controller] = {"openloop": OpenLoop(2), "integrator": integrator, "lqg": LQG(plant)}
-    closed = _realtime(settings, Stochastic(injected, seed=settings.seed + 1), settings.closed_loop_seconds, calibration)
+    closed = _realtime(
+        settings, Stochastic(injected, seed=settings.seed + 1), settings.closed_loop_seconds, calibration
+    )
     runs = {}
     settle = round(settings.settle_seconds * fs)
     for key, controller in controllers.items():
@@ -415,12 +450,18 @@ def run_demo(
         path = folder / f"closed_loop_{key}.h5"
         result = _completed(closed.run(controller, output=path), f"the {controller.name} run")
         run = ControllerRun(key, controller, result, predicted_variance(plant, controller), path, settle)
+        n_kept = int(np.count_nonzero((result.arrays["flags"][settle:] & DROPPED) == 0))
+        run.predicted_stderr = variance_standard_error(plant, controller, max(n_kept, 1))
         runs[key] = run
         say(
             f"  rms tip {run.rms[0]:.4f}, tilt {run.rms[1]:.4f} rad "
             f"(predicted {np.sqrt(run.predicted[0]):.4f}, {np.sqrt(run.predicted[1]):.4f}); "
             f"dropped {result.n_dropped}/{result.arrays['frame'].size}"
         )
+    reference = runs["openloop"].result.interpolated_residuals()
+    for key in ("integrator", "lqg"):
+        replayed = replay(reference, {key: controllers[key]}, used)[key].residuals
+        runs[key].replayed = np.mean(replayed[settle:] ** 2, axis=0)
     lap("closed-loop runs")
 
     demo = DemoResult(

@@ -248,7 +248,14 @@ def _summary_section(summary: dict[str, Any]) -> str:
             cells.append(_cell(f"{key}.predicted_rms.{axis}", float(np.sqrt(run["predicted_variance"][a]))))
         for a, axis in enumerate(AXES):
             ratio = run["achieved_over_predicted"][a]
-            cells.append(_cell(f"{key}.achieved_over_predicted.{axis}", ratio, f"{ratio:.3f}"))
+            spread = run["predicted_variance_stderr"][a] / run["predicted_variance"][a]
+            cells.append(_cell(f"{key}.achieved_over_predicted.{axis}", ratio, f"{ratio:.3f} &plusmn; {spread:.2f}"))
+        for a, axis in enumerate(AXES):
+            if run["achieved_over_replayed"] is None:
+                cells.append("<td>&mdash;</td>")
+                continue
+            ratio = run["achieved_over_replayed"][a]
+            cells.append(_cell(f"{key}.achieved_over_replayed.{axis}", ratio, f"{ratio:.3f}"))
         cells.append(_cell(f"{key}.dropped", run["dropped"], f"{run['dropped']}/{run['frames']}"))
         latency = run["exposure_to_command_frames"]
         for name, value in zip(("p50", "p99", "max"), latency, strict=True):
@@ -257,7 +264,10 @@ def _summary_section(summary: dict[str, Any]) -> str:
     improvement = summary["improvement"]["over_lqg"]
     gain_rows = "".join(
         f"<tr><td class='name'>{html.escape(summary['controllers'][key]['name'])} / LQG</td>"
-        + "".join(_cell(f"improvement.{key}.{axis}", improvement[key][a], f"{improvement[key][a]:.2f}") for a, axis in enumerate(AXES))
+        + "".join(
+            _cell(f"improvement.{key}.{axis}", improvement[key][a], f"{improvement[key][a]:.2f}")
+            for a, axis in enumerate(AXES)
+        )
         + "</tr>"
         for key in ("openloop", "integrator")
     )
@@ -265,16 +275,27 @@ def _summary_section(summary: dict[str, Any]) -> str:
         "<h2 id='summary'>Summary</h2>"
         "<table id='summary-table'><thead><tr><th class='name' rowspan='2'>controller</th>"
         "<th colspan='2'>residual RMS (rad)</th><th colspan='2'>predicted RMS (rad)</th>"
-        "<th colspan='2'>achieved / predicted variance</th><th rowspan='2'>dropped frames</th>"
+        "<th colspan='2'>achieved / predicted variance</th><th colspan='2'>achieved / replayed variance</th>"
+        "<th rowspan='2'>dropped frames</th>"
         "<th colspan='3'>exposure to command (frames)</th></tr>"
-        "<tr><th>tip</th><th>tilt</th><th>tip</th><th>tilt</th><th>tip</th><th>tilt</th>"
-        "<th>p50</th><th>p99</th><th>max</th></tr></thead><tbody>" + "".join(rows) + "</tbody></table>"
-        "<p class='small'>RMS over the frames not dropped, after the first "
+        "<tr>"
+        + "<th>tip</th><th>tilt</th>" * 4
+        + "<th>p50</th><th>p99</th><th>max</th></tr></thead><tbody>"
+        + "".join(rows)
+        + "</tbody></table>"
+        "<p class='small'>&plusmn;: the standard error of one run's variance about the prediction, from the "
+        "predicted closed-loop PSD (lightly damped vibrations hold few independent samples, so a "
+        "controller that lets them through varies from run to run far more than one that removes them). "
+        "RMS over the frames not dropped, after the first "
         f"{summary['settle_frames']} frames of each run (the loop settling), of the measured residual "
-        "(measurement noise included, as the prediction). Predicted: Lyapunov solution of the closed loop on the identified "
+        "(measurement noise included, as the prediction). Predicted: Lyapunov solution of the closed loop on the "
+        "identified "
         f"model with the measured delay ({summary['delay_used_frames']:g} frames). Integrator gains "
         f"{', '.join(f'{g:.2f}' for g in summary['integrator_gain'])} (tip, tilt), chosen per axis by "
-        "predicted variance with a 6 dB gain margin.</p>"
+        "predicted variance with a 6 dB gain margin. Replayed: the same controller closed in simulation "
+        "on the paired open-loop run's measurements (same disturbance realisation, measured delay), which "
+        "removes the realisation's own fluctuation from the comparison; what remains is the bench's "
+        "real-time behaviour (dropped frames, timing) and the model's errors.</p>"
         "<table id='improvement-table'><thead><tr><th class='name'>RMS ratio</th><th>tip</th><th>tilt</th></tr>"
         "</thead><tbody>" + gain_rows + "</tbody></table>"
     )
@@ -284,6 +305,10 @@ def _checks_section(summary: dict[str, Any]) -> str:
     labels = {
         "lqg_below_integrator": "LQG residual RMS below the integrator's on both axes",
         "achieved_within_10_percent": "achieved variance within 10% of predicted, integrator and LQG, both axes",
+        "achieved_within_2_standard_errors": "achieved variance within 2 standard errors of predicted, integrator "
+        "and LQG, both axes",
+        "achieved_within_10_percent_of_replay": "achieved variance within 10% of the paired replay, integrator and "
+        "LQG, both axes",
         "vibrations_notched_by_lqg": "every injected vibration rejected by at least 10 dB by the LQG",
     }
     rows = "".join(
@@ -310,7 +335,7 @@ def _checks_section(summary: dict[str, Any]) -> str:
 
 def _figures_section(demo: DemoResult) -> str:
     blocks = ["<h2 id='figures'>Figures</h2>"]
-    for number, (key, (name, title, caption)) in enumerate(FIGURES.items(), start=1):
+    for number, (key, (_, title, caption)) in enumerate(FIGURES.items(), start=1):
         figure_path = demo.figures.get(key)
         if figure_path is None:
             continue

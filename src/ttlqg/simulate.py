@@ -128,7 +128,7 @@ def simulate(
 def replay(
     open_loop: ArrayLike,
     controllers: Mapping[str, Controller],
-    delay: int,
+    delay: float,
     *,
     noise_sigma: ArrayLike | None = None,
     seed: int | np.random.Generator | None = None,
@@ -137,7 +137,9 @@ def replay(
 
     Commands are absolute corrector positions in the units of the series and add to
     it (the corrector cancels ``ol`` with ``u = -ol``); ``u_{k-d} = 0`` for ``k < d``.
-    This is how controllers are judged on real telemetry.
+    This is how controllers are judged on real telemetry. A fractional delay
+    ``d + alpha`` applies :math:`(1 - \alpha) u_{k-d} + \alpha u_{k-d-1}`, as
+    :meth:`ttlqg.StateSpace.with_delay` models it.
 
     Parameters
     ----------
@@ -145,8 +147,8 @@ def replay(
         Open-loop measurements (for example pseudo-open-loop), in units.
     controllers : mapping of str to Controller
         Controllers by name, each taking and returning ``n_axes`` values.
-    delay : int
-        Loop delay ``d >= 1`` in frames.
+    delay : float
+        Loop delay ``>= 1`` in frames.
     noise_sigma : array_like, shape (n_axes,), optional
         Standard deviation of extra white measurement noise per axis (same draw for
         every controller). None adds nothing.
@@ -159,7 +161,11 @@ def replay(
         In the order of ``controllers``.
     """
     data = check.as_series(open_loop, "open_loop", min_length=1)
-    d = check.frame_count(delay, "delay", minimum=1)
+    total = check.positive(delay, "delay")
+    if total < 1.0:
+        raise ParameterError(f"delay must be >= 1 frame, got {total:g}")
+    d = int(np.floor(total + 1e-9))
+    alpha = total - d if total - d > 1e-9 else 0.0
     n_samples, n_axes = data.shape
     if not isinstance(controllers, Mapping) or not controllers:
         raise ParameterError("controllers must be a non-empty mapping from name to controller")
@@ -185,7 +191,9 @@ def replay(
             y = residuals[k]
             y[:] = measured[k]
             if k >= d:
-                y += commands[k - d]
+                y += (1.0 - alpha) * commands[k - d] if alpha else commands[k - d]
+            if alpha and k > d:
+                y += alpha * commands[k - d - 1]
             commands[k] = controller.step(y)
         noiseless = None if added is None else residuals - added
         results[name] = SimulationResult(name, residuals, commands, noiseless)

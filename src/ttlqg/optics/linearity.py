@@ -83,16 +83,17 @@ class LinearityResult:
 
         Slopes fitted over the whole range average the frame noise, which at the smallest
         amplitudes would otherwise dominate a point-by-point ratio; for the same reason
-        the smallest range judged holds four non-zero amplitudes.
+        the smallest range judged holds four non-zero amplitudes, and a small range that
+        fails on noise alone does not hide a larger one that passes (the sensor's
+        compression only grows with amplitude, so the passing ranges end at one reach).
         """
         ranges = np.zeros(len(self.modes))
         reaches = np.unique(np.abs(self.amplitudes[self.amplitudes != 0]))[1:]
         for i in range(len(self.modes)):
             for reach in reaches:
                 own, cross = self.slopes(reach)
-                if abs(own[i] - 1) > self.tolerance or cross[i] > self.tolerance:
-                    break
-                ranges[i] = reach
+                if abs(own[i] - 1) <= self.tolerance and cross[i] <= self.tolerance:
+                    ranges[i] = reach
         return ranges
 
 

@@ -1,0 +1,183 @@
+"""The end-to-end demo (quick settings): files, report numbers against the telemetry, physics, rendering."""
+
+from __future__ import annotations
+
+import base64
+import json
+import re
+import shutil
+import subprocess
+from html.parser import HTMLParser
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+import ttlqg as tt
+from ttlqg.cli import cli
+from ttlqg.demo import DemoSettings, injected_disturbance, measured_mean_square, run_demo
+from ttlqg.realtime import ExperimentResult
+from ttlqg.report import FIGURES
+
+CONTROLLERS = ("openloop", "integrator", "lqg")
+
+
+@pytest.fixture(scope="module")
+def demo(tmp_path_factory):
+    """One quick demo for the whole module (about a minute: three real-time runs)."""
+    return run_demo(tmp_path_factory.mktemp("demo"), DemoSettings.quick_settings())
+
+
+class _Report(HTMLParser):
+    """Collects the data-key cells, the images and every link of a report."""
+
+    def __init__(self):
+        super().__init__()
+        self.cells: dict[str, tuple[float, str]] = {}
+        self.images: list[str] = []
+        self.links: list[str] = []
+        self._open: tuple[str, float] | None = None
+
+    def handle_starttag(self, tag, attrs):
+        attributes = dict(attrs)
+        if "data-key" in attributes and "data-value" in attributes:
+            self._open = (attributes["data-key"], float(attributes["data-value"]))
+        if tag == "img":
+            self.images.append(attributes.get("src", ""))
+        for name in ("href", "src"):
+            if name in attributes and tag != "img":
+                self.links.append(attributes[name])
+
+    def handle_data(self, data):
+        if self._open is not None:
+            key, value = self._open
+            self.cells[key] = (value, data.strip())
+            self._open = None
+
+
+def _parse(path) -> _Report:
+    parser = _Report()
+    parser.feed(path.read_text(encoding="utf-8"))
+    return parser
+
+
+def test_demo_writes_every_file(demo):
+    names = {p.name for p in demo.out.iterdir()}
+    expected = {"report.html", "summary.json", "model.json", "calibration.h5", "openloop_acquisition.h5"}
+    expected |= {"delay_steps.h5"} | {f"closed_loop_{key}.h5" for key in CONTROLLERS}
+    expected |= {name for name, _, _ in FIGURES.values()}
+    assert expected <= names
+    model = tt.DisturbanceModel.from_json(str(demo.out / "model.json"))
+    assert model.fs == demo.fs and model.n_axes == 2
+
+
+def test_report_is_self_contained_and_embeds_every_figure(demo):
+    report = _parse(demo.out / "report.html")
+    assert len(report.images) == len(FIGURES)
+    for source in report.images:
+        assert source.startswith("data:image/png;base64,")
+        assert base64.b64decode(source.split(",", 1)[1])[:8] == b"\x89PNG\r\n\x1a\n"
+    text = (demo.out / "report.html").read_text(encoding="utf-8")
+    assert not re.search(r"(src|href)=['\"]?(https?:)?//", text), "the report must not reach the network"
+
+
+def test_summary_table_holds_the_numbers_of_the_result_files(demo):
+    """Every number of the summary table, recomputed from the HDF5 files, the model JSON and summary.json."""
+    cells = _parse(demo.out / "report.html").cells
+    summary = json.loads((demo.out / "summary.json").read_text())
+    settle = summary["settle_frames"]
+    model = tt.DisturbanceModel.from_json(str(demo.out / "model.json"))
+    plant = model.to_statespace(delay=summary["delay_used_frames"])
+    for key in CONTROLLERS:
+        result = ExperimentResult.load(demo.out / f"closed_loop_{key}.h5")
+        assert result.completed
+        achieved = measured_mean_square(result, settle)
+        parameters = result.metadata["controller"]
+        if key == "openloop":
+            controller = tt.OpenLoop(2)
+        elif key == "integrator":
+            controller = tt.Integrator(parameters["gain"], parameters["leak"])
+        else:
+            controller = tt.LQG(plant)
+        predicted = tt.predicted_variance(plant, controller)
+        for a, axis in enumerate(("tip", "tilt")):
+            value, shown = cells[f"{key}.rms.{axis}"]
+            assert value == pytest.approx(np.sqrt(achieved[a]), rel=1e-12)
+            assert shown == f"{np.sqrt(achieved[a]):.4g}"
+            value, shown = cells[f"{key}.achieved_over_predicted.{axis}"]
+            assert value == pytest.approx(achieved[a] / predicted[a], rel=1e-9)
+            assert shown.split()[0] == f"{achieved[a] / predicted[a]:.3f}"
+            value, _ = cells[f"{key}.predicted_rms.{axis}"]
+            assert value == pytest.approx(np.sqrt(predicted[a]), rel=1e-9)
+            if key != "openloop":  # replayed on the paired open-loop run's measurements
+                open_loop = ExperimentResult.load(demo.out / "closed_loop_openloop.h5")
+                replayed = tt.replay(open_loop.interpolated_residuals(), {key: controller}, plant.delay)[key]
+                expected = achieved[a] / np.mean(replayed.residuals[settle:, a] ** 2)
+                assert cells[f"{key}.achieved_over_replayed.{axis}"][0] == pytest.approx(expected, rel=1e-9)
+        value, shown = cells[f"{key}.dropped"]
+        assert value == result.n_dropped and shown == f"{result.n_dropped}/{result.arrays['frame'].size}"
+        latency = result.latency_percentiles()["exposure_to_command"]
+        for name, expected in zip(("p50", "p99", "max"), latency, strict=True):
+            assert cells[f"{key}.latency.{name}"][0] == pytest.approx(expected, rel=1e-12)
+    lqg_rms = np.sqrt(measured_mean_square(ExperimentResult.load(demo.out / "closed_loop_lqg.h5"), settle))
+    for key in ("openloop", "integrator"):
+        other = np.sqrt(measured_mean_square(ExperimentResult.load(demo.out / f"closed_loop_{key}.h5"), settle))
+        for a, axis in enumerate(("tip", "tilt")):
+            assert cells[f"improvement.{key}.{axis}"][0] == pytest.approx(other[a] / lqg_rms[a], rel=1e-12)
+    assert cells["delay.frames"][0] == pytest.approx(summary["delay"]["frames"])
+
+
+def test_quick_demo_physics(demo):
+    """LQG beats the integrator, notches every vibration, and its variance is near the prediction."""
+    summary = demo.summary()
+    runs = summary["controllers"]
+    assert np.all(np.array(runs["lqg"]["rms"]) < np.array(runs["integrator"]["rms"]))
+    assert np.all(np.array(runs["integrator"]["rms"]) < np.array(runs["openloop"]["rms"]))
+    for row in summary["notch_depth_db"]:
+        assert row["lqg"] < -10.0, row
+    # The bench's command lands before the next exposure; the mirror's 1.5 ms lag moves
+    # a few percent of the response one frame later.
+    assert 1.0 < summary["delay"]["frames"] < 1.2
+    found = [[v.frequency for v in axis.vibrations] for axis in demo.model.axes]
+    for index, axis in enumerate(injected_disturbance(demo.fs).axes):
+        for vibration in axis.vibrations:
+            assert min(abs(np.array(found[index]) - vibration.frequency)) < 0.3
+    # 8 s runs: the LQG residual is nearly white (about 4% standard error on its
+    # variance); the open loop and the integrator carry slow vibration-amplitude
+    # fluctuations, so only the LQG is held to a tolerance here (the full demo reports both).
+    ratio = np.array(runs["lqg"]["achieved_over_predicted"])
+    assert np.all(np.abs(ratio - 1) < 0.25), ratio
+
+
+def _browser() -> str | None:
+    for name in ("chromium", "chromium-browser", "google-chrome", "google-chrome-stable"):
+        path = shutil.which(name)
+        if path:
+            return path
+    return None
+
+
+def test_report_renders_in_headless_chromium(demo, tmp_path):
+    browser = _browser()
+    if browser is None:
+        pytest.skip("no Chromium found (.ci/run installs Debian's chromium package where it can)")
+    url = (demo.out / "report.html").resolve().as_uri()
+    flags = [browser, "--headless", "--no-sandbox", "--disable-gpu", "--hide-scrollbars", f"--user-data-dir={tmp_path}"]
+    dom = subprocess.run(
+        [*flags, "--virtual-time-budget=10000", "--dump-dom", url], capture_output=True, text=True, timeout=120
+    )
+    assert dom.returncode == 0, dom.stderr[-2000:]
+    loaded = re.search(r'data-figures-loaded="(\d+)/(\d+)"', dom.stdout)
+    assert loaded is not None, "the report's load script did not run"
+    assert int(loaded.group(1)) == int(loaded.group(2)) == len(FIGURES)
+    assert "summary-table" in dom.stdout
+    screenshot = tmp_path / "first_screen.png"
+    shot = subprocess.run(
+        [*flags, "--window-size=1280,1000", f"--screenshot={screenshot}", url], capture_output=True, timeout=120
+    )
+    assert shot.returncode == 0 and screenshot.stat().st_size > 10_000
+
+
+def test_demo_command_rejects_bad_options():
+    result = CliRunner().invoke(cli, ["demo", "--n-vibrations", "many"])
+    assert result.exit_code == 2 and "must be a non-negative integer or 'auto'" in result.output
