@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 DEMO_OUT ?= demo_output
 
-.PHONY: demo test bench lint clean
+.PHONY: demo demo-quick paper test bench lint clean
 
 $(BIN)/activate:
 	$(PYTHON) -m venv $(VENV)
@@ -19,7 +19,13 @@ $(VENV)/.installed-test: pyproject.toml $(BIN)/activate
 	touch $@ $(VENV)/.installed
 
 demo: $(VENV)/.installed
-	$(BIN)/python examples/paper_simulations.py --out $(DEMO_OUT)
+	$(BIN)/ttlqg demo --out $(DEMO_OUT)
+
+demo-quick: $(VENV)/.installed
+	$(BIN)/ttlqg demo --quick --out $(DEMO_OUT)
+
+paper: $(VENV)/.installed
+	$(BIN)/python examples/paper_simulations.py --out paper_output
 
 test: $(VENV)/.installed-test
 	$(BIN)/ruff check src tests examples benchmarks
@@ -32,4 +38,4 @@ lint: $(VENV)/.installed-test
 	$(BIN)/ruff check src tests examples benchmarks
 
 clean:
-	rm -rf $(VENV) $(DEMO_OUT) build src/*.egg-info .pytest_cache .ruff_cache
+	rm -rf $(VENV) $(DEMO_OUT) paper_output build src/*.egg-info .pytest_cache .ruff_cache
