@@ -233,3 +233,58 @@ def test_real_time_run_stops_when_the_bench_process_dies(calibration, tmp_path):
     assert "BenchProcessError" in result.reason and "no new frame" in result.reason
     loaded = rt.ExperimentResult.load(path)
     assert 25 <= loaded.arrays["frame"].size <= 35
+
+
+def _fake_result(commands, measurements, dropped=None):
+    n = commands.shape[0]
+    flags = np.zeros(n, dtype=np.uint8) if dropped is None else np.where(dropped, rt.DROPPED, 0).astype(np.uint8)
+    arrays = {"command": commands, "measurement": measurements, "flags": flags, "frame": np.arange(n)}
+    return rt.ExperimentResult(arrays, "completed", {}, 100.0)
+
+
+def test_estimate_delay_recovers_a_fractional_response():
+    steps = rt.StepSequence(3000, 0.05, seed=4)
+    u = np.array([steps.step(np.zeros(2)).copy() for _ in range(3000)])
+    rng = np.random.default_rng(0)
+    y = np.zeros((3000, 2))
+    y[1:] += 0.7 * u[:-1]
+    y[2:] += 0.3 * u[:-2]
+    y += 0.01 + 0.002 * rng.standard_normal(y.shape)  # an offset and noise
+    dropped = rng.random(3000) < 0.05
+    estimate = rt.estimate_delay(_fake_result(u, y, dropped))
+    assert estimate.frames == pytest.approx(1.3, abs=4 * estimate.stderr) and estimate.stderr < 0.01
+    np.testing.assert_allclose(estimate.response[:3], [[0, 0], [0.7, 0.7], [0.3, 0.3]], atol=0.01)
+    assert estimate.integer == 1 and estimate.fraction == pytest.approx(0.3, abs=0.02)
+    np.testing.assert_allclose(estimate.gain, 1.0, atol=0.02)
+
+
+def test_estimate_delay_bad_input():
+    still = np.zeros((500, 2))
+    with pytest.raises(tt.ParameterError, match="never moved"):
+        rt.estimate_delay(_fake_result(still, still))
+    with pytest.raises(tt.ShapeError, match="needs at least"):
+        rt.estimate_delay(_fake_result(np.ones((20, 2)), np.ones((20, 2))))
+    with pytest.raises(tt.ParameterError, match="switch must be"):
+        rt.StepSequence(100, 0.05, switch=1.5)
+
+
+def test_measured_delay_of_the_simulated_bench_is_its_mirror_lag(calibration):
+    """Offline: the command lands when the image is ready; the 1.5 ms mirror lag shifts a share alpha
+    of the next exposure's mean position to the frame after, alpha = (tau/E) e^(-gap/tau) (1 - e^(-E/tau))."""
+    config = BenchConfig(seed=3)
+    experiment = _experiment(rt.NoDisturbance(), 4.0, calibration)
+    estimate = rt.estimate_delay(experiment.run(rt.StepSequence(experiment.n_frames, 0.03, seed=2)))
+    tau, exposure = config.dm_time_constant, config.exposure
+    gap = 1 / config.frame_rate - exposure - config.readout_time
+    alpha = tau / exposure * np.exp(-gap / tau) * (1 - np.exp(-exposure / tau))
+    assert estimate.frames == pytest.approx(1 + alpha, abs=max(3 * estimate.stderr, 0.01))
+
+
+def test_interpolated_residuals_fill_only_the_dropped_frames():
+    y = np.column_stack([np.arange(10.0), -np.arange(10.0)])
+    dropped = np.zeros(10, dtype=bool)
+    dropped[[3, 4, 7]] = True
+    measured = y.copy()
+    measured[dropped] = 0.0  # a dropped row holds no measurement
+    filled = _fake_result(np.zeros((10, 2)), measured, dropped).interpolated_residuals()
+    np.testing.assert_allclose(filled, y)

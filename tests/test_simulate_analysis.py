@@ -159,8 +159,10 @@ def test_bad_simulation_arguments(vibration_model):
         tt.simulate(plant, {"ol": tt.OpenLoop()}, 0)
     with pytest.raises(tt.ParameterError, match="non-empty mapping"):
         tt.simulate(plant, {}, 10)
-    with pytest.raises(tt.ParameterError, match="delay must be an integer"):
+    with pytest.raises(tt.ParameterError, match="delay must be > 0"):
         tt.replay(np.zeros((100, 2)), {"ol": tt.OpenLoop()}, 0)
+    with pytest.raises(tt.ParameterError, match="delay must be >= 1 frame"):
+        tt.replay(np.zeros((100, 2)), {"ol": tt.OpenLoop()}, 0.5)
     with pytest.raises(tt.NonFiniteError, match="open_loop must be finite"):
         tt.replay(np.full((100, 2), np.nan), {"ol": tt.OpenLoop()}, 1)
     with pytest.raises(tt.ShapeError, match="at least"):

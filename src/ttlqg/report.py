@@ -329,7 +329,11 @@ def _checks_section(summary: dict[str, Any]) -> str:
         "<th>integrator rejection (dB)</th><th>LQG rejection (dB)</th></tr></thead><tbody>"
         + notches
         + "</tbody></table><p class='small'>Rejection: the lowest measured closed-loop over open-loop PSD "
-        "within two bins of the vibration's frequency.</p>"
+        "within two bins of the vibration's frequency. The analytic prediction is an average over "
+        "realisations of the disturbance: an integrator lets the lightly damped vibrations through, and "
+        "their slowly wandering amplitudes make one run's variance scatter by the standard error shown "
+        "beside each ratio in the summary (over 10% for an integrator in 30 s); the paired replay, on "
+        "this run's own open-loop measurements, is the comparison that isolates the real-time loop.</p>"
     )
 
 
