@@ -6,7 +6,9 @@ Run: python benchmarks/bench_realtime.py [--frames-100hz 10000] [--frames-1khz 2
 1. 100 Hz, the 320 x 320 SEAL-like bench, sleep-then-spin: dropped frames (the paper
    lost at most 1 per 1000; target 0) and the exposure-to-command latency median, p99
    and max as a fraction of the frame.
-2. 1 kHz, a lightweight 64 x 64 bench, both scheduling modes: dropped-frame fraction
+2. The same at 100 Hz on the demo's 160 x 160 bench (2 ms per simulated frame instead
+   of 6-7 ms).
+3. 1 kHz, a lightweight 64 x 64 bench, both scheduling modes: dropped-frame fraction
    (target at most 0.3%).
 
 Numbers depend on the machine and its load (a shared VM steals milliseconds at a time);
@@ -60,6 +62,8 @@ def report(label: str, result: rt.ExperimentResult) -> None:
 def main(frames_100hz: int = 2000, frames_1khz: int = 5000) -> None:
     report("100 Hz, 320x320, sleep-spin", run(BenchConfig(), frames_100hz, "sleep-spin"))
     report("100 Hz, 320x320, sleep-spin, pinned", run(BenchConfig(), frames_100hz, "sleep-spin", pin=True))
+    demo_bench = BenchConfig(pupil_pixels=30, detector_pixels=160)  # what `ttlqg demo` runs
+    report("100 Hz, 160x160 (demo), sleep-spin", run(demo_bench, frames_100hz, "sleep-spin"))
     light = BenchConfig(**LIGHT_1KHZ)
     for mode in ("sleep-spin", "spin"):
         report(f"1 kHz, 64x64, {mode}", run(light, frames_1khz, mode))

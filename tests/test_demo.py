@@ -181,3 +181,14 @@ def test_report_renders_in_headless_chromium(demo, tmp_path):
 def test_demo_command_rejects_bad_options():
     result = CliRunner().invoke(cli, ["demo", "--n-vibrations", "many"])
     assert result.exit_code == 2 and "must be a non-negative integer or 'auto'" in result.output
+
+
+def test_demo_stops_when_the_disturbance_exceeds_the_linear_range():
+    from ttlqg.demo import DemoError, _check_linear_range
+
+    class Narrow:
+        def linear_range(self):
+            return np.array([0.05, 0.3])
+
+    with pytest.raises(DemoError, match=r"linearity check failed: the tip linear range 0\.05 rad"):
+        _check_linear_range(Narrow(), injected_disturbance(100.0))

@@ -94,6 +94,14 @@ class SharedMemoryOptics:
     spin : bool, optional
         Wait for frames by pure spinning (lowest latency, one core busy) instead of
         0.2 ms sleeps.
+
+    Attributes
+    ----------
+    spin_window : float
+        Seconds at the start of each :meth:`get_frame` spent polling without sleeping
+        (default 0): a caller that wakes just before a frame is due sets it to catch the
+        frame within microseconds instead of a sleep's overshoot, then sleeps if the
+        frame is late.
     """
 
     def __init__(
@@ -114,6 +122,7 @@ class SharedMemoryOptics:
         self._exposure = float("nan")
         self._spin = bool(spin)
         self._poll = 0.0002  # seconds between polls when not spinning
+        self.spin_window = 0.0
 
     @property
     def modes(self) -> tuple[str, ...]:
@@ -165,7 +174,9 @@ class SharedMemoryOptics:
 
     def get_frame(self) -> Frame:
         """Wait for a frame newer than the last one returned and copy it out."""
-        deadline = time.monotonic() + self._timeout
+        now = time.monotonic()
+        deadline = now + self._timeout
+        spin_until = now + self.spin_window
         header = self._views.header
         while True:
             if int(header[7]) > self._last_counter:
@@ -176,9 +187,10 @@ class SharedMemoryOptics:
                     if int(header[6]) == before:
                         self._last_counter = counter
                         return Frame(image, counter, start, ready)
-            if time.monotonic() > deadline:
+            now = time.monotonic()
+            if now > deadline:
                 raise BenchProcessError(f"no new frame within {self._timeout:g} s: is the bench process running?")
-            if not self._spin:
+            if not self._spin and now > spin_until:
                 time.sleep(self._poll)
 
     def close(self) -> None:

@@ -345,6 +345,9 @@ class Experiment:
                     "margin_ns": min(1_000_000, period_ns // 10),
                 }
                 optics._poll = min(0.0002, 0.02 / self.fs)
+                # The loop wakes lead_ns before each frame is due: poll without sleeping
+                # through that lead and as long again, so a frame on time is caught at once.
+                optics.spin_window = 2 * realtime["lead_ns"] / 1e9
                 from threadpoolctl import threadpool_limits
 
                 # Three BLAS thread pools on two cores stall for milliseconds: one thread each.
