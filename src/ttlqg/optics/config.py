@@ -27,7 +27,10 @@ class BenchConfig:
     pupil_pixels : int
         Samples across the pupil diameter.
     pixels_per_lambda_over_d : float
-        Detector sampling (the FFT grid is ``round(pupil_pixels * this)`` wide).
+        Detector sampling: the FFT grid is ``round(pupil_pixels * this)`` wide, rounded
+        up to the next fast FFT length (factors 2, 3, 5, 7, 11: a prime factor such as
+        the 43 of 86 makes each transform ten times slower), so the actual sampling
+        (:attr:`sampling`) can be up to a few percent finer.
     detector_pixels : int
         Side of the square detector image (a centred crop of the focal plane).
     lyot_diameter : float
@@ -150,8 +153,10 @@ class BenchConfig:
 
     @property
     def n_fft(self) -> int:
-        """Side of the FFT grid, in pixels."""
-        return round(self.pupil_pixels * self.pixels_per_lambda_over_d)
+        """Side of the FFT grid, in pixels (a fast FFT length, see ``pixels_per_lambda_over_d``)."""
+        import scipy.fft
+
+        return int(scipy.fft.next_fast_len(round(self.pupil_pixels * self.pixels_per_lambda_over_d)))
 
     @property
     def sampling(self) -> float:
