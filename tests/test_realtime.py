@@ -65,6 +65,17 @@ def test_rejection_psd_matches_the_analytic_transfer(calibration):
     assert np.median(np.abs(difference)) < 2.0
 
 
+def test_to_pandas_has_a_row_per_frame_and_a_column_per_value(calibration):
+    pd = pytest.importorskip("pandas")
+    result = _experiment(rt.Sine(0.02, 3.0), 0.2, calibration).run(tt.Integrator(0.3))
+    frame = result.to_pandas()
+    assert isinstance(frame, pd.DataFrame) and len(frame) == result.arrays["frame"].size == 20
+    n_modes = result.arrays["measurement"].shape[1]
+    assert {f"measurement_{j}" for j in range(n_modes)} | {"command_0", "command_1", "flags"} <= set(frame.columns)
+    np.testing.assert_array_equal(frame["command_1"].to_numpy(), result.arrays["command"][:, 1])
+    np.testing.assert_array_equal(frame["exposure_start_ns"].to_numpy(), result.arrays["exposure_start_ns"])
+
+
 def test_telemetry_file_round_trip(tmp_path, calibration):
     path = tmp_path / "run.h5"
     result = _experiment(rt.Sine(0.02, 3.0), 0.3, calibration).run(tt.Integrator(0.3), output=path)
