@@ -61,6 +61,18 @@ def test_energy_is_conserved_through_each_propagation(bench):
     assert energy(lyot) < 0.5  # the undersized stop removes light
 
 
+@pytest.mark.parametrize("config", [BenchConfig(), BenchConfig(pupil_pixels=30, detector_pixels=160)])
+def test_pruned_transforms_equal_the_full_propagation(config, rng):
+    """The hot path (transforms over the lit rows only) gives the detector field of fields()."""
+    bench = op.SimulatedBench(config)
+    for _ in range(3):
+        command = rng.normal(0.0, 0.3, len(config.modes))
+        full = bench.fields(command)[-1]
+        fast = bench._detector_field(command)
+        assert np.abs(fast - full).max() <= 1e-6 * np.abs(full).max()
+    assert bench._pupil_rows.size < config.n_fft / 3  # the pruning is real
+
+
 def test_side_lobe_lies_where_the_geometry_says(bench, aligned_flat):
     geometry = op.sidelobe_geometry(bench.config)
     otf = np.abs(np.fft.fft2(bench.intensity(aligned_flat)))
@@ -81,7 +93,7 @@ def test_side_lobe_lies_where_the_geometry_says(bench, aligned_flat):
 
 def test_blocked_pinhole_shows_no_fringes(aligned_flat):
     blocked = op.SimulatedBench(BenchConfig())
-    blocked._lyot = blocked._lyot_main.astype(np.float32)  # the pinhole covered
+    blocked._set_lyot_stop(blocked._lyot_main)  # the pinhole covered
     open_bench = op.SimulatedBench(BenchConfig())
     geometry = op.sidelobe_geometry(open_bench.config)
     assert op.alignment_metric(blocked.intensity(aligned_flat), geometry) < 1e-6 * op.alignment_metric(

@@ -85,8 +85,14 @@ class SimulatedBench:
         self._fpm = np.fft.ifftshift(np.exp(-2j * np.pi * c.pinhole_offset * ux * envelope)).astype(np.complex64)
         main = np.hypot(px, py) <= c.lyot_diameter / 2
         pinhole = np.hypot(px - c.pinhole_offset, py) <= c.pinhole_diameter / 2
-        self._lyot = np.fft.ifftshift((main | pinhole).astype(np.float32))
+        self._set_lyot_stop(np.fft.ifftshift((main | pinhole).astype(np.float32)))
         self._lyot_main = np.fft.ifftshift(main.astype(float))
+        # Rows the pupil and the Lyot stop light (FFT layout), for the pruned transforms.
+        self._pupil_rows = np.unique(self._pupil_index // n)
+        self._pupil_band = np.zeros((self._pupil_rows.size, n), dtype=np.complex64)
+        rows, columns = np.divmod(self._pupil_index, n)
+        self._pupil_in_band = np.searchsorted(self._pupil_rows, rows) * n + columns
+        self._grid = np.zeros((n, n), dtype=np.complex64)
         start = n // 2 - c.detector_pixels // 2
         self._crop = slice(start, start + c.detector_pixels)
         self._rng = np.random.default_rng(c.seed)
@@ -182,9 +188,34 @@ class SimulatedBench:
         ndarray, shape (detector_pixels, detector_pixels)
             Fraction of the input energy per pixel.
         """
-        final = self.fields(command)[-1]
+        final = self._detector_field(command)
         image = (final.real**2 + final.imag**2).astype(np.float64)
         return np.fft.fftshift(image)[self._crop, self._crop]
+
+    def _detector_field(self, command: ArrayLike) -> NDArray:
+        """The last plane of :meth:`fields`, computed with pruned transforms (the hot path).
+
+        The pupil and the Lyot stop light only a band of rows of the grid (a fifth of it
+        on the default bench), so the first pass of the first and last 2-D transforms
+        runs over those rows alone; each 2-D transform is two 1-D passes with
+        ``norm="ortho"`` (their product is the 2-D ``ortho`` scale). Preallocated
+        buffers are transformed in place.
+        """
+        coefficients = check.as_finite(command, "command").reshape(-1) + self._offset
+        phase = coefficients @ self._modes + self._uncorrectable
+        band = self._pupil_band
+        band.reshape(-1)[self._pupil_in_band] = self._pupil_value * np.exp(1j * phase)
+        grid = self._grid
+        grid[:] = 0
+        grid[self._pupil_rows] = scipy.fft.fft(band, axis=1, norm="ortho")
+        focal = scipy.fft.fft(grid, axis=0, norm="ortho", overwrite_x=True)
+        focal *= self._fpm
+        lyot = scipy.fft.ifft2(focal, norm="ortho", overwrite_x=True)
+        lit = lyot[self._lyot_rows]
+        lit *= self._lyot_band
+        grid[:] = 0
+        grid[self._lyot_rows] = scipy.fft.fft(lit, axis=1, norm="ortho", overwrite_x=True)
+        return scipy.fft.fft(grid, axis=0, norm="ortho", overwrite_x=True)
 
     def fields(self, command: ArrayLike) -> tuple[NDArray, NDArray, NDArray, NDArray]:
         """The complex field in each plane (FFT layout, origin at index 0): pupil, focal, Lyot, detector.
@@ -209,6 +240,12 @@ class SimulatedBench:
         lyot = scipy.fft.ifft2(focal, norm="ortho") * self._lyot
         final = scipy.fft.fft2(lyot, norm="ortho")
         return pupil, focal, lyot, final
+
+    def _set_lyot_stop(self, stop: NDArray) -> None:
+        """Set the Lyot-stop transmission (FFT layout) and the rows it lights."""
+        self._lyot = stop.astype(np.float32)
+        self._lyot_rows = np.flatnonzero(self._lyot.any(axis=1))
+        self._lyot_band = self._lyot[self._lyot_rows]
 
     def _detect(self, expected: NDArray) -> NDArray:
         c = self.config
