@@ -167,6 +167,8 @@ class Experiment:
         n_modes = len(calibration.modes)
         measure = calibration.linear_measurement(np.float32)
         coefficients = np.empty(n_modes, dtype=np.float32)
+        warm = np.empty(n_modes, dtype=np.float32)
+        last_image = np.zeros(optics.frame_shape, dtype=np.float32)
         correction = np.zeros(n_modes)
         disturbance = np.zeros(n_modes)
         limit = optics.max_command
@@ -206,6 +208,11 @@ class Experiment:
                 if realtime is not None:  # sleep until just before the next frame is due, then poll
                     due = realtime["start_ns"] + telemetry.n_done * period + realtime["ready_after_ns"]
                     wait_until(due - realtime["lead_ns"], self.scheduling, margin_ns=realtime["margin_ns"])
+                    # Warm the cache: the measurement matrix (2 MB at 320 x 320) is evicted
+                    # by the bench's transforms between frames, and read cold it costs
+                    # 5-8x its warm time; one product on the last image, while waiting,
+                    # brings it back before the frame arrives.
+                    measure(last_image, out=warm)
                 frame = optics.get_frame()
                 if base is None:
                     base = frame.counter
@@ -230,6 +237,7 @@ class Experiment:
                 image = frame.image if frame.image.dtype == np.float32 else frame.image.astype(np.float32)
                 measure(image, out=coefficients)
                 measured = time.monotonic_ns()
+                last_image = image
                 if not np.all(np.isfinite(coefficients)):
                     telemetry.flags[k] |= NONFINITE
                     self._record(telemetry, k, frame, coefficients, correction, realtime, measured, measured, wall)
