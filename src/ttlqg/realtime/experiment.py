@@ -376,14 +376,17 @@ class Experiment:
     def _disturbance_lead_ns(self) -> int:
         """How long before each exposure start the disturbance process writes that frame's value.
 
-        Halfway between the previous image being ready and the exposure: the mirror may
-        move then (no exposure is running), the control loop has usually written its
-        command, and a sleep that overshoots by a few hundred microseconds still lands
-        before the exposure (a late write would show the previous frame's disturbance).
+        In the middle of the previous frame's read-out: no exposure is running, so the
+        mirror may move, the control loop is idle (it waits for that image), and a sleep
+        that overshoots, or a host stall of up to half the read-out plus the idle gap
+        (3.5 ms at 100 Hz), still lands before the exposure. (Written 1 ms ahead, 0.8% of
+        the writes came late, and each late one showed the previous frame's disturbance
+        to the sensor: a tenth of the LQG's residual variance.)
         """
         period = round(1e9 / self.fs)
-        gap = period - round(1e9 * (self.config.exposure + self.config.readout_time))
-        return max(min(500_000, period // 4), gap // 2)
+        exposure = round(1e9 * self.config.exposure)
+        readout = round(1e9 * self.config.readout_time)
+        return (period - exposure) - readout // 2 if readout else (period - exposure) // 2
 
     def _metadata(self, controller: Controller, started: str) -> dict:
         from .. import __version__
