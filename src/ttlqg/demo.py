@@ -71,9 +71,9 @@ class DemoSettings:
     ----------
     bench : BenchConfig
         The simulated bench: the SEAL-like optics on a 160 x 160 detector (30 pupil
-        pixels) by default, ``quick`` 128 x 128. The 320 x 320 bench takes 6-7 ms of
-        the 10 ms frame to simulate on one core of a 2-core VM, and host stalls then
-        delay its frames often enough to drop 5-17% of them; at 160 x 160 (2 ms) the
+        pixels) by default, ``quick`` 128 x 128. The 320 x 320 bench takes ~5 ms of the
+        10 ms frame to simulate on one core of a 2-core VM, and host stalls then make
+        enough of its frames late to drop 0.5-2% of them; at 160 x 160 (2 ms) the
         real-time runs measure the controllers, not the simulator.
     open_loop_seconds : float
         Open-loop acquisition for identification (offline).
