@@ -15,6 +15,15 @@ def test_open_loop_returns_zeros():
     assert controller.n_inputs == 3 and isinstance(controller, tt.Controller)
 
 
+def test_every_controller_is_a_callable_controller(disturbance):
+    y = np.ones(2)
+    for controller in (tt.OpenLoop(2), tt.Integrator(0.3), tt.LQG(disturbance.with_delay(1))):
+        assert isinstance(controller, tt.Controller)
+        expected = controller.step(y).copy()
+        controller.reset()
+        np.testing.assert_array_equal(controller(y), expected)
+
+
 def test_integrator_law_with_leak(rng):
     gain, leak = np.array([0.3, 0.5]), 0.95
     controller = tt.Integrator(gain, leak)

@@ -309,6 +309,8 @@ class LQG(_Sized):
         self._phase ^= 1
         return command
 
+    __call__ = step
+
     def predict(self) -> NDArray:
         """A dropped frame: the time update alone; return the command for that frame (no allocation)."""
         _, source, target, command = self._phases[self._phase]
