@@ -43,6 +43,7 @@ from .errors import ParameterError, ShapeError
 
 __all__ = [
     "StateSpace",
+    "split_delay",
     "ar_component",
     "block_diagonal",
     "disturbance_model",
@@ -52,6 +53,17 @@ __all__ = [
 ]
 
 logger = logging.getLogger(__name__)
+
+
+def split_delay(delay: float) -> tuple[int, float]:
+    """Whole frames and fraction of a delay: ``d = floor(delay)`` and ``alpha = delay - d``.
+
+    Within 1e-9 of a whole number the delay counts as whole (``alpha = 0``), so a delay
+    computed as ``1.0000000000002`` does not add a command state for nothing.
+    """
+    d = int(np.floor(delay + 1e-9))
+    alpha = delay - d
+    return d, (alpha if alpha > 1e-9 else 0.0)
 
 
 @dataclass(frozen=True, eq=False)
@@ -184,8 +196,7 @@ class StateSpace:
         total = check.positive(delay, "delay", allow_zero=True)
         if total > 1000:
             raise ParameterError(f"delay must be at most 1000 frames, got {total:g}")
-        d = int(np.floor(total + 1e-9))
-        alpha = total - d if total - d > 1e-9 else 0.0
+        d, alpha = split_delay(total)
         if d == 0 and alpha == 0.0:
             return self
         if d == 0:

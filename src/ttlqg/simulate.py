@@ -18,7 +18,7 @@ from . import _validation as check
 from .analysis import check_loop
 from .controllers import Controller
 from .errors import ParameterError, ShapeError
-from .models import StateSpace
+from .models import StateSpace, split_delay
 
 __all__ = ["SimulationResult", "replay", "simulate"]
 
@@ -164,8 +164,7 @@ def replay(
     total = check.positive(delay, "delay")
     if total < 1.0:
         raise ParameterError(f"delay must be >= 1 frame, got {total:g}")
-    d = int(np.floor(total + 1e-9))
-    alpha = total - d if total - d > 1e-9 else 0.0
+    d, alpha = split_delay(total)
     n_samples, n_axes = data.shape
     if not isinstance(controllers, Mapping) or not controllers:
         raise ParameterError("controllers must be a non-empty mapping from name to controller")

@@ -27,6 +27,7 @@ from numpy.typing import NDArray
 from .. import _validation as check
 from ..controllers import ControllerStateSpace
 from ..errors import ParameterError, ShapeError
+from ..models import split_delay
 from .telemetry import DROPPED, ExperimentResult
 
 __all__ = ["DelayEstimate", "StepSequence", "estimate_delay"]
@@ -127,7 +128,7 @@ class DelayEstimate:
     @property
     def integer(self) -> int:
         """Whole frames of delay (``floor``)."""
-        return int(np.floor(self.frames + 1e-9))
+        return split_delay(self.frames)[0]
 
     @property
     def fraction(self) -> float:
