@@ -373,32 +373,26 @@ def best_integrator(
         If no candidate gives a stable loop.
     """
     grid = np.linspace(0.01, 1.99, 200) if gains is None else check.as_finite(gains, "gains").reshape(-1)
-    best: tuple[float, Integrator, NDArray] | None = None
-    table = []
-    for gain in grid:
-        candidate = Integrator(float(gain), leak, n_inputs=plant.n_inputs)
-        try:
-            variance = predicted_variance(plant, candidate)
-        except UnstableClosedLoopError:
-            continue
-        table.append((float(gain), variance))
-        if best is None or variance.sum() < best[0]:
-            best = (float(variance.sum()), candidate, variance)
-    if best is None:
-        raise UnstableClosedLoopError(f"no gain in gains={grid.tolist()} gives a stable loop")
     margin = check.positive(gain_margin, "gain_margin")
     if margin < 1.0:
         raise ParameterError(f"gain_margin must be >= 1, got {margin}")
+    table = []  # (gain, predicted variance) of every stable candidate
+    for gain in grid:
+        candidate = Integrator(float(gain), leak, n_inputs=plant.n_inputs)
+        try:
+            table.append((float(gain), predicted_variance(plant, candidate)))
+        except UnstableClosedLoopError:
+            continue
+    if not table:
+        raise UnstableClosedLoopError(f"no gain in gains={grid.tolist()} gives a stable loop")
     if margin > 1.0:
         limit = max(gain for gain, _ in table) / margin
         table = [(gain, variance) for gain, variance in table if gain <= limit + 1e-12]
         if not table:
             raise UnstableClosedLoopError(f"no stable gain on the grid is below the margin limit {limit:g}")
-        index = int(np.argmin([variance.sum() for _, variance in table]))
-        gain, variance = table[index]
-        best = (float(variance.sum()), Integrator(gain, leak, n_inputs=plant.n_inputs), variance)
+    gain, variance = table[int(np.argmin([variance.sum() for _, variance in table]))]
     if not per_axis:
-        return best[1], best[2]
+        return Integrator(gain, leak, n_inputs=plant.n_inputs), variance
     variances = np.array([variance for _, variance in table])
     gains = np.array([gain for gain, _ in table])[np.argmin(variances, axis=0)]
     chosen = Integrator(gains, leak)
