@@ -264,12 +264,15 @@ class DemoResult:
     def notch_depths(self) -> list[dict[str, Any]]:
         """Closed-loop / open-loop PSD (dB) at each injected vibration, per controller."""
         reference = self.runs["openloop"].residuals
+        rejection = {
+            key: empirical_rejection_transfer(self.runs[key].residuals, reference, self.fs)
+            for key in ("integrator", "lqg")
+        }
         rows = []
         for axis_index, axis in enumerate(self.injected.axes):
             for vibration in axis.vibrations:
                 row: dict[str, Any] = {"axis": axis.name, "frequency": vibration.frequency}
-                for key in ("integrator", "lqg"):
-                    freqs, ratio = empirical_rejection_transfer(self.runs[key].residuals, reference, self.fs)
+                for key, (freqs, ratio) in rejection.items():
                     near = np.abs(freqs - vibration.frequency) <= max(2 * (freqs[1] - freqs[0]), 0.3)
                     row[key] = float(10 * np.log10(np.min(ratio[near, axis_index])))
                 rows.append(row)
@@ -300,29 +303,19 @@ class DemoResult:
         rms = {key: np.array(value["rms"]) for key, value in controllers.items()}
         settle = next(iter(self.runs.values())).settle
         lqg_ratio = {key: (rms[key] / rms["lqg"]).tolist() for key in ("openloop", "integrator")}
+        closed = [self.runs[key] for key in ("integrator", "lqg")]
+
+        def every(condition: Callable[[ControllerRun], NDArray]) -> bool:
+            """The condition holds on both axes of the integrator and of the LQG run."""
+            return bool(all(np.all(condition(run)) for run in closed))
+
         checks = {
             "lqg_below_integrator": bool(np.all(rms["lqg"] < rms["integrator"])),
-            "achieved_within_10_percent": bool(
-                all(
-                    np.all(np.abs(np.array(controllers[key]["achieved_over_predicted"]) - 1) <= 0.10)
-                    for key in ("integrator", "lqg")
-                )
+            "achieved_within_10_percent": every(lambda run: np.abs(run.achieved / run.predicted - 1) <= 0.10),
+            "achieved_within_2_standard_errors": every(
+                lambda run: np.abs(run.achieved - run.predicted) <= 2 * run.predicted_stderr
             ),
-            "achieved_within_2_standard_errors": bool(
-                all(
-                    np.all(
-                        np.abs(np.array(controllers[key]["achieved_variance"]) - controllers[key]["predicted_variance"])
-                        <= 2 * np.array(controllers[key]["predicted_variance_stderr"])
-                    )
-                    for key in ("integrator", "lqg")
-                )
-            ),
-            "achieved_within_10_percent_of_replay": bool(
-                all(
-                    np.all(np.abs(np.array(controllers[key]["achieved_over_replayed"]) - 1) <= 0.10)
-                    for key in ("integrator", "lqg")
-                )
-            ),
+            "achieved_within_10_percent_of_replay": every(lambda run: np.abs(run.achieved / run.replayed - 1) <= 0.10),
         }
         notches = self.notch_depths()
         checks["vibrations_notched_by_lqg"] = bool(all(row["lqg"] <= -10.0 for row in notches))
