@@ -82,10 +82,14 @@ _telemetry_options = [
     click.option("--dataset", default=None, help="HDF5 dataset or FITS HDU to read."),
     click.option("--drop-nonfinite", is_flag=True, help="Drop samples holding NaN/inf instead of failing."),
 ]
-_model_options = [
-    click.option("--n-vibrations", default="10", show_default=True, help="Vibrations per axis, or 'auto' (BIC)."),
-    click.option("--ar-order", type=int, default=2, show_default=True, help="Order of the atmospheric AR model."),
-]
+def _model_options(n_vibrations: str = "10") -> list[Callable[..., Any]]:
+    """The identification options; ``n_vibrations`` is the default of ``--n-vibrations``."""
+    return [
+        click.option(
+            "--n-vibrations", default=n_vibrations, show_default=True, help="Vibrations per axis, or 'auto' (BIC)."
+        ),
+        click.option("--ar-order", type=int, default=2, show_default=True, help="Order of the atmospheric AR model."),
+    ]
 
 
 def _apply(options: list[Callable[..., Any]]) -> Callable[..., Any]:
@@ -99,7 +103,7 @@ def _apply(options: list[Callable[..., Any]]) -> Callable[..., Any]:
 
 @cli.command("identify")
 @click.argument("file", type=click.Path(path_type=Path))
-@_apply(_telemetry_options + _model_options)
+@_apply(_telemetry_options + _model_options())
 @click.option("-o", "--output", type=click.Path(path_type=Path), default=None, help="Write the model as JSON.")
 @click.option("--plot", type=click.Path(path_type=Path), default=None, help="Write the PSD fit figure (PNG).")
 @click.option("--units", default="units", help="Measurement units, recorded in the model.")
@@ -132,7 +136,7 @@ def identify_command(
 
 @cli.command("replay")
 @click.argument("file", type=click.Path(path_type=Path))
-@_apply(_telemetry_options + _model_options)
+@_apply(_telemetry_options + _model_options())
 @click.option("--delay", type=int, required=True, help="Loop delay in frames (>= 1).")
 @click.option("--train-fraction", type=float, default=0.5, show_default=True, help="Share used to identify and tune.")
 @click.option("-o", "--output", type=click.Path(path_type=Path), default=None, help="Write the result as JSON.")
@@ -567,15 +571,7 @@ def _pm(value: float, error: float | None) -> str:
 @cli.command("demo")
 @click.option("--out", type=click.Path(path_type=Path), default=Path("demo_output"), show_default=True)
 @click.option("--quick", is_flag=True, help="The one-minute version: smaller bench, shorter runs.")
-@click.option(
-    "--n-vibrations",
-    type=str,
-    default="auto",
-    show_default=True,
-    callback=lambda _ctx, _param, value: _vibration_count(value),
-    help="Vibrations per axis to identify, or 'auto' (BIC).",
-)
-@click.option("--ar-order", type=int, default=2, show_default=True, help="AR order of the atmosphere.")
+@_apply(_model_options("auto"))
 @click.option("--seed", type=int, default=1, show_default=True, help="Seed of the injected disturbance.")
 @click.option("--closed-loop-seconds", type=float, default=None, help="Seconds per closed-loop run.")
 @click.option("--scheduling", type=click.Choice(["sleep-spin", "spin"]), default="sleep-spin", show_default=True)
@@ -584,7 +580,7 @@ def _pm(value: float, error: float | None) -> str:
 def demo_command(
     out: Path,
     quick: bool,
-    n_vibrations: int | str,
+    n_vibrations: str,
     ar_order: int,
     seed: int,
     closed_loop_seconds: float | None,
@@ -597,7 +593,11 @@ def demo_command(
     from .demo import DemoSettings, run_demo
 
     options: dict[str, Any] = dict(
-        n_vibrations=n_vibrations, ar_order=ar_order, seed=seed, scheduling=scheduling, pin_cpus=pin_cpus
+        n_vibrations=_vibration_count(n_vibrations),
+        ar_order=ar_order,
+        seed=seed,
+        scheduling=scheduling,
+        pin_cpus=pin_cpus,
     )
     if closed_loop_seconds is not None:
         options["closed_loop_seconds"] = closed_loop_seconds
