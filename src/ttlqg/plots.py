@@ -14,7 +14,7 @@ import matplotlib.pyplot as plt
 import numpy as np
 from matplotlib.figure import Figure
 
-from .analysis import rejection_transfer
+from .analysis import closed_loop_psd, rejection_transfer
 from .controllers import Controller
 from .disturbance import DisturbanceModel
 from .identify import expected_welch_psd, welch_spectrum
@@ -85,20 +85,7 @@ def plot_psds(results: Mapping[str, SimulationResult], fs: float, *, title: str 
     -------
     matplotlib.figure.Figure
     """
-    n_axes = next(iter(results.values())).residuals.shape[1]
-    figure, axes = plt.subplots(1, n_axes, figsize=(5.5 * n_axes, 4), squeeze=False)
-    for name, result in results.items():
-        freqs, psd = welch_psd(result.residuals, fs)
-        for index in range(n_axes):
-            axes[0, index].loglog(freqs, psd[:, index], lw=0.9, label=name)
-    for index in range(n_axes):
-        axes[0, index].set_title(_axis_name(index, n_axes))
-        axes[0, index].set_xlabel("frequency (Hz)")
-        axes[0, index].set_ylabel("PSD (units$^2$/Hz)")
-        axes[0, index].legend(fontsize=8)
-    figure.suptitle(title)
-    figure.tight_layout()
-    return figure
+    return plot_closed_loop_psds({name: result.residuals for name, result in results.items()}, fs, title=title)
 
 
 def plot_rejection(
@@ -379,8 +366,6 @@ def plot_closed_loop_psds(
     -------
     matplotlib.figure.Figure
     """
-    from .analysis import closed_loop_psd
-
     n_axes = next(iter(residuals.values())).shape[1]
     figure, axes = plt.subplots(1, n_axes, figsize=(5.5 * n_axes, 4), squeeze=False)
     for name, series in residuals.items():
@@ -395,7 +380,8 @@ def plot_closed_loop_psds(
     for index in range(n_axes):
         for frequency in (marks or {}).get(index, []):
             axes[0, index].axvline(frequency, color="0.6", ls=":", lw=0.9)
-        axes[0, index].set_title(_axis_name(index, n_axes) + " (dashed: predicted)")
+        suffix = " (dashed: predicted)" if plant is not None and controllers is not None else ""
+        axes[0, index].set_title(_axis_name(index, n_axes) + suffix)
         axes[0, index].set_xlabel("frequency (Hz)")
         axes[0, index].set_ylabel("PSD (units$^2$/Hz)")
         axes[0, index].legend(fontsize=8)
