@@ -22,6 +22,9 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from . import __version__
+from .realtime.telemetry import DROPPED
+
 if TYPE_CHECKING:
     from .demo import DemoResult
 
@@ -147,8 +150,6 @@ def write_figures(demo: DemoResult, folder: Path) -> dict[str, Path]:
 
 def _schedule_start(result: Any) -> int:
     """The first of 20 frames to show: around the first dropped frame if there is one, else frame 100."""
-    from .realtime.telemetry import DROPPED
-
     n = result.arrays["frame"].size
     dropped = np.flatnonzero(result.arrays["flags"] & DROPPED)
     start = int(dropped[0]) - 8 if dropped.size else 100
@@ -224,7 +225,7 @@ def _head(demo: DemoResult) -> str:
         f"<title>ttlqg {mode}: LQG tip-tilt control on the simulated FAST bench</title>"
         f"<style>{_STYLE}</style><script>{_SCRIPT}</script></head>\n<body><main>"
         f"<h1>LQG tip-tilt control on the simulated FAST bench</h1>"
-        f"<p class='lead'>ttlqg {html.escape(_version())} {mode}, run {html.escape(demo.started_utc)} on "
+        f"<p class='lead'>ttlqg {html.escape(__version__)} {mode}, run {html.escape(demo.started_utc)} on "
         f"{html.escape(platform.node())}: the experiment of the SEAL paper (section 4) on a "
         f"{s.bench.detector_pixels}&times;{s.bench.detector_pixels} simulated bench at {demo.fs:g} Hz. "
         f"Open loop {s.open_loop_seconds:g} s (offline) for identification, then "
@@ -432,7 +433,7 @@ def _configuration_section(demo: DemoResult, summary: dict[str, Any]) -> str:
     )
     return (
         "<h2 id='configuration'>Configuration</h2>"
-        f"<p>ttlqg {html.escape(_version())}, Python {platform.python_version()}, numpy {np.__version__}, "
+        f"<p>ttlqg {html.escape(__version__)}, Python {platform.python_version()}, numpy {np.__version__}, "
         f"run started {html.escape(demo.started_utc)} (UTC) on {html.escape(platform.node())}.</p>"
         "<table><thead><tr><th class='name'>stage</th><th>seconds</th></tr></thead><tbody>"
         + timings
@@ -451,9 +452,3 @@ def _files_section(demo: DemoResult) -> str:
         "<code>DisturbanceModel.from_json</code>), the calibration, <code>summary.json</code> with every "
         "number above, and PNG copies of the figures.</p><ul>" + items + "</ul>"
     )
-
-
-def _version() -> str:
-    from . import __version__
-
-    return __version__
