@@ -82,6 +82,8 @@ _telemetry_options = [
     click.option("--dataset", default=None, help="HDF5 dataset or FITS HDU to read."),
     click.option("--drop-nonfinite", is_flag=True, help="Drop samples holding NaN/inf instead of failing."),
 ]
+
+
 def _model_options(n_vibrations: str = "10") -> list[Callable[..., Any]]:
     """The identification options; ``n_vibrations`` is the default of ``--n-vibrations``."""
     return [
