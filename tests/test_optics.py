@@ -73,6 +73,58 @@ def test_pruned_transforms_equal_the_full_propagation(config, rng):
     assert bench._pupil_rows.size < config.n_fft / 3  # the pruning is real
 
 
+ODD_LIGHT_BENCH = BenchConfig(pupil_pixels=16, detector_pixels=63, frame_rate=1e3, exposure=4e-4, readout_time=2e-4)
+
+
+@pytest.mark.parametrize("config", [BenchConfig(), ODD_LIGHT_BENCH])
+def test_intensity_is_the_centred_crop_of_the_detector_plane(config, rng):
+    """intensity() reads the crop out of the FFT layout in blocks: the same as shifting the plane."""
+    bench = op.SimulatedBench(config)
+    n, d = config.n_fft, config.detector_pixels
+    start = n // 2 - d // 2
+    for _ in range(2):
+        command = rng.normal(0.0, 0.3, len(config.modes))
+        final = bench.fields(command)[-1]
+        expected = np.fft.fftshift(np.abs(final.astype(np.complex128)) ** 2)[start : start + d, start : start + d]
+        assert np.allclose(bench.intensity(command), expected, rtol=1e-5, atol=1e-6 * expected.max())
+
+
+def test_shot_noise_is_poisson_for_every_mean(rng):
+    """The first-photon draw (module docstring) gives Poisson counts: mean, variance, P(0), P(1).
+
+    Tolerances are 5 standard errors of each estimate over 200 x 4096 draws; drawing
+    1 + Poisson(lambda) instead of 1 + Poisson(lambda - E) moves the mean by ~1 for the
+    bright pixels, and comparing E with 1 instead of lambda breaks P(0), each far beyond them.
+    """
+    config = BenchConfig(pupil_pixels=16, detector_pixels=64, read_noise=0.0, seed=3)
+    bench = op.SimulatedBench(config)
+    means = np.array([0.0, 1e-3, 0.05, 0.7, 3.0, 40.0, 2500.0, 1e5])
+    expected = np.repeat(means, 64 * 64 // means.size).reshape(64, 64)
+    frames = np.array([bench._detect(expected) for _ in range(200)])
+    for value in means:
+        counts = frames[:, expected == value].ravel()
+        n = counts.size
+        assert np.array_equal(counts, np.round(counts))
+        if value == 0:
+            assert not counts.any()
+            continue
+        assert abs(counts.mean() - value) <= 5 * np.sqrt(value / n)
+        # Var of the sample variance of a Poisson: (lambda + 2 lambda^2) / n.
+        assert abs(counts.var() - value) <= 5 * np.sqrt((value + 2 * value**2) / n)
+        for k in (0, 1):
+            p = np.exp(-value) * value**k  # k! = 1 for k = 0, 1
+            assert abs(np.mean(counts == k) - p) <= 5 * np.sqrt(p * (1 - p) / n) + 1e-12
+
+
+def test_noise_drawn_ahead_gives_the_same_frames():
+    """prepare_noise() (what the real-time bench calls while idle) does not change the frames."""
+    ahead, inline = op.SimulatedBench(BenchConfig(seed=7)), op.SimulatedBench(BenchConfig(seed=7))
+    for _ in range(3):
+        ahead.prepare_noise()
+        ahead.prepare_noise()  # a second call draws nothing
+        assert np.array_equal(ahead.get_frame().image, inline.get_frame().image)
+
+
 def test_side_lobe_lies_where_the_geometry_says(bench, aligned_flat):
     geometry = op.sidelobe_geometry(bench.config)
     otf = np.abs(np.fft.fft2(bench.intensity(aligned_flat)))
@@ -107,7 +159,7 @@ def test_pure_tip_moves_the_image_as_expected():
     plain._fpm = np.ones_like(plain._fpm)
     n = plain.config.n_fft
     full_pupil = np.fft.ifftshift(np.hypot(*np.meshgrid(np.arange(n) - n // 2, np.arange(n) - n // 2)) <= n / 2)
-    plain._lyot = full_pupil.astype(np.float32)
+    plain._set_lyot_stop(full_pupil.astype(np.float32))
     y, x = np.mgrid[: plain.frame_shape[0], : plain.frame_shape[1]]
     for tip in (0.0, 0.3, -0.5):
         command = np.zeros(5)

@@ -14,6 +14,15 @@ Image formation, each plane one FFT (``norm="ortho"``, so energy is conserved):
    square crop, in photo-electrons (``source_flux * exposure`` photons enter the pupil),
    with Poisson noise, Gaussian read noise and optional saturation.
 
+Shot noise is drawn exactly, in two parts so that most of it is off the critical path
+(:meth:`SimulatedBench.prepare_noise`, called while the bench is idle): a pixel with
+mean count :math:`\lambda` counts the points of a unit-rate Poisson process that fall in
+:math:`[0, \lambda]`. Its first point :math:`E \sim \mathrm{Exp}(1)` does not depend on
+the image and is drawn in advance; the pixel counts 0 if :math:`E > \lambda`, else
+:math:`1 + \mathrm{Poisson}(\lambda - E)` (the process restarts at its first point). In a
+coronagraphic image most pixels see less than one photon per frame, so only the few
+that do need a Poisson draw when the image is known.
+
 The interference of the halo with the pinhole beam puts fringes on the image; in its
 Fourier transform they form side lobes at :math:`\pm\xi_0` (:mod:`ttlqg.optics.fast`).
 
@@ -93,15 +102,22 @@ class SimulatedBench:
         rows, columns = np.divmod(self._pupil_index, n)
         self._pupil_in_band = np.searchsorted(self._pupil_rows, rows) * n + columns
         self._grid = np.zeros((n, n), dtype=np.complex64)
-        start = n // 2 - c.detector_pixels // 2
-        self._crop = slice(start, start + c.detector_pixels)
+        # The centred detector crop in FFT layout: rows (and columns) -d/2 .. d/2 - 1,
+        # two contiguous blocks of the grid, read without shifting the whole plane.
+        half = c.detector_pixels // 2
+        self._crop_blocks = (
+            (slice(0, half), slice(n - half, n)),
+            (slice(half, c.detector_pixels), slice(0, c.detector_pixels - half)),
+        )
         self._rng = np.random.default_rng(c.seed)
+        self._first_photon = np.empty(self.frame_shape)
+        self._read_noise = np.empty(self.frame_shape, dtype=np.float32)
+        self._noise_ready = False
         self._channels = {name: np.zeros(len(c.modes)) for name in DM_CHANNELS}
         self._position = np.zeros(len(c.modes))
         self._exposure = c.exposure
         self._time = 0.0
         self._counter = -1
-        self._read_noise: NDArray | None = None
         self.clipped = False
 
     # ------------------------------------------------------------------ Optics protocol
@@ -189,8 +205,12 @@ class SimulatedBench:
             Fraction of the input energy per pixel.
         """
         final = self._detector_field(command)
-        image = (final.real**2 + final.imag**2).astype(np.float64)
-        return np.fft.fftshift(image)[self._crop, self._crop]
+        image = np.empty(self.frame_shape)
+        for out_rows, rows in self._crop_blocks:
+            for out_columns, columns in self._crop_blocks:
+                block = final[rows, columns]
+                image[out_rows, out_columns] = block.real**2 + block.imag**2
+        return image
 
     def _detector_field(self, command: ArrayLike) -> NDArray:
         """The last plane of :meth:`fields`, computed with pruned transforms (the hot path).
@@ -248,25 +268,37 @@ class SimulatedBench:
         self._lyot_band = self._lyot[self._lyot_rows]
 
     def _detect(self, expected: NDArray) -> NDArray:
+        """Photo-electrons for mean counts ``expected``: shot noise, read noise, saturation."""
         c = self.config
-        image = self._rng.poisson(expected).astype(np.float32)
+        if not self._noise_ready:
+            self._draw_noise()
+        self._noise_ready = False
+        first = self._first_photon
+        photon = first <= expected  # pixels with at least one photon
+        lit = np.flatnonzero(photon)
+        image = photon.astype(np.float32)
+        image.reshape(-1)[lit] += self._rng.poisson(expected.reshape(-1)[lit] - first.reshape(-1)[lit])
         if c.read_noise > 0:
-            noise = self._read_noise if self._read_noise is not None else self._draw_read_noise()
-            self._read_noise = None
-            image += noise
+            image += self._read_noise
         if c.full_well is not None:
             np.clip(image, None, c.full_well, out=image)
         return image
 
     def prepare_noise(self) -> None:
-        """Draw the next frame's read noise now (a real-time bench does it while idle)."""
-        if self.config.read_noise > 0 and self._read_noise is None:
-            self._read_noise = self._draw_read_noise()
+        """Draw the image-independent part of the next frame's noise now (module docstring).
 
-    def _draw_read_noise(self) -> NDArray:
-        noise = self._rng.standard_normal(self.frame_shape, dtype=np.float32)
-        noise *= self.config.read_noise
-        return noise
+        A real-time bench calls it while idle; :meth:`get_frame` draws it itself otherwise,
+        in the same order, so a seed gives the same frames either way.
+        """
+        if not self._noise_ready:
+            self._draw_noise()
+
+    def _draw_noise(self) -> None:
+        self._rng.standard_exponential(out=self._first_photon)
+        if self.config.read_noise > 0:
+            self._rng.standard_normal(dtype=np.float32, out=self._read_noise)
+            self._read_noise *= self.config.read_noise
+        self._noise_ready = True
 
     def __repr__(self) -> str:
         c = self.config
