@@ -243,7 +243,11 @@ def test_real_time_run_stops_when_the_bench_process_dies(calibration, tmp_path):
     result = experiment.run(_Killer("ttlqg-bench", 30), output=path)
     assert "BenchProcessError" in result.reason and "no new frame" in result.reason
     loaded = rt.ExperimentResult.load(path)
-    assert 25 <= loaded.arrays["frame"].size <= 35
+    # Every frame up to the kill is saved: the 30 the controller stepped on (plus at most
+    # one published just before the kill), and any the host made it drop on the way.
+    measured = int(np.sum((loaded.arrays["flags"] & rt.DROPPED) == 0))
+    assert 30 <= measured <= 31
+    assert np.array_equal(loaded.arrays["frame"], np.arange(loaded.arrays["frame"].size))
 
 
 def _fake_result(commands, measurements, dropped=None):

@@ -228,11 +228,17 @@ def _bench_main(name: str, config_dict: dict, start_ns: int, cpu: int | None = N
     ny, nx = bench.frame_shape
     views = _Views(block, ny, nx, len(config.modes), len(DM_CHANNELS))
     period = round(1e9 / config.frame_rate)
+    exposure = round(1e9 * config.exposure)
     readout = round(1e9 * (config.exposure + config.readout_time))
     # The simulated bench is the heavy process: it spins between frames to keep its core.
     # (On this kind of VM a frame computed right after a sleep takes 20-80% longer than
     # one computed on a busy core; the light control and disturbance loops sleep instead.)
     margin = period
+    # Before the common start: one propagation so the FFT plans and buffers exist (the
+    # first frame computed cold came 2-5 ms late and was dropped), and frame 0's noise.
+    bench.intensity(np.zeros(len(config.modes)))
+    bench.prepare_noise()
+    noise_ns = 0  # measured at each draw
     try:
         k = 0
         while not views.header[10]:
@@ -242,7 +248,15 @@ def _bench_main(name: str, config_dict: dict, start_ns: int, cpu: int | None = N
                 bench.set_dm(channel, _read_channel(views, index))
             computing = time.monotonic_ns()
             frame = bench.get_frame()  # its own clock runs in step: frame k at k / frame_rate
-            views.header[12] = time.monotonic_ns() - computing
+            done = time.monotonic_ns()
+            views.header[12] = done - computing
+            # The next frame's image-independent noise, while this one waits for its
+            # read-out time, if it fits twice over; after publishing otherwise (there it
+            # eats into the gap before the next exposure, which it can overrun).
+            drawn = done + 2 * noise_ns < exposure_start + readout
+            if drawn:
+                bench.prepare_noise()
+                noise_ns = time.monotonic_ns() - done
             sleep_then_spin(exposure_start + readout, margin)
             header = views.header
             header[6] += 1
@@ -250,9 +264,16 @@ def _bench_main(name: str, config_dict: dict, start_ns: int, cpu: int | None = N
             header[7], header[8], header[9] = k, exposure_start, time.monotonic_ns()
             header[6] += 1
             header[11] = time.monotonic_ns()
-            bench.prepare_noise()  # off the critical path: the next exposure has not started
+            if not drawn:
+                published = time.monotonic_ns()
+                bench.prepare_noise()
+                noise_ns = time.monotonic_ns() - published
             k += 1
-            if time.monotonic_ns() > start_ns + k * period:  # late: skip to the next frame boundary
+            # Late for the next exposure start: read the mirror now and still deliver that
+            # frame while its exposure lasts (the mirror channels do not change in that
+            # time but for a late command, whose frame the loop drops anyway); skip to the
+            # next frame boundary only once the exposure is over.
+            if time.monotonic_ns() > start_ns + k * period + exposure:
                 k = (time.monotonic_ns() - start_ns) // period + 1
     finally:
         del views
