@@ -38,11 +38,28 @@ def main() -> None:
     fast64 = best_per_call(lambda: single64(image64), 500)
     fast32 = best_per_call(lambda: single32(image32, out=out), 2000)
     frame = best_per_call(bench.get_frame, 50, repeats=3)
+    expected = bench.intensity(flat) * (bench.config.source_flux * bench.config.exposure)
+    rng = np.random.default_rng(0)
+    poisson = best_per_call(lambda: rng.poisson(expected), 20, repeats=3)
+    # The bench's shot and read noise once the image-independent part is drawn (what the
+    # real-time bench leaves on the critical path), timed per call with that part drawn
+    # outside the timer.
+    detect = []
+    for _ in range(60):
+        bench.prepare_noise()
+        start = timeit.default_timer()
+        bench._detect(expected)
+        detect.append(timeit.default_timer() - start)
+    detect = float(np.percentile(detect, 10))
     print(f"FFT chain (validate, FFT, side lobe, inverse FFT, project): {chain * 1e6:9.1f} us")
     print(f"single matrix, float64:                                   {fast64 * 1e6:9.1f} us ({chain / fast64:6.1f}x)")
     print(f"single matrix, float32, preallocated output:              {fast32 * 1e6:9.1f} us ({chain / fast32:6.1f}x)")
     verdict = "meets" if chain / fast32 >= TARGET_RATIO and fast32 <= TARGET_SECONDS else "MISSES"
     print(f"{verdict} the target of >= {TARGET_RATIO:.0f}x and <= {TARGET_SECONDS * 1e6:.0f} us")
+    print(
+        f"shot + read noise on the critical path: numpy Poisson per pixel {poisson * 1e3:5.2f} ms, "
+        f"first-photon draw prepared ahead {detect * 1e3:5.2f} ms ({poisson / detect:4.1f}x)"
+    )
     print(
         f"simulated bench frame (3 FFTs of {bench.config.n_fft}^2, noise): {frame * 1e3:6.2f} ms "
         f"-> {1 / frame:5.0f} Hz on one core ({'meets' if frame < 0.01 else 'MISSES'} 100 Hz)"
