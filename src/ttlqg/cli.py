@@ -452,6 +452,7 @@ def bench_linearity(config_path: Path | None, out: Path, amplitude: float) -> No
 @click.option("-o", "--output", type=click.Path(path_type=Path), default=None, help="Telemetry HDF5 file.")
 @click.option("--offline", is_flag=True, help="Run offline (one process, simulated clock) instead of real time.")
 @click.option("--scheduling", type=click.Choice(["sleep-spin", "spin"]), default="sleep-spin", show_default=True)
+@click.option("--pin-cpus", is_flag=True, help="Pin the bench and the control loop to separate CPUs (Linux).")
 @click.option("--plot-timing", type=click.Path(path_type=Path), default=None, help="Folder for schedule/delay figures.")
 @_reports_errors
 def run_command(
@@ -467,6 +468,7 @@ def run_command(
     output: Path | None,
     offline: bool,
     scheduling: str,
+    pin_cpus: bool,
     plot_timing: Path | None,
 ) -> None:
     """Run one closed-loop experiment on the FAST bench (simulated by default)."""
@@ -492,7 +494,12 @@ def run_command(
             )
         controller = LQG(model.to_statespace(delay=delay))
     experiment = Experiment(
-        parse_schedule(schedule_spec), duration, config=config, offline=offline, scheduling=scheduling
+        parse_schedule(schedule_spec),
+        duration,
+        config=config,
+        offline=offline,
+        scheduling=scheduling,
+        pin_cpus=pin_cpus,
     )
     with _stderr.status("aligning and calibrating the bench"):
         experiment.prepare()
