@@ -230,6 +230,7 @@ def _bench_main(name: str, config_dict: dict, start_ns: int, cpu: int | None = N
     period = round(1e9 / config.frame_rate)
     exposure = round(1e9 * config.exposure)
     readout = round(1e9 * (config.exposure + config.readout_time))
+    ready_by = readout + (period - readout) // 2  # latest useful image, from its exposure start
     # The simulated bench is the heavy process: it spins between frames to keep its core.
     # (On this kind of VM a frame computed right after a sleep takes 20-80% longer than
     # one computed on a busy core; the light control and disturbance loops sleep instead.)
@@ -249,7 +250,8 @@ def _bench_main(name: str, config_dict: dict, start_ns: int, cpu: int | None = N
             computing = time.monotonic_ns()
             frame = bench.get_frame()  # its own clock runs in step: frame k at k / frame_rate
             done = time.monotonic_ns()
-            views.header[12] = done - computing
+            compute_ns = done - computing
+            views.header[12] = compute_ns
             # The next frame's image-independent noise, while this one waits for its
             # read-out time, if it fits twice over; after publishing otherwise (there it
             # eats into the gap before the next exposure, which it can overrun).
@@ -269,11 +271,13 @@ def _bench_main(name: str, config_dict: dict, start_ns: int, cpu: int | None = N
                 bench.prepare_noise()
                 noise_ns = time.monotonic_ns() - published
             k += 1
-            # Late for the next exposure start: read the mirror now and still deliver that
-            # frame while its exposure lasts (the mirror channels do not change in that
-            # time but for a late command, whose frame the loop drops anyway); skip to the
-            # next frame boundary only once the exposure is over.
-            if time.monotonic_ns() > start_ns + k * period + exposure:
+            # Late for the next exposure start: still read the mirror and deliver that frame
+            # if, computed as long as the last one, it is ready within half the loop's slack
+            # (the mirror channels do not change before its exposure ends, but for a late
+            # command, whose frame the loop drops anyway); otherwise skip to the next frame
+            # boundary, or a bench whose frames take most of the read-out time never catches up.
+            late = time.monotonic_ns() - (start_ns + k * period)
+            if late > 0 and (late + compute_ns > ready_by or late > exposure):
                 k = (time.monotonic_ns() - start_ns) // period + 1
     finally:
         del views
