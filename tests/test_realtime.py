@@ -216,7 +216,7 @@ class _Killer(tt.Integrator):
 def test_real_time_run_stops_when_the_disturbance_process_dies(calibration):
     experiment = rt.Experiment(rt.Sine(0.02, 2.0), 3.0, config=SLOW, calibration=calibration, offline=False)
     result = experiment.run(_Killer("ttlqg-disturbance", 40))
-    assert result.reason == "the disturbance process died"
+    assert result.reason == "the disturbance process died (exit code -9)"  # SIGKILL
     assert 35 <= result.arrays["frame"].size < experiment.n_frames
 
 
@@ -241,7 +241,7 @@ def test_real_time_run_stops_when_the_bench_process_dies(calibration, tmp_path):
     experiment = rt.Experiment(rt.Sine(0.02, 2.0), 30.0, config=SLOW, calibration=calibration, offline=False)
     path = tmp_path / "dead-bench.h5"
     result = experiment.run(_Killer("ttlqg-bench", 30), output=path)
-    assert "BenchProcessError" in result.reason and "no new frame" in result.reason
+    assert result.reason == "the bench process died (exit code -9)"  # the cause, not the missing frames
     loaded = rt.ExperimentResult.load(path)
     # Every frame up to the kill is saved: the 30 the controller stepped on (plus at most
     # one published just before the kill), and any the host made it drop on the way.
@@ -374,3 +374,25 @@ def test_cli_run_in_real_time_pinned_restores_the_affinity(small_bench_json):
     assert result.exit_code == 0, result.output
     assert "real time" in result.output and "/50 frames" in result.output
     assert os.sched_getaffinity(0) == before
+
+
+def test_a_script_without_a_main_guard_is_told_why_its_run_failed(tmp_path, small_bench_json):
+    """Spawned processes import the script; without the guard they die at once: say so."""
+    import subprocess
+    import sys
+
+    script = tmp_path / "unguarded.py"
+    script.write_text(
+        "import ttlqg as tt\n"
+        "from ttlqg import realtime as rt\n"
+        "from ttlqg.optics import BenchConfig\n"
+        f"config = BenchConfig.from_json({small_bench_json!r})\n"
+        "result = rt.Experiment(rt.Sine(0.02, 2.0), 0.5, config=config, offline=False).run(tt.Integrator(0.3))\n"
+        "print('REASON', result.reason)\n",
+        encoding="utf-8",
+    )
+    run = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=120, cwd=tmp_path)
+    reasons = [line for line in run.stdout.splitlines() if line.startswith("REASON")]
+    assert reasons, run.stdout + run.stderr
+    assert "process died (exit code 1) before the first frame" in reasons[-1]
+    assert "if __name__ == '__main__':" in reasons[-1]

@@ -359,6 +359,11 @@ class SharedBench:
         self._clients.append(client)
         return client
 
+    @property
+    def exitcode(self) -> int | None:
+        """The bench process's exit code: None while it runs, negative for a signal."""
+        return None if self._process is None else self._process.exitcode
+
     def alive(self) -> bool:
         """True while the bench process runs."""
         return self._process is not None and self._process.is_alive()

@@ -200,7 +200,7 @@ class Experiment:
                     return f"interrupted by {stop['signal']}"
                 if realtime is not None:
                     if not realtime["disturbance_process"].is_alive():
-                        return "the disturbance process died"
+                        return _death("disturbance", realtime["disturbance_process"].exitcode, telemetry.n_done)
                 else:
                     k = telemetry.n_done
                     disturbance[:2] = self.disturbance[k]
@@ -361,8 +361,8 @@ class Experiment:
                 # Three BLAS thread pools on two cores stall for milliseconds: one thread each.
                 with threadpool_limits(limits=1):
                     reason = self._loop(optics, controller, calibration, telemetry, stop, realtime)
-                if not shared.alive() and reason == "completed":
-                    reason = "the bench process died"
+                if not shared.alive() and (reason == "completed" or reason.startswith("BenchProcessError")):
+                    reason = _death("bench", shared.exitcode, telemetry.n_done)  # the cause, not the symptom
                 if pin:
                     os.sched_setaffinity(0, previous_affinity)
                 del arrival, realtime
@@ -409,6 +409,19 @@ class Experiment:
             "start_utc": started,
             "calibration": None if self.calibration is None else self.calibration.to_dict(),
         }
+
+
+def _death(name: str, exitcode: int | None, frames_done: int) -> str:
+    """Why a run ended when one of its processes is gone, in one line."""
+    reason = f"the {name} process died (exit code {exitcode})"
+    if frames_done == 0:
+        # The usual cause: a script without a main guard. Spawned processes import it, and
+        # multiprocessing refuses to start a process while the script is being imported.
+        reason += (
+            " before the first frame; a script that starts real-time runs must start them under"
+            " `if __name__ == '__main__':` (the processes are spawned and import the script)"
+        )
+    return reason
 
 
 def _stop_process(process: multiprocessing.process.BaseProcess) -> None:
