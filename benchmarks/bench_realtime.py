@@ -4,8 +4,10 @@ Run: python benchmarks/bench_realtime.py [--frames-100hz 10000] [--frames-1khz 2
 (or `make bench`, which runs shorter defaults).
 
 0. The host's own stalls, the baseline of this run: a process spinning on one CPU (the
-   other idle) records every gap of its clock; a gap longer than a loop's slack drops a
-   frame whatever the code does. Measured before and after the runs.
+   other idle) records every gap of its clock, then sleeps 8.7 ms at a time and records
+   how late it wakes (a guest whose idle vCPU halts waits for the host to run it again);
+   a stall longer than a loop's slack drops a frame whatever the code does. Measured
+   before and after the runs.
 1. 100 Hz, the 320 x 320 SEAL-like bench, sleep-then-spin, unpinned and pinned: dropped
    frames (the paper lost at most 1 per 1000; target 0) and the exposure-to-command
    latency median, p99 and max as a fraction of the frame.
@@ -78,13 +80,29 @@ def host_stalls(seconds: float) -> str:
             if now - last > 200_000:
                 gaps.append(now - last)
             last = now
+        wakes = _wake_lateness(seconds / 2)
         if previous is not None:
             os.sched_setaffinity(0, previous)
         gaps = np.array(gaps) / 1e6
         per_minute = 60.0 / seconds
         counts = "  ".join(f">={t:g} ms {per_minute * np.sum(gaps >= t):5.0f}" for t in (0.5, 1, 2, 5))
-        parts.append(f"cpu {cpu}: {counts} per minute, longest {gaps.max() if gaps.size else 0:5.1f} ms")
-    return "; ".join(parts)
+        late = ", ".join(f">={t:g} ms {1000 * np.mean(wakes >= t):4.1f}" for t in (1, 3))
+        parts.append(
+            f"cpu {cpu}: spinning, gaps {counts} per minute, longest {gaps.max() if gaps.size else 0:5.1f} ms;"
+            f" sleeping 8.7 ms, woken late {late} per 1000, latest {wakes.max():5.1f} ms"
+        )
+    return "".join(f"\n  {part}" for part in parts)
+
+
+def _wake_lateness(seconds: float) -> np.ndarray:
+    """How late (ms) sleeps of 8.7 ms wake up: an idle vCPU may wait for the host to run it."""
+    late = []
+    end = time.monotonic_ns() + round(seconds * 1e9)
+    while time.monotonic_ns() < end:
+        target = time.monotonic_ns() + 8_700_000
+        time.sleep(8.7e-3)
+        late.append(time.monotonic_ns() - target)
+    return np.array(late) / 1e6
 
 
 def drop_causes(result: rt.ExperimentResult, config: BenchConfig) -> tuple[int, int]:
@@ -112,7 +130,7 @@ def report(label: str, result: rt.ExperimentResult, config: BenchConfig) -> None
 
 
 def main(frames_100hz: int = 2000, frames_1khz: int = 5000, probe_seconds: float = 10.0) -> None:
-    print(f"host stalls before: {host_stalls(probe_seconds)}")
+    print(f"host stalls before:{host_stalls(probe_seconds)}")
     runs = [
         ("100 Hz, 320x320, sleep-spin", BenchConfig(), frames_100hz, "sleep-spin", False),
         ("100 Hz, 320x320, sleep-spin, pinned", BenchConfig(), frames_100hz, "sleep-spin", True),
@@ -124,7 +142,7 @@ def main(frames_100hz: int = 2000, frames_1khz: int = 5000, probe_seconds: float
             runs.append((f"1 kHz, 64x64, {mode}{', pinned' if pin else ''}", light, frames_1khz, mode, pin))
     for label, config, n_frames, mode, pin in runs:
         report(label, run(config, n_frames, mode, pin=pin), config)
-    print(f"host stalls after:  {host_stalls(probe_seconds)}")
+    print(f"host stalls after:{host_stalls(probe_seconds)}")
     print("targets: 0 dropped at 100 Hz; <= 0.3% at 1 kHz")
 
 
