@@ -66,10 +66,9 @@ def run(config: BenchConfig, n_frames: int, scheduling: str, pin: bool = False) 
 
 def host_stalls(seconds: float) -> str:
     """Spin on each CPU in turn for ``seconds`` and summarise the gaps of the clock."""
-    cpus = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else [None]
+    previous = os.sched_getaffinity(0) if hasattr(os, "sched_getaffinity") else None
     parts = []
-    for cpu in cpus:
-        previous = os.sched_getaffinity(0) if cpu is not None else None
+    for cpu in sorted(previous) if previous is not None else [None]:
         if cpu is not None:
             os.sched_setaffinity(0, {cpu})
         gaps = []
@@ -81,8 +80,6 @@ def host_stalls(seconds: float) -> str:
                 gaps.append(now - last)
             last = now
         wakes = _wake_lateness(seconds / 2)
-        if previous is not None:
-            os.sched_setaffinity(0, previous)
         gaps = np.array(gaps) / 1e6
         per_minute = 60.0 / seconds
         counts = "  ".join(f">={t:g} ms {per_minute * np.sum(gaps >= t):5.0f}" for t in (0.5, 1, 2, 5))
@@ -91,6 +88,8 @@ def host_stalls(seconds: float) -> str:
             f"cpu {cpu}: spinning, gaps {counts} per minute, longest {gaps.max() if gaps.size else 0:5.1f} ms;"
             f" sleeping 8.7 ms, woken late {late} per 1000, latest {wakes.max():5.1f} ms"
         )
+    if previous is not None:
+        os.sched_setaffinity(0, previous)
     return "".join(f"\n  {part}" for part in parts)
 
 

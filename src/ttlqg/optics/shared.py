@@ -239,6 +239,13 @@ def _bench_main(name: str, config_dict: dict, start_ns: int, cpu: int | None = N
     # first frame computed cold came 2-5 ms late and was dropped), and frame 0's noise.
     bench.intensity(np.zeros(len(config.modes)))
     bench.prepare_noise()
+
+    def draw_noise() -> int:
+        """Draw the next frame's noise; return how long it took (ns)."""
+        started = time.monotonic_ns()
+        bench.prepare_noise()
+        return time.monotonic_ns() - started
+
     noise_ns = 0  # measured at each draw
     try:
         k = 0
@@ -257,8 +264,7 @@ def _bench_main(name: str, config_dict: dict, start_ns: int, cpu: int | None = N
             # eats into the gap before the next exposure, which it can overrun).
             drawn = done + 2 * noise_ns < exposure_start + readout
             if drawn:
-                bench.prepare_noise()
-                noise_ns = time.monotonic_ns() - done
+                noise_ns = draw_noise()
             sleep_then_spin(exposure_start + readout, margin)
             header = views.header
             header[6] += 1
@@ -267,18 +273,17 @@ def _bench_main(name: str, config_dict: dict, start_ns: int, cpu: int | None = N
             header[6] += 1
             header[11] = time.monotonic_ns()
             if not drawn:
-                published = time.monotonic_ns()
-                bench.prepare_noise()
-                noise_ns = time.monotonic_ns() - published
+                noise_ns = draw_noise()
             k += 1
             # Late for the next exposure start: still read the mirror and deliver that frame
             # if, computed as long as the last one, it is ready within half the loop's slack
             # (the mirror channels do not change before its exposure ends, but for a late
             # command, whose frame the loop drops anyway); otherwise skip to the next frame
             # boundary, or a bench whose frames take most of the read-out time never catches up.
-            late = time.monotonic_ns() - (start_ns + k * period)
+            now = time.monotonic_ns()
+            late = now - (start_ns + k * period)
             if late > 0 and (late + compute_ns > ready_by or late > exposure):
-                k = (time.monotonic_ns() - start_ns) // period + 1
+                k = (now - start_ns) // period + 1
     finally:
         del views
         block.close()

@@ -270,8 +270,7 @@ class SimulatedBench:
     def _detect(self, expected: NDArray) -> NDArray:
         """Photo-electrons for mean counts ``expected``: shot noise, read noise, saturation."""
         c = self.config
-        if not self._noise_ready:
-            self._draw_noise()
+        self.prepare_noise()  # drawn ahead already, or now
         self._noise_ready = False
         first = self._first_photon
         photon = first <= expected  # pixels with at least one photon
