@@ -15,7 +15,10 @@ from .. import _validation as check
 from ..errors import ParameterError
 from .zernike import MODE_NAMES
 
-__all__ = ["BenchConfig"]
+__all__ = ["BenchConfig", "FIDELITIES"]
+
+FIDELITIES = ("fourier", "quadratic")
+"""Image models of the simulated bench (:attr:`BenchConfig.fidelity`)."""
 
 
 @dataclass(frozen=True)
@@ -67,6 +70,12 @@ class BenchConfig:
         First-order lag of the mirror, seconds.
     seed : int or None
         Seed of the detector noise.
+    fidelity : {"fourier", "quadratic"}
+        How images are made: ``"fourier"`` propagates every frame through the optics
+        (three planes of FFTs); ``"quadratic"`` evaluates the second-order expansion of
+        that image in the mirror modes around the aligned flat
+        (:mod:`ttlqg.optics.quadratic`: one matrix product a frame, exact to second
+        order, its error growing as the cube of the distance from the flat).
     """
 
     pupil_pixels: int = 60
@@ -90,6 +99,7 @@ class BenchConfig:
     full_well: float | None = None
     dm_time_constant: float = 0.0015
     seed: int | None = 0
+    fidelity: str = "fourier"
 
     def __post_init__(self) -> None:
         check.frame_count(self.pupil_pixels, "pupil_pixels", minimum=16)
@@ -148,6 +158,8 @@ class BenchConfig:
             )
         if self.full_well is not None:
             check.positive(self.full_well, "full_well")
+        if self.fidelity not in FIDELITIES:
+            raise ParameterError(f"fidelity must be one of {FIDELITIES}, got {self.fidelity!r}")
         object.__setattr__(self, "modes", tuple(self.modes))
         object.__setattr__(self, "misalignment", tuple(float(v) for v in self.misalignment))
 

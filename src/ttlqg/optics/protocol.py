@@ -17,7 +17,7 @@ from typing import NamedTuple, Protocol, runtime_checkable
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-__all__ = ["Frame", "Optics", "DM_CHANNELS"]
+__all__ = ["Frame", "Optics", "DM_CHANNELS", "NOTE_BENCH_SLOW", "NOTE_HOST_STALL"]
 
 DM_CHANNELS = ("flat", "calibration", "disturbance", "correction")
 """Channels every implementation accepts; their sum is the commanded mirror shape."""
@@ -36,12 +36,25 @@ class Frame(NamedTuple):
         Start of the exposure, nanoseconds on the bench's clock.
     ready_ns : int
         When the image became available, nanoseconds on the same clock.
+    skipped : int, optional
+        Frames the camera did not deliver just before this one (0 when unknown).
+    note : int, optional
+        What the camera says of this frame and of the ones it skipped: a sum of
+        :data:`NOTE_BENCH_SLOW` and :data:`NOTE_HOST_STALL` (0: on time, or unknown).
     """
 
     image: NDArray
     counter: int
     exposure_start_ns: int
     ready_ns: int
+    skipped: int = 0
+    note: int = 0
+
+
+NOTE_BENCH_SLOW = 1
+"""Frame note: the camera (simulated bench) was late through its own computation."""
+NOTE_HOST_STALL = 2
+"""Frame note: the camera's process lost its CPU for longer than its slack (a host stall)."""
 
 
 @runtime_checkable

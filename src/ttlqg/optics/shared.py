@@ -2,27 +2,38 @@
 
 One :class:`multiprocessing.shared_memory.SharedMemory` block holds everything; any
 process that knows its name attaches with :class:`SharedMemoryOptics` (an
-:class:`~ttlqg.optics.Optics`). A lab can feed the same layout from its own camera
-driver and read the mirror channels from it.
+:class:`~ttlqg.optics.Optics`). A lab feeds the same layout from its own camera
+driver and reads the mirror channels from it (``examples/shared_memory_driver.py`` is
+such a driver, in its own process, reaching ttlqg through nothing but this layout).
 
-Memory layout (little-endian, offsets in bytes; ``H = 16`` int64 header words)::
+Memory layout, version 2 (little-endian, offsets in bytes; ``H = 32`` int64 header words)::
 
-    0            int64[16] header:
-                   0 magic (0x7474_6C71_6766_6173)   1 layout version (1)
+    0            int64[32] header:
+                   0 magic (0x7474_6C71_6766_6173)   1 layout version (2)
                    2 ny   3 nx   4 n_modes   5 n_channels
                    6 frame sequence (seqlock: odd while a frame is being written)
                    7 frame counter   8 exposure start (ns)   9 frame ready (ns)
-                  10 stop request (non-zero: the bench process exits)
-                  11 bench process heartbeat (ns)   12 last frame's computation (ns)
-                  13-15 reserved
-    128          int64[n_channels] channel sequences (seqlock per channel)
-    128+8c       float64[n_channels, n_modes] mirror channels, in DM_CHANNELS order
+                  10 stop request (non-zero: the driver exits)
+                  11 driver heartbeat (ns)   12 last frame's computation (ns)
+                  13 driver state: 0 starting, 1 ready, 2 running, 3 failed
+                  14 start request: exposure start (ns) of frame 0, 0 until a client sets it
+                  15 1 if the driver waits for a start request before frame 0,
+                     0 if its camera runs freely (clients then start on a frame they choose)
+                  16-19 frame cost measured warm by the driver (ns): p50, p99, max, noise p99
+                     (0 where unknown)
+                  20 frames skipped just before the latest one   21 their note and the
+                     latest frame's (Frame.note: 1 bench slow, 2 host stall; 0 on time)
+                  22-31 reserved (0)
+    256          int64[n_channels] channel sequences (seqlock per channel)
+    256+8c       float64[n_channels, n_modes] mirror channels, in DM_CHANNELS order
     aligned 64   float32[ny, nx] the latest frame
 
-Writers never share a channel: the flat, disturbance and correction processes each
-own theirs, and the bench sums them, so no read-modify-write can race. Readers copy
-under the sequence number and retry when it changed (a seqlock). Timestamps are
-``time.monotonic_ns()``, one clock for every process on the machine.
+A driver fills words 0-5, sets 7 to -1, then 13 to 1 once it can deliver frames on
+time (after its warm-up); it publishes each frame under the sequence (6 odd, image,
+7-9 and 20-21, 6 even). Writers never share a channel: the flat, disturbance and
+correction writers each own theirs, and the driver sums them, so no read-modify-write
+can race. Readers copy under the sequence number and retry when it changed (a seqlock).
+Timestamps are ``time.monotonic_ns()``, one clock for every process on the machine.
 """
 
 from __future__ import annotations
@@ -32,6 +43,7 @@ import multiprocessing
 import os
 import time
 from multiprocessing import shared_memory
+from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -40,15 +52,15 @@ from .. import _validation as check
 from .._deadline import sleep_then_spin
 from ..errors import ParameterError, ShapeError, TtlqgError
 from .config import BenchConfig
-from .protocol import DM_CHANNELS, Frame
+from .protocol import DM_CHANNELS, NOTE_BENCH_SLOW, NOTE_HOST_STALL, Frame
 
 __all__ = ["SharedBench", "SharedMemoryOptics", "BenchProcessError", "MAGIC", "LAYOUT_VERSION"]
 
 logger = logging.getLogger(__name__)
 
 MAGIC = 0x7474_6C71_6766_6173
-LAYOUT_VERSION = 1
-_HEADER_WORDS = 16
+LAYOUT_VERSION = 2
+_HEADER_WORDS = 32
 _CHANNEL_SEQ_OFFSET = 8 * _HEADER_WORDS
 
 
@@ -184,14 +196,35 @@ class SharedMemoryOptics:
                 if before % 2 == 0:
                     image = self._views.frame.copy()
                     counter, start, ready = int(header[7]), int(header[8]), int(header[9])
+                    skipped, note = int(header[20]), int(header[21])
                     if int(header[6]) == before:
                         self._last_counter = counter
-                        return Frame(image, counter, start, ready)
+                        return Frame(image, counter, start, ready, skipped, note)
             now = time.monotonic()
             if now > deadline:
                 raise BenchProcessError(f"no new frame within {self._timeout:g} s: is the bench process running?")
             if not self._spin and now > spin_until:
                 time.sleep(self._poll)
+
+    @property
+    def name(self) -> str:
+        """Name of the shared block."""
+        return self._block.name
+
+    @property
+    def header(self) -> NDArray:
+        """The block's int64 header words (module docstring), a live view."""
+        return self._views.header
+
+    def latest(self) -> tuple[int, int, int]:
+        """The latest published frame's counter, exposure start and ready time (ns), without waiting."""
+        header = self._views.header
+        while True:
+            before = int(header[6])
+            if before % 2 == 0:
+                latest = int(header[7]), int(header[8]), int(header[9])
+                if int(header[6]) == before:
+                    return latest
 
     def close(self) -> None:
         """Detach from the block (does not remove it)."""
@@ -217,27 +250,67 @@ def _read_channel(views: _Views, index: int) -> NDArray:
     return views.channels[index].copy()
 
 
-def _bench_main(name: str, config_dict: dict, start_ns: int, cpu: int | None = None) -> None:
-    """Body of the bench process: one frame per period on the common clock."""
+def _bench_main(name: str, config_dict: dict, cpu: int | None, disturbance: NDArray | None) -> None:
+    """Body of the bench process: warm up, report ready, wait for the start, one frame per period."""
+    from .budget import measure_frame_cost
     from .simulated import SimulatedBench
 
-    _pin(cpu)
-    config = BenchConfig.from_dict(config_dict)
-    bench = SimulatedBench(config)
     block = shared_memory.SharedMemory(name=name)
-    ny, nx = bench.frame_shape
-    views = _Views(block, ny, nx, len(config.modes), len(DM_CHANNELS))
+    views: _Views | None = None
+    try:
+        _pin(cpu)
+        config = BenchConfig.from_dict(config_dict)
+        bench = SimulatedBench(config)
+        ny, nx = bench.frame_shape
+        views = _Views(block, ny, nx, len(config.modes), len(DM_CHANNELS))
+        header = views.header
+        # Warm: FFT plans, buffers and caches exist and the frame cost on this machine is
+        # known before anyone waits for a frame (the first frame computed cold came
+        # 2-5 ms late and was dropped).
+        cost = measure_frame_cost(bench)
+        header[16:20] = [round(1e9 * v) for v in (cost.frame_p50, cost.frame_p99, cost.frame_max, cost.noise_p99)]
+        header[13] = 1  # ready
+        while not header[10] and not header[14]:
+            time.sleep(0.001)
+        if header[10]:
+            return
+        header[13] = 2
+        _run_frames(bench, views, int(header[14]), disturbance, cost)
+    except BaseException:
+        if views is not None:
+            views.header[13] = 3
+        raise
+    finally:
+        del views
+        block.close()
+
+
+def _run_frames(bench: Any, views: _Views, start_ns: int, disturbance: NDArray | None, cost: Any) -> None:
+    """Frame ``k`` exposed at ``start_ns + k period``, published at its read-out time, until a stop request.
+
+    ``disturbance`` (``(n, 2)`` tip/tilt), when given, goes on the bench's disturbance
+    channel at each exposure start, exactly (frames past its end see none); otherwise the
+    shared disturbance channel is read like the others. ``cost`` is the bench's warm
+    :class:`~ttlqg.optics.budget.FrameCost`: a frame or a noise draw that took much
+    longer lost its CPU on the way (a host stall, not the bench's computation).
+    """
+    config = bench.config
     period = round(1e9 / config.frame_rate)
     exposure = round(1e9 * config.exposure)
     readout = round(1e9 * (config.exposure + config.readout_time))
-    ready_by = readout + (period - readout) // 2  # latest useful image, from its exposure start
+    slack = period - readout
+    ready_by = readout + slack // 2  # latest useful image, from its exposure start
+    # A frame half again as long as the slowest warm one, or a noise draw twice its warm
+    # p99, lost its CPU on the way.
+    stalled_ns = round(1.5e9 * cost.frame_max) + 100_000
+    noise_stalled_ns = round(2e9 * cost.noise_p99) + 100_000
     # The simulated bench is the heavy process: it spins between frames to keep its core.
     # (On this kind of VM a frame computed right after a sleep takes 20-80% longer than
-    # one computed on a busy core; the light control and disturbance loops sleep instead.)
+    # one computed on a busy core; the light control loop sleeps instead.)
     margin = period
-    # Before the common start: one propagation so the FFT plans and buffers exist (the
-    # first frame computed cold came 2-5 ms late and was dropped), and frame 0's noise.
-    bench.intensity(np.zeros(len(config.modes)))
+    n_modes = len(config.modes)
+    injected = np.zeros(n_modes)
+    own = DM_CHANNELS.index("disturbance") if disturbance is not None else -1
     bench.prepare_noise()
 
     def draw_noise() -> int:
@@ -247,46 +320,55 @@ def _bench_main(name: str, config_dict: dict, start_ns: int, cpu: int | None = N
         return time.monotonic_ns() - started
 
     noise_ns = 0  # measured at each draw
-    try:
-        k = 0
-        while not views.header[10]:
-            exposure_start = start_ns + k * period
-            sleep_then_spin(exposure_start, margin)
-            for index, channel in enumerate(DM_CHANNELS):
+    skipped, note = 0, 0  # frames skipped before the next one published, and why
+    header = views.header
+    k = 0
+    while not header[10]:
+        exposure_start = start_ns + k * period
+        woke_late = sleep_then_spin(exposure_start, margin)
+        for index, channel in enumerate(DM_CHANNELS):
+            if index == own:
+                injected[:2] = disturbance[k] if k < disturbance.shape[0] else 0.0
+                bench.set_dm(channel, injected)
+            else:
                 bench.set_dm(channel, _read_channel(views, index))
-            computing = time.monotonic_ns()
-            frame = bench.get_frame()  # its own clock runs in step: frame k at k / frame_rate
-            done = time.monotonic_ns()
-            compute_ns = done - computing
-            views.header[12] = compute_ns
-            # The next frame's image-independent noise, while this one waits for its
-            # read-out time, if it fits twice over; after publishing otherwise (there it
-            # eats into the gap before the next exposure, which it can overrun).
-            drawn = done + 2 * noise_ns < exposure_start + readout
-            if drawn:
-                noise_ns = draw_noise()
-            sleep_then_spin(exposure_start + readout, margin)
-            header = views.header
-            header[6] += 1
-            views.frame[:] = frame.image
-            header[7], header[8], header[9] = k, exposure_start, time.monotonic_ns()
-            header[6] += 1
-            header[11] = time.monotonic_ns()
-            if not drawn:
-                noise_ns = draw_noise()
-            k += 1
-            # Late for the next exposure start: still read the mirror and deliver that frame
-            # if, computed as long as the last one, it is ready within half the loop's slack
-            # (the mirror channels do not change before its exposure ends, but for a late
-            # command, whose frame the loop drops anyway); otherwise skip to the next frame
-            # boundary, or a bench whose frames take most of the read-out time never catches up.
-            now = time.monotonic_ns()
-            late = now - (start_ns + k * period)
-            if late > 0 and (late + compute_ns > ready_by or late > exposure):
-                k = (now - start_ns) // period + 1
-    finally:
-        del views
-        block.close()
+        computing = time.monotonic_ns()
+        frame = bench.get_frame()  # its own clock runs in step: frame k at k / frame_rate
+        done = time.monotonic_ns()
+        compute_ns = done - computing
+        header[12] = compute_ns
+        # The next frame's image-independent noise, while this one waits for its
+        # read-out time, if it fits twice over; after publishing otherwise (there it
+        # eats into the gap before the next exposure, which it can overrun).
+        drawn = done + 2 * noise_ns < exposure_start + readout
+        if drawn:
+            noise_ns = draw_noise()
+        sleep_then_spin(exposure_start + readout, margin)
+        stall = woke_late > slack // 2 or compute_ns > stalled_ns
+        header[6] += 1
+        views.frame[:] = frame.image
+        header[7], header[8], header[9] = k, exposure_start, time.monotonic_ns()
+        header[20], header[21] = skipped, note | (NOTE_HOST_STALL if stall else 0)
+        header[6] += 1
+        header[11] = time.monotonic_ns()
+        skipped, note = 0, 0
+        if not drawn:
+            noise_ns = draw_noise()
+        k += 1
+        # Late for the next exposure start: still read the mirror and deliver that frame
+        # if, computed as long as the last one, it is ready within half the loop's slack
+        # (the mirror channels do not change before its exposure ends, but for a late
+        # command, whose frame the loop drops anyway); otherwise skip to the next frame
+        # boundary, or a bench whose frames take most of the read-out time never catches up.
+        now = time.monotonic_ns()
+        late = now - (start_ns + k * period)
+        if late > 0 and (late + compute_ns > ready_by or late > exposure):
+            resume = (now - start_ns) // period + 1
+            skipped = resume - k
+            # Whose fault: the host's when this frame or its noise draw lost the CPU,
+            # the bench's own computation otherwise.
+            note = NOTE_HOST_STALL if (stall or noise_ns > noise_stalled_ns) else NOTE_BENCH_SLOW
+            k = resume
 
 
 def _pin(cpu: int | None) -> None:
@@ -301,26 +383,38 @@ def _pin(cpu: int | None) -> None:
 class SharedBench:
     """Run a simulated bench in its own process behind shared memory (a context manager).
 
+    Entering spawns the process, which imports, builds the bench, warms it and measures
+    its frame cost (:func:`~ttlqg.optics.budget.measure_frame_cost`), then reports ready
+    and waits: frame 0 comes only after :meth:`start`.
+
     Parameters
     ----------
     config : BenchConfig, optional
         The bench.
-    start_delay : float, optional
-        Seconds between start-up and the first exposure (the common start time).
     cpu : int, optional
         Pin the bench process to this CPU (Linux), away from the control loop's.
+    disturbance : array_like, shape (n, 2), optional
+        Tip/tilt the bench process itself puts on its disturbance channel at the exposure
+        start of frames ``0 .. n - 1`` (exactly on time, no writer process); without it
+        the shared disturbance channel is read like the others.
 
     Examples
     --------
     >>> with SharedBench() as shared:          # doctest: +SKIP
-    ...     optics = shared.optics()
-    ...     frame = optics.get_frame()
+    ...     cost = shared.wait_ready()
+    ...     shared.start()
+    ...     frame = shared.optics().get_frame()
     """
 
-    def __init__(self, config: BenchConfig | None = None, *, start_delay: float = 1.0, cpu: int | None = None):
+    def __init__(
+        self, config: BenchConfig | None = None, *, cpu: int | None = None, disturbance: ArrayLike | None = None
+    ):
         self.config = config or BenchConfig()
-        self.start_delay = check.positive(start_delay, "start_delay")
         self.cpu = cpu
+        self.disturbance = None if disturbance is None else check.as_finite(disturbance, "disturbance")
+        if self.disturbance is not None and (self.disturbance.ndim != 2 or self.disturbance.shape[1] != 2):
+            raise ShapeError(f"disturbance must have shape (n, 2), got {self.disturbance.shape}")
+        self.start_ns: int | None = None
         self._block: shared_memory.SharedMemory | None = None
         self._process: multiprocessing.process.BaseProcess | None = None
         self._clients: list[SharedMemoryOptics] = []
@@ -341,25 +435,58 @@ class SharedBench:
         views.header[:] = 0
         views.header[:6] = [MAGIC, LAYOUT_VERSION, ny, nx, len(c.modes), len(DM_CHANNELS)]
         views.header[7] = -1
+        views.header[15] = 1  # this driver waits for a start request
         views.channel_seq[:] = 0
         views.channels[:] = 0.0
         del views
-        start_ns = time.monotonic_ns() + round(self.start_delay * 1e9)
-        self.start_ns = start_ns
         context = multiprocessing.get_context("spawn")
         self._process = context.Process(
             target=_bench_main,
-            args=(self._block.name, c.to_dict(), start_ns, self.cpu),
+            args=(self._block.name, c.to_dict(), self.cpu, self.disturbance),
             name="ttlqg-bench",
             daemon=True,
         )
-        self._process.start()
+        try:
+            self._process.start()
+        except BaseException:
+            self.close()
+            raise
         return self
 
-    def optics(self, *, timeout: float | None = None, spin: bool = False) -> SharedMemoryOptics:
-        """A client attached to the running bench."""
-        wait = timeout if timeout is not None else self.start_delay + 5.0
-        client = SharedMemoryOptics(self.name, self.config.modes, self.config.max_command, timeout=wait, spin=spin)
+    def _header(self) -> NDArray:
+        return np.ndarray((_HEADER_WORDS,), dtype="<i8", buffer=self._block.buf) if self._block else np.zeros(0)
+
+    def wait_ready(self, timeout: float = 60.0) -> Any:
+        """Wait until the bench process is warm; return its measured :class:`~ttlqg.optics.budget.FrameCost`.
+
+        Raises
+        ------
+        BenchProcessError
+            The process died, failed, or was not ready within ``timeout`` seconds.
+        """
+        from .budget import FrameCost
+
+        deadline = time.monotonic() + check.positive(timeout, "timeout")
+        header = self._header()
+        while int(header[13]) != 1:
+            if int(header[13]) == 3 or not self.alive():
+                raise BenchProcessError(f"the bench process failed while starting (exit code {self.exitcode})")
+            if time.monotonic() > deadline:
+                raise BenchProcessError(f"the bench process was not ready within {timeout:g} s")
+            time.sleep(0.002)
+        p50, p99, worst, noise = (int(v) / 1e9 for v in header[16:20])
+        return FrameCost(p50, p99, worst, noise, 0)
+
+    def start(self, start_ns: int | None = None) -> int:
+        """Ask for frame 0's exposure to start at ``start_ns`` (default: 50 ms from now); return it."""
+        when = time.monotonic_ns() + 50_000_000 if start_ns is None else int(start_ns)
+        self._header()[14] = when
+        self.start_ns = when
+        return when
+
+    def optics(self, *, timeout: float = 5.0, spin: bool = False) -> SharedMemoryOptics:
+        """A client attached to the running bench (``timeout``: seconds :meth:`get_frame` waits)."""
+        client = SharedMemoryOptics(self.name, self.config.modes, self.config.max_command, timeout=timeout, spin=spin)
         client._exposure = self.config.exposure
         self._clients.append(client)
         return client
@@ -383,7 +510,7 @@ class SharedBench:
         header = np.ndarray((_HEADER_WORDS,), dtype="<i8", buffer=self._block.buf)
         header[10] = 1
         del header
-        if self._process is not None:
+        if self._process is not None and self._process.pid is not None:
             self._process.join(timeout=5.0)
             if self._process.is_alive():
                 logger.warning("bench process did not stop in 5 s; terminating it")

@@ -44,6 +44,7 @@ from .. import _validation as check
 from ..errors import ParameterError, ShapeError
 from .config import BenchConfig
 from .protocol import DM_CHANNELS, Frame
+from .quadratic import QuadraticImage
 from .zernike import zernike_basis
 
 __all__ = ["SimulatedBench"]
@@ -88,7 +89,6 @@ class SimulatedBench:
         self._modes = np.fft.ifftshift(modes, axes=(1, 2)).reshape(len(c.modes), -1)[:, self._pupil_index]
         self._uncorrectable = uncorrectable[self._pupil_index]
         self._pupil_value = float(1.0 / np.sqrt(inside.sum()))
-        self._pupil_field = np.zeros(n * n, dtype=np.complex64)
         ux, uy = x / c.sampling, y / c.sampling
         envelope = np.exp(-(ux**2 + uy**2) / (2 * c.fpm_width**2))
         self._fpm = np.fft.ifftshift(np.exp(-2j * np.pi * c.pinhole_offset * ux * envelope)).astype(np.complex64)
@@ -110,7 +110,7 @@ class SimulatedBench:
             (slice(half, c.detector_pixels), slice(0, c.detector_pixels - half)),
         )
         self._rng = np.random.default_rng(c.seed)
-        self._first_photon = np.empty(self.frame_shape)
+        self._first_photon = np.empty(self.frame_shape, dtype=np.float32)
         self._read_noise = np.empty(self.frame_shape, dtype=np.float32)
         self._noise_ready = False
         self._channels = {name: np.zeros(len(c.modes)) for name in DM_CHANNELS}
@@ -119,6 +119,20 @@ class SimulatedBench:
         self._time = 0.0
         self._counter = -1
         self.clipped = False
+        self._quadratic: QuadraticImage | None = None
+        if c.fidelity == "quadratic":  # expanded around the flat that cancels the static offset
+            self._quadratic = QuadraticImage(self, -self._offset)
+
+    def restart(self) -> None:
+        """Put the bench's clock and mirror back to their state at construction (frame 0 next).
+
+        The noise generator goes on (a restarted bench does not repeat its noise). For a
+        bench that warmed up (:func:`~ttlqg.optics.budget.measure_frame_cost`) before the
+        frames that count.
+        """
+        self._counter = -1
+        self._time = 0.0
+        self._position[:] = 0.0
 
     # ------------------------------------------------------------------ Optics protocol
 
@@ -194,6 +208,10 @@ class SimulatedBench:
     def intensity(self, command: ArrayLike) -> NDArray:
         """Noise-free detector intensity for a mirror shape, normalised to unit input energy.
 
+        The bench's image model (``config.fidelity``): the Fourier optics, with pruned
+        single-precision transforms, or their second-order expansion
+        (:mod:`ttlqg.optics.quadratic`).
+
         Parameters
         ----------
         command : array_like, shape (n_modes,)
@@ -204,8 +222,28 @@ class SimulatedBench:
         ndarray, shape (detector_pixels, detector_pixels)
             Fraction of the input energy per pixel.
         """
-        final = self._detector_field(command)
-        image = np.empty(self.frame_shape)
+        if self._quadratic is not None:
+            return self._quadratic.intensity(check.as_finite(command, "command"))
+        return self._crop_intensity(self._detector_field(command))
+
+    def exact_intensity(self, command: ArrayLike) -> NDArray:
+        """The Fourier image in double precision, unpruned (:meth:`fields`), whatever the fidelity.
+
+        Parameters
+        ----------
+        command : array_like, shape (n_modes,)
+            Mirror shape, radians RMS per mode.
+
+        Returns
+        -------
+        ndarray, shape (detector_pixels, detector_pixels)
+            Fraction of the input energy per pixel.
+        """
+        return self._crop_intensity(self.fields(command)[3])
+
+    def _crop_intensity(self, final: NDArray) -> NDArray:
+        """|field|^2 on the centred detector crop of a final plane in FFT layout."""
+        image = np.empty(self.frame_shape, dtype=final.real.dtype)
         for out_rows, rows in self._crop_blocks:
             for out_columns, columns in self._crop_blocks:
                 block = final[rows, columns]
@@ -217,7 +255,8 @@ class SimulatedBench:
 
         The pupil and the Lyot stop light only a band of rows of the grid (a fifth of it
         on the default bench), so the first pass of the first and last 2-D transforms
-        runs over those rows alone; each 2-D transform is two 1-D passes with
+        runs over those rows alone, and so does the second pass of the inverse transform
+        between them; each 2-D transform is two 1-D passes with
         ``norm="ortho"`` (their product is the 2-D ``ortho`` scale). Preallocated
         buffers are transformed in place.
         """
@@ -230,8 +269,10 @@ class SimulatedBench:
         grid[self._pupil_rows] = scipy.fft.fft(band, axis=1, norm="ortho")
         focal = scipy.fft.fft(grid, axis=0, norm="ortho", overwrite_x=True)
         focal *= self._fpm
-        lyot = scipy.fft.ifft2(focal, norm="ortho", overwrite_x=True)
-        lit = lyot[self._lyot_rows]
+        # Back to the pupil: the column pass over the whole plane, the row pass only over
+        # the rows the Lyot stop lets through.
+        lit = scipy.fft.ifft(focal, axis=0, norm="ortho", overwrite_x=True)[self._lyot_rows]
+        lit = scipy.fft.ifft(lit, axis=1, norm="ortho", overwrite_x=True)
         lit *= self._lyot_band
         grid[:] = 0
         grid[self._lyot_rows] = scipy.fft.fft(lit, axis=1, norm="ortho", overwrite_x=True)
@@ -253,9 +294,9 @@ class SimulatedBench:
         coefficients = check.as_finite(command, "command").reshape(-1) + self._offset
         n = self.config.n_fft
         phase = coefficients @ self._modes + self._uncorrectable
-        field = self._pupil_field
-        field[self._pupil_index] = self._pupil_value * np.exp(1j * phase)
-        pupil = field.reshape(n, n).copy()
+        pupil = np.zeros(n * n, dtype=np.complex128)  # double precision: the reference
+        pupil[self._pupil_index] = self._pupil_value * np.exp(1j * phase)
+        pupil = pupil.reshape(n, n)
         focal = scipy.fft.fft2(pupil, norm="ortho") * self._fpm
         lyot = scipy.fft.ifft2(focal, norm="ortho") * self._lyot
         final = scipy.fft.fft2(lyot, norm="ortho")
@@ -293,7 +334,7 @@ class SimulatedBench:
             self._draw_noise()
 
     def _draw_noise(self) -> None:
-        self._rng.standard_exponential(out=self._first_photon)
+        self._rng.standard_exponential(dtype=np.float32, out=self._first_photon)
         if self.config.read_noise > 0:
             self._rng.standard_normal(dtype=np.float32, out=self._read_noise)
             self._read_noise *= self.config.read_noise
@@ -302,4 +343,4 @@ class SimulatedBench:
     def __repr__(self) -> str:
         c = self.config
         size = f"{c.detector_pixels}x{c.detector_pixels}"
-        return f"SimulatedBench({size}, {c.sampling:.2f} px per lambda/D, {c.frame_rate:g} Hz)"
+        return f"SimulatedBench({size}, {c.sampling:.2f} px per lambda/D, {c.frame_rate:g} Hz, {c.fidelity})"

@@ -29,7 +29,9 @@ result says why the run ended.
 from __future__ import annotations
 
 import contextlib
+import copy
 import datetime
+import gc
 import logging
 import multiprocessing
 import os
@@ -47,11 +49,31 @@ from .. import _validation as check
 from ..controllers import Controller
 from ..errors import ParameterError, ShapeError
 from ..optics import BenchConfig, Calibration, FastSensor, SimulatedBench, align, calibrate, check_alignment
+from ..optics.budget import (
+    DEFAULT_HEADROOM,
+    BenchChoice,
+    BenchTooSlowError,
+    FrameCost,
+    budget_shortfall,
+    fit_bench,
+    suggest,
+)
 from ..optics.fast import sidelobe_geometry
-from ..optics.protocol import Optics
+from ..optics.protocol import NOTE_HOST_STALL, Optics
+from ..optics.shared import BenchProcessError
 from .clock import SCHEDULING_MODES, wait_until
 from .schedules import Schedule
-from .telemetry import CLIPPED, DROPPED, NONFINITE, ExperimentResult, Telemetry
+from .telemetry import (
+    CLIPPED,
+    DROP_BENCH,
+    DROP_HOST,
+    DROP_LOOP,
+    DROP_STARTUP,
+    DROPPED,
+    NONFINITE,
+    ExperimentResult,
+    Telemetry,
+)
 
 __all__ = ["Experiment"]
 
@@ -68,9 +90,13 @@ class Experiment:
     duration : float
         Seconds of closed loop.
     config : BenchConfig, optional
-        The simulated bench (default SEAL-like); ignored when ``optics`` is given.
+        The simulated bench (default SEAL-like); with ``optics``, only its frame rate is
+        used unless ``frame_rate`` is given.
     optics : Optics, optional
-        A lab's own optics (then ``calibration`` is required and the run is real time on it).
+        A lab's own optics (then ``calibration`` is required). Real time needs them
+        behind the shared-memory layout (:class:`~ttlqg.optics.SharedMemoryOptics` on the
+        block their driver writes, :mod:`ttlqg.optics.shared`); the disturbance then goes
+        on their ``disturbance`` channel from a writer process on the common clock.
     calibration : Calibration, optional
         Skip alignment and calibration and use this one.
     offline : bool, optional
@@ -78,10 +104,26 @@ class Experiment:
     scheduling : {"sleep-spin", "spin"}, optional
         How real-time processes wait for their deadlines.
     pin_cpus : bool, optional
-        Real time on Linux: the bench process on the last CPU, the control loop and the
-        disturbance process on the first (default False).
+        Real time on Linux: the bench process on the last CPU, the control loop (and a
+        disturbance writer) on the first (default False).
     verify_alignment : bool, optional
         Run the alignment check before each run (default True).
+    fit_to_machine : bool, optional
+        Real time on the simulated bench: measure the frame cost here and run the largest
+        bench of :func:`~ttlqg.optics.budget.bench_ladder` that keeps up
+        (:attr:`bench_choice`, in the metadata). Needs no ``calibration`` (the chosen
+        bench is calibrated). Default False: the requested bench, refused with
+        :class:`~ttlqg.optics.budget.BenchTooSlowError` when it cannot keep up.
+    headroom : float, optional
+        Fraction of the frame budgets the bench may use (:mod:`ttlqg.optics.budget`).
+    disturbance_in_bench : bool, optional
+        Real time on the simulated bench: the bench process puts the disturbance on the
+        mirror at each exposure start itself (default; one process fewer) instead of a
+        writer process through the shared channel (the path a lab's optics take).
+    frame_rate : float, optional
+        Frame rate of your own ``optics`` in Hz (default ``config.frame_rate``).
+    ready_timeout : float, optional
+        Seconds each real-time process may take to become ready before the run is refused.
     """
 
     def __init__(
@@ -96,6 +138,11 @@ class Experiment:
         scheduling: str = "sleep-spin",
         verify_alignment: bool = True,
         pin_cpus: bool = False,
+        fit_to_machine: bool = False,
+        headroom: float = DEFAULT_HEADROOM,
+        disturbance_in_bench: bool = True,
+        frame_rate: float | None = None,
+        ready_timeout: float = 60.0,
     ):
         if not isinstance(schedule, Schedule):
             raise ParameterError(f"schedule must be a ttlqg.realtime Schedule, got {type(schedule).__name__}")
@@ -103,19 +150,37 @@ class Experiment:
             raise ParameterError(f"scheduling must be one of {SCHEDULING_MODES}, got {scheduling!r}")
         if optics is not None and calibration is None:
             raise ParameterError("an Experiment on your own optics needs its calibration")
+        self.headroom = check.positive(headroom, "headroom")
+        if self.headroom > 1:
+            raise ParameterError(f"headroom must be in (0, 1], got {headroom!r}")
+        self.ready_timeout = check.positive(ready_timeout, "ready_timeout")
         self.schedule = schedule
         self.config = config or BenchConfig()
-        self.fs = float(self.config.frame_rate)
+        self.offline = bool(offline) and optics is None
+        self.bench_choice: BenchChoice | None = None
+        if fit_to_machine and not self.offline and optics is None:
+            if calibration is not None:
+                raise ParameterError(
+                    "fit_to_machine chooses and calibrates the bench itself: give no calibration "
+                    "(or choose the bench first with ttlqg.optics.fit_bench and calibrate that)"
+                )
+            self.bench_choice = fit_bench(self.config, headroom=self.headroom)
+            self.config = self.bench_choice.config
+            if self.bench_choice.changed:
+                logger.warning("bench changed to fit this machine: %s", self.bench_choice.describe())
+        self.fs = float(frame_rate if frame_rate is not None else self.config.frame_rate)
+        self.fs = check.positive(self.fs, "frame_rate")
         self.duration = check.positive(duration, "duration")
         self.n_frames = max(1, round(self.duration * self.fs))
-        self.offline = bool(offline) and optics is None
         self.scheduling = scheduling
         self.verify_alignment = verify_alignment
         self.pin_cpus = bool(pin_cpus)
+        self.disturbance_in_bench = bool(disturbance_in_bench)
         self._external = optics
         self._bench = SimulatedBench(self.config) if optics is None else None
         self.calibration = calibration
         self.disturbance = schedule.values(self.n_frames, self.fs)
+        self._realtime_metadata: dict[str, Any] = {}
 
     def prepare(self) -> Calibration:
         """Align and calibrate on the simulated bench (once), or run the alignment check."""
@@ -135,12 +200,21 @@ class Experiment:
         -------
         ExperimentResult
             ``reason`` is ``"completed"`` or why the run stopped.
+
+        Raises
+        ------
+        BenchTooSlowError
+            Real time: the bench process measured a frame cost that does not fit the frame
+            (before frame 0; the message gives the cost, the budget and settings that fit).
+        BenchProcessError
+            Real time: a process never became ready (the message names it).
         """
         if controller.n_inputs != 2 or controller.n_measurements != 2:
             raise ShapeError(f"controller must take and return tip/tilt (2 values), got {controller.n_inputs}")
         calibration = self.prepare()
         started = datetime.datetime.now(datetime.timezone.utc).isoformat()
         telemetry = Telemetry(self.n_frames, len(calibration.modes))
+        self._realtime_metadata = {}
         with _signals_to_flag() as stop:
             if self.offline:
                 reason = self._loop(self._bench, controller, calibration, telemetry, stop, realtime=None)
@@ -178,7 +252,13 @@ class Experiment:
         predict = getattr(controller, "predict", None)  # optional: a frame without measurement
         reason = "completed"
         next_frame = 0  # the frame the controller's next step is for
-        base = 0 if realtime is not None else None  # offline: rows count from this run's first frame
+        base = realtime["first_counter"] if realtime is not None else None  # offline: this run's first frame
+        woke_late = 0  # how late the loop's last wait returned (ns): a host stall when long
+        if realtime is not None:
+            slack = period - realtime["ready_after_ns"]
+            stalled = slack // 2  # a process that lost its CPU this long cannot make its deadline
+            computed_stall = realtime["loop_stall_ns"]
+            writer = realtime["disturbance_process"]
 
         def advance(row: int) -> str | None:
             """Frame ``row`` gets no measurement: the controller predicts over it (or holds)."""
@@ -198,28 +278,30 @@ class Experiment:
             while telemetry.n_done < self.n_frames:
                 if stop["signal"]:
                     return f"interrupted by {stop['signal']}"
-                if realtime is not None:
-                    if not realtime["disturbance_process"].is_alive():
-                        return _death("disturbance", realtime["disturbance_process"].exitcode, telemetry.n_done)
-                else:
+                if realtime is None:
                     k = telemetry.n_done
                     disturbance[:2] = self.disturbance[k]
                     optics.set_dm("disturbance", disturbance)
-                if realtime is not None:  # sleep until just before the next frame is due, then poll
+                else:
+                    if writer is not None and not writer.is_alive():
+                        return _death("disturbance", writer.exitcode, telemetry.n_done)
+                    # Sleep until just before the next frame is due, then poll.
                     due = realtime["start_ns"] + telemetry.n_done * period + realtime["ready_after_ns"]
-                    wait_until(due - realtime["lead_ns"], self.scheduling, margin_ns=realtime["margin_ns"])
+                    woke_late = wait_until(due - realtime["lead_ns"], self.scheduling, margin_ns=realtime["margin_ns"])
                     # Warm the cache: the measurement matrix (2 MB at 320 x 320) is evicted
                     # by the bench's transforms between frames, and read cold it costs
                     # 5-8x its warm time; one product on the last image, while waiting,
                     # brings it back before the frame arrives.
                     measure(last_image, out=warm)
                 frame = optics.get_frame()
+                wall = time.monotonic_ns()
                 if base is None:
                     base = frame.counter
+                if frame.counter < base:  # a free-running camera's frame from before this run
+                    continue
                 k = frame.counter - base
-                for missed in range(telemetry.n_done, min(k, self.n_frames)):  # frames the loop never saw
-                    telemetry.flags[missed] |= DROPPED
-                    telemetry.frame[missed] = missed
+                if k > telemetry.n_done:
+                    self._missed(telemetry, k, frame, woke_late if realtime is not None else 0, realtime)
                 if k >= self.n_frames:
                     telemetry.n_done = self.n_frames
                     break
@@ -233,14 +315,13 @@ class Experiment:
                     if failure:
                         return failure
                     next_frame += 1
-                wall = time.monotonic_ns()
                 image = frame.image if frame.image.dtype == np.float32 else frame.image.astype(np.float32)
                 measure(image, out=coefficients)
                 measured = time.monotonic_ns()
                 last_image = image
                 if not np.all(np.isfinite(coefficients)):
                     telemetry.flags[k] |= NONFINITE
-                    self._record(telemetry, k, frame, coefficients, correction, realtime, measured, measured, wall)
+                    self._record(telemetry, k, frame, coefficients, correction, realtime, wall, measured, measured)
                     return f"non-finite measurement at frame {k}"
                 try:
                     command = controller.step(coefficients[:2].astype(np.float64))
@@ -248,7 +329,7 @@ class Experiment:
                     return f"controller raised {type(error).__name__} at frame {k}: {error}"
                 if not np.all(np.isfinite(command)):
                     telemetry.flags[k] |= NONFINITE
-                    self._record(telemetry, k, frame, coefficients, correction, realtime, measured, measured, wall)
+                    self._record(telemetry, k, frame, coefficients, correction, realtime, wall, measured, measured)
                     return f"non-finite command at frame {k}"
                 clipped = np.clip(command, -limit, limit)
                 if np.any(clipped != command):
@@ -256,12 +337,24 @@ class Experiment:
                 correction[:2] = clipped
                 optics.set_dm("correction", correction)
                 commanded = time.monotonic_ns()
-                self._record(telemetry, k, frame, coefficients, correction, realtime, measured, commanded, wall)
+                self._record(telemetry, k, frame, coefficients, correction, realtime, wall, measured, commanded)
                 next_frame = k + 1
                 if realtime is not None and commanded > frame.exposure_start_ns + period:
                     # The command missed frame k + 1: drop that frame (paper, 3.4), and give
                     # the mirror the controller's prediction for it now, so frame k + 2
                     # sees the command it would have had.
+                    if k + 1 < self.n_frames:
+                        image_late = frame.ready_ns - frame.exposure_start_ns > realtime["ready_after_ns"] + slack // 2
+                        if image_late:
+                            cause = DROP_HOST if frame.note & NOTE_HOST_STALL else DROP_BENCH
+                        else:
+                            lost_cpu = (
+                                woke_late > stalled
+                                or wall - frame.ready_ns > stalled
+                                or commanded - wall > computed_stall
+                            )
+                            cause = DROP_HOST if lost_cpu else DROP_LOOP
+                        telemetry.drop_cause[k + 1] = cause
                     failure = advance(k + 1)
                     if failure:
                         return failure
@@ -270,10 +363,34 @@ class Experiment:
         except Exception as error:
             reason = f"{type(error).__name__}: {error}"
         finally:
-            if realtime is not None:  # the disturbance channel belongs to its process: stop it first
+            if realtime is not None and realtime["disturbance_process"] is not None:
+                # The disturbance channel belongs to its process: stop it before the flat.
                 _stop_process(realtime["disturbance_process"])
             _flat(optics, calibration)
         return reason
+
+    def _missed(self, telemetry: Telemetry, k: int, frame: Any, woke_late: int, realtime: dict | None) -> None:
+        """Rows ``n_done .. k - 1`` never reached the loop: flag them dropped, each with its cause.
+
+        The camera says how many frames it skipped just before ``frame`` and why
+        (``Frame.skipped``, ``Frame.note``); the rows before those it published, and the
+        loop missed them: a host stall when the loop woke late, the loop's own fault otherwise.
+        """
+        first = telemetry.n_done
+        last = min(k, self.n_frames)
+        skipped_from = max(first, k - frame.skipped)
+        camera = DROP_HOST if frame.note & NOTE_HOST_STALL else DROP_BENCH
+        stalled = realtime is not None and woke_late > (round(1e9 / self.fs) - realtime["ready_after_ns"]) // 2
+        loop = DROP_HOST if stalled else DROP_LOOP
+        for missed in range(first, last):
+            telemetry.flags[missed] |= DROPPED
+            telemetry.frame[missed] = missed
+            if telemetry.drop_cause[missed]:
+                continue  # a late command's drop, already attributed
+            if first == 0:  # before the loop's first frame: the run had not got going
+                telemetry.drop_cause[missed] = DROP_STARTUP
+            else:
+                telemetry.drop_cause[missed] = camera if missed >= skipped_from else loop
 
     def _record(
         self,
@@ -283,58 +400,78 @@ class Experiment:
         coefficients: NDArray,
         correction: NDArray,
         realtime: dict | None,
+        received: int,
         measured: int,
         commanded: int,
-        wall: int,
     ) -> None:
         telemetry.frame[k] = k
         telemetry.exposure_start_ns[k] = frame.exposure_start_ns
         telemetry.image_ready_ns[k] = frame.ready_ns
         if realtime is None:  # offline: the bench's simulated clock plus the real compute time
-            telemetry.measured_ns[k] = frame.ready_ns + (measured - wall)
-            telemetry.command_ns[k] = frame.ready_ns + (commanded - wall)
+            telemetry.received_ns[k] = frame.ready_ns
+            telemetry.measured_ns[k] = frame.ready_ns + (measured - received)
+            telemetry.command_ns[k] = frame.ready_ns + (commanded - received)
             telemetry.disturbance_ns[k] = frame.exposure_start_ns
         else:
+            telemetry.received_ns[k] = received
             telemetry.measured_ns[k] = measured
             telemetry.command_ns[k] = commanded
-            telemetry.disturbance_ns[k] = realtime["disturbance_times"][k]
+            times = realtime["disturbance_times"]
+            telemetry.disturbance_ns[k] = frame.exposure_start_ns if times is None else times[k]
         telemetry.measurement[k] = coefficients
         telemetry.command[k] = correction[:2]
         telemetry.disturbance[k] = self.disturbance[k]
         telemetry.n_done = k + 1
 
     def _run_realtime(self, controller: Controller, calibration: Calibration, telemetry: Telemetry, stop: dict) -> str:
-        if self._external is not None:
-            raise ParameterError(
-                "real-time runs on your own optics need a disturbance channel writer: not supported yet"
-            )
         from multiprocessing import shared_memory
 
-        from ..optics.shared import SharedBench
+        from ..optics.shared import SharedBench, SharedMemoryOptics
 
+        if self._external is not None and not isinstance(self._external, SharedMemoryOptics):
+            raise ParameterError(
+                "real time on your own optics needs them behind the shared-memory layout of "
+                "ttlqg.optics.shared (pass a SharedMemoryOptics on the block your camera driver writes); "
+                f"got {type(self._external).__name__}, which runs offline only"
+            )
         os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")  # inherited by the spawned processes
         os.environ.setdefault("OMP_NUM_THREADS", "1")
-        times = shared_memory.SharedMemory(create=True, size=8 * self.n_frames)
         period_ns = round(1e9 / self.fs)
-        process = None
-        try:
-            cpus = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else []
-            pin = self.pin_cpus and len(cpus) >= 2
-            with SharedBench(self.config, start_delay=2.0, cpu=cpus[-1] if pin else None) as shared:
-                if pin:
-                    previous_affinity = set(cpus)
-                    os.sched_setaffinity(0, {cpus[0]})  # the control loop (and its spawned helper)
+        cpus = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else []
+        pin = self.pin_cpus and len(cpus) >= 2
+        fold = self._external is None and self.disturbance_in_bench
+        with contextlib.ExitStack() as stack:
+            shared = None
+            if self._external is None:
+                shared = stack.enter_context(
+                    SharedBench(
+                        self.config, cpu=cpus[-1] if pin else None, disturbance=self.disturbance if fold else None
+                    )
+                )
                 optics = shared.optics(spin=self.scheduling == "spin")
-                _flat(optics, calibration)
-                context = multiprocessing.get_context("spawn")
-                process = context.Process(
+            else:
+                optics = self._external
+            if pin:
+                previous_affinity = set(cpus)
+                os.sched_setaffinity(0, {cpus[0]})  # the control loop (and a disturbance writer)
+                stack.callback(os.sched_setaffinity, 0, previous_affinity)
+            writer, arrival, control = None, None, None
+            if not fold:
+                # The writer's block: frame times, then its ready flag and the start time.
+                times = shared_memory.SharedMemory(create=True, size=8 * (self.n_frames + 2))
+                stack.callback(times.unlink)
+                stack.callback(times.close)
+                words = np.ndarray((self.n_frames + 2,), dtype=np.int64, buffer=times.buf)
+                words[:] = 0
+                arrival, control = words[: self.n_frames], words[self.n_frames :]
+                stack.callback(lambda: _stop_process(writer) if writer is not None else None)
+                writer = multiprocessing.get_context("spawn").Process(
                     target=_disturbance_main,
                     args=(
-                        shared.name,
-                        self.config.modes,
-                        self.config.max_command,
+                        optics.name,
+                        optics.modes,
+                        optics.max_command,
                         self.disturbance,
-                        shared.start_ns,
                         self.fs,
                         times.name,
                         self._disturbance_lead_ns(),
@@ -342,36 +479,102 @@ class Experiment:
                     name="ttlqg-disturbance",
                     daemon=True,
                 )
-                process.start()
-                arrival = np.ndarray((self.n_frames,), dtype=np.int64, buffer=times.buf)
-                realtime = {
-                    "disturbance_process": process,
-                    "disturbance_times": arrival,
-                    "start_ns": shared.start_ns,
-                    "ready_after_ns": round(1e9 * (self.config.exposure + self.config.readout_time)),
-                    "lead_ns": min(300_000, period_ns // 20),
-                    "margin_ns": min(1_000_000, period_ns // 10),
-                }
-                optics._poll = min(0.0002, 0.02 / self.fs)
-                # The loop wakes lead_ns before each frame is due: poll without sleeping
-                # through that lead and as long again, so a frame on time is caught at once.
-                optics.spin_window = 2 * realtime["lead_ns"] / 1e9
-                from threadpoolctl import threadpool_limits
+                writer.start()
+            # The loop's own warm-up while the other processes start: the measurement
+            # matrix, the controller on a copy, the telemetry pages.
+            loop_cost = _warm_loop(calibration, controller, optics.frame_shape)
+            telemetry.touch()
+            cost = self._wait_ready(shared, optics, writer, control)
+            from threadpoolctl import threadpool_limits
 
-                # Three BLAS thread pools on two cores stall for milliseconds: one thread each.
-                with threadpool_limits(limits=1):
-                    reason = self._loop(optics, controller, calibration, telemetry, stop, realtime)
-                if not shared.alive() and (reason == "completed" or reason.startswith("BenchProcessError")):
+            # Three BLAS thread pools on two cores stall for milliseconds: one thread each.
+            # The cyclic garbage collector is off during the loop: a full collection stops
+            # the interpreter for milliseconds, and the loop makes no reference cycles.
+            # Both before frame 0 is scheduled: they take tens of milliseconds themselves.
+            stack.enter_context(threadpool_limits(limits=1))
+            gc.collect()
+            gc.disable()
+            stack.callback(gc.enable)
+            start_ns, first, ready_after = self._start(shared, optics, period_ns)
+            if control is not None:
+                control[1] = start_ns
+            self._realtime_metadata = {
+                "frame_cost": None if cost is None else cost.to_dict(),
+                "loop_cost_s": loop_cost,
+                "start_ns": start_ns,
+                "first_counter": first,
+                "disturbance_writer": "bench process" if fold else "writer process",
+            }
+            realtime = {
+                "disturbance_process": writer,
+                "disturbance_times": arrival,
+                "start_ns": start_ns,
+                "first_counter": first,
+                "ready_after_ns": ready_after,
+                "lead_ns": min(300_000, period_ns // 20),
+                "margin_ns": min(1_000_000, period_ns // 10),
+                "loop_stall_ns": round(3e9 * loop_cost) + 100_000,
+            }
+            optics._poll = min(0.0002, 0.02 / self.fs)
+            # The loop wakes lead_ns before each frame is due: poll without sleeping
+            # through that lead and as long again, so a frame on time is caught at once.
+            optics.spin_window = 2 * realtime["lead_ns"] / 1e9
+            reason = self._loop(optics, controller, calibration, telemetry, stop, realtime)
+            if shared is not None and not shared.alive():
+                if reason == "completed" or reason.startswith("BenchProcessError"):
                     reason = _death("bench", shared.exitcode, telemetry.n_done)  # the cause, not the symptom
-                if pin:
-                    os.sched_setaffinity(0, previous_affinity)
-                del arrival, realtime
-        finally:
-            if process is not None:
-                _stop_process(process)
-            times.close()
-            times.unlink()
+            del arrival, control, realtime
         return reason
+
+    def _wait_ready(self, shared: Any, optics: Any, writer: Any, control: NDArray | None) -> FrameCost | None:
+        """The ready barrier: every process warm, or a clear error naming the one that is not."""
+        deadline = time.monotonic() + self.ready_timeout
+        cost = None
+        if shared is not None:
+            cost = shared.wait_ready(self.ready_timeout)
+            shortfall = budget_shortfall(self.config, cost, self.headroom)
+            if shortfall is not None:
+                raise BenchTooSlowError(
+                    f"the {self.config.detector_pixels} x {self.config.detector_pixels} {self.config.fidelity} bench "
+                    f"cannot keep up at {self.fs:g} Hz on this machine: {shortfall}; "
+                    f"{suggest(self.config, cost, self.headroom)}"
+                )
+        else:
+            while int(optics.header[13]) not in (1, 2):
+                if time.monotonic() > deadline:
+                    raise BenchProcessError(
+                        f"the camera driver of shared block {optics.name!r} was not ready within "
+                        f"{self.ready_timeout:g} s (header word 13 stayed {int(optics.header[13])})"
+                    )
+                time.sleep(0.002)
+        if writer is not None:
+            while not control[0]:
+                if not writer.is_alive():
+                    raise BenchProcessError(_death("disturbance", writer.exitcode, 0))
+                if time.monotonic() > deadline:
+                    raise BenchProcessError(f"the disturbance process was not ready within {self.ready_timeout:g} s")
+                time.sleep(0.002)
+        return cost
+
+    def _start(self, shared: Any, optics: Any, period_ns: int) -> tuple[int, int, int]:
+        """Frame 0 of the run: its exposure start, its camera counter and the read-out delay (ns).
+
+        A driver that waits (the simulated bench) is asked to start a few frames from now;
+        on a free-running camera the run starts on a frame a few periods after the latest.
+        """
+        lead_in = max(3 * period_ns, 30_000_000)
+        if int(optics.header[15]) == 1:
+            start_ns = time.monotonic_ns() + lead_in
+            if shared is not None:
+                shared.start(start_ns)
+            else:
+                optics.header[14] = start_ns
+            ready_after = round(1e9 * (self.config.exposure + self.config.readout_time))
+            return start_ns, 0, ready_after
+        frame = optics.get_frame()  # a free-running camera: its own grid
+        counter, exposure_start, ready = frame.counter, frame.exposure_start_ns, frame.ready_ns
+        ahead = -(-(time.monotonic_ns() + lead_in - exposure_start) // period_ns)
+        return exposure_start + ahead * period_ns, counter + ahead, ready - exposure_start
 
     def _disturbance_lead_ns(self) -> int:
         """How long before each exposure start the disturbance process writes that frame's value.
@@ -404,6 +607,9 @@ class Experiment:
             "offline": self.offline,
             "scheduling": self.scheduling,
             "disturbance_lead_ns": self._disturbance_lead_ns(),
+            "fit_to_machine": None if self.bench_choice is None else self.bench_choice.to_dict(),
+            "headroom": self.headroom,
+            "realtime": self._realtime_metadata,
             "software_version": __version__,
             "host": platform.node(),
             "start_utc": started,
@@ -422,6 +628,25 @@ def _death(name: str, exitcode: int | None, frames_done: int) -> str:
             " `if __name__ == '__main__':` (the processes are spawned and import the script)"
         )
     return reason
+
+
+def _warm_loop(calibration: Calibration, controller: Controller, frame_shape: tuple[int, int]) -> float:
+    """Run the loop's per-frame work on a copy of the controller; return its warm cost (s, the worst of 20).
+
+    The first products and steps of a fresh process are several times slower than warm
+    ones (caches, lazily allocated pages); done here they stay out of frame 0.
+    """
+    measure = calibration.linear_measurement(np.float32)
+    image = np.zeros(frame_shape, dtype=np.float32)
+    out = np.empty(len(calibration.modes), dtype=np.float32)
+    twin = copy.deepcopy(controller)
+    worst = 0
+    for _ in range(25):
+        started = time.perf_counter_ns()
+        measure(image, out=out)
+        twin.step(out[:2].astype(np.float64))
+        worst = max(worst, time.perf_counter_ns() - started)
+    return worst / 1e9
 
 
 def _stop_process(process: multiprocessing.process.BaseProcess) -> None:
@@ -463,12 +688,16 @@ def _disturbance_main(
     modes: tuple[str, ...],
     max_command: float,
     values: NDArray,
-    start_ns: int,
     fs: float,
     times_name: str,
     lead: int,
 ) -> None:
-    """The disturbance process: frame k's value at its exposure start on the common clock."""
+    """The disturbance writer: frame k's value just before its exposure start on the common clock.
+
+    Its block holds the write time of every frame, then two control words: its ready flag
+    (set here once attached) and the exposure start of frame 0 (set by the control loop
+    after the ready barrier).
+    """
     from multiprocessing import shared_memory
 
     from ..optics.shared import SharedMemoryOptics
@@ -476,18 +705,24 @@ def _disturbance_main(
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the control process decides when to stop
     optics = SharedMemoryOptics(name, modes, max_command)
     block = shared_memory.SharedMemory(name=times_name)
-    arrival = np.ndarray((values.shape[0],), dtype=np.int64, buffer=block.buf)
+    n = values.shape[0]
+    words = np.ndarray((n + 2,), dtype=np.int64, buffer=block.buf)
+    arrival, control = words[:n], words[n:]
     period = round(1e9 / fs)
-    margin = 0  # sleep only, early enough to absorb its overshoot
     command = np.zeros(len(modes))
     try:
-        for k in range(values.shape[0]):
-            # A helper never spins for long: on two cores only the control loop may.
-            wait_until(start_ns + k * period - lead, "sleep-spin", margin_ns=margin)  # just before the exposure
+        control[0] = 1  # ready
+        while not control[1]:
+            time.sleep(0.001)
+        start_ns = int(control[1])
+        for k in range(n):
+            # A helper never spins for long: on two cores only the control loop may;
+            # it sleeps only, early enough (lead) to absorb its overshoot.
+            wait_until(start_ns + k * period - lead, "sleep-spin", margin_ns=0)
             command[:2] = values[k]
             optics.set_dm("disturbance", command)
             arrival[k] = time.monotonic_ns()
     finally:
-        del arrival
+        del arrival, control, words
         block.close()
         optics.close()

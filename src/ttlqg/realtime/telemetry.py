@@ -8,6 +8,7 @@ name                   shape, dtype     meaning
 frame                  (n,) int64       bench frame counter used for this row
 exposure_start_ns      (n,) int64       exposure start, ``time.monotonic_ns`` clock
 image_ready_ns         (n,) int64       image available
+received_ns            (n,) int64       image copied out by the control loop
 measured_ns            (n,) int64       measurement done
 command_ns             (n,) int64       command written to the mirror
 disturbance_ns         (n,) int64       disturbance of this frame written
@@ -15,7 +16,19 @@ measurement            (n, m) float64   measured modes (command units)
 command                (n, 2) float64   tip/tilt correction applied (after clipping)
 disturbance            (n, 2) float64   tip/tilt disturbance applied
 flags                  (n,) uint8       bit 0 dropped, 1 clipped, 2 non-finite
+drop_cause             (n,) uint8       why a dropped frame was dropped (below)
 =====================  ===============  ==========================================
+
+Every dropped frame has one cause (:data:`DROP_CAUSES`, by code):
+
+* ``startup`` (1): before the loop's first frame (the ready barrier makes these rare);
+* ``bench`` (2): the camera (simulated bench) skipped the frame or delivered it too late
+  through its own computation;
+* ``loop`` (3): the image was on time, the control loop's command was not, and the loop
+  had its CPU;
+* ``host`` (4): a process lost its CPU for longer than the loop's slack: the bench's frame
+  or noise draw took far longer than measured warm, or the loop woke late from its sleep,
+  picked its image up late while polling, or computed far longer than its warm cost.
 
 Offline runs use the bench's simulated clock for exposure and read-out and add the
 measured compute durations to it.
@@ -33,11 +46,26 @@ from numpy.typing import NDArray
 
 from ..errors import TelemetryFormatError
 
-__all__ = ["Telemetry", "ExperimentResult", "DROPPED", "CLIPPED", "NONFINITE", "SCHEMA"]
+__all__ = [
+    "Telemetry",
+    "ExperimentResult",
+    "DROPPED",
+    "CLIPPED",
+    "NONFINITE",
+    "SCHEMA",
+    "DROP_CAUSES",
+    "DROP_STARTUP",
+    "DROP_BENCH",
+    "DROP_LOOP",
+    "DROP_HOST",
+]
 
 DROPPED, CLIPPED, NONFINITE = 1, 2, 4
+DROP_STARTUP, DROP_BENCH, DROP_LOOP, DROP_HOST = 1, 2, 3, 4
+DROP_CAUSES = {DROP_STARTUP: "startup", DROP_BENCH: "bench", DROP_LOOP: "loop", DROP_HOST: "host"}
+"""Drop cause codes of the ``drop_cause`` column and their names (module docstring)."""
 SCHEMA = "ttlqg.experiment"
-_TIMES = ("exposure_start_ns", "image_ready_ns", "measured_ns", "command_ns", "disturbance_ns")
+_TIMES = ("exposure_start_ns", "image_ready_ns", "received_ns", "measured_ns", "command_ns", "disturbance_ns")
 
 
 class Telemetry:
@@ -51,12 +79,19 @@ class Telemetry:
         self.command = np.zeros((n_frames, 2))
         self.disturbance = np.zeros((n_frames, 2))
         self.flags = np.zeros(n_frames, dtype=np.uint8)
+        self.drop_cause = np.zeros(n_frames, dtype=np.uint8)
         self.n_done = 0
+
+    def touch(self) -> None:
+        """Write every array once, so the loop's first frames do not pay for fresh pages."""
+        for name in ("frame", *_TIMES, "measurement", "command", "disturbance", "flags", "drop_cause"):
+            array = getattr(self, name)
+            array[...] = array
 
     def arrays(self) -> dict[str, NDArray]:
         """Every array, cut to the completed frames."""
         n = self.n_done
-        names = ("frame", *_TIMES, "measurement", "command", "disturbance", "flags")
+        names = ("frame", *_TIMES, "measurement", "command", "disturbance", "flags", "drop_cause")
         return {name: getattr(self, name)[:n].copy() for name in names}
 
 
@@ -117,14 +152,47 @@ class ExperimentResult:
         """Frames flagged as dropped."""
         return int(np.count_nonzero(self.arrays["flags"] & DROPPED))
 
+    def drops_by_cause(self) -> dict[str, int]:
+        """Dropped frames per cause (module docstring); every name present, zeros included.
+
+        Files written before causes were recorded count all their drops as ``"unknown"``.
+        """
+        flags = self.arrays["flags"]
+        dropped = (flags & DROPPED) != 0
+        causes = self.arrays.get("drop_cause")
+        counts = {name: 0 for name in DROP_CAUSES.values()}
+        if causes is None:
+            counts["unknown"] = int(np.count_nonzero(dropped))
+            return counts
+        for code, name in DROP_CAUSES.items():
+            counts[name] = int(np.count_nonzero(dropped & (causes == code)))
+        unknown = int(np.count_nonzero(dropped & (causes == 0)))
+        if unknown:
+            counts["unknown"] = unknown
+        return counts
+
     def latency_percentiles(self, percentiles: tuple[float, ...] = (50.0, 99.0, 100.0)) -> dict[str, list[float]]:
-        """Exposure-to-command and exposure-to-measurement delays, in frames, at the percentiles."""
+        """Delays of the measured frames at the percentiles, in frames.
+
+        Keys: ``exposure_to_command`` and ``exposure_to_measurement`` (the paper's), and the
+        control loop's own, from the image being ready: ``ready_to_received`` (pick-up and
+        copy out of the camera), ``ready_to_measured`` and ``ready_to_command`` (measurement,
+        controller and mirror write included).
+        """
         period = 1e9 / self.fs
         kept = ((self.arrays["flags"] & DROPPED) == 0) & (self.arrays["command_ns"] > 0)
-        start = self.arrays["exposure_start_ns"][kept]
+        spans = (
+            ("exposure_to_command", "exposure_start_ns", "command_ns"),
+            ("exposure_to_measurement", "exposure_start_ns", "measured_ns"),
+            ("ready_to_received", "image_ready_ns", "received_ns"),
+            ("ready_to_measured", "image_ready_ns", "measured_ns"),
+            ("ready_to_command", "image_ready_ns", "command_ns"),
+        )
         result = {}
-        for name, end in (("exposure_to_command", "command_ns"), ("exposure_to_measurement", "measured_ns")):
-            delays = (self.arrays[end][kept] - start) / period
+        for name, begin, end in spans:
+            if begin not in self.arrays or end not in self.arrays:
+                continue
+            delays = (self.arrays[end][kept] - self.arrays[begin][kept]) / period
             result[name] = np.percentile(delays, percentiles).tolist() if delays.size else []
         return result
 

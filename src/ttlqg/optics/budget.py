@@ -1,0 +1,277 @@
+"""Does the simulated bench keep up on this machine? Its frame cost, measured, against its budget.
+
+A real-time frame ``k`` is computed from the mirror's shape at its exposure start and
+must be ready ``exposure + readout_time`` later; the next frame's image-independent
+noise is drawn in what is left of the period. So the bench keeps up when, measured warm
+on this machine,
+
+* the frame (image and its shot noise) fits ``headroom * (exposure + readout_time)``, and
+* the frame plus the next frame's noise draw fits ``headroom * period``,
+
+at the 99th percentile. ``headroom`` (default 0.75) is what the host's jitter needs: on a
+shared 2-core VM a frame computed right after the process lost its core takes 20-80% longer
+than a warm one.
+
+:func:`fit_bench` walks a small ladder of configurations (:func:`bench_ladder`: the
+requested bench, then smaller detectors with the same optics in units of lambda/D, then
+the same sizes with the quadratic image model) and returns the largest that fits, with
+every measurement it made, so the choice can be recorded and reported.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field, replace
+from typing import Any
+
+import numpy as np
+
+from ..errors import TtlqgError
+from .config import BenchConfig
+
+__all__ = [
+    "BenchTooSlowError",
+    "FrameCost",
+    "BenchChoice",
+    "DEFAULT_HEADROOM",
+    "measure_frame_cost",
+    "budget_shortfall",
+    "bench_ladder",
+    "fit_bench",
+    "suggest",
+]
+
+DEFAULT_HEADROOM = 0.75
+LADDER_SIZES = ((60, 320), (45, 240), (30, 160), (24, 128), (16, 64))
+"""(pupil pixels, detector pixels) of the validated benches, largest first (5.4 px per lambda/D)."""
+
+
+class BenchTooSlowError(TtlqgError, RuntimeError):
+    """The simulated bench cannot produce its frames in time on this machine."""
+
+
+@dataclass(frozen=True)
+class FrameCost:
+    """A bench's frame cost measured warm on this machine, in seconds.
+
+    Attributes
+    ----------
+    frame_p50, frame_p99, frame_max : float
+        One frame: mirror, image and the image-dependent shot noise.
+    noise_p99 : float
+        The next frame's image-independent noise, drawn while the bench is idle.
+    n_frames : int
+        Frames timed.
+    """
+
+    frame_p50: float
+    frame_p99: float
+    frame_max: float
+    noise_p99: float
+    n_frames: int
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready."""
+        return {
+            "frame_p50": self.frame_p50,
+            "frame_p99": self.frame_p99,
+            "frame_max": self.frame_max,
+            "noise_p99": self.noise_p99,
+            "n_frames": self.n_frames,
+        }
+
+
+def measure_frame_cost(bench: Any, n_frames: int = 40, warm_frames: int = 5) -> FrameCost:
+    """Time ``n_frames`` frames of a :class:`~ttlqg.optics.SimulatedBench`, then restart its clock.
+
+    Parameters
+    ----------
+    bench : SimulatedBench
+        The bench (its mirror as it is; its clock and mirror lag are restarted after).
+    n_frames : int, optional
+        Frames timed, after ``warm_frames`` untimed ones (FFT plans, caches).
+
+    Returns
+    -------
+    FrameCost
+    """
+    frames, noise = [], []
+    for index in range(warm_frames + n_frames):
+        started = time.perf_counter_ns()
+        bench.prepare_noise()
+        drawn = time.perf_counter_ns()
+        bench.get_frame()
+        done = time.perf_counter_ns()
+        if index >= warm_frames:
+            noise.append(drawn - started)
+            frames.append(done - drawn)
+    bench.restart()
+    frame = np.array(frames) / 1e9
+    return FrameCost(
+        float(np.percentile(frame, 50)),
+        float(np.percentile(frame, 99)),
+        float(frame.max()),
+        float(np.percentile(np.array(noise) / 1e9, 99)),
+        n_frames,
+    )
+
+
+def budget_shortfall(config: BenchConfig, cost: FrameCost, headroom: float = DEFAULT_HEADROOM) -> str | None:
+    """Why ``cost`` does not fit ``config``'s frame timing (module docstring), or None when it fits."""
+    period = 1.0 / config.frame_rate
+    critical = config.exposure + config.readout_time
+    if cost.frame_p99 > headroom * critical:
+        return (
+            f"a frame takes {1e3 * cost.frame_p99:.2f} ms (p99, median {1e3 * cost.frame_p50:.2f} ms) against "
+            f"{1e3 * headroom * critical:.2f} ms ({headroom:g} x exposure + read-out)"
+        )
+    if cost.frame_p99 + cost.noise_p99 > headroom * period:
+        return (
+            f"a frame and its noise take {1e3 * (cost.frame_p99 + cost.noise_p99):.2f} ms (p99) against "
+            f"{1e3 * headroom * period:.2f} ms ({headroom:g} x the {1e3 * period:g} ms period)"
+        )
+    return None
+
+
+def bench_ladder(config: BenchConfig) -> list[BenchConfig]:
+    """The benches :func:`fit_bench` tries for ``config``, largest first.
+
+    ``config`` itself, then every smaller size of :data:`LADDER_SIZES` (same optics,
+    timing, flux and seed), first with the Fourier image, then the same sizes with the
+    quadratic one.
+    """
+    smaller = [
+        replace(config, pupil_pixels=pupil, detector_pixels=detector)
+        for pupil, detector in LADDER_SIZES
+        if detector < config.detector_pixels
+    ]
+    fourier = [config, *smaller] if config.fidelity == "fourier" else []
+    quadratic = [replace(c, fidelity="quadratic") for c in [config, *smaller]]
+    return fourier + quadratic
+
+
+@dataclass(frozen=True)
+class BenchChoice:
+    """The bench :func:`fit_bench` chose, and why.
+
+    Attributes
+    ----------
+    config : BenchConfig
+        The chosen bench.
+    requested : BenchConfig
+        The bench asked for.
+    cost : FrameCost
+        The chosen bench's measured cost.
+    tried : list of dict
+        Every bench measured, in order: size, fidelity, cost, and why it did not fit.
+    headroom : float
+        The fraction of each budget a frame may use.
+    """
+
+    config: BenchConfig
+    requested: BenchConfig
+    cost: FrameCost
+    tried: list[dict[str, Any]] = field(default_factory=list)
+    headroom: float = DEFAULT_HEADROOM
+
+    @property
+    def changed(self) -> bool:
+        """True when the chosen bench is not the requested one."""
+        return self.config != self.requested
+
+    def describe(self) -> str:
+        """One sentence for logs and reports."""
+        c = self.config
+        what = f"{c.detector_pixels} x {c.detector_pixels} {c.fidelity} bench at {c.frame_rate:g} Hz"
+        measured = f"{1e3 * self.cost.frame_p99:.2f} ms a frame (p99)"
+        if not self.changed:
+            return f"the requested {what}: {measured} on this machine, within its budget"
+        r = self.requested
+        first = self.tried[0]
+        return (
+            f"a {what} ({measured}): the requested {r.detector_pixels} x {r.detector_pixels} {r.fidelity} bench "
+            f"does not keep up on this machine ({first['shortfall']})"
+        )
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready (the configurations as :meth:`BenchConfig.to_dict`)."""
+        return {
+            "config": self.config.to_dict(),
+            "requested": self.requested.to_dict(),
+            "cost": self.cost.to_dict(),
+            "tried": self.tried,
+            "headroom": self.headroom,
+            "changed": self.changed,
+            "description": self.describe(),
+        }
+
+
+def fit_bench(config: BenchConfig, *, headroom: float = DEFAULT_HEADROOM, n_frames: int = 40) -> BenchChoice:
+    """The largest bench of :func:`bench_ladder` whose measured frame cost fits its budget here.
+
+    Each candidate is built and timed warm in this process (a real-time bench process
+    measures itself again before frame 0: :class:`~ttlqg.optics.SharedBench`).
+
+    Parameters
+    ----------
+    config : BenchConfig
+        The bench asked for.
+    headroom : float, optional
+        Fraction of each budget a frame may use (module docstring).
+    n_frames : int, optional
+        Frames timed per candidate.
+
+    Returns
+    -------
+    BenchChoice
+
+    Raises
+    ------
+    BenchTooSlowError
+        When not even the smallest quadratic bench fits (the message lists every measurement).
+    """
+    from .simulated import SimulatedBench
+
+    tried: list[dict[str, Any]] = []
+    for candidate in bench_ladder(config):
+        cost = measure_frame_cost(SimulatedBench(candidate), n_frames)
+        shortfall = budget_shortfall(candidate, cost, headroom)
+        tried.append(
+            {
+                "detector_pixels": candidate.detector_pixels,
+                "pupil_pixels": candidate.pupil_pixels,
+                "fidelity": candidate.fidelity,
+                "cost": cost.to_dict(),
+                "shortfall": shortfall,
+            }
+        )
+        if shortfall is None:
+            return BenchChoice(candidate, config, cost, tried, headroom)
+    lines = "; ".join(f"{t['detector_pixels']} px {t['fidelity']}: {t['shortfall']}" for t in tried)
+    raise BenchTooSlowError(f"no simulated bench keeps up at {config.frame_rate:g} Hz on this machine ({lines})")
+
+
+def suggest(config: BenchConfig, cost: FrameCost, headroom: float = DEFAULT_HEADROOM) -> str:
+    """Settings that would fit, estimated from ``cost`` (Fourier cost scales as ``n_fft^2 log n_fft``)."""
+    n = config.n_fft
+    fits = []
+    for pupil, detector in LADDER_SIZES:
+        candidate = replace(config, pupil_pixels=pupil, detector_pixels=detector, fidelity="fourier")
+        m = candidate.n_fft
+        scale = (m * m * np.log(m)) / (n * n * np.log(n)) if config.fidelity == "fourier" else np.nan
+        if np.isfinite(scale):
+            estimate = FrameCost(
+                cost.frame_p50 * scale,
+                cost.frame_p99 * scale,
+                cost.frame_max * scale,
+                cost.noise_p99 * scale,
+                cost.n_frames,
+            )
+            if budget_shortfall(candidate, estimate, headroom) is None:
+                fits.append(
+                    f"detector_pixels={detector}, pupil_pixels={pupil} (about {1e3 * estimate.frame_p99:.1f} ms)"
+                )
+    options = "; ".join(fits[:2]) if fits else "a lower frame_rate"
+    return (
+        f"settings that should fit: {options}; or fidelity='quadratic'; or fit_to_machine=True to choose by measurement"
+    )

@@ -1,0 +1,148 @@
+r"""The simulated bench's fast image model: the Fourier image expanded to second order in the modes.
+
+Around a mirror shape :math:`c_0` the noise-free detector intensity is a smooth function
+of the mode amplitudes :math:`a = c - c_0`:
+
+.. math::
+
+    I(c_0 + a) = I_0 + \sum_i g_i a_i + \tfrac12 \sum_{i,j} H_{ij} a_i a_j + O(|a|^3),
+
+with :math:`g_i = \partial I / \partial a_i` and :math:`H_{ij} = \partial^2 I / \partial a_i
+\partial a_j`, images of the detector's shape. With ``n`` modes that is
+``1 + n + n (n + 1) / 2`` images (21 for the bench's five), stacked as the rows of one
+float32 matrix, and a frame is one product of that matrix with the monomials
+:math:`(1, a_i, a_i^2, a_i a_j)` of the command: about a tenth of a millisecond at
+160 x 160 against two milliseconds for the three planes of FFTs.
+
+The derivatives are central finite differences of the full Fourier optics computed once
+(in double precision, step ``step``), so the expansion is the Fourier image's own to
+second order: its error grows as :math:`|a|^3` (tested), a few parts in a thousand of
+the peak intensity at the edge of FAST's linear range. Beyond it, where FAST saturates
+and the core leaves the pinhole, the quadratic image is wrong: it cannot fold the
+fringes over, and its intensity can dip below zero (clipped to zero here), so
+alignment searches far from the flat see a smooth bowl rather than the optics.
+:func:`expansion_error` measures the error against the Fourier image for any amplitude.
+
+The expansion point is the flat that cancels the bench's static aberration and
+misalignment in the mirror's modes: what alignment finds on the Fourier bench.
+"""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from .. import _validation as check
+from ..errors import ShapeError
+
+if TYPE_CHECKING:
+    from .simulated import SimulatedBench
+
+__all__ = ["QuadraticImage", "expansion_error"]
+
+
+class QuadraticImage:
+    """Second-order expansion of a Fourier bench's intensity (module docstring).
+
+    Parameters
+    ----------
+    bench : SimulatedBench
+        A bench with ``fidelity="fourier"``; its :meth:`~SimulatedBench.exact_intensity`
+        is differentiated.
+    center : array_like, shape (n_modes,)
+        Mirror shape to expand around (radians RMS per mode).
+    step : float, optional
+        Finite-difference step, radians RMS (default 1e-3: truncation error ``step**2``
+        relative, rounding ``1e-16 / step**2``).
+    """
+
+    def __init__(self, bench: SimulatedBench, center: ArrayLike, *, step: float = 1e-3):
+        self.center = check.as_finite(center, "center").reshape(-1).copy()
+        n = self.center.size
+        if n != len(bench.modes):
+            raise ShapeError(f"center must have shape ({len(bench.modes)},), got {np.shape(center)}")
+        self.step = check.positive(step, "step")
+        h = self.step
+        shape = bench.frame_shape
+
+        def image(offset: NDArray) -> NDArray:
+            return bench.exact_intensity(self.center + offset).reshape(-1)
+
+        unit = np.eye(n) * h
+        base = image(np.zeros(n))
+        plus = [image(unit[i]) for i in range(n)]
+        minus = [image(-unit[i]) for i in range(n)]
+        rows = [base]
+        rows += [(plus[i] - minus[i]) / (2 * h) for i in range(n)]
+        pairs = [(i, j) for i in range(n) for j in range(i, n)]
+        for i, j in pairs:
+            if i == j:  # monomial a_i^2 carries H_ii / 2
+                rows.append((plus[i] - 2 * base + minus[i]) / (2 * h * h))
+            else:  # monomial a_i a_j carries H_ij (both orders of the sum)
+                cross = (
+                    image(unit[i] + unit[j])
+                    - image(unit[i] - unit[j])
+                    - image(unit[j] - unit[i])
+                    + image(-unit[i] - unit[j])
+                )
+                rows.append(cross / (4 * h * h))
+        self._basis = np.ascontiguousarray(np.array(rows), dtype=np.float32)  # (terms, pixels)
+        self._first = np.array([i for i, _ in pairs])
+        self._second = np.array([j for _, j in pairs])
+        self._monomials = np.empty(len(rows), dtype=np.float32)
+        self._pixels = np.empty(self._basis.shape[1], dtype=np.float32)
+        self.frame_shape: tuple[int, int] = shape
+
+    @property
+    def n_terms(self) -> int:
+        """Images in the expansion: ``1 + n + n (n + 1) / 2``."""
+        return self._basis.shape[0]
+
+    def intensity(self, command: ArrayLike) -> NDArray:
+        """The expanded intensity at mirror shape ``command`` (fraction of the input energy per pixel).
+
+        Parameters
+        ----------
+        command : array_like, shape (n_modes,)
+            Mirror shape, radians RMS per mode (the same convention as the Fourier bench's
+            :meth:`~ttlqg.optics.SimulatedBench.intensity`).
+
+        Returns
+        -------
+        ndarray, shape frame_shape, float32
+            Clipped at zero (the expansion can go negative far from its centre). A view of
+            an internal buffer, overwritten by the next call.
+        """
+        a = np.asarray(command, dtype=np.float64).reshape(-1) - self.center
+        n = a.size
+        terms = self._monomials
+        terms[0] = 1.0
+        terms[1 : n + 1] = a
+        terms[n + 1 :] = a[self._first] * a[self._second]
+        np.matmul(terms, self._basis, out=self._pixels)
+        np.maximum(self._pixels, 0.0, out=self._pixels)
+        return self._pixels.reshape(self.frame_shape)
+
+
+def expansion_error(bench: SimulatedBench, model: QuadraticImage, offset: ArrayLike) -> float:
+    """Largest pixel error of the expansion at ``center + offset``, relative to the peak of the exact image.
+
+    Parameters
+    ----------
+    bench : SimulatedBench
+        The Fourier bench the expansion was built from.
+    model : QuadraticImage
+        The expansion.
+    offset : array_like, shape (n_modes,)
+        Distance from the expansion point, radians RMS per mode.
+
+    Returns
+    -------
+    float
+        ``max |I_quadratic - I_fourier| / max I_fourier``.
+    """
+    command = model.center + check.as_finite(offset, "offset").reshape(-1)
+    exact = bench.exact_intensity(command)
+    return float(np.max(np.abs(model.intensity(command) - exact)) / np.max(exact))
