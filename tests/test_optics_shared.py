@@ -11,14 +11,18 @@ from ttlqg.optics.shared import BenchProcessError, SharedBench, SharedMemoryOpti
 
 
 def test_shared_bench_publishes_frames_and_sums_channels():
-    with SharedBench(op.BenchConfig(seed=3), start_delay=1.0) as shared:
+    with SharedBench(op.BenchConfig(seed=3)) as shared:
+        cost = shared.wait_ready()
+        assert 0 < cost.frame_p50 <= cost.frame_p99 <= cost.frame_max  # measured warm in the bench process
+        start = shared.start()
         optics = shared.optics()
         assert isinstance(optics, op.Optics)
         frames = [optics.get_frame() for _ in range(6)]
         counters = [f.counter for f in frames]
         assert counters == sorted(set(counters))  # strictly increasing (gaps are dropped frames)
         starts = np.array([f.exposure_start_ns for f in frames])
-        assert np.all(np.diff(starts) % 10_000_000 == 0)  # on the 100 Hz grid of the common clock
+        # Frame k exposed at the requested start plus k periods of the common clock.
+        np.testing.assert_array_equal(starts - start, 10_000_000 * np.array(counters))
         assert all(f.ready_ns - f.exposure_start_ns >= 8_000_000 for f in frames)  # exposure + read-out
         # Two writers, two channels: the mirror is their sum, no read-modify-write.
         other = shared.optics()
@@ -37,9 +41,38 @@ def test_shared_bench_publishes_frames_and_sums_channels():
 
 
 def test_client_without_bench_times_out():
-    with SharedBench(op.BenchConfig(), start_delay=30.0) as shared:
+    with SharedBench(op.BenchConfig()) as shared:  # never started: no frame comes
+        shared.wait_ready()
         optics = shared.optics(timeout=0.2)
         with pytest.raises(BenchProcessError, match="no new frame"):
             optics.get_frame()
         with pytest.raises(tt.ShapeError, match=r"command must have shape \(5,\)"):
             optics.set_dm("flat", [0.0, 0.0])
+
+
+def test_bench_folds_the_disturbance_into_its_frames():
+    """Frame k sees the disturbance of row k exactly: the bench process writes it at each exposure start."""
+    config = op.BenchConfig(seed=5, pupil_pixels=24, detector_pixels=128)
+    values = np.zeros((400, 2))
+    values[3:, 0] = 0.3  # a step from frame 3 on
+    with SharedBench(config, disturbance=values) as shared:
+        shared.wait_ready()
+        shared.start()
+        optics = shared.optics()
+        frames = {}
+        while len(frames) < 6:
+            frame = optics.get_frame()
+            frames[frame.counter] = frame.image
+    reference = op.SimulatedBench(config)
+    flat = reference.intensity(np.zeros(5)).sum()
+    stepped = reference.intensity(np.array([0.3, 0, 0, 0, 0])).sum()
+    for counter, image in frames.items():
+        total = image.sum() / (config.source_flux * config.exposure)
+        expected = stepped if counter >= 3 else flat
+        other = flat if counter >= 3 else stepped
+        assert abs(total - expected) < abs(total - other), counter
+
+
+def test_shared_bench_rejects_a_bad_disturbance_shape():
+    with pytest.raises(tt.ShapeError, match=r"disturbance must have shape \(n, 2\)"):
+        SharedBench(op.BenchConfig(), disturbance=np.zeros((10, 3)))

@@ -12,6 +12,7 @@ import pytest
 import ttlqg as tt
 from ttlqg import realtime as rt
 from ttlqg.optics import BenchConfig
+from ttlqg.optics.budget import BenchTooSlowError
 
 
 @pytest.fixture(scope="module")
@@ -179,22 +180,61 @@ def test_schedules_validate_and_compose():
     np.testing.assert_allclose(stochastic.var(axis=0), model.output_variance(), rtol=0.3)
 
 
-SLOW = BenchConfig(seed=12, frame_rate=50.0)  # 12 ms of slack per frame: tests run on a busy shared VM
+SLOW = BenchConfig(seed=12, frame_rate=50.0)  # 12 ms of slack per frame: lighter on a busy 2-core machine
+
+
+class _Predicting(tt.Integrator):
+    """An integrator that counts its predict() calls (holding its command over a dropped frame)."""
+
+    def __init__(self, gain: float):
+        super().__init__(gain)
+        self.predictions = 0
+
+    def reset(self):
+        super().reset()
+        self.predictions = 0
+
+    def predict(self):
+        self.predictions += 1
+        return self._u.copy()
 
 
 def test_real_time_run_on_the_shared_bench(calibration):
-    """Correctness in real time; deadlines at 100 Hz are measured by benchmarks/bench_realtime.py."""
+    """Invariants that hold whatever the host does; drop counts and latency are benchmarks/bench_realtime.py's."""
     experiment = rt.Experiment(rt.Step((0.05, 0.0), start=25), 2.0, config=SLOW, calibration=calibration, offline=False)
-    result = experiment.run(tt.Integrator(0.5))
+    controller = _Predicting(0.5)
+    result = experiment.run(controller)
     assert result.completed
-    assert result.n_dropped <= 0.1 * experiment.n_frames
-    kept = (result.arrays["flags"] & rt.DROPPED) == 0
-    starts = result.arrays["exposure_start_ns"][kept]
-    assert np.all(np.diff(starts) % 20_000_000 == 0)  # on the 50 Hz grid of the common clock
-    latency = (result.arrays["command_ns"] - result.arrays["exposure_start_ns"])[kept] / 20e6
-    assert np.median(latency) < 1.0  # commands land within the frame they were measured in
-    late = result.residuals[50:][kept[50:]]
-    assert np.abs(late.mean(axis=0)).max() < 0.005  # the step is corrected
+    a = result.arrays
+    assert a["frame"].size == experiment.n_frames
+    np.testing.assert_array_equal(a["frame"], np.arange(experiment.n_frames))
+    dropped = (a["flags"] & rt.DROPPED) != 0
+    # Every dropped frame has a cause, and no measured frame has one.
+    assert np.all(a["drop_cause"][dropped] > 0) and np.all(a["drop_cause"][~dropped] == 0)
+    assert sum(result.drops_by_cause().values()) == result.n_dropped
+    # The controller stepped over every frame it did not measure (one more when the
+    # last frame's command came late: the prediction for the frame after the run).
+    assert result.n_dropped <= controller.predictions <= result.n_dropped + 1
+    kept = ~dropped
+    starts = a["exposure_start_ns"][kept]
+    start = result.metadata["realtime"]["start_ns"]
+    np.testing.assert_array_equal(starts - start, 20_000_000 * np.flatnonzero(kept))  # frame k at start + k T
+    for earlier, later in (("image_ready_ns", "received_ns"), ("received_ns", "measured_ns"), ("measured_ns", "command_ns")):
+        assert np.all(a[later][kept] >= a[earlier][kept]), (earlier, later)
+    assert np.all(a["image_ready_ns"][kept] - starts >= round(1e9 * (SLOW.exposure + SLOW.readout_time)))
+    # The step is corrected among the measured frames (integrator, gain 0.5: 1/1000 left after 10 frames).
+    late = result.residuals[60:][kept[60:]]
+    assert late.size and np.abs(late.mean(axis=0)).max() < 0.005
+    realtime = result.metadata["realtime"]
+    assert realtime["disturbance_writer"] == "bench process" and realtime["frame_cost"]["frame_p99"] > 0
+
+
+def test_real_time_refuses_a_bench_that_cannot_keep_up(calibration):
+    """A frame period far below the bench's frame cost: refused before frame 0, with the figures."""
+    fast = BenchConfig(seed=12, frame_rate=2000.0, exposure=0.0002, readout_time=0.0001)
+    experiment = rt.Experiment(rt.NoDisturbance(), 0.5, config=fast, calibration=calibration, offline=False)
+    with pytest.raises(BenchTooSlowError, match=r"cannot keep up at 2000 Hz.*a frame takes .* ms.*settings that"):
+        experiment.run(tt.Integrator(0.3))
 
 
 class _Killer(tt.Integrator):
@@ -214,7 +254,9 @@ class _Killer(tt.Integrator):
 
 
 def test_real_time_run_stops_when_the_disturbance_process_dies(calibration):
-    experiment = rt.Experiment(rt.Sine(0.02, 2.0), 3.0, config=SLOW, calibration=calibration, offline=False)
+    experiment = rt.Experiment(
+        rt.Sine(0.02, 2.0), 3.0, config=SLOW, calibration=calibration, offline=False, disturbance_in_bench=False
+    )
     result = experiment.run(_Killer("ttlqg-disturbance", 40))
     assert result.reason == "the disturbance process died (exit code -9)"  # SIGKILL
     assert 35 <= result.arrays["frame"].size < experiment.n_frames

@@ -93,7 +93,8 @@ class Experiment:
         The simulated bench (default SEAL-like); with ``optics``, only its frame rate is
         used unless ``frame_rate`` is given.
     optics : Optics, optional
-        A lab's own optics (then ``calibration`` is required). Real time needs them
+        A lab's own optics (without ``calibration`` they are aligned and calibrated
+        with the FAST geometry of ``config``, which must describe them). Real time needs them
         behind the shared-memory layout (:class:`~ttlqg.optics.SharedMemoryOptics` on the
         block their driver writes, :mod:`ttlqg.optics.shared`); the disturbance then goes
         on their ``disturbance`` channel from a writer process on the common clock.
@@ -148,8 +149,6 @@ class Experiment:
             raise ParameterError(f"schedule must be a ttlqg.realtime Schedule, got {type(schedule).__name__}")
         if scheduling not in SCHEDULING_MODES:
             raise ParameterError(f"scheduling must be one of {SCHEDULING_MODES}, got {scheduling!r}")
-        if optics is not None and calibration is None:
-            raise ParameterError("an Experiment on your own optics needs its calibration")
         self.headroom = check.positive(headroom, "headroom")
         if self.headroom > 1:
             raise ParameterError(f"headroom must be in (0, 1], got {headroom!r}")
@@ -484,7 +483,12 @@ class Experiment:
             # matrix, the controller on a copy, the telemetry pages.
             loop_cost = _warm_loop(calibration, controller, optics.frame_shape)
             telemetry.touch()
-            cost = self._wait_ready(shared, optics, writer, control)
+            try:
+                cost = self._wait_ready(shared, optics, writer, control)
+            except BenchProcessError as error:  # a process that never became ready: the run ends before frame 0
+                if shared is not None and not shared.alive():
+                    return _death("bench", shared.exitcode, 0)
+                return str(error)
             from threadpoolctl import threadpool_limits
 
             # Three BLAS thread pools on two cores stall for milliseconds: one thread each.
