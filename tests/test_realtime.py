@@ -438,3 +438,53 @@ def test_a_script_without_a_main_guard_is_told_why_its_run_failed(tmp_path, smal
     assert reasons, run.stdout + run.stderr
     assert "process died (exit code 1) before the first frame" in reasons[-1]
     assert "if __name__ == '__main__':" in reasons[-1]
+
+
+def test_real_time_loop_through_an_external_shared_memory_driver(tmp_path):
+    """examples/shared_memory_driver.py in its own process: align, calibrate and close the loop through the layout."""
+    import subprocess
+    import sys
+    import uuid
+    from pathlib import Path
+
+    from ttlqg.optics import SharedMemoryOptics
+
+    config = BenchConfig(pupil_pixels=24, detector_pixels=128, frame_rate=50.0, seed=6)
+    config_path = tmp_path / "lab.json"
+    config.to_json(str(config_path))
+    name = f"ttlqg_lab_{uuid.uuid4().hex[:8]}"
+    driver = Path(__file__).resolve().parent.parent / "examples" / "shared_memory_driver.py"
+    process = subprocess.Popen(
+        [sys.executable, str(driver), "--name", name, "--config", str(config_path)],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        assert process.stdout.readline().strip() == f"ready {name}", process.stderr.read()
+        optics = SharedMemoryOptics(name, config.modes, config.max_command, timeout=5.0)
+        experiment = rt.Experiment(
+            rt.Step((0.05, -0.03), start=20), 1.6, config=config, optics=optics, offline=False, verify_alignment=False
+        )
+        calibration = experiment.prepare()  # alignment and calibration through the driver
+        np.testing.assert_allclose(calibration.best_flat[:2], -np.array(config.misalignment), atol=0.05)
+        result = experiment.run(_Predicting(0.5))
+        assert result.completed, result.reason
+        a = result.arrays
+        kept = (a["flags"] & rt.DROPPED) == 0
+        assert np.all(a["drop_cause"][~kept] > 0) and np.all(a["drop_cause"][kept] == 0)
+        assert result.metadata["realtime"]["disturbance_writer"] == "writer process"
+        # The writer put each frame's disturbance on before that frame's exposure began.
+        assert np.all(a["disturbance_ns"][kept] <= a["exposure_start_ns"][kept])
+        starts = a["exposure_start_ns"][kept]
+        np.testing.assert_array_equal(starts - result.metadata["realtime"]["start_ns"], 20_000_000 * np.flatnonzero(kept))
+        # The step reaches the sensor whole, then the loop removes it.
+        late = result.residuals[50:][kept[50:]]
+        assert late.size and np.abs(late.mean(axis=0)).max() < 0.006
+        # The run leaves the driver's mirror at the best flat.
+        np.testing.assert_array_equal(optics.dm_channel("correction"), 0.0)
+        np.testing.assert_array_equal(optics.dm_channel("disturbance"), 0.0)
+        optics.close()
+    finally:
+        process.terminate()
+        process.wait(timeout=10)

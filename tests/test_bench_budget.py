@@ -1,0 +1,104 @@
+"""The bench's fast image model and its frame budget: fidelity to second order, measured cost, the ladder."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from ttlqg.optics import BenchConfig, SimulatedBench
+from ttlqg.optics.budget import (
+    BenchTooSlowError,
+    FrameCost,
+    bench_ladder,
+    budget_shortfall,
+    fit_bench,
+    measure_frame_cost,
+)
+from ttlqg.optics.quadratic import expansion_error
+
+SMALL = BenchConfig(pupil_pixels=24, detector_pixels=128, seed=2)
+
+
+@pytest.fixture(scope="module")
+def quadratic():
+    return SimulatedBench(BenchConfig(pupil_pixels=24, detector_pixels=128, seed=2, fidelity="quadratic"))
+
+
+def test_quadratic_image_is_the_fourier_image_to_second_order(quadratic):
+    """Error against the double-precision Fourier image shrinks as the cube of the amplitude."""
+    direction = np.random.default_rng(4).standard_normal(5)
+    direction /= np.linalg.norm(direction)
+    amplitudes = np.array([0.01, 0.02, 0.04, 0.08])
+    errors = np.array([expansion_error(quadratic, quadratic._quadratic, a * direction) for a in amplitudes])
+    slopes = np.diff(np.log(errors)) / np.diff(np.log(amplitudes))
+    np.testing.assert_allclose(slopes, 3.0, atol=0.35)
+    assert errors[0] < 1e-5  # relative to the peak intensity
+    # At the expansion point the model is the exact image (up to float32 rounding).
+    assert expansion_error(quadratic, quadratic._quadratic, np.zeros(5)) < 1e-6
+
+
+def test_quadratic_bench_frames_follow_the_fourier_bench(quadratic):
+    """Near the flat the two benches' images agree, and their frames' photon totals to the shot noise."""
+    fourier = SimulatedBench(SMALL)
+    command = -quadratic._offset + np.array([0.02, -0.01, 0.005, 0.0, 0.0])
+    exact, expanded = fourier.intensity(command), quadratic.intensity(command)
+    assert np.max(np.abs(expanded - exact)) < 1e-3 * np.max(exact)
+    for bench in (fourier, quadratic):
+        bench.set_dm("flat", command)
+    totals = [bench.get_frame().image.sum() for bench in (fourier, quadratic)]
+    photons = exact.sum() * SMALL.source_flux * SMALL.exposure
+    read = SMALL.read_noise * SMALL.detector_pixels  # sqrt(pixels) x read noise
+    assert abs(totals[0] - totals[1]) < 5 * np.sqrt(2 * (photons + read**2))
+    assert repr(quadratic).endswith("quadratic)")
+
+
+def test_frame_cost_is_measured_and_the_clock_restarted():
+    bench = SimulatedBench(SMALL)
+    cost = measure_frame_cost(bench, n_frames=10)
+    assert 0 < cost.frame_p50 <= cost.frame_p99 <= cost.frame_max and cost.noise_p99 > 0 and cost.n_frames == 10
+    assert bench.get_frame().counter == 0  # the frames that count start at 0
+
+
+def test_budget_shortfall_names_the_cost_and_the_budget():
+    config = BenchConfig()  # 5 ms exposure + 3 ms read-out, 10 ms period
+    fits = FrameCost(0.004, 0.005, 0.006, 0.001, 40)
+    assert budget_shortfall(config, fits) is None
+    slow = FrameCost(0.006, 0.007, 0.008, 0.001, 40)
+    assert budget_shortfall(config, slow) == (
+        "a frame takes 7.00 ms (p99, median 6.00 ms) against 6.00 ms (0.75 x exposure + read-out)"
+    )
+    noisy = FrameCost(0.004, 0.005, 0.006, 0.003, 40)
+    assert "frame and its noise take 8.00 ms" in budget_shortfall(config, noisy)
+
+
+def test_ladder_goes_from_the_requested_bench_down_then_to_quadratic():
+    ladder = bench_ladder(BenchConfig(pupil_pixels=45, detector_pixels=240))
+    sizes = [(c.detector_pixels, c.fidelity) for c in ladder]
+    assert sizes == [
+        (240, "fourier"), (160, "fourier"), (128, "fourier"), (64, "fourier"),
+        (240, "quadratic"), (160, "quadratic"), (128, "quadratic"), (64, "quadratic"),
+    ]  # fmt: skip
+    for config in ladder:  # every rung is a valid bench with the requested timing
+        assert config.frame_rate == 100.0 and config.n_fft >= config.detector_pixels
+
+
+def test_fit_bench_picks_the_first_bench_that_fits():
+    """Whatever this machine's speed: the choice fits, and every larger bench tried did not."""
+    requested = BenchConfig(pupil_pixels=24, detector_pixels=128, frame_rate=1000.0, exposure=4e-4, readout_time=2e-4)
+    try:
+        choice = fit_bench(requested, n_frames=15)
+    except BenchTooSlowError as error:  # a machine slower than any rung: the error lists every measurement
+        assert "128 px fourier" in str(error) and "64 px quadratic" in str(error)
+        return
+    assert budget_shortfall(choice.config, choice.cost, choice.headroom) is None
+    assert all(t["shortfall"] for t in choice.tried[:-1]) and choice.tried[-1]["shortfall"] is None
+    assert choice.changed == (choice.config != requested)
+    assert choice.to_dict()["config"]["detector_pixels"] == choice.config.detector_pixels
+    assert str(choice.config.detector_pixels) in choice.describe()
+
+
+def test_fidelity_is_validated():
+    from ttlqg.errors import ParameterError
+
+    with pytest.raises(ParameterError, match="fidelity must be one of"):
+        BenchConfig(fidelity="raytrace")
