@@ -14,6 +14,7 @@ import timeit
 import numpy as np
 
 from ttlqg import optics as op
+from ttlqg.optics.budget import measure_frame_cost
 
 TARGET_RATIO = 30.0
 TARGET_SECONDS = 100e-6
@@ -64,6 +65,19 @@ def main() -> None:
         f"simulated bench frame (3 FFTs of {bench.config.n_fft}^2, noise): {frame * 1e3:6.2f} ms "
         f"-> {1 / frame:5.0f} Hz on one core ({'meets' if frame < 0.01 else 'MISSES'} 100 Hz)"
     )
+    # Fourier against quadratic image, same run, each bench timed warm as a real-time bench
+    # process times itself (frame with its shot noise; the next frame's noise drawn apart).
+    for pupil, detector in ((60, 320), (30, 160), (16, 64)):
+        costs = {}
+        for fidelity in ("fourier", "quadratic"):
+            config = op.BenchConfig(pupil_pixels=pupil, detector_pixels=detector, fidelity=fidelity)
+            costs[fidelity] = measure_frame_cost(op.SimulatedBench(config), n_frames=60)
+        f, q = costs["fourier"], costs["quadratic"]
+        print(
+            f"{detector} x {detector} frame p50/p99: fourier {f.frame_p50 * 1e3:.3f}/{f.frame_p99 * 1e3:.3f} ms,"
+            f" quadratic {q.frame_p50 * 1e3:.3f}/{q.frame_p99 * 1e3:.3f} ms ({f.frame_p50 / q.frame_p50:.1f}x);"
+            f" noise drawn ahead p99 {f.noise_p99 * 1e3:.3f} ms"
+        )
 
 
 if __name__ == "__main__":

@@ -12,11 +12,18 @@ Run: python benchmarks/bench_realtime.py [--frames-100hz 10000] [--frames-1khz 2
    frames (the paper lost at most 1 per 1000; target 0) and the exposure-to-command
    latency median, p99 and max as a fraction of the frame.
 2. The same at 100 Hz on the demo's 160 x 160 bench.
-3. 1 kHz, a lightweight 64 x 64 bench, both scheduling modes, unpinned and pinned:
-   dropped-frame fraction (target at most 0.3%).
+3. 1 kHz, a lightweight 64 x 64 bench (Fourier and quadratic image), both scheduling
+   modes, unpinned and pinned: dropped-frame fraction (target at most 1% where the host
+   probe shows no stall longer than the loop's slack); and the 160 x 160 quadratic bench.
+4. The disturbance written by the bench process itself (default) against a separate
+   writer process (the path a lab's own optics take), on the demo's bench.
 
-Each run's drops are split by cause: "bench" (the image came more than half the loop's
-slack late, or never came) and "loop" (the image was on time, the command was not).
+Each run's drops are split by the cause the experiment recorded (telemetry column
+``drop_cause``): startup, bench (its own computation), loop (image on time, command
+late, loop on its CPU) and host (a process lost its CPU longer than the slack). Beside
+them: the control loop's own image-ready-to-command time in microseconds (p50, p99,
+max) and where it goes: pick-up and copy out of shared memory, measurement, then
+controller and mirror write.
 
 Numbers depend on the machine and its load (a shared VM steals milliseconds at a time);
 read them as what this machine did in this run.
@@ -27,12 +34,14 @@ from __future__ import annotations
 import argparse
 import os
 import time
+from dataclasses import replace
 
 import numpy as np
 
 import ttlqg as tt
 from ttlqg import realtime as rt
 from ttlqg.optics import BenchConfig
+from ttlqg.optics.budget import BenchTooSlowError
 
 LIGHT_1KHZ = dict(
     pupil_pixels=16,
@@ -48,7 +57,9 @@ LIGHT_1KHZ = dict(
 DEMO_BENCH = BenchConfig(pupil_pixels=30, detector_pixels=160)  # what `ttlqg demo` runs
 
 
-def run(config: BenchConfig, n_frames: int, scheduling: str, pin: bool = False) -> rt.ExperimentResult:
+def run(
+    config: BenchConfig, n_frames: int, scheduling: str, pin: bool = False, fold: bool = True
+) -> rt.ExperimentResult:
     experiment = rt.Experiment(rt.Sine(0.02, 3.0), n_frames / config.frame_rate, config=config)
     calibration = experiment.prepare()
     realtime = rt.Experiment(
@@ -60,8 +71,18 @@ def run(config: BenchConfig, n_frames: int, scheduling: str, pin: bool = False) 
         scheduling=scheduling,
         verify_alignment=False,
         pin_cpus=pin,
+        disturbance_in_bench=fold,
     )
-    return realtime.run(tt.Integrator(0.3))
+    try:
+        return realtime.run(tt.Integrator(0.3))
+    except BenchTooSlowError as error:
+        return rt.ExperimentResult(_empty(), f"refused: {error}", {}, config.frame_rate)
+
+
+def _empty() -> dict:
+    arrays = {name: np.zeros(0, dtype=np.int64) for name in ("frame", "exposure_start_ns", "command_ns")}
+    arrays["flags"] = np.zeros(0, dtype=np.uint8)
+    return arrays
 
 
 def host_stalls(seconds: float) -> str:
@@ -104,45 +125,49 @@ def _wake_lateness(seconds: float) -> np.ndarray:
     return np.array(late) / 1e6
 
 
-def drop_causes(result: rt.ExperimentResult, config: BenchConfig) -> tuple[int, int]:
-    """Drops blamed on the bench (image late or never delivered) and on the loop (command late)."""
-    a = result.arrays
-    period = 1e9 / config.frame_rate
-    ready_after = 1e9 * (config.exposure + config.readout_time)
-    seen = a["exposure_start_ns"] > 0
-    late = seen & (a["command_ns"] > a["exposure_start_ns"] + period)
-    bench_late = a["image_ready_ns"] - a["exposure_start_ns"] > ready_after + (period - ready_after) / 2
-    loop = int(np.sum(late & ~bench_late))
-    return result.n_dropped - loop, loop
-
-
 def report(label: str, result: rt.ExperimentResult, config: BenchConfig) -> None:
+    if result.reason.startswith("refused"):
+        print(f"{label:<44} {result.reason[:160]}")
+        return
     n = result.arrays["frame"].size
-    latency = result.latency_percentiles()["exposure_to_command"]
+    latency = result.latency_percentiles()
     share = 100 * result.n_dropped / max(n, 1)
-    bench, loop = drop_causes(result, config)
+    causes = ", ".join(f"{name} {count}" for name, count in result.drops_by_cause().items())
+    frame_us = 1e6 / config.frame_rate
+    ready = " ".join(f"{frame_us * v:.0f}" for v in latency["ready_to_command"])
+    parts = [latency[key][0] * frame_us for key in ("ready_to_received", "ready_to_measured", "ready_to_command")]
+    first = int(np.count_nonzero(result.arrays["flags"][:200] & rt.DROPPED))
     print(
-        f"{label:<38} {result.reason:<10} dropped {result.n_dropped:5d}/{n:<6d} ({share:5.2f}%;"
-        f" bench {bench}, loop {loop})"
-        f"  exposure->command p50 {latency[0]:.3f}  p99 {latency[1]:.3f}  max {latency[2]:.3f} frames"
+        f"{label:<44} {result.reason:<10} dropped {result.n_dropped:5d}/{n:<6d} ({share:5.2f}%; {causes};"
+        f" first 200: {first})  ready->command p50/p99/max {ready} us"
+        f" (p50: pick-up+copy {parts[0]:.0f}, measure {parts[1] - parts[0]:.0f},"
+        f" control+write {parts[2] - parts[1]:.0f})"
     )
 
 
 def main(frames_100hz: int = 2000, frames_1khz: int = 5000, probe_seconds: float = 10.0) -> None:
     print(f"host stalls before:{host_stalls(probe_seconds)}")
-    runs = [
-        ("100 Hz, 320x320, sleep-spin", BenchConfig(), frames_100hz, "sleep-spin", False),
-        ("100 Hz, 320x320, sleep-spin, pinned", BenchConfig(), frames_100hz, "sleep-spin", True),
-        ("100 Hz, 160x160 (demo), sleep-spin", DEMO_BENCH, frames_100hz, "sleep-spin", False),
-    ]
     light = BenchConfig(**LIGHT_1KHZ)
-    for pin in (False, True):
-        for mode in ("sleep-spin", "spin"):
-            runs.append((f"1 kHz, 64x64, {mode}{', pinned' if pin else ''}", light, frames_1khz, mode, pin))
-    for label, config, n_frames, mode, pin in runs:
-        report(label, run(config, n_frames, mode, pin=pin), config)
+    runs = [
+        ("100 Hz, 320x320, sleep-spin", BenchConfig(), frames_100hz, "sleep-spin", False, True),
+        ("100 Hz, 320x320, sleep-spin, pinned", BenchConfig(), frames_100hz, "sleep-spin", True, True),
+        ("100 Hz, 160x160 (demo), sleep-spin", DEMO_BENCH, frames_100hz, "sleep-spin", False, True),
+        ("100 Hz, 160x160, writer process", DEMO_BENCH, frames_100hz, "sleep-spin", False, False),
+    ]
+    for fidelity in ("fourier", "quadratic"):
+        config = replace(light, fidelity=fidelity)
+        for pin in (False, True):
+            for mode in ("sleep-spin", "spin"):
+                label = f"1 kHz, 64x64 {fidelity}, {mode}{', pinned' if pin else ''}"
+                runs.append((label, config, frames_1khz, mode, pin, True))
+    quadratic_160 = replace(light, pupil_pixels=30, detector_pixels=160, fidelity="quadratic")
+    runs.append(("1 kHz, 160x160 quadratic, sleep-spin, pinned", quadratic_160, frames_1khz, "sleep-spin", True, True))
+    for label, config, n_frames, mode, pin, fold in runs:
+        report(label, run(config, n_frames, mode, pin=pin, fold=fold), config)
     print(f"host stalls after:{host_stalls(probe_seconds)}")
-    print("targets: 0 dropped at 100 Hz; <= 0.3% at 1 kHz")
+    print(
+        "targets: 100 Hz: no drop from startup, bench or loop; 1 kHz 64x64: <= 1% with no host stall beyond the slack"
+    )
 
 
 if __name__ == "__main__":

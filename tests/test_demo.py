@@ -24,8 +24,12 @@ CONTROLLERS = ("openloop", "integrator", "lqg")
 
 @pytest.fixture(scope="module")
 def demo(tmp_path_factory):
-    """One quick demo for the whole module (about a minute: three real-time runs)."""
-    return run_demo(tmp_path_factory.mktemp("demo"), DemoSettings.quick_settings())
+    """One quick demo for the whole module, offline: its physics does not depend on the host's load.
+
+    (The real-time loop itself is tested by tests/test_realtime.py; its timing by
+    benchmarks/bench_realtime.py.)
+    """
+    return run_demo(tmp_path_factory.mktemp("demo"), DemoSettings.quick_settings(realtime=False))
 
 
 class _Report(HTMLParser):
@@ -115,7 +119,8 @@ def test_summary_table_holds_the_numbers_of_the_result_files(demo):
                 expected = achieved[a] / np.mean(replayed.residuals[settle:, a] ** 2)
                 assert cells[f"{key}.achieved_over_replayed.{axis}"][0] == pytest.approx(expected, rel=1e-9)
         value, shown = cells[f"{key}.dropped"]
-        assert value == result.n_dropped and shown == f"{result.n_dropped}/{result.arrays['frame'].size}"
+        assert value == result.n_dropped and shown.split(" (")[0] == f"{result.n_dropped}/{result.arrays['frame'].size}"
+        assert summary["controllers"][key]["dropped_by_cause"] == result.drops_by_cause()
         latency = result.latency_percentiles()["exposure_to_command"]
         for name, expected in zip(("p50", "p99", "max"), latency, strict=True):
             assert cells[f"{key}.latency.{name}"][0] == pytest.approx(expected, rel=1e-12)
@@ -125,6 +130,45 @@ def test_summary_table_holds_the_numbers_of_the_result_files(demo):
         for a, axis in enumerate(("tip", "tilt")):
             assert cells[f"improvement.{key}.{axis}"][0] == pytest.approx(other[a] / lqg_rms[a], rel=1e-12)
     assert cells["delay.frames"][0] == pytest.approx(summary["delay"]["frames"])
+
+
+def test_report_says_which_bench_ran_and_why(demo):
+    text = (demo.out / "report.html").read_text(encoding="utf-8")
+    lead = re.search(r"<span id='bench-choice'>Bench: ([^<]*)</span>", text)
+    assert lead is not None
+    bench = demo.bench
+    assert lead.group(1).startswith(f"a {bench.detector_pixels} x {bench.detector_pixels} fourier bench")
+    assert "offline" in lead.group(1) and "offline" in text
+    summary = json.loads((demo.out / "summary.json").read_text())
+    assert summary["bench"]["detector_pixels"] == bench.detector_pixels
+    assert summary["bench_description"] == demo.bench_description()
+
+
+def test_demo_fitted_to_the_machine_records_its_choice(monkeypatch, tmp_path):
+    """With fit_to_machine the demo runs the chosen bench and its report names it and the reason."""
+    from ttlqg import demo as demo_module
+    from ttlqg.optics.budget import BenchChoice, FrameCost
+
+    chosen = tt.optics.BenchConfig(pupil_pixels=16, detector_pixels=64)
+    tried = [{"detector_pixels": 128, "fidelity": "fourier", "shortfall": "a frame takes 9.00 ms (p99)"}]
+
+    def fake_fit(config, **_):
+        return BenchChoice(chosen, config, FrameCost(1e-3, 2e-3, 2e-3, 1e-4, 40), [*tried, {"shortfall": None}])
+
+    monkeypatch.setattr(demo_module, "fit_bench", fake_fit)
+    settings = DemoSettings.quick_settings(open_loop_seconds=0.0)
+    captured = {}
+
+    def stop_after_choice(*args, **kwargs):
+        captured["config"] = args[0]
+        raise RuntimeError("stop here")
+
+    monkeypatch.setattr(demo_module, "SimulatedBench", stop_after_choice)
+    with pytest.raises(RuntimeError, match="stop here"):
+        run_demo(tmp_path, settings)
+    assert captured["config"] == chosen  # every stage runs on the chosen bench
+    choice = fake_fit(settings.bench)
+    assert "does not keep up on this machine (a frame takes 9.00 ms (p99))" in choice.describe()
 
 
 def test_quick_demo_physics(demo):
@@ -142,11 +186,9 @@ def test_quick_demo_physics(demo):
     for index, axis in enumerate(injected_disturbance(demo.fs).axes):
         for vibration in axis.vibrations:
             assert min(abs(np.array(found[index]) - vibration.frequency)) < 0.3
-    # 8 s runs: the LQG residual is nearly white (about 4% standard error on its
-    # variance), but one host stall of a few frames adds 20-50% to a variance this small
-    # (seen: 0.97-1.52 over quick runs on a 2-core VM). A broken loop (no prediction over
-    # dropped frames, a wrong delay) is off by factors of 2-10; the full demo reports the
-    # 10% comparison.
+    # 8 s runs offline: the LQG residual is nearly white (about 4% standard error on its
+    # variance); a broken loop (no prediction, a wrong delay) is off by factors of 2-10.
+    # The full demo reports the 10% comparison in real time.
     ratio = np.array(runs["lqg"]["achieved_over_predicted"])
     assert np.all(np.abs(ratio - 1) < 0.6), ratio
     replayed = np.array(runs["lqg"]["achieved_over_replayed"])

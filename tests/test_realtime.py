@@ -219,7 +219,11 @@ def test_real_time_run_on_the_shared_bench(calibration):
     starts = a["exposure_start_ns"][kept]
     start = result.metadata["realtime"]["start_ns"]
     np.testing.assert_array_equal(starts - start, 20_000_000 * np.flatnonzero(kept))  # frame k at start + k T
-    for earlier, later in (("image_ready_ns", "received_ns"), ("received_ns", "measured_ns"), ("measured_ns", "command_ns")):
+    for earlier, later in (
+        ("image_ready_ns", "received_ns"),
+        ("received_ns", "measured_ns"),
+        ("measured_ns", "command_ns"),
+    ):
         assert np.all(a[later][kept] >= a[earlier][kept]), (earlier, later)
     assert np.all(a["image_ready_ns"][kept] - starts >= round(1e9 * (SLOW.exposure + SLOW.readout_time)))
     # The step is corrected among the measured frames (integrator, gain 0.5: 1/1000 left after 10 frames).
@@ -477,7 +481,9 @@ def test_real_time_loop_through_an_external_shared_memory_driver(tmp_path):
         # The writer put each frame's disturbance on before that frame's exposure began.
         assert np.all(a["disturbance_ns"][kept] <= a["exposure_start_ns"][kept])
         starts = a["exposure_start_ns"][kept]
-        np.testing.assert_array_equal(starts - result.metadata["realtime"]["start_ns"], 20_000_000 * np.flatnonzero(kept))
+        np.testing.assert_array_equal(
+            starts - result.metadata["realtime"]["start_ns"], 20_000_000 * np.flatnonzero(kept)
+        )
         # The step reaches the sensor whole, then the loop removes it.
         late = result.residuals[50:][kept[50:]]
         assert late.size and np.abs(late.mean(axis=0)).max() < 0.006

@@ -453,6 +453,12 @@ def bench_linearity(config_path: Path | None, out: Path, amplitude: float) -> No
 @click.option("--offline", is_flag=True, help="Run offline (one process, simulated clock) instead of real time.")
 @click.option("--scheduling", type=click.Choice(["sleep-spin", "spin"]), default="sleep-spin", show_default=True)
 @click.option("--pin-cpus", is_flag=True, help="Pin the bench and the control loop to separate CPUs (Linux).")
+@click.option(
+    "--fit-to-machine/--no-fit-to-machine",
+    default=True,
+    show_default=True,
+    help="Real time: run the largest bench whose measured frame cost keeps up on this machine.",
+)
 @click.option("--plot-timing", type=click.Path(path_type=Path), default=None, help="Folder for schedule/delay figures.")
 @_reports_errors
 def run_command(
@@ -469,6 +475,7 @@ def run_command(
     offline: bool,
     scheduling: str,
     pin_cpus: bool,
+    fit_to_machine: bool,
     plot_timing: Path | None,
 ) -> None:
     """Run one closed-loop experiment on the FAST bench (simulated by default)."""
@@ -500,7 +507,10 @@ def run_command(
         offline=offline,
         scheduling=scheduling,
         pin_cpus=pin_cpus,
+        fit_to_machine=fit_to_machine,
     )
+    if experiment.bench_choice is not None:
+        _stderr.print(f"bench: {experiment.bench_choice.describe()}")
     with _stderr.status("aligning and calibrating the bench"):
         experiment.prepare()
     # No spinner here: its refresh thread would take the GIL from the real-time loop.
@@ -509,7 +519,9 @@ def run_command(
     latency = result.latency_percentiles()
     _stdout.print(
         f"{controller.name}: rms tip {result.rms[0]:.4g}, tilt {result.rms[1]:.4g} rad; dropped "
-        f"{result.n_dropped}/{result.arrays['frame'].size} frames; exposure-to-command p50/p99/max "
+        f"{result.n_dropped}/{result.arrays['frame'].size} frames"
+        + "".join(f", {name} {count}" for name, count in result.drops_by_cause().items() if count)
+        + "; exposure-to-command p50/p99/max "
         + "/".join(f"{v:.2f}" for v in latency["exposure_to_command"])
         + " frames"
     )
@@ -585,6 +597,12 @@ def _pm(value: float, error: float | None) -> str:
 @click.option("--closed-loop-seconds", type=float, default=None, help="Seconds per closed-loop run.")
 @click.option("--scheduling", type=click.Choice(["sleep-spin", "spin"]), default="sleep-spin", show_default=True)
 @click.option("--pin-cpus", is_flag=True, help="Pin the bench and the control loop to separate CPUs (Linux).")
+@click.option(
+    "--fit-to-machine/--no-fit-to-machine",
+    default=True,
+    show_default=True,
+    help="Run the largest bench whose measured frame cost keeps up on this machine.",
+)
 @_reports_errors
 def demo_command(
     out: Path,
@@ -595,6 +613,7 @@ def demo_command(
     closed_loop_seconds: float | None,
     scheduling: str,
     pin_cpus: bool,
+    fit_to_machine: bool,
 ) -> None:
     """The paper's experiment on the simulated FAST bench, end to end, with an HTML report."""
     import time
@@ -607,6 +626,7 @@ def demo_command(
         seed=seed,
         scheduling=scheduling,
         pin_cpus=pin_cpus,
+        fit_to_machine=fit_to_machine,
     )
     if closed_loop_seconds is not None:
         options["closed_loop_seconds"] = closed_loop_seconds

@@ -37,6 +37,7 @@ from .identify import identify
 from .models import StateSpace
 from .optics import BenchConfig, Calibration, FastSensor, SimulatedBench, align, calibrate, measure_linearity
 from .optics.align import AlignmentResult
+from .optics.budget import BenchChoice, fit_bench
 from .optics.fast import sidelobe_geometry
 from .optics.files import write_calibration
 from .optics.linearity import LinearityResult
@@ -95,6 +96,13 @@ class DemoSettings:
         How the real-time loop waits for its deadlines.
     pin_cpus : bool
         Pin the bench and control processes to separate CPUs.
+    fit_to_machine : bool
+        Measure the bench's frame cost here first and run the largest bench that keeps
+        up in real time (:func:`ttlqg.optics.fit_bench`; the choice is in the report).
+    realtime : bool
+        Run the delay measurement and the closed loops in real time (the demo's point);
+        False runs them offline on the bench's simulated clock (deterministic: for tests
+        of the physics).
     quick : bool
         The short version (about a minute), for tests and a first look.
     """
@@ -109,6 +117,8 @@ class DemoSettings:
     seed: int = 1
     scheduling: str = "sleep-spin"
     pin_cpus: bool = False
+    fit_to_machine: bool = True
+    realtime: bool = True
     quick: bool = False
 
     @classmethod
@@ -138,6 +148,8 @@ class DemoSettings:
             "seed": self.seed,
             "scheduling": self.scheduling,
             "pin_cpus": self.pin_cpus,
+            "fit_to_machine": self.fit_to_machine,
+            "realtime": self.realtime,
             "quick": self.quick,
         }
 
@@ -255,11 +267,27 @@ class DemoResult:
     timings: dict[str, float]
     started_utc: str
     figures: dict[str, Path] = field(default_factory=dict)
+    bench_choice: BenchChoice | None = None
+
+    @property
+    def bench(self) -> BenchConfig:
+        """The bench that ran (the requested one, or the one chosen to fit the machine)."""
+        return self.bench_choice.config if self.bench_choice is not None else self.settings.bench
 
     @property
     def fs(self) -> float:
         """Frame rate in Hz."""
-        return float(self.settings.bench.frame_rate)
+        return float(self.bench.frame_rate)
+
+    def bench_description(self) -> str:
+        """Which bench ran and why, in one sentence (the report's lead paragraph)."""
+        c = self.bench
+        size = f"{c.detector_pixels} x {c.detector_pixels} {c.fidelity} bench"
+        if not self.settings.realtime:
+            return f"a {size}, every run offline"
+        if self.bench_choice is None:
+            return f"the requested {size} (not fitted to the machine)"
+        return self.bench_choice.describe()
 
     def notch_depths(self) -> list[dict[str, Any]]:
         """Closed-loop / open-loop PSD (dB) at each injected vibration, per controller."""
@@ -294,6 +322,7 @@ class DemoResult:
                 "replayed_variance": None if run.replayed is None else run.replayed.tolist(),
                 "achieved_over_replayed": None if run.replayed is None else (run.achieved / run.replayed).tolist(),
                 "dropped": run.result.n_dropped,
+                "dropped_by_cause": run.result.drops_by_cause(),
                 "frames": n,
                 "exposure_to_command_frames": latency["exposure_to_command"],
                 "exposure_to_measurement_frames": latency["exposure_to_measurement"],
@@ -337,6 +366,9 @@ class DemoResult:
             "best_flat": self.calibration.best_flat.tolist(),
             "timings_s": self.timings,
             "settings": self.settings.to_dict(),
+            "bench": self.bench.to_dict(),
+            "bench_description": self.bench_description(),
+            "bench_choice": None if self.bench_choice is None else self.bench_choice.to_dict(),
         }
 
 
@@ -367,7 +399,13 @@ def run_demo(
     say = progress or (lambda line: None)
     folder = Path(out)
     folder.mkdir(parents=True, exist_ok=True)
+    choice = None
     config = settings.bench
+    if settings.realtime and settings.fit_to_machine:
+        say(f"bench: measuring the frame cost of the {config.detector_pixels} x {config.detector_pixels} bench here")
+        choice = fit_bench(config)
+        config = choice.config
+        say(f"bench: {choice.describe()}")
     fs = float(config.frame_rate)
     started = datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")
     timings: dict[str, float] = {}
@@ -421,7 +459,7 @@ def run_demo(
 
     # 3. The loop delay, measured in real time.
     say(f"delay: {settings.delay_seconds:g} s random step sequence in real time")
-    delay_experiment = _realtime(settings, NoDisturbance(), settings.delay_seconds, calibration)
+    delay_experiment = _realtime(settings, config, NoDisturbance(), settings.delay_seconds, calibration)
     steps = StepSequence(delay_experiment.n_frames, amplitude=0.03, seed=settings.seed)
     delay_run = _completed(delay_experiment.run(steps, output=folder / "delay_steps.h5"), "delay measurement")
     delay = estimate_delay(delay_run)
@@ -434,12 +472,13 @@ def run_demo(
     integrator, _ = best_integrator(plant, per_axis=True, gain_margin=2.0)
     controllers: dict[str, Controller] = {"openloop": OpenLoop(2), "integrator": integrator, "lqg": LQG(plant)}
     closed = _realtime(
-        settings, Stochastic(injected, seed=settings.seed + 1), settings.closed_loop_seconds, calibration
+        settings, config, Stochastic(injected, seed=settings.seed + 1), settings.closed_loop_seconds, calibration
     )
     runs = {}
     settle = round(settings.settle_seconds * fs)
     for key, controller in controllers.items():
-        say(f"closed loop: {controller.name}, {settings.closed_loop_seconds:g} s in real time")
+        mode = "in real time" if settings.realtime else "offline"
+        say(f"closed loop: {controller.name}, {settings.closed_loop_seconds:g} s {mode}")
         path = folder / f"closed_loop_{key}.h5"
         result = _completed(closed.run(controller, output=path), f"the {controller.name} run")
         run = ControllerRun(key, controller, result, predicted_variance(plant, controller), path, settle)
@@ -449,7 +488,8 @@ def run_demo(
         say(
             f"  rms tip {run.rms[0]:.4f}, tilt {run.rms[1]:.4f} rad "
             f"(predicted {np.sqrt(run.predicted[0]):.4f}, {np.sqrt(run.predicted[1]):.4f}); "
-            f"dropped {result.n_dropped}/{result.arrays['frame'].size}"
+            f"dropped {result.n_dropped}/{result.arrays['frame'].size} "
+            f"({', '.join(f'{k} {v}' for k, v in result.drops_by_cause().items() if v) or 'none'})"
         )
     reference = runs["openloop"].result.interpolated_residuals()
     for key in ("integrator", "lqg"):
@@ -472,6 +512,7 @@ def run_demo(
         runs,
         timings,
         started,
+        bench_choice=choice,
     )
     from .report import write_figures, write_report
 
@@ -486,13 +527,15 @@ def run_demo(
     return demo
 
 
-def _realtime(settings: DemoSettings, schedule: Any, duration: float, calibration: Calibration) -> Experiment:
+def _realtime(
+    settings: DemoSettings, config: BenchConfig, schedule: Any, duration: float, calibration: Calibration
+) -> Experiment:
     return Experiment(
         schedule,
         duration,
-        config=settings.bench,
+        config=config,
         calibration=calibration,
-        offline=False,
+        offline=not settings.realtime,
         scheduling=settings.scheduling,
         verify_alignment=False,
         pin_cpus=settings.pin_cpus,

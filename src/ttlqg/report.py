@@ -227,9 +227,11 @@ def _head(demo: DemoResult) -> str:
         f"<h1>LQG tip-tilt control on the simulated FAST bench</h1>"
         f"<p class='lead'>ttlqg {html.escape(__version__)} {mode}, run {html.escape(demo.started_utc)} on "
         f"{html.escape(platform.node())}: the experiment of the SEAL paper (section 4) on a "
-        f"{s.bench.detector_pixels}&times;{s.bench.detector_pixels} simulated bench at {demo.fs:g} Hz. "
+        f"{demo.bench.detector_pixels}&times;{demo.bench.detector_pixels} simulated bench at {demo.fs:g} Hz. "
+        f"<span id='bench-choice'>Bench: {html.escape(demo.bench_description())}.</span> "
         f"Open loop {s.open_loop_seconds:g} s (offline) for identification, then "
-        f"{s.closed_loop_seconds:g} s per controller in real time on the same disturbance, a realisation "
+        f"{s.closed_loop_seconds:g} s per controller {'in real time' if s.realtime else 'offline'} "
+        "on the same disturbance, a realisation "
         "the identification never saw. Units: radians RMS of wavefront phase (mirror command units).</p>"
     )
 
@@ -257,7 +259,9 @@ def _summary_section(summary: dict[str, Any]) -> str:
                 continue
             ratio = run["achieved_over_replayed"][a]
             cells.append(_cell(f"{key}.achieved_over_replayed.{axis}", ratio, f"{ratio:.3f}"))
-        cells.append(_cell(f"{key}.dropped", run["dropped"], f"{run['dropped']}/{run['frames']}"))
+        causes = ", ".join(f"{name} {count}" for name, count in run["dropped_by_cause"].items() if count)
+        shown = f"{run['dropped']}/{run['frames']}" + (f" ({html.escape(causes)})" if causes else "")
+        cells.append(_cell(f"{key}.dropped", run["dropped"], shown))
         latency = run["exposure_to_command_frames"]
         for name, value in zip(("p50", "p99", "max"), latency, strict=True):
             cells.append(_cell(f"{key}.latency.{name}", value, f"{value:.2f}"))
