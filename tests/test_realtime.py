@@ -180,7 +180,15 @@ def test_schedules_validate_and_compose():
     np.testing.assert_allclose(stochastic.var(axis=0), model.output_variance(), rtol=0.3)
 
 
-SLOW = BenchConfig(seed=12, frame_rate=50.0)  # 12 ms of slack per frame: lighter on a busy 2-core machine
+# Real-time tests run a small bench with a long frame: its frame cost (about 1.5 ms) sits far
+# inside its budget (0.75 x 15 ms) even on a loaded 2-core machine, so the budget check
+# never refuses it; the default bench's margin is benchmarks/bench_realtime.py's business.
+SLOW = BenchConfig(seed=12, pupil_pixels=24, detector_pixels=128, frame_rate=50.0, exposure=0.01, readout_time=0.005)
+
+
+@pytest.fixture(scope="module")
+def slow_calibration():
+    return rt.Experiment(rt.NoDisturbance(), duration=0.1, config=SLOW).prepare()
 
 
 class _Predicting(tt.Integrator):
@@ -199,9 +207,11 @@ class _Predicting(tt.Integrator):
         return self._u.copy()
 
 
-def test_real_time_run_on_the_shared_bench(calibration):
+def test_real_time_run_on_the_shared_bench(slow_calibration):
     """Invariants that hold whatever the host does; drop counts and latency are benchmarks/bench_realtime.py's."""
-    experiment = rt.Experiment(rt.Step((0.05, 0.0), start=25), 2.0, config=SLOW, calibration=calibration, offline=False)
+    experiment = rt.Experiment(
+        rt.Step((0.05, 0.0), start=25), 2.0, config=SLOW, calibration=slow_calibration, offline=False
+    )
     controller = _Predicting(0.5)
     result = experiment.run(controller)
     assert result.completed
@@ -257,9 +267,9 @@ class _Killer(tt.Integrator):
         return super().step(y)
 
 
-def test_real_time_run_stops_when_the_disturbance_process_dies(calibration):
+def test_real_time_run_stops_when_the_disturbance_process_dies(slow_calibration):
     experiment = rt.Experiment(
-        rt.Sine(0.02, 2.0), 3.0, config=SLOW, calibration=calibration, offline=False, disturbance_in_bench=False
+        rt.Sine(0.02, 2.0), 3.0, config=SLOW, calibration=slow_calibration, offline=False, disturbance_in_bench=False
     )
     result = experiment.run(_Killer("ttlqg-disturbance", 40))
     assert result.reason == "the disturbance process died (exit code -9)"  # SIGKILL
@@ -283,8 +293,8 @@ def test_export_to_the_ao_telemetry_standard(tmp_path, calibration):
     np.testing.assert_allclose(system.wavefront_sensors[0].measurements.data[:, :, 0], loaded.residuals)
 
 
-def test_real_time_run_stops_when_the_bench_process_dies(calibration, tmp_path):
-    experiment = rt.Experiment(rt.Sine(0.02, 2.0), 30.0, config=SLOW, calibration=calibration, offline=False)
+def test_real_time_run_stops_when_the_bench_process_dies(slow_calibration, tmp_path):
+    experiment = rt.Experiment(rt.Sine(0.02, 2.0), 30.0, config=SLOW, calibration=slow_calibration, offline=False)
     path = tmp_path / "dead-bench.h5"
     result = experiment.run(_Killer("ttlqg-bench", 30), output=path)
     assert result.reason == "the bench process died (exit code -9)"  # the cause, not the missing frames

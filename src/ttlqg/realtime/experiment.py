@@ -11,13 +11,17 @@ Two modes:
 * ``offline=True``: one process, the simulated bench's own clock, as fast as the machine
   goes; deterministic for a seed. For long acquisitions and for tests.
 * ``offline=False``: real time. The simulated bench runs in its own process
-  (:class:`~ttlqg.optics.SharedBench`) and a disturbance process writes the schedule at
-  each frame's exposure start, both on the common clock; the control loop runs in the
-  calling process. An iteration whose command lands after the next exposure has begun
-  drops the next frame, so the loop stays on the discrete-time grid (paper, 3.4). The
-  controller steps over every frame it does not measure with its ``predict()`` where it
-  has one (an LQG's time update, whose command goes to the mirror at once), so its model
-  stays on the frame grid too.
+  (:class:`~ttlqg.optics.SharedBench`) and puts the schedule on the mirror itself at each
+  exposure start (or a writer process does, through the shared disturbance channel: the
+  path of a lab's own optics behind the shared-memory layout); the control loop runs in
+  the calling process. A ready barrier starts the run: each process imports, warms up
+  and reports ready, the bench with its measured frame cost, which must fit the frame
+  (:mod:`ttlqg.optics.budget`), and only then is frame 0 scheduled, a few periods ahead.
+  Every dropped frame is attributed (telemetry ``drop_cause``). An iteration whose
+  command lands after the next exposure has begun drops the next frame, so the loop
+  stays on the discrete-time grid (paper, 3.4). The controller steps over every frame it
+  does not measure with its ``predict()`` where it has one (an LQG's time update, whose
+  command goes to the mirror at once), so its model stays on the frame grid too.
 
 Safety: on a normal end, a controller exception, a non-finite measurement or command,
 SIGINT or SIGTERM, or the death of a process, the mirror goes back to the best flat
