@@ -102,3 +102,17 @@ def test_fidelity_is_validated():
 
     with pytest.raises(ParameterError, match="fidelity must be one of"):
         BenchConfig(fidelity="raytrace")
+
+
+def test_a_quadratic_bench_aligns_on_its_fourier_twin_and_closes_the_loop():
+    """Alignment searches where the expansion is wrong: it runs on the twin; the loop runs quadratic."""
+    import ttlqg as tt
+    from ttlqg import realtime as rt
+
+    config = BenchConfig(pupil_pixels=16, detector_pixels=64, seed=3, fidelity="quadratic")
+    experiment = rt.Experiment(rt.Step((0.03, -0.02), start=10), 0.6, config=config)
+    calibration = experiment.prepare()
+    np.testing.assert_allclose(calibration.best_flat[:2], -np.array(config.misalignment), atol=0.03)
+    result = experiment.run(tt.Integrator(0.5))
+    assert result.completed and abs(result.residuals[40:].mean(axis=0)).max() < 0.005
+    assert result.metadata["config"]["fidelity"] == "quadratic"

@@ -422,7 +422,7 @@ def run_demo(
     bench = SimulatedBench(config)
     geometry = sidelobe_geometry(config)
     try:
-        alignment = align(bench, geometry)
+        alignment = align(bench.fourier_twin(), geometry)
         calibration = calibrate(bench, FastSensor(geometry), alignment.best_flat)
     except TtlqgError as error:
         raise DemoError(f"bench start-up failed: {error}") from error

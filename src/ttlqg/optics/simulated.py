@@ -123,6 +123,19 @@ class SimulatedBench:
         if c.fidelity == "quadratic":  # expanded around the flat that cancels the static offset
             self._quadratic = QuadraticImage(self, -self._offset)
 
+    def fourier_twin(self) -> SimulatedBench:
+        """This bench with the full Fourier image (itself when it has it).
+
+        Alignment searches far from the flat, where the quadratic image is wrong
+        (:mod:`ttlqg.optics.quadratic`): a quadratic bench is aligned on its twin, then
+        calibrated on itself near the flat, where the two agree.
+        """
+        if self._quadratic is None:
+            return self
+        from dataclasses import replace
+
+        return SimulatedBench(replace(self.config, fidelity="fourier"))
+
     def restart(self) -> None:
         """Put the bench's clock and mirror back to their state at construction (frame 0 next).
 

@@ -190,7 +190,8 @@ class Experiment:
         optics = self._external or self._bench
         if self.calibration is None:
             geometry = sidelobe_geometry(self.config)
-            best = align(optics, geometry).best_flat
+            searched = optics if self._bench is None else self._bench.fourier_twin()
+            best = align(searched, geometry).best_flat
             self.calibration = calibrate(optics, FastSensor(geometry), best)
         elif self.verify_alignment:
             self.calibration = check_alignment(optics, self.calibration)
