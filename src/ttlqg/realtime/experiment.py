@@ -378,7 +378,8 @@ class Experiment:
 
         The camera says how many frames it skipped just before ``frame`` and why
         (``Frame.skipped``, ``Frame.note``); the rows before those it published, and the
-        loop missed them: a host stall when the loop woke late, the loop's own fault otherwise.
+        loop missed them: a host stall when the loop woke late, the loop's own fault
+        otherwise (counted as start-up before the loop's first frame).
         """
         first = telemetry.n_done
         last = min(k, self.n_frames)
@@ -391,10 +392,10 @@ class Experiment:
             telemetry.frame[missed] = missed
             if telemetry.drop_cause[missed]:
                 continue  # a late command's drop, already attributed
-            if first == 0:  # before the loop's first frame: the run had not got going
-                telemetry.drop_cause[missed] = DROP_STARTUP
-            else:
-                telemetry.drop_cause[missed] = camera if missed >= skipped_from else loop
+            if missed >= skipped_from:
+                telemetry.drop_cause[missed] = camera
+            else:  # published, and the loop missed it: before its first frame, the start-up's fault
+                telemetry.drop_cause[missed] = DROP_STARTUP if first == 0 and loop == DROP_LOOP else loop
 
     def _record(
         self,
