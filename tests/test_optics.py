@@ -89,15 +89,17 @@ def test_intensity_is_the_centred_crop_of_the_detector_plane(config, rng):
         assert np.allclose(bench.intensity(command), expected, rtol=1e-5, atol=1e-6 * expected.max())
 
 
-def test_shot_noise_is_poisson_for_every_mean(rng):
-    """The first-photon draw (module docstring) gives Poisson counts: mean, variance, P(0), P(1).
+@pytest.mark.parametrize("photons_ahead", [1, 3, 8])
+def test_shot_noise_is_poisson_for_every_mean(rng, photons_ahead):
+    """The arrivals drawn ahead (module docstring) give Poisson counts: mean, variance, P(0), P(1).
 
     Tolerances are 5 standard errors of each estimate over 200 x 4096 draws; drawing
-    1 + Poisson(lambda) instead of 1 + Poisson(lambda - E) moves the mean by ~1 for the
-    bright pixels, and comparing E with 1 instead of lambda breaks P(0), each far beyond them.
+    K + Poisson(lambda) instead of K + Poisson(lambda - T_K) moves the mean by ~K for the
+    bright pixels, and comparing T_1 with 1 instead of lambda breaks P(0), each far beyond them.
     """
     config = BenchConfig(pupil_pixels=16, detector_pixels=64, read_noise=0.0, seed=3)
-    bench = op.SimulatedBench(config)
+    bench = op.SimulatedBench(config, photons_ahead=photons_ahead)
+    assert bench.photons_ahead == photons_ahead
     means = np.array([0.0, 1e-3, 0.05, 0.7, 3.0, 40.0, 2500.0, 1e5])
     expected = np.repeat(means, 64 * 64 // means.size).reshape(64, 64)
     frames = np.array([bench._detect(expected) for _ in range(200)])

@@ -17,11 +17,14 @@ Image formation, each plane one FFT (``norm="ortho"``, so energy is conserved):
 Shot noise is drawn exactly, in two parts so that most of it is off the critical path
 (:meth:`SimulatedBench.prepare_noise`, called while the bench is idle): a pixel with
 mean count :math:`\lambda` counts the points of a unit-rate Poisson process that fall in
-:math:`[0, \lambda]`. Its first point :math:`E \sim \mathrm{Exp}(1)` does not depend on
-the image and is drawn in advance; the pixel counts 0 if :math:`E > \lambda`, else
-:math:`1 + \mathrm{Poisson}(\lambda - E)` (the process restarts at its first point). In a
-coronagraphic image most pixels see less than one photon per frame, so only the few
-that do need a Poisson draw when the image is known.
+:math:`[0, \lambda]`. Its first ``K`` points :math:`T_1 < \dots < T_K` (sums of
+:math:`\mathrm{Exp}(1)` gaps) do not depend on the image and are drawn in advance; the
+pixel counts the :math:`T_j \le \lambda` when :math:`T_K > \lambda`, else
+:math:`K + \mathrm{Poisson}(\lambda - T_K)` (the process restarts at its K-th point). In a
+coronagraphic image most pixels see a few photons per frame at most, so only the few
+brighter ones need a Poisson draw when the image is known. ``K``
+(``photons_ahead``) is chosen from the flat image's counts, within what the draws ahead
+may cost of the frame period.
 
 The interference of the halo with the pinhole beam puts fringes on the image; in its
 Fourier transform they form side lobes at :math:`\pm\xi_0` (:mod:`ttlqg.optics.fast`).
@@ -59,9 +62,13 @@ class SimulatedBench:
     ----------
     config : BenchConfig, optional
         The bench; SEAL-like defaults if omitted.
+    photons_ahead : int, optional
+        Photon arrivals per pixel drawn ahead of each frame (module docstring; >= 1).
+        Default: the 90th percentile of the flat image's counts, at most 8, and no more
+        than 30% of the frame period's worth of draws (at about 10 ns a draw).
     """
 
-    def __init__(self, config: BenchConfig | None = None):
+    def __init__(self, config: BenchConfig | None = None, *, photons_ahead: int | None = None):
         self.config = config or BenchConfig()
         c = self.config
         n, pupil = c.n_fft, c.pupil_pixels
@@ -110,7 +117,6 @@ class SimulatedBench:
             (slice(half, c.detector_pixels), slice(0, c.detector_pixels - half)),
         )
         self._rng = np.random.default_rng(c.seed)
-        self._first_photon = np.empty(self.frame_shape, dtype=np.float32)
         self._read_noise = np.empty(self.frame_shape, dtype=np.float32)
         self._noise_ready = False
         self._channels = {name: np.zeros(len(c.modes)) for name in DM_CHANNELS}
@@ -122,6 +128,13 @@ class SimulatedBench:
         self._quadratic: QuadraticImage | None = None
         if c.fidelity == "quadratic":  # expanded around the flat that cancels the static offset
             self._quadratic = QuadraticImage(self, -self._offset)
+        if photons_ahead is None:
+            counts = self.intensity(-self._offset) * (c.source_flux * c.exposure)
+            wanted = int(np.clip(np.ceil(np.percentile(counts, 90)), 1, 8))
+            affordable = int(0.3 / c.frame_rate / 10e-9) // counts.size
+            photons_ahead = max(1, min(wanted, affordable))
+        self.photons_ahead = check.frame_count(photons_ahead, "photons_ahead", minimum=1)
+        self._arrivals = np.empty((self.photons_ahead, *self.frame_shape), dtype=np.float32)
 
     def fourier_twin(self) -> SimulatedBench:
         """This bench with the full Fourier image (itself when it has it).
@@ -326,11 +339,13 @@ class SimulatedBench:
         c = self.config
         self.prepare_noise()  # drawn ahead already, or now
         self._noise_ready = False
-        first = self._first_photon
-        photon = first <= expected  # pixels with at least one photon
-        lit = np.flatnonzero(photon)
-        image = photon.astype(np.float32)
-        image.reshape(-1)[lit] += self._rng.poisson(expected.reshape(-1)[lit] - first.reshape(-1)[lit])
+        arrivals = self._arrivals
+        image = (arrivals[0] <= expected).astype(np.float32)
+        for later in arrivals[1:]:  # photons counted from the arrivals drawn ahead
+            image += later <= expected
+        last = arrivals[-1]
+        over = np.flatnonzero(last <= expected)  # at least K photons: the rest drawn now
+        image.reshape(-1)[over] += self._rng.poisson(expected.reshape(-1)[over] - last.reshape(-1)[over])
         if c.read_noise > 0:
             image += self._read_noise
         if c.full_well is not None:
@@ -347,7 +362,10 @@ class SimulatedBench:
             self._draw_noise()
 
     def _draw_noise(self) -> None:
-        self._rng.standard_exponential(dtype=np.float32, out=self._first_photon)
+        arrivals = self._arrivals
+        self._rng.standard_exponential(dtype=np.float32, out=arrivals)
+        for j in range(1, arrivals.shape[0]):  # gaps to arrival times
+            arrivals[j] += arrivals[j - 1]
         if self.config.read_noise > 0:
             self._rng.standard_normal(dtype=np.float32, out=self._read_noise)
             self._read_noise *= self.config.read_noise
