@@ -325,7 +325,7 @@ def _bench_align(bench: Any, out: Path) -> Any:
     from .plots import plot_alignment
 
     with _stderr.status("alignment: coarse and fine tip/tilt grid search"):
-        result = align(bench, sidelobe_geometry(bench.config))
+        result = align(bench.fourier_twin(), sidelobe_geometry(bench.config))  # a quadratic bench: its twin
     plot_alignment(result).savefig(out / "alignment.png", dpi=110)
     _write_alignment(out / "alignment.h5", result, bench)
     injected = -np.array(bench.config.misalignment)
