@@ -81,7 +81,7 @@ class FrameCost:
         }
 
 
-def measure_frame_cost(bench: Any, n_frames: int = 40, warm_frames: int = 5) -> FrameCost:
+def measure_frame_cost(bench: Any, n_frames: int | None = None, warm_frames: int = 5) -> FrameCost:
     """Time ``n_frames`` frames of a :class:`~ttlqg.optics.SimulatedBench`, then restart its clock.
 
     Parameters
@@ -89,12 +89,16 @@ def measure_frame_cost(bench: Any, n_frames: int = 40, warm_frames: int = 5) -> 
     bench : SimulatedBench
         The bench (its mirror as it is; its clock and mirror lag are restarted after).
     n_frames : int, optional
-        Frames timed, after ``warm_frames`` untimed ones (FFT plans, caches).
+        Frames timed, after ``warm_frames`` untimed ones (FFT plans, caches). Default:
+        half a second of frames at the bench's rate, 40 to 400, so that the 99th
+        percentile is a percentile and not one host stall among a few dozen frames.
 
     Returns
     -------
     FrameCost
     """
+    if n_frames is None:
+        n_frames = int(np.clip(round(0.5 * bench.config.frame_rate), 40, 400))
     frames, noise = [], []
     for index in range(warm_frames + n_frames):
         started = time.perf_counter_ns()
@@ -206,7 +210,7 @@ class BenchChoice:
         }
 
 
-def fit_bench(config: BenchConfig, *, headroom: float = DEFAULT_HEADROOM, n_frames: int = 40) -> BenchChoice:
+def fit_bench(config: BenchConfig, *, headroom: float = DEFAULT_HEADROOM, n_frames: int | None = None) -> BenchChoice:
     """The largest bench of :func:`bench_ladder` whose measured frame cost fits its budget here.
 
     Each candidate is built and timed warm in this process (a real-time bench process
@@ -219,7 +223,7 @@ def fit_bench(config: BenchConfig, *, headroom: float = DEFAULT_HEADROOM, n_fram
     headroom : float, optional
         Fraction of each budget a frame may use (module docstring).
     n_frames : int, optional
-        Frames timed per candidate.
+        Frames timed per candidate (default: :func:`measure_frame_cost`'s).
 
     Returns
     -------

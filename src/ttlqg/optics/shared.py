@@ -23,7 +23,7 @@ Memory layout, version 2 (little-endian, offsets in bytes; ``H = 32`` int64 head
                      (0 where unknown)
                   20 frames skipped just before the latest one   21 their note and the
                      latest frame's (Frame.note: 1 bench slow, 2 host stall; 0 on time)
-                  22-31 reserved (0)
+                  22 frames timed for words 16-19   23-31 reserved (0)
     256          int64[n_channels] channel sequences (seqlock per channel)
     256+8c       float64[n_channels, n_modes] mirror channels, in DM_CHANNELS order
     aligned 64   float32[ny, nx] the latest frame
@@ -269,6 +269,7 @@ def _bench_main(name: str, config_dict: dict, cpu: int | None, disturbance: NDAr
         # 2-5 ms late and was dropped).
         cost = measure_frame_cost(bench)
         header[16:20] = [round(1e9 * v) for v in (cost.frame_p50, cost.frame_p99, cost.frame_max, cost.noise_p99)]
+        header[22] = cost.n_frames
         header[13] = 1  # ready
         while not header[10] and not header[14]:
             time.sleep(0.001)
@@ -475,7 +476,7 @@ class SharedBench:
                 raise BenchProcessError(f"the bench process was not ready within {timeout:g} s")
             time.sleep(0.002)
         p50, p99, worst, noise = (int(v) / 1e9 for v in header[16:20])
-        return FrameCost(p50, p99, worst, noise, 0)
+        return FrameCost(p50, p99, worst, noise, int(header[22]))
 
     def start(self, start_ns: int | None = None) -> int:
         """Ask for frame 0's exposure to start at ``start_ns`` (default: 50 ms from now); return it."""
