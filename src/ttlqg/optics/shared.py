@@ -216,16 +216,6 @@ class SharedMemoryOptics:
         """The block's int64 header words (module docstring), a live view."""
         return self._views.header
 
-    def latest(self) -> tuple[int, int, int]:
-        """The latest published frame's counter, exposure start and ready time (ns), without waiting."""
-        header = self._views.header
-        while True:
-            before = int(header[6])
-            if before % 2 == 0:
-                latest = int(header[7]), int(header[8]), int(header[9])
-                if int(header[6]) == before:
-                    return latest
-
     def close(self) -> None:
         """Detach from the block (does not remove it)."""
         self._views = None  # release the views before closing the mapping

@@ -171,8 +171,7 @@ class Experiment:
             self.config = self.bench_choice.config
             if self.bench_choice.changed:
                 logger.warning("bench changed to fit this machine: %s", self.bench_choice.describe())
-        self.fs = float(frame_rate if frame_rate is not None else self.config.frame_rate)
-        self.fs = check.positive(self.fs, "frame_rate")
+        self.fs = check.positive(frame_rate if frame_rate is not None else self.config.frame_rate, "frame_rate")
         self.duration = check.positive(duration, "duration")
         self.n_frames = max(1, round(self.duration * self.fs))
         self.scheduling = scheduling
@@ -304,8 +303,9 @@ class Experiment:
                 if frame.counter < base:  # a free-running camera's frame from before this run
                     continue
                 k = frame.counter - base
-                if k > telemetry.n_done:
-                    self._missed(telemetry, k, frame, woke_late if realtime is not None else 0, realtime)
+                if k > telemetry.n_done:  # published frames the loop missed: a host stall if it woke late
+                    missed_by_loop = DROP_HOST if realtime is not None and woke_late > stalled else DROP_LOOP
+                    self._missed(telemetry, k, frame, missed_by_loop)
                 if k >= self.n_frames:
                     telemetry.n_done = self.n_frames
                     break
@@ -373,21 +373,18 @@ class Experiment:
             _flat(optics, calibration)
         return reason
 
-    def _missed(self, telemetry: Telemetry, k: int, frame: Any, woke_late: int, realtime: dict | None) -> None:
+    def _missed(self, telemetry: Telemetry, k: int, frame: Any, loop: int) -> None:
         """Rows ``n_done .. k - 1`` never reached the loop: flag them dropped, each with its cause.
 
         The camera says how many frames it skipped just before ``frame`` and why
         (``Frame.skipped``, ``Frame.note``); the rows before those it published, and the
-        loop missed them: a host stall when the loop woke late, the loop's own fault
-        otherwise (counted as start-up before the loop's first frame).
+        loop missed them: ``loop`` is their cause (``DROP_HOST`` when the loop woke late,
+        ``DROP_LOOP`` otherwise, counted as start-up before the loop's first frame).
         """
         first = telemetry.n_done
-        last = min(k, self.n_frames)
         skipped_from = max(first, k - frame.skipped)
         camera = DROP_HOST if frame.note & NOTE_HOST_STALL else DROP_BENCH
-        stalled = realtime is not None and woke_late > (round(1e9 / self.fs) - realtime["ready_after_ns"]) // 2
-        loop = DROP_HOST if stalled else DROP_LOOP
-        for missed in range(first, last):
+        for missed in range(first, min(k, self.n_frames)):
             telemetry.flags[missed] |= DROPPED
             telemetry.frame[missed] = missed
             if telemetry.drop_cause[missed]:
@@ -641,7 +638,7 @@ def _death(name: str, exitcode: int | None, frames_done: int) -> str:
 
 
 def _warm_loop(calibration: Calibration, controller: Controller, frame_shape: tuple[int, int]) -> float:
-    """Run the loop's per-frame work on a copy of the controller; return its warm cost (s, the worst of 20).
+    """Run the loop's per-frame work on a copy of the controller; return its warm cost (s, the worst of 25).
 
     The first products and steps of a fresh process are several times slower than warm
     ones (caches, lazily allocated pages); done here they stay out of frame 0.
