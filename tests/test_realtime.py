@@ -367,7 +367,12 @@ def test_interpolated_residuals_fill_only_the_dropped_frames():
 @pytest.fixture(scope="module")
 def small_bench_json(tmp_path_factory) -> str:
     path = tmp_path_factory.mktemp("bench") / "bench.json"
-    BenchConfig(pupil_pixels=30, detector_pixels=160, frame_rate=50.0, seed=4).to_json(str(path))
+    # A long exposure, as SLOW: the real-time run fits its budget even with the bench
+    # pinned to a CPU another process keeps busy.
+    config = BenchConfig(
+        pupil_pixels=30, detector_pixels=160, frame_rate=50.0, exposure=0.01, readout_time=0.005, seed=4
+    )
+    config.to_json(str(path))
     return str(path)
 
 
@@ -504,3 +509,15 @@ def test_real_time_loop_through_an_external_shared_memory_driver(tmp_path):
     finally:
         process.terminate()
         process.wait(timeout=10)
+
+
+def test_a_fitted_bench_refused_by_its_own_process_says_why(slow_calibration, monkeypatch):
+    """fit_to_machine measured the bench in the caller; a busier bench CPU refuses it with that explanation."""
+    from ttlqg.optics.budget import BenchChoice, FrameCost
+    from ttlqg.realtime import experiment as module
+
+    experiment = rt.Experiment(rt.NoDisturbance(), 0.2, config=SLOW, calibration=slow_calibration, offline=False)
+    experiment.bench_choice = BenchChoice(SLOW, SLOW, FrameCost(1e-3, 2e-3, 2e-3, 1e-4, 40))
+    monkeypatch.setattr(module, "budget_shortfall", lambda *_: "a frame takes 99.00 ms (p99)")
+    with pytest.raises(BenchTooSlowError, match=r"99\.00 ms.*fit_to_machine chose it at 2\.00 ms .*CPU is busier"):
+        experiment.run(tt.Integrator(0.3))

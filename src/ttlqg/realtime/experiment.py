@@ -541,10 +541,17 @@ class Experiment:
             cost = shared.wait_ready(self.ready_timeout)
             shortfall = budget_shortfall(self.config, cost, self.headroom)
             if shortfall is not None:
+                if self.bench_choice is None:
+                    advice = suggest(self.config, cost, self.headroom)
+                else:  # fit_to_machine measured it in this process; its own CPU is busier
+                    advice = (
+                        f"fit_to_machine chose it at {1e3 * self.bench_choice.cost.frame_p99:.2f} ms (p99) measured in "
+                        "the calling process, so the bench process's CPU is busier: free that CPU, run unpinned, "
+                        "or choose a smaller bench"
+                    )
                 raise BenchTooSlowError(
                     f"the {self.config.detector_pixels} x {self.config.detector_pixels} {self.config.fidelity} bench "
-                    f"cannot keep up at {self.fs:g} Hz on this machine: {shortfall}; "
-                    f"{suggest(self.config, cost, self.headroom)}"
+                    f"cannot keep up at {self.fs:g} Hz on this machine: {shortfall}; {advice}"
                 )
         else:
             while int(optics.header[13]) not in (1, 2):
