@@ -2,8 +2,9 @@
 
 Run: python benchmarks/bench_identify.py   (or `make bench`)
 
-Both are timed in the same run on the same series; the ratio is what to read. Aim:
-identification under 2 s on this 2-core machine.
+All are timed in the same run on the same series; the ratios are what to read. Aims on
+a 2-core machine: the PSD fit alone (``refine=False``, adequacy verdict included) under
+2 s, the default identification (time-domain refinement and verdict) under 5 s.
 """
 
 from __future__ import annotations
@@ -18,6 +19,7 @@ import ttlqg as tt
 FS = 1000.0
 N_SAMPLES = 100_000
 TARGET_SECONDS = 2.0
+REFINED_TARGET_SECONDS = 5.0
 
 
 def series_with_ten_vibrations(seed: int = 0) -> np.ndarray:
@@ -48,14 +50,22 @@ def main() -> None:
     data = series_with_ten_vibrations()
     nperseg = tt.welch_window_length(N_SAMPLES)
     welch = best_of(lambda: scipy.signal.welch(data, fs=FS, window="hann", nperseg=nperseg, axis=0), 20)
-    fixed = best_of(lambda: tt.identify(data, FS, n_vibrations=10), 3)
-    auto = best_of(lambda: tt.identify(data, FS, n_vibrations="auto"), 3)
-    found = [len(axis.vibrations) for axis in tt.identify(data, FS, n_vibrations=10).axes]
+    fixed = best_of(lambda: tt.identify(data, FS, n_vibrations=10, refine=False), 3)
+    auto = best_of(lambda: tt.identify(data, FS, n_vibrations="auto", refine=False), 3)
+    refined = best_of(lambda: tt.identify(data, FS, n_vibrations=10), 3)
+    refined_auto = best_of(lambda: tt.identify(data, FS, n_vibrations=10, ar_order="auto"), 1)
+    found = [len(axis.vibrations) for axis in tt.identify(data, FS, n_vibrations=10, refine=False).axes]
     print(f"scipy.signal.welch (2 axes, {N_SAMPLES} samples): {welch * 1e3:8.2f} ms")
-    print(f"identify, n_vibrations=10:   {fixed:8.3f} s  ({fixed / welch:7.0f} x welch), vibrations found {found}")
-    print(f"identify, n_vibrations=auto: {auto:8.3f} s  ({auto / welch:7.0f} x welch)")
+    print(f"identify, PSD fit only, n_vibrations=10:   {fixed:8.3f} s  ({fixed / welch:7.0f} x welch), found {found}")
+    print(f"identify, PSD fit only, n_vibrations=auto: {auto:8.3f} s  ({auto / welch:7.0f} x welch)")
+    print(f"identify, refined (default):               {refined:8.3f} s  ({refined / fixed:5.2f} x the PSD fit)")
+    print(
+        f"identify, refined, ar_order=auto:          {refined_auto:8.3f} s  ({refined_auto / fixed:5.2f} x the PSD fit)"
+    )
     verdict = "meets" if max(fixed, auto) < TARGET_SECONDS else "MISSES"
-    print(f"{verdict} the aim of {TARGET_SECONDS:.0f} s")
+    print(f"PSD fit: {verdict} the aim of {TARGET_SECONDS:.0f} s")
+    verdict = "meets" if refined < REFINED_TARGET_SECONDS else "MISSES"
+    print(f"refined: {verdict} the aim of {REFINED_TARGET_SECONDS:.0f} s")
 
 
 if __name__ == "__main__":

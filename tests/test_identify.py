@@ -65,17 +65,9 @@ def _identifiable(atmosphere, vibrations, noise_sigma) -> bool:
     return True
 
 
-KNOWN_HARD = pytest.param(
-    6,
-    marks=pytest.mark.xfail(
-        strict=True,
-        reason="known limitation: a heavily damped vibration (k = 0.046) at 18.7 Hz, on the atmosphere's corner, "
-        "trades power with the AR fit: sigma 20% low, damping 15% low, its variance 25% low",
-    ),
-)
-
-
-@pytest.mark.parametrize("seed", [0, 1, 2, 3, 4, 5, KNOWN_HARD, 7])
+# Seed 6 (a heavily damped vibration, k = 0.046, on the atmosphere's corner) traded power
+# with the AR in the PSD fit (its variance 25% low); the time-domain refinement settles it.
+@pytest.mark.parametrize("seed", [0, 1, 2, 3, 4, 5, 6, 7])
 def test_synthetic_round_trip(seed):
     disturbance, truth, noise = random_case(seed)
     plant = disturbance.with_delay(1)
@@ -224,7 +216,11 @@ def test_real_data_model_follows_the_psd(path, fs, caplog):
     data = tt.read_telemetry(path)
     with caplog.at_level(logging.INFO):
         model = tt.identify(data, fs)
-    assert _warnings_from_ttlqg(caplog) == []
+    # Whatever the fit could not settle is logged and recorded in the model, never only one of the two;
+    # the atmosphere never collapses on these series.
+    flagged = {f"axis {axis.name}: {flag}" for axis in model.axes for flag in axis.fit.flags}
+    assert set(_warnings_from_ttlqg(caplog)) == flagged
+    assert not any("atmosphere explains nothing" in flag for flag in flagged)
     scatter = np.sqrt(scipy.special.polygamma(1, welch_spectrum(data, fs).averages))
     for axis in model.axes:
         # Within 30% of the Welch scatter of a perfect model (measured: 0.98-1.02 of it).

@@ -31,7 +31,7 @@ from .errors import (
     TtlqgError,
     UnstableClosedLoopError,
 )
-from .identify import identify
+from .identify import ADEQUACY_LIMIT, identify
 from .io import read_telemetry
 from .models import (
     StateSpace,
@@ -43,6 +43,8 @@ from .models import (
     vibration_component,
 )
 from .pol import pseudo_open_loop
+from .prediction import ARPredictor, fit_ar_predictor, heldout_prediction_floor
+from .refine import InnovationFilter, axis_innovation_filter, prediction_errors, refine_axis
 from .riccati import DARE_METHODS, DareSolution, dare_residual, solve_dare
 from .simulate import SimulationResult, integrator_replay_variance, replay, simulate
 from .spectra import (
@@ -104,6 +106,14 @@ __all__ = [
     "empirical_rejection_transfer",
     # identification and telemetry
     "identify",
+    "ADEQUACY_LIMIT",
+    "refine_axis",
+    "prediction_errors",
+    "axis_innovation_filter",
+    "InnovationFilter",
+    "ARPredictor",
+    "fit_ar_predictor",
+    "heldout_prediction_floor",
     "DisturbanceModel",
     "AxisModel",
     "Atmosphere",

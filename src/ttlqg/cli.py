@@ -20,14 +20,14 @@ from rich.console import Console
 from rich.table import Table
 
 from . import __version__
-from .analysis import prediction_floor
 from .controllers import LQG, Integrator, OpenLoop
 from .disturbance import DisturbanceModel
 from .errors import TtlqgError
 from .identify import identify
 from .io import read_telemetry
 from .pol import pseudo_open_loop
-from .simulate import integrator_replay_variance, replay
+from .prediction import fit_ar_predictor
+from .simulate import SimulationResult, integrator_replay_variance, replay
 
 __all__ = ["main", "cli"]
 
@@ -90,8 +90,28 @@ def _model_options(n_vibrations: str = "10") -> list[Callable[..., Any]]:
         click.option(
             "--n-vibrations", default=n_vibrations, show_default=True, help="Vibrations per axis, or 'auto' (BIC)."
         ),
-        click.option("--ar-order", type=int, default=2, show_default=True, help="Order of the atmospheric AR model."),
+        click.option(
+            "--ar-order", default="2", show_default=True, help="Order of the atmospheric AR model, or 'auto' (BIC)."
+        ),
+        click.option(
+            "--refine/--no-refine",
+            default=True,
+            show_default=True,
+            help="Refine the PSD fit by the series' time-domain likelihood.",
+        ),
     ]
+
+
+def _ar_order(value: str) -> int | str:
+    if value == "auto":
+        return value
+    try:
+        order = int(value)
+    except ValueError:
+        raise click.BadParameter(f"--ar-order must be a non-negative integer or 'auto', got {value!r}") from None
+    if order < 0:
+        raise click.BadParameter(f"--ar-order must be a non-negative integer or 'auto', got {value!r}")
+    return order
 
 
 def _apply(options: list[Callable[..., Any]]) -> Callable[..., Any]:
@@ -116,7 +136,8 @@ def identify_command(
     dataset: str | None,
     drop_nonfinite: bool,
     n_vibrations: str,
-    ar_order: int,
+    ar_order: str,
+    refine: bool,
     output: Path | None,
     plot: Path | None,
     units: str,
@@ -124,7 +145,14 @@ def identify_command(
     """Identify a disturbance model from open-loop telemetry FILE."""
     data = read_telemetry(file, dataset=dataset, drop_nonfinite=drop_nonfinite)
     with _stderr.status(f"identifying {data.shape[0]} samples x {data.shape[1]} axes"):
-        model = identify(data, fs, n_vibrations=_vibration_count(n_vibrations), ar_order=ar_order, units=units)
+        model = identify(
+            data,
+            fs,
+            n_vibrations=_vibration_count(n_vibrations),
+            ar_order=_ar_order(ar_order),
+            units=units,
+            refine=refine,
+        )
     _print_model(model)
     if output is not None:
         model.to_json(output)
@@ -150,7 +178,8 @@ def replay_command(
     dataset: str | None,
     drop_nonfinite: bool,
     n_vibrations: str,
-    ar_order: int,
+    ar_order: str,
+    refine: bool,
     delay: int,
     train_fraction: float,
     output: Path | None,
@@ -165,8 +194,10 @@ def replay_command(
             delay,
             train_fraction=train_fraction,
             n_vibrations=_vibration_count(n_vibrations),
-            ar_order=ar_order,
+            ar_order=_ar_order(ar_order),
+            refine=refine,
         )
+    worse = set(result["lqg_worse_than_integrator"])
     table = Table(title=f"{file.name}: replay on the test part, delay {delay}")
     table.add_column("controller")
     for name in result["config"]["axis_names"]:
@@ -175,15 +206,21 @@ def replay_command(
     floor = result["floor"]
     for key in ("openloop", "integrator", "lqg"):
         cells = []
-        for rms, limit in zip(result["rms"][key], floor, strict=True):
-            cells += [f"{rms:.4g}", f"{rms / limit:.3f}"]
+        for name, rms, limit in zip(result["config"]["axis_names"], result["rms"][key], floor, strict=True):
+            mark = " (!)" if key == "lqg" and name in worse else ""
+            cells += [f"{rms:.4g}{mark}", f"{rms / limit:.3f}"]
         table.add_row(key, *cells)
     table.add_row("prediction floor", *[cell for limit in floor for cell in (f"{limit:.4g}", "1")])
     _stdout.print(table)
     _stdout.print(f"integrator gain per axis (tuned on the training part): {result['integrator_gain']}")
+    _stdout.print(
+        "prediction floor: an AR predictor (order by AIC) trained on the training part, scored on the test part"
+    )
     if output is not None:
         output.write_text(json.dumps(result, indent=2) + "\n", encoding="utf-8")
         _stderr.print(f"result written to {output}")
+    for warning in result["warnings"]:
+        _stderr.print(f"warning: {warning}")
     if plot is not None:
         from .plots import plot_rejection
 
@@ -201,8 +238,9 @@ def replay_experiment(
     *,
     train_fraction: float = 0.5,
     n_vibrations: int | str = 10,
-    ar_order: int = 2,
-    floor_order: int = 20,
+    ar_order: int | str = 2,
+    refine: bool = True,
+    floor_order: int | str = "aic",
 ) -> tuple[dict[str, Any], dict[str, Any], DisturbanceModel]:
     """Identify and tune on a training part, then replay every controller on the rest.
 
@@ -218,17 +256,22 @@ def replay_experiment(
         Leading share of the series used to identify the model and tune the integrator.
     n_vibrations : int or "auto", optional
         Passed to :func:`ttlqg.identify`.
-    ar_order : int, optional
+    ar_order : int or "auto", optional
         Passed to :func:`ttlqg.identify`.
-    floor_order : int, optional
-        Order of the d-step predictor that sets the floor.
+    refine : bool, optional
+        Passed to :func:`ttlqg.identify`.
+    floor_order : int or "aic", optional
+        Order of the d-step AR predictor that sets the floor (trained on the training
+        part, scored on the test part); ``"aic"`` (default) chooses it.
 
     Returns
     -------
     result : dict
         JSON-ready: ``rms`` (``openloop``, ``integrator``, ``lqg``: one value per axis),
         ``floor`` (RMS of the d-step prediction error per axis, on the test part),
-        ``ratio_to_floor``, ``integrator_gain``, ``model``, ``config``.
+        ``ratio_to_floor``, ``integrator_gain``, ``training`` (predicted and replayed
+        RMS of the integrator and the LQG on the training part),
+        ``lqg_worse_than_integrator`` (axis names), ``warnings``, ``model``, ``config``.
     runs : dict
         The :class:`~ttlqg.SimulationResult` of each controller on the test part.
     model : DisturbanceModel
@@ -238,20 +281,48 @@ def replay_experiment(
         raise click.BadParameter(f"train_fraction must be in [0.05, 0.95], got {train_fraction}")
     split = round(data.shape[0] * train_fraction)
     train, test = data[:split], data[split:]
-    model = identify(train, fs, n_vibrations=n_vibrations, ar_order=ar_order)
+    model = identify(train, fs, n_vibrations=n_vibrations, ar_order=ar_order, refine=refine)
     plant = model.to_statespace(delay=delay)
-    variances = integrator_replay_variance(train - train.mean(axis=0), INTEGRATOR_GAINS, delay)
+    centred_train = train - train.mean(axis=0)
+    variances = integrator_replay_variance(centred_train, INTEGRATOR_GAINS, delay)
     gains = INTEGRATOR_GAINS[np.argmin(variances, axis=0)]
-    centred = test - train.mean(axis=0)  # the controllers know only the training mean
+    # One continuous run over the whole series (centred by the training mean, all the
+    # controllers know), scored on the test part: the controllers enter it settled, as
+    # the floor's predictor does with its lags in the training part.
+    centred = data - train.mean(axis=0)
     controllers = {"openloop": OpenLoop(data.shape[1]), "integrator": Integrator(gains), "lqg": LQG(plant)}
-    runs = replay(centred, controllers, delay)
-    floor = np.sqrt(prediction_floor(centred, delay, order=floor_order))
+    whole = replay(centred, controllers, delay)
+    runs = {name: _part(run, slice(split, None)) for name, run in whole.items()}
+    predictor = fit_ar_predictor(train, delay, order=floor_order)
+    context = split - predictor.order - delay + 1  # the predictor's lags reach back into the training part
+    floor = np.sqrt(predictor.error_variance(data[context:]))
     rms = {name: runs[name].rms.tolist() for name in controllers}
+    settled = slice(split // 10, split)  # the first tenth of the training part lets the controllers settle
+    training = _training_comparison(plant, controllers, {name: _part(run, settled) for name, run in whole.items()})
+    names = [axis.name for axis in model.axes]
+    worse, warnings = [], []
+    for i, name in enumerate(names):
+        reasons = [
+            how
+            for how in ("predicted", "replayed")
+            if training[how]["lqg"][i] > training[how]["integrator"][i] * (1 + 1e-9)
+        ]
+        if reasons:
+            worse.append(name)
+            warnings.append(
+                f"axis {name}: the LQG is {' and '.join(reasons)} worse than the tuned integrator on the training "
+                "part; the model does not describe this axis well enough (see its adequacy and flags)"
+            )
+    for axis in model.axes:
+        warnings += [f"axis {axis.name}: {flag}" for flag in (axis.fit.flags if axis.fit else ())]
     result = {
         "rms": rms,
         "floor": floor.tolist(),
         "ratio_to_floor": {name: (np.array(values) / floor).tolist() for name, values in rms.items()},
         "integrator_gain": gains.tolist(),
+        "training": training,
+        "lqg_worse_than_integrator": worse,
+        "warnings": warnings,
         "model": model.to_dict(),
         "config": {
             "fs": fs,
@@ -261,13 +332,37 @@ def replay_experiment(
             "n_test": int(test.shape[0]),
             "n_vibrations": n_vibrations,
             "ar_order": ar_order,
-            "floor_order": floor_order,
+            "refine": refine,
+            "floor_order": predictor.order,
+            "floor": "AR predictor (order by AIC unless given) trained on the training part, scored on the test part",
             "floor_units": "rms",
-            "axis_names": [axis.name for axis in model.axes],
+            "axis_names": names,
             "software_version": __version__,
         },
     }
     return result, runs, model
+
+
+def _part(run: SimulationResult, part: slice) -> SimulationResult:
+    """The samples ``part`` of a run."""
+    noiseless = None if run.noiseless_residuals is None else run.noiseless_residuals[part]
+    return SimulationResult(run.name, run.residuals[part], run.commands[part], noiseless)
+
+
+def _training_comparison(
+    plant: Any, controllers: dict[str, Any], runs: dict[str, SimulationResult]
+) -> dict[str, dict[str, list[float]]]:
+    """RMS of the integrator and the LQG on the training part: predicted by the model and replayed."""
+    from .analysis import predicted_variance
+    from .errors import UnstableClosedLoopError
+
+    predicted = {}
+    for name in ("integrator", "lqg"):
+        try:
+            predicted[name] = np.sqrt(predicted_variance(plant, controllers[name])).tolist()
+        except UnstableClosedLoopError:
+            predicted[name] = [float("inf")] * plant.n_outputs
+    return {"predicted": predicted, "replayed": {name: runs[name].rms.tolist() for name in ("integrator", "lqg")}}
 
 
 @cli.command("pol")
@@ -582,7 +677,31 @@ def _print_model(model: DisturbanceModel) -> None:
                 f"  atmosphere AR({len(a.coefficients)}): a = [{coefficients}], sigma {_pm(a.sigma, a.sigma_stderr)}"
             )
         if axis.fit is not None:
-            _stdout.print(f"  fit: log-PSD rms {axis.fit.log_psd_rms:.3f} over {axis.fit.n_bins} bins")
+            how = "refined by the time-domain likelihood" if axis.fit.refined else "PSD fit only"
+            _stdout.print(f"  fit: log-PSD rms {axis.fit.log_psd_rms:.3f} over {axis.fit.n_bins} bins ({how})")
+            _print_adequacy(axis)
+            for flag in axis.fit.flags:
+                _stdout.print(f"  flag: {flag}")
+
+
+def _print_adequacy(axis: Any) -> None:
+    """The adequacy verdict in words: near 1 fine, above the limit what to try."""
+    from .identify import ADEQUACY_LIMIT
+
+    if not axis.fit.adequacy:
+        _stdout.print("  adequacy: not computed (series too short for a held-back tail)")
+        return
+    ratios = ", ".join(f"d={d}: {ratio:.3f}" for d, ratio in sorted(axis.fit.adequacy.items()))
+    _stdout.print(f"  adequacy (model / AR predictor, prediction error on held-back data): {ratios}")
+    worst = max(axis.fit.adequacy.values())
+    if worst > ADEQUACY_LIMIT:
+        _stdout.print(
+            f"  the model predicts {worst:.3g}x worse than a data-driven predictor: it leaves performance on the "
+            "table. Try --ar-order auto, --n-vibrations auto, a longer series, or check the flags below "
+            "(a predictor coupled across axes can exploit tip-tilt correlations this model does not have)."
+        )
+    else:
+        _stdout.print(f"  the model predicts within {ADEQUACY_LIMIT:.2f}x of a data-driven predictor: adequate")
 
 
 def _pm(value: float, error: float | None) -> str:
@@ -608,7 +727,8 @@ def demo_command(
     out: Path,
     quick: bool,
     n_vibrations: str,
-    ar_order: int,
+    ar_order: str,
+    refine: bool,
     seed: int,
     closed_loop_seconds: float | None,
     scheduling: str,
@@ -622,7 +742,8 @@ def demo_command(
 
     options: dict[str, Any] = dict(
         n_vibrations=_vibration_count(n_vibrations),
-        ar_order=ar_order,
+        ar_order=_ar_order(ar_order),
+        refine=refine,
         seed=seed,
         scheduling=scheduling,
         pin_cpus=pin_cpus,

@@ -88,8 +88,10 @@ class DemoSettings:
     n_vibrations : int or "auto"
         Vibrations per axis for :func:`ttlqg.identify` (the paper fixed them to match the
         injected model; ``"auto"`` chooses by BIC).
-    ar_order : int
+    ar_order : int or "auto"
         Order of the atmosphere's AR model.
+    refine : bool
+        Refine the identification by the time-domain likelihood (:func:`ttlqg.identify`).
     seed : int
         Seed of the injected disturbance (acquisition ``seed``, closed loop ``seed + 1``).
     scheduling : {"sleep-spin", "spin"}
@@ -113,7 +115,8 @@ class DemoSettings:
     delay_seconds: float = 5.0
     settle_seconds: float = 1.0
     n_vibrations: int | str = "auto"
-    ar_order: int = 2
+    ar_order: int | str = 2
+    refine: bool = True
     seed: int = 1
     scheduling: str = "sleep-spin"
     pin_cpus: bool = False
@@ -145,6 +148,7 @@ class DemoSettings:
             "settle_seconds": self.settle_seconds,
             "n_vibrations": self.n_vibrations,
             "ar_order": self.ar_order,
+            "refine": self.refine,
             "seed": self.seed,
             "scheduling": self.scheduling,
             "pin_cpus": self.pin_cpus,
@@ -447,7 +451,7 @@ def run_demo(
     )
     open_loop = _completed(acquisition.run(OpenLoop(2), output=folder / "openloop_acquisition.h5"), "acquisition")
     data = open_loop.residuals - open_loop.residuals.mean(axis=0)
-    model = identify(data, fs, n_vibrations=settings.n_vibrations, ar_order=settings.ar_order)
+    model = identify(data, fs, n_vibrations=settings.n_vibrations, ar_order=settings.ar_order, refine=settings.refine)
     model = replace(model, units="rad rms")
     (folder / "model.json").write_text(model.to_json() + "\n", encoding="utf-8")
     lap("acquisition and identification")

@@ -117,11 +117,33 @@ class FitQuality:
         ``2 K sum(ln S + P / S)`` over the fitted bins (for comparing models).
     n_bins : int
         Number of bins used.
+    flags : tuple of str
+        What the fit could not settle, in words: a parameter left on a bound or at the
+        optimiser's floor, a component that explains nothing. Empty for a clean fit;
+        each flag was also logged as a WARNING.
+    refined : bool
+        True when the time-domain refinement (:mod:`ttlqg.refine`) set the parameters.
+    log_likelihood : float or None
+        Gaussian log-likelihood of the series under the axis model (nats), when refined.
+    adequacy : dict of int to float
+        Per loop delay ``d`` (frames): the model's ``d``-step Kalman prediction error
+        variance on a held-back tail of the series divided by that of a data-driven AR
+        predictor trained on the rest (:func:`ttlqg.fit_ar_predictor`). Near 1: the
+        model predicts as well as any linear predictor; above 1.05 it leaves
+        performance on the table. Empty when not computed.
     """
 
     log_psd_rms: float
     whittle_deviance: float
     n_bins: int
+    flags: tuple[str, ...] = ()
+    refined: bool = False
+    log_likelihood: float | None = None
+    adequacy: dict[int, float] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "flags", tuple(str(flag) for flag in self.flags))
+        object.__setattr__(self, "adequacy", {int(d): float(r) for d, r in dict(self.adequacy).items()})
 
 
 @dataclass(frozen=True)
@@ -379,7 +401,7 @@ def _axis_to_dict(axis: AxisModel) -> dict[str, Any]:
         "vibrations": [vars(v).copy() for v in axis.vibrations],
         "noise_sigma": axis.noise_sigma,
         "noise_sigma_stderr": axis.noise_sigma_stderr,
-        "fit": None if axis.fit is None else vars(axis.fit).copy(),
+        "fit": None if axis.fit is None else {**vars(axis.fit), "flags": list(axis.fit.flags)},
     }
 
 

@@ -33,9 +33,11 @@ likelihood of the whole-axis model.
 from __future__ import annotations
 
 import logging
+import os
 import warnings
 from collections.abc import Callable
-from dataclasses import dataclass
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, replace
 
 import lmfit
 import numpy as np
@@ -50,11 +52,15 @@ from . import _validation as check
 from .disturbance import AXIS_NAMES, Atmosphere, AxisModel, DisturbanceModel, FitQuality, Vibration
 from .errors import ParameterError, ShapeError
 from .models import vibration_coefficients
+from .prediction import fit_ar_predictors
+from .refine import MAX_DAMPING, RefinedAxis, axis_innovation_filter, refine_atmosphere, refine_axis
 from .spectra import ar_psd, vibration_psd, welch_psd, welch_window_length
 
 __all__ = [
     "identify",
     "MIN_SAMPLES",
+    "MAX_AUTO_AR_ORDER",
+    "ADEQUACY_LIMIT",
     "WelchSpectrum",
     "welch_spectrum",
     "expected_welch_vibration",
@@ -269,19 +275,38 @@ def expected_welch_psd(model: DisturbanceModel, spectrum: WelchSpectrum) -> NDAr
     return np.stack(columns, axis=1)
 
 
+MAX_AUTO_AR_ORDER = 6
+"""Largest atmosphere order ``ar_order="auto"`` tries."""
+
+ADEQUACY_LIMIT = 1.05
+"""Adequacy ratio above which a model is said to leave performance on the table."""
+
+
 def identify(
     data: ArrayLike,
     fs: float,
     n_vibrations: int | str = 10,
-    ar_order: int = 2,
+    ar_order: int | str = 2,
     *,
     band: tuple[float, float] | None = None,
     noise_edge: float | None = None,
     max_vibrations: int = 10,
     units: str = "units",
     axis_names: tuple[str, ...] | None = None,
+    refine: bool = True,
+    refine_delay: int = 1,
+    adequacy_delays: tuple[int, ...] = (1, 2),
+    holdout: float = 0.2,
+    max_ar_order: int = MAX_AUTO_AR_ORDER,
 ) -> DisturbanceModel:
     """Identify a disturbance model from open-loop telemetry.
+
+    The PSD fit of the module docstring gives a first model; the time-domain
+    refinement (:mod:`ttlqg.refine`) then maximises the series' Gaussian likelihood
+    under it. The adequacy verdict (``model.axes[i].fit.adequacy``) is computed
+    with a model identified without the last ``holdout`` of the series, scored on that
+    tail against a data-driven AR predictor trained on the rest; the returned model
+    is then refined once more on the whole series.
 
     Parameters
     ----------
@@ -293,11 +318,15 @@ def identify(
     n_vibrations : int or "auto", optional
         Vibrations per axis (the paper's fixed count, default 10; fewer if fewer
         peaks stand out), or ``"auto"`` to choose by BIC up to ``max_vibrations``.
-    ar_order : int, optional
-        Order of the atmospheric AR model (0 for none). Default 2.
+    ar_order : int or "auto", optional
+        Order of the atmospheric AR model (0 for none), or ``"auto"``: the order up
+        to ``max_ar_order`` with the lowest BIC of the time-domain likelihood.
+        Default 2.
     band : (float, float), optional
         Frequency range (Hz) searched for peaks and used for the power law; default
-        ``(fs/120, fs/3)``.
+        ``(fs/120, 0.49 fs)``: the paper stops at ``fs/3``, but lines inside the noise
+        band are real too (left out, the noise level absorbs them and the model
+        predicts several times worse than the data allow).
     noise_edge : float, optional
         Left edge (Hz) of the band the measurement noise is measured in; default ``fs/3``.
     max_vibrations : int, optional
@@ -306,15 +335,33 @@ def identify(
         Measurement units, recorded in the model.
     axis_names : tuple of str, optional
         Axis names; default ``("tip", "tilt")`` for two axes.
+    refine : bool, optional
+        Refine the PSD fit in the time domain (default True).
+    refine_delay : int, optional
+        1 (default): maximum likelihood; ``d > 1``: minimise the ``d``-step
+        prediction error instead (for a loop with that delay).
+    adequacy_delays : tuple of int, optional
+        Delays (frames) the adequacy verdict is computed for; empty to skip it.
+    holdout : float, optional
+        Share of the series, at its end, held back for the verdict. Default 0.2.
+    max_ar_order : int, optional
+        Largest order ``ar_order="auto"`` considers. Default :data:`MAX_AUTO_AR_ORDER`.
 
     Returns
     -------
     DisturbanceModel
-        Fitted values, standard errors, determinacy flags and goodness of fit.
+        Fitted values, standard errors, flags, adequacy and goodness of fit.
     """
     fs = check.positive(fs, "fs")
     series = check.as_series(data, "data", min_length=MIN_SAMPLES)
-    ar_order = check.frame_count(ar_order, "ar_order")
+    automatic_order = isinstance(ar_order, str)
+    if automatic_order:
+        if ar_order != "auto":
+            raise ParameterError(f"ar_order must be a non-negative integer or 'auto', got {ar_order!r}")
+        max_ar_order = check.frame_count(max_ar_order, "max_ar_order", minimum=1)
+        order = 2
+    else:
+        order = check.frame_count(ar_order, "ar_order")
     max_vibrations = check.frame_count(max_vibrations, "max_vibrations")
     if isinstance(n_vibrations, str):
         if n_vibrations != "auto":
@@ -322,32 +369,232 @@ def identify(
         automatic, count = True, max_vibrations
     else:
         automatic, count = False, check.frame_count(n_vibrations, "n_vibrations")
-    low, high = (fs / 120, fs / 3) if band is None else (float(band[0]), float(band[1]))
+    low, high = (fs / 120, 0.49 * fs) if band is None else (float(band[0]), float(band[1]))
     if not 0 < low < high <= fs / 2:
         raise ParameterError(f"band must satisfy 0 < low < high <= fs/2 = {fs / 2:g} Hz, got {(low, high)}")
     edge = fs / 3 if noise_edge is None else check.positive(noise_edge, "noise_edge")
     if edge >= fs / 2:
         raise ParameterError(f"noise_edge must be below fs/2 = {fs / 2:g} Hz, got {edge:g}")
-    spectrum = welch_spectrum(series, fs)
-    n_axes = series.shape[1]
+    refine_delay = check.frame_count(refine_delay, "refine_delay", minimum=1)
+    delays = tuple(check.frame_count(d, "adequacy_delays", minimum=1) for d in adequacy_delays)
+    holdout = check.real_scalar(holdout, "holdout")
+    if not 0.0 <= holdout <= 0.5:
+        raise ParameterError(f"holdout must be in [0, 0.5], got {holdout:g}")
+    n_samples, n_axes = series.shape
     names = axis_names or (AXIS_NAMES if n_axes == 2 else tuple(f"axis{i}" for i in range(n_axes)))
     if len(names) != n_axes:
         raise ShapeError(f"axis_names must have {n_axes} entries, got {len(names)}")
-    axes = tuple(
-        _identify_axis(spectrum, spectrum.psd[:, i], (low, high), edge, ar_order, count, automatic, names[i])
-        for i in range(n_axes)
-    )
+    split = n_samples - round(holdout * n_samples)
+    if delays and (split < MIN_SAMPLES or n_samples - split < 64):
+        logger.info("series too short for a held-back tail (%d samples): no adequacy verdict", n_samples)
+        delays, split = (), n_samples
+    if not delays:
+        split = n_samples
+
+    def psd_fit(part: NDArray) -> tuple[WelchSpectrum, list[AxisModel]]:
+        spectrum = welch_spectrum(part, fs)
+        axes = [
+            _identify_axis(spectrum, spectrum.psd[:, i], (low, high), edge, order, count, automatic, names[i])
+            for i in range(n_axes)
+        ]
+        return spectrum, axes
+
+    head = series[:split]
+    _, axes = psd_fit(head)
+    at_bounds: list[tuple[str, ...]] = [() for _ in range(n_axes)]
+    likelihoods: list[float | None] = [None] * n_axes
+    if refine:
+        if automatic_order:
+            axes = [_choose_ar_order(axis, head[:, i], fs, max_ar_order) for i, axis in enumerate(axes)]
+        refined = _refine_axes(axes, head, fs, refine_delay, multi_start=True)
+        axes = [r.axis for r in refined]
+    adequacy: list[dict[int, float]] = [{} for _ in range(n_axes)]
+    if delays:
+        adequacy = _adequacy(axes, series, split, fs, delays)
+        if refine:  # the same model, now refined on everything (a few steps from the head's optimum)
+            refined = _refine_axes(axes, series, fs, refine_delay, multi_start=False, max_iterations=2)
+            axes = [r.axis for r in refined]
+        else:
+            _, axes = psd_fit(series)
+    if refine:
+        at_bounds = [r.at_bounds for r in refined]
+        likelihoods = [r.log_likelihood for r in refined]
+    spectrum = welch_spectrum(series, fs)
+    final = []
+    for i, axis in enumerate(axes):
+        flags = _flags(axis, spectrum, spectrum.psd[:, i], at_bounds[i], adequacy[i])
+        for flag in flags:
+            logger.warning("axis %s: %s", axis.name, flag)
+        final.append(
+            replace(axis, fit=_quality(axis, spectrum, spectrum.psd[:, i], flags, refine, likelihoods[i], adequacy[i]))
+        )
     config = {
         "n_vibrations": n_vibrations,
         "max_vibrations": max_vibrations,
         "ar_order": ar_order,
+        "ar_orders": [0 if a.atmosphere is None else len(a.atmosphere.coefficients) for a in final],
         "band": [low, high],
         "noise_edge": edge,
-        "n_samples": int(series.shape[0]),
+        "n_samples": int(n_samples),
         "nperseg": spectrum.nperseg,
         "welch_averages": spectrum.averages,
+        "refine": bool(refine),
+        "refine_delay": refine_delay,
+        "adequacy_delays": list(delays),
+        "holdout": holdout if delays else 0.0,
     }
-    return DisturbanceModel(axes=axes, fs=fs, units=units, config=config)
+    return DisturbanceModel(axes=tuple(final), fs=fs, units=units, config=config)
+
+
+def _refine_axes(
+    axes: list[AxisModel], series: NDArray, fs: float, delay: int, *, multi_start: bool, max_iterations: int = 30
+) -> list[RefinedAxis]:
+    """:func:`ttlqg.refine.refine_axis` on every axis, the axes in parallel threads.
+
+    The filter passes (scipy's ``sosfilt``, LAPACK) release the GIL, so two axes take
+    about the time of one on two cores.
+    """
+
+    def one(index: int) -> RefinedAxis:
+        return refine_axis(
+            axes[index], series[:, index], fs, delay=delay, multi_start=multi_start, max_iterations=max_iterations
+        )
+
+    workers = min(len(axes), os.cpu_count() or 1)
+    if workers <= 1:
+        return [one(i) for i in range(len(axes))]
+    with ThreadPoolExecutor(max_workers=workers) as pool:
+        return list(pool.map(one, range(len(axes))))
+
+
+def _choose_ar_order(axis: AxisModel, series: NDArray, fs: float, max_order: int) -> AxisModel:
+    """The atmosphere order with the lowest BIC of the time-domain likelihood, vibrations held.
+
+    Every order from 0 to ``max_order`` starts from the PSD fit's noise and from a
+    Yule-Walker fit of the order to the series itself, and is refined over the
+    atmosphere and the noise alone (:func:`ttlqg.refine.refine_atmosphere`).
+    """
+    y = series - series.mean()
+    results = []
+    for order in range(0, max_order + 1):
+        candidate = replace(axis, atmosphere=None if order == 0 else _yule_walker_atmosphere(y, order))
+        fitted = refine_atmosphere(candidate, y, fs)
+        parameters = (order + 1 if order else 0) + 3 * len(axis.vibrations) + 1
+        # Per-sample likelihoods on a common count: each fit leaves out its own burn-in.
+        bic = y.size * np.log(fitted.prediction_error_variance) + parameters * np.log(y.size)
+        results.append((bic, order, fitted.axis))
+    bic, order, chosen = min(results, key=lambda item: item[0])
+    logger.info("axis %s: BIC chose an AR(%d) atmosphere", axis.name, order)
+    return chosen
+
+
+def _yule_walker_atmosphere(y: NDArray, order: int) -> Atmosphere:
+    """AR(order) of the series itself by Yule-Walker (Levinson-Durbin), as a starting point."""
+    n = y.size
+    spectrum = np.fft.rfft(y, 2 * n)
+    autocovariance = np.fft.irfft(np.abs(spectrum) ** 2)[: order + 1] / n
+    reflection = _levinson_reflection(autocovariance, order)
+    coefficients = _reflection_to_ar(reflection)
+    variance = autocovariance[0] * np.prod(1 - reflection**2)
+    return Atmosphere(tuple(float(c) for c in coefficients), float(np.sqrt(max(variance, 1e-300))))
+
+
+def _adequacy(
+    axes: list[AxisModel], series: NDArray, split: int, fs: float, delays: tuple[int, ...]
+) -> list[dict[int, float]]:
+    """Per axis and delay: the model's d-step error on the tail over the AR predictor's (trained on the head)."""
+    head = series[:split]
+    centred = series - head.mean(axis=0)
+    verdict: list[dict[int, float]] = [{} for _ in axes]
+    horizon = max(delays)
+    filters = [axis_innovation_filter(axis, fs, max_delay=horizon) for axis in axes]
+    for d, predictor in zip(delays, fit_ar_predictors(head, delays), strict=True):
+        context = split - predictor.order - d + 1
+        reference = predictor.error_variance(series[context:])
+        for i, innovation in enumerate(filters):
+            model_error = np.mean(innovation.errors(centred[:, i], d)[split:] ** 2)
+            verdict[i][d] = float(model_error / reference[i]) if reference[i] > 0 else float("inf")
+    return verdict
+
+
+def _flags(
+    axis: AxisModel,
+    spectrum: WelchSpectrum,
+    psd: NDArray,
+    at_bounds: tuple[str, ...],
+    adequacy: dict[int, float],
+) -> tuple[str, ...]:
+    """What the final model of an axis could not settle, in words."""
+    flags = []
+    total = _axis_psd(axis, spectrum)
+    if axis.atmosphere is not None:
+        own = ar_psd(axis.atmosphere.coefficients, axis.atmosphere.sigma, spectrum.freqs, spectrum.fs)
+        if np.max(own / total) < 1e-3:
+            flags.append(
+                f"the atmosphere explains nothing (sigma {axis.atmosphere.sigma:.3g} at the optimiser's floor): "
+                "its low frequencies are carried by the other components"
+            )
+    for name in at_bounds:
+        if name.endswith("damping") and "vibration" in name:
+            continue  # reported below with the vibration's own words
+        if name == "noise sigma":
+            flags.append("noise sigma at its lower bound: the series looks noiseless to the model")
+        else:
+            flags.append(f"{name} ended on its bound")
+    for v in axis.vibrations:
+        if v.damping >= 0.99 * MAX_DAMPING:
+            flags.append(
+                f"vibration at {v.frequency:.4g} Hz has damping at its upper bound {MAX_DAMPING:g}: "
+                "a broad hump stands in for something the model has no component for"
+            )
+    worst = max(adequacy.items(), key=lambda item: item[1], default=None)
+    if worst is not None and worst[1] > ADEQUACY_LIMIT:
+        flags.append(
+            f"the model predicts {worst[1]:.3g}x worse than a data-driven AR predictor at delay {worst[0]} "
+            "(on held-back data): it leaves performance on the table; try ar_order='auto' or "
+            "n_vibrations='auto' (a predictor coupled across the axes may also exploit tip-tilt correlations)"
+        )
+    # The lowest eight bins, where an atmosphere holds its power and a collapsed one shows.
+    ratio = float(np.median(psd[:8] / total[:8]))
+    if ratio > 2.0 or ratio < 0.5:
+        flags.append(
+            f"the model's PSD at the lowest frequencies (below {spectrum.freqs[min(7, psd.size - 1)]:.3g} Hz) is "
+            f"{1 / ratio:.3g}x the data's Welch estimate"
+        )
+    return tuple(flags)
+
+
+def _axis_psd(axis: AxisModel, spectrum: WelchSpectrum) -> NDArray:
+    """Expected Welch estimate of one axis model on the spectrum's grid."""
+    total = np.full_like(spectrum.freqs, 2.0 * axis.noise_sigma**2 / spectrum.fs)
+    if axis.atmosphere is not None:
+        total += ar_psd(axis.atmosphere.coefficients, axis.atmosphere.sigma, spectrum.freqs, spectrum.fs)
+    for v in axis.vibrations:
+        total += expected_welch_vibration(v.frequency, v.damping, v.sigma, spectrum)
+    return total
+
+
+def _quality(
+    axis: AxisModel,
+    spectrum: WelchSpectrum,
+    psd: NDArray,
+    flags: tuple[str, ...],
+    refined: bool,
+    log_likelihood: float | None,
+    adequacy: dict[int, float],
+) -> FitQuality:
+    usable = np.arange(spectrum.freqs.size - 1)
+    total = _axis_psd(axis, spectrum)
+    residual = np.log(psd[usable]) - np.log(total[usable]) - spectrum.log_bias
+    return FitQuality(
+        log_psd_rms=float(np.sqrt(np.mean(residual**2))),
+        whittle_deviance=float(_whittle(spectrum, psd, total, usable)),
+        n_bins=int(usable.size),
+        flags=flags,
+        refined=refined,
+        log_likelihood=log_likelihood,
+        adequacy=adequacy,
+    )
 
 
 # --------------------------------------------------------------------------- per axis
@@ -557,9 +804,17 @@ def _initial_reflection(spectrum: WelchSpectrum, psd: NDArray, noise: float, ord
     df = spectrum.bin_width
     lags = np.arange(order + 1)
     autocovariance = (excess[:, None] * np.cos(2 * np.pi * np.outer(f, lags) / spectrum.fs)).sum(axis=0) * df
-    if autocovariance[0] <= 0:
-        return np.zeros(order)
+    return _levinson_reflection(autocovariance, order)
+
+
+def _levinson_reflection(autocovariance: NDArray, order: int) -> NDArray:
+    """Reflection coefficients of the Yule-Walker AR(order) of an autocovariance (Levinson-Durbin).
+
+    Kept inside ``[-0.999, 0.999]``; zeros for a non-positive ``autocovariance[0]``.
+    """
     reflection = np.zeros(order)
+    if autocovariance[0] <= 0:
+        return reflection
     a = np.zeros(0)
     error = autocovariance[0]
     for m in range(1, order + 1):
@@ -569,6 +824,27 @@ def _initial_reflection(spectrum: WelchSpectrum, psd: NDArray, noise: float, ord
         a = np.concatenate([a - kappa * a[::-1], [kappa]])
         error *= 1 - kappa**2
     return reflection
+
+
+def _initial_sigma(excess: NDArray, psd: NDArray, level: NDArray) -> float:
+    """Starting sigma of the atmosphere from the bins it dominates.
+
+    A median over every bin of the excess over the noise fails where the noise band's
+    level exceeds the PSD over most of the band (a mid-band minimum, a steep spectrum
+    on a linear grid): the median is zero and a fit started there never leaves the
+    floor. So the start is the median ratio over the bins where the excess holds at
+    least half the PSD; failing those, over the lowest tenth of the bins; failing
+    that (no excess anywhere), a thousandth of the PSD's lowest-bin level, small but
+    far enough from zero for the fit to move.
+    """
+    ratio = excess / level
+    dominant = ratio[excess >= 0.5 * psd]
+    if dominant.size >= 3:
+        return float(np.sqrt(np.median(dominant)))
+    lowest = ratio[: max(3, ratio.size // 10)]
+    if np.median(lowest) > 0:
+        return float(np.sqrt(np.median(lowest)))
+    return float(np.sqrt(1e-3 * psd[0] / level[0]))
 
 
 def _fit_atmosphere(
@@ -589,8 +865,7 @@ def _fit_atmosphere(
         reflection = _initial_reflection(spectrum, psd, noise, order, bins)
         a = _reflection_to_ar(reflection)
         level = ar_psd(a, 1.0, f, spectrum.fs)
-        excess = np.clip(psd[bins] - noise - fixed[bins], 0.0, None)
-        sigma0 = float(np.sqrt(max(np.median(excess / level), 1e-30)))
+        sigma0 = _initial_sigma(psd[bins] - noise - fixed[bins], psd[bins], level)
     else:
         reflection, sigma0 = previous.reflection, previous.sigma
     params = lmfit.Parameters()

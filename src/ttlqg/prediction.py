@@ -1,0 +1,209 @@
+r"""Data-driven linear prediction: the AR predictor that sets what any linear controller can reach.
+
+With ``y_k = ol_k + u_{k-d}``, a controller that chooses ``u_k`` from the past can at
+best cancel a prediction of :math:`ol_{k+d}`; the error of the best linear predictor is
+the floor of every linear controller with ``d`` frames of delay. It is estimated here
+by a direct ``d``-step vector autoregression, coupled across the axes,
+
+.. math::
+
+    \hat{ol}_{k+d} = \sum_{j=0}^{p-1} \Theta_j^T\, ol_{k-j},
+
+fitted by least squares on a **training** series and scored on another (a predictor
+scored on its own training data is optimistic by about ``p m / N``). The order ``p``
+is chosen by Akaike's criterion on the training residuals,
+:math:`N \ln\det\hat\Sigma_p + 2 p m^2`, over ``1 .. max_order``; all orders come
+from one Gram matrix, lags ordered so that order ``p`` uses its leading block.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from . import _validation as check
+from .errors import ParameterError, ShapeError
+
+__all__ = ["ARPredictor", "fit_ar_predictor", "fit_ar_predictors", "heldout_prediction_floor", "MAX_AR_ORDER"]
+
+MAX_AR_ORDER = 64
+"""Default cap on the predictor's order (lags per axis)."""
+
+
+@dataclass(frozen=True)
+class ARPredictor:
+    """A ``delay``-step linear predictor of a multi-axis series.
+
+    Attributes
+    ----------
+    coefficients : ndarray, shape (order * n_axes, n_axes)
+        Rows ordered lag-major: lag 0 of every axis, then lag 1, ...
+    mean : ndarray, shape (n_axes,)
+        Training mean, removed before predicting.
+    order : int
+        Lags per axis.
+    delay : int
+        Prediction horizon in frames.
+    training_variance : ndarray, shape (n_axes,)
+        Mean square error on the training series, units squared.
+    """
+
+    coefficients: NDArray
+    mean: NDArray
+    order: int
+    delay: int
+    training_variance: NDArray
+
+    @property
+    def n_axes(self) -> int:
+        """Number of axes."""
+        return int(self.mean.size)
+
+    def errors(self, series: ArrayLike) -> NDArray:
+        """Prediction errors on a series: row ``i`` is sample ``order - 1 + delay + i``.
+
+        Parameters
+        ----------
+        series : array_like, shape (n_samples, n_axes)
+            In the training units.
+
+        Returns
+        -------
+        ndarray, shape (n_samples - order - delay + 1, n_axes)
+        """
+        data = check.as_series(series, "series", min_length=self.order + self.delay)
+        if data.shape[1] != self.n_axes:
+            raise ShapeError(f"series must have {self.n_axes} column(s), got {data.shape[1]}")
+        lagged, target = _regression(data - self.mean, self.order, self.delay)
+        return target - lagged @ self.coefficients
+
+    def error_variance(self, series: ArrayLike) -> NDArray:
+        """Mean square prediction error on ``series`` per axis, units squared."""
+        return np.mean(self.errors(series) ** 2, axis=0)
+
+
+def _regression(data: NDArray, order: int, delay: int) -> tuple[NDArray, NDArray]:
+    """Lagged regressors (lag-major columns) and ``delay``-ahead targets."""
+    n_rows = data.shape[0] - order - delay + 1
+    lagged = np.hstack([data[order - 1 - lag : order - 1 - lag + n_rows] for lag in range(order)])
+    return lagged, data[order - 1 + delay : order - 1 + delay + n_rows]
+
+
+def fit_ar_predictor(
+    train: ArrayLike, delay: int, *, order: int | str = "aic", max_order: int = MAX_AR_ORDER
+) -> ARPredictor:
+    """Fit a ``delay``-step AR predictor (module docstring).
+
+    Parameters
+    ----------
+    train : array_like, shape (n_samples,) or (n_samples, n_axes)
+        Training series, in units.
+    delay : int
+        Prediction horizon ``d >= 1`` in frames.
+    order : int or "aic", optional
+        Lags per axis, or ``"aic"`` (default) to choose by Akaike's criterion.
+    max_order : int, optional
+        Largest order ``"aic"`` considers (also capped so that every order has ten
+        training rows per coefficient). Default :data:`MAX_AR_ORDER`.
+
+    Returns
+    -------
+    ARPredictor
+    """
+    return fit_ar_predictors(train, (delay,), order=order, max_order=max_order)[0]
+
+
+def fit_ar_predictors(
+    train: ArrayLike, delays: tuple[int, ...], *, order: int | str = "aic", max_order: int = MAX_AR_ORDER
+) -> list[ARPredictor]:
+    """:func:`fit_ar_predictor` for several delays, sharing one Gram matrix.
+
+    The rows are those the longest delay can use, so every delay is fitted on the
+    same samples.
+
+    Parameters
+    ----------
+    train : array_like, shape (n_samples,) or (n_samples, n_axes)
+        Training series, in units.
+    delays : tuple of int
+        Prediction horizons in frames.
+    order, max_order
+        As for :func:`fit_ar_predictor`.
+
+    Returns
+    -------
+    list of ARPredictor
+        One per delay, in order.
+    """
+    horizons = [check.frame_count(d, "delay", minimum=1) for d in delays]
+    if not horizons:
+        raise ParameterError("delays must hold at least one delay, got none")
+    longest = max(horizons)
+    data = check.as_series(train, "train", min_length=2)
+    n_samples, n_axes = data.shape
+    if isinstance(order, str):
+        if order != "aic":
+            raise ParameterError(f"order must be a positive integer or 'aic', got {order!r}")
+        cap = check.frame_count(max_order, "max_order", minimum=1)
+        orders = range(1, max(1, min(cap, (n_samples - longest) // (10 * n_axes + 1))) + 1)
+    else:
+        fixed = check.frame_count(order, "order", minimum=1)
+        orders = range(fixed, fixed + 1)
+    largest = orders[-1]
+    n_rows = n_samples - largest - longest + 1
+    if n_rows < 10 * largest * n_axes:
+        raise ShapeError(
+            f"train must have at least {10 * largest * n_axes + largest + longest - 1} samples for "
+            f"order={largest}, delay={longest}, got {n_samples}"
+        )
+    mean = data.mean(axis=0)
+    centred = data - mean
+    lagged = np.hstack([centred[largest - 1 - lag : largest - 1 - lag + n_rows] for lag in range(largest)])
+    gram = lagged.T @ lagged
+    predictors = []
+    for d in horizons:
+        target = centred[largest - 1 + d : largest - 1 + d + n_rows]
+        cross = lagged.T @ target
+        energy = target.T @ target
+        best = None
+        for p in orders:
+            k = p * n_axes
+            try:
+                coefficients = np.linalg.solve(gram[:k, :k], cross[:k])
+            except np.linalg.LinAlgError:
+                coefficients = np.linalg.lstsq(gram[:k, :k], cross[:k], rcond=None)[0]
+            # Residual covariance from the Gram blocks: E^T E = T^T T - C^T X^T T (normal equations).
+            residual = (energy - cross[:k].T @ coefficients) / n_rows
+            sign, logdet = np.linalg.slogdet(0.5 * (residual + residual.T))
+            score = n_rows * logdet + 2 * p * n_axes**2 if sign > 0 else np.inf
+            if best is None or score < best[0]:
+                best = (score, p, coefficients, np.diag(residual).copy())
+        assert best is not None
+        _, p, coefficients, variance = best
+        predictors.append(ARPredictor(coefficients, mean, int(p), d, variance))
+    return predictors
+
+
+def heldout_prediction_floor(
+    train: ArrayLike, test: ArrayLike, delay: int, *, order: int | str = "aic", max_order: int = MAX_AR_ORDER
+) -> NDArray:
+    """Mean square error of the AR predictor trained on ``train`` and scored on ``test``.
+
+    Parameters
+    ----------
+    train, test : array_like, shape (n_samples, n_axes)
+        Consecutive parts of one open-loop series (same units and axes).
+    delay : int
+        Loop delay in frames.
+    order, max_order
+        As for :func:`fit_ar_predictor`.
+
+    Returns
+    -------
+    ndarray, shape (n_axes,)
+        Units squared.
+    """
+    predictor = fit_ar_predictor(train, delay, order=order, max_order=max_order)
+    return predictor.error_variance(test)

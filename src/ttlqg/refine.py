@@ -1,0 +1,745 @@
+r"""Time-domain refinement of a disturbance model by its prediction error.
+
+What an LQG's residual depends on is how well its model predicts the next frames, not
+how well its PSD follows a Welch estimate on a log scale. Each axis of a
+:class:`~ttlqg.DisturbanceModel` is a sum of AR processes (the atmosphere and the
+vibrations, see :func:`ttlqg.ar_component`) plus white measurement noise, so its
+steady-state Kalman predictor is a fixed linear filter, the **innovation filter**
+
+.. math::
+
+    e_k = y_k - C \hat x_{k|k-1}, \qquad
+    H(z) = \frac{\prod_i a_i(z)}{\det(I - z^{-1}(A - K_p C))},
+
+whose zeros are the poles of the components (:math:`a_i` their AR polynomials) and
+whose poles are those of the predictor :math:`A - K_p C`, with
+:math:`K_p = A P C^T / (C P C^T + \sigma_v^2)` from the filter Riccati equation. It is
+run as a cascade of second-order sections (:func:`scipy.signal.sosfilt`), so one pass
+over 100 000 samples costs milliseconds; the same innovations come out of the
+state-space recursion to rounding (``tests/test_refine.py``).
+
+Under the model the innovations are white with variance :math:`s = C P C^T +
+\sigma_v^2`, and the Gaussian log-likelihood of the series (conditional on the first
+``burn_in`` samples, which the zero-state filter needs to settle) is
+
+.. math::
+
+    -2 \ln L = M \ln(2 \pi s) + \sum_k e_k^2 / s .
+
+Scaling every variance of the model by one factor leaves :math:`e_k` unchanged and
+scales :math:`s`, so that factor is profiled out: the maximum-likelihood model
+minimises the mean square one-step prediction error :math:`\overline{e^2}` over the
+remaining parameters (the prediction-error method), and the common scale then makes
+:math:`s = \overline{e^2}`. That is a least-squares problem in the innovations, solved
+with :func:`scipy.optimize.least_squares` over stationary parametrisations
+(reflection coefficients in (-1, 1), log damping, log sigmas). As an option the
+``d``-step prediction error :math:`\sum_{j<d} \psi_j e_{k-j}` (:math:`\psi_0 = 1`,
+:math:`\psi_j = C A^{j-1} K_p`) is minimised instead, which is what an LQG with ``d``
+frames of delay is judged by when the model cannot be exactly right.
+"""
+
+from __future__ import annotations
+
+import cmath
+import logging
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, replace
+
+import numpy as np
+import scipy.linalg
+import scipy.optimize
+import scipy.signal
+from numpy.typing import ArrayLike, NDArray
+
+from . import _validation as check
+from .disturbance import Atmosphere, AxisModel, DisturbanceModel
+from .errors import ParameterError, ShapeError
+from .models import vibration_coefficients
+from .spectra import ar_psd, welch_window_length
+
+__all__ = [
+    "InnovationFilter",
+    "RefinedAxis",
+    "innovation_filter",
+    "axis_innovation_filter",
+    "prediction_errors",
+    "refine_axis",
+    "refine_atmosphere",
+    "MIN_DAMPING",
+    "MAX_DAMPING",
+]
+
+logger = logging.getLogger(__name__)
+
+MIN_DAMPING = 1e-5
+MAX_DAMPING = 0.5
+_KAPPA_BOUND = 0.9999  # reflection coefficients stay strictly inside (-1, 1)
+_SIGMA_RANGE = 15.0  # log sigmas may move e^15 either way from their start
+_RELATIVE_NOISE_FLOOR = 1e-12  # a noiseless axis gets this share of its variance as noise (keeps s > 0)
+
+
+@dataclass(frozen=True)
+class InnovationFilter:
+    """The steady-state Kalman predictor of one axis as a linear filter.
+
+    Attributes
+    ----------
+    sos : ndarray, shape (n_sections, 6)
+        Second-order sections of :math:`H(z)` (``y`` in, one-step innovations out).
+    variance : float
+        Innovation variance :math:`s = C P C^T + \\sigma_v^2` the model predicts, units squared.
+    impulse : ndarray, shape (max_delay,)
+        :math:`\\psi_0 = 1, \\psi_1, \\dots`: the d-step error is :math:`\\sum_{j<d} \\psi_j e_{k-j}`.
+    radius : float
+        Largest pole modulus of the predictor (how slowly it forgets its start).
+    """
+
+    sos: NDArray
+    variance: float
+    impulse: NDArray
+    radius: float
+
+    def errors(self, series: NDArray, delay: int = 1) -> NDArray:
+        """``delay``-step prediction errors of a centred 1-D series, from a zero state.
+
+        Parameters
+        ----------
+        series : ndarray, shape (n_samples,)
+            Zero-mean series, in units.
+        delay : int, optional
+            Prediction horizon in frames, ``1 <= delay <= impulse.size``.
+
+        Returns
+        -------
+        ndarray, shape (n_samples,)
+            In units; the first samples carry the filter's start-up transient.
+        """
+        innovations = scipy.signal.sosfilt(self.sos, series)
+        if delay == 1:
+            return innovations
+        if delay > self.impulse.size:
+            raise ParameterError(f"delay must be <= {self.impulse.size} for this filter, got {delay}")
+        return scipy.signal.lfilter(self.impulse[:delay], [1.0], innovations)
+
+    def burn_in(self, n_samples: int) -> int:
+        """Samples to leave out of a criterion while the zero-state filter settles (at most a tenth)."""
+        settle = 3.0 / max(1.0 - self.radius, 1e-12)
+        return int(min(n_samples // 10, np.ceil(settle)))
+
+
+def _filter_riccati(A: NDArray, C: NDArray, W: NDArray, v: float) -> NDArray:
+    """Stabilising solution of the filter DARE :math:`P = A P A^T - A P C^T (C P C^T + v)^{-1} C P A^T + W`.
+
+    Structure-preserving doubling (Chu, Fan and Lin 2005) on the dual control
+    equation: quadratic convergence, a few dozen small products, no Schur
+    decomposition; checked against :func:`ttlqg.solve_dare` in the tests.
+    """
+    n = A.shape[0]
+    identity = np.eye(n)
+    Ak = A.T.copy()
+    G = np.outer(C, C) / v
+    H = W.copy()
+    for _ in range(64):
+        M = identity + G @ H
+        solved = np.linalg.solve(M, np.hstack([Ak, G]))
+        MA, MG = solved[:, :n], solved[:, n:]
+        H_next = H + Ak.T @ H @ MA
+        G = G + Ak @ MG @ Ak.T
+        Ak = Ak @ MA
+        change = np.abs(H_next - H).max()
+        H = 0.5 * (H_next + H_next.T)
+        if change <= 1e-13 * max(np.abs(H).max(), 1e-300):
+            break
+    return H
+
+
+def _ar_sections(coefficients: NDArray) -> list[NDArray]:
+    """Second-order sections (numerator rows ``[1, b1, b2]``) of ``1 - sum a_j z^-j``."""
+    if coefficients.size == 2:
+        return [np.array([1.0, -coefficients[0], -coefficients[1]])]
+    if coefficients.size == 1:
+        return [np.array([1.0, -coefficients[0], 0.0])]
+    return _root_sections(np.roots(np.concatenate([[1.0], -coefficients])))
+
+
+def _root_sections(roots: NDArray) -> list[NDArray]:
+    """Monic sections of ``prod (1 - r z^-1)``: conjugate pairs together, real roots two at a time."""
+    upper = roots[roots.imag > 0]
+    real = np.sort(roots[roots.imag == 0].real)
+    sections = [np.array([1.0, -2.0 * r.real, abs(r) ** 2]) for r in upper]
+    for i in range(0, real.size - 1, 2):
+        sections.append(np.array([1.0, -(real[i] + real[i + 1]), real[i] * real[i + 1]]))
+    if real.size % 2:
+        sections.append(np.array([1.0, -real[-1], 0.0]))
+    return sections
+
+
+def _section_root(section: NDArray) -> complex:
+    """One root of a monic section (the upper one of a pair), for pairing zeros with poles."""
+    b1, b2 = float(section[1]), float(section[2])
+    if b2 == 0.0:
+        return complex(-b1)
+    return (-b1 + cmath.sqrt(b1 * b1 - 4.0 * b2)) / 2.0
+
+
+def innovation_filter(
+    components: Sequence[tuple[NDArray, float]], noise_sigma: float, *, max_delay: int = 1
+) -> InnovationFilter:
+    """Innovation filter of a sum of AR components plus white noise (module docstring).
+
+    Parameters
+    ----------
+    components : sequence of (ndarray, float)
+        ``(coefficients, sigma)`` of each AR component (``x_k = sum a_j x_{k-j} + sigma e_k``).
+    noise_sigma : float
+        Measurement noise standard deviation, units.
+    max_delay : int, optional
+        Longest prediction horizon the filter will be asked for. Default 1.
+
+    Returns
+    -------
+    InnovationFilter
+    """
+    if not components:
+        components = [(np.zeros(1), 0.0)]
+    orders = [np.asarray(a, dtype=float).size for a, _ in components]
+    n = int(sum(orders))
+    A = np.zeros((n, n))
+    W = np.zeros((n, n))
+    C = np.zeros(n)
+    start = 0
+    for (a, sigma), p in zip(components, orders, strict=True):
+        A[start, start : start + p] = a
+        A[start + 1 : start + p, start : start + p - 1] += np.eye(p - 1)
+        W[start, start] = sigma**2
+        C[start] = 1.0
+        start += p
+    v = noise_sigma**2
+    scale = max(float(np.trace(W)), v, np.finfo(float).tiny)
+    v = max(v, _RELATIVE_NOISE_FLOOR * scale)
+    P = _filter_riccati(A, C, W, v)
+    PC = P @ C
+    variance = float(C @ PC + v)
+    gain = A @ PC / variance
+    poles = np.linalg.eigvals(A - np.outer(gain, C))
+    numerators = [section for a, _ in components for section in _ar_sections(np.asarray(a, dtype=float))]
+    denominators = _root_sections(poles)
+    # Each zero section with its nearest pole section: the cascade's intermediate signals stay small.
+    cost = np.abs(np.subtract.outer([_section_root(s) for s in numerators], [_section_root(s) for s in denominators]))
+    rows, columns = scipy.optimize.linear_sum_assignment(cost)
+    sos = np.array([np.concatenate([numerators[i], denominators[j]]) for i, j in zip(rows, columns, strict=True)])
+    impulse = np.empty(max_delay)
+    impulse[0] = 1.0
+    propagated = gain
+    for j in range(1, max_delay):
+        impulse[j] = C @ propagated
+        propagated = A @ propagated
+    return InnovationFilter(sos, variance, impulse, float(np.max(np.abs(poles), initial=0.0)))
+
+
+def _axis_components(axis: AxisModel, fs: float) -> list[tuple[NDArray, float]]:
+    components = []
+    if axis.atmosphere is not None:
+        components.append((np.asarray(axis.atmosphere.coefficients, dtype=float), axis.atmosphere.sigma))
+    for v in axis.vibrations:
+        components.append((np.array(vibration_coefficients(v.frequency, v.damping, fs)), v.sigma))
+    return components
+
+
+def axis_innovation_filter(axis: AxisModel, fs: float, *, max_delay: int = 1) -> InnovationFilter:
+    """:func:`innovation_filter` of one axis of a model.
+
+    Parameters
+    ----------
+    axis : AxisModel
+        The axis.
+    fs : float
+        Sampling frequency in Hz.
+    max_delay : int, optional
+        Longest prediction horizon needed. Default 1.
+
+    Returns
+    -------
+    InnovationFilter
+    """
+    return innovation_filter(_axis_components(axis, fs), axis.noise_sigma, max_delay=max_delay)
+
+
+def prediction_errors(model: DisturbanceModel, data: ArrayLike, delay: int = 1) -> NDArray:
+    """The model's ``delay``-step Kalman prediction errors on a series, per axis.
+
+    The filter starts from a zero state on the centred series; leave out the first
+    samples (:meth:`InnovationFilter.burn_in`) when scoring.
+
+    Parameters
+    ----------
+    model : DisturbanceModel
+        The model.
+    data : array_like, shape (n_samples, n_axes)
+        Open-loop series, in the model's units (the series mean is removed).
+    delay : int, optional
+        Prediction horizon in frames. Default 1.
+
+    Returns
+    -------
+    ndarray, shape (n_samples, n_axes)
+        Prediction errors in units.
+    """
+    series = check.as_series(data, "data", min_length=1)
+    d = check.frame_count(delay, "delay", minimum=1)
+    if series.shape[1] != model.n_axes:
+        raise ShapeError(f"data must have {model.n_axes} column(s) to match the model, got {series.shape[1]}")
+    centred = series - series.mean(axis=0)
+    return np.column_stack(
+        [
+            axis_innovation_filter(axis, model.fs, max_delay=d).errors(centred[:, i], d)
+            for i, axis in enumerate(model.axes)
+        ]
+    )
+
+
+# --------------------------------------------------------------------------- the fit
+
+
+@dataclass(frozen=True)
+class RefinedAxis:
+    """The outcome of :func:`refine_axis`.
+
+    Attributes
+    ----------
+    axis : AxisModel
+        The refined axis (standard errors from the time-domain fit).
+    log_likelihood : float
+        Gaussian log-likelihood of the scored samples under the refined axis.
+    prediction_error_variance : float
+        Mean square ``delay``-step prediction error on the scored samples, units squared.
+    start_error_variance : float
+        The same for the starting axis.
+    at_bounds : tuple of str
+        Parameters the fit left on a bound (see the flags of :class:`~ttlqg.FitQuality`).
+    n_evaluations : int
+        Filter passes the fit used.
+    """
+
+    axis: AxisModel
+    log_likelihood: float
+    prediction_error_variance: float
+    start_error_variance: float
+    at_bounds: tuple[str, ...]
+    n_evaluations: int
+    n_scored: int
+
+
+@dataclass(frozen=True)
+class _Layout:
+    """Where each parameter of an axis sits in the fit's vector, with its bounds."""
+
+    ar_order: int
+    n_vibrations: int
+    start: NDArray
+    lower: NDArray
+    upper: NDArray
+    names: tuple[str, ...]
+
+
+def _layout(axis: AxisModel, fs: float, frequency_reach: float) -> _Layout:
+    values, lower, upper, names = [], [], [], []
+
+    def add(name: str, value: float, low: float, high: float) -> None:
+        names.append(name)
+        lower.append(low)
+        upper.append(high)
+        values.append(float(np.clip(value, low + 1e-9 * (high - low), high - 1e-9 * (high - low))))
+
+    order = 0
+    if axis.atmosphere is not None:
+        from .identify import _ar_to_reflection
+
+        reflection = _ar_to_reflection(np.asarray(axis.atmosphere.coefficients, dtype=float))
+        order = reflection.size
+        for i, kappa in enumerate(reflection):
+            add(f"atmosphere kappa{i + 1}", float(np.clip(kappa, -0.999, 0.999)), -_KAPPA_BOUND, _KAPPA_BOUND)
+        log_sigma = np.log(max(axis.atmosphere.sigma, 1e-300))
+        add("atmosphere sigma", log_sigma, log_sigma - _SIGMA_RANGE, log_sigma + _SIGMA_RANGE)
+    for v in axis.vibrations:
+        reach = max(frequency_reach, 2.0 * v.damping * v.frequency)
+        low, high = max(v.frequency - reach, 1e-3 * fs), min(v.frequency + reach, 0.499 * fs)
+        add(f"vibration {v.frequency:.4g} Hz frequency", v.frequency, low, high)
+        add(
+            f"vibration {v.frequency:.4g} Hz damping",
+            np.log(np.clip(v.damping, 2 * MIN_DAMPING, 0.9 * MAX_DAMPING)),
+            np.log(MIN_DAMPING),
+            np.log(MAX_DAMPING),
+        )
+        log_sigma = np.log(max(v.sigma, 1e-300))
+        add(f"vibration {v.frequency:.4g} Hz sigma", log_sigma, log_sigma - _SIGMA_RANGE, log_sigma + _SIGMA_RANGE)
+    log_noise = np.log(max(axis.noise_sigma, 1e-300))
+    add("noise sigma", log_noise, log_noise - _SIGMA_RANGE, log_noise + _SIGMA_RANGE)
+    return _Layout(order, len(axis.vibrations), np.array(values), np.array(lower), np.array(upper), tuple(names))
+
+
+def _unpack(theta: NDArray, layout: _Layout, fs: float) -> tuple[list[tuple[NDArray, float]], float]:
+    """Components ``(coefficients, sigma)`` and the noise sigma of a parameter vector."""
+    from .identify import _reflection_to_ar
+
+    components = []
+    position = 0
+    if layout.ar_order:
+        kappas = theta[: layout.ar_order]
+        components.append((_reflection_to_ar(kappas), float(np.exp(theta[layout.ar_order]))))
+        position = layout.ar_order + 1
+    for _ in range(layout.n_vibrations):
+        frequency, log_damping, log_sigma = theta[position : position + 3]
+        a1, a2 = vibration_coefficients(float(frequency), float(np.exp(log_damping)), fs)
+        components.append((np.array([a1, a2]), float(np.exp(log_sigma))))
+        position += 3
+    return components, float(np.exp(theta[position]))
+
+
+def _axis_from(
+    theta: NDArray, layout: _Layout, axis: AxisModel, scale: float, stderr: NDArray | None, resolution: float
+) -> AxisModel:
+    """An :class:`AxisModel` from a parameter vector, all sigmas multiplied by ``scale``.
+
+    A vibration's damping counts as determined when its half-power width spans at least
+    the series' resolution ``resolution`` (Hz) and the fit pins its log within 1.
+    """
+    from .identify import _reflection_to_ar
+
+    def error(index: int) -> float | None:
+        if stderr is None or not np.isfinite(stderr[index]):
+            return None
+        return float(stderr[index])
+
+    atmosphere = None
+    position = 0
+    if layout.ar_order:
+        kappas = theta[: layout.ar_order]
+        coefficients = _reflection_to_ar(kappas)
+        sigma = float(np.exp(theta[layout.ar_order])) * scale
+        coefficient_stderr = None
+        if stderr is not None and np.all(np.isfinite(stderr[: layout.ar_order])):
+            step = 1e-7
+            jacobian = np.empty((layout.ar_order, layout.ar_order))
+            for j in range(layout.ar_order):
+                shifted = kappas.copy()
+                shifted[j] += step
+                jacobian[:, j] = (_reflection_to_ar(shifted) - coefficients) / step
+            # Diagonal propagation: the correlations between reflection coefficients are not kept.
+            coefficient_stderr = tuple(float(s) for s in np.sqrt((jacobian**2) @ stderr[: layout.ar_order] ** 2))
+        log_error = error(layout.ar_order)
+        atmosphere = Atmosphere(
+            tuple(float(c) for c in coefficients),
+            sigma,
+            coefficient_stderr,
+            None if log_error is None else sigma * log_error,
+        )
+        position = layout.ar_order + 1
+    vibrations = []
+    for original in axis.vibrations:
+        frequency, log_damping, log_sigma = theta[position : position + 3]
+        damping, sigma = float(np.exp(log_damping)), float(np.exp(log_sigma)) * scale
+        damping_error, sigma_error = error(position + 1), error(position + 2)
+        vibrations.append(
+            replace(
+                original,
+                frequency=float(frequency),
+                damping=damping,
+                sigma=sigma,
+                frequency_stderr=error(position),
+                damping_stderr=None if damping_error is None else damping * damping_error,
+                sigma_stderr=None if sigma_error is None else sigma * sigma_error,
+                damping_determined=bool(
+                    2 * damping * float(frequency) >= resolution and damping_error is not None and damping_error < 1.0
+                ),
+            )
+        )
+        position += 3
+    noise = float(np.exp(theta[position])) * scale
+    noise_error = error(position)
+    return replace(
+        axis,
+        atmosphere=atmosphere,
+        vibrations=tuple(vibrations),
+        noise_sigma=noise,
+        noise_sigma_stderr=None if noise_error is None else noise * noise_error,
+    )
+
+
+def refine_axis(
+    axis: AxisModel,
+    series: ArrayLike,
+    fs: float,
+    *,
+    delay: int = 1,
+    frequency_reach: float | None = None,
+    max_iterations: int = 30,
+    multi_start: bool = True,
+    free: str = "all",
+) -> RefinedAxis:
+    """Refine one axis by its prediction error on a series (module docstring).
+
+    Parameters
+    ----------
+    axis : AxisModel
+        Starting model (the PSD fit).
+    series : array_like, shape (n_samples,)
+        The axis's open-loop series, in units (its mean is removed).
+    fs : float
+        Sampling frequency in Hz.
+    delay : int, optional
+        1 (default): maximum likelihood (one-step prediction error); ``d > 1``: the
+        ``d``-step prediction error.
+    frequency_reach : float, optional
+        How far (Hz) a vibration's frequency may move from its start; default two
+        frequency bins of a 10 s record (``0.2 Hz``) or the peak's half-power width,
+        whichever is larger.
+    max_iterations : int, optional
+        Most Gauss-Newton steps. Default 30.
+    multi_start : bool, optional
+        Also start the atmosphere from a grid of poles (:func:`_best_start`). Default
+        True; False refines from ``axis`` alone (for a model already refined on a
+        part of the same series).
+    free : {"all", "atmosphere"}, optional
+        Which parameters move: all (default), or the atmosphere and the noise with the
+        vibrations held.
+
+    Returns
+    -------
+    RefinedAxis
+    """
+    y = check.as_finite(series, "series").reshape(-1)
+    fs = check.positive(fs, "fs")
+    d = check.frame_count(delay, "delay", minimum=1)
+    y = y - y.mean()
+    reach = 0.2 if frequency_reach is None else check.positive(frequency_reach, "frequency_reach")
+    layout = _layout(axis, fs, reach)
+    start_filter = innovation_filter(*_unpack(layout.start, layout, fs), max_delay=d)
+    burn_in = start_filter.burn_in(y.size)
+    scored = y.size - burn_in
+    if scored < 10 * layout.start.size:
+        raise ShapeError(f"series must have at least {10 * layout.start.size + burn_in} samples, got {y.size}")
+    norm = 1.0 / np.sqrt(scored)
+    evaluations = 0
+
+    def residuals(theta: NDArray) -> NDArray:
+        nonlocal evaluations
+        evaluations += 1
+        with np.errstate(all="ignore"):
+            errors = innovation_filter(*_unpack(theta, layout, fs), max_delay=d).errors(y, d)[burn_in:] * norm
+        # A trial step into a numerically hopeless model is a bad step, not a crash.
+        return errors if np.all(np.isfinite(errors)) else np.full(scored, 1e3 * (np.std(y) + 1.0) * norm)
+
+    start_cost = float(np.sum(residuals(layout.start) ** 2))
+    start = _best_start(residuals, layout, y, fs, max_iterations) if multi_start else layout.start
+    if free == "atmosphere":
+        moving = np.r_[np.arange(layout.ar_order + 1 if layout.ar_order else 0), layout.start.size - 1]
+    elif free == "all":
+        moving = np.arange(layout.start.size)
+    else:
+        raise ParameterError(f"free must be 'all' or 'atmosphere', got {free!r}")
+
+    def moved(phi: NDArray) -> NDArray:
+        theta = start.copy()
+        theta[moving] = phi
+        return theta
+
+    phi, cost, sub_jacobian = _levenberg_marquardt(
+        lambda phi: residuals(moved(phi)),
+        start[moving],
+        layout.lower[moving],
+        layout.upper[moving],
+        scored,
+        max_iterations,
+    )
+    theta = moved(phi)
+    jacobian = None
+    if sub_jacobian is not None and moving.size == layout.start.size:
+        jacobian = sub_jacobian
+    if not np.isfinite(cost) or cost > start_cost:
+        theta, cost, jacobian = layout.start, start_cost, None  # never hand back a worse model than the start
+    fitted_filter = innovation_filter(*_unpack(theta, layout, fs), max_delay=d)
+    one_step = fitted_filter.errors(y, 1)[burn_in:]
+    mean_square = float(np.mean(one_step**2))
+    # The common scale the criterion cannot see: it makes the predicted innovation variance the measured one.
+    scale = float(np.sqrt(mean_square / fitted_filter.variance))
+    stderr = None if jacobian is None else _standard_errors(jacobian, mean_square * scored, scored, layout)
+    at_bounds = tuple(
+        name
+        for name, value, low, high in zip(layout.names, theta, layout.lower, layout.upper, strict=True)
+        if min(value - low, high - value) <= 1e-6 * (high - low)
+    )
+    # The PSD's resolution, as the PSD fit judges determinacy (the flag means the same either way).
+    refined = _axis_from(theta, layout, axis, scale, stderr, fs / welch_window_length(y.size))
+    log_likelihood = -0.5 * scored * (np.log(2 * np.pi * mean_square) + 1.0)
+    return RefinedAxis(refined, float(log_likelihood), cost, start_cost, at_bounds, evaluations, scored)
+
+
+def refine_atmosphere(axis: AxisModel, series: ArrayLike, fs: float, *, max_iterations: int = 20) -> RefinedAxis:
+    """:func:`refine_axis` over the atmosphere and the noise alone, the vibrations held.
+
+    Cheap (a handful of parameters): what ``ar_order="auto"`` compares orders with.
+
+    Parameters
+    ----------
+    axis : AxisModel
+        Starting model.
+    series : array_like, shape (n_samples,)
+        The axis's series, in units.
+    fs : float
+        Sampling frequency in Hz.
+    max_iterations : int, optional
+        Most Gauss-Newton steps. Default 20.
+
+    Returns
+    -------
+    RefinedAxis
+    """
+    return refine_axis(axis, series, fs, max_iterations=max_iterations, multi_start=True, free="atmosphere")
+
+
+ATMOSPHERE_POLE_GRID = (0.5, 0.8, 0.9, 0.95, 0.98, 0.99, 0.995, 0.999)
+"""Real pole radii combined (two at a time) into the atmosphere's extra starting points."""
+
+
+def _best_start(
+    residuals: Callable[[NDArray], NDArray], layout: _Layout, y: NDArray, fs: float, max_iterations: int
+) -> NDArray:
+    """The starting point of the full fit: the PSD fit's, or a better atmosphere found from others.
+
+    The split of the smooth part of the spectrum between the atmosphere and the noise
+    has local optima (a whiter AR with no noise against a redder one with noise); a
+    PSD fit can land in the wrong one, or collapse its sigma to nothing. So the
+    atmosphere is also started from every pair of real poles of
+    :data:`ATMOSPHERE_POLE_GRID` (extra coefficients zero), its sigma matched to the
+    series' own low-frequency PSD above the noise; the two best starts (the PSD
+    fit's and the best other) are refined over the atmosphere and the noise alone,
+    the vibrations held, and the best one starts the full fit.
+    """
+    order = layout.ar_order
+    if order == 0:
+        return layout.start
+    from .identify import _ar_to_reflection
+
+    noise_index = layout.start.size - 1
+    noise_level = 2.0 * np.exp(2 * layout.start[noise_index]) / fs
+    nperseg = int(min(y.size, max(256, 2 ** int(np.log2(y.size / 8)))))
+    freqs, psd = scipy.signal.welch(y, fs=fs, nperseg=nperseg)
+    low = psd[1:4]  # the lowest bins, where an atmosphere holds its power
+    candidates = [layout.start]
+    radii = ATMOSPHERE_POLE_GRID if order >= 2 else ()
+    pairs = [(r1, r2) for i, r1 in enumerate(ATMOSPHERE_POLE_GRID) for r2 in radii[: i + 1]] or [
+        (r, None) for r in ATMOSPHERE_POLE_GRID
+    ]
+    for r1, r2 in pairs:
+        poly = np.poly([r1] if r2 is None else [r1, r2])
+        coefficients = np.zeros(order)
+        coefficients[: poly.size - 1] = -poly[1:]
+        unit = ar_psd(coefficients, 1.0, freqs[1:4], fs)
+        excess = float(np.median((low - noise_level) / unit))
+        if excess <= 0:
+            continue
+        theta = layout.start.copy()
+        theta[:order] = np.clip(_ar_to_reflection(coefficients), -0.999, 0.999)
+        theta[order] = np.clip(0.5 * np.log(excess), layout.lower[order], layout.upper[order])
+        candidates.append(theta)
+    costs = [float(np.sum(residuals(theta) ** 2)) for theta in candidates]
+    ranked = [0, *[i for i in np.argsort(costs) if i != 0][:1]]
+    free = np.r_[np.arange(order + 1), noise_index]
+    scored = residuals(layout.start).size
+    best, best_cost = layout.start, np.inf
+    for index in ranked:
+        base = candidates[index]
+
+        def reduced(phi: NDArray, base: NDArray = base) -> NDArray:
+            theta = base.copy()
+            theta[free] = phi
+            return residuals(theta)
+
+        phi, cost, _ = _levenberg_marquardt(
+            reduced, base[free], layout.lower[free], layout.upper[free], scored, min(max_iterations, 8)
+        )
+        if cost < best_cost:
+            best = base.copy()
+            best[free] = phi
+            best_cost = cost
+    return best
+
+
+def _levenberg_marquardt(
+    residuals: Callable[[NDArray], NDArray],
+    start: NDArray,
+    lower: NDArray,
+    upper: NDArray,
+    scored: int,
+    max_iterations: int,
+) -> tuple[NDArray, float, NDArray | None]:
+    """Bounded Levenberg-Marquardt on the normal equations.
+
+    The residual vector is long (one innovation per sample) and the parameters few, so
+    the steps are solved on ``J^T J`` (n x n) rather than by an SVD of ``J`` as
+    :func:`scipy.optimize.least_squares` does; bounds are kept by projecting each
+    trial point. It stops when an accepted step gains less than 0.05 in the
+    log-likelihood (``M/2`` times the relative decrease of the mean square error), or
+    less than a 2e-5 relative decrease of that error, far below what a controller notices.
+    Returns the parameters, their cost and the Jacobian at them (for standard errors).
+    """
+    theta = start.copy()
+    span = upper - lower
+    r = residuals(theta)
+    cost = float(r @ r)
+    damping = 1e-3
+    jacobian = None
+    for _ in range(max_iterations):
+        jacobian = _forward_jacobian(residuals, theta, r, upper)
+        gradient = jacobian.T @ r
+        information = jacobian.T @ jacobian
+        diagonal = np.maximum(np.diag(information), 1e-12 * max(np.diag(information).max(), 1e-300))
+        improved = False
+        for _ in range(12):
+            step = np.linalg.solve(information + damping * np.diag(diagonal), -gradient)
+            trial = np.clip(theta + step, lower + 1e-9 * span, upper - 1e-9 * span)
+            r_trial = residuals(trial)
+            trial_cost = float(r_trial @ r_trial)
+            if trial_cost < cost:
+                improved = True
+                break
+            damping *= 4.0
+        if not improved:
+            break
+        gain = 0.5 * scored * (cost - trial_cost) / cost
+        theta, r, cost = trial, r_trial, trial_cost
+        damping = max(damping / 3.0, 1e-7)
+        if gain < max(0.05, 1e-5 * scored):
+            break
+    return theta, cost, jacobian
+
+
+def _forward_jacobian(residuals: Callable[[NDArray], NDArray], theta: NDArray, r: NDArray, upper: NDArray) -> NDArray:
+    """Forward differences, each step inside the bounds (backward where a bound is near)."""
+    jacobian = np.empty((r.size, theta.size))
+    for j in range(theta.size):
+        step = 1e-6 * max(abs(theta[j]), 1.0)
+        if theta[j] + step > upper[j]:
+            step = -step
+        shifted = theta.copy()
+        shifted[j] += step
+        jacobian[:, j] = (residuals(shifted) - r) / step
+    return jacobian
+
+
+def _standard_errors(jacobian: NDArray, sum_of_squares: float, scored: int, layout: _Layout) -> NDArray:
+    """One-sigma errors from the Gauss-Newton curvature of the concentrated likelihood.
+
+    ``jacobian`` is that of ``e / sqrt(M)``; the common scale of the sigmas, which the
+    criterion does not see, adds its own variance ``1 / (2 M)`` to every log sigma.
+    """
+    J = np.asarray(jacobian) * np.sqrt(scored)
+    information = J.T @ J
+    covariance = (sum_of_squares / scored) * np.linalg.pinv(information, rcond=1e-10)
+    variance = np.diag(covariance).copy()
+    for index, name in enumerate(layout.names):
+        if name.endswith("sigma"):
+            variance[index] += 1.0 / (2.0 * scored)
+    with np.errstate(invalid="ignore"):
+        return np.where(variance > 0, np.sqrt(np.abs(variance)), np.nan)
