@@ -74,7 +74,7 @@ logger = logging.getLogger(__name__)
 MIN_DAMPING = 1e-5
 MAX_DAMPING = 0.5
 _KAPPA_BOUND = 0.9999  # reflection coefficients stay strictly inside (-1, 1)
-_SIGMA_RANGE = 15.0  # log sigmas may move e^15 either way from their start
+_SIGMA_BELOW, _SIGMA_ABOVE = 30.0, 5.0  # log sigma within [ln std(y) - 30, ln std(y) + 5], whatever the start
 _RELATIVE_NOISE_FLOOR = 1e-12  # a noiseless axis gets this share of its variance as noise (keeps s > 0)
 
 
@@ -342,7 +342,11 @@ class _Layout:
     names: tuple[str, ...]
 
 
-def _layout(axis: AxisModel, fs: float, frequency_reach: float) -> _Layout:
+def _layout(axis: AxisModel, fs: float, frequency_reach: float, scale: float) -> _Layout:
+    # Sigma bounds from the series' own scale, never from the start: a collapsed start
+    # (sigma = 1e-15) must not fence its own refit in.
+    low_sigma, high_sigma = np.log(scale) - _SIGMA_BELOW, np.log(scale) + _SIGMA_ABOVE
+
     values, lower, upper, names = [], [], [], []
 
     def add(name: str, value: float, low: float, high: float) -> None:
@@ -360,7 +364,7 @@ def _layout(axis: AxisModel, fs: float, frequency_reach: float) -> _Layout:
         for i, kappa in enumerate(reflection):
             add(f"atmosphere kappa{i + 1}", float(np.clip(kappa, -0.999, 0.999)), -_KAPPA_BOUND, _KAPPA_BOUND)
         log_sigma = np.log(max(axis.atmosphere.sigma, 1e-300))
-        add("atmosphere sigma", log_sigma, log_sigma - _SIGMA_RANGE, log_sigma + _SIGMA_RANGE)
+        add("atmosphere sigma", log_sigma, low_sigma, high_sigma)
     for v in axis.vibrations:
         reach = max(frequency_reach, 2.0 * v.damping * v.frequency)
         low, high = max(v.frequency - reach, 1e-3 * fs), min(v.frequency + reach, 0.499 * fs)
@@ -372,9 +376,9 @@ def _layout(axis: AxisModel, fs: float, frequency_reach: float) -> _Layout:
             np.log(MAX_DAMPING),
         )
         log_sigma = np.log(max(v.sigma, 1e-300))
-        add(f"vibration {v.frequency:.4g} Hz sigma", log_sigma, log_sigma - _SIGMA_RANGE, log_sigma + _SIGMA_RANGE)
+        add(f"vibration {v.frequency:.4g} Hz sigma", log_sigma, low_sigma, high_sigma)
     log_noise = np.log(max(axis.noise_sigma, 1e-300))
-    add("noise sigma", log_noise, log_noise - _SIGMA_RANGE, log_noise + _SIGMA_RANGE)
+    add("noise sigma", log_noise, low_sigma, high_sigma)
     return _Layout(order, len(axis.vibrations), np.array(values), np.array(lower), np.array(upper), tuple(names))
 
 
@@ -513,7 +517,7 @@ def refine_axis(
     d = check.frame_count(delay, "delay", minimum=1)
     y = y - y.mean()
     reach = 0.2 if frequency_reach is None else check.positive(frequency_reach, "frequency_reach")
-    layout = _layout(axis, fs, reach)
+    layout = _layout(axis, fs, reach, float(np.std(y)) or 1.0)
     start_filter = innovation_filter(*_unpack(layout.start, layout, fs), max_delay=d)
     burn_in = start_filter.burn_in(y.size)
     scored = y.size - burn_in
