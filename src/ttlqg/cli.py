@@ -305,7 +305,8 @@ def replay_experiment(
         reasons = [
             how
             for how in ("predicted", "replayed")
-            if training[how]["lqg"][i] > training[how]["integrator"][i] * (1 + 1e-9)
+            # 0.5%: a tie (an f^-4 spectrum, where an integrator is near optimal) is not a verdict.
+            if training[how]["lqg"][i] > training[how]["integrator"][i] * 1.005
         ]
         if reasons:
             worse.append(name)
