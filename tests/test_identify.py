@@ -11,12 +11,11 @@ from tests.data_paths import KECK_POL, SEAL_OPEN_LOOP, requires_shared_data
 
 import ttlqg as tt
 from ttlqg.identify import (
-    _ar_to_reflection,
     _expected_welch_vibration_fft,
-    _reflection_to_ar,
     expected_welch_vibration,
     welch_spectrum,
 )
+from ttlqg.models import _ar_to_reflection, _reflection_to_ar
 
 FS = 1000.0
 N_SAMPLES = 100_000  # 100 s at 1 kHz

@@ -31,6 +31,7 @@ from . import _validation as check
 from .controllers import Controller, Integrator
 from .errors import NotCausalError, ParameterError, ShapeError, UnstableClosedLoopError
 from .models import StateSpace, spectral_radius
+from .prediction import lagged_regression
 from .spectra import _sampling_frequency, noise_driven_psd, statespace_psd
 
 __all__ = [
@@ -325,10 +326,7 @@ def prediction_floor(open_loop: ArrayLike, delay: int, *, order: int = 20) -> ND
             f"open_loop must have at least {10 * order * n_axes + order + d - 1} samples for "
             f"order={order}, delay={d}, got {n_samples}"
         )
-    data = data - data.mean(axis=0)
-    # Row j predicts data[order - 1 + j + d] from data[order - 1 + j - lag], lag = 0..order-1.
-    lagged = np.hstack([data[order - 1 - lag : order - 1 - lag + n_rows] for lag in range(order)])
-    target = data[order - 1 + d : order - 1 + d + n_rows]
+    lagged, target = lagged_regression(data - data.mean(axis=0), order, d)
     coefficients, *_ = np.linalg.lstsq(lagged, target, rcond=None)
     error = target - lagged @ coefficients
     return np.mean(error**2, axis=0)

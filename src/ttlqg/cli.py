@@ -55,15 +55,16 @@ def _reports_errors(command: Callable[..., Any]) -> Callable[..., Any]:
     return wrapper
 
 
-def _vibration_count(value: str) -> int | str:
+def _count_or_auto(value: str, option: str) -> int | str:
+    """The value of an option that takes a non-negative integer or ``auto``."""
     if value == "auto":
         return value
     try:
         count = int(value)
     except ValueError:
-        raise click.BadParameter(f"must be a non-negative integer or 'auto', got {value!r}") from None
+        count = -1
     if count < 0:
-        raise click.BadParameter(f"must be a non-negative integer or 'auto', got {value!r}")
+        raise click.BadParameter(f"{option} must be a non-negative integer or 'auto', got {value!r}")
     return count
 
 
@@ -102,18 +103,6 @@ def _model_options(n_vibrations: str = "10") -> list[Callable[..., Any]]:
     ]
 
 
-def _ar_order(value: str) -> int | str:
-    if value == "auto":
-        return value
-    try:
-        order = int(value)
-    except ValueError:
-        raise click.BadParameter(f"--ar-order must be a non-negative integer or 'auto', got {value!r}") from None
-    if order < 0:
-        raise click.BadParameter(f"--ar-order must be a non-negative integer or 'auto', got {value!r}")
-    return order
-
-
 def _apply(options: list[Callable[..., Any]]) -> Callable[..., Any]:
     def decorate(function: Callable[..., Any]) -> Callable[..., Any]:
         for option in reversed(options):
@@ -148,8 +137,8 @@ def identify_command(
         model = identify(
             data,
             fs,
-            n_vibrations=_vibration_count(n_vibrations),
-            ar_order=_ar_order(ar_order),
+            n_vibrations=_count_or_auto(n_vibrations, "--n-vibrations"),
+            ar_order=_count_or_auto(ar_order, "--ar-order"),
             units=units,
             refine=refine,
         )
@@ -193,8 +182,8 @@ def replay_command(
             fs,
             delay,
             train_fraction=train_fraction,
-            n_vibrations=_vibration_count(n_vibrations),
-            ar_order=_ar_order(ar_order),
+            n_vibrations=_count_or_auto(n_vibrations, "--n-vibrations"),
+            ar_order=_count_or_auto(ar_order, "--ar-order"),
             refine=refine,
         )
     worse = set(result["lqg_worse_than_integrator"])
@@ -742,8 +731,8 @@ def demo_command(
     from .demo import DemoSettings, run_demo
 
     options: dict[str, Any] = dict(
-        n_vibrations=_vibration_count(n_vibrations),
-        ar_order=_ar_order(ar_order),
+        n_vibrations=_count_or_auto(n_vibrations, "--n-vibrations"),
+        ar_order=_count_or_auto(ar_order, "--ar-order"),
         refine=refine,
         seed=seed,
         scheduling=scheduling,

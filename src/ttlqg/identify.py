@@ -2,7 +2,8 @@ r"""Identification of a disturbance model from open-loop telemetry (paper, secti
 
 Per axis, on the one-sided Welch PSD with the paper's window (``METHOD_NOTES.md``):
 
-1. **Power law**: a line in log-log space over ``[fs/120, fs/3]``; points more than
+1. **Power law**: a line in log-log space over ``band`` (default ``[fs/120, 0.49 fs]``;
+   the paper's ends at ``fs/3``, which hides lines in the noise band); points more than
    three standard deviations above it are masked and the fit repeated until the mask
    settles. The masked points are the candidate vibration peaks.
 2. **Measurement noise** from the PSD above ``noise_edge`` (default ``fs/3``):
@@ -21,8 +22,12 @@ Per axis, on the one-sided Welch PSD with the paper's window (``METHOD_NOTES.md`
    narrower than one bin does not determine its damping; the model says so
    (``Vibration.damping_determined = False``): then only its variance is known.
 5. A second pass refits the atmosphere with the vibrations in place and every
-   vibration over the others (backfitting), then reports standard errors and the
-   goodness of fit.
+   vibration over the others (backfitting).
+6. **Time-domain refinement** (:mod:`ttlqg.refine`, ``refine=True``): the series'
+   Gaussian likelihood under the model is maximised, its standard errors reported;
+   what the fit could not settle becomes a flag, and a verdict on a held-back tail
+   (``FitQuality.adequacy``) says how the model predicts against a data-driven AR
+   predictor.
 
 The log of a Welch estimate averaging ``K`` segments is biased by
 :math:`\psi(K) - \ln K` (about ``-1/(2K)``); the fits include that offset so sigmas come
@@ -51,7 +56,7 @@ from scipy.signal._peak_finding_utils import PeakPropertyWarning
 from . import _validation as check
 from .disturbance import AXIS_NAMES, Atmosphere, AxisModel, DisturbanceModel, FitQuality, Vibration
 from .errors import ParameterError, ShapeError
-from .models import vibration_coefficients
+from .models import _reflection_to_ar, vibration_coefficients
 from .prediction import fit_ar_predictors
 from .refine import MAX_DAMPING, RefinedAxis, axis_innovation_filter, refine_atmosphere, refine_axis
 from .spectra import ar_psd, vibration_psd, welch_psd, welch_window_length
@@ -264,15 +269,7 @@ def expected_welch_psd(model: DisturbanceModel, spectrum: WelchSpectrum) -> NDAr
     """
     if not np.isclose(model.fs, spectrum.fs):
         raise ParameterError(f"model.fs={model.fs:g} Hz must equal the spectrum's fs={spectrum.fs:g} Hz")
-    columns = []
-    for axis in model.axes:
-        total = np.full_like(spectrum.freqs, 2.0 * axis.noise_sigma**2 / spectrum.fs)
-        if axis.atmosphere is not None:
-            total += ar_psd(axis.atmosphere.coefficients, axis.atmosphere.sigma, spectrum.freqs, spectrum.fs)
-        for v in axis.vibrations:
-            total += expected_welch_vibration(v.frequency, v.damping, v.sigma, spectrum)
-        columns.append(total)
-    return np.stack(columns, axis=1)
+    return np.stack([_axis_psd(axis, spectrum) for axis in model.axes], axis=1)
 
 
 MAX_AUTO_AR_ORDER = 6
@@ -422,12 +419,12 @@ def identify(
     spectrum = welch_spectrum(series, fs)
     final = []
     for i, axis in enumerate(axes):
-        flags = _flags(axis, spectrum, spectrum.psd[:, i], at_bounds[i], adequacy[i])
+        total = _axis_psd(axis, spectrum)
+        flags = _flags(axis, spectrum, spectrum.psd[:, i], total, at_bounds[i], adequacy[i])
         for flag in flags:
             logger.warning("axis %s: %s", axis.name, flag)
-        final.append(
-            replace(axis, fit=_quality(axis, spectrum, spectrum.psd[:, i], flags, refine, likelihoods[i], adequacy[i]))
-        )
+        quality = _quality(spectrum, spectrum.psd[:, i], total, flags, refine, likelihoods[i], adequacy[i])
+        final.append(replace(axis, fit=quality))
     config = {
         "n_vibrations": n_vibrations,
         "max_vibrations": max_vibrations,
@@ -521,12 +518,12 @@ def _flags(
     axis: AxisModel,
     spectrum: WelchSpectrum,
     psd: NDArray,
+    total: NDArray,
     at_bounds: tuple[str, ...],
     adequacy: dict[int, float],
 ) -> tuple[str, ...]:
-    """What the final model of an axis could not settle, in words."""
+    """What the final model of an axis (expected Welch PSD ``total``) could not settle, in words."""
     flags = []
-    total = _axis_psd(axis, spectrum)
     if axis.atmosphere is not None:
         own = ar_psd(axis.atmosphere.coefficients, axis.atmosphere.sigma, spectrum.freqs, spectrum.fs)
         if np.max(own / total) < 1e-3:
@@ -575,16 +572,16 @@ def _axis_psd(axis: AxisModel, spectrum: WelchSpectrum) -> NDArray:
 
 
 def _quality(
-    axis: AxisModel,
     spectrum: WelchSpectrum,
     psd: NDArray,
+    total: NDArray,
     flags: tuple[str, ...],
     refined: bool,
     log_likelihood: float | None,
     adequacy: dict[int, float],
 ) -> FitQuality:
+    """Goodness of fit of an axis whose expected Welch PSD is ``total``."""
     usable = np.arange(spectrum.freqs.size - 1)
-    total = _axis_psd(axis, spectrum)
     residual = np.log(psd[usable]) - np.log(total[usable]) - spectrum.log_bias
     return FitQuality(
         log_psd_rms=float(np.sqrt(np.mean(residual**2))),
@@ -687,13 +684,6 @@ def _identify_axis(
         else:
             logger.info("axis %s: dropped a vibration at %.4g Hz that explains nothing", name, vibration.frequency)
     vibrations = kept
-    total = _total(spectrum, atmosphere, vibrations, noise_level)
-    residual = log_psd[usable] - np.log(total[usable]) - spectrum.log_bias
-    quality = FitQuality(
-        log_psd_rms=float(np.sqrt(np.mean(residual**2))),
-        whittle_deviance=float(_whittle(spectrum, psd, total, usable)),
-        n_bins=int(usable.size),
-    )
     noise_sigma = float(np.sqrt(noise_level * spectrum.fs / 2))
     return AxisModel(
         atmosphere=None if atmosphere is None else atmosphere.result,
@@ -701,7 +691,6 @@ def _identify_axis(
         noise_sigma=noise_sigma,
         noise_sigma_stderr=float(noise_sigma / 2 * noise_stderr / noise_level),
         name=name,
-        fit=quality,
     )
 
 
@@ -775,26 +764,6 @@ class _FittedAtmosphere:
     sigma: float
     reflection: NDArray
     result: Atmosphere
-
-
-def _reflection_to_ar(reflection: NDArray) -> NDArray:
-    """Levinson step-up: reflection coefficients in (-1, 1) to stationary AR coefficients."""
-    a = np.zeros(0)
-    for kappa in reflection:
-        a = np.concatenate([a - kappa * a[::-1], [kappa]])
-    return a
-
-
-def _ar_to_reflection(coefficients: NDArray) -> NDArray:
-    """Levinson step-down (inverse of :func:`_reflection_to_ar`)."""
-    a = np.array(coefficients, dtype=float)
-    reflection = np.zeros(a.size)
-    for m in range(a.size, 0, -1):
-        kappa = a[-1]
-        reflection[m - 1] = kappa
-        if m > 1:
-            a = (a[:-1] + kappa * a[:-1][::-1]) / (1 - kappa**2)
-    return reflection
 
 
 def _initial_reflection(spectrum: WelchSpectrum, psd: NDArray, noise: float, order: int, bins: NDArray) -> NDArray:

@@ -328,6 +328,26 @@ def ar_component(coefficients: ArrayLike, sigma: float, *, require_stationary: b
     return StateSpace(A, np.zeros((p, 1)), C, np.zeros((1, 1)), W, np.zeros((1, 1)))
 
 
+def _reflection_to_ar(reflection: NDArray) -> NDArray:
+    """Levinson step-up: reflection coefficients in (-1, 1) to stationary AR coefficients."""
+    a = np.zeros(0)
+    for kappa in reflection:
+        a = np.concatenate([a - kappa * a[::-1], [kappa]])
+    return a
+
+
+def _ar_to_reflection(coefficients: NDArray) -> NDArray:
+    """Levinson step-down (inverse of :func:`_reflection_to_ar`)."""
+    a = np.array(coefficients, dtype=float)
+    reflection = np.zeros(a.size)
+    for m in range(a.size, 0, -1):
+        kappa = a[-1]
+        reflection[m - 1] = kappa
+        if m > 1:
+            a = (a[:-1] + kappa * a[:-1][::-1]) / (1 - kappa**2)
+    return reflection
+
+
 def vibration_coefficients(frequency: float, damping: float, fs: float) -> tuple[float, float]:
     r"""AR(2) coefficients of a damped oscillator sampled at ``fs`` (paper, section 2.2).
 

@@ -76,7 +76,7 @@ class ARPredictor:
         data = check.as_series(series, "series", min_length=self.order + self.delay)
         if data.shape[1] != self.n_axes:
             raise ShapeError(f"series must have {self.n_axes} column(s), got {data.shape[1]}")
-        lagged, target = _regression(data - self.mean, self.order, self.delay)
+        lagged, target = lagged_regression(data - self.mean, self.order, self.delay)
         return target - lagged @ self.coefficients
 
     def error_variance(self, series: ArrayLike) -> NDArray:
@@ -84,9 +84,15 @@ class ARPredictor:
         return np.mean(self.errors(series) ** 2, axis=0)
 
 
-def _regression(data: NDArray, order: int, delay: int) -> tuple[NDArray, NDArray]:
-    """Lagged regressors (lag-major columns) and ``delay``-ahead targets."""
-    n_rows = data.shape[0] - order - delay + 1
+def lagged_regression(data: NDArray, order: int, delay: int, n_rows: int | None = None) -> tuple[NDArray, NDArray]:
+    """Lagged regressors (lag-major columns) and ``delay``-ahead targets.
+
+    Row ``j`` predicts ``data[order - 1 + j + delay]`` from ``data[order - 1 + j - lag]``,
+    ``lag = 0 .. order - 1``; ``n_rows`` (default: every row the series allows) can
+    be fewer, so that several delays share one regressor matrix.
+    """
+    if n_rows is None:
+        n_rows = data.shape[0] - order - delay + 1
     lagged = np.hstack([data[order - 1 - lag : order - 1 - lag + n_rows] for lag in range(order)])
     return lagged, data[order - 1 + delay : order - 1 + delay + n_rows]
 
@@ -160,11 +166,11 @@ def fit_ar_predictors(
         )
     mean = data.mean(axis=0)
     centred = data - mean
-    lagged = np.hstack([centred[largest - 1 - lag : largest - 1 - lag + n_rows] for lag in range(largest)])
+    lagged, _ = lagged_regression(centred, largest, longest)
     gram = lagged.T @ lagged
     predictors = []
     for d in horizons:
-        target = centred[largest - 1 + d : largest - 1 + d + n_rows]
+        _, target = lagged_regression(centred, largest, d, n_rows)
         cross = lagged.T @ target
         energy = target.T @ target
         best = None

@@ -31,8 +31,8 @@ scales :math:`s`, so that factor is profiled out: the maximum-likelihood model
 minimises the mean square one-step prediction error :math:`\overline{e^2}` over the
 remaining parameters (the prediction-error method), and the common scale then makes
 :math:`s = \overline{e^2}`. That is a least-squares problem in the innovations, solved
-with :func:`scipy.optimize.least_squares` over stationary parametrisations
-(reflection coefficients in (-1, 1), log damping, log sigmas). As an option the
+by a bounded Levenberg-Marquardt on the normal equations over stationary
+parametrisations (reflection coefficients in (-1, 1), log damping, log sigmas). As an option the
 ``d``-step prediction error :math:`\sum_{j<d} \psi_j e_{k-j}` (:math:`\psi_0 = 1`,
 :math:`\psi_j = C A^{j-1} K_p`) is minimised instead, which is what an LQG with ``d``
 frames of delay is judged by when the model cannot be exactly right.
@@ -46,7 +46,6 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass, replace
 
 import numpy as np
-import scipy.linalg
 import scipy.optimize
 import scipy.signal
 from numpy.typing import ArrayLike, NDArray
@@ -54,7 +53,7 @@ from numpy.typing import ArrayLike, NDArray
 from . import _validation as check
 from .disturbance import Atmosphere, AxisModel, DisturbanceModel
 from .errors import ParameterError, ShapeError
-from .models import vibration_coefficients
+from .models import _ar_to_reflection, _reflection_to_ar, vibration_coefficients
 from .spectra import ar_psd, welch_window_length
 
 __all__ = [
@@ -357,8 +356,6 @@ def _layout(axis: AxisModel, fs: float, frequency_reach: float, scale: float) ->
 
     order = 0
     if axis.atmosphere is not None:
-        from .identify import _ar_to_reflection
-
         reflection = _ar_to_reflection(np.asarray(axis.atmosphere.coefficients, dtype=float))
         order = reflection.size
         for i, kappa in enumerate(reflection):
@@ -384,8 +381,6 @@ def _layout(axis: AxisModel, fs: float, frequency_reach: float, scale: float) ->
 
 def _unpack(theta: NDArray, layout: _Layout, fs: float) -> tuple[list[tuple[NDArray, float]], float]:
     """Components ``(coefficients, sigma)`` and the noise sigma of a parameter vector."""
-    from .identify import _reflection_to_ar
-
     components = []
     position = 0
     if layout.ar_order:
@@ -408,7 +403,6 @@ def _axis_from(
     A vibration's damping counts as determined when its half-power width spans at least
     the series' resolution ``resolution`` (Hz) and the fit pins its log within 1.
     """
-    from .identify import _reflection_to_ar
 
     def error(index: int) -> float | None:
         if stderr is None or not np.isfinite(stderr[index]):
@@ -534,32 +528,16 @@ def refine_axis(
         # A trial step into a numerically hopeless model is a bad step, not a crash.
         return errors if np.all(np.isfinite(errors)) else np.full(scored, 1e3 * (np.std(y) + 1.0) * norm)
 
-    start_cost = float(np.sum(residuals(layout.start) ** 2))
-    start = _best_start(residuals, layout, y, fs, max_iterations) if multi_start else layout.start
     if free == "atmosphere":
-        moving = np.r_[np.arange(layout.ar_order + 1 if layout.ar_order else 0), layout.start.size - 1]
+        moving = _atmosphere_and_noise(layout)
     elif free == "all":
         moving = np.arange(layout.start.size)
     else:
         raise ParameterError(f"free must be 'all' or 'atmosphere', got {free!r}")
-
-    def moved(phi: NDArray) -> NDArray:
-        theta = start.copy()
-        theta[moving] = phi
-        return theta
-
-    phi, cost, sub_jacobian = _levenberg_marquardt(
-        lambda phi: residuals(moved(phi)),
-        start[moving],
-        layout.lower[moving],
-        layout.upper[moving],
-        scored,
-        max_iterations,
-    )
-    theta = moved(phi)
-    jacobian = None
-    if sub_jacobian is not None and moving.size == layout.start.size:
-        jacobian = sub_jacobian
+    start_cost = float(np.sum(residuals(layout.start) ** 2))
+    start = _best_start(residuals, layout, y, fs, scored, start_cost, max_iterations) if multi_start else layout.start
+    theta, cost, sub_jacobian = _fit_subset(residuals, start, moving, layout, scored, max_iterations)
+    jacobian = sub_jacobian if moving.size == layout.start.size else None
     if not np.isfinite(cost) or cost > start_cost:
         theta, cost, jacobian = layout.start, start_cost, None  # never hand back a worse model than the start
     fitted_filter = innovation_filter(*_unpack(theta, layout, fs), max_delay=d)
@@ -606,8 +584,48 @@ ATMOSPHERE_POLE_GRID = (0.5, 0.8, 0.9, 0.95, 0.98, 0.99, 0.995, 0.999)
 """Real pole radii combined (two at a time) into the atmosphere's extra starting points."""
 
 
+def _atmosphere_and_noise(layout: _Layout) -> NDArray:
+    """Indices of the atmosphere's parameters and the noise sigma in the fit's vector."""
+    return np.r_[np.arange(layout.ar_order + 1 if layout.ar_order else 0), layout.start.size - 1]
+
+
+def _fit_subset(
+    residuals: Callable[[NDArray], NDArray],
+    base: NDArray,
+    moving: NDArray,
+    layout: _Layout,
+    scored: int,
+    max_iterations: int,
+) -> tuple[NDArray, float, NDArray | None]:
+    """:func:`_levenberg_marquardt` over the parameters ``moving``, the others held at ``base``.
+
+    Returns the whole parameter vector, its cost and the Jacobian over ``moving``.
+    """
+
+    def moved(phi: NDArray) -> NDArray:
+        theta = base.copy()
+        theta[moving] = phi
+        return theta
+
+    phi, cost, jacobian = _levenberg_marquardt(
+        lambda phi: residuals(moved(phi)),
+        base[moving],
+        layout.lower[moving],
+        layout.upper[moving],
+        scored,
+        max_iterations,
+    )
+    return moved(phi), cost, jacobian
+
+
 def _best_start(
-    residuals: Callable[[NDArray], NDArray], layout: _Layout, y: NDArray, fs: float, max_iterations: int
+    residuals: Callable[[NDArray], NDArray],
+    layout: _Layout,
+    y: NDArray,
+    fs: float,
+    scored: int,
+    start_cost: float,
+    max_iterations: int,
 ) -> NDArray:
     """The starting point of the full fit: the PSD fit's, or a better atmosphere found from others.
 
@@ -623,8 +641,6 @@ def _best_start(
     order = layout.ar_order
     if order == 0:
         return layout.start
-    from .identify import _ar_to_reflection
-
     noise_index = layout.start.size - 1
     noise_level = 2.0 * np.exp(2 * layout.start[noise_index]) / fs
     nperseg = int(min(y.size, max(256, 2 ** int(np.log2(y.size / 8)))))
@@ -647,26 +663,14 @@ def _best_start(
         theta[:order] = np.clip(_ar_to_reflection(coefficients), -0.999, 0.999)
         theta[order] = np.clip(0.5 * np.log(excess), layout.lower[order], layout.upper[order])
         candidates.append(theta)
-    costs = [float(np.sum(residuals(theta) ** 2)) for theta in candidates]
+    costs = [start_cost] + [float(np.sum(residuals(theta) ** 2)) for theta in candidates[1:]]
     ranked = [0, *[i for i in np.argsort(costs) if i != 0][:1]]
-    free = np.r_[np.arange(order + 1), noise_index]
-    scored = residuals(layout.start).size
+    moving = _atmosphere_and_noise(layout)
     best, best_cost = layout.start, np.inf
     for index in ranked:
-        base = candidates[index]
-
-        def reduced(phi: NDArray, base: NDArray = base) -> NDArray:
-            theta = base.copy()
-            theta[free] = phi
-            return residuals(theta)
-
-        phi, cost, _ = _levenberg_marquardt(
-            reduced, base[free], layout.lower[free], layout.upper[free], scored, min(max_iterations, 8)
-        )
+        theta, cost, _ = _fit_subset(residuals, candidates[index], moving, layout, scored, min(max_iterations, 8))
         if cost < best_cost:
-            best = base.copy()
-            best[free] = phi
-            best_cost = cost
+            best, best_cost = theta, cost
     return best
 
 
