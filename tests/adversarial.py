@@ -13,6 +13,9 @@ noise in the Fourier domain; the rest are simulated from state-space components.
 - ``one_over_f``: 1/f noise over white noise.
 - ``drifting_vibration``: a line whose frequency wanders by +-1.5 Hz over the record.
 - ``short_record``: 5 s at 917 Hz, as on a small on-sky AO system.
+- ``coupled_axes``: vibrations along directions between tip and tilt (35 degrees), so
+  one process shows on both axes, as on a SEAL run (the only generator whose axes are
+  not independent).
 """
 
 from __future__ import annotations
@@ -120,6 +123,17 @@ def short_record(seed: int = 0, seconds: float = 5.0, fs: float = 917.0) -> tupl
     return _simulated(axes, [0.01, 0.012], fs, int(seconds * fs), seed), fs
 
 
+def coupled_axes(seed: int = 0, seconds: float = 60.0, fs: float = 1000.0) -> tuple[np.ndarray, float]:
+    angle = np.deg2rad(35.0)
+    mixing = np.array([[np.cos(angle), -np.sin(angle)], [np.sin(angle), np.cos(angle)]])
+    axes = [
+        [tt.ar_component([1.9, -0.9025], 0.003), tt.vibration_component(23.0, 0.004, 0.02, fs)],
+        [tt.ar_component([1.8, -0.81], 0.002), tt.vibration_component(61.0, 0.003, 0.01, fs)],
+    ]
+    independent = _simulated(axes, [0.01, 0.01], fs, int(seconds * fs), seed)
+    return independent @ mixing.T, fs  # y = M z per sample
+
+
 FAMILY: dict[str, Callable[..., tuple[np.ndarray, float]]] = {
     "midband_minimum": midband_minimum,
     "steep_low": steep_low,
@@ -128,5 +142,6 @@ FAMILY: dict[str, Callable[..., tuple[np.ndarray, float]]] = {
     "one_over_f": one_over_f,
     "drifting_vibration": drifting_vibration,
     "short_record": short_record,
+    "coupled_axes": coupled_axes,
 }
 """Every generator by name."""

@@ -26,14 +26,10 @@ REAL_SERIES = [
     ("seal_lab_openloop_tt_14_07_2021_16.npy", 100.0),
 ]
 
-# Known limitation, measured: the tip axis of SEAL 13-07 14h is coupled to tilt (a predictor
-# coupled across the axes predicts it 10% better in variance than any per-axis one, at d = 1),
-# and the model's axes are independent: its LQG reaches the per-axis floor, 1.05 of the coupled one.
-COUPLED_LIMIT = {("seal_lab_openloop_tt_13_07_2021_14.npy", 1): 1.08}
-# A coloured (MA(1)) noise floor is partly predictable and the model's noise is white: with
-# the default AR(2) atmosphere the verdict flags it (adequacy ~1.2) and suggests
-# --ar-order auto, whose higher-order atmosphere reaches the targets (measured 1.01-1.04).
-REMEDY = {"midband_minimum": {"ar_order": "auto"}}
+# A coupled SEAL run (13-07 14h: a per-axis model reached 1.05 of the coupled floor on tip)
+# now passes through the rotation identify chooses; a coloured (MA(1)) noise floor
+# (midband_minimum) through the escalation to a BIC-chosen atmosphere order. No case
+# here has its own limit or options.
 
 
 def _check(result: dict, label: str, limit: float = 1.05) -> None:
@@ -56,7 +52,7 @@ def test_real_corpus_lqg_beats_integrator_and_reaches_the_floor(name, fs, delay)
     if not path.exists():
         pytest.skip(f"real telemetry {path} not found (the project's shared/ folder beside the checkout)")
     result, _, model = replay_experiment(tt.read_telemetry(path), fs, delay)
-    _check(result, name, COUPLED_LIMIT.get((name, delay), 1.05))
+    _check(result, name)
     assert all(axis.fit.refined and axis.fit.adequacy for axis in model.axes)
 
 
@@ -69,7 +65,7 @@ def _synthetic_cases():
 @pytest.mark.parametrize(("name", "delay"), list(_synthetic_cases()))
 def test_adversarial_family_lqg_beats_integrator_and_reaches_the_floor(name, delay):
     data, fs = FAMILY[name](seed=3)
-    result, _, _ = replay_experiment(data, fs, delay, **REMEDY.get(name, {}))
+    result, _, _ = replay_experiment(data, fs, delay)
     _check(result, name)
 
 
@@ -77,7 +73,7 @@ def test_midband_minimum_does_not_collapse_the_atmosphere_and_says_what_it_misse
     """The mechanism behind the collapse on another Keck night: noise level above fs/3 over most of the band."""
     data, fs = FAMILY["midband_minimum"](seed=1)
     train = data[: data.shape[0] // 2]
-    model = tt.identify(train, fs)
+    model = tt.identify(train, fs, escalate=False)
     spectrum = welch_spectrum(train, fs)
     low = spectrum.freqs < 2.0
     for index, axis in enumerate(model.axes):
@@ -100,3 +96,58 @@ def test_replay_flags_an_lqg_worse_than_the_integrator():
     replayed = training["replayed"]
     assert all(lqg > integ for lqg, integ in zip(replayed["lqg"], replayed["integrator"], strict=True))
     assert any("worse than the tuned integrator" in warning for warning in result["warnings"])
+
+
+def test_escalation_keeps_a_higher_order_atmosphere_only_where_the_held_back_tail_prefers_it():
+    """AR(2) cannot follow a coloured noise floor: the verdict sends the axes to BIC, the tail decides."""
+    data, fs = FAMILY["midband_minimum"](seed=1)
+    train = data[: data.shape[0] // 2]
+    fixed = tt.identify(train, fs, escalate=False)
+    escalated = tt.identify(train, fs)
+    assert escalated.config["escalated_axes"] == ["tip", "tilt"]
+    for before, after in zip(fixed.axes, escalated.axes, strict=True):
+        assert max(after.fit.adequacy.values()) <= max(before.fit.adequacy.values())
+        if max(after.fit.adequacy.values()) > tt.ADEQUACY_LIMIT:  # still short: the advice says what was tried
+            assert any("was tried" in flag for flag in after.fit.flags)
+    assert any(len(a.atmosphere.coefficients) > 2 for a in escalated.axes)
+    # A model the verdict finds good is left alone.
+    good, fs_good = FAMILY["broad_humps"](seed=1, seconds=20.0)
+    assert tt.identify(good, fs_good).config["escalated_axes"] == []
+
+
+def test_coupled_axes_are_modelled_in_the_rotated_pair_and_the_mixing_is_consistent():
+    data, fs = FAMILY["coupled_axes"](seed=1, seconds=30.0)
+    model = tt.identify(data, fs)
+    assert model.mixing is not None
+    assert abs(model.config["decoupling_angle_degrees"] - 35.0) <= 2.0
+    assert model.measured_axis_names == ("tip", "tilt")
+    M = model.mixing_matrix
+    own = tt.DisturbanceModel(model.axes, fs, config=model.config)  # the same axes, unmixed
+    mixed, plain = model.to_statespace(), own.to_statespace()
+    np.testing.assert_allclose(mixed.C, M @ plain.C, atol=1e-15)
+    np.testing.assert_allclose(mixed.V, M @ plain.V @ M.T, atol=1e-18)
+    # The corrector acts on the measured axes: the delay's command states are not mixed.
+    n = plain.A.shape[0]
+    np.testing.assert_array_equal(model.to_statespace(delay=2).C[:, n:], own.to_statespace(delay=2).C[:, n:])
+    # The measured output covariance is the model axes' rotated: its diagonal is what psd() integrates to.
+    freqs = np.linspace(0.0, fs / 2, 20001)
+    variance = np.trapezoid(model.psd(freqs), freqs, axis=0)
+    expected = np.diag(M @ np.diag(plain.output_variance() + np.diag(plain.V)) @ M.T)
+    np.testing.assert_allclose(variance, expected, rtol=2e-3)
+    # Predictions of the measured axes are M times those of the model's axes.
+    errors = tt.prediction_errors(model, data, 2)
+    np.testing.assert_allclose(errors, tt.prediction_errors(own, model.to_model_axes(data), 2) @ M.T, atol=1e-12)
+    again = tt.DisturbanceModel.from_json(model.to_json())
+    assert again.mixing == model.mixing and again.measured_axis_names == ("tip", "tilt")
+    # Independent axes stay in the sensor's own frame.
+    independent, fs_independent = FAMILY["broad_humps"](seed=1, seconds=20.0)
+    assert tt.identify(independent, fs_independent).mixing is None
+
+
+@pytest.mark.parametrize(
+    "mixing", [[[1.0, 0.1], [0.0, 1.0]], [[1.0, 0.0]], [[np.nan, 0.0], [0.0, 1.0]], [["a", 0], [0, 1]]]
+)
+def test_a_mixing_that_is_not_an_orthogonal_square_matrix_is_refused(mixing):
+    axes = tt.identify(FAMILY["broad_humps"](seed=1, seconds=20.0)[0], 1000.0, refine=False).axes
+    with pytest.raises(tt.ParameterError, match="mixing"):
+        tt.DisturbanceModel(axes, 1000.0, mixing=mixing)

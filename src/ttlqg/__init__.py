@@ -43,7 +43,7 @@ from .models import (
     vibration_component,
 )
 from .pol import pseudo_open_loop
-from .prediction import ARPredictor, fit_ar_predictor, heldout_prediction_floor
+from .prediction import ARPredictor, decoupling_rotation, fit_ar_predictor, heldout_prediction_floor
 from .refine import InnovationFilter, axis_innovation_filter, prediction_errors, refine_axis
 from .riccati import DARE_METHODS, DareSolution, dare_residual, solve_dare
 from .simulate import SimulationResult, integrator_replay_variance, replay, simulate
@@ -114,6 +114,7 @@ __all__ = [
     "ARPredictor",
     "fit_ar_predictor",
     "heldout_prediction_floor",
+    "decoupling_rotation",
     "DisturbanceModel",
     "AxisModel",
     "Atmosphere",

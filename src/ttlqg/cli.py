@@ -288,7 +288,7 @@ def replay_experiment(
     rms = {name: runs[name].rms.tolist() for name in controllers}
     settled = slice(split // 10, split)  # the first tenth of the training part lets the controllers settle
     training = _training_comparison(plant, controllers, {name: _part(run, settled) for name, run in whole.items()})
-    names = [axis.name for axis in model.axes]
+    names = list(model.measured_axis_names)
     worse, warnings = [], []
     for i, name in enumerate(names):
         reasons = [
@@ -640,6 +640,13 @@ def export_aot_command(run: Path, output: Path) -> None:
 
 
 def _print_model(model: DisturbanceModel) -> None:
+    if model.mixing is not None:
+        angle = model.config.get("decoupling_angle_degrees", float("nan"))
+        _stdout.print(
+            f"the disturbance is coupled across {', '.join(model.measured_axis_names)}: modelled in axes rotated by "
+            f"{angle:.1f} deg ({', '.join(a.name for a in model.axes)}), where each axis predicts itself "
+            f"{100 * model.config.get('decoupling_gain', float('nan')):.1f}% better"
+        )
     for axis in model.axes:
         table = Table(
             title=f"axis {axis.name}: noise sigma {_pm(axis.noise_sigma, axis.noise_sigma_stderr)} {model.units}"

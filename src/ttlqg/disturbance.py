@@ -20,12 +20,21 @@ JSON schema (``schema = "ttlqg.disturbance_model"``, ``version = 1``)::
          "noise_sigma": s, "noise_sigma_stderr": .. | null,
          "fit": {"log_psd_rms": .., "whittle_deviance": .., "n_bins": ..} | null}
       ],
+      "mixing": [[c, -s], [s, c]] | null,  # optional: measured = mixing @ model axes
       "config": {...},                     # options of the identification
       "software_version": "0.1.0"
     }
 
 Sigmas are in measurement units, frequencies in Hz, damping and AR coefficients are
 dimensionless. The AR recursion is ``x_k = a1 x_{k-1} + a2 x_{k-2} + e_k``.
+
+The axes of the model are independent processes. When the disturbance is coupled
+across the measured axes (a vibration along a direction between tip and tilt shows on
+both), ``mixing`` is the orthogonal matrix ``M`` that turns the model's axes into the
+measured ones, ``y_k = M z_k``: the state-space model's ``C`` and ``V`` become ``M C``
+and ``M V M^T``, and the measured series seen in the model's axes is
+:meth:`DisturbanceModel.to_model_axes` (``z = M^T y``). Absent or null: the model's axes
+are the measured ones.
 """
 
 from __future__ import annotations
@@ -188,18 +197,63 @@ class DisturbanceModel:
         Measurement units (free text, for files and figures).
     config : dict
         Options that produced the model.
+    mixing : tuple of tuple of float, optional
+        Orthogonal ``(n_axes, n_axes)`` matrix from the model's axes to the measured
+        ones (module docstring); None (default) when they are the same.
     """
 
     axes: tuple[AxisModel, ...]
     fs: float
     units: str = "units"
     config: dict[str, Any] = field(default_factory=dict)
+    mixing: tuple[tuple[float, ...], ...] | None = None
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "fs", check.positive(self.fs, "fs"))
         object.__setattr__(self, "axes", tuple(self.axes))
         if not self.axes:
             raise ParameterError("axes must hold at least one AxisModel, got none")
+        if self.mixing is not None:
+            n = len(self.axes)
+            try:
+                matrix = np.array(self.mixing, dtype=float)
+            except (TypeError, ValueError) as error:
+                raise ParameterError(f"mixing must be a ({n}, {n}) matrix of numbers ({error})") from error
+            if matrix.shape != (n, n) or not np.all(np.isfinite(matrix)):
+                raise ParameterError(f"mixing must be a finite ({n}, {n}) matrix, got shape {matrix.shape}")
+            if not np.allclose(matrix @ matrix.T, np.eye(n), atol=1e-9):
+                raise ParameterError("mixing must be orthogonal (M @ M.T = I within 1e-9)")
+            object.__setattr__(self, "mixing", tuple(tuple(float(v) for v in row) for row in matrix))
+
+    @property
+    def mixing_matrix(self) -> NDArray:
+        """The mixing matrix ``M`` (identity when the model's axes are the measured ones)."""
+        return np.eye(self.n_axes) if self.mixing is None else np.array(self.mixing)
+
+    @property
+    def measured_axis_names(self) -> tuple[str, ...]:
+        """Names of the measured axes: the model's own unless a mixing turned them (then from ``config``)."""
+        names = self.config.get("measured_axis_names") if self.mixing is not None else None
+        if isinstance(names, list | tuple) and len(names) == self.n_axes:
+            return tuple(str(name) for name in names)
+        return tuple(axis.name for axis in self.axes)
+
+    def to_model_axes(self, data: ArrayLike) -> NDArray:
+        """A measured series seen in the model's axes: rows ``z_k = M^T y_k``.
+
+        Parameters
+        ----------
+        data : array_like, shape (n_samples, n_axes)
+            Measured series, in units.
+
+        Returns
+        -------
+        ndarray, shape (n_samples, n_axes)
+        """
+        series = check.as_series(data, "data", min_length=1)
+        if series.shape[1] != self.n_axes:
+            raise ParameterError(f"data must have {self.n_axes} column(s) to match the model, got {series.shape[1]}")
+        return series if self.mixing is None else series @ self.mixing_matrix
 
     @property
     def n_axes(self) -> int:
@@ -228,10 +282,16 @@ class DisturbanceModel:
                 components = [ar_component([0.0], 0.0)]
             axes.append(components)
         model = disturbance_model(axes, [a.noise_sigma for a in self.axes], fs=self.fs)
+        if self.mixing is not None:
+            M = self.mixing_matrix
+            model = StateSpace(model.A, model.B, M @ model.C, model.D, model.W, M @ model.V @ M.T, fs=model.fs)
         return model.with_delay(delay)
 
     def psd(self, freqs: ArrayLike) -> NDArray:
-        """One-sided model PSD of each axis, noise included, in units squared per Hz.
+        """One-sided model PSD of each measured axis, noise included, in units squared per Hz.
+
+        With a mixing ``M`` the measured axis ``i`` sums the model axes' PSDs weighted
+        by ``M[i, j]**2`` (the model's axes are independent).
 
         Parameters
         ----------
@@ -242,10 +302,14 @@ class DisturbanceModel:
         -------
         ndarray, shape (n_freqs, n_axes)
         """
-        return np.stack([self.component_psds(freqs, index).sum(axis=1) for index in range(self.n_axes)], axis=1)
+        own = np.stack([self.component_psds(freqs, index).sum(axis=1) for index in range(self.n_axes)], axis=1)
+        return own if self.mixing is None else own @ (self.mixing_matrix**2).T
 
     def component_psds(self, freqs: ArrayLike, axis: int) -> NDArray:
-        """PSD of every component of one axis: columns atmosphere, vibrations..., noise.
+        """PSD of every component of one of the model's axes: columns atmosphere, vibrations..., noise.
+
+        With a mixing, compare it with the data seen in the model's axes
+        (:meth:`to_model_axes`).
 
         Parameters
         ----------
@@ -280,6 +344,7 @@ class DisturbanceModel:
             "fs": self.fs,
             "units": self.units,
             "axes": [_axis_to_dict(axis) for axis in self.axes],
+            "mixing": None if self.mixing is None else [list(row) for row in self.mixing],
             "config": self.config,
             "software_version": __version__,
         }
@@ -325,7 +390,11 @@ class DisturbanceModel:
         try:
             axes = tuple(_axis_from_dict(axis) for axis in data["axes"])
             return cls(
-                axes=axes, fs=float(data["fs"]), units=str(data.get("units", "units")), config=data.get("config", {})
+                axes=axes,
+                fs=float(data["fs"]),
+                units=str(data.get("units", "units")),
+                config=data.get("config", {}),
+                mixing=data.get("mixing"),
             )
         except (KeyError, TypeError) as error:
             raise ParameterError(f"malformed disturbance model: missing or wrong field ({error})") from error

@@ -29,6 +29,12 @@ Per axis, on the one-sided Welch PSD with the paper's window (``METHOD_NOTES.md`
    (``FitQuality.adequacy``) says how the model predicts against a data-driven AR
    predictor.
 
+Before any of this, two axes coupled by the disturbance are turned into the pair of
+axes it is independent in (``decouple=True``, :func:`ttlqg.prediction.decoupling_rotation`),
+when that predicts the series more than :data:`DECOUPLING_GAIN` better; the steps
+above then run in those axes and the model records the rotation
+(``DisturbanceModel.mixing``).
+
 The log of a Welch estimate averaging ``K`` segments is biased by
 :math:`\psi(K) - \ln K` (about ``-1/(2K)``); the fits include that offset so sigmas come
 out unbiased. ``n_vibrations="auto"`` chooses the count per axis by BIC on the Whittle
@@ -57,7 +63,7 @@ from . import _validation as check
 from .disturbance import AXIS_NAMES, Atmosphere, AxisModel, DisturbanceModel, FitQuality, Vibration
 from .errors import ParameterError, ShapeError
 from .models import _reflection_to_ar, vibration_coefficients
-from .prediction import fit_ar_predictors
+from .prediction import decoupling_rotation, fit_ar_predictors, rotation_matrix
 from .refine import MAX_DAMPING, RefinedAxis, axis_innovation_filter, refine_atmosphere, refine_axis
 from .spectra import ar_psd, vibration_psd, welch_psd, welch_window_length
 
@@ -250,7 +256,10 @@ def _expected_welch_vibration_fft(frequency: float, damping: float, sigma: float
 
 
 def expected_welch_psd(model: DisturbanceModel, spectrum: WelchSpectrum) -> NDArray:
-    """Expected Welch estimate of a model's PSD on the grid of ``spectrum``, per axis.
+    """Expected Welch estimate of a model's PSD on the grid of ``spectrum``, per axis of the model.
+
+    With a mixing (``model.mixing``) compare it with the data seen in the model's
+    axes, ``welch_spectrum(model.to_model_axes(data), fs)``.
 
     Vibrations are smeared by the window as the estimate smears them (their expected
     Welch estimate); the atmosphere and the noise are smooth and enter as they are.
@@ -278,6 +287,12 @@ MAX_AUTO_AR_ORDER = 6
 ADEQUACY_LIMIT = 1.05
 """Adequacy ratio above which a model is said to leave performance on the table."""
 
+DECOUPLING_GAIN = 0.01
+"""Least relative decrease of the one-step error for which the axes are rotated.
+
+Below 1% a controller's variance changes by less than the verdict resolves, and the
+model keeps the sensor's own axes (easier to read against the data)."""
+
 
 def identify(
     data: ArrayLike,
@@ -295,6 +310,8 @@ def identify(
     adequacy_delays: tuple[int, ...] = (1, 2),
     holdout: float = 0.2,
     max_ar_order: int = MAX_AUTO_AR_ORDER,
+    decouple: bool = True,
+    escalate: bool = True,
 ) -> DisturbanceModel:
     """Identify a disturbance model from open-loop telemetry.
 
@@ -343,6 +360,15 @@ def identify(
         Share of the series, at its end, held back for the verdict. Default 0.2.
     max_ar_order : int, optional
         Largest order ``ar_order="auto"`` considers. Default :data:`MAX_AUTO_AR_ORDER`.
+    decouple : bool, optional
+        For two axes: model them in the rotated pair the disturbance is independent in,
+        when that gains more than :data:`DECOUPLING_GAIN` (module docstring; the
+        rotation is chosen on the training part). Default True.
+    escalate : bool, optional
+        With a fixed ``ar_order`` and refinement: an axis whose verdict exceeds
+        :data:`ADEQUACY_LIMIT` is identified again with ``ar_order="auto"``, and the
+        model that predicts the held-back tail better is kept (:func:`_escalate`).
+        Default True; it costs time only where the verdict finds the model wanting.
 
     Returns
     -------
@@ -387,6 +413,17 @@ def identify(
         delays, split = (), n_samples
     if not delays:
         split = n_samples
+    mixing, angle, gain, measured_names = None, 0.0, 0.0, names
+    if decouple and n_axes == 2 and split >= 64:
+        angle, gain = decoupling_rotation(series[:split])
+        if gain > DECOUPLING_GAIN:
+            rotation = rotation_matrix(angle)
+            series = series @ rotation  # the model's axes, z = M^T y
+            mixing = tuple(tuple(row) for row in rotation)
+            measured_names, names = names, tuple(f"{name}'" for name in names)
+            logger.info("axes rotated by %.1f deg: each predicted alone, %.1f%% better", np.rad2deg(angle), 100 * gain)
+        else:
+            angle = 0.0
 
     def psd_fit(part: NDArray) -> tuple[WelchSpectrum, list[AxisModel]]:
         spectrum = welch_spectrum(part, fs)
@@ -406,8 +443,13 @@ def identify(
         refined = _refine_axes(axes, head, fs, refine_delay, multi_start=True)
         axes = [r.axis for r in refined]
     adequacy: list[dict[int, float]] = [{} for _ in range(n_axes)]
+    tried_auto = [automatic_order] * n_axes
     if delays:
         adequacy = _adequacy(axes, series, split, fs, delays)
+        if refine and escalate and not automatic_order:
+            axes, adequacy, tried_auto = _escalate(
+                axes, adequacy, series, split, fs, refine_delay, delays, max_ar_order
+            )
         if refine:  # the same model, now refined on everything (a few steps from the head's optimum)
             refined = _refine_axes(axes, series, fs, refine_delay, multi_start=False, max_iterations=2)
             axes = [r.axis for r in refined]
@@ -420,7 +462,7 @@ def identify(
     final = []
     for i, axis in enumerate(axes):
         total = _axis_psd(axis, spectrum)
-        flags = _flags(axis, spectrum, spectrum.psd[:, i], total, at_bounds[i], adequacy[i])
+        flags = _flags(axis, spectrum, spectrum.psd[:, i], total, at_bounds[i], adequacy[i], tried_auto[i])
         for flag in flags:
             logger.warning("axis %s: %s", axis.name, flag)
         quality = _quality(spectrum, spectrum.psd[:, i], total, flags, refine, likelihoods[i], adequacy[i])
@@ -436,11 +478,19 @@ def identify(
         "nperseg": spectrum.nperseg,
         "welch_averages": spectrum.averages,
         "refine": bool(refine),
+        "escalate": bool(escalate),
+        "escalated_axes": [
+            name for name, tried in zip(names, tried_auto, strict=True) if tried and not automatic_order
+        ],
         "refine_delay": refine_delay,
         "adequacy_delays": list(delays),
         "holdout": holdout if delays else 0.0,
+        "decouple": bool(decouple),
+        "decoupling_angle_degrees": float(np.rad2deg(angle)),
+        "decoupling_gain": gain,
+        "measured_axis_names": list(measured_names),
     }
-    return DisturbanceModel(axes=tuple(final), fs=fs, units=units, config=config)
+    return DisturbanceModel(axes=tuple(final), fs=fs, units=units, config=config, mixing=mixing)
 
 
 def _refine_axes(
@@ -496,6 +546,52 @@ def _yule_walker_atmosphere(y: NDArray, order: int) -> Atmosphere:
     return Atmosphere(tuple(float(c) for c in coefficients), float(np.sqrt(max(variance, 1e-300))))
 
 
+def _escalate(
+    axes: list[AxisModel],
+    adequacy: list[dict[int, float]],
+    series: NDArray,
+    split: int,
+    fs: float,
+    delay: int,
+    delays: tuple[int, ...],
+    max_order: int,
+) -> tuple[list[AxisModel], list[dict[int, float]], list[bool]]:
+    """Axes the verdict finds wanting, identified again with the BIC-chosen atmosphere order.
+
+    The paper's AR(2) atmosphere cannot follow every smooth spectrum (a coloured noise
+    floor, a bend the power law misses). Where an axis's verdict exceeds
+    :data:`ADEQUACY_LIMIT`, its atmosphere order is chosen by BIC on the training part
+    (:func:`_choose_ar_order`, from the refined vibrations), the axis refined again, and
+    the new model kept only if it predicts the held-back tail better: the tail decides,
+    not the training fit. Returns the axes, their verdicts and which axes were tried.
+    """
+    poor = [i for i, verdict in enumerate(adequacy) if max(verdict.values(), default=0.0) > ADEQUACY_LIMIT]
+    tried = [i in poor for i in range(len(axes))]
+    if not poor:
+        return axes, adequacy, tried
+    head = series[:split]
+    started = [_choose_ar_order(axes[i], head[:, i], fs, max_order) for i in poor]
+    refined = _refine_axes(started, head[:, poor], fs, delay, multi_start=True)
+    candidates = list(axes)
+    for i, result in zip(poor, refined, strict=True):
+        candidates[i] = result.axis
+    # The verdict's predictor is coupled across all axes: score every axis, keep per axis.
+    verdicts = _adequacy(candidates, series, split, fs, delays)
+    kept, kept_verdicts = list(axes), list(adequacy)
+    for i in poor:
+        if max(verdicts[i].values()) < max(adequacy[i].values()):
+            kept[i], kept_verdicts[i] = candidates[i], verdicts[i]
+            order = 0 if candidates[i].atmosphere is None else len(candidates[i].atmosphere.coefficients)
+            logger.info(
+                "axis %s: an AR(%d) atmosphere predicts the held-back tail better (%.3g against %.3g)",
+                axes[i].name,
+                order,
+                max(verdicts[i].values()),
+                max(adequacy[i].values()),
+            )
+    return kept, kept_verdicts, tried
+
+
 def _adequacy(
     axes: list[AxisModel], series: NDArray, split: int, fs: float, delays: tuple[int, ...]
 ) -> list[dict[int, float]]:
@@ -521,6 +617,7 @@ def _flags(
     total: NDArray,
     at_bounds: tuple[str, ...],
     adequacy: dict[int, float],
+    tried_auto: bool = False,
 ) -> tuple[str, ...]:
     """What the final model of an axis (expected Welch PSD ``total``) could not settle, in words."""
     flags = []
@@ -546,10 +643,14 @@ def _flags(
             )
     worst = max(adequacy.items(), key=lambda item: item[1], default=None)
     if worst is not None and worst[1] > ADEQUACY_LIMIT:
+        advice = (
+            "a higher-order atmosphere (ar_order='auto') was tried and did not close the gap; try n_vibrations='auto'"
+            if tried_auto
+            else "try ar_order='auto' or n_vibrations='auto'"
+        )
         flags.append(
             f"the model predicts {worst[1]:.3g}x worse than a data-driven AR predictor at delay {worst[0]} "
-            "(on held-back data): it leaves performance on the table; try ar_order='auto' or "
-            "n_vibrations='auto' (a predictor coupled across the axes may also exploit tip-tilt correlations)"
+            f"(on held-back data): it leaves performance on the table; {advice}"
         )
     # The lowest eight bins, where an atmosphere holds its power and a collapsed one shows.
     ratio = float(np.median(psd[:8] / total[:8]))

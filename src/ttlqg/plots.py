@@ -163,7 +163,8 @@ def plot_identification(data: np.ndarray, model: DisturbanceModel, *, title: str
         Grey: data (Welch); black: the model's expected Welch estimate; coloured
         dashed: atmosphere, each vibration and noise (true PSDs).
     """
-    spectrum = welch_spectrum(data, model.fs)
+    # With a mixing the model's axes are rotated ones: show the data in them too.
+    spectrum = welch_spectrum(model.to_model_axes(data), model.fs)
     expected = expected_welch_psd(model, spectrum)
     freqs = spectrum.freqs
     n_axes = model.n_axes

@@ -26,7 +26,15 @@ from numpy.typing import ArrayLike, NDArray
 from . import _validation as check
 from .errors import ParameterError, ShapeError
 
-__all__ = ["ARPredictor", "fit_ar_predictor", "fit_ar_predictors", "heldout_prediction_floor", "MAX_AR_ORDER"]
+__all__ = [
+    "ARPredictor",
+    "fit_ar_predictor",
+    "fit_ar_predictors",
+    "heldout_prediction_floor",
+    "decoupling_rotation",
+    "rotation_matrix",
+    "MAX_AR_ORDER",
+]
 
 MAX_AR_ORDER = 64
 """Default cap on the predictor's order (lags per axis)."""
@@ -76,8 +84,7 @@ class ARPredictor:
         data = check.as_series(series, "series", min_length=self.order + self.delay)
         if data.shape[1] != self.n_axes:
             raise ShapeError(f"series must have {self.n_axes} column(s), got {data.shape[1]}")
-        lagged, target = lagged_regression(data - self.mean, self.order, self.delay)
-        return target - lagged @ self.coefficients
+        return _prediction_errors(data - self.mean, self.coefficients, self.order, self.delay)
 
     def error_variance(self, series: ArrayLike) -> NDArray:
         """Mean square prediction error on ``series`` per axis, units squared."""
@@ -95,6 +102,52 @@ def lagged_regression(data: NDArray, order: int, delay: int, n_rows: int | None 
         n_rows = data.shape[0] - order - delay + 1
     lagged = np.hstack([data[order - 1 - lag : order - 1 - lag + n_rows] for lag in range(order)])
     return lagged, data[order - 1 + delay : order - 1 + delay + n_rows]
+
+
+def _prediction_errors(centred: NDArray, coefficients: NDArray, order: int, delay: int) -> NDArray:
+    """``target - lagged @ coefficients`` as sums of convolutions, without the lagged matrix.
+
+    The lagged matrix of a long series is ``order * n_axes`` columns wide; filling it
+    costs far more than the products (it is mostly fresh memory), so each axis pair's
+    prediction is one ``valid`` convolution instead.
+    """
+    n_samples, n_axes = centred.shape
+    n_rows = n_samples - order - delay + 1
+    target = centred[order - 1 + delay : order - 1 + delay + n_rows]
+    errors = np.array(target, dtype=float, copy=True)
+    taps = coefficients.reshape(order, n_axes, n_axes)  # [lag, from axis, to axis]
+    for source in range(n_axes):
+        for axis in range(n_axes):
+            errors[:, axis] -= np.convolve(centred[:, source], taps[:, source, axis], mode="valid")[:n_rows]
+    return errors
+
+
+def _lagged_products(
+    centred: NDArray, order: int, delays: list[int], chunk_rows: int = 8192
+) -> tuple[NDArray, list[NDArray], list[NDArray], int]:
+    """Gram matrix ``X^T X``, and ``X^T T_d``, ``T_d^T T_d`` per delay, of :func:`lagged_regression`.
+
+    Accumulated over blocks of ``chunk_rows`` rows so that the lagged matrix is never
+    built whole (at 1 kHz and order 64 it would be ~100 MB of fresh memory, which
+    costs more to fill than the products do). The rows are those the longest delay
+    allows, shared by every delay. Returns the products and the row count.
+    """
+    longest = max(delays)
+    n_rows = centred.shape[0] - order - longest + 1
+    n_columns = order * centred.shape[1]
+    gram = np.zeros((n_columns, n_columns))
+    cross = [np.zeros((n_columns, centred.shape[1])) for _ in delays]
+    energy = [np.zeros((centred.shape[1], centred.shape[1])) for _ in delays]
+    for first in range(0, n_rows, chunk_rows):
+        rows = min(chunk_rows, n_rows - first)
+        block = centred[first:]
+        lagged, _ = lagged_regression(block, order, longest, rows)
+        gram += lagged.T @ lagged
+        for index, d in enumerate(delays):
+            target = block[order - 1 + d : order - 1 + d + rows]
+            cross[index] += lagged.T @ target
+            energy[index] += target.T @ target
+    return gram, cross, energy, n_rows
 
 
 def fit_ar_predictor(
@@ -166,13 +219,9 @@ def fit_ar_predictors(
         )
     mean = data.mean(axis=0)
     centred = data - mean
-    lagged, _ = lagged_regression(centred, largest, longest)
-    gram = lagged.T @ lagged
+    gram, crosses, energies, _ = _lagged_products(centred, largest, horizons)
     predictors = []
-    for d in horizons:
-        _, target = lagged_regression(centred, largest, d, n_rows)
-        cross = lagged.T @ target
-        energy = target.T @ target
+    for d, cross, energy in zip(horizons, crosses, energies, strict=True):
         best = None
         for p in orders:
             k = p * n_axes
@@ -213,3 +262,68 @@ def heldout_prediction_floor(
     """
     predictor = fit_ar_predictor(train, delay, order=order, max_order=max_order)
     return predictor.error_variance(test)
+
+
+def rotation_matrix(angle: float) -> NDArray:
+    """The 2 x 2 rotation ``[[cos, -sin], [sin, cos]]`` by ``angle`` radians."""
+    c, s = np.cos(angle), np.sin(angle)
+    return np.array([[c, -s], [s, c]])
+
+
+def decoupling_rotation(train: ArrayLike, *, order: int = 32, step_degrees: float = 1.0) -> tuple[float, float]:
+    """The rotation of two axes whose rotated axes, each predicted on its own, predict best.
+
+    A disturbance coupled across tip and tilt (a vibration along a direction between
+    them shows on both, in phase) is independent in some rotated pair of axes. The
+    angle is found on a grid over [0, 90) degrees (a quarter turn only swaps and flips
+    the axes): for each, the one-step error of a univariate AR(``order``) predictor of
+    each rotated axis, both from one Gram matrix of the lagged two-axis series. The
+    criterion is the total of the two errors, which a rotation leaves unchanged for
+    any predictor of both axes together, so it measures what predicting each axis
+    alone loses.
+
+    Parameters
+    ----------
+    train : array_like, shape (n_samples, 2)
+        Training series, in units.
+    order : int, optional
+        Lags of the univariate predictors (capped so that there are ten rows per
+        coefficient). Default 32.
+    step_degrees : float, optional
+        Grid step. Default 1.
+
+    Returns
+    -------
+    angle : float
+        Radians, in [0, pi/2): the model's axes are ``z = y @ rotation_matrix(angle)``.
+    gain : float
+        Relative decrease of the total one-step error from angle 0 to ``angle``
+        (0 when the axes are already the best pair).
+    """
+    data = check.as_series(train, "train", min_length=64)
+    if data.shape[1] != 2:
+        raise ShapeError(f"train must have 2 columns (tip, tilt), got {data.shape[1]}")
+    step = check.positive(step_degrees, "step_degrees")
+    lags = max(1, min(check.frame_count(order, "order", minimum=1), (data.shape[0] - 1) // 21))
+    centred = data - data.mean(axis=0)
+    gram, (cross,), (energy,), n_rows = _lagged_products(centred, lags, [1])
+    blocks = gram.reshape(lags, 2, lags, 2)  # [lag, axis, lag, axis]
+    cross = cross.reshape(lags, 2, 2)  # [lag, regressor axis, target axis]
+    angles = np.deg2rad(np.arange(0.0, 90.0, step))
+    totals = np.empty(angles.size)
+    for index, angle in enumerate(angles):
+        rotation = rotation_matrix(angle)
+        total = 0.0
+        for column in range(2):
+            u = rotation[:, column]
+            g = np.einsum("iajb,a,b->ij", blocks, u, u)
+            x = np.einsum("iab,a,b->i", cross, u, u)
+            try:
+                coefficients = np.linalg.solve(g, x)
+            except np.linalg.LinAlgError:
+                coefficients = np.linalg.lstsq(g, x, rcond=None)[0]
+            total += (u @ energy @ u - x @ coefficients) / n_rows
+        totals[index] = total
+    best = int(np.argmin(totals))
+    gain = float(1.0 - totals[best] / totals[0]) if totals[0] > 0 else 0.0
+    return float(angles[best]), max(gain, 0.0)

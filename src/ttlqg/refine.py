@@ -265,7 +265,7 @@ def axis_innovation_filter(axis: AxisModel, fs: float, *, max_delay: int = 1) ->
 
 
 def prediction_errors(model: DisturbanceModel, data: ArrayLike, delay: int = 1) -> NDArray:
-    """The model's ``delay``-step Kalman prediction errors on a series, per axis.
+    """The model's ``delay``-step Kalman prediction errors on a series, per measured axis.
 
     The filter starts from a zero state on the centred series; leave out the first
     samples (:meth:`InnovationFilter.burn_in`) when scoring.
@@ -282,19 +282,23 @@ def prediction_errors(model: DisturbanceModel, data: ArrayLike, delay: int = 1) 
     Returns
     -------
     ndarray, shape (n_samples, n_axes)
-        Prediction errors in units.
+        Prediction errors in units, on the measured axes (with a mixing, the model's
+        predictions of its own axes turned into the measured ones).
     """
     series = check.as_series(data, "data", min_length=1)
     d = check.frame_count(delay, "delay", minimum=1)
     if series.shape[1] != model.n_axes:
         raise ShapeError(f"data must have {model.n_axes} column(s) to match the model, got {series.shape[1]}")
-    centred = series - series.mean(axis=0)
-    return np.column_stack(
+    own = model.to_model_axes(series)
+    centred = own - own.mean(axis=0)
+    errors = np.column_stack(
         [
             axis_innovation_filter(axis, model.fs, max_delay=d).errors(centred[:, i], d)
             for i, axis in enumerate(model.axes)
         ]
     )
+    # The model's axes are independent: its prediction of the measured axes is M times theirs.
+    return errors if model.mixing is None else errors @ model.mixing_matrix.T
 
 
 # --------------------------------------------------------------------------- the fit
@@ -725,7 +729,7 @@ def _levenberg_marquardt(
 
 def _forward_jacobian(residuals: Callable[[NDArray], NDArray], theta: NDArray, r: NDArray, upper: NDArray) -> NDArray:
     """Forward differences, each step inside the bounds (backward where a bound is near)."""
-    jacobian = np.empty((r.size, theta.size))
+    jacobian = np.empty((r.size, theta.size), order="F")  # written a column at a time
     for j in range(theta.size):
         step = 1e-6 * max(abs(theta[j]), 1.0)
         if theta[j] + step > upper[j]:
