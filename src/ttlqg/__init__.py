@@ -7,55 +7,137 @@ is stated in :mod:`ttlqg.models`.
 
 from __future__ import annotations
 
+from importlib import import_module
 from importlib.metadata import PackageNotFoundError, version
+from typing import TYPE_CHECKING, Any
 
-from .analysis import (
-    ClosedLoop,
-    best_integrator,
-    closed_loop,
-    closed_loop_psd,
-    predicted_variance,
-    prediction_floor,
-    rejection_transfer,
-    variance_standard_error,
-)
-from .controllers import LQG, Controller, ControllerStateSpace, Integrator, OpenLoop
-from .disturbance import Atmosphere, AxisModel, DisturbanceModel, FitQuality, Vibration
-from .errors import (
-    NonFiniteError,
-    NotCausalError,
-    ParameterError,
-    RiccatiError,
-    ShapeError,
-    TelemetryFormatError,
-    TtlqgError,
-    UnstableClosedLoopError,
-)
-from .identify import ADEQUACY_LIMIT, identify
-from .io import read_telemetry
-from .models import (
-    StateSpace,
-    ar_component,
-    block_diagonal,
-    disturbance_model,
-    parallel,
-    vibration_coefficients,
-    vibration_component,
-)
-from .pol import pseudo_open_loop
-from .prediction import ARPredictor, decoupling_rotation, fit_ar_predictor, heldout_prediction_floor
-from .refine import InnovationFilter, axis_innovation_filter, prediction_errors, refine_axis
-from .riccati import DARE_METHODS, DareSolution, dare_residual, solve_dare
-from .simulate import SimulationResult, integrator_replay_variance, replay, simulate
-from .spectra import (
-    ar_psd,
-    empirical_rejection_transfer,
-    frequency_response,
-    statespace_psd,
-    vibration_psd,
-    welch_psd,
-    welch_window_length,
-)
+if TYPE_CHECKING:  # the same names, eagerly, for type checkers and IDEs
+    from .analysis import (
+        ClosedLoop,
+        best_integrator,
+        closed_loop,
+        closed_loop_psd,
+        predicted_variance,
+        prediction_floor,
+        rejection_transfer,
+        variance_standard_error,
+    )
+    from .controllers import LQG, Controller, ControllerStateSpace, Integrator, OpenLoop
+    from .disturbance import Atmosphere, AxisModel, DisturbanceModel, FitQuality, Vibration
+    from .errors import (
+        NonFiniteError,
+        NotCausalError,
+        ParameterError,
+        RiccatiError,
+        ShapeError,
+        TelemetryFormatError,
+        TtlqgError,
+        UnstableClosedLoopError,
+    )
+    from .identify import ADEQUACY_LIMIT, identify
+    from .io import read_telemetry
+    from .models import (
+        StateSpace,
+        ar_component,
+        block_diagonal,
+        disturbance_model,
+        parallel,
+        vibration_coefficients,
+        vibration_component,
+    )
+    from .pol import pseudo_open_loop
+    from .prediction import ARPredictor, decoupling_rotation, fit_ar_predictor, heldout_prediction_floor
+    from .refine import InnovationFilter, axis_innovation_filter, prediction_errors, refine_axis
+    from .riccati import DARE_METHODS, DareSolution, dare_residual, solve_dare
+    from .simulate import SimulationResult, integrator_replay_variance, replay, simulate
+    from .spectra import (
+        ar_psd,
+        empirical_rejection_transfer,
+        frequency_response,
+        statespace_psd,
+        vibration_psd,
+        welch_psd,
+        welch_window_length,
+    )
+
+# Names resolve on first use (PEP 562), so `ttlqg --help` and argument errors need not
+# import scipy, lmfit and matplotlib: each name below loads its module when asked for.
+_LAZY: dict[str, str] = {
+    "ClosedLoop": "analysis",
+    "best_integrator": "analysis",
+    "closed_loop": "analysis",
+    "closed_loop_psd": "analysis",
+    "predicted_variance": "analysis",
+    "prediction_floor": "analysis",
+    "rejection_transfer": "analysis",
+    "variance_standard_error": "analysis",
+    "Controller": "controllers",
+    "ControllerStateSpace": "controllers",
+    "Integrator": "controllers",
+    "LQG": "controllers",
+    "OpenLoop": "controllers",
+    "Atmosphere": "disturbance",
+    "AxisModel": "disturbance",
+    "DisturbanceModel": "disturbance",
+    "FitQuality": "disturbance",
+    "Vibration": "disturbance",
+    "NonFiniteError": "errors",
+    "NotCausalError": "errors",
+    "ParameterError": "errors",
+    "RiccatiError": "errors",
+    "ShapeError": "errors",
+    "TelemetryFormatError": "errors",
+    "TtlqgError": "errors",
+    "UnstableClosedLoopError": "errors",
+    "ADEQUACY_LIMIT": "identify",
+    "identify": "identify",
+    "read_telemetry": "io",
+    "StateSpace": "models",
+    "ar_component": "models",
+    "block_diagonal": "models",
+    "disturbance_model": "models",
+    "parallel": "models",
+    "vibration_coefficients": "models",
+    "vibration_component": "models",
+    "pseudo_open_loop": "pol",
+    "ARPredictor": "prediction",
+    "decoupling_rotation": "prediction",
+    "fit_ar_predictor": "prediction",
+    "heldout_prediction_floor": "prediction",
+    "InnovationFilter": "refine",
+    "axis_innovation_filter": "refine",
+    "prediction_errors": "refine",
+    "refine_axis": "refine",
+    "DARE_METHODS": "riccati",
+    "DareSolution": "riccati",
+    "dare_residual": "riccati",
+    "solve_dare": "riccati",
+    "SimulationResult": "simulate",
+    "integrator_replay_variance": "simulate",
+    "replay": "simulate",
+    "simulate": "simulate",
+    "ar_psd": "spectra",
+    "empirical_rejection_transfer": "spectra",
+    "frequency_response": "spectra",
+    "statespace_psd": "spectra",
+    "vibration_psd": "spectra",
+    "welch_psd": "spectra",
+    "welch_window_length": "spectra",
+}
+
+
+def __getattr__(name: str) -> Any:
+    module = _LAZY.get(name)
+    if module is None:
+        raise AttributeError(f"module 'ttlqg' has no attribute {name!r}")
+    value = getattr(import_module(f".{module}", __name__), name)
+    globals()[name] = value  # later lookups skip this function
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(_LAZY))
+
 
 try:
     __version__ = version("ttlqg")

@@ -26,6 +26,13 @@ def as_matrix(value: ArrayLike, name: str, shape: tuple[int | None, int | None])
 
 def as_finite(value: ArrayLike, name: str) -> NDArray:
     """Return ``value`` as a float64 array, raising if it has NaN or infinite entries."""
+    if np.iscomplexobj(value):
+        imaginary = np.abs(np.imag(value))
+        if imaginary.size and float(imaginary.max()) > 0:
+            raise ParameterError(
+                f"{name} must be real, got complex values (largest imaginary part {float(imaginary.max()):.3g})"
+            )
+        value = np.real(value)
     try:
         array = np.array(value, dtype=float)
     except (TypeError, ValueError) as error:
@@ -83,15 +90,20 @@ def real_scalar(value: float, name: str) -> float:
 
 def frame_count(value: int, name: str, *, minimum: int = 0) -> int:
     """Return ``value`` as an int number of frames, raising unless it is an integer >= minimum."""
+    return count(value, name, minimum=minimum, what="an integer number of frames")
+
+
+def count(value: int, name: str, *, minimum: int = 0, what: str = "an integer") -> int:
+    """Return ``value`` as an int, raising unless it is an integer >= minimum (``what`` it is, for the message)."""
     if isinstance(value, bool | np.bool_):
-        raise ParameterError(f"{name} must be an integer number of frames >= {minimum}, got {value!r}")
+        raise ParameterError(f"{name} must be {what} >= {minimum}, got {value!r}")
     if not isinstance(value, numbers.Integral):
         if isinstance(value, numbers.Real) and float(value).is_integer():
             value = int(value)
         else:
-            raise ParameterError(f"{name} must be an integer number of frames >= {minimum}, got {value!r}")
+            raise ParameterError(f"{name} must be {what} >= {minimum}, got {value!r}")
     if value < minimum:
-        raise ParameterError(f"{name} must be an integer number of frames >= {minimum}, got {value!r}")
+        raise ParameterError(f"{name} must be {what} >= {minimum}, got {value!r}")
     return int(value)
 
 

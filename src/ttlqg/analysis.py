@@ -260,7 +260,7 @@ def variance_standard_error(
     """
     n = check.frame_count(n_samples, "n_samples", minimum=1)
     fs = _sampling_frequency(plant, None)
-    freqs = np.linspace(0.0, fs / 2, check.frame_count(n_freqs, "n_freqs", minimum=65))
+    freqs = np.linspace(0.0, fs / 2, check.count(n_freqs, "n_freqs", minimum=65))
     psd = closed_loop_psd(plant, controller, freqs, fs)
     squared_sum = fs / 2 * scipy.integrate.trapezoid(psd**2, freqs, axis=0)
     return np.sqrt(2.0 * squared_sum / n)
@@ -317,7 +317,7 @@ def prediction_floor(open_loop: ArrayLike, delay: int, *, order: int = 20) -> ND
         Prediction error variance in units squared.
     """
     d = check.frame_count(delay, "delay", minimum=1)
-    order = check.frame_count(order, "order", minimum=1)
+    order = check.count(order, "order", minimum=1)
     data = check.as_series(open_loop, "open_loop", min_length=1)
     n_samples, n_axes = data.shape
     n_rows = n_samples - order - d + 1

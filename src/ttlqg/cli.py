@@ -12,7 +12,7 @@ import sys
 from collections.abc import Callable
 from functools import wraps
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import click
 import numpy as np
@@ -20,39 +20,82 @@ from rich.console import Console
 from rich.table import Table
 
 from . import __version__
-from .controllers import LQG, Integrator, OpenLoop
-from .disturbance import DisturbanceModel
-from .errors import TtlqgError
-from .identify import identify
-from .io import read_telemetry
-from .pol import pseudo_open_loop
-from .prediction import fit_ar_predictor
-from .simulate import SimulationResult, integrator_replay_variance, replay
+from .errors import ParameterError, ShapeError, TtlqgError
+from .outputs import atomic_path, check_outputs, save_figure, write_text
+
+if TYPE_CHECKING:
+    from .disturbance import DisturbanceModel
+    from .simulate import SimulationResult
+
+# The numerical modules (scipy, lmfit, matplotlib behind them) are imported where a
+# command uses them, so that `ttlqg --help` and argument errors answer at once.
 
 __all__ = ["main", "cli"]
 
 _stdout = Console()
 _stderr = Console(stderr=True)
+MAX_REPLAY_DELAY = 100
+"""Largest loop delay (frames) ``replay`` designs for: the LQG gains two states per frame of
+delay, and 100 frames (0.1 s at 1 kHz) is beyond any AO loop."""
 INTEGRATOR_GAINS = np.round(np.arange(0.01, 2.0, 0.01), 2)
 """Gain grid the replay command scans for the integrator, per axis."""
 
 
+def _one_line(text: str) -> str:
+    return " ".join(str(text).split())
+
+
+def _describe(error: BaseException) -> str:
+    """One line for an exception: its own message for ttlqg, file and value errors, else with its type."""
+    if isinstance(error, MemoryError):
+        return "not enough memory for this input (" + (_one_line(str(error)) or "MemoryError") + ")"
+    if isinstance(error, TtlqgError | OSError | ValueError):
+        return _one_line(str(error)) or type(error).__name__
+    return f"{type(error).__name__}: {_one_line(str(error))} (unexpected; --debug shows the traceback)"
+
+
 def _reports_errors(command: Callable[..., Any]) -> Callable[..., Any]:
-    """Turn ttlqg and file errors into one line on stderr and exit status 2."""
+    """The CLI's error boundary: any exception becomes one ``error:`` line on stderr and exit status 2.
+
+    Click's own errors (usage, bad parameters) pass through to :class:`_OneLineErrors`,
+    which prints them the same way. ``--debug`` re-raises instead, for the traceback.
+    """
 
     @wraps(command)
     def wrapper(*args: Any, **kwargs: Any) -> Any:
         debug = click.get_current_context().find_root().params.get("debug", False)
         try:
             return command(*args, **kwargs)
-        except (TtlqgError, OSError, ValueError) as error:
+        except click.ClickException:
+            raise
+        except Exception as error:
             if debug:
                 raise
-            message = " ".join(str(error).split())
-            click.echo(f"error: {message}", err=True)
+            click.echo(f"error: {_describe(error)}", err=True)
             sys.exit(2)
 
     return wrapper
+
+
+class _OneLineErrors(click.Group):
+    """A command group whose usage errors are one ``error:`` line and exit 2, as every other error.
+
+    ``--help`` and ``--version`` still print in full and exit 0.
+    """
+
+    def main(self, args: Any = None, prog_name: str | None = None, complete_var: str | None = None,
+             standalone_mode: bool = True, **extra: Any) -> Any:  # fmt: skip
+        if not standalone_mode:
+            return super().main(args, prog_name, complete_var, standalone_mode=False, **extra)
+        try:
+            result = super().main(args, prog_name, complete_var, standalone_mode=False, **extra)
+        except click.ClickException as error:
+            click.echo(f"error: {_one_line(error.format_message())}", err=True)
+            sys.exit(2)
+        except click.exceptions.Abort:
+            click.echo("error: interrupted", err=True)
+            sys.exit(2)
+        sys.exit(result if isinstance(result, int) else 0)
 
 
 def _count_or_auto(value: str, option: str) -> int | str:
@@ -68,7 +111,7 @@ def _count_or_auto(value: str, option: str) -> int | str:
     return count
 
 
-@click.group()
+@click.group(cls=_OneLineErrors)
 @click.version_option(__version__, prog_name="ttlqg")
 @click.option("--debug", is_flag=True, help="Show tracebacks and debug logging.")
 @click.option("-v", "--verbose", is_flag=True, help="Log what the fits decide.")
@@ -76,6 +119,10 @@ def cli(debug: bool, verbose: bool) -> None:
     """Optimal (LQG) tip-tilt control: identification and replay of telemetry."""
     level = logging.DEBUG if debug else logging.INFO if verbose else logging.WARNING
     logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s")
+    # Library warnings (numpy's RuntimeWarnings on trial steps, astropy's header notes)
+    # are for developers: logged with -v or --debug, not printed in a user's terminal.
+    logging.captureWarnings(True)
+    logging.getLogger("py.warnings").setLevel(logging.DEBUG if debug else logging.INFO if verbose else logging.ERROR)
 
 
 _telemetry_options = [
@@ -132,6 +179,10 @@ def identify_command(
     units: str,
 ) -> None:
     """Identify a disturbance model from open-loop telemetry FILE."""
+    from .identify import identify
+    from .io import read_telemetry
+
+    check_outputs({"--output": output, "--plot": plot}, {"FILE": file})
     data = read_telemetry(file, dataset=dataset, drop_nonfinite=drop_nonfinite)
     with _stderr.status(f"identifying {data.shape[0]} samples x {data.shape[1]} axes"):
         model = identify(
@@ -149,7 +200,7 @@ def identify_command(
     if plot is not None:
         from .plots import plot_identification
 
-        plot_identification(data, model, title=file.name).savefig(plot, dpi=120)
+        save_figure(plot_identification(data, model, title=file.name), plot, dpi=120)
         _stderr.print(f"figure written to {plot}")
 
 
@@ -175,6 +226,9 @@ def replay_command(
     plot: Path | None,
 ) -> None:
     """Identify on the first part of FILE, then replay open loop, integrator and LQG on the rest."""
+    from .io import read_telemetry
+
+    check_outputs({"--output": output, "--plot": plot}, {"FILE": file})
     data = read_telemetry(file, dataset=dataset, drop_nonfinite=drop_nonfinite)
     with _stderr.status("identifying on the training part, replaying on the test part"):
         result, runs, model = replay_experiment(
@@ -206,17 +260,18 @@ def replay_command(
         "prediction floor: an AR predictor (order by AIC) trained on the training part, scored on the test part"
     )
     if output is not None:
-        output.write_text(json.dumps(result, indent=2) + "\n", encoding="utf-8")
+        write_text(output, json.dumps(result, indent=2) + "\n")
         _stderr.print(f"result written to {output}")
     for warning in result["warnings"]:
         _stderr.print(f"warning: {warning}")
     if plot is not None:
+        from .controllers import LQG, Integrator
         from .plots import plot_rejection
 
         plant = model.to_statespace(delay=delay)
         controllers = {"integrator": Integrator(result["integrator_gain"]), "lqg": LQG(plant)}
         figure = plot_rejection(runs, "openloop", fs, plant=plant, controllers=controllers, title=f"{file.name}")
-        figure.savefig(plot, dpi=120)
+        save_figure(figure, plot, dpi=120)
         _stderr.print(f"figure written to {plot}")
 
 
@@ -266,10 +321,40 @@ def replay_experiment(
     model : DisturbanceModel
         The model identified on the training part.
     """
+    from . import _validation as check
+    from .io import DEFAULT_MIN_SAMPLES as MIN_SAMPLES
+    from .series_checks import check_resolvable, check_sampling_frequency
+
+    # Every check that needs no fit comes first: a bad delay is refused in microseconds, not minutes.
+    fs = check_sampling_frequency(fs)
+    data = check.as_series(data, "data", min_length=2)
+    delay = check.frame_count(delay, "delay", minimum=1)
+    train_fraction = check.real_scalar(train_fraction, "train_fraction")
     if not 0.05 <= train_fraction <= 0.95:
-        raise click.BadParameter(f"train_fraction must be in [0.05, 0.95], got {train_fraction}")
+        raise ParameterError(f"train_fraction must be in [0.05, 0.95], got {train_fraction}")
     split = round(data.shape[0] * train_fraction)
+    n_test = data.shape[0] - split
+    if split < MIN_SAMPLES or n_test < MIN_SAMPLES:
+        raise ShapeError(
+            f"data: {data.shape[0]} samples split {split} / {n_test} at train_fraction={train_fraction:g}; "
+            f"each part needs at least {MIN_SAMPLES} samples"
+        )
+    largest = min(MAX_REPLAY_DELAY, split // 20, n_test // 20)
+    if delay > largest:
+        raise ParameterError(
+            f"delay must be at most {largest} frames for this series ({split} training and {n_test} test samples: "
+            f"the prediction floor needs 20 samples per frame of delay; never more than {MAX_REPLAY_DELAY}), "
+            f"got {delay}"
+        )
+    names = ("tip", "tilt") if data.shape[1] == 2 else tuple(f"axis{i}" for i in range(data.shape[1]))
+    check_resolvable(data[:split], names)
+    check_resolvable(data[split:], names)
     train, test = data[:split], data[split:]
+    from .controllers import LQG, Integrator, OpenLoop
+    from .identify import identify
+    from .prediction import fit_ar_predictor
+    from .simulate import integrator_replay_variance, replay
+
     model = identify(train, fs, n_vibrations=n_vibrations, ar_order=ar_order, refine=refine)
     plant = model.to_statespace(delay=delay)
     centred_train = train - train.mean(axis=0)
@@ -335,6 +420,8 @@ def replay_experiment(
 
 def _part(run: SimulationResult, part: slice) -> SimulationResult:
     """The samples ``part`` of a run."""
+    from .simulate import SimulationResult
+
     noiseless = None if run.noiseless_residuals is None else run.noiseless_residuals[part]
     return SimulationResult(run.name, run.residuals[part], run.commands[part], noiseless)
 
@@ -359,7 +446,7 @@ def _training_comparison(
 @click.option("--residuals", type=click.Path(path_type=Path), required=True, help="Closed-loop residuals file.")
 @click.option("--commands", type=click.Path(path_type=Path), required=True, help="Applied commands file.")
 @click.option("--delay", type=int, required=True, help="Loop delay in frames.")
-@click.option("-o", "--output", type=click.Path(path_type=Path), required=True, help="Output .npy file.")
+@click.option("-o", "--output", type=click.Path(path_type=Path), required=True, help="Output file: .npy, .csv or .txt.")
 @click.option(
     "--commands-add",
     is_flag=True,
@@ -369,8 +456,23 @@ def _training_comparison(
 @_reports_errors
 def pol_command(residuals: Path, commands: Path, delay: int, output: Path, commands_add: bool) -> None:
     """Rebuild pseudo-open-loop telemetry: pol_k = residual_k + command_{k-delay}."""
+    from . import _validation as check
+    from .io import read_telemetry
+    from .pol import pseudo_open_loop
+
+    check.frame_count(delay, "--delay", minimum=1)
+    check_outputs({"--output": output}, {"--residuals": residuals, "--commands": commands})
+    suffix = output.suffix.lower()
+    if suffix not in (".npy", ".csv", ".txt"):
+        raise ParameterError(f"--output must end in .npy, .csv or .txt, got {output.name!r}")
     pol = pseudo_open_loop(read_telemetry(residuals), read_telemetry(commands), delay, commands_add=commands_add)
-    np.save(output, pol)
+    with atomic_path(output) as temporary:
+        if suffix == ".npy":
+            with open(temporary, "wb") as handle:  # a file object: np.save adds no ".npy" of its own
+                np.save(handle, pol)
+        else:
+            header = f"pseudo-open-loop, delay {delay} frames, one column per axis"
+            np.savetxt(temporary, pol, delimiter=",", header=header, fmt="%.17g")
     _stderr.print(f"pseudo-open-loop {pol.shape} written to {output}")
 
 
@@ -411,7 +513,7 @@ def _bench_align(bench: Any, out: Path) -> Any:
 
     with _stderr.status("alignment: coarse and fine tip/tilt grid search"):
         result = align(bench.fourier_twin(), sidelobe_geometry(bench.config))  # a quadratic bench: its twin
-    plot_alignment(result).savefig(out / "alignment.png", dpi=110)
+    save_figure(plot_alignment(result), out / "alignment.png", dpi=110)
     _write_alignment(out / "alignment.h5", result, bench)
     injected = -np.array(bench.config.misalignment)
     _stdout.print(
@@ -439,7 +541,7 @@ def _write_alignment(path: Path, result: Any, bench: Any) -> None:
     """Best flat, its averaged image and both grids, self-described (HDF5)."""
     import h5py
 
-    with h5py.File(path, "w") as handle:
+    with atomic_path(path) as temporary, h5py.File(temporary, "w") as handle:
         handle.attrs["schema"] = "ttlqg.fast_alignment"
         handle.attrs["software_version"] = __version__
         handle.attrs["units"] = "mirror commands in rad rms; image in photo-electrons"
@@ -487,7 +589,7 @@ def bench_linearity(config_path: Path | None, out: Path, amplitude: float) -> No
     calibration = _bench_calibrate(bench, config, out, result.best_flat)
     with _stderr.status("linearity: sweeping every mode"):
         linearity = measure_linearity(bench, calibration, amplitude=amplitude)
-    plot_linearity(linearity).savefig(out / "linearity.png", dpi=110)
+    save_figure(plot_linearity(linearity), out / "linearity.png", dpi=110)
     ranges = linearity.linear_range()
     table = Table(title="linearity (slopes fitted over the linear range)")
     for column in ("mode", "linear range (rad rms)", "slope", "worst cross-talk"):
@@ -506,7 +608,7 @@ def bench_linearity(config_path: Path | None, out: Path, amplitude: float) -> No
         "config": config.to_dict(),
         "software_version": __version__,
     }
-    (out / "linearity.json").write_text(json.dumps(summary) + "\n", encoding="utf-8")
+    write_text(out / "linearity.json", json.dumps(summary) + "\n")
     _stderr.print(f"linearity.png, linearity.json and calibration.h5 written to {out}")
 
 
@@ -566,9 +668,12 @@ def run_command(
     """Run one closed-loop experiment on the FAST bench (simulated by default)."""
     from dataclasses import replace
 
+    from .controllers import LQG, Integrator, OpenLoop
+    from .disturbance import DisturbanceModel
     from .optics import BenchConfig
     from .realtime import Experiment, parse_schedule
 
+    check_outputs({"--output": output}, {"--config": config_path, "--model": model_path})
     config = BenchConfig() if config_path is None else BenchConfig.from_json(str(config_path))
     if fs is not None:
         config = replace(config, frame_rate=fs)
@@ -616,8 +721,8 @@ def run_command(
         from .plots import plot_delays, plot_schedule
 
         plot_timing.mkdir(parents=True, exist_ok=True)
-        plot_schedule(result).savefig(plot_timing / "schedule.png", dpi=110)
-        plot_delays(result).savefig(plot_timing / "delays.png", dpi=110)
+        save_figure(plot_schedule(result), plot_timing / "schedule.png", dpi=110)
+        save_figure(plot_delays(result), plot_timing / "delays.png", dpi=110)
     if not result.completed:
         click.echo(f"error: the run ended early: {result.reason}", err=True)
         sys.exit(1)
@@ -632,6 +737,7 @@ def export_aot_command(run: Path, output: Path) -> None:
     from .realtime import ExperimentResult
     from .realtime.aot import export_aot
 
+    check_outputs({"--output": output}, {"RUN": run})
     try:
         export_aot(ExperimentResult.load(run), output)
     except ImportError as error:

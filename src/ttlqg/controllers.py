@@ -30,7 +30,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from . import _validation as check
-from .errors import ParameterError, ShapeError
+from .errors import NotCausalError, ParameterError, ShapeError
 from .models import StateSpace
 from .riccati import DareSolution, solve_dare
 
@@ -101,7 +101,7 @@ class OpenLoop(_Sized):
     """
 
     def __init__(self, n_inputs: int = 2):
-        self._m = self._p = check.frame_count(n_inputs, "n_inputs", minimum=1)
+        self._m = self._p = check.count(n_inputs, "n_inputs", minimum=1)
         self.name = "open loop"
         self._command = check.freeze(np.zeros(self._m))
 
@@ -151,7 +151,7 @@ class Integrator(_Sized):
                 raise ShapeError(f"gain must have shape ({n_inputs},) to match n_inputs, got {gains.shape}")
             m = gains.size
         else:
-            m = check.frame_count(2 if n_inputs is None else n_inputs, "n_inputs", minimum=1)
+            m = check.count(2 if n_inputs is None else n_inputs, "n_inputs", minimum=1)
         if np.any(gains < 0):
             raise ParameterError(f"gain must be >= 0 (the sign of the correction is built in), got {gains.tolist()}")
         leak = check.real_scalar(leak, "leak")
@@ -252,6 +252,11 @@ class LQG(_Sized):
     def __init__(self, plant: StateSpace, *, name: str = "LQG", **dare_options: object):
         if not isinstance(plant, StateSpace):
             raise ParameterError(f"plant must be a ttlqg.StateSpace, got {type(plant).__name__}")
+        if not plant.is_strictly_proper:
+            raise NotCausalError(
+                "plant has direct feedthrough D != 0 (an undelayed model, delay 0): the LQG's command from y_k "
+                "cannot act on y_k; design it on model.to_statespace(delay=d) with d >= 1"
+            )
         A, B, C, D, W, V = plant.A, plant.B, plant.C, plant.D, plant.W, plant.V
         self.plant = plant
         self.name = name

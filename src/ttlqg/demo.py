@@ -41,6 +41,7 @@ from .optics.budget import BenchChoice, fit_bench
 from .optics.fast import sidelobe_geometry
 from .optics.files import write_calibration
 from .optics.linearity import LinearityResult
+from .outputs import write_text
 from .realtime import Experiment, NoDisturbance, StepSequence, Stochastic, estimate_delay
 from .realtime.delay import DelayEstimate
 from .realtime.telemetry import DROPPED, ExperimentResult
@@ -453,7 +454,7 @@ def run_demo(
     data = open_loop.residuals - open_loop.residuals.mean(axis=0)
     model = identify(data, fs, n_vibrations=settings.n_vibrations, ar_order=settings.ar_order, refine=settings.refine)
     model = replace(model, units="rad rms")
-    (folder / "model.json").write_text(model.to_json() + "\n", encoding="utf-8")
+    model.to_json(folder / "model.json")
     lap("acquisition and identification")
     found = ", ".join(
         f"{axis.name}: " + (" ".join(f"{v.frequency:.2f}" for v in axis.vibrations) or "none") + " Hz"
@@ -524,7 +525,7 @@ def run_demo(
     demo.figures = write_figures(demo, folder)
     lap("figures")
     summary = demo.summary()
-    (folder / "summary.json").write_text(json.dumps(summary, indent=1) + "\n", encoding="utf-8")
+    write_text(folder / "summary.json", json.dumps(summary, indent=1) + "\n")
     write_report(demo, folder / "report.html", summary)
     lap("report")
     say(f"report written to {folder / 'report.html'}")

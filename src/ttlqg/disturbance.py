@@ -50,6 +50,7 @@ from numpy.typing import ArrayLike, NDArray
 from . import _validation as check
 from .errors import ParameterError
 from .models import StateSpace, ar_component, disturbance_model, vibration_component
+from .outputs import write_text
 from .spectra import ar_psd, vibration_psd
 
 __all__ = ["Vibration", "Atmosphere", "FitQuality", "AxisModel", "DisturbanceModel", "SCHEMA", "SCHEMA_VERSION"]
@@ -366,8 +367,7 @@ class DisturbanceModel:
         """
         text = json.dumps(self.to_dict(), indent=indent, default=_json_default)
         if path is not None:
-            with open(path, "w", encoding="utf-8") as handle:
-                handle.write(text + "\n")
+            write_text(path, text + "\n")  # atomic: a failed write leaves the old file whole
         return text
 
     @classmethod

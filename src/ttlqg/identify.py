@@ -65,6 +65,7 @@ from .errors import ParameterError, ShapeError
 from .models import _reflection_to_ar, vibration_coefficients
 from .prediction import decoupling_rotation, fit_ar_predictors, rotation_matrix
 from .refine import MAX_DAMPING, RefinedAxis, axis_innovation_filter, refine_atmosphere, refine_axis
+from .series_checks import check_resolvable, check_sampling_frequency
 from .spectra import ar_psd, vibration_psd, welch_psd, welch_window_length
 
 __all__ = [
@@ -375,23 +376,28 @@ def identify(
     DisturbanceModel
         Fitted values, standard errors, flags, adequacy and goodness of fit.
     """
-    fs = check.positive(fs, "fs")
+    fs = check_sampling_frequency(fs)
     series = check.as_series(data, "data", min_length=MIN_SAMPLES)
+    n_axes = series.shape[1]
+    names = axis_names or (AXIS_NAMES if n_axes == 2 else tuple(f"axis{i}" for i in range(n_axes)))
+    if len(names) != n_axes:
+        raise ShapeError(f"axis_names must have {n_axes} entries, got {len(names)}")
+    check_resolvable(series, names)
     automatic_order = isinstance(ar_order, str)
     if automatic_order:
         if ar_order != "auto":
             raise ParameterError(f"ar_order must be a non-negative integer or 'auto', got {ar_order!r}")
-        max_ar_order = check.frame_count(max_ar_order, "max_ar_order", minimum=1)
+        max_ar_order = check.count(max_ar_order, "max_ar_order", minimum=1)
         order = 2
     else:
-        order = check.frame_count(ar_order, "ar_order")
-    max_vibrations = check.frame_count(max_vibrations, "max_vibrations")
+        order = check.count(ar_order, "ar_order")
+    max_vibrations = check.count(max_vibrations, "max_vibrations")
     if isinstance(n_vibrations, str):
         if n_vibrations != "auto":
             raise ParameterError(f"n_vibrations must be a non-negative integer or 'auto', got {n_vibrations!r}")
         automatic, count = True, max_vibrations
     else:
-        automatic, count = False, check.frame_count(n_vibrations, "n_vibrations")
+        automatic, count = False, check.count(n_vibrations, "n_vibrations")
     low, high = (fs / 120, 0.49 * fs) if band is None else (float(band[0]), float(band[1]))
     if not 0 < low < high <= fs / 2:
         raise ParameterError(f"band must satisfy 0 < low < high <= fs/2 = {fs / 2:g} Hz, got {(low, high)}")
@@ -403,10 +409,7 @@ def identify(
     holdout = check.real_scalar(holdout, "holdout")
     if not 0.0 <= holdout <= 0.5:
         raise ParameterError(f"holdout must be in [0, 0.5], got {holdout:g}")
-    n_samples, n_axes = series.shape
-    names = axis_names or (AXIS_NAMES if n_axes == 2 else tuple(f"axis{i}" for i in range(n_axes)))
-    if len(names) != n_axes:
-        raise ShapeError(f"axis_names must have {n_axes} entries, got {len(names)}")
+    n_samples = series.shape[0]
     split = n_samples - round(holdout * n_samples)
     if delays and (split < MIN_SAMPLES or n_samples - split < 64):
         logger.info("series too short for a held-back tail (%d samples): no adequacy verdict", n_samples)

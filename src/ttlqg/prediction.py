@@ -205,10 +205,10 @@ def fit_ar_predictors(
     if isinstance(order, str):
         if order != "aic":
             raise ParameterError(f"order must be a positive integer or 'aic', got {order!r}")
-        cap = check.frame_count(max_order, "max_order", minimum=1)
+        cap = check.count(max_order, "max_order", minimum=1)
         orders = range(1, max(1, min(cap, (n_samples - longest) // (10 * n_axes + 1))) + 1)
     else:
-        fixed = check.frame_count(order, "order", minimum=1)
+        fixed = check.count(order, "order", minimum=1)
         orders = range(fixed, fixed + 1)
     largest = orders[-1]
     n_rows = n_samples - largest - longest + 1
@@ -304,7 +304,7 @@ def decoupling_rotation(train: ArrayLike, *, order: int = 32, step_degrees: floa
     if data.shape[1] != 2:
         raise ShapeError(f"train must have 2 columns (tip, tilt), got {data.shape[1]}")
     step = check.positive(step_degrees, "step_degrees")
-    lags = max(1, min(check.frame_count(order, "order", minimum=1), (data.shape[0] - 1) // 21))
+    lags = max(1, min(check.count(order, "order", minimum=1), (data.shape[0] - 1) // 21))
     centred = data - data.mean(axis=0)
     gram, (cross,), (energy,), n_rows = _lagged_products(centred, lags, [1])
     blocks = gram.reshape(lags, 2, lags, 2)  # [lag, axis, lag, axis]

@@ -23,6 +23,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from . import __version__
+from .outputs import save_figure, write_text
 from .realtime.telemetry import DROPPED
 
 if TYPE_CHECKING:
@@ -142,7 +143,7 @@ def write_figures(demo: DemoResult, folder: Path) -> dict[str, Path]:
     paths = {}
     for key, figure in figures.items():
         path = folder / FIGURES[key][0]
-        figure.savefig(path, dpi=100)
+        save_figure(figure, path, dpi=100)
         plt.close(figure)
         paths[key] = path
     return paths
@@ -185,7 +186,7 @@ def write_report(demo: DemoResult, path: str | Path, summary: dict[str, Any] | N
         _files_section(demo),
         "</main></body></html>\n",
     ]
-    path.write_text("\n".join(parts), encoding="utf-8")
+    write_text(path, "\n".join(parts))
     return path
 
 

@@ -126,7 +126,7 @@ def solve_dare(
     R = check.check_covariance(check.as_matrix(R, "R", (m, m)), "R")
     S = np.zeros((n, m)) if S is None else check.as_matrix(S, "S", (n, m))
     rtol = check.positive(rtol, "rtol")
-    max_iterations = check.frame_count(max_iterations, "max_iterations", minimum=1)
+    max_iterations = check.count(max_iterations, "max_iterations", minimum=1)
     unknown = [name for name in methods if name not in DARE_METHODS]
     if unknown or not methods:
         raise ParameterError(f"methods must be a non-empty sequence from {DARE_METHODS}, got {list(methods)}")

@@ -174,6 +174,13 @@ def replay(
                 f"controller {controller.name!r} must take and return {n_axes} value(s) to match "
                 f"open_loop, got {controller.n_measurements} and {controller.n_inputs}"
             )
+        plant = getattr(controller, "plant", None)  # a model-based controller knows its design delay
+        designed = getattr(plant, "delay", None)
+        if isinstance(designed, int | float) and not np.isclose(float(designed), total):
+            raise ParameterError(
+                f"controller {getattr(controller, 'name', '?')!r} was designed for a delay of {designed:g} frames "
+                f"and cannot be replayed with delay={total:g}: design it on model.to_statespace(delay={total:g})"
+            )
     added = None
     if noise_sigma is not None:
         sigma = check.as_finite(noise_sigma, "noise_sigma").reshape(-1)

@@ -71,7 +71,7 @@ def welch_psd(series: ArrayLike, fs: float, *, nperseg: int | None = None) -> tu
     """
     data = check.as_series(series, "series", min_length=MIN_WELCH_SAMPLES)
     fs = check.positive(fs, "fs")
-    window = welch_window_length(data.shape[0]) if nperseg is None else check.frame_count(nperseg, "nperseg", minimum=4)
+    window = welch_window_length(data.shape[0]) if nperseg is None else check.count(nperseg, "nperseg", minimum=4)
     if window > data.shape[0]:
         raise ShapeError(f"nperseg must be <= n_samples={data.shape[0]}, got {window}")
     freqs, psd = scipy.signal.welch(

@@ -192,7 +192,7 @@ def check_alignment(
     fraction = check.positive(threshold, "threshold")
     geometry = geometry or calibration.sensor.geometry
     current = calibration
-    for attempt in range(check.frame_count(attempts, "attempts") + 1):
+    for attempt in range(check.count(attempts, "attempts") + 1):
         optics.set_dm("flat", current.best_flat)
         optics.set_dm("calibration", np.zeros(len(optics.modes)))
         limits = np.maximum(fraction * optics.max_command, 4.0 * current.measurement_noise)
@@ -223,7 +223,7 @@ def _grid_search(
     points: int,
     n_average: int,
 ) -> tuple[NDArray, NDArray, NDArray]:
-    points = check.frame_count(points, "points", minimum=3)
+    points = check.count(points, "points", minimum=3)
     tips = tip0 + np.linspace(-half, half, points)
     tilts = tilt0 + np.linspace(-half, half, points)
     grid = np.empty((points, points))

@@ -238,7 +238,7 @@ def calibrate(
     if n_kept is None:
         keep = int(np.argmin(errors)) + 1
     else:
-        keep = check.frame_count(n_kept, "n_kept", minimum=1)
+        keep = check.count(n_kept, "n_kept", minimum=1)
         if keep > n_modes:
             raise ParameterError(f"n_kept must be <= {n_modes}, got {keep}")
     command_matrix = (Vt[:keep].T / singular[:keep]) @ U[:, :keep].T

@@ -13,6 +13,7 @@ from typing import Any
 
 from .. import _validation as check
 from ..errors import ParameterError
+from ..outputs import write_text
 from .zernike import MODE_NAMES
 
 __all__ = ["BenchConfig", "FIDELITIES"]
@@ -102,8 +103,8 @@ class BenchConfig:
     fidelity: str = "fourier"
 
     def __post_init__(self) -> None:
-        check.frame_count(self.pupil_pixels, "pupil_pixels", minimum=16)
-        check.frame_count(self.detector_pixels, "detector_pixels", minimum=32)
+        check.count(self.pupil_pixels, "pupil_pixels", minimum=16)
+        check.count(self.detector_pixels, "detector_pixels", minimum=32)
         for name in (
             "pixels_per_lambda_over_d",
             "lyot_diameter",
@@ -204,5 +205,4 @@ class BenchConfig:
 
     def to_json(self, path: str) -> None:
         """Write the configuration as JSON."""
-        with open(path, "w", encoding="utf-8") as handle:
-            json.dump(self.to_dict(), handle, indent=2)
+        write_text(path, json.dumps(self.to_dict(), indent=2) + "\n")

@@ -28,6 +28,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import TelemetryFormatError
+from ..outputs import atomic_path
 from .calibration import Calibration
 from .config import BenchConfig
 from .fast import FastSensor, SidelobeGeometry
@@ -53,7 +54,7 @@ def write_calibration(path: str | Path, calibration: Calibration, config: BenchC
     from .. import __version__
 
     geometry = calibration.sensor.geometry
-    with h5py.File(path, "w") as handle:
+    with atomic_path(path) as temporary, h5py.File(temporary, "w") as handle:
         handle.attrs["schema"] = CALIBRATION_SCHEMA
         handle.attrs["version"] = 1
         handle.attrs["software_version"] = __version__

@@ -128,7 +128,7 @@ def measure_linearity(
     LinearityResult
     """
     amplitude = check.positive(amplitude, "amplitude")
-    amplitudes = np.linspace(-amplitude, amplitude, check.frame_count(n_amplitudes, "n_amplitudes", minimum=3))
+    amplitudes = np.linspace(-amplitude, amplitude, check.count(n_amplitudes, "n_amplitudes", minimum=3))
     n_modes = len(optics.modes)
     response = np.empty((n_modes, amplitudes.size, n_modes))
     optics.set_dm("flat", calibration.best_flat)

@@ -133,7 +133,7 @@ class SimulatedBench:
             wanted = int(np.clip(np.ceil(np.percentile(counts, 90)), 1, 8))
             affordable = int(0.3 / c.frame_rate / 10e-9) // counts.size
             photons_ahead = max(1, min(wanted, affordable))
-        self.photons_ahead = check.frame_count(photons_ahead, "photons_ahead", minimum=1)
+        self.photons_ahead = check.count(photons_ahead, "photons_ahead", minimum=1)
         self._arrivals = np.empty((self.photons_ahead, *self.frame_shape), dtype=np.float32)
 
     def fourier_twin(self) -> SimulatedBench:

@@ -14,6 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..outputs import atomic_path
 from .telemetry import ExperimentResult
 
 __all__ = ["export_aot"]
@@ -68,4 +69,5 @@ def export_aot(result: ExperimentResult, path: str | Path) -> None:
         closed=True,
     )
     system.loops = [loop]
-    system.write_to_file(str(path))
+    with atomic_path(path, create=False) as temporary:
+        system.write_to_file(str(temporary))

@@ -174,7 +174,7 @@ def estimate_delay(result: ExperimentResult, *, n_lags: int = 4) -> DelayEstimat
     ParameterError
         If the commands did not move, or the response has no positive gain.
     """
-    J = check.frame_count(n_lags, "n_lags", minimum=1)
+    J = check.count(n_lags, "n_lags", minimum=1)
     y = result.residuals
     u = result.arrays["command"]
     kept = (result.arrays["flags"] & DROPPED) == 0

@@ -45,6 +45,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from ..errors import TelemetryFormatError
+from ..outputs import atomic_path
 
 __all__ = [
     "Telemetry",
@@ -200,7 +201,7 @@ class ExperimentResult:
         """Write one HDF5 file: every array plus metadata (JSON attributes)."""
         import h5py
 
-        with h5py.File(path, "w") as handle:
+        with atomic_path(path) as temporary, h5py.File(temporary, "w") as handle:
             handle.attrs["schema"] = SCHEMA
             handle.attrs["version"] = 1
             handle.attrs["reason"] = self.reason

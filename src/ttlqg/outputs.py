@@ -1,0 +1,137 @@
+"""Writing files so that nothing is lost: atomic replacement, and never over an input.
+
+Every file ttlqg writes goes through :func:`atomic_path`: the content is written to a
+temporary file in the destination's own folder (same file system, so the final
+:func:`os.replace` is atomic), flushed to disk, and only then renamed over the
+destination. A write that fails part-way (a full disk, a file-size limit, an
+interrupt) leaves the previous file as it was and no temporary behind; a reader sees
+either the old file or the new one, never a partial one.
+
+:func:`check_outputs` refuses, before any work is done, an output that is one of the
+command's inputs (compared by resolved path and by device and inode, so a hard link or
+a symlink to an input is caught too), and an output whose folder does not exist.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import tempfile
+from collections.abc import Iterator, Mapping
+from pathlib import Path
+from typing import Any
+
+from .errors import ParameterError
+
+__all__ = ["atomic_path", "write_text", "save_figure", "check_outputs", "same_file"]
+
+
+@contextlib.contextmanager
+def atomic_path(path: str | os.PathLike[str], *, create: bool = True) -> Iterator[Path]:
+    """A temporary path beside ``path`` that replaces it when the block succeeds.
+
+    The temporary name keeps ``path``'s suffix, so writers that choose a format from
+    the extension (matplotlib, astropy) still do. On an exception the temporary file is
+    removed and ``path`` is untouched.
+
+    Parameters
+    ----------
+    path : str or path-like
+        The destination.
+    create : bool, optional
+        Create the temporary file, empty (default); False yields a free name instead,
+        for writers that refuse to write over an existing file (astropy's FITS).
+
+    Yields
+    ------
+    pathlib.Path
+        Where to write the content.
+    """
+    destination = Path(path)
+    folder = destination.parent if str(destination.parent) else Path(".")
+    handle, name = tempfile.mkstemp(prefix=f".{destination.name}.", suffix=f".tmp{destination.suffix}", dir=folder)
+    os.close(handle)
+    temporary = Path(name)
+    if not create:
+        temporary.unlink()
+    try:
+        yield temporary
+        with open(temporary, "rb+") as written:  # the content on disk before the rename makes it visible
+            os.fsync(written.fileno())
+        if destination.exists():
+            with contextlib.suppress(OSError):  # keep the destination's permissions, as an in-place write would
+                os.chmod(temporary, destination.stat().st_mode & 0o7777)
+        else:
+            umask = os.umask(0)
+            os.umask(umask)
+            os.chmod(temporary, 0o666 & ~umask)
+        os.replace(temporary, destination)
+    except BaseException:
+        with contextlib.suppress(OSError):
+            temporary.unlink()
+        raise
+
+
+def write_text(path: str | os.PathLike[str], text: str) -> None:
+    """Write ``text`` (UTF-8) to ``path`` atomically (:func:`atomic_path`)."""
+    with atomic_path(path) as temporary:
+        temporary.write_text(text, encoding="utf-8")
+
+
+def save_figure(figure: Any, path: str | os.PathLike[str], **options: Any) -> None:
+    """``figure.savefig(path, **options)`` atomically (the format from ``path``'s suffix, PNG if none)."""
+    destination = Path(path)
+    options.setdefault("format", destination.suffix[1:].lower() or "png")
+    with atomic_path(destination) as temporary:
+        figure.savefig(temporary, **options)
+
+
+def same_file(a: str | os.PathLike[str], b: str | os.PathLike[str]) -> bool:
+    """Whether two paths name one file: the same resolved path, or the same device and inode."""
+    first, second = Path(a), Path(b)
+    try:
+        if first.resolve() == second.resolve():
+            return True
+    except (OSError, RuntimeError):  # a symlink loop resolves to nothing we could write over
+        return False
+    try:
+        return os.path.samefile(first, second)
+    except OSError:  # one of them does not exist yet: not the same file
+        return False
+
+
+def check_outputs(
+    outputs: Mapping[str, str | os.PathLike[str] | None], inputs: Mapping[str, str | os.PathLike[str] | None]
+) -> None:
+    """Refuse outputs that would overwrite an input, that collide, or whose folder is missing.
+
+    Parameters
+    ----------
+    outputs : mapping of str to path or None
+        Option name (for the message, e.g. ``"--output"``) to the path it writes; None
+        entries are skipped.
+    inputs : mapping of str to path or None
+        Option or argument name to a file the command reads.
+
+    Raises
+    ------
+    ParameterError
+        Naming the output option, the path and the input it would overwrite.
+    """
+    given = [(name, Path(path)) for name, path in outputs.items() if path is not None]
+    for name, path in given:
+        for source, input_path in inputs.items():
+            if input_path is not None and same_file(path, input_path):
+                raise ParameterError(
+                    f"{name} {path} is the input {source} ({input_path}): ttlqg never writes over its inputs; "
+                    "choose another output path"
+                )
+        folder = path.parent if str(path.parent) else Path(".")
+        if not folder.is_dir():
+            raise ParameterError(f"{name} {path}: folder {folder} does not exist")
+        if path.is_dir():
+            raise ParameterError(f"{name} {path} is a folder; give a file path")
+    for index, (name, path) in enumerate(given):
+        for other, other_path in given[index + 1 :]:
+            if same_file(path, other_path) or path.resolve() == other_path.resolve():
+                raise ParameterError(f"{name} and {other} are the same file ({path}); give each its own path")

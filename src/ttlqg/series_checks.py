@@ -1,0 +1,64 @@
+"""Checks on a telemetry series that need no fit: run before any costly work.
+
+A constant (dead) axis, an axis varying below float64's resolution of its own mean, one
+whose power is not a normal float64 number, or a sampling frequency no telemetry has:
+no model can be fitted to them, so they are refused here, naming the axis, before an
+identification or a replay spends any time on them.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numpy.typing import NDArray
+
+from . import _validation as check
+from .errors import ParameterError
+
+__all__ = ["check_resolvable", "check_sampling_frequency", "MIN_FS", "MAX_FS", "RESOLUTION", "MIN_SCALE", "MAX_SCALE"]
+
+MIN_FS, MAX_FS = 1e-6, 1e9
+"""Sampling frequencies (Hz) :func:`identify` accepts: far beyond any telemetry, inside float64's comfort."""
+
+RESOLUTION = 1e-12
+"""Least standard deviation of an axis, relative to its mean, that float64 resolves with room to spare."""
+
+MIN_SCALE, MAX_SCALE = 1e-150, 1e150
+"""Standard deviations (units) whose squares and PSDs stay normal float64 numbers."""
+
+
+def check_sampling_frequency(fs: float) -> float:
+    """``fs`` as a float in Hz, refused (naming ``fs``) outside [:data:`MIN_FS`, :data:`MAX_FS`]."""
+    fs = check.positive(fs, "fs")
+    if not MIN_FS <= fs <= MAX_FS:
+        raise ParameterError(f"fs must be a sampling frequency between {MIN_FS:g} and {MAX_FS:g} Hz, got {fs:g}")
+    return fs
+
+
+def check_resolvable(series: NDArray, names: tuple[str, ...]) -> None:
+    """Refuse axes no model can be fitted to: constant (dead), or varying below float64's resolution.
+
+    Raises
+    ------
+    ParameterError
+        Naming the axis (and its column), what was found and what to do.
+    """
+    for index, name in enumerate(names):
+        column = series[:, index]
+        spread = float(np.std(column))
+        level = float(np.abs(np.mean(column)))
+        where = f"data axis {name!r} (column {index})"
+        if spread == 0.0:
+            raise ParameterError(
+                f"{where} is constant (every sample {column[0]:g}): a dead or unconnected sensor axis; "
+                "remove that column or fix the telemetry"
+            )
+        if spread <= RESOLUTION * level:
+            raise ParameterError(
+                f"{where} varies by {spread:.3g} around {level:.3g}, at float64's rounding level: "
+                "there is no signal to model; remove the offset at the source or that column"
+            )
+        if not MIN_SCALE <= spread <= MAX_SCALE:
+            raise ParameterError(
+                f"{where} has standard deviation {spread:.3g}, outside {MIN_SCALE:g}..{MAX_SCALE:g} where its "
+                "power spectrum is representable: rescale it (e.g. to arcsec or mas)"
+            )
