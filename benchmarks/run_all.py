@@ -7,10 +7,12 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from benchmarks import bench_dare, bench_fast, bench_identify, bench_lqg_step, bench_realtime
+from benchmarks import bench_cli_start, bench_dare, bench_fast, bench_identify, bench_lqg_step, bench_realtime
 
 if __name__ == "__main__":
-    print("== LQG.step: fused product vs naive numpy ==")
+    print("== ttlqg command start-up ==")
+    bench_cli_start.main()
+    print("\n== LQG.step: fused product vs naive numpy ==")
     bench_lqg_step.main()
     print("\n== solve_dare per method ==")
     bench_dare.main()

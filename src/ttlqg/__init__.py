@@ -7,6 +7,8 @@ is stated in :mod:`ttlqg.models`.
 
 from __future__ import annotations
 
+import sys
+import types
 from importlib import import_module
 from importlib.metadata import PackageNotFoundError, version
 from typing import TYPE_CHECKING, Any
@@ -126,7 +128,30 @@ _LAZY: dict[str, str] = {
 }
 
 
+_SUBPACKAGES = ("optics", "realtime")
+
+
+class _Package(types.ModuleType):
+    """The package's module type: a submodule never takes the name of the function it holds.
+
+    ``ttlqg.identify`` and ``ttlqg.simulate`` are functions that live in modules of the
+    same name. Importing such a module binds it as an attribute of the package, which
+    would hide the function once the lazy lookup below had returned it; this keeps the
+    function, as the eager imports did.
+    """
+
+    def __setattr__(self, name: str, value: Any) -> None:
+        if isinstance(value, types.ModuleType) and _LAZY.get(name) == name:
+            return
+        super().__setattr__(name, value)
+
+
+sys.modules[__name__].__class__ = _Package
+
+
 def __getattr__(name: str) -> Any:
+    if name in _SUBPACKAGES:  # tt.optics, tt.realtime: as after `import ttlqg.optics`
+        return import_module(f".{name}", __name__)
     module = _LAZY.get(name)
     if module is None:
         raise AttributeError(f"module 'ttlqg' has no attribute {name!r}")

@@ -20,7 +20,7 @@ from rich.console import Console
 from rich.table import Table
 
 from . import __version__
-from .errors import ParameterError, ShapeError, TtlqgError
+from .errors import NotCausalError, ParameterError, ShapeError, TtlqgError
 from .outputs import atomic_path, check_outputs, save_figure, write_text
 
 if TYPE_CHECKING:
@@ -585,6 +585,8 @@ def bench_linearity(config_path: Path | None, out: Path, amplitude: float) -> No
     from .plots import plot_linearity
 
     bench, config = _bench_setup(config_path, out)
+    if not 0 < amplitude < config.max_command:  # before aligning: the sweep adds to a flat that is not zero
+        raise ParameterError(f"--amplitude must be in (0, max_command = {config.max_command:g}), got {amplitude:g}")
     result = _bench_align(bench, out)
     calibration = _bench_calibrate(bench, config, out, result.best_flat)
     with _stderr.status("linearity: sweeping every mode"):
@@ -684,6 +686,11 @@ def run_command(
     else:
         if model_path is None:
             raise click.BadParameter("--controller lqg needs --model model.json (from ttlqg identify)")
+        if delay < 1:
+            raise NotCausalError(
+                f"--delay must be >= 1 frame for an LQG that closes a loop, got {delay}: a command computed "
+                "from frame k cannot act on frame k"
+            )
         model = DisturbanceModel.from_json(str(model_path))
         if not np.isclose(model.fs, config.frame_rate):
             raise click.BadParameter(

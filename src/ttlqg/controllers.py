@@ -30,7 +30,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from . import _validation as check
-from .errors import NotCausalError, ParameterError, ShapeError
+from .errors import ParameterError, ShapeError
 from .models import StateSpace
 from .riccati import DareSolution, solve_dare
 
@@ -252,11 +252,6 @@ class LQG(_Sized):
     def __init__(self, plant: StateSpace, *, name: str = "LQG", **dare_options: object):
         if not isinstance(plant, StateSpace):
             raise ParameterError(f"plant must be a ttlqg.StateSpace, got {type(plant).__name__}")
-        if not plant.is_strictly_proper:
-            raise NotCausalError(
-                "plant has direct feedthrough D != 0 (an undelayed model, delay 0): the LQG's command from y_k "
-                "cannot act on y_k; design it on model.to_statespace(delay=d) with d >= 1"
-            )
         A, B, C, D, W, V = plant.A, plant.B, plant.C, plant.D, plant.W, plant.V
         self.plant = plant
         self.name = name

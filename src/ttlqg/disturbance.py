@@ -87,6 +87,8 @@ class Vibration:
     sigma_stderr: float | None = None
     damping_determined: bool = True
 
+    _ERRORS = ("frequency_stderr", "damping_stderr", "sigma_stderr")
+
     def variance(self, fs: float) -> float:
         """Variance of the vibration component (units squared)."""
         return float(vibration_component(self.frequency, self.damping, self.sigma, fs).output_variance()[0])
@@ -385,19 +387,21 @@ class DisturbanceModel:
         """
         if not isinstance(data, dict) or data.get("schema") != SCHEMA:
             raise ParameterError(f"not a ttlqg disturbance model: schema must be {SCHEMA!r}")
-        if data.get("version") != SCHEMA_VERSION:
-            raise ParameterError(f"version must be {SCHEMA_VERSION}, got {data.get('version')!r}")
-        try:
-            axes = tuple(_axis_from_dict(axis) for axis in data["axes"])
-            return cls(
-                axes=axes,
-                fs=float(data["fs"]),
-                units=str(data.get("units", "units")),
-                config=data.get("config", {}),
-                mixing=data.get("mixing"),
-            )
-        except (KeyError, TypeError) as error:
-            raise ParameterError(f"malformed disturbance model: missing or wrong field ({error})") from error
+        version = data.get("version")
+        if type(version) is not int or version != SCHEMA_VERSION:  # not True, not 1.0: exactly the integer
+            raise ParameterError(f"version must be the integer {SCHEMA_VERSION}, got {version!r}")
+        _fields(data, "model", ("schema", "version", "fs", "axes"), ("units", "config", "mixing", "software_version"))
+        axes_data = data["axes"]
+        if not isinstance(axes_data, list) or not axes_data:
+            raise ParameterError(f"model field 'axes' must be a non-empty list of axis objects, got {axes_data!r:.80}")
+        axes = tuple(_axis_from_dict(axis, f"axes[{i}]") for i, axis in enumerate(axes_data))
+        config = data.get("config", {})
+        if not isinstance(config, dict):
+            raise ParameterError(f"model field 'config' must be an object, got {type(config).__name__}")
+        units = data.get("units", "units")
+        if not isinstance(units, str):
+            raise ParameterError(f"model field 'units' must be a string, got {units!r:.40}")
+        return cls(axes=axes, fs=_number(data["fs"], "fs"), units=units, config=config, mixing=data.get("mixing"))
 
     @classmethod
     def from_json(cls, text_or_path: str) -> DisturbanceModel:
@@ -413,10 +417,22 @@ class DisturbanceModel:
         DisturbanceModel
         """
         text = str(text_or_path)
+        source = "model JSON text"
         if not text.lstrip().startswith("{"):
-            with open(text, encoding="utf-8") as handle:
-                text = handle.read()
-        return cls.from_dict(json.loads(text))
+            source = text
+            try:
+                with open(text, encoding="utf-8") as handle:
+                    text = handle.read()
+            except UnicodeDecodeError as error:
+                raise ParameterError(f"{source}: not a text (JSON) file ({error.reason})") from error
+        try:
+            data = json.loads(text)
+        except json.JSONDecodeError as error:
+            raise ParameterError(f"{source}: not valid JSON ({error})") from error
+        try:
+            return cls.from_dict(data)
+        except ParameterError as error:
+            raise ParameterError(f"{source}: {error}") from error
 
     @classmethod
     def from_components(
@@ -474,25 +490,97 @@ def _axis_to_dict(axis: AxisModel) -> dict[str, Any]:
     }
 
 
-def _axis_from_dict(data: dict[str, Any]) -> AxisModel:
+def _fields(data: Any, where: str, required: tuple[str, ...], optional: tuple[str, ...] = ()) -> dict[str, Any]:
+    """``data`` as an object with exactly these fields, or a ParameterError naming ``where`` and the field."""
+    if not isinstance(data, dict):
+        raise ParameterError(f"model field {where!r} must be an object, got {type(data).__name__}")
+    missing = [name for name in required if name not in data]
+    if missing:
+        raise ParameterError(f"model field {where!r} lacks {', '.join(repr(m) for m in missing)}")
+    unknown = sorted(set(data) - set(required) - set(optional))
+    if unknown:
+        raise ParameterError(
+            f"model field {where!r} has unknown field(s) {unknown}; expected {list(required + optional)}"
+        )
+    return data
+
+
+def _number(value: Any, where: str, *, optional: bool = False) -> Any:
+    """A finite real number from JSON (not a bool, not a string), naming the field otherwise."""
+    if value is None and optional:
+        return None
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        raise ParameterError(f"model field {where!r} must be a number, got {value!r:.40}")
+    number = float(value)
+    if not np.isfinite(number):
+        raise ParameterError(f"model field {where!r} must be finite, got {number!r}")
+    return number
+
+
+def _numbers(value: Any, where: str, *, optional: bool = False) -> tuple[float, ...] | None:
+    if value is None and optional:
+        return None
+    if not isinstance(value, list):
+        raise ParameterError(f"model field {where!r} must be a list of numbers, got {value!r:.40}")
+    return tuple(_number(v, f"{where}[{i}]") for i, v in enumerate(value))
+
+
+def _axis_from_dict(data: Any, where: str = "axes[0]") -> AxisModel:
+    _fields(data, where, ("noise_sigma",), ("name", "atmosphere", "vibrations", "noise_sigma_stderr", "fit"))
     atmosphere = None
     if data.get("atmosphere") is not None:
-        a = data["atmosphere"]
-        stderr = a.get("coefficients_stderr")
+        here = f"{where}.atmosphere"
+        a = _fields(data["atmosphere"], here, ("coefficients", "sigma"), ("coefficients_stderr", "sigma_stderr"))
         atmosphere = Atmosphere(
-            tuple(float(c) for c in a["coefficients"]),
-            float(a["sigma"]),
-            None if stderr is None else tuple(float(c) for c in stderr),
-            a.get("sigma_stderr"),
+            _numbers(a["coefficients"], f"{here}.coefficients"),  # type: ignore[arg-type]
+            _number(a["sigma"], f"{here}.sigma"),
+            _numbers(a.get("coefficients_stderr"), f"{here}.coefficients_stderr", optional=True),
+            _number(a.get("sigma_stderr"), f"{here}.sigma_stderr", optional=True),
         )
-    vibrations = tuple(Vibration(**v) for v in data.get("vibrations", []))
-    fit = None if data.get("fit") is None else FitQuality(**data["fit"])
+    listed = data.get("vibrations", [])
+    if not isinstance(listed, list):
+        raise ParameterError(f"model field '{where}.vibrations' must be a list, got {listed!r:.40}")
+    vibrations = []
+    for index, v in enumerate(listed):
+        here = f"{where}.vibrations[{index}]"
+        _fields(
+            v,
+            here,
+            ("frequency", "damping", "sigma"),
+            ("frequency_stderr", "damping_stderr", "sigma_stderr", "damping_determined"),
+        )
+        determined = v.get("damping_determined", True)
+        if not isinstance(determined, bool):
+            raise ParameterError(f"model field '{here}.damping_determined' must be true or false, got {determined!r}")
+        vibrations.append(
+            Vibration(
+                _number(v["frequency"], f"{here}.frequency"),
+                _number(v["damping"], f"{here}.damping"),
+                _number(v["sigma"], f"{here}.sigma"),
+                *(_number(v.get(name), f"{here}.{name}", optional=True) for name in Vibration._ERRORS),
+                determined,
+            )
+        )
+    fit = None
+    if data.get("fit") is not None:
+        here = f"{where}.fit"
+        f = _fields(
+            data["fit"], here, ("log_psd_rms", "whittle_deviance", "n_bins"),
+            ("flags", "refined", "log_likelihood", "adequacy"),
+        )  # fmt: skip
+        try:
+            fit = FitQuality(**f)
+        except (TypeError, ValueError) as error:
+            raise ParameterError(f"model field {here!r} is malformed ({error})") from error
+    name = data.get("name", "")
+    if not isinstance(name, str):
+        raise ParameterError(f"model field '{where}.name' must be a string, got {name!r:.40}")
     return AxisModel(
         atmosphere,
-        vibrations,
-        float(data["noise_sigma"]),
-        data.get("noise_sigma_stderr"),
-        str(data.get("name", "")),
+        tuple(vibrations),
+        _number(data["noise_sigma"], f"{where}.noise_sigma"),
+        _number(data.get("noise_sigma_stderr"), f"{where}.noise_sigma_stderr", optional=True),
+        name,
         fit,
     )
 

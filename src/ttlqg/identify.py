@@ -64,7 +64,7 @@ from .disturbance import AXIS_NAMES, Atmosphere, AxisModel, DisturbanceModel, Fi
 from .errors import ParameterError, ShapeError
 from .models import _reflection_to_ar, vibration_coefficients
 from .prediction import decoupling_rotation, fit_ar_predictors, rotation_matrix
-from .refine import MAX_DAMPING, RefinedAxis, axis_innovation_filter, refine_atmosphere, refine_axis
+from .refine import MAX_DAMPING, MIN_DAMPING, RefinedAxis, axis_innovation_filter, refine_atmosphere, refine_axis
 from .series_checks import check_resolvable, check_sampling_frequency
 from .spectra import ar_psd, vibration_psd, welch_psd, welch_window_length
 
@@ -464,8 +464,9 @@ def identify(
     spectrum = welch_spectrum(series, fs)
     final = []
     for i, axis in enumerate(axes):
+        axis, line_flags = _line_powers(axis, spectrum, spectrum.psd[:, i])
         total = _axis_psd(axis, spectrum)
-        flags = _flags(axis, spectrum, spectrum.psd[:, i], total, at_bounds[i], adequacy[i], tried_auto[i])
+        flags = line_flags + _flags(axis, spectrum, spectrum.psd[:, i], total, at_bounds[i], adequacy[i], tried_auto[i])
         for flag in flags:
             logger.warning("axis %s: %s", axis.name, flag)
         quality = _quality(spectrum, spectrum.psd[:, i], total, flags, refine, likelihoods[i], adequacy[i])
@@ -611,6 +612,72 @@ def _adequacy(
             model_error = np.mean(innovation.errors(centred[:, i], d)[split:] ** 2)
             verdict[i][d] = float(model_error / reference[i]) if reference[i] > 0 else float("inf")
     return verdict
+
+
+LINE_DAMPING_FLOOR = 1e-9
+"""Least damping a sharp line is given to carry its measured variance (pole radius 1 - 1e-9 omega)."""
+
+LINE_POWER_TOLERANCE = 0.1
+"""Relative error of a sharp line's variance beyond which it is set from the data's power."""
+
+
+def _line_powers(axis: AxisModel, spectrum: WelchSpectrum, psd: NDArray) -> tuple[AxisModel, tuple[str, ...]]:
+    """Sharp lines with the variance the data show: a line with no measurable width keeps its power.
+
+    A vibration whose damping ended on its floor (:data:`ttlqg.refine.MIN_DAMPING`) is
+    narrower than anything the record resolves: a deterministic line, or nearly. Its
+    likelihood then fixes the driving noise (how fast the phase wanders) but not the
+    stationary variance (the amplitude is an initial condition), and a fit can leave it
+    far below the data's. Its power is measured instead: the data's Welch PSD in excess
+    of the rest of the model, summed over the line's bins (within four bins of it, where
+    the Hann window puts all but ~1e-4 of it), and shared among the lines in those bins
+    in proportion to their model variances. Lines off by more than
+    :data:`LINE_POWER_TOLERANCE` get their sigma scaled, and a flag says so.
+    """
+    sharp = [i for i, v in enumerate(axis.vibrations) if not v.damping_determined or v.damping <= 1.01 * MIN_DAMPING]
+    if not sharp:
+        return axis, ()
+    fs, freqs = spectrum.fs, spectrum.freqs
+    df = freqs[1] - freqs[0]
+    own = {i: expected_welch_vibration(axis.vibrations[i].frequency, axis.vibrations[i].damping,
+                                       axis.vibrations[i].sigma, spectrum) for i in sharp}  # fmt: skip
+    rest = _axis_psd(axis, spectrum) - sum(own.values())
+    excess = np.clip(psd - rest, 0.0, None)
+    near = {i: np.abs(freqs - axis.vibrations[i].frequency) <= 4 * df for i in sharp}
+    vibrations, flags, done = list(axis.vibrations), [], set()
+    for i in sharp:
+        if i in done:
+            continue
+        group, window = [i], near[i].copy()
+        grown = True
+        while grown:  # lines whose bins overlap share one measurement
+            grown = False
+            for j in sharp:
+                if j not in group and np.any(window & near[j]):
+                    group.append(j)
+                    window |= near[j]
+                    grown = True
+        done.update(group)
+        measured = float(excess[window].sum() * df)
+        modelled = sum(vibrations[j].variance(fs) for j in group)
+        if modelled <= 0 or measured <= 0 or abs(measured / modelled - 1.0) <= LINE_POWER_TOLERANCE:
+            continue
+        # The stationary variance goes as sigma^2 / damping: the damping moves, so the driving
+        # noise the likelihood chose (what sets the Kalman filter's tracking) stays.
+        ratio = modelled / measured
+        for j in group:
+            v = vibrations[j]
+            damping = float(np.clip(v.damping * ratio, LINE_DAMPING_FLOOR, MAX_DAMPING))
+            vibrations[j] = replace(v, damping=damping, damping_stderr=None, damping_determined=False)
+            if damping in (LINE_DAMPING_FLOOR, MAX_DAMPING):  # out of reach by damping: the sigma makes up the rest
+                wanted = measured * vibrations[j].variance(fs) / sum(vibrations[k].variance(fs) for k in group)
+                vibrations[j] = replace(vibrations[j], sigma=v.sigma * np.sqrt(wanted / vibrations[j].variance(fs)))
+        where = ", ".join(f"{vibrations[j].frequency:.4g}" for j in group)
+        flags.append(
+            f"sharp line at {where} Hz (no measurable width: damping at its floor): its variance was set from "
+            f"the data's power ({measured:.3g} units^2; the fit had {modelled:.3g})"
+        )
+    return replace(axis, vibrations=tuple(vibrations)), tuple(flags)
 
 
 def _flags(

@@ -11,7 +11,11 @@ warning (this joins the samples around each gap, so use it only for sparse glitc
 from __future__ import annotations
 
 import logging
+import os
+import re
+import warnings
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -69,8 +73,14 @@ def read_telemetry(
         Non-finite samples (with their count and first positions) unless dropped.
     """
     path = Path(path)
-    if not path.exists():
-        raise FileNotFoundError(f"telemetry file not found: {path}")
+    try:
+        path.stat()
+    except FileNotFoundError:
+        raise FileNotFoundError(f"telemetry file not found: {path}") from None
+    except OSError as error:  # a symlink loop, a permission: say which, not "not found"
+        raise TelemetryFormatError(f"{path}: cannot be opened ({error.strerror or error})") from error
+    if path.is_dir():
+        raise TelemetryFormatError(f"{path} is a folder, not a telemetry file")
     name = path.name.lower()
     if name.endswith(".npy"):
         raw = _read_npy(path)
@@ -123,21 +133,81 @@ def _as_series(raw: np.ndarray, label: str, *, drop_nonfinite: bool, min_samples
     return data
 
 
+def available_memory() -> int:
+    """Bytes of memory this process can still allocate, as far as the system says (Linux: MemAvailable)."""
+    try:
+        with open("/proc/meminfo", encoding="ascii") as handle:
+            for line in handle:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except (OSError, ValueError, IndexError):
+        pass
+    try:
+        return int(os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE"))
+    except (ValueError, OSError, AttributeError):
+        return 1 << 62  # unknown: no limit of our own
+
+
+def check_declared_size(label: str, shape: tuple[int, ...], itemsize: int, *, stored: int | None = None) -> None:
+    """Refuse a file whose header claims more data than the file holds or than memory can take.
+
+    The checks run on the header alone, before any array is allocated: a corrupt or
+    hostile header then gives a clear error instead of a ``MemoryError`` (or a machine
+    swapping for minutes). Reading needs the array and its float64 copy.
+    """
+    elements = 1
+    for size in shape:
+        elements *= int(size)
+    declared = elements * int(itemsize)
+    if stored is not None and declared > stored:
+        raise TelemetryFormatError(
+            f"{label}: header declares shape {tuple(shape)} ({declared:,} bytes) but the file holds only "
+            f"{stored:,} bytes of data: truncated or corrupt"
+        )
+    needed = declared + elements * 8
+    free = available_memory()
+    if needed > free:
+        raise TelemetryFormatError(
+            f"{label}: header declares shape {tuple(shape)}, which needs {needed / 2**30:.3g} GiB to read; "
+            f"{free / 2**30:.3g} GiB are available"
+        )
+
+
 def _read_npy(path: Path) -> np.ndarray:
     try:
+        with open(path, "rb") as handle:
+            version = np.lib.format.read_magic(handle)
+            header = (
+                np.lib.format.read_array_header_1_0(handle)
+                if version == (1, 0)
+                else np.lib.format.read_array_header_2_0(handle)
+            )
+            offset = handle.tell()
+        shape, _, dtype = header
+        if dtype.hasobject:
+            raise TelemetryFormatError(f"{path.name}: holds Python objects (dtype {dtype}), not numbers; refused")
+        check_declared_size(path.name, shape, dtype.itemsize, stored=path.stat().st_size - offset)
         return np.load(path, allow_pickle=False)
-    except ValueError as error:
-        raise TelemetryFormatError(f"{path.name}: not a numeric .npy array ({error})") from error
+    except TelemetryFormatError:
+        raise
+    except (ValueError, EOFError) as error:  # EOFError: an empty or cut-short file
+        raise TelemetryFormatError(f"{path.name}: not a numeric .npy array ({error or 'empty file'})") from error
 
 
 def _read_text(path: Path) -> np.ndarray:
+    check_declared_size(path.name, (path.stat().st_size,), 8)  # at most one number per byte
     lines = path.read_text(encoding="utf-8", errors="replace").splitlines()
+    decimal_comma = _uses_decimal_comma(lines)
+    if decimal_comma:
+        logger.info("%s: ';'-separated with decimal commas: read as such", path.name)
     rows: list[list[float]] = []
     header = 0
     for number, line in enumerate(lines, start=1):
         stripped = line.split("#", 1)[0].strip()
         if not stripped:
             continue
+        if decimal_comma:
+            stripped = stripped.replace(",", ".")
         fields = [field for field in stripped.replace(",", " ").replace(";", " ").split() if field]
         try:
             values = [float(field) for field in fields]
@@ -160,11 +230,41 @@ def _read_text(path: Path) -> np.ndarray:
     return np.array(rows, dtype=float)
 
 
+_DECIMAL_COMMA = re.compile(r"^[\s;]*[-+]?\d+,\d+([eE][-+]?\d+)?([\s;]+[-+]?\d+(,\d+)?([eE][-+]?\d+)?)*[\s;]*$")
+
+
+def _uses_decimal_comma(lines: list[str]) -> bool:
+    """Whether a text file writes decimals with a comma (``-0,0135;0,0009``), as many locales do.
+
+    Only a file whose data lines separate fields with ``;`` (the convention where the
+    comma is the decimal mark) and hold commas only between digits qualifies; a file
+    mixing such lines with ``.`` decimals is refused as ambiguous.
+    """
+    data = [line.split("#", 1)[0].strip() for line in lines]
+    data = [line for line in data if line and (line[0].isdigit() or line[0] in "+-.;")]
+    if not data or not any(";" in line for line in data[:50]):
+        return False
+    comma = [bool(_DECIMAL_COMMA.match(line)) for line in data[:200]]
+    if not any(comma):
+        return False
+    if any("." in line for line in data):
+        raise TelemetryFormatError(
+            "';'-separated file with both decimal commas and points: cannot tell which is the decimal mark"
+        )
+    return True
+
+
 def _read_fits(path: Path, hdu: str | None) -> np.ndarray:
     from astropy.io import fits
+    from astropy.utils.exceptions import AstropyWarning
 
     try:
-        with fits.open(path, memmap=False) as hdus:
+        with warnings.catch_warnings():
+            # astropy's notes on odd headers (a truncated file, non-standard keywords) would be
+            # printed; what matters is checked below and raised with the file's name.
+            warnings.simplefilter("ignore", AstropyWarning)
+            hdus = fits.open(path, memmap=False)
+        with hdus:
             if hdu is not None:
                 key: str | int = int(hdu) if hdu.isdigit() else hdu
                 try:
@@ -173,9 +273,12 @@ def _read_fits(path: Path, hdu: str | None) -> np.ndarray:
                     names = [h.name or str(i) for i, h in enumerate(hdus)]
                     raise TelemetryFormatError(f"{path.name}: no HDU {hdu!r}; HDUs are {names}") from error
             else:
-                chosen = next((h for h in hdus if h.data is not None and np.size(h.data) > 0), None)
+                chosen = next((h for h in hdus if _fits_declared(h)[0]), None)
                 if chosen is None:
                     raise TelemetryFormatError(f"{path.name}: no HDU holds data")
+            shape, itemsize = _fits_declared(chosen)
+            # From the header alone, before astropy allocates the data.
+            check_declared_size(path.name, shape, itemsize, stored=path.stat().st_size)
             if isinstance(chosen, fits.BinTableHDU | fits.TableHDU):
                 table = chosen.data
                 numeric = [
@@ -189,6 +292,20 @@ def _read_fits(path: Path, hdu: str | None) -> np.ndarray:
             return np.array(chosen.data)
     except OSError as error:
         raise TelemetryFormatError(f"{path.name}: not a readable FITS file ({error})") from error
+
+
+def _fits_declared(hdu: Any) -> tuple[tuple[int, ...], int]:
+    """The data shape (NAXISn, last first) and bytes per element a FITS header declares; () if none."""
+    header = hdu.header
+    try:
+        naxis = int(header.get("NAXIS", 0))
+        shape = tuple(int(float(header.get(f"NAXIS{i}", 0))) for i in range(naxis, 0, -1))
+        itemsize = max(abs(int(header.get("BITPIX", 8))) // 8, 1)
+    except (TypeError, ValueError) as error:
+        raise TelemetryFormatError(f"HDU {hdu.name!r}: malformed NAXIS/BITPIX keywords ({error})") from error
+    if not shape or min(shape) <= 0:
+        return (), itemsize
+    return shape, itemsize
 
 
 def _read_hdf5(path: Path, dataset: str | None) -> np.ndarray:
@@ -206,6 +323,8 @@ def _read_hdf5(path: Path, dataset: str | None) -> np.ndarray:
                 dataset = names[0]
             if dataset not in handle or not isinstance(handle[dataset], h5py.Dataset):
                 raise TelemetryFormatError(f"{path.name}: no dataset {dataset!r}; datasets are {names[:10]}")
-            return np.array(handle[dataset])
+            item = handle[dataset]
+            check_declared_size(f"{path.name}:{dataset}", item.shape, item.dtype.itemsize)
+            return np.array(item)
     except OSError as error:
         raise TelemetryFormatError(f"{path.name}: not a readable HDF5 file ({error})") from error

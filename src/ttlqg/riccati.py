@@ -22,8 +22,10 @@ fixed-point (value) iteration. Every candidate is verified before it is returned
 from __future__ import annotations
 
 import logging
+import warnings
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import scipy.linalg
@@ -238,7 +240,19 @@ def _solve_slycot(A: NDArray, B: NDArray, Q: NDArray, R: NDArray, S: NDArray) ->
     n, m = B.shape
     # JOBL='N' makes sg02ad use the cross term; 'Z' would silently drop S.
     jobl = "N" if np.any(S) else "Z"
-    result = sg02ad(
+    # sg02ad warns when it doubts its accuracy (poles near the unit circle, poor scaling);
+    # the solution is verified by its residual either way (_verify), so the doubt is logged.
+    with warnings.catch_warnings(record=True) as doubts:
+        warnings.simplefilter("always")
+        result = _sg02ad(sg02ad, A, B, Q, R, S, n, m, jobl)
+    for doubt in doubts:
+        logger.info("slycot sg02ad: %s", " ".join(str(doubt.message).split()))
+    return result[1]
+
+
+def _sg02ad(sg02ad: Callable[..., Any], A: NDArray, B: NDArray, Q: NDArray, R: NDArray, S: NDArray,
+            n: int, m: int, jobl: str) -> Any:  # fmt: skip
+    return sg02ad(
         "D",
         "B",
         "N",
@@ -257,7 +271,6 @@ def _solve_slycot(A: NDArray, B: NDArray, Q: NDArray, R: NDArray, S: NDArray) ->
         R,
         S,
     )
-    return result[1]
 
 
 def _solve_iteration(

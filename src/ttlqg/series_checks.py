@@ -44,10 +44,12 @@ def check_resolvable(series: NDArray, names: tuple[str, ...]) -> None:
     """
     for index, name in enumerate(names):
         column = series[:, index]
-        spread = float(np.std(column))
+        peak = float(np.max(np.abs(column)))
+        # Scaled by the peak, so that a series of 1e-200 is not mistaken for zeros by its squares.
+        spread = peak * float(np.std(column / peak)) if peak > 0 else 0.0
         level = float(np.abs(np.mean(column)))
         where = f"data axis {name!r} (column {index})"
-        if spread == 0.0:
+        if spread == 0.0 or np.ptp(column) == 0.0:
             raise ParameterError(
                 f"{where} is constant (every sample {column[0]:g}): a dead or unconnected sensor axis; "
                 "remove that column or fix the telemetry"

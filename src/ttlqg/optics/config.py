@@ -11,12 +11,17 @@ import json
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
+import numpy as np
+
 from .. import _validation as check
 from ..errors import ParameterError
 from ..outputs import write_text
 from .zernike import MODE_NAMES
 
-__all__ = ["BenchConfig", "FIDELITIES"]
+__all__ = ["BenchConfig", "FIDELITIES", "MAX_PUPIL_PIXELS"]
+
+MAX_PUPIL_PIXELS = 1024
+"""Largest pupil sampling: a 1024-pixel pupil at 5.4 px per lambda/D is already a 5530^2 grid."""
 
 FIDELITIES = ("fourier", "quadratic")
 """Image models of the simulated bench (:attr:`BenchConfig.fidelity`)."""
@@ -103,8 +108,27 @@ class BenchConfig:
     fidelity: str = "fourier"
 
     def __post_init__(self) -> None:
+        # Sizes first, with upper bounds: a 100 000-pixel pupil would ask for terabytes of grid.
         check.count(self.pupil_pixels, "pupil_pixels", minimum=16)
         check.count(self.detector_pixels, "detector_pixels", minimum=32)
+        if self.pupil_pixels > MAX_PUPIL_PIXELS:
+            raise ParameterError(f"pupil_pixels must be <= {MAX_PUPIL_PIXELS}, got {self.pupil_pixels}")
+        if isinstance(self.modes, str) or not isinstance(self.modes, tuple | list):
+            raise ParameterError(f"modes must be a list of mode names, got {self.modes!r:.60}")
+        if not isinstance(self.static_aberration, dict) or not all(isinstance(k, str) for k in self.static_aberration):
+            raise ParameterError(
+                f"static_aberration must map mode names to radians rms, got {self.static_aberration!r:.60}"
+            )
+        for mode, value in self.static_aberration.items():
+            check.real_scalar(value, f"static_aberration[{mode!r}]")
+        if isinstance(self.misalignment, str) or np.ndim(self.misalignment) != 1 or len(self.misalignment) != 2:
+            raise ParameterError(f"misalignment must be [tip, tilt] in radians rms, got {self.misalignment!r:.60}")
+        for index, value in enumerate(self.misalignment):
+            check.real_scalar(value, f"misalignment[{index}]")
+        if self.seed is not None:
+            check.count(self.seed, "seed", what="an integer or null")
+        if self.full_well is not None:
+            check.real_scalar(self.full_well, "full_well")
         for name in (
             "pixels_per_lambda_over_d",
             "lyot_diameter",
@@ -191,6 +215,8 @@ class BenchConfig:
         if unknown:
             raise ParameterError(f"unknown bench configuration keys {unknown}; known: {sorted(names)}")
         values = dict(data)
+        if isinstance(values.get("modes"), str):
+            raise ParameterError(f"modes must be a list of mode names, got {values['modes']!r:.60}")
         if "modes" in values:
             values["modes"] = tuple(values["modes"])
         if "misalignment" in values:
@@ -200,8 +226,17 @@ class BenchConfig:
     @classmethod
     def from_json(cls, path: str) -> BenchConfig:
         """Read a configuration file written by :meth:`to_json`."""
-        with open(path, encoding="utf-8") as handle:
-            return cls.from_dict(json.load(handle))
+        try:
+            with open(path, encoding="utf-8") as handle:
+                data = json.load(handle)
+        except (json.JSONDecodeError, UnicodeDecodeError) as error:
+            raise ParameterError(f"{path}: not a valid bench configuration JSON file ({error})") from error
+        if not isinstance(data, dict):
+            raise ParameterError(f"{path}: a bench configuration is a JSON object, got {type(data).__name__}")
+        try:
+            return cls.from_dict(data)
+        except ParameterError as error:
+            raise ParameterError(f"{path}: {error}") from error
 
     def to_json(self, path: str) -> None:
         """Write the configuration as JSON."""

@@ -13,6 +13,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from .. import _validation as check
+from ..errors import ParameterError
 from .calibration import Calibration, average_frames
 from .protocol import Optics
 
@@ -128,6 +129,15 @@ def measure_linearity(
     LinearityResult
     """
     amplitude = check.positive(amplitude, "amplitude")
+    # The sweep adds to the best flat; past the actuator's range the mirror clips and the
+    # curve would record commands that were never applied.
+    flat = float(np.max(np.abs(calibration.best_flat), initial=0.0))
+    reach = float(optics.max_command) - flat
+    if amplitude > reach:
+        raise ParameterError(
+            f"amplitude must be <= {reach:.4g}: the sweep adds to the best flat (largest mode {flat:.4g}) and "
+            f"max_command is {optics.max_command:g}, beyond which commands are clipped; got {amplitude:g}"
+        )
     amplitudes = np.linspace(-amplitude, amplitude, check.count(n_amplitudes, "n_amplitudes", minimum=3))
     n_modes = len(optics.modes)
     response = np.empty((n_modes, amplitudes.size, n_modes))

@@ -244,10 +244,14 @@ def _parse_one(text: str) -> Schedule:
         options[key.strip()] = value.strip()
 
     def number(key: str, default: float) -> float:
+        given = options.pop(key, default)
         try:
-            return float(options.pop(key, default))
+            value = float(given)
         except ValueError as error:
-            raise ParameterError(f"schedule option {key} must be a number, got {options.get(key)!r}") from error
+            raise ParameterError(f"schedule option {key} must be a number, got {given!r}") from error
+        if not np.isfinite(value):
+            raise ParameterError(f"schedule option {key} must be finite, got {given!r}")
+        return value
 
     kind = kind.strip().lower()
     if kind == "none":
