@@ -304,6 +304,10 @@ def test_size_claims_in_headers_are_checked_before_any_allocation(tmp_path):
     (tmp_path / "huge.fits").write_bytes(raw)
     with pytest.raises(tt.TelemetryFormatError, match="header declares shape"):
         tt.read_telemetry(tmp_path / "huge.fits")
+    written = good.read_bytes().replace(b"NAXIS2  =                  300", b"NAXIS2  =                 1E11")
+    (tmp_path / "float.fits").write_bytes(written)  # astropy itself fails on a non-integer NAXIS
+    with pytest.raises(tt.TelemetryFormatError, match="float.fits: not a readable FITS file"):
+        tt.read_telemetry(tmp_path / "float.fits")
     import h5py
 
     with h5py.File(tmp_path / "huge.h5", "w") as handle:  # declared, never written: the file stays small
@@ -377,3 +381,11 @@ def test_unknown_fields_are_refused_at_every_level():
             tt.DisturbanceModel.from_dict(base)
         del where["surprise"]
     assert tt.DisturbanceModel.from_dict(base) == model
+
+
+def test_a_noiseless_signal_is_refused_with_what_to_add():
+    """A noiseless sine was fitted to 0.2% of its variance and replayed at 8e10 x a zero floor."""
+    t = np.arange(60_000) / 1000.0
+    data = np.column_stack([np.sin(2 * np.pi * 30 * t), np.random.default_rng(0).standard_normal(t.size)])
+    with pytest.raises(tt.ParameterError, match="'tip' \\(column 0\\) is predictable to float64 rounding"):
+        tt.identify(data, 1000.0)

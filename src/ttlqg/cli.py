@@ -686,6 +686,8 @@ def run_command(
     else:
         if model_path is None:
             raise click.BadParameter("--controller lqg needs --model model.json (from ttlqg identify)")
+        if delay > MAX_REPLAY_DELAY:
+            raise ParameterError(f"--delay must be at most {MAX_REPLAY_DELAY} frames, got {delay}")
         if delay < 1:
             raise NotCausalError(
                 f"--delay must be >= 1 frame for an LQG that closes a loop, got {delay}: a command computed "

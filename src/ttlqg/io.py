@@ -290,8 +290,14 @@ def _read_fits(path: Path, hdu: str | None) -> np.ndarray:
                     raise TelemetryFormatError(f"{path.name}: table HDU {chosen.name!r} has no numeric column")
                 return np.column_stack([np.asarray(table[n], dtype=float) for n in numeric])
             return np.array(chosen.data)
-    except OSError as error:
-        raise TelemetryFormatError(f"{path.name}: not a readable FITS file ({error})") from error
+    except TelemetryFormatError:
+        raise
+    except (OSError, TypeError, ValueError, KeyError, IndexError, AttributeError, RuntimeError) as error:
+        # The format libraries fail in their own ways on a corrupt header (astropy: a TypeError
+        # for a non-integer NAXIS); every one of them is a file that cannot be read.
+        raise TelemetryFormatError(
+            f"{path.name}: not a readable FITS file ({type(error).__name__}: {error})"
+        ) from error
 
 
 def _fits_declared(hdu: Any) -> tuple[tuple[int, ...], int]:
@@ -326,5 +332,11 @@ def _read_hdf5(path: Path, dataset: str | None) -> np.ndarray:
             item = handle[dataset]
             check_declared_size(f"{path.name}:{dataset}", item.shape, item.dtype.itemsize)
             return np.array(item)
-    except OSError as error:
-        raise TelemetryFormatError(f"{path.name}: not a readable HDF5 file ({error})") from error
+    except TelemetryFormatError:
+        raise
+    except (OSError, TypeError, ValueError, KeyError, IndexError, AttributeError, RuntimeError) as error:
+        # The format libraries fail in their own ways on a corrupt header (astropy: a TypeError
+        # for a non-integer NAXIS); every one of them is a file that cannot be read.
+        raise TelemetryFormatError(
+            f"{path.name}: not a readable HDF5 file ({type(error).__name__}: {error})"
+        ) from error

@@ -22,6 +22,9 @@ MIN_FS, MAX_FS = 1e-6, 1e9
 RESOLUTION = 1e-12
 """Least standard deviation of an axis, relative to its mean, that float64 resolves with room to spare."""
 
+DETERMINISTIC = 1e-12
+"""One-step prediction error (relative to the variance) below which a series is deterministic."""
+
 MIN_SCALE, MAX_SCALE = 1e-150, 1e150
 """Standard deviations (units) whose squares and PSDs stay normal float64 numbers."""
 
@@ -64,3 +67,27 @@ def check_resolvable(series: NDArray, names: tuple[str, ...]) -> None:
                 f"{where} has standard deviation {spread:.3g}, outside {MIN_SCALE:g}..{MAX_SCALE:g} where its "
                 "power spectrum is representable: rescale it (e.g. to arcsec or mas)"
             )
+        error = _one_step_error(column / spread)
+        if error < DETERMINISTIC:
+            raise ParameterError(
+                f"{where} is predictable to float64 rounding (a linear predictor's one-step error is "
+                f"{error:.1e} of its variance): a noiseless synthetic signal has no noise or disturbance "
+                "statistics to identify; add the measurement noise a sensor would have"
+            )
+
+
+def _one_step_error(column: NDArray, order: int = 16) -> float:
+    """One-step error variance of a least-squares AR(``order``) predictor, relative to the variance.
+
+    A sum of k sines (or a polynomial) is an exact AR(2k) process: its error is at the
+    level of rounding, 1e-30 or so, where any real sensor's noise keeps it above 1e-6.
+    """
+    y = column[:20_000]  # a deterministic signal is so on any stretch of it
+    y = y - y.mean()
+    lags = max(1, min(order, (y.size - 1) // 20))
+    rows = y.size - lags
+    lagged = np.lib.stride_tricks.sliding_window_view(y[:-1], lags)[:rows]
+    target = y[lags:]
+    coefficients, *_ = np.linalg.lstsq(lagged, target, rcond=None)
+    residual = target - lagged @ coefficients
+    return float(np.mean(residual**2) / max(np.mean(y**2), np.finfo(float).tiny))
