@@ -109,20 +109,29 @@ def test_a_write_that_fails_part_way_leaves_the_previous_file_whole(tmp_path):
 
 
 @pytest.mark.skipif(sys.platform == "win32", reason="file-size limits are POSIX")
-@pytest.mark.parametrize("command", ["identify", "replay"])
+@pytest.mark.parametrize("command", ["identify", "replay", "pol"])
 def test_a_write_cut_by_a_file_size_limit_leaves_the_old_output_intact(telemetry, tmp_path, command):
-    """``ulimit -f 1`` while writing over an existing output (it left 1-2 kB of invalid JSON before)."""
-    out = tmp_path / "out.json"
+    """``ulimit -f 1`` while writing over an existing output (it left 1-50 kB of invalid content before)."""
+    out = tmp_path / ("out.npy" if command == "pol" else "out.json")
     old = json.dumps({"previous": list(range(400))})
     out.write_text(old)
-    extra = ["--delay", "1"] if command == "replay" else []
+    if command == "pol":
+        args = ["pol", "--residuals", str(telemetry), "--commands", str(telemetry), "--delay", "1"]
+    else:
+        args = [
+            command,
+            str(telemetry),
+            "--fs",
+            "100",
+            "--no-refine",
+            *(["--delay", "1"] if command == "replay" else []),
+        ]
     script = textwrap.dedent(
         f"""
         import resource, sys
         from ttlqg.cli import main
         resource.setrlimit(resource.RLIMIT_FSIZE, (1024, 1024))
-        sys.argv = ["ttlqg", {command!r}, {str(telemetry)!r}, "--fs", "100", "--no-refine", "-o", {str(out)!r},
-                    *{extra!r}]
+        sys.argv = ["ttlqg", *{args!r}, "-o", {str(out)!r}]
         main()
         """
     )
@@ -130,7 +139,7 @@ def test_a_write_cut_by_a_file_size_limit_leaves_the_old_output_intact(telemetry
     assert done.returncode == 2, done.stderr
     _one_error_line(done.stderr)
     assert out.read_text() == old
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["out.json", "x.npy"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted([out.name, "x.npy"])
 
 
 def test_readers_never_see_a_partial_model_while_two_processes_write_it(tmp_path):
@@ -306,7 +315,7 @@ def test_size_claims_in_headers_are_checked_before_any_allocation(tmp_path):
         tt.read_telemetry(tmp_path / "huge.fits")
     written = good.read_bytes().replace(b"NAXIS2  =                  300", b"NAXIS2  =                 1E11")
     (tmp_path / "float.fits").write_bytes(written)  # astropy itself fails on a non-integer NAXIS
-    with pytest.raises(tt.TelemetryFormatError, match="float.fits: not a readable FITS file"):
+    with pytest.raises(tt.TelemetryFormatError, match=r"float\.fits: not a readable FITS file"):
         tt.read_telemetry(tmp_path / "float.fits")
     import h5py
 
@@ -389,3 +398,58 @@ def test_a_noiseless_signal_is_refused_with_what_to_add():
     data = np.column_stack([np.sin(2 * np.pi * 30 * t), np.random.default_rng(0).standard_normal(t.size)])
     with pytest.raises(tt.ParameterError, match="'tip' \\(column 0\\) is predictable to float64 rounding"):
         tt.identify(data, 1000.0)
+
+
+@pytest.mark.parametrize(
+    ("mutate", "match"),
+    [
+        (lambda d: d.__setitem__("axes", [[1, 2], [3, 4]]), r"'axes\[0\]' must be an object"),
+        (lambda d: d["axes"][0].__setitem__("atmosphere", [1.9, -0.9]), "atmosphere' must be an object"),
+        (lambda d: d["axes"][1]["vibrations"].append({"frequency": "7"}), "lacks"),
+    ],
+)
+def test_a_malformed_model_file_is_an_error_naming_the_field(tmp_path, mutate, match):
+    model = tt.identify(np.random.default_rng(1).standard_normal((3000, 2)), FS, refine=False)
+    data = json.loads(model.to_json())
+    mutate(data)
+    path = tmp_path / "bad.json"
+    path.write_text(json.dumps(data))
+    with pytest.raises(tt.ParameterError, match=match):
+        tt.DisturbanceModel.from_json(str(path))
+    code, stderr = _run("run", "--controller", "lqg", "--model", str(path), "--duration", "1", "--offline")
+    assert code == 2 and "bad.json" in _one_error_line(stderr)
+
+
+@pytest.mark.parametrize(
+    ("field", "value", "match"),
+    [
+        ("misalignment", [0.1], "misalignment must be"),
+        ("static_aberration", [0.04], "static_aberration must map"),
+        ("seed", "abc", "seed must be"),
+        ("pupil_pixels", 100_000, "pupil_pixels must be <="),
+    ],
+)
+def test_a_malformed_bench_configuration_is_an_error_naming_the_field(tmp_path, field, value, match):
+    config = tt.optics.BenchConfig().to_dict()
+    config[field] = value
+    path = tmp_path / "bench.json"
+    path.write_text(json.dumps(config))
+    with pytest.raises(tt.ParameterError, match=match):
+        tt.optics.BenchConfig.from_json(str(path))
+    code, stderr = _run("bench", "align", "--config", str(path), "--out", str(tmp_path / "out"))
+    assert code == 2 and match in _one_error_line(stderr)
+
+
+def test_library_warnings_do_not_reach_the_terminal(tmp_path):
+    """astropy's note on a truncated FITS file was printed above the error."""
+    from astropy.io import fits
+
+    good = tmp_path / "good.fits"
+    fits.PrimaryHDU(np.zeros((300, 2))).writeto(good)
+    (tmp_path / "cut.fits").write_bytes(good.read_bytes()[:4000])
+    done = subprocess.run(
+        [sys.executable, "-m", "ttlqg.cli", "identify", str(tmp_path / "cut.fits"), "--fs", "100"],
+        capture_output=True, text=True, timeout=120,
+    )  # fmt: skip
+    assert done.returncode == 2
+    assert [line for line in done.stderr.splitlines() if line.strip()] == [_one_error_line(done.stderr)]
