@@ -4,7 +4,9 @@ Run: python benchmarks/bench_identify.py   (or `make bench`)
 
 All are timed in the same run on the same series; the ratios are what to read. Aims on
 a 2-core machine: the PSD fit alone (``refine=False``, no verdict) under 2 s, the
-default identification (time-domain refinement and verdict) under 5 s.
+default identification (time-domain refinement, verdict, and the escalation of an
+axis the verdict finds wanting; here the tip axis, one of whose ten vibrations the
+PSD fit misses) under 5 s.
 """
 
 from __future__ import annotations
@@ -55,6 +57,8 @@ def main() -> None:
     auto = best_of(lambda: tt.identify(data, FS, n_vibrations="auto", refine=False, adequacy_delays=()), 3)
     verdict_only = best_of(lambda: tt.identify(data, FS, n_vibrations=10, refine=False), 1)
     refined = best_of(lambda: tt.identify(data, FS, n_vibrations=10), 3)
+    plain = best_of(lambda: tt.identify(data, FS, n_vibrations=10, escalate=False), 1)
+    escalated = tt.identify(data, FS, n_vibrations=10).config["escalated_axes"]
     refined_auto = best_of(lambda: tt.identify(data, FS, n_vibrations=10, ar_order="auto"), 1)
     found = [len(axis.vibrations) for axis in tt.identify(data, FS, n_vibrations=10, refine=False).axes]
     print(f"scipy.signal.welch (2 axes, {N_SAMPLES} samples): {welch * 1e3:8.2f} ms")
@@ -62,6 +66,10 @@ def main() -> None:
     print(f"identify, PSD fit only, n_vibrations=auto: {auto:8.3f} s  ({auto / welch:7.0f} x welch)")
     print(f"identify, PSD fit + verdict, no refining: {verdict_only:8.3f} s  ({verdict_only / fixed:5.2f} x PSD fit)")
     print(f"identify, refined (default):               {refined:8.3f} s  ({refined / fixed:5.2f} x the PSD fit)")
+    print(
+        f"  of which the escalation of {escalated or 'no axis'} to a higher atmosphere order: "
+        f"{refined - plain:6.3f} s (escalate=False: {plain:.3f} s)"
+    )
     print(
         f"identify, refined, ar_order=auto:          {refined_auto:8.3f} s  ({refined_auto / fixed:5.2f} x the PSD fit)"
     )

@@ -530,13 +530,50 @@ def _choose_ar_order(axis: AxisModel, series: NDArray, fs: float, max_order: int
     for order in range(0, max_order + 1):
         candidate = replace(axis, atmosphere=None if order == 0 else _yule_walker_atmosphere(y, order))
         fitted = refine_atmosphere(candidate, y, fs)
-        parameters = (order + 1 if order else 0) + 3 * len(axis.vibrations) + 1
         # Per-sample likelihoods on a common count: each fit leaves out its own burn-in.
-        bic = y.size * np.log(fitted.prediction_error_variance) + parameters * np.log(y.size)
-        results.append((bic, order, fitted.axis))
-    bic, order, chosen = min(results, key=lambda item: item[0])
+        results.append((_bic(fitted, order, axis, y.size), order, fitted.axis))
+    _, order, chosen = min(results, key=lambda item: item[0])
     logger.info("axis %s: BIC chose an AR(%d) atmosphere", axis.name, order)
     return chosen
+
+
+def _extend_ar_order(axis: AxisModel, series: NDArray, fs: float, max_order: int) -> AxisModel:
+    """A refined axis with a higher atmosphere order, if BIC prefers one; else the axis itself.
+
+    Each order above the axis's own starts twice, from its atmosphere with zero
+    coefficients appended (the same model, so no worse) and from a Yule-Walker fit of
+    the series (a different optimum, often the better one for a coloured floor), and is
+    refined over the atmosphere and the noise: two starts instead of the pole grid of
+    :func:`_choose_ar_order`, a fraction of its cost.
+    """
+    y = series - series.mean()
+    current = 0 if axis.atmosphere is None else len(axis.atmosphere.coefficients)
+    if current == 0 or current >= max_order:
+        return axis
+    base = replace(axis, fit=None)
+    start = refine_axis(base, y, fs, multi_start=False, free="atmosphere", max_iterations=1)
+    results = [(_bic(start, current, axis, y.size), current, axis)]
+    for order in range(current + 1, max_order + 1):
+        assert axis.atmosphere is not None
+        padded = (*axis.atmosphere.coefficients, *([0.0] * (order - current)))
+        starts = (
+            replace(axis.atmosphere, coefficients=padded),  # the axis's own model: never worse
+            replace(_yule_walker_atmosphere(y, order), sigma=axis.atmosphere.sigma),  # the series' own AR
+        )
+        for atmosphere in starts:
+            fitted = refine_axis(
+                replace(axis, atmosphere=atmosphere), y, fs, multi_start=False, free="atmosphere", max_iterations=20
+            )
+            results.append((_bic(fitted, order, axis, y.size), order, fitted.axis))
+    _, order, chosen = min(results, key=lambda item: item[0])
+    logger.info("axis %s: BIC chose an AR(%d) atmosphere", axis.name, order)
+    return chosen
+
+
+def _bic(fitted: RefinedAxis, order: int, axis: AxisModel, n: int) -> float:
+    """BIC of a refined axis with an AR(order) atmosphere (per-sample likelihood on ``n`` samples)."""
+    parameters = (order + 1 if order else 0) + 3 * len(axis.vibrations) + 1
+    return float(n * np.log(fitted.prediction_error_variance) + parameters * np.log(n))
 
 
 def _yule_walker_atmosphere(y: NDArray, order: int) -> Atmosphere:
@@ -574,15 +611,19 @@ def _escalate(
     if not poor:
         return axes, adequacy, tried
     head = series[:split]
-    started = [_choose_ar_order(axes[i], head[:, i], fs, max_order) for i in poor]
-    refined = _refine_axes(started, head[:, poor], fs, delay, multi_start=True)
+    extended = {i: _extend_ar_order(axes[i], head[:, i], fs, max_order) for i in poor}
+    changed = [i for i in poor if extended[i] is not axes[i]]
+    if not changed:  # BIC kept every order: nothing new to score
+        return axes, adequacy, tried
+    # From the extended atmosphere, every parameter again (a few steps: the rest is refined already).
+    refined = _refine_axes([extended[i] for i in changed], head[:, changed], fs, delay, multi_start=False)
     candidates = list(axes)
-    for i, result in zip(poor, refined, strict=True):
+    for i, result in zip(changed, refined, strict=True):
         candidates[i] = result.axis
     # The verdict's predictor is coupled across all axes: score every axis, keep per axis.
     verdicts = _adequacy(candidates, series, split, fs, delays)
     kept, kept_verdicts = list(axes), list(adequacy)
-    for i in poor:
+    for i in changed:
         if max(verdicts[i].values()) < max(adequacy[i].values()):
             kept[i], kept_verdicts[i] = candidates[i], verdicts[i]
             order = 0 if candidates[i].atmosphere is None else len(candidates[i].atmosphere.coefficients)
