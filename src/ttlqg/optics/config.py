@@ -11,8 +11,6 @@ import json
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
-import numpy as np
-
 from .. import _validation as check
 from ..errors import ParameterError
 from ..outputs import write_text
@@ -121,7 +119,7 @@ class BenchConfig:
             )
         for mode, value in self.static_aberration.items():
             check.real_scalar(value, f"static_aberration[{mode!r}]")
-        if isinstance(self.misalignment, str) or np.ndim(self.misalignment) != 1 or len(self.misalignment) != 2:
+        if not isinstance(self.misalignment, tuple | list) or len(self.misalignment) != 2:
             raise ParameterError(f"misalignment must be [tip, tilt] in radians rms, got {self.misalignment!r:.60}")
         for index, value in enumerate(self.misalignment):
             check.real_scalar(value, f"misalignment[{index}]")
