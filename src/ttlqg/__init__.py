@@ -11,6 +11,7 @@ import sys
 import types
 from importlib import import_module
 from importlib.metadata import PackageNotFoundError, version
+from importlib.util import find_spec
 from typing import TYPE_CHECKING, Any
 
 if TYPE_CHECKING:  # the same names, eagerly, for type checkers and IDEs
@@ -37,7 +38,7 @@ if TYPE_CHECKING:  # the same names, eagerly, for type checkers and IDEs
         UnstableClosedLoopError,
     )
     from .identify import ADEQUACY_LIMIT, identify
-    from .io import read_telemetry
+    from .io import read_telemetry, read_telemetry_and_rate
     from .models import (
         StateSpace,
         ar_component,
@@ -94,6 +95,7 @@ _LAZY: dict[str, str] = {
     "ADEQUACY_LIMIT": "identify",
     "identify": "identify",
     "read_telemetry": "io",
+    "read_telemetry_and_rate": "io",
     "StateSpace": "models",
     "ar_component": "models",
     "block_diagonal": "models",
@@ -128,9 +130,6 @@ _LAZY: dict[str, str] = {
 }
 
 
-_SUBPACKAGES = ("optics", "realtime")
-
-
 class _Package(types.ModuleType):
     """The package's module type: a submodule never takes the name of the function it holds.
 
@@ -150,10 +149,12 @@ sys.modules[__name__].__class__ = _Package
 
 
 def __getattr__(name: str) -> Any:
-    if name in _SUBPACKAGES:  # tt.optics, tt.realtime: as after `import ttlqg.optics`
-        return import_module(f".{name}", __name__)
     module = _LAZY.get(name)
     if module is None:
+        # A submodule (tt.optics, tt.io): as after `import ttlqg.optics`, which the eager
+        # package imported as a side effect.
+        if not name.startswith("_") and find_spec(f"{__name__}.{name}") is not None:
+            return import_module(f".{name}", __name__)
         raise AttributeError(f"module 'ttlqg' has no attribute {name!r}")
     value = getattr(import_module(f".{module}", __name__), name)
     globals()[name] = value  # later lookups skip this function
@@ -228,6 +229,7 @@ __all__ = [
     "Vibration",
     "FitQuality",
     "read_telemetry",
+    "read_telemetry_and_rate",
     "pseudo_open_loop",
     # errors
     "TtlqgError",

@@ -126,10 +126,27 @@ def cli(debug: bool, verbose: bool) -> None:
 
 
 _telemetry_options = [
-    click.option("--fs", type=float, required=True, help="Sampling frequency in Hz."),
-    click.option("--dataset", default=None, help="HDF5 dataset or FITS HDU to read."),
+    click.option("--fs", type=float, default=None, help="Sampling frequency in Hz (AOT files carry their own)."),
+    click.option("--dataset", default=None, help="HDF5 dataset, FITS HDU, or AOT loop to read."),
+    click.option(
+        "--loop-delay", type=int, default=None, help="AOT closed loop: its delay in whole frames (default: the file's)."
+    ),
     click.option("--drop-nonfinite", is_flag=True, help="Drop samples holding NaN/inf instead of failing."),
 ]
+
+
+def _read_with_rate(
+    file: Path, fs: float | None, dataset: str | None, drop_nonfinite: bool, loop_delay: int | None
+) -> tuple[np.ndarray, float]:
+    """The series of FILE and its sampling frequency: ``--fs``, or the file's own (AOT), never two that disagree."""
+    from .io import read_telemetry_and_rate
+
+    data, own = read_telemetry_and_rate(file, dataset=dataset, drop_nonfinite=drop_nonfinite, loop_delay=loop_delay)
+    if own is None and fs is None:
+        raise ParameterError(f"--fs is required for {file.name}: only AOT files carry their sampling frequency")
+    if own is not None and fs is not None and abs(fs / own - 1.0) > 1e-6:
+        raise ParameterError(f"--fs {fs:g} Hz disagrees with {file.name}'s own frame rate {own:g} Hz")
+    return data, float(own if fs is None else fs)
 
 
 def _model_options(n_vibrations: str = "10") -> list[Callable[..., Any]]:
@@ -168,8 +185,9 @@ def _apply(options: list[Callable[..., Any]]) -> Callable[..., Any]:
 @_reports_errors
 def identify_command(
     file: Path,
-    fs: float,
+    fs: float | None,
     dataset: str | None,
+    loop_delay: int | None,
     drop_nonfinite: bool,
     n_vibrations: str,
     ar_order: str,
@@ -180,10 +198,9 @@ def identify_command(
 ) -> None:
     """Identify a disturbance model from open-loop telemetry FILE."""
     from .identify import identify
-    from .io import read_telemetry
 
     check_outputs({"--output": output, "--plot": plot}, {"FILE": file})
-    data = read_telemetry(file, dataset=dataset, drop_nonfinite=drop_nonfinite)
+    data, fs = _read_with_rate(file, fs, dataset, drop_nonfinite, loop_delay)
     with _stderr.status(f"identifying {data.shape[0]} samples x {data.shape[1]} axes"):
         model = identify(
             data,
@@ -214,8 +231,9 @@ def identify_command(
 @_reports_errors
 def replay_command(
     file: Path,
-    fs: float,
+    fs: float | None,
     dataset: str | None,
+    loop_delay: int | None,
     drop_nonfinite: bool,
     n_vibrations: str,
     ar_order: str,
@@ -226,10 +244,8 @@ def replay_command(
     plot: Path | None,
 ) -> None:
     """Identify on the first part of FILE, then replay open loop, integrator and LQG on the rest."""
-    from .io import read_telemetry
-
     check_outputs({"--output": output, "--plot": plot}, {"FILE": file})
-    data = read_telemetry(file, dataset=dataset, drop_nonfinite=drop_nonfinite)
+    data, fs = _read_with_rate(file, fs, dataset, drop_nonfinite, loop_delay)
     with _stderr.status("identifying on the training part, replaying on the test part"):
         result, runs, model = replay_experiment(
             data,
@@ -443,9 +459,11 @@ def _training_comparison(
 
 
 @cli.command("pol")
-@click.option("--residuals", type=click.Path(path_type=Path), required=True, help="Closed-loop residuals file.")
-@click.option("--commands", type=click.Path(path_type=Path), required=True, help="Applied commands file.")
-@click.option("--delay", type=int, required=True, help="Loop delay in frames.")
+@click.option(
+    "--residuals", type=click.Path(path_type=Path), required=True, help="Closed-loop residuals file, or an AOT file."
+)
+@click.option("--commands", type=click.Path(path_type=Path), default=None, help="Applied commands file (not for AOT).")
+@click.option("--delay", type=int, default=None, help="Loop delay in frames (AOT: default the file's).")
 @click.option("-o", "--output", type=click.Path(path_type=Path), required=True, help="Output file: .npy, .csv or .txt.")
 @click.option(
     "--commands-add",
@@ -454,24 +472,40 @@ def _training_comparison(
     "default: they subtract (AO telemetry).",
 )
 @_reports_errors
-def pol_command(residuals: Path, commands: Path, delay: int, output: Path, commands_add: bool) -> None:
-    """Rebuild pseudo-open-loop telemetry: pol_k = residual_k + command_{k-delay}."""
+def pol_command(residuals: Path, commands: Path | None, delay: int | None, output: Path, commands_add: bool) -> None:
+    """Rebuild pseudo-open-loop telemetry: pol_k = residual_k + command_{k-delay}.
+
+    An AO Telemetry (AOT) file holds both series, its loop's delay and its sign
+    convention: give it as --residuals alone.
+    """
     from . import _validation as check
-    from .io import read_telemetry
+    from .aot_input import is_aot_file
+    from .io import FITS_SUFFIXES, read_telemetry, read_telemetry_and_rate
     from .pol import pseudo_open_loop
 
-    check.frame_count(delay, "--delay", minimum=1)
+    if delay is not None:
+        check.frame_count(delay, "--delay", minimum=1)
     check_outputs({"--output": output}, {"--residuals": residuals, "--commands": commands})
     suffix = output.suffix.lower()
     if suffix not in (".npy", ".csv", ".txt"):
         raise ParameterError(f"--output must end in .npy, .csv or .txt, got {output.name!r}")
-    pol = pseudo_open_loop(read_telemetry(residuals), read_telemetry(commands), delay, commands_add=commands_add)
+    aot = residuals.name.lower().endswith(FITS_SUFFIXES) and is_aot_file(residuals)
+    if aot:
+        if commands is not None or commands_add:
+            raise ParameterError(
+                f"{residuals.name} is an AOT file: it holds its commands and their sign; drop --commands"
+            )
+        pol, _ = read_telemetry_and_rate(residuals, loop_delay=delay)
+    else:
+        if commands is None or delay is None:
+            raise ParameterError("--commands and --delay are required unless --residuals is an AOT file")
+        pol = pseudo_open_loop(read_telemetry(residuals), read_telemetry(commands), delay, commands_add=commands_add)
     with atomic_path(output) as temporary:
         if suffix == ".npy":
             with open(temporary, "wb") as handle:  # a file object: np.save adds no ".npy" of its own
                 np.save(handle, pol)
         else:
-            header = f"pseudo-open-loop, delay {delay} frames, one column per axis"
+            header = f"pseudo-open-loop of {residuals.name}, one column per axis"
             np.savetxt(temporary, pol, delimiter=",", header=header, fmt="%.17g")
     _stderr.print(f"pseudo-open-loop {pol.shape} written to {output}")
 

@@ -22,7 +22,14 @@ from numpy.typing import NDArray
 
 from .errors import NonFiniteError, ShapeError, TelemetryFormatError
 
-__all__ = ["read_telemetry", "TEXT_SUFFIXES", "FITS_SUFFIXES", "HDF5_SUFFIXES", "DEFAULT_MIN_SAMPLES"]
+__all__ = [
+    "read_telemetry",
+    "read_telemetry_and_rate",
+    "TEXT_SUFFIXES",
+    "FITS_SUFFIXES",
+    "HDF5_SUFFIXES",
+    "DEFAULT_MIN_SAMPLES",
+]
 
 logger = logging.getLogger(__name__)
 
@@ -72,6 +79,30 @@ def read_telemetry(
     NonFiniteError
         Non-finite samples (with their count and first positions) unless dropped.
     """
+    return read_telemetry_and_rate(path, dataset=dataset, drop_nonfinite=drop_nonfinite, min_samples=min_samples)[0]
+
+
+def read_telemetry_and_rate(
+    path: str | Path,
+    *,
+    dataset: str | None = None,
+    drop_nonfinite: bool = False,
+    min_samples: int = DEFAULT_MIN_SAMPLES,
+    loop_delay: int | None = None,
+) -> tuple[NDArray, float | None]:
+    """:func:`read_telemetry`, with the sampling frequency where the file states it.
+
+    Only AO Telemetry (AOT) files carry their frame rate (:mod:`ttlqg.aot_input`):
+    for them ``dataset`` names the loop, ``loop_delay`` overrides the loop's delay
+    (whole frames) and a closed loop comes back as its pseudo-open-loop series. For
+    every other format the rate is None.
+
+    Returns
+    -------
+    data : ndarray, shape (n_samples, n_axes)
+    fs : float or None
+        Hz.
+    """
     path = Path(path)
     try:
         path.stat()
@@ -87,13 +118,21 @@ def read_telemetry(
     elif name.endswith(TEXT_SUFFIXES):
         raw = _read_text(path)
     elif name.endswith(FITS_SUFFIXES):
+        from .aot_input import is_aot_file, read_aot
+
+        if is_aot_file(path):
+            aot = read_aot(path, loop=dataset, delay=loop_delay)
+            logger.info("%s: AOT loop %r at %g Hz%s", path.name, aot.loop, aot.fs,
+                        f", pseudo-open-loop with delay {aot.delay}" if aot.closed else "")  # fmt: skip
+            series = _as_series(aot.open_loop, path.name, drop_nonfinite=drop_nonfinite, min_samples=min_samples)
+            return series, aot.fs
         raw = _read_fits(path, dataset)
     elif name.endswith(HDF5_SUFFIXES):
         raw = _read_hdf5(path, dataset)
     else:
         known = (".npy", *TEXT_SUFFIXES, *FITS_SUFFIXES, *HDF5_SUFFIXES)
         raise TelemetryFormatError(f"{path.name}: unknown file type; expected one of {', '.join(known)}")
-    return _as_series(raw, path.name, drop_nonfinite=drop_nonfinite, min_samples=min_samples)
+    return _as_series(raw, path.name, drop_nonfinite=drop_nonfinite, min_samples=min_samples), None
 
 
 def _as_series(raw: np.ndarray, label: str, *, drop_nonfinite: bool, min_samples: int) -> NDArray:

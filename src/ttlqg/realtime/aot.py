@@ -14,6 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..aot_input import COMMANDS_KEY
 from ..outputs import atomic_path
 from .telemetry import ExperimentResult
 
@@ -67,7 +68,12 @@ def export_aot(result: ExperimentResult, path: str | Path) -> None:
         commands=aotpy.Image("tip/tilt commands", data=np.ascontiguousarray(arrays["command"]), unit="rad", time=time),
         framerate=float(result.fs),
         closed=True,
+        # A command computed from frame k acts on frame k + 1 (the timing convention).
+        delay=1.0,
     )
     system.loops = [loop]
+    # ttlqg's commands are corrector positions that add to the measurement, where AO
+    # telemetry's corrections subtract: say so, for readers that rebuild the open loop.
+    system.metadata = [aotpy.Metadatum(COMMANDS_KEY, "add", "commands add to the measurement")]
     with atomic_path(path, create=False) as temporary:
         system.write_to_file(str(temporary))
