@@ -18,6 +18,7 @@ pseudo-open-loop series with the loop's delay (:func:`ttlqg.pseudo_open_loop`):
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -67,9 +68,12 @@ class AOTTelemetry:
 def is_aot_file(path: str | Path) -> bool:
     """Whether a FITS file declares itself AOT (``AOT-VERS`` in its primary header)."""
     from astropy.io import fits
+    from astropy.utils.exceptions import AstropyWarning
 
     try:
-        return "AOT-VERS" in fits.getheader(str(path), 0)
+        with warnings.catch_warnings():  # a damaged file is for the FITS reader to name, not to print about
+            warnings.simplefilter("ignore", AstropyWarning)
+            return "AOT-VERS" in fits.getheader(str(path), 0)
     except (OSError, ValueError, TypeError, KeyError, IndexError):
         return False
 

@@ -1,0 +1,198 @@
+"""Evaluation on telemetry: identify and tune on one part of a series, replay every controller on the rest.
+
+:func:`replay_experiment` is what ``ttlqg replay`` prints and ``ttlqg sweep`` runs per
+cell: the model is identified and the integrator's gain tuned on a training part; open
+loop, integrator and LQG then run through the whole series (so they enter the test
+part settled) and are scored on the test part, against the prediction floor of an AR
+predictor trained on the training part and scored on the test part (never in-sample).
+The LQG is also compared with the integrator on the training part, predicted and
+replayed, and any axis where it is worse is flagged.
+"""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from . import __version__
+from .errors import ParameterError, ShapeError
+
+if TYPE_CHECKING:
+    from .disturbance import DisturbanceModel
+    from .simulate import SimulationResult
+
+__all__ = ["replay_experiment", "MAX_REPLAY_DELAY", "INTEGRATOR_GAINS"]
+
+MAX_REPLAY_DELAY = 100
+"""Largest loop delay (frames) ``replay`` designs for: the LQG gains two states per frame of
+delay, and 100 frames (0.1 s at 1 kHz) is beyond any AO loop."""
+INTEGRATOR_GAINS = np.round(np.arange(0.01, 2.0, 0.01), 2)
+"""Gain grid the replay command scans for the integrator, per axis."""
+
+
+def replay_experiment(
+    data: np.ndarray,
+    fs: float,
+    delay: int,
+    *,
+    train_fraction: float = 0.5,
+    n_vibrations: int | str = 10,
+    ar_order: int | str = 2,
+    refine: bool = True,
+    floor_order: int | str = "aic",
+) -> tuple[dict[str, Any], dict[str, Any], DisturbanceModel]:
+    """Identify and tune on a training part, then replay every controller on the rest.
+
+    Parameters
+    ----------
+    data : ndarray, shape (n_samples, n_axes)
+        Open-loop (or pseudo-open-loop) series.
+    fs : float
+        Sampling frequency in Hz.
+    delay : int
+        Loop delay in frames.
+    train_fraction : float, optional
+        Leading share of the series used to identify the model and tune the integrator.
+    n_vibrations : int or "auto", optional
+        Passed to :func:`ttlqg.identify`.
+    ar_order : int or "auto", optional
+        Passed to :func:`ttlqg.identify`.
+    refine : bool, optional
+        Passed to :func:`ttlqg.identify`.
+    floor_order : int or "aic", optional
+        Order of the d-step AR predictor that sets the floor (trained on the training
+        part, scored on the test part); ``"aic"`` (default) chooses it.
+
+    Returns
+    -------
+    result : dict
+        JSON-ready: ``rms`` (``openloop``, ``integrator``, ``lqg``: one value per axis),
+        ``floor`` (RMS of the d-step prediction error per axis, on the test part),
+        ``ratio_to_floor``, ``integrator_gain``, ``training`` (predicted and replayed
+        RMS of the integrator and the LQG on the training part),
+        ``lqg_worse_than_integrator`` (axis names), ``warnings``, ``model``, ``config``.
+    runs : dict
+        The :class:`~ttlqg.SimulationResult` of each controller on the test part.
+    model : DisturbanceModel
+        The model identified on the training part.
+    """
+    from . import _validation as check
+    from .io import DEFAULT_MIN_SAMPLES as MIN_SAMPLES
+    from .series_checks import check_resolvable, check_sampling_frequency
+
+    # Every check that needs no fit comes first: a bad delay is refused in microseconds, not minutes.
+    fs = check_sampling_frequency(fs)
+    data = check.as_series(data, "data", min_length=2)
+    delay = check.frame_count(delay, "delay", minimum=1)
+    train_fraction = check.real_scalar(train_fraction, "train_fraction")
+    if not 0.05 <= train_fraction <= 0.95:
+        raise ParameterError(f"train_fraction must be in [0.05, 0.95], got {train_fraction}")
+    split = round(data.shape[0] * train_fraction)
+    n_test = data.shape[0] - split
+    if split < MIN_SAMPLES or n_test < MIN_SAMPLES:
+        raise ShapeError(
+            f"data: {data.shape[0]} samples split {split} / {n_test} at train_fraction={train_fraction:g}; "
+            f"each part needs at least {MIN_SAMPLES} samples"
+        )
+    largest = min(MAX_REPLAY_DELAY, split // 20, n_test // 20)
+    if delay > largest:
+        raise ParameterError(
+            f"delay must be at most {largest} frames for this series ({split} training and {n_test} test samples: "
+            f"the prediction floor needs 20 samples per frame of delay; never more than {MAX_REPLAY_DELAY}), "
+            f"got {delay}"
+        )
+    names = ("tip", "tilt") if data.shape[1] == 2 else tuple(f"axis{i}" for i in range(data.shape[1]))
+    check_resolvable(data[:split], names)
+    check_resolvable(data[split:], names)
+    train, test = data[:split], data[split:]
+    from .controllers import LQG, Integrator, OpenLoop
+    from .identify import identify
+    from .prediction import fit_ar_predictor
+    from .simulate import integrator_replay_variance, replay
+
+    model = identify(train, fs, n_vibrations=n_vibrations, ar_order=ar_order, refine=refine)
+    plant = model.to_statespace(delay=delay)
+    centred_train = train - train.mean(axis=0)
+    variances = integrator_replay_variance(centred_train, INTEGRATOR_GAINS, delay)
+    gains = INTEGRATOR_GAINS[np.argmin(variances, axis=0)]
+    # One continuous run over the whole series (centred by the training mean, all the
+    # controllers know), scored on the test part: the controllers enter it settled, as
+    # the floor's predictor does with its lags in the training part.
+    centred = data - train.mean(axis=0)
+    controllers = {"openloop": OpenLoop(data.shape[1]), "integrator": Integrator(gains), "lqg": LQG(plant)}
+    whole = replay(centred, controllers, delay)
+    runs = {name: _part(run, slice(split, None)) for name, run in whole.items()}
+    predictor = fit_ar_predictor(train, delay, order=floor_order)
+    context = split - predictor.order - delay + 1  # the predictor's lags reach back into the training part
+    floor = np.sqrt(predictor.error_variance(data[context:]))
+    rms = {name: runs[name].rms.tolist() for name in controllers}
+    settled = slice(split // 10, split)  # the first tenth of the training part lets the controllers settle
+    training = _training_comparison(plant, controllers, {name: _part(run, settled) for name, run in whole.items()})
+    names = list(model.measured_axis_names)
+    worse, warnings = [], []
+    for i, name in enumerate(names):
+        reasons = [
+            how
+            for how in ("predicted", "replayed")
+            # 0.5%: a tie (an f^-4 spectrum, where an integrator is near optimal) is not a verdict.
+            if training[how]["lqg"][i] > training[how]["integrator"][i] * 1.005
+        ]
+        if reasons:
+            worse.append(name)
+            warnings.append(
+                f"axis {name}: the LQG is {' and '.join(reasons)} worse than the tuned integrator on the training "
+                "part; the model does not describe this axis well enough (see its adequacy and flags)"
+            )
+    for axis in model.axes:
+        warnings += [f"axis {axis.name}: {flag}" for flag in (axis.fit.flags if axis.fit else ())]
+    result = {
+        "rms": rms,
+        "floor": floor.tolist(),
+        "ratio_to_floor": {name: (np.array(values) / floor).tolist() for name, values in rms.items()},
+        "integrator_gain": gains.tolist(),
+        "training": training,
+        "lqg_worse_than_integrator": worse,
+        "warnings": warnings,
+        "model": model.to_dict(),
+        "config": {
+            "fs": fs,
+            "delay": delay,
+            "train_fraction": train_fraction,
+            "n_train": int(split),
+            "n_test": int(test.shape[0]),
+            "n_vibrations": n_vibrations,
+            "ar_order": ar_order,
+            "refine": refine,
+            "floor_order": predictor.order,
+            "floor": "AR predictor (order by AIC unless given) trained on the training part, scored on the test part",
+            "floor_units": "rms",
+            "axis_names": names,
+            "software_version": __version__,
+        },
+    }
+    return result, runs, model
+
+
+def _part(run: SimulationResult, part: slice) -> SimulationResult:
+    """The samples ``part`` of a run."""
+    from .simulate import SimulationResult
+
+    noiseless = None if run.noiseless_residuals is None else run.noiseless_residuals[part]
+    return SimulationResult(run.name, run.residuals[part], run.commands[part], noiseless)
+
+
+def _training_comparison(
+    plant: Any, controllers: dict[str, Any], runs: dict[str, SimulationResult]
+) -> dict[str, dict[str, list[float]]]:
+    """RMS of the integrator and the LQG on the training part: predicted by the model and replayed."""
+    from .analysis import predicted_variance
+    from .errors import UnstableClosedLoopError
+
+    predicted = {}
+    for name in ("integrator", "lqg"):
+        try:
+            predicted[name] = np.sqrt(predicted_variance(plant, controllers[name])).tolist()
+        except UnstableClosedLoopError:
+            predicted[name] = [float("inf")] * plant.n_outputs
+    return {"predicted": predicted, "replayed": {name: runs[name].rms.tolist() for name in ("integrator", "lqg")}}
