@@ -7,7 +7,15 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from benchmarks import bench_cli_start, bench_dare, bench_fast, bench_identify, bench_lqg_step, bench_realtime
+from benchmarks import (
+    bench_cli_start,
+    bench_dare,
+    bench_fast,
+    bench_identify,
+    bench_lqg_step,
+    bench_realtime,
+    bench_sweep,
+)
 
 if __name__ == "__main__":
     print("== ttlqg command start-up ==")
@@ -18,6 +26,8 @@ if __name__ == "__main__":
     bench_dare.main()
     print("\n== identification ==")
     bench_identify.main()
+    print("\n== ttlqg sweep on Dask ==")
+    bench_sweep.main()
     print("\n== FAST measurement and bench ==")
     bench_fast.main()
     print("\n== real time on the shared simulated bench (short runs; see bench_realtime.py --help) ==")

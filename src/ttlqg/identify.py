@@ -714,8 +714,10 @@ def _line_powers(axis: AxisModel, spectrum: WelchSpectrum, psd: NDArray) -> tupl
                 wanted = measured * vibrations[j].variance(fs) / sum(vibrations[k].variance(fs) for k in group)
                 vibrations[j] = replace(vibrations[j], sigma=v.sigma * np.sqrt(wanted / vibrations[j].variance(fs)))
         where = ", ".join(f"{vibrations[j].frequency:.4g}" for j in group)
+        floor = any(axis.vibrations[j].damping <= 1.01 * MIN_DAMPING for j in group)
+        width = "no measurable width: damping at its floor" if floor else "narrower than a PSD bin"
         flags.append(
-            f"sharp line at {where} Hz (no measurable width: damping at its floor): its variance was set from "
+            f"sharp line at {where} Hz ({width}): its variance was set from "
             f"the data's power ({measured:.3g} units^2; the fit had {modelled:.3g})"
         )
     return replace(axis, vibrations=tuple(vibrations)), tuple(flags)
