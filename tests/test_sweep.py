@@ -154,6 +154,15 @@ def test_a_sweep_runs_on_an_existing_scheduler(tmp_path, scheduler):
     result = run_sweep(cells, tmp_path / "out", scheduler=scheduler)
     assert result.workers == 1 and result.computed == 2 and result.failed == 0
     _check_table(result, cells)
+    from click.testing import CliRunner
+
+    from ttlqg.cli import cli
+
+    run = CliRunner().invoke(
+        cli, ["sweep", *paths, "--delay", "2", "--scheduler", scheduler, "--out", str(tmp_path / "c")]
+    )
+    assert run.exit_code == 0, run.output
+    assert len(pd.read_csv(tmp_path / "c" / "sweep.csv")) == 2 * 2 * 3
 
 
 def test_the_grid_is_every_file_delay_and_option_set_with_stable_keys(tmp_path):

@@ -97,11 +97,25 @@ def read_telemetry_and_rate(
     (whole frames) and a closed loop comes back as its pseudo-open-loop series. For
     every other format the rate is None.
 
+    Parameters
+    ----------
+    path : str or Path
+        Any file :func:`read_telemetry` reads.
+    dataset : str, optional
+        HDF5 dataset, FITS HDU, or AOT loop name.
+    drop_nonfinite : bool, optional
+        Remove rows holding NaN or infinity instead of raising. Default False.
+    min_samples : int, optional
+        Fewest samples accepted. Default 256.
+    loop_delay : int, optional
+        AOT closed loop: its delay in whole frames, instead of the file's.
+
     Returns
     -------
     data : ndarray, shape (n_samples, n_axes)
+        float64, native byte order.
     fs : float or None
-        Hz.
+        Hz, where the file states it.
     """
     path = Path(path)
     try:
