@@ -453,3 +453,17 @@ def test_library_warnings_do_not_reach_the_terminal(tmp_path):
     )  # fmt: skip
     assert done.returncode == 2
     assert [line for line in done.stderr.splitlines() if line.strip()] == [_one_error_line(done.stderr)]
+
+
+@pytest.mark.skipif(sys.platform == "win32", reason="POSIX modes")
+def test_atomic_writes_give_the_modes_an_ordinary_write_would(tmp_path):
+    from ttlqg.outputs import write_text
+
+    (tmp_path / "plain.txt").write_text("x")
+    write_text(tmp_path / "new.txt", "x")
+    assert (tmp_path / "new.txt").stat().st_mode == (tmp_path / "plain.txt").stat().st_mode
+    existing = tmp_path / "kept.txt"
+    existing.write_text("old")
+    existing.chmod(0o600)
+    write_text(existing, "new")
+    assert existing.read_text() == "new" and existing.stat().st_mode & 0o777 == 0o600

@@ -61,10 +61,8 @@ def atomic_path(path: str | os.PathLike[str], *, create: bool = True) -> Iterato
         if destination.exists():
             with contextlib.suppress(OSError):  # keep the destination's permissions, as an in-place write would
                 os.chmod(temporary, destination.stat().st_mode & 0o7777)
-        else:
-            umask = os.umask(0)
-            os.umask(umask)
-            os.chmod(temporary, 0o666 & ~umask)
+        else:  # mkstemp makes it private (0600); a new output gets the mode open() would give it
+            os.chmod(temporary, 0o666 & ~_umask())
         os.replace(temporary, destination)
     except BaseException:
         with contextlib.suppress(OSError):
@@ -135,3 +133,17 @@ def check_outputs(
         for other, other_path in given[index + 1 :]:
             if same_file(path, other_path) or path.resolve() == other_path.resolve():
                 raise ParameterError(f"{name} and {other} are the same file ({path}); give each its own path")
+
+
+def _umask() -> int:
+    """The process's umask, read without changing it (Linux), else by setting and restoring it."""
+    try:
+        with open("/proc/self/status", encoding="ascii") as status:
+            for line in status:
+                if line.startswith("Umask:"):
+                    return int(line.split()[1], 8)
+    except (OSError, ValueError, IndexError):
+        pass
+    mask = os.umask(0o022)  # not thread-safe for that instant: only where /proc is missing
+    os.umask(mask)
+    return mask
