@@ -467,3 +467,21 @@ def test_atomic_writes_give_the_modes_an_ordinary_write_would(tmp_path):
     existing.chmod(0o600)
     write_text(existing, "new")
     assert existing.read_text() == "new" and existing.stat().st_mode & 0o777 == 0o600
+
+
+def test_a_figure_format_matplotlib_cannot_write_is_refused_before_any_fit(telemetry, monkeypatch):
+    def never(*args, **kwargs):
+        raise AssertionError("identify ran before the figure path was checked")
+
+    monkeypatch.setattr(importlib.import_module("ttlqg.identify"), "identify", never)
+    code, stderr = _run("identify", str(telemetry), "--fs", "100", "--plot", str(telemetry.parent / "fit.xyz"))
+    assert code == 2 and "not 'xyz'" in _one_error_line(stderr)
+
+
+def test_files_that_are_not_runs_and_runs_too_long_for_memory_are_named_errors(telemetry):
+    code, stderr = _run("export-aot", str(telemetry), "-o", str(telemetry.parent / "a.fits"))
+    assert code == 2 and "x.npy: not a readable ttlqg experiment file" in _one_error_line(stderr)
+    code, stderr = _run("run", "--controller", "integrator", "--duration", "1e9", "--offline")
+    assert code == 2 and "GiB are available" in _one_error_line(stderr)
+    code, stderr = _run("run", "--controller", "integrator", "--duration", "1", "--gain", "nan", "--offline")
+    assert code == 2 and _one_error_line(stderr) == "error: gain must be finite, got nan"

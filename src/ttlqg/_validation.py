@@ -39,6 +39,8 @@ def as_finite(value: ArrayLike, name: str) -> NDArray:
         raise ShapeError(f"{name} must be a numeric array, got {type(value).__name__}") from error
     bad = ~np.isfinite(array)
     if bad.any():
+        if array.ndim == 0:
+            raise NonFiniteError(f"{name} must be finite, got {float(array)!r}")
         where = np.argwhere(bad)[:3].tolist()
         raise NonFiniteError(f"{name} must be finite, found {int(bad.sum())} non-finite value(s), first at {where}")
     return array

@@ -22,7 +22,7 @@ from rich.table import Table
 from . import __version__
 from .errors import NotCausalError, ParameterError, TtlqgError
 from .evaluation import MAX_REPLAY_DELAY, replay_experiment
-from .outputs import atomic_path, check_outputs, save_figure, write_text
+from .outputs import atomic_path, check_figure_path, check_outputs, save_figure, write_text
 
 if TYPE_CHECKING:
     from .disturbance import DisturbanceModel
@@ -195,6 +195,7 @@ def identify_command(
     from .identify import identify
 
     check_outputs({"--output": output, "--plot": plot}, {"FILE": file})
+    check_figure_path("--plot", plot)
     data, fs = _read_with_rate(file, fs, dataset, drop_nonfinite, loop_delay)
     with _stderr.status(f"identifying {data.shape[0]} samples x {data.shape[1]} axes"):
         model = identify(
@@ -240,6 +241,7 @@ def replay_command(
 ) -> None:
     """Identify on the first part of FILE, then replay open loop, integrator and LQG on the rest."""
     check_outputs({"--output": output, "--plot": plot}, {"FILE": file})
+    check_figure_path("--plot", plot)
     data, fs = _read_with_rate(file, fs, dataset, drop_nonfinite, loop_delay)
     with _stderr.status("identifying on the training part, replaying on the test part"):
         result, runs, model = replay_experiment(

@@ -23,7 +23,7 @@ from typing import Any
 
 from .errors import ParameterError
 
-__all__ = ["atomic_path", "write_text", "save_figure", "check_outputs", "same_file"]
+__all__ = ["atomic_path", "write_text", "save_figure", "check_outputs", "check_figure_path", "same_file"]
 
 
 @contextlib.contextmanager
@@ -84,6 +84,20 @@ def save_figure(figure: Any, path: str | os.PathLike[str], **options: Any) -> No
         figure.savefig(temporary, **options)
 
 
+def check_figure_path(option: str, path: str | os.PathLike[str] | None) -> None:
+    """Refuse, before any work, a figure path whose suffix matplotlib cannot write (PNG when it has none)."""
+    if path is None:
+        return
+    suffix = Path(path).suffix[1:].lower()
+    if not suffix:
+        return
+    from matplotlib.backend_bases import FigureCanvasBase
+
+    formats = FigureCanvasBase.get_supported_filetypes()
+    if suffix not in formats:
+        raise ParameterError(f"{option} {path}: figures are written as {', '.join(sorted(formats))}, not {suffix!r}")
+
+
 def same_file(a: str | os.PathLike[str], b: str | os.PathLike[str]) -> bool:
     """Whether two paths name one file: the same resolved path, or the same device and inode."""
     first, second = Path(a), Path(b)
@@ -127,6 +141,8 @@ def check_outputs(
         folder = path.parent if str(path.parent) else Path(".")
         if not folder.is_dir():
             raise ParameterError(f"{name} {path}: folder {folder} does not exist")
+        if not os.access(folder, os.W_OK | os.X_OK):
+            raise ParameterError(f"{name} {path}: folder {folder} is not writable")
         if path.is_dir():
             raise ParameterError(f"{name} {path} is a folder; give a file path")
     for index, (name, path) in enumerate(given):

@@ -84,6 +84,10 @@ __all__ = ["Experiment"]
 logger = logging.getLogger(__name__)
 
 
+TELEMETRY_BYTES_PER_FRAME = 256
+"""Memory a frame of telemetry takes, with room to spare (timestamps, measurement, command, disturbance)."""
+
+
 class Experiment:
     """A FAST-bench experiment (module docstring).
 
@@ -161,6 +165,17 @@ class Experiment:
         self.config = config or BenchConfig()
         self.offline = bool(offline) and optics is None
         self.bench_choice: BenchChoice | None = None
+        # Cheap checks before the costly ones (timing the bench): the run must fit in memory.
+        rate = check.positive(frame_rate if frame_rate is not None else self.config.frame_rate, "frame_rate")
+        frames = check.positive(duration, "duration") * rate
+        from ..io import available_memory
+
+        if frames * TELEMETRY_BYTES_PER_FRAME > available_memory():
+            raise ParameterError(
+                f"duration {duration:g} s at {rate:g} Hz is {frames:.3g} frames, whose telemetry needs "
+                f"{frames * TELEMETRY_BYTES_PER_FRAME / 2**30:.3g} GiB; "
+                f"{available_memory() / 2**30:.3g} GiB are available"
+            )
         if fit_to_machine and not self.offline and optics is None:
             if calibration is not None:
                 raise ParameterError(

@@ -217,13 +217,21 @@ class ExperimentResult:
         """Read a file written by :meth:`save`."""
         import h5py
 
-        with h5py.File(path, "r") as handle:
-            if handle.attrs.get("schema") != SCHEMA:
-                raise TelemetryFormatError(f"{Path(path).name}: not a ttlqg experiment file")
-            arrays = {name: np.array(handle[name]) for name in handle}
-            return cls(
-                arrays, str(handle.attrs["reason"]), json.loads(handle.attrs["metadata"]), float(handle.attrs["fs"])
-            )
+        name = Path(path).name
+        try:
+            with h5py.File(path, "r") as handle:
+                if handle.attrs.get("schema") != SCHEMA:
+                    raise TelemetryFormatError(f"{name}: not a ttlqg experiment file")
+                arrays = {key: np.array(handle[key]) for key in handle}
+                return cls(
+                    arrays, str(handle.attrs["reason"]), json.loads(handle.attrs["metadata"]), float(handle.attrs["fs"])
+                )
+        except TelemetryFormatError:
+            raise
+        except FileNotFoundError:
+            raise FileNotFoundError(f"experiment file not found: {path}") from None
+        except (OSError, KeyError, ValueError, TypeError) as error:
+            raise TelemetryFormatError(f"{name}: not a readable ttlqg experiment file (HDF5): {error}") from error
 
     def to_pandas(self) -> Any:
         """A ``pandas.DataFrame`` with one row per frame (needs pandas)."""
