@@ -56,15 +56,21 @@ def test_real_corpus_lqg_beats_integrator_and_reaches_the_floor(name, fs, delay)
     assert all(axis.fit.refined and axis.fit.adequacy for axis in model.axes)
 
 
+# Two realisations of each: seeds 0-4 all pass (measured); seed 1 is the one whose coloured
+# floor the escalation once missed (1.097), so it stays.
+SEEDS = (1, 3)
+
+
 def _synthetic_cases():
     for name in FAMILY:
         for delay in (1, 2):
-            yield pytest.param(name, delay, id=f"{name}-d{delay}")
+            for seed in SEEDS:
+                yield pytest.param(name, delay, seed, id=f"{name}-d{delay}-seed{seed}")
 
 
-@pytest.mark.parametrize(("name", "delay"), list(_synthetic_cases()))
-def test_adversarial_family_lqg_beats_integrator_and_reaches_the_floor(name, delay):
-    data, fs = FAMILY[name](seed=3)
+@pytest.mark.parametrize(("name", "delay", "seed"), list(_synthetic_cases()))
+def test_adversarial_family_lqg_beats_integrator_and_reaches_the_floor(name, delay, seed):
+    data, fs = FAMILY[name](seed=seed)
     result, _, _ = replay_experiment(data, fs, delay)
     _check(result, name)
 

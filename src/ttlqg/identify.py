@@ -558,7 +558,7 @@ def _extend_ar_order(axis: AxisModel, series: NDArray, fs: float, max_order: int
         padded = (*axis.atmosphere.coefficients, *([0.0] * (order - current)))
         starts = (
             replace(axis.atmosphere, coefficients=padded),  # the axis's own model: never worse
-            replace(_yule_walker_atmosphere(y, order), sigma=axis.atmosphere.sigma),  # the series' own AR
+            _yule_walker_atmosphere(y, order),  # the series' own AR, its own sigma
         )
         for atmosphere in starts:
             fitted = refine_axis(
