@@ -13,6 +13,7 @@ from benchmarks import (
     bench_fast,
     bench_identify,
     bench_lqg_step,
+    bench_predictive_step,
     bench_realtime,
     bench_sweep,
 )
@@ -22,6 +23,8 @@ if __name__ == "__main__":
     bench_cli_start.main()
     print("\n== LQG.step: fused product vs naive numpy ==")
     bench_lqg_step.main()
+    print("\n== Predictive.step: 2 axes x 32 taps ==")
+    bench_predictive_step.main()
     print("\n== solve_dare per method ==")
     bench_dare.main()
     print("\n== identification ==")

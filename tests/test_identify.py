@@ -241,4 +241,4 @@ def test_real_data_replay_lqg_reaches_the_floor(path, fs, delay):
     assert np.all(lqg <= 1.005 * integrator), (lqg, integrator)
     assert np.all(lqg <= 1.10 * floor), (lqg, floor)
     assert set(result) >= {"rms", "floor", "model", "config"}
-    assert set(result["rms"]) == {"openloop", "integrator", "lqg"}
+    assert set(result["rms"]) == {"openloop", "integrator", "lqg", "predictive"}

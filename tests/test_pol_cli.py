@@ -94,7 +94,7 @@ def test_cli_replay_json_schema(tmp_path):
     result = CliRunner().invoke(cli, ["replay", str(SEAL_OPEN_LOOP), "--fs", "100", "--delay", "1", "-o", str(output)])
     assert result.exit_code == 0, result.output
     data = json.loads(output.read_text())
-    assert set(data["rms"]) == {"openloop", "integrator", "lqg"}
+    assert set(data["rms"]) == {"openloop", "integrator", "lqg", "predictive"}
     assert all(len(values) == 2 for values in data["rms"].values()) and len(data["floor"]) == 2
     assert data["config"]["delay"] == 1 and data["model"]["schema"] == "ttlqg.disturbance_model"
 

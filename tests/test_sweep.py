@@ -62,7 +62,7 @@ def test_a_sweep_over_the_shared_telemetry_on_two_local_workers(tmp_path):
     assert result.workers == 2 and result.computed == 8 and result.failed == 0
     _check_table(result, cells)
     table = result.table
-    assert len(table) == 4 * 2 * 2 * 3  # files x axes x delays x controllers
+    assert len(table) == 4 * 2 * 2 * 4  # files x axes x delays x controllers
     lqg = table[table["controller"] == "lqg"]
     # The corpus targets, here per row of the table (as in tests/test_identify_generalises.py).
     assert (lqg["ratio_to_integrator"] <= 1.005).all(), lqg[["file", "axis", "delay", "ratio_to_integrator"]]
@@ -82,7 +82,7 @@ def test_a_failing_cell_is_recorded_with_its_error_and_the_sweep_goes_on(tmp_pat
     dead = result.table[result.table["file"] == "dead.npy"]
     assert len(dead) == 1 and "constant" in dead["error"].iloc[0]
     good = result.table[result.table["file"] != "dead.npy"]
-    assert good["error"].isna().all() and len(good) == 2 * 2 * 3
+    assert good["error"].isna().all() and len(good) == 2 * 2 * 4
 
 
 def test_a_killed_sweep_resumes_without_losing_or_repeating_a_cell(tmp_path):
@@ -108,7 +108,7 @@ def test_a_killed_sweep_resumes_without_losing_or_repeating_a_cell(tmp_path):
     assert result.skipped == len(before) and result.computed == 6 - len(before)
     _check_table(result, cells)
     assert {path.name: path.stat().st_mtime_ns for path in store.glob("*.json") if path.name in before} == before
-    assert result.table.groupby("cell").size().eq(2 * 3).all()  # axes x controllers, once each
+    assert result.table.groupby("cell").size().eq(2 * 4).all()  # axes x controllers, once each
     again = run_sweep(cells, out, n_workers=1)  # nothing left to do
     assert again.computed == 0 and again.skipped == 6 and again.workers == 0
 
@@ -162,7 +162,7 @@ def test_a_sweep_runs_on_an_existing_scheduler(tmp_path, scheduler):
         cli, ["sweep", *paths, "--delay", "2", "--scheduler", scheduler, "--out", str(tmp_path / "c")]
     )
     assert run.exit_code == 0, run.output
-    assert len(pd.read_csv(tmp_path / "c" / "sweep.csv")) == 2 * 2 * 3
+    assert len(pd.read_csv(tmp_path / "c" / "sweep.csv")) == 2 * 2 * 4
 
 
 def test_the_grid_is_every_file_delay_and_option_set_with_stable_keys(tmp_path):

@@ -49,7 +49,14 @@ if TYPE_CHECKING:  # the same names, eagerly, for type checkers and IDEs
         vibration_component,
     )
     from .pol import pseudo_open_loop
-    from .prediction import ARPredictor, decoupling_rotation, fit_ar_predictor, heldout_prediction_floor
+    from .prediction import (
+        ARPredictor,
+        decoupling_rotation,
+        fit_ar_predictor,
+        fit_ridge_predictor,
+        heldout_prediction_floor,
+    )
+    from .predictive import Predictive
     from .refine import InnovationFilter, axis_innovation_filter, prediction_errors, refine_axis
     from .riccati import DARE_METHODS, DareSolution, dare_residual, solve_dare
     from .simulate import SimulationResult, integrator_replay_variance, replay, simulate
@@ -106,6 +113,8 @@ _LAZY: dict[str, str] = {
     "pseudo_open_loop": "pol",
     "ARPredictor": "prediction",
     "decoupling_rotation": "prediction",
+    "fit_ridge_predictor": "prediction",
+    "Predictive": "predictive",
     "fit_ar_predictor": "prediction",
     "heldout_prediction_floor": "prediction",
     "InnovationFilter": "refine",
@@ -223,6 +232,8 @@ __all__ = [
     "fit_ar_predictor",
     "heldout_prediction_floor",
     "decoupling_rotation",
+    "fit_ridge_predictor",
+    "Predictive",
     "DisturbanceModel",
     "AxisModel",
     "Atmosphere",

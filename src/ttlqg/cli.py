@@ -260,7 +260,7 @@ def replay_command(
         table.add_column(f"{name} rms", justify="right")
         table.add_column(f"{name} / floor", justify="right")
     floor = result["floor"]
-    for key in ("openloop", "integrator", "lqg"):
+    for key in ("openloop", "integrator", "lqg", "predictive"):
         cells = []
         for name, rms, limit in zip(result["config"]["axis_names"], result["rms"][key], floor, strict=True):
             mark = " (!)" if key == "lqg" and name in worse else ""

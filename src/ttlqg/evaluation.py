@@ -67,7 +67,8 @@ def replay_experiment(
     Returns
     -------
     result : dict
-        JSON-ready: ``rms`` (``openloop``, ``integrator``, ``lqg``: one value per axis),
+        JSON-ready: ``rms`` (``openloop``, ``integrator``, ``lqg``, ``predictive``: one
+        value per axis),
         ``floor`` (RMS of the d-step prediction error per axis, on the test part),
         ``ratio_to_floor``, ``integrator_gain``, ``training`` (predicted and replayed
         RMS of the integrator and the LQG on the training part),
@@ -109,6 +110,7 @@ def replay_experiment(
     from .controllers import LQG, Integrator, OpenLoop
     from .identify import identify
     from .prediction import fit_ar_predictor
+    from .predictive import Predictive
     from .simulate import integrator_replay_variance, replay
 
     model = identify(train, fs, n_vibrations=n_vibrations, ar_order=ar_order, refine=refine)
@@ -120,7 +122,13 @@ def replay_experiment(
     # controllers know), scored on the test part: the controllers enter it settled, as
     # the floor's predictor does with its lags in the training part.
     centred = data - train.mean(axis=0)
-    controllers = {"openloop": OpenLoop(data.shape[1]), "integrator": Integrator(gains), "lqg": LQG(plant)}
+    controllers = {
+        "openloop": OpenLoop(data.shape[1]),
+        "integrator": Integrator(gains),
+        "lqg": LQG(plant),
+        # The data-driven alternative, trained on the same part: no model, a predictor.
+        "predictive": Predictive.from_training(centred_train, delay),
+    }
     whole = replay(centred, controllers, delay)
     runs = {name: _part(run, slice(split, None)) for name, run in whole.items()}
     predictor = fit_ar_predictor(train, delay, order=floor_order)

@@ -33,6 +33,9 @@ __all__ = [
     "heldout_prediction_floor",
     "decoupling_rotation",
     "rotation_matrix",
+    "fit_ridge_predictor",
+    "RIDGE_ORDERS",
+    "RIDGE_STRENGTHS",
     "MAX_AR_ORDER",
 ]
 
@@ -327,3 +330,93 @@ def decoupling_rotation(train: ArrayLike, *, order: int = 32, step_degrees: floa
     best = int(np.argmin(totals))
     gain = float(1.0 - totals[best] / totals[0]) if totals[0] > 0 else 0.0
     return float(angles[best]), max(gain, 0.0)
+
+
+RIDGE_ORDERS = (4, 8, 16, 32)
+"""History lengths (lags per axis) :func:`fit_ridge_predictor` chooses among."""
+
+RIDGE_STRENGTHS = (0.0, 1e-6, 1e-4, 1e-2)
+"""Ridge strengths, relative to the Gram matrix's mean diagonal, it chooses among."""
+
+
+def fit_ridge_predictor(
+    train: ArrayLike,
+    delay: int,
+    *,
+    orders: tuple[int, ...] = RIDGE_ORDERS,
+    strengths: tuple[float, ...] = RIDGE_STRENGTHS,
+    validation: float = 0.25,
+) -> ARPredictor:
+    """A ``delay``-step predictor coupled across the axes, by ridge regression chosen on held-back data.
+
+    The history length and the ridge strength are the pair whose predictor, fitted on
+    the first ``1 - validation`` of ``train``, predicts its last ``validation`` best
+    (summed over the axes): cross-validation forward in time, as a controller meets
+    its data. The chosen pair is then fitted on all of ``train``.
+
+    Parameters
+    ----------
+    train : array_like, shape (n_samples, n_axes)
+        Open-loop (or pseudo-open-loop) series, in units.
+    delay : int
+        Prediction horizon ``d >= 1`` in frames.
+    orders : tuple of int, optional
+        Candidate history lengths. Default :data:`RIDGE_ORDERS`.
+    strengths : tuple of float, optional
+        Candidate ridge strengths, relative to the mean diagonal of the Gram matrix.
+        Default :data:`RIDGE_STRENGTHS`.
+    validation : float, optional
+        Share of ``train``, at its end, held back to choose. Default 0.25.
+
+    Returns
+    -------
+    ARPredictor
+        ``training_variance`` is the chosen pair's error on the held-back share.
+    """
+    d = check.frame_count(delay, "delay", minimum=1)
+    data = check.as_series(train, "train", min_length=2)
+    validation = check.real_scalar(validation, "validation")
+    if not 0.05 <= validation <= 0.5:
+        raise ParameterError(f"validation must be in [0.05, 0.5], got {validation:g}")
+    candidates = sorted({check.count(p, "orders", minimum=1) for p in orders})
+    ridges = sorted({check.positive(r, "strengths", allow_zero=True) for r in strengths})
+    if not candidates or not ridges:
+        raise ParameterError("orders and strengths must each hold at least one value")
+    n_samples, n_axes = data.shape
+    split = n_samples - round(validation * n_samples)
+    usable = [p for p in candidates if split - p - d + 1 >= 10 * p * n_axes and n_samples - split > p + d]
+    if not usable:
+        raise ShapeError(
+            f"train must have at least {round((10 * candidates[0] * n_axes + candidates[0] + d) / (1 - validation))} "
+            f"samples for order {candidates[0]}, delay {d}, got {n_samples}"
+        )
+    head = data[:split]
+    mean = head.mean(axis=0)
+    largest = usable[-1]
+    gram, (cross,), _, _ = _lagged_products(head - mean, largest, [d])
+    best: tuple[float, int, float, NDArray] | None = None
+    for p in usable:
+        k = p * n_axes
+        block = gram[:k, :k]
+        scale = float(np.trace(block)) / k
+        for ridge in ridges:
+            coefficients = _ridge_solve(block, cross[:k], ridge * scale)
+            context = data[split - p - d + 1 :]  # the lags reach back into the fitted part
+            held = np.mean(_prediction_errors(context - mean, coefficients, p, d) ** 2, axis=0)
+            if best is None or float(held.sum()) < best[0]:
+                best = (float(held.sum()), p, ridge, held)
+    assert best is not None
+    _, order, ridge, held = best
+    mean = data.mean(axis=0)
+    gram, (cross,), _, _ = _lagged_products(data - mean, order, [d])
+    scale = float(np.trace(gram)) / gram.shape[0]
+    coefficients = _ridge_solve(gram, cross, ridge * scale)
+    return ARPredictor(coefficients, mean, int(order), d, held)
+
+
+def _ridge_solve(gram: NDArray, cross: NDArray, ridge: float) -> NDArray:
+    system = gram + ridge * np.eye(gram.shape[0]) if ridge > 0 else gram
+    try:
+        return np.linalg.solve(system, cross)
+    except np.linalg.LinAlgError:
+        return np.linalg.lstsq(system, cross, rcond=None)[0]

@@ -38,7 +38,7 @@ from .outputs import write_text
 
 __all__ = ["SweepCell", "SweepResult", "plan_sweep", "run_cell", "run_sweep", "expand_paths", "CONTROLLERS"]
 
-CONTROLLERS = ("openloop", "integrator", "lqg")
+CONTROLLERS = ("openloop", "integrator", "lqg", "predictive")
 """Controllers every cell replays (the rows of each file, axis and delay)."""
 
 TABLE_COLUMNS = (

@@ -1,0 +1,162 @@
+r"""A data-driven predictive controller: predict the disturbance ``d`` frames ahead, command its opposite.
+
+Where the LQG needs a model of the disturbance, this controller needs only a linear
+predictor of it, fitted on (pseudo-)open-loop data (:func:`ttlqg.fit_ridge_predictor`:
+coupled across the axes, history length and ridge chosen on held-back data), in the
+manner of the empirical-orthogonal-function and coupled-AR predictors of Guyon & Males
+(2017) and MagAO-X. With the timing convention of :mod:`ttlqg.models`,
+:math:`y_k = ol_k + u_{k-d}`, the controller
+
+1. rebuilds the pseudo-open-loop sample :math:`z_k = y_k - u_{k-d}` from its own
+   command ``d`` frames ago,
+2. predicts :math:`\hat{ol}_{k+d} = \mu + \sum_{j=0}^{p-1} \Theta_j^T (z_{k-j} - \mu)`,
+3. commands :math:`u_k = -\hat{ol}_{k+d}`,
+
+so that the residual :math:`y_{k+d} = ol_{k+d} - \hat{ol}_{k+d}` *is* the predictor's
+error: in closed loop it reaches the predictor's floor by construction, whatever the
+disturbance's spectrum, with no model to be wrong. A dropped frame is a measurement of
+zero residual (the best guess of :math:`z_k` is the prediction made ``d`` frames ago).
+
+As a linear system (:meth:`Predictive.state_space`, the mean left out) its state is
+the last ``p - 1`` pseudo-open-loop samples and the last ``d`` commands.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from . import _validation as check
+from .controllers import ControllerStateSpace, _Sized
+from .errors import ParameterError, ShapeError
+from .prediction import ARPredictor, fit_ridge_predictor
+
+__all__ = ["Predictive"]
+
+
+class Predictive(_Sized):
+    """The predictive controller of the module docstring, from a ``delay``-step predictor.
+
+    Parameters
+    ----------
+    predictor : ARPredictor
+        A predictor of the open-loop series ``predictor.delay`` frames ahead (the loop's
+        delay, whole frames), e.g. from :func:`ttlqg.fit_ridge_predictor`.
+    name : str, optional
+        Label for results.
+    """
+
+    def __init__(self, predictor: ARPredictor, *, name: str = "predictive"):
+        if not isinstance(predictor, ARPredictor):
+            raise ParameterError(f"predictor must be a ttlqg.ARPredictor, got {type(predictor).__name__}")
+        m, p, d = predictor.n_axes, predictor.order, predictor.delay
+        coefficients = np.asarray(predictor.coefficients, dtype=float)
+        if coefficients.shape != (p * m, m):
+            raise ShapeError(f"predictor.coefficients must have shape ({p * m}, {m}), got {coefficients.shape}")
+        self.predictor = predictor
+        self.name = name
+        self.delay = d
+        self._m = self._p = m
+        self._order = p
+        self._coefficients = check.freeze(coefficients.copy())
+        self._mean = check.freeze(np.asarray(predictor.mean, dtype=float).copy())
+        # Doubled ring of centred pseudo-open-loop samples: each is written at i and i + p,
+        # so the p newest, newest first, are always the contiguous rows i .. i + p - 1.
+        self._lags = np.zeros((2 * p, m))
+        self._windows = tuple(self._lags[i : i + p].reshape(-1) for i in range(p))
+        self._rows = tuple((self._lags[i], self._lags[i + p]) for i in range(p))
+        self._commands = np.zeros((d, m))  # ring of the last d commands
+        self._sample = np.zeros(m)
+        self._zero = check.freeze(np.zeros(m))
+        self._position = 0
+        self._oldest = 0
+        self._out = np.zeros(m)
+        self._command = self._out.view()
+        self._command.setflags(write=False)
+
+    @classmethod
+    def from_training(cls, open_loop: ArrayLike, delay: int, **options: object) -> Predictive:
+        """Fit the predictor on an open-loop (or pseudo-open-loop) series and build the controller.
+
+        Parameters
+        ----------
+        open_loop : array_like, shape (n_samples, n_axes)
+            Training series, in units.
+        delay : int
+            The loop's delay in whole frames.
+        **options
+            Passed to :func:`ttlqg.fit_ridge_predictor` (``orders``, ``strengths``,
+            ``validation``).
+
+        Returns
+        -------
+        Predictive
+        """
+        if isinstance(delay, float) and not float(delay).is_integer():
+            raise ParameterError(f"delay must be a whole number of frames for the predictive controller, got {delay}")
+        return cls(fit_ridge_predictor(open_loop, int(delay), **options))  # type: ignore[arg-type]
+
+    @property
+    def order(self) -> int:
+        """History length (lags per axis)."""
+        return self._order
+
+    def reset(self) -> None:
+        """Forget every sample and command (the history starts at the training mean)."""
+        self._lags[:] = 0.0
+        self._commands[:] = 0.0
+        self._position = 0
+        self._oldest = 0
+
+    def step(self, y: NDArray) -> NDArray:
+        """Return ``u_k = -(predicted ol_{k+d})`` for the measurement ``y_k`` (no allocation)."""
+        applied = self._commands[self._oldest]  # u_{k-d}: what the mirror holds now
+        sample = self._sample
+        np.subtract(y, applied, out=sample)  # z_k
+        sample -= self._mean
+        self._position = (self._position - 1) % self._order
+        first, second = self._rows[self._position]
+        first[:] = sample
+        second[:] = sample
+        np.dot(self._windows[self._position], self._coefficients, out=self._out)
+        self._out += self._mean
+        np.negative(self._out, out=self._out)
+        applied[:] = self._out  # its slot now holds u_k, applied d frames on
+        self._oldest = (self._oldest + 1) % self.delay
+        return self._command
+
+    def predict(self) -> NDArray:
+        """A frame without measurement: as a measured residual of zero (module docstring)."""
+        return self.step(self._zero)
+
+    __call__ = step
+
+    def state_space(self) -> ControllerStateSpace:
+        r"""State :math:`[z_{k-1} \dots z_{k-p+1}, u_{k-1} \dots u_{k-d}]` (centred, the mean left out).
+
+        :math:`u_k = -\Theta_0^T (y_k - u_{k-d}) - \sum_{j \ge 1} \Theta_j^T z_{k-j}`.
+        """
+        m, p, d = self._m, self._order, self.delay
+        theta = [self._coefficients[j * m : (j + 1) * m].T for j in range(p)]  # each (m, m)
+        n_z, n = (p - 1) * m, (p - 1) * m + d * m
+        last_command = slice(n_z + (d - 1) * m, n)  # u_{k-d}
+        C = np.zeros((m, n))
+        for j in range(1, p):
+            C[:, (j - 1) * m : j * m] = -theta[j]
+        C[:, last_command] += theta[0]
+        D = -theta[0]
+        A = np.zeros((n, n))
+        B = np.zeros((n, m))
+        if p > 1:  # z_k = y_k - u_{k-d} becomes the newest lag; the others shift
+            A[0:m, last_command] = -np.eye(m)
+            B[0:m] = np.eye(m)
+            for j in range(1, p - 1):
+                A[j * m : (j + 1) * m, (j - 1) * m : j * m] = np.eye(m)
+        A[n_z : n_z + m] = C  # u_k becomes the newest command; the others shift
+        B[n_z : n_z + m] = D
+        for j in range(1, d):
+            A[n_z + j * m : n_z + (j + 1) * m, n_z + (j - 1) * m : n_z + j * m] = np.eye(m)
+        return ControllerStateSpace(A, B, C, D)
+
+    def __repr__(self) -> str:
+        return f"Predictive(order={self._order}, delay={self.delay}, n_axes={self._m})"

@@ -1,0 +1,111 @@
+"""The data-driven predictive controller: the predictor's error in closed loop, as a linear system, on real data."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from tests.data_paths import SHARED_DATA
+
+import ttlqg as tt
+from ttlqg.evaluation import replay_experiment
+
+
+def _open_loop(rng: np.random.Generator, n: int = 40_000) -> np.ndarray:
+    """Two coupled-free axes of atmosphere and a vibration, with white measurement noise."""
+    fs = 1000.0
+    plant = tt.disturbance_model(
+        [[tt.ar_component([1.8, -0.81], 0.01), tt.vibration_component(30.0 + 7 * i, 0.01, 0.005, fs)] for i in (0, 1)],
+        [0.0, 0.0],
+        fs=fs,
+    )
+    series = tt.simulate(plant.with_delay(1), {"ol": tt.OpenLoop()}, n, seed=int(rng.integers(1 << 30)))["ol"].residuals
+    return series + 0.01 * rng.standard_normal(series.shape)
+
+
+@pytest.mark.parametrize("delay", [1, 2, 3])
+def test_in_closed_loop_the_residual_is_the_predictors_error(rng, delay):
+    """y_{k+d} = ol_{k+d} - prediction: two implementations (the loop and the regression) agree to rounding."""
+    data = _open_loop(rng)
+    train, test = data[:20_000], data[20_000:]
+    controller = tt.Predictive.from_training(train, delay)
+    run = tt.replay(test, {"predictive": controller}, delay)["predictive"]
+    errors = controller.predictor.errors(test)  # row i is sample order - 1 + delay + i
+    np.testing.assert_allclose(run.residuals[controller.order - 1 + delay :], errors, atol=1e-12)
+
+
+def test_its_state_space_reproduces_its_step_and_predicts_its_variance(rng):
+    data = _open_loop(rng)
+    controller = tt.Predictive.from_training(data[:20_000] - data[:20_000].mean(axis=0), 2)
+    realisation = controller.state_space()
+    xi = np.zeros(realisation.Ac.shape[0])
+    controller.reset()
+    zero_mean = tt.Predictive(
+        tt.ARPredictor(controller.predictor.coefficients, np.zeros(2), controller.order, 2, np.zeros(2))
+    )
+    for y in rng.standard_normal((200, 2)):
+        expected = realisation.Cc @ xi + realisation.Dc @ y
+        xi = realisation.Ac @ xi + realisation.Bc @ y
+        np.testing.assert_allclose(zero_mean.step(y), expected, atol=1e-10)
+    # The analytic variance on a known plant against a long simulation of that plant.
+    fs = 1000.0
+    plant = tt.disturbance_model([[tt.ar_component([1.6, -0.64], 0.02)]] * 2, [0.01, 0.01], fs=fs).with_delay(2)
+    series = tt.simulate(plant, {"ol": tt.OpenLoop()}, 60_000, seed=3)
+    trained = tt.Predictive.from_training(series["ol"].residuals - series["ol"].residuals.mean(axis=0), 2)
+    predicted = tt.predicted_variance(plant, trained)
+    achieved = tt.simulate(plant, {"p": trained}, 200_000, seed=4)["p"].residuals.var(axis=0)
+    np.testing.assert_allclose(achieved, predicted, rtol=0.02)  # ~0.5% standard error at 200 000 frames
+
+
+def test_a_dropped_frame_is_a_measured_residual_of_zero_and_the_step_allocates_nothing(rng):
+    import tracemalloc
+
+    data = _open_loop(rng, 10_000)
+    first, second = (tt.Predictive.from_training(data, 1) for _ in range(2))
+    for k, y in enumerate(rng.standard_normal((100, 2)) * 0.01):
+        if k % 7 == 3:
+            np.testing.assert_array_equal(first.predict(), second.step(np.zeros(2)))
+        else:
+            np.testing.assert_array_equal(first.step(y), second.step(y))
+    y = np.ones(2) * 0.01
+    tracemalloc.start()
+    before = tracemalloc.take_snapshot()
+    for k in range(2000):
+        first.step(y) if k % 3 else first.predict()
+    grown = sum(stat.size_diff for stat in tracemalloc.take_snapshot().compare_to(before, "filename"))
+    tracemalloc.stop()
+    assert grown < 4096, grown
+    assert isinstance(first, tt.Controller)
+
+
+def test_the_predictor_is_chosen_on_held_back_data_and_misuse_is_refused(rng):
+    data = _open_loop(rng, 20_000)
+    predictor = tt.fit_ridge_predictor(data, 1)
+    assert predictor.order in tt.prediction.RIDGE_ORDERS
+    # The held-back error it reports is what the chosen pair made on the last quarter.
+    assert np.all(predictor.training_variance > 0)
+    with pytest.raises(tt.ParameterError, match="whole number of frames"):
+        tt.Predictive.from_training(data, 1.5)
+    with pytest.raises(tt.ParameterError, match="ARPredictor"):
+        tt.Predictive("not a predictor")
+    with pytest.raises(tt.ShapeError, match="at least"):
+        tt.fit_ridge_predictor(data[:50], 1)
+
+
+REAL = [
+    ("keck_n0088_pseudo_open_loop.npy", 1000.0),
+    ("seal_lab_openloop_tt_13_07_2021_12.npy", 100.0),
+    ("seal_lab_openloop_tt_13_07_2021_14.npy", 100.0),
+    ("seal_lab_openloop_tt_14_07_2021_16.npy", 100.0),
+]
+
+
+@pytest.mark.parametrize(("name", "fs"), REAL, ids=[name.split(".")[0] for name, _ in REAL])
+def test_on_real_telemetry_the_predictive_controller_is_within_three_percent_of_the_floor(name, fs):
+    path = SHARED_DATA / name
+    if not path.exists():
+        pytest.skip(f"real telemetry {path} not found (the project's shared/ folder beside the checkout)")
+    data = tt.read_telemetry(path)
+    for delay in (1, 2):
+        result, _, _ = replay_experiment(data, fs, delay)
+        ratio = np.array(result["ratio_to_floor"]["predictive"])
+        assert np.all(ratio <= 1.03), (name, delay, ratio)
