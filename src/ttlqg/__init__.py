@@ -25,6 +25,7 @@ if TYPE_CHECKING:  # the same names, eagerly, for type checkers and IDEs
         rejection_transfer,
         variance_standard_error,
     )
+    from .controller_file import load_controller, save_controller
     from .controllers import LQG, Controller, ControllerStateSpace, Integrator, OpenLoop
     from .disturbance import Atmosphere, AxisModel, DisturbanceModel, FitQuality, Vibration
     from .errors import (
@@ -37,6 +38,7 @@ if TYPE_CHECKING:  # the same names, eagerly, for type checkers and IDEs
         TtlqgError,
         UnstableClosedLoopError,
     )
+    from .evaluation import replay_experiment, tune_controllers
     from .identify import ADEQUACY_LIMIT, identify
     from .io import read_telemetry, read_telemetry_and_rate
     from .models import (
@@ -115,6 +117,10 @@ _LAZY: dict[str, str] = {
     "decoupling_rotation": "prediction",
     "fit_ridge_predictor": "prediction",
     "Predictive": "predictive",
+    "tune_controllers": "evaluation",
+    "replay_experiment": "evaluation",
+    "save_controller": "controller_file",
+    "load_controller": "controller_file",
     "fit_ar_predictor": "prediction",
     "heldout_prediction_floor": "prediction",
     "InnovationFilter": "refine",
@@ -234,6 +240,10 @@ __all__ = [
     "decoupling_rotation",
     "fit_ridge_predictor",
     "Predictive",
+    "tune_controllers",
+    "replay_experiment",
+    "save_controller",
+    "load_controller",
     "DisturbanceModel",
     "AxisModel",
     "Atmosphere",

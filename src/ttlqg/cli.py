@@ -224,6 +224,12 @@ def identify_command(
 @click.option("--train-fraction", type=float, default=0.5, show_default=True, help="Share used to identify and tune.")
 @click.option("-o", "--output", type=click.Path(path_type=Path), default=None, help="Write the result as JSON.")
 @click.option("--plot", type=click.Path(path_type=Path), default=None, help="Write rejection transfer functions (PNG).")
+@click.option(
+    "--controller-file",
+    type=click.Path(path_type=Path),
+    default=None,
+    help="Also replay a controller from `ttlqg tune` (its row is 'file').",
+)
 @_reports_errors
 def replay_command(
     file: Path,
@@ -238,10 +244,18 @@ def replay_command(
     train_fraction: float,
     output: Path | None,
     plot: Path | None,
+    controller_file: Path | None,
 ) -> None:
-    """Identify on the first part of FILE, then replay open loop, integrator and LQG on the rest."""
-    check_outputs({"--output": output, "--plot": plot}, {"FILE": file})
+    """Identify on the first part of FILE, then replay open loop, integrator, LQG and predictive on the rest."""
+    check_outputs({"--output": output, "--plot": plot}, {"FILE": file, "--controller-file": controller_file})
     check_figure_path("--plot", plot)
+    extra = {}
+    if controller_file is not None:
+        from .controller_file import load_controller
+
+        extra["file"], document = load_controller(controller_file)
+        if document["delay"] != delay:
+            raise ParameterError(f"{controller_file.name} is for a delay of {document['delay']} frames, not {delay}")
     data, fs = _read_with_rate(file, fs, dataset, drop_nonfinite, loop_delay)
     with _stderr.status("identifying on the training part, replaying on the test part"):
         result, runs, model = replay_experiment(
@@ -252,6 +266,7 @@ def replay_command(
             n_vibrations=_count_or_auto(n_vibrations, "--n-vibrations"),
             ar_order=_count_or_auto(ar_order, "--ar-order"),
             refine=refine,
+            extra=extra,
         )
     worse = set(result["lqg_worse_than_integrator"])
     table = Table(title=f"{file.name}: replay on the test part, delay {delay}")
@@ -260,7 +275,7 @@ def replay_command(
         table.add_column(f"{name} rms", justify="right")
         table.add_column(f"{name} / floor", justify="right")
     floor = result["floor"]
-    for key in ("openloop", "integrator", "lqg", "predictive"):
+    for key in ("openloop", "integrator", "lqg", "predictive", *extra):
         cells = []
         for name, rms, limit in zip(result["config"]["axis_names"], result["rms"][key], floor, strict=True):
             mark = " (!)" if key == "lqg" and name in worse else ""
@@ -483,8 +498,14 @@ def bench_linearity(config_path: Path | None, out: Path, amplitude: float) -> No
     "--controller",
     "controller_name",
     type=click.Choice(["openloop", "integrator", "lqg"]),
-    required=True,
-    help="Controller to run.",
+    default=None,
+    help="Controller to run (or --controller-file).",
+)
+@click.option(
+    "--controller-file",
+    type=click.Path(path_type=Path),
+    default=None,
+    help="Run a controller written by `ttlqg tune` instead.",
 )
 @click.option("--gain", type=float, default=0.3, show_default=True, help="Integrator gain.")
 @click.option("--leak", type=float, default=1.0, show_default=True, help="Integrator leak.")
@@ -515,7 +536,8 @@ def bench_linearity(config_path: Path | None, out: Path, amplitude: float) -> No
 @click.option("--plot-timing", type=click.Path(path_type=Path), default=None, help="Folder for schedule/delay figures.")
 @_reports_errors
 def run_command(
-    controller_name: str,
+    controller_name: str | None,
+    controller_file: Path | None,
     gain: float,
     leak: float,
     model_path: Path | None,
@@ -539,11 +561,24 @@ def run_command(
     from .optics import BenchConfig
     from .realtime import Experiment, parse_schedule
 
-    check_outputs({"--output": output}, {"--config": config_path, "--model": model_path})
+    check_outputs(
+        {"--output": output}, {"--config": config_path, "--model": model_path, "--controller-file": controller_file}
+    )
+    if (controller_name is None) == (controller_file is None):
+        raise ParameterError("give one of --controller or --controller-file")
     config = BenchConfig() if config_path is None else BenchConfig.from_json(str(config_path))
     if fs is not None:
         config = replace(config, frame_rate=fs)
-    if controller_name == "openloop":
+    if controller_file is not None:
+        from .controller_file import load_controller
+
+        controller, document = load_controller(controller_file)
+        if not np.isclose(document["fs"], config.frame_rate):
+            raise ParameterError(
+                f"{controller_file.name} is for {document['fs']:g} Hz, the bench runs at {config.frame_rate:g} Hz "
+                "(--fs to change the bench's rate)"
+            )
+    elif controller_name == "openloop":
         controller: Any = OpenLoop(2)
     elif controller_name == "integrator":
         controller = Integrator(gain, leak)
@@ -682,6 +717,58 @@ def _print_adequacy(axis: Any) -> None:
 
 def _pm(value: float, error: float | None) -> str:
     return f"{value:.4g}" if error is None or not np.isfinite(error) else f"{value:.4g} ± {error:.2g}"
+
+
+@cli.command("tune")
+@click.argument("file", type=click.Path(path_type=Path))
+@_apply(_telemetry_options + _model_options())
+@click.option("--delay", type=int, required=True, help="Loop delay in frames (>= 1).")
+@click.option("--train-fraction", type=float, default=0.5, show_default=True, help="Share used to train.")
+@click.option("-o", "--output", type=click.Path(path_type=Path), required=True, help="Controller file (JSON).")
+@_reports_errors
+def tune_command(
+    file: Path,
+    fs: float | None,
+    dataset: str | None,
+    loop_delay: int | None,
+    drop_nonfinite: bool,
+    n_vibrations: str,
+    ar_order: str,
+    refine: bool,
+    delay: int,
+    train_fraction: float,
+    output: Path,
+) -> None:
+    """Train integrator, LQG and predictive on the first part of FILE, score them on the rest, write the best."""
+    from .controller_file import save_controller
+    from .evaluation import TUNED, tune_controllers
+
+    check_outputs({"--output": output}, {"FILE": file})
+    data, fs = _read_with_rate(file, fs, dataset, drop_nonfinite, loop_delay)
+    with _stderr.status("training on the first part, scoring on the rest"):
+        tuned = tune_controllers(
+            data,
+            fs,
+            delay,
+            train_fraction=train_fraction,
+            n_vibrations=_count_or_auto(n_vibrations, "--n-vibrations"),
+            ar_order=_count_or_auto(ar_order, "--ar-order"),
+            refine=refine,
+        )
+    scores = tuned.scores()
+    table = Table(title=f"{file.name}: held-back part, delay {delay} (RMS, and / floor)")
+    table.add_column("controller")
+    for name in scores["axis_names"]:
+        table.add_column(f"{name} rms", justify="right")
+        table.add_column(f"{name} / floor", justify="right")
+    for key in TUNED:
+        cells = [c for rms, ratio in zip(scores["rms"][key], scores["ratio_to_floor"][key], strict=True)
+                 for c in (f"{rms:.4g}", f"{ratio:.3f}")]  # fmt: skip
+        table.add_row(key + (" (chosen)" if key == tuned.winner else ""), *cells)
+    table.add_row("prediction floor", *[c for limit in scores["floor"] for c in (f"{limit:.4g}", "1")])
+    _stdout.print(table)
+    save_controller(output, tuned.controller, delay=delay, fs=fs, model=tuned.model, scores=scores)
+    _stderr.print(f"{tuned.winner} controller written to {output} (ttlqg run --controller-file, ttlqg replay)")
 
 
 @cli.command("sweep")

@@ -11,6 +11,7 @@ replayed, and any axis where it is worse is flagged.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -22,7 +23,10 @@ if TYPE_CHECKING:
     from .disturbance import DisturbanceModel
     from .simulate import SimulationResult
 
-__all__ = ["replay_experiment", "MAX_REPLAY_DELAY", "INTEGRATOR_GAINS"]
+__all__ = ["replay_experiment", "tune_controllers", "TuneResult", "TUNED", "MAX_REPLAY_DELAY", "INTEGRATOR_GAINS"]
+
+TUNED = ("integrator", "lqg", "predictive")
+"""The controllers :func:`tune_controllers` chooses among."""
 
 MAX_REPLAY_DELAY = 100
 """Largest loop delay (frames) ``replay`` designs for: the LQG gains two states per frame of
@@ -41,6 +45,7 @@ def replay_experiment(
     ar_order: int | str = 2,
     refine: bool = True,
     floor_order: int | str = "aic",
+    extra: dict[str, Any] | None = None,
 ) -> tuple[dict[str, Any], dict[str, Any], DisturbanceModel]:
     """Identify and tune on a training part, then replay every controller on the rest.
 
@@ -60,6 +65,9 @@ def replay_experiment(
         Passed to :func:`ttlqg.identify`.
     refine : bool, optional
         Passed to :func:`ttlqg.identify`.
+    extra : dict of str to Controller, optional
+        More controllers to replay beside the four (e.g. one read from a controller
+        file), by name; their rows join ``rms`` and ``ratio_to_floor``.
     floor_order : int or "aic", optional
         Order of the d-step AR predictor that sets the floor (trained on the training
         part, scored on the test part); ``"aic"`` (default) chooses it.
@@ -129,6 +137,10 @@ def replay_experiment(
         # The data-driven alternative, trained on the same part: no model, a predictor.
         "predictive": Predictive.from_training(centred_train, delay),
     }
+    for name, controller in (extra or {}).items():
+        if name in controllers:
+            raise ParameterError(f"extra controller name {name!r} is taken; choose another")
+        controllers[name] = controller
     whole = replay(centred, controllers, delay)
     runs = {name: _part(run, slice(split, None)) for name, run in whole.items()}
     predictor = fit_ar_predictor(train, delay, order=floor_order)
@@ -204,3 +216,76 @@ def _training_comparison(
         except UnstableClosedLoopError:
             predicted[name] = [float("inf")] * plant.n_outputs
     return {"predicted": predicted, "replayed": {name: runs[name].rms.tolist() for name in ("integrator", "lqg")}}
+
+
+@dataclass(frozen=True)
+class TuneResult:
+    """What :func:`tune_controllers` measured and chose.
+
+    Attributes
+    ----------
+    winner : str
+        The controller with the lowest residual variance on the held-back part, summed
+        over the axes (one of :data:`TUNED`).
+    controller : Controller
+        The winner, ready to run: trained on the training part as in the comparison.
+    model : DisturbanceModel
+        The model identified on the training part (the LQG's).
+    result : dict
+        :func:`replay_experiment`'s result, whose scores the choice was made on.
+    """
+
+    winner: str
+    controller: Any
+    model: Any
+    result: dict[str, Any]
+
+    def scores(self) -> dict[str, Any]:
+        """Held-back RMS, their ratio to the floor per controller, and the floor: JSON-ready."""
+        return {
+            "rms": {name: self.result["rms"][name] for name in TUNED},
+            "ratio_to_floor": {name: self.result["ratio_to_floor"][name] for name in TUNED},
+            "floor": self.result["floor"],
+            "axis_names": self.result["config"]["axis_names"],
+            "n_train": self.result["config"]["n_train"],
+            "n_test": self.result["config"]["n_test"],
+        }
+
+
+def tune_controllers(data: np.ndarray, fs: float, delay: int, **options: Any) -> TuneResult:
+    """Train integrator, LQG and predictive on the first part, score them on the rest, keep the best.
+
+    The comparison is :func:`replay_experiment`'s (the same training part, the same
+    held-back part and floor); the winner has the lowest summed residual variance on
+    the held-back part.
+
+    Parameters
+    ----------
+    data : ndarray, shape (n_samples, n_axes)
+        Open-loop (or pseudo-open-loop) series, in units.
+    fs : float
+        Sampling frequency in Hz.
+    delay : int
+        Loop delay in whole frames.
+    **options
+        Passed to :func:`replay_experiment` (``train_fraction``, identification options).
+
+    Returns
+    -------
+    TuneResult
+    """
+    from .controllers import LQG, Integrator
+    from .predictive import Predictive
+
+    result, _, model = replay_experiment(data, fs, delay, **options)
+    totals = {name: float(np.sum(np.square(result["rms"][name]))) for name in TUNED}
+    winner = min(totals, key=totals.__getitem__)
+    split = result["config"]["n_train"]
+    train = np.asarray(data, dtype=float)[:split]
+    if winner == "integrator":
+        controller: Any = Integrator(result["integrator_gain"])
+    elif winner == "lqg":
+        controller = LQG(model.to_statespace(delay=delay))
+    else:  # trained on the raw series, so that its mean carries the offset the loop will see
+        controller = Predictive.from_training(train, delay)
+    return TuneResult(winner, controller, model, result)
