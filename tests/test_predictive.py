@@ -109,3 +109,58 @@ def test_on_real_telemetry_the_predictive_controller_is_within_three_percent_of_
         result, _, _ = replay_experiment(data, fs, delay)
         ratio = np.array(result["ratio_to_floor"]["predictive"])
         assert np.all(ratio <= 1.03), (name, delay, ratio)
+
+
+def _with_vibration(frequency: float, n: int, seed: int) -> np.ndarray:
+    fs = 1000.0
+    plant = tt.disturbance_model(
+        [[tt.ar_component([1.8, -0.81], 0.01), tt.vibration_component(frequency, 0.002, 0.01, fs)]] * 2,
+        [0.0, 0.0],
+        fs=fs,
+    )
+    series = tt.simulate(plant.with_delay(1), {"ol": tt.OpenLoop()}, n, seed=seed)["ol"].residuals
+    return series + 0.005 * np.random.default_rng(seed).standard_normal(series.shape)
+
+
+def test_the_adaptive_predictor_follows_a_vibration_that_moves():
+    """Trained at 30 Hz; the vibration moves to 37 Hz: the RLS predictor follows, the fixed one cannot."""
+    base = tt.fit_ridge_predictor(_with_vibration(30.0, 20_000, 1), 1)
+    test = np.vstack([_with_vibration(30.0, 10_000, 2), _with_vibration(37.0, 30_000, 3)])
+    controllers = {
+        "fixed": tt.Predictive(base),
+        "adaptive": tt.AdaptivePredictive(base),
+        "frozen": tt.AdaptivePredictive(base, initial_gain=0.0),
+    }
+    runs = tt.replay(test, controllers, 1)
+    before = {name: run.residuals[2_000:10_000].var(axis=0) for name, run in runs.items()}
+    after = {name: run.residuals[-10_000:].var(axis=0) for name, run in runs.items()}
+    assert np.all(before["adaptive"] <= 1.05 * before["fixed"])  # adapting costs little where nothing moves
+    assert np.all(after["adaptive"] <= 0.5 * after["fixed"])  # and wins where it does (measured 0.29x)
+    np.testing.assert_array_equal(runs["frozen"].residuals, runs["fixed"].residuals)  # no gain: the fixed loop
+
+
+def test_the_adaptive_step_allocates_nothing_and_a_dropped_frame_teaches_nothing(rng):
+    import tracemalloc
+
+    controller = tt.AdaptivePredictive(tt.fit_ridge_predictor(_with_vibration(30.0, 10_000, 4), 2))
+    for y in rng.standard_normal((50, 2)) * 0.01:
+        controller.step(y)
+    learned = controller.coefficients
+    controller.predict()
+    np.testing.assert_array_equal(controller.coefficients, learned)
+    # In closed loop (y_k = ol_k + u_{k-2}), as it runs: fed an input that ignores its commands,
+    # a predictive controller's own reconstruction z = y - u has no plant to steady it.
+    open_loop = _with_vibration(30.0, 2_000, 5)
+    applied, y = np.zeros((2, 2)), np.zeros(2)
+    tracemalloc.start()
+    before = tracemalloc.take_snapshot()
+    for k in range(2000):
+        np.add(open_loop[k], applied[k % 2], out=y)
+        applied[k % 2] = controller.step(y) if k % 3 else controller.predict()
+    grown = sum(stat.size_diff for stat in tracemalloc.take_snapshot().compare_to(before, "filename"))
+    tracemalloc.stop()
+    assert grown < 4096, grown
+    controller.reset()
+    np.testing.assert_array_equal(controller.coefficients, controller.predictor.coefficients)
+    with pytest.raises(tt.ParameterError, match="forgetting"):
+        tt.AdaptivePredictive(controller.predictor, forgetting=1.5)

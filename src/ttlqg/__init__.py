@@ -58,7 +58,7 @@ if TYPE_CHECKING:  # the same names, eagerly, for type checkers and IDEs
         fit_ridge_predictor,
         heldout_prediction_floor,
     )
-    from .predictive import Predictive
+    from .predictive import AdaptivePredictive, Predictive
     from .refine import InnovationFilter, axis_innovation_filter, prediction_errors, refine_axis
     from .riccati import DARE_METHODS, DareSolution, dare_residual, solve_dare
     from .simulate import SimulationResult, integrator_replay_variance, replay, simulate
@@ -117,6 +117,7 @@ _LAZY: dict[str, str] = {
     "decoupling_rotation": "prediction",
     "fit_ridge_predictor": "prediction",
     "Predictive": "predictive",
+    "AdaptivePredictive": "predictive",
     "tune_controllers": "evaluation",
     "replay_experiment": "evaluation",
     "save_controller": "controller_file",
@@ -240,6 +241,7 @@ __all__ = [
     "decoupling_rotation",
     "fit_ridge_predictor",
     "Predictive",
+    "AdaptivePredictive",
     "tune_controllers",
     "replay_experiment",
     "save_controller",

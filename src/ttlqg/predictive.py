@@ -31,7 +31,7 @@ from .controllers import ControllerStateSpace, _Sized
 from .errors import ParameterError, ShapeError
 from .prediction import ARPredictor, fit_ridge_predictor
 
-__all__ = ["Predictive"]
+__all__ = ["Predictive", "AdaptivePredictive"]
 
 
 class Predictive(_Sized):
@@ -160,3 +160,141 @@ class Predictive(_Sized):
 
     def __repr__(self) -> str:
         return f"Predictive(order={self._order}, delay={self.delay}, n_axes={self._m})"
+
+
+class AdaptivePredictive(Predictive):
+    r"""The predictive controller with its predictor updated on line by recursive least squares.
+
+    Each frame brings a new pair: the pseudo-open-loop sample :math:`z_k` and the history
+    that should have predicted it, :math:`x = [z_{k-d} \dots z_{k-d-p+1}]`. With the
+    forgetting factor :math:`\lambda` (memory of about :math:`1/(1-\lambda)` frames),
+
+    .. math::
+
+        g = \frac{P x}{\lambda + x^T P x}, \quad
+        \Theta \leftarrow \Theta + g\,(z_k - \Theta^T x)^T, \quad
+        P \leftarrow (P - g\, x^T P) / \lambda,
+
+    then the command is computed with the updated :math:`\Theta`. Started from a batch
+    predictor (:func:`ttlqg.fit_ridge_predictor`) with :math:`P = \delta^{-1} I` scaled to
+    the data, it follows a disturbance that drifts (a vibration whose frequency moves)
+    where the fixed predictor would not. Allocation-free, as the fixed one. The mean is
+    the batch predictor's and is not adapted.
+
+    Parameters
+    ----------
+    predictor : ARPredictor
+        The starting predictor.
+    forgetting : float, optional
+        :math:`\lambda` in (0, 1]. Default 0.9995 (about 2000 frames of memory).
+    initial_gain : float, optional
+        :math:`P_0 = \text{initial\_gain} / \sigma^2 \, I`, with :math:`\sigma^2` the
+        predictor's error variance: how fast the first frames move the coefficients.
+        0 keeps them fixed (the loop is then exactly :class:`Predictive`). Default 1e-3.
+    name : str, optional
+        Label for results.
+    """
+
+    def __init__(
+        self,
+        predictor: ARPredictor,
+        *,
+        forgetting: float = 0.9995,
+        initial_gain: float = 1e-3,
+        name: str = "adaptive predictive",
+    ):
+        super().__init__(predictor, name=name)
+        forgetting = check.real_scalar(forgetting, "forgetting")
+        if not 0.0 < forgetting <= 1.0:
+            raise ParameterError(f"forgetting must be in (0, 1], got {forgetting!r}")
+        self.forgetting = forgetting
+        self.initial_gain = check.positive(initial_gain, "initial_gain", allow_zero=True)
+        m, p, d = self._m, self._order, self.delay
+        n = p * m
+        self._coefficients = self._coefficients.copy()  # adapted: a writable copy of the batch fit
+        self._start = check.freeze(self._coefficients.copy())
+        scale = float(np.mean(np.asarray(predictor.training_variance, dtype=float))) or 1.0
+        self._p0 = self.initial_gain / scale
+        self._gain_matrix = np.eye(n) * self._p0
+        self._trace_cap = 1e3 * n * self._p0  # wind-up bound: a thousand times the start
+        # A longer doubled ring: the window of d frames ago is the regressor of today's sample.
+        length = p + d
+        self._lags = np.zeros((2 * length, m))
+        self._length = length
+        self._windows = tuple(self._lags[i : i + p].reshape(-1) for i in range(length))
+        self._past = tuple(self._lags[i + d : i + d + p].reshape(-1) for i in range(length))
+        self._rows = tuple((self._lags[i], self._lags[i + length]) for i in range(length))
+        self._px = np.zeros(n)
+        self._g = np.zeros(n)
+        self._error = np.zeros(m)
+        self._outer = np.zeros((n, n))
+        self._update = np.zeros((n, m))
+        self._g_column, self._px_row, self._error_row = self._g[:, None], self._px[None, :], self._error[None, :]
+
+    @property
+    def coefficients(self) -> NDArray:
+        """The predictor's current coefficients (a copy), rows lag-major as :class:`ttlqg.ARPredictor`'s."""
+        return self._coefficients.copy()
+
+    def reset(self) -> None:
+        """Forget the history and go back to the starting predictor."""
+        super().reset()
+        self._coefficients[:] = self._start
+        self._gain_matrix[:] = np.eye(self._gain_matrix.shape[0]) * self._p0
+
+    def step(self, y: NDArray) -> NDArray:
+        """Update the predictor with today's sample, then return the command (no allocation)."""
+        return self._advance(y, learn=self._p0 > 0)
+
+    def predict(self) -> NDArray:
+        """A frame without measurement: a zero residual, and no update (there is no new sample)."""
+        return self._advance(self._zero, learn=False)
+
+    __call__ = step
+
+    def _advance(self, y: NDArray, *, learn: bool) -> NDArray:
+        applied = self._commands[self._oldest]
+        sample = self._sample
+        np.subtract(y, applied, out=sample)
+        sample -= self._mean
+        self._position = (self._position - 1) % self._length
+        first, second = self._rows[self._position]
+        first[:] = sample
+        second[:] = sample
+        if learn:
+            x = self._past[self._position]
+            np.dot(self._gain_matrix, x, out=self._px)
+            with np.errstate(over="ignore", invalid="ignore"):
+                denominator = self.forgetting + float(np.dot(x, self._px))
+            np.divide(self._px, denominator, out=self._g)
+            np.dot(x, self._coefficients, out=self._error)
+            np.subtract(sample, self._error, out=self._error)  # z_k - Theta^T x
+            np.multiply(self._g_column, self._error_row, out=self._update)
+            self._coefficients += self._update
+            np.multiply(self._g_column, self._px_row, out=self._outer)
+            self._gain_matrix -= self._outer
+            self._gain_matrix /= self.forgetting
+            # Directions the data stop exciting grow as 1/lambda a frame (RLS wind-up): P is
+            # capped, and an update gone non-finite restarts from the batch predictor.
+            trace = float(np.trace(self._gain_matrix))
+            if not np.isfinite(trace) or not np.isfinite(denominator):
+                self._coefficients[:] = self._start
+                self._gain_matrix[:] = np.eye(self._gain_matrix.shape[0]) * self._p0
+            elif trace > self._trace_cap:
+                self._gain_matrix *= self._trace_cap / trace
+        np.dot(self._windows[self._position], self._coefficients, out=self._out)
+        self._out += self._mean
+        np.negative(self._out, out=self._out)
+        applied[:] = self._out
+        self._oldest = (self._oldest + 1) % self.delay
+        return self._command
+
+    def state_space(self) -> ControllerStateSpace:
+        """The linear controller it is now (its current coefficients, frozen)."""
+        frozen = Predictive(
+            ARPredictor(self._coefficients.copy(), self._mean, self._order, self.delay, np.ones(self._m))
+        )
+        return frozen.state_space()
+
+    def __repr__(self) -> str:
+        return f"AdaptivePredictive(order={self._order}, delay={self.delay}, forgetting={self.forgetting})"
