@@ -60,19 +60,28 @@ class Predictive(_Sized):
         self._order = p
         self._coefficients = check.freeze(coefficients.copy())
         self._mean = check.freeze(np.asarray(predictor.mean, dtype=float).copy())
-        # Doubled ring of centred pseudo-open-loop samples: each is written at i and i + p,
-        # so the p newest, newest first, are always the contiguous rows i .. i + p - 1.
-        self._lags = np.zeros((2 * p, m))
-        self._windows = tuple(self._lags[i : i + p].reshape(-1) for i in range(p))
-        self._rows = tuple((self._lags[i], self._lags[i + p]) for i in range(p))
+        self._ring(p)
         self._commands = np.zeros((d, m))  # ring of the last d commands
         self._sample = np.zeros(m)
         self._zero = check.freeze(np.zeros(m))
-        self._position = 0
         self._oldest = 0
         self._out = np.zeros(m)
         self._command = self._out.view()
         self._command.setflags(write=False)
+
+    def _ring(self, length: int) -> None:
+        """A doubled ring of the ``length`` newest centred pseudo-open-loop samples.
+
+        Each sample is written at ``i`` and ``i + length``, so the ``p`` newest, newest
+        first, are always the contiguous rows ``i .. i + p - 1`` (a precomputed view each,
+        so a step allocates nothing).
+        """
+        p, m = self._order, self._m
+        self._length = length
+        self._lags = np.zeros((2 * length, m))
+        self._windows = tuple(self._lags[i : i + p].reshape(-1) for i in range(length))
+        self._rows = tuple((self._lags[i], self._lags[i + length]) for i in range(length))
+        self._position = 0
 
     @classmethod
     def from_training(cls, open_loop: ArrayLike, delay: int, **options: object) -> Predictive:
@@ -110,18 +119,26 @@ class Predictive(_Sized):
 
     def step(self, y: NDArray) -> NDArray:
         """Return ``u_k = -(predicted ol_{k+d})`` for the measurement ``y_k`` (no allocation)."""
-        applied = self._commands[self._oldest]  # u_{k-d}: what the mirror holds now
+        self._push(y)
+        return self._emit()
+
+    def _push(self, y: NDArray) -> NDArray:
+        """Rebuild ``z_k = y_k - u_{k-d}``, centred, into the ring; return it."""
         sample = self._sample
-        np.subtract(y, applied, out=sample)  # z_k
+        np.subtract(y, self._commands[self._oldest], out=sample)  # u_{k-d}: what the mirror holds now
         sample -= self._mean
-        self._position = (self._position - 1) % self._order
+        self._position = (self._position - 1) % self._length
         first, second = self._rows[self._position]
         first[:] = sample
         second[:] = sample
+        return sample
+
+    def _emit(self) -> NDArray:
+        """The command: minus the prediction from the newest window; it takes u_{k-d}'s slot."""
         np.dot(self._windows[self._position], self._coefficients, out=self._out)
         self._out += self._mean
         np.negative(self._out, out=self._out)
-        applied[:] = self._out  # its slot now holds u_k, applied d frames on
+        self._commands[self._oldest] = self._out  # applied d frames on
         self._oldest = (self._oldest + 1) % self.delay
         return self._command
 
@@ -217,13 +234,9 @@ class AdaptivePredictive(Predictive):
         self._p0 = self.initial_gain / scale
         self._gain_matrix = np.eye(n) * self._p0
         self._trace_cap = 1e3 * n * self._p0  # wind-up bound: a thousand times the start
-        # A longer doubled ring: the window of d frames ago is the regressor of today's sample.
-        length = p + d
-        self._lags = np.zeros((2 * length, m))
-        self._length = length
-        self._windows = tuple(self._lags[i : i + p].reshape(-1) for i in range(length))
-        self._past = tuple(self._lags[i + d : i + d + p].reshape(-1) for i in range(length))
-        self._rows = tuple((self._lags[i], self._lags[i + length]) for i in range(length))
+        # A longer ring: the window of d frames ago is the regressor of today's sample.
+        self._ring(p + d)
+        self._past = tuple(self._lags[i + d : i + d + p].reshape(-1) for i in range(self._length))
         self._px = np.zeros(n)
         self._g = np.zeros(n)
         self._error = np.zeros(m)
@@ -253,41 +266,33 @@ class AdaptivePredictive(Predictive):
     __call__ = step
 
     def _advance(self, y: NDArray, *, learn: bool) -> NDArray:
-        applied = self._commands[self._oldest]
-        sample = self._sample
-        np.subtract(y, applied, out=sample)
-        sample -= self._mean
-        self._position = (self._position - 1) % self._length
-        first, second = self._rows[self._position]
-        first[:] = sample
-        second[:] = sample
+        sample = self._push(y)
         if learn:
-            x = self._past[self._position]
-            np.dot(self._gain_matrix, x, out=self._px)
-            with np.errstate(over="ignore", invalid="ignore"):
-                denominator = self.forgetting + float(np.dot(x, self._px))
-            np.divide(self._px, denominator, out=self._g)
-            np.dot(x, self._coefficients, out=self._error)
-            np.subtract(sample, self._error, out=self._error)  # z_k - Theta^T x
-            np.multiply(self._g_column, self._error_row, out=self._update)
-            self._coefficients += self._update
-            np.multiply(self._g_column, self._px_row, out=self._outer)
-            self._gain_matrix -= self._outer
-            self._gain_matrix /= self.forgetting
-            # Directions the data stop exciting grow as 1/lambda a frame (RLS wind-up): P is
-            # capped, and an update gone non-finite restarts from the batch predictor.
-            trace = float(np.trace(self._gain_matrix))
-            if not np.isfinite(trace) or not np.isfinite(denominator):
-                self._coefficients[:] = self._start
-                self._gain_matrix[:] = np.eye(self._gain_matrix.shape[0]) * self._p0
-            elif trace > self._trace_cap:
-                self._gain_matrix *= self._trace_cap / trace
-        np.dot(self._windows[self._position], self._coefficients, out=self._out)
-        self._out += self._mean
-        np.negative(self._out, out=self._out)
-        applied[:] = self._out
-        self._oldest = (self._oldest + 1) % self.delay
-        return self._command
+            self._learn(sample)
+        return self._emit()
+
+    def _learn(self, sample: NDArray) -> None:
+        """One RLS update with today's sample and the window of ``d`` frames ago (class docstring)."""
+        x = self._past[self._position]
+        np.dot(self._gain_matrix, x, out=self._px)
+        with np.errstate(over="ignore", invalid="ignore"):
+            denominator = self.forgetting + float(np.dot(x, self._px))
+        np.divide(self._px, denominator, out=self._g)
+        np.dot(x, self._coefficients, out=self._error)
+        np.subtract(sample, self._error, out=self._error)  # z_k - Theta^T x
+        np.multiply(self._g_column, self._error_row, out=self._update)
+        self._coefficients += self._update
+        np.multiply(self._g_column, self._px_row, out=self._outer)
+        self._gain_matrix -= self._outer
+        self._gain_matrix /= self.forgetting
+        # Directions the data stop exciting grow as 1/lambda a frame (RLS wind-up): P is
+        # capped, and an update gone non-finite restarts from the batch predictor.
+        trace = float(np.trace(self._gain_matrix))
+        if not np.isfinite(trace) or not np.isfinite(denominator):
+            self._coefficients[:] = self._start
+            self._gain_matrix[:] = np.eye(self._gain_matrix.shape[0]) * self._p0
+        elif trace > self._trace_cap:
+            self._gain_matrix *= self._trace_cap / trace
 
     def state_space(self) -> ControllerStateSpace:
         """The linear controller it is now (its current coefficients, frozen)."""
