@@ -110,6 +110,18 @@ def test_any_mutated_bench_configuration_is_refused_or_read(choice, replacement,
     assert BenchConfig.from_dict(config.to_dict()) == config
 
 
+def _read_or_refused(path: Path) -> None:
+    """The reader's contract on one file: a typed error or a finite float64 series, the file unchanged."""
+    digest = hashlib.sha256(path.read_bytes()).hexdigest()
+    try:
+        data = tt.read_telemetry(path, min_samples=1)
+    except CONTRACT:
+        pass
+    else:
+        assert data.dtype == np.float64 and data.ndim == 2 and np.all(np.isfinite(data))
+    assert hashlib.sha256(path.read_bytes()).hexdigest() == digest
+
+
 @FUZZ
 @given(
     content=st.binary(max_size=2000),
@@ -118,13 +130,7 @@ def test_any_mutated_bench_configuration_is_refused_or_read(choice, replacement,
 def test_any_file_content_is_refused_or_read_as_a_finite_series(tmp_path_factory, content, suffix):
     path = Path(tmp_path_factory.mktemp("fuzz")) / f"data{suffix}"
     path.write_bytes(content)
-    try:
-        data = tt.read_telemetry(path, min_samples=1)
-    except CONTRACT:
-        pass
-    else:
-        assert data.dtype == np.float64 and data.ndim == 2 and np.all(np.isfinite(data))
-    assert path.read_bytes() == content
+    _read_or_refused(path)
 
 
 @FUZZ
@@ -137,14 +143,7 @@ def test_any_file_content_is_refused_or_read_as_a_finite_series(tmp_path_factory
 def test_any_npy_array_is_refused_or_read(tmp_path_factory, array):
     path = Path(tmp_path_factory.mktemp("npy")) / "data.npy"
     np.save(path, array)
-    digest = hashlib.sha256(path.read_bytes()).hexdigest()
-    try:
-        data = tt.read_telemetry(path, min_samples=1)
-    except CONTRACT:
-        pass
-    else:
-        assert data.dtype == np.float64 and data.ndim == 2 and np.all(np.isfinite(data))
-    assert hashlib.sha256(path.read_bytes()).hexdigest() == digest
+    _read_or_refused(path)
 
 
 def _series(draw) -> np.ndarray:

@@ -130,18 +130,45 @@ _telemetry_options = [
 ]
 
 
+def _identification(n_vibrations: str, ar_order: str, refine: bool) -> dict[str, Any]:
+    """The identification keywords of :func:`_model_options`, parsed."""
+    return {
+        "n_vibrations": _count_or_auto(n_vibrations, "--n-vibrations"),
+        "ar_order": _count_or_auto(ar_order, "--ar-order"),
+        "refine": refine,
+    }
+
+
+def _floor_table(
+    title: str, axis_names: list[str], rows: list[tuple[str, list[tuple[float, str]]]], floor: list[float]
+) -> Table:
+    """RMS and RMS / floor per axis, one row per controller, then the floor itself.
+
+    ``rows`` holds each controller's label and, per axis, its RMS with a mark to print
+    after it (``""``, or ``" (!)"`` for an LQG worse than the integrator).
+    """
+    table = Table(title=title)
+    table.add_column("controller")
+    for name in axis_names:
+        table.add_column(f"{name} rms", justify="right")
+        table.add_column(f"{name} / floor", justify="right")
+    for label, values in rows:
+        cells = []
+        for (rms, mark), limit in zip(values, floor, strict=True):
+            cells += [f"{rms:.4g}{mark}", f"{rms / limit:.3f}"]
+        table.add_row(label, *cells)
+    table.add_row("prediction floor", *[cell for limit in floor for cell in (f"{limit:.4g}", "1")])
+    return table
+
+
 def _read_with_rate(
     file: Path, fs: float | None, dataset: str | None, drop_nonfinite: bool, loop_delay: int | None
 ) -> tuple[np.ndarray, float]:
     """The series of FILE and its sampling frequency: ``--fs``, or the file's own (AOT), never two that disagree."""
-    from .io import read_telemetry_and_rate
+    from .io import read_telemetry_and_rate, resolve_rate
 
     data, own = read_telemetry_and_rate(file, dataset=dataset, drop_nonfinite=drop_nonfinite, loop_delay=loop_delay)
-    if own is None and fs is None:
-        raise ParameterError(f"--fs is required for {file.name}: only AOT files carry their sampling frequency")
-    if own is not None and fs is not None and abs(fs / own - 1.0) > 1e-6:
-        raise ParameterError(f"--fs {fs:g} Hz disagrees with {file.name}'s own frame rate {own:g} Hz")
-    return data, float(own if fs is None else fs)
+    return data, resolve_rate(file.name, fs, own, option="--fs")
 
 
 def _model_options(n_vibrations: str = "10") -> list[Callable[..., Any]]:
@@ -201,10 +228,8 @@ def identify_command(
         model = identify(
             data,
             fs,
-            n_vibrations=_count_or_auto(n_vibrations, "--n-vibrations"),
-            ar_order=_count_or_auto(ar_order, "--ar-order"),
             units=units,
-            refine=refine,
+            **_identification(n_vibrations, ar_order, refine),
         )
     _print_model(model)
     if output is not None:
@@ -263,26 +288,16 @@ def replay_command(
             fs,
             delay,
             train_fraction=train_fraction,
-            n_vibrations=_count_or_auto(n_vibrations, "--n-vibrations"),
-            ar_order=_count_or_auto(ar_order, "--ar-order"),
-            refine=refine,
             extra=extra,
+            **_identification(n_vibrations, ar_order, refine),
         )
     worse = set(result["lqg_worse_than_integrator"])
-    table = Table(title=f"{file.name}: replay on the test part, delay {delay}")
-    table.add_column("controller")
-    for name in result["config"]["axis_names"]:
-        table.add_column(f"{name} rms", justify="right")
-        table.add_column(f"{name} / floor", justify="right")
-    floor = result["floor"]
+    names = result["config"]["axis_names"]
+    rows = []
     for key in ("openloop", "integrator", "lqg", "predictive", *extra):
-        cells = []
-        for name, rms, limit in zip(result["config"]["axis_names"], result["rms"][key], floor, strict=True):
-            mark = " (!)" if key == "lqg" and name in worse else ""
-            cells += [f"{rms:.4g}{mark}", f"{rms / limit:.3f}"]
-        table.add_row(key, *cells)
-    table.add_row("prediction floor", *[cell for limit in floor for cell in (f"{limit:.4g}", "1")])
-    _stdout.print(table)
+        marks = [" (!)" if key == "lqg" and name in worse else "" for name in names]
+        rows.append((key, list(zip(result["rms"][key], marks, strict=True))))
+    _stdout.print(_floor_table(f"{file.name}: replay on the test part, delay {delay}", names, rows, result["floor"]))
     _stdout.print(f"integrator gain per axis (tuned on the training part): {result['integrator_gain']}")
     _stdout.print(
         "prediction floor: an AR predictor (order by AIC) trained on the training part, scored on the test part"
@@ -751,22 +766,14 @@ def tune_command(
             fs,
             delay,
             train_fraction=train_fraction,
-            n_vibrations=_count_or_auto(n_vibrations, "--n-vibrations"),
-            ar_order=_count_or_auto(ar_order, "--ar-order"),
-            refine=refine,
+            **_identification(n_vibrations, ar_order, refine),
         )
     scores = tuned.scores()
-    table = Table(title=f"{file.name}: held-back part, delay {delay} (RMS, and / floor)")
-    table.add_column("controller")
-    for name in scores["axis_names"]:
-        table.add_column(f"{name} rms", justify="right")
-        table.add_column(f"{name} / floor", justify="right")
-    for key in TUNED:
-        cells = [c for rms, ratio in zip(scores["rms"][key], scores["ratio_to_floor"][key], strict=True)
-                 for c in (f"{rms:.4g}", f"{ratio:.3f}")]  # fmt: skip
-        table.add_row(key + (" (chosen)" if key == tuned.winner else ""), *cells)
-    table.add_row("prediction floor", *[c for limit in scores["floor"] for c in (f"{limit:.4g}", "1")])
-    _stdout.print(table)
+    rows = [
+        (key + (" (chosen)" if key == tuned.winner else ""), [(rms, "") for rms in scores["rms"][key]]) for key in TUNED
+    ]
+    title = f"{file.name}: held-back part, delay {delay} (RMS, and / floor)"
+    _stdout.print(_floor_table(title, scores["axis_names"], rows, scores["floor"]))
     save_controller(output, tuned.controller, delay=delay, fs=fs, model=tuned.model, scores=scores)
     _stderr.print(f"{tuned.winner} controller written to {output} (ttlqg run --controller-file, ttlqg replay)")
 
@@ -808,8 +815,7 @@ def sweep_command(
     if workers is not None and workers < 1:
         raise ParameterError(f"--workers must be >= 1, got {workers}")
     options = [
-        {"n_vibrations": _count_or_auto(n, "--n-vibrations"), "ar_order": _count_or_auto(a, "--ar-order"),
-         "refine": refine}
+        _identification(n, a, refine)
         for n in n_vibrations
         for a in ar_orders
     ]  # fmt: skip
@@ -873,9 +879,7 @@ def demo_command(
     from .demo import DemoSettings, run_demo
 
     options: dict[str, Any] = dict(
-        n_vibrations=_count_or_auto(n_vibrations, "--n-vibrations"),
-        ar_order=_count_or_auto(ar_order, "--ar-order"),
-        refine=refine,
+        **_identification(n_vibrations, ar_order, refine),
         seed=seed,
         scheduling=scheduling,
         pin_cpus=pin_cpus,

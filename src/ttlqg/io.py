@@ -10,21 +10,24 @@ warning (this joins the samples around each gap, so use it only for sparse glitc
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import os
 import re
 import warnings
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
-from .errors import NonFiniteError, ShapeError, TelemetryFormatError
+from .errors import NonFiniteError, ParameterError, ShapeError, TelemetryFormatError
 
 __all__ = [
     "read_telemetry",
     "read_telemetry_and_rate",
+    "resolve_rate",
     "TEXT_SUFFIXES",
     "FITS_SUFFIXES",
     "HDF5_SUFFIXES",
@@ -186,6 +189,32 @@ def _as_series(raw: np.ndarray, label: str, *, drop_nonfinite: bool, min_samples
     return data
 
 
+def resolve_rate(name: str, given: float | None, own: float | None, *, option: str = "fs") -> float:
+    """The sampling frequency of a series: the one given, or the file's own (AOT), never two that disagree.
+
+    Parameters
+    ----------
+    name : str
+        The file's name, for messages.
+    given : float or None
+        The rate the user gave (Hz).
+    own : float or None
+        The rate the file states (:func:`read_telemetry_and_rate`), None for most formats.
+    option : str, optional
+        How the user gives it (``"--fs"`` in the CLI), for messages.
+
+    Returns
+    -------
+    float
+        Hz.
+    """
+    if own is None and given is None:
+        raise ParameterError(f"{option} is required for {name}: only AOT files carry their sampling frequency")
+    if own is not None and given is not None and abs(given / own - 1.0) > 1e-6:
+        raise ParameterError(f"{option} {given:g} Hz disagrees with {name}'s own frame rate {own:g} Hz")
+    return float(own if given is None else given)
+
+
 def available_memory() -> int:
     """Bytes of memory this process can still allocate, as far as the system says (Linux: MemAvailable)."""
     try:
@@ -311,7 +340,7 @@ def _read_fits(path: Path, hdu: str | None) -> np.ndarray:
     from astropy.io import fits
     from astropy.utils.exceptions import AstropyWarning
 
-    try:
+    with _unreadable_as(path, "FITS"):
         with warnings.catch_warnings():
             # astropy's notes on odd headers (a truncated file, non-standard keywords) would be
             # printed; what matters is checked below and raised with the file's name.
@@ -343,13 +372,22 @@ def _read_fits(path: Path, hdu: str | None) -> np.ndarray:
                     raise TelemetryFormatError(f"{path.name}: table HDU {chosen.name!r} has no numeric column")
                 return np.column_stack([np.asarray(table[n], dtype=float) for n in numeric])
             return np.array(chosen.data)
+
+
+@contextlib.contextmanager
+def _unreadable_as(path: Path, kind: str) -> Iterator[None]:
+    """Any failure of a format library inside the block as a TelemetryFormatError naming the file.
+
+    The libraries fail in their own ways on a corrupt header (astropy: a TypeError for a
+    non-integer NAXIS); every one of them is a file that cannot be read.
+    """
+    try:
+        yield
     except TelemetryFormatError:
         raise
     except (OSError, TypeError, ValueError, KeyError, IndexError, AttributeError, RuntimeError) as error:
-        # The format libraries fail in their own ways on a corrupt header (astropy: a TypeError
-        # for a non-integer NAXIS); every one of them is a file that cannot be read.
         raise TelemetryFormatError(
-            f"{path.name}: not a readable FITS file ({type(error).__name__}: {error})"
+            f"{path.name}: not a readable {kind} file ({type(error).__name__}: {error})"
         ) from error
 
 
@@ -370,26 +408,17 @@ def _fits_declared(hdu: Any) -> tuple[tuple[int, ...], int]:
 def _read_hdf5(path: Path, dataset: str | None) -> np.ndarray:
     import h5py
 
-    try:
-        with h5py.File(path, "r") as handle:
-            names: list[str] = []
-            handle.visititems(lambda name, item: names.append(name) if isinstance(item, h5py.Dataset) else None)
-            if dataset is None:
-                if len(names) != 1:
-                    raise TelemetryFormatError(
-                        f"{path.name}: holds {len(names)} datasets {names[:10]}; name one with dataset= (--dataset)"
-                    )
-                dataset = names[0]
-            if dataset not in handle or not isinstance(handle[dataset], h5py.Dataset):
-                raise TelemetryFormatError(f"{path.name}: no dataset {dataset!r}; datasets are {names[:10]}")
-            item = handle[dataset]
-            check_declared_size(f"{path.name}:{dataset}", item.shape, item.dtype.itemsize)
-            return np.array(item)
-    except TelemetryFormatError:
-        raise
-    except (OSError, TypeError, ValueError, KeyError, IndexError, AttributeError, RuntimeError) as error:
-        # The format libraries fail in their own ways on a corrupt header (astropy: a TypeError
-        # for a non-integer NAXIS); every one of them is a file that cannot be read.
-        raise TelemetryFormatError(
-            f"{path.name}: not a readable HDF5 file ({type(error).__name__}: {error})"
-        ) from error
+    with _unreadable_as(path, "HDF5"), h5py.File(path, "r") as handle:
+        names: list[str] = []
+        handle.visititems(lambda name, item: names.append(name) if isinstance(item, h5py.Dataset) else None)
+        if dataset is None:
+            if len(names) != 1:
+                raise TelemetryFormatError(
+                    f"{path.name}: holds {len(names)} datasets {names[:10]}; name one with dataset= (--dataset)"
+                )
+            dataset = names[0]
+        if dataset not in handle or not isinstance(handle[dataset], h5py.Dataset):
+            raise TelemetryFormatError(f"{path.name}: no dataset {dataset!r}; datasets are {names[:10]}")
+        item = handle[dataset]
+        check_declared_size(f"{path.name}:{dataset}", item.shape, item.dtype.itemsize)
+        return np.array(item)

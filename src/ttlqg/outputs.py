@@ -147,7 +147,7 @@ def check_outputs(
             raise ParameterError(f"{name} {path} is a folder; give a file path")
     for index, (name, path) in enumerate(given):
         for other, other_path in given[index + 1 :]:
-            if same_file(path, other_path) or path.resolve() == other_path.resolve():
+            if same_file(path, other_path):  # resolved paths first, so outputs yet to be written count too
                 raise ParameterError(f"{name} and {other} are the same file ({path}); give each its own path")
 
 

@@ -266,14 +266,10 @@ def run_cell(cell: SweepCell) -> list[dict[str, Any]]:
 
 def _replay_rows(cell: SweepCell, base: dict[str, Any]) -> list[dict[str, Any]]:
     from .evaluation import replay_experiment
-    from .io import read_telemetry_and_rate
+    from .io import read_telemetry_and_rate, resolve_rate
 
     data, own = read_telemetry_and_rate(cell.path)
-    fs = own if own is not None else cell.fs
-    if fs is None:
-        raise ParameterError(f"{base['file']}: give fs (only AOT files carry their sampling frequency)")
-    if own is not None and cell.fs is not None and abs(cell.fs / own - 1.0) > 1e-6:
-        raise ParameterError(f"fs {cell.fs:g} Hz disagrees with {base['file']}'s own frame rate {own:g} Hz")
+    fs = resolve_rate(base["file"], cell.fs, own)
     result, _, model = replay_experiment(data, fs, cell.delay, **cell.options)
     names = result["config"]["axis_names"]
     integrator = result["rms"]["integrator"]
