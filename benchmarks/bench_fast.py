@@ -2,9 +2,12 @@
 
 Run: python benchmarks/bench_fast.py   (or `make bench`)
 
-All timed in the same run on the same 320 x 320 frame. Targets: the float32 single
-matrix at least 30x faster than the FFT chain and under 100 microseconds; the
-simulated bench sustaining 100 Hz on one core (frame time under 10 ms).
+All timed in the same run. Targets: the float32 single matrix at least 30x faster than
+the FFT chain on the 320 x 320 frame and under 100 microseconds; the simulated 320 x 320
+frame at least 2x faster than today's (the bench of commit 8dcfdba, kept in
+benchmarks/frame_baseline.py and timed in alternating blocks with this one); a 160 x 160
+quadratic frame at 1 kHz under 0.3 ms. Frames are timed with one BLAS thread, as the
+bench process runs.
 """
 
 from __future__ import annotations
@@ -12,12 +15,21 @@ from __future__ import annotations
 import timeit
 
 import numpy as np
+from threadpoolctl import threadpool_limits
 
 from ttlqg import optics as op
 from ttlqg.optics.budget import measure_frame_cost
 
+try:
+    from benchmarks.frame_baseline import BaselineBench
+except ImportError:  # run as a script from benchmarks/
+    from frame_baseline import BaselineBench
+
 TARGET_RATIO = 30.0
 TARGET_SECONDS = 100e-6
+TARGET_SPEEDUP = 2.0  # the 320 x 320 frame against today's, same run
+TARGET_QUADRATIC = 0.3e-3  # a 160 x 160 quadratic frame at 1 kHz, seconds
+LIGHT_1KHZ = dict(frame_rate=1000.0, exposure=0.0004, readout_time=0.0002, dm_time_constant=0.0001, source_flux=2e10)
 
 
 def best_per_call(function, number: int, repeats: int = 5) -> float:
@@ -38,45 +50,110 @@ def main() -> None:
     chain = best_per_call(lambda: calibration.measure(image64), 50)
     fast64 = best_per_call(lambda: single64(image64), 500)
     fast32 = best_per_call(lambda: single32(image32, out=out), 2000)
-    frame = best_per_call(bench.get_frame, 50, repeats=3)
     expected = bench.intensity(flat) * (bench.config.source_flux * bench.config.exposure)
     rng = np.random.default_rng(0)
     poisson = best_per_call(lambda: rng.poisson(expected), 20, repeats=3)
-    # The bench's shot and read noise once the image-independent part is drawn (what the
-    # real-time bench leaves on the critical path), timed per call with that part drawn
-    # outside the timer.
-    detect = []
-    for _ in range(60):
-        bench.prepare_noise()
-        start = timeit.default_timer()
-        bench._detect(expected)
-        detect.append(timeit.default_timer() - start)
-    detect = float(np.percentile(detect, 10))
     print(f"FFT chain (validate, FFT, side lobe, inverse FFT, project): {chain * 1e6:9.1f} us")
     print(f"single matrix, float64:                                   {fast64 * 1e6:9.1f} us ({chain / fast64:6.1f}x)")
     print(f"single matrix, float32, preallocated output:              {fast32 * 1e6:9.1f} us ({chain / fast32:6.1f}x)")
     verdict = "meets" if chain / fast32 >= TARGET_RATIO and fast32 <= TARGET_SECONDS else "MISSES"
     print(f"{verdict} the target of >= {TARGET_RATIO:.0f}x and <= {TARGET_SECONDS * 1e6:.0f} us")
-    print(
-        f"shot + read noise on the critical path: numpy Poisson per pixel {poisson * 1e3:5.2f} ms, "
-        f"first-photon draw prepared ahead {detect * 1e3:5.2f} ms ({poisson / detect:4.1f}x)"
-    )
-    print(
-        f"simulated bench frame (3 FFTs of {bench.config.n_fft}^2, noise): {frame * 1e3:6.2f} ms "
-        f"-> {1 / frame:5.0f} Hz on one core ({'meets' if frame < 0.01 else 'MISSES'} 100 Hz)"
-    )
-    # Fourier against quadratic image, same run, each bench timed warm as a real-time bench
-    # process times itself (frame with its shot noise; the next frame's noise drawn apart).
+    with threadpool_limits(1):  # the bench process has one core (SharedBench)
+        detect = []
+        for _ in range(60):
+            bench.prepare_noise()
+            started = timeit.default_timer()
+            bench._detect(expected)
+            detect.append(timeit.default_timer() - started)
+        detect = float(np.percentile(detect, 10))
+        print(
+            f"shot + read noise on the critical path: numpy Poisson per pixel {poisson * 1e3:5.2f} ms, "
+            f"arrivals prepared ahead {detect * 1e3:5.2f} ms ({poisson / detect:4.1f}x)"
+        )
+        compare_with_baseline()
+        compare_fidelities()
+
+
+def interleaved(first, second, rounds: int = 15, frames: int = 10) -> tuple[float, float, float]:
+    """Median per-frame seconds of two frame functions timed in alternating blocks, and the median ratio.
+
+    Each round times a block of ``frames`` calls of each (which goes first alternates),
+    so both see the same stretch of a shared machine; the ratio is the median over rounds
+    of first / second. A function that returns a number returns its own time (the part
+    of the call that counts); otherwise the whole call is timed.
+    """
+    a, b = [], []
+    for index in range(rounds):
+        order = ((first, a), (second, b)) if index % 2 == 0 else ((second, b), (first, a))
+        for function, times in order:
+            started = timeit.default_timer()
+            own = [function() for _ in range(frames)]
+            whole = timeit.default_timer() - started
+            counted = sum(own) if all(isinstance(t, float) for t in own) else whole
+            times.append(counted / frames)
+    a, b = np.array(a), np.array(b)
+    return float(np.median(a)), float(np.median(b)), float(np.median(a / b))
+
+
+def compare_with_baseline() -> None:
+    """Today's frame (benchmarks/frame_baseline.py, commit 8dcfdba) against the package's, same run."""
+    print("frame, today's (8dcfdba) against this one, interleaved, one BLAS thread:")
     for pupil, detector in ((60, 320), (30, 160), (16, 64)):
+        config = op.BenchConfig(pupil_pixels=pupil, detector_pixels=detector)
+        old, new = BaselineBench(config), op.SimulatedBench(config)
+        for bench in (old, new):  # warm: FFT plans, caches
+            for _ in range(5):
+                bench.get_frame()
+        t_old, t_new, ratio = interleaved(old.get_frame, new.get_frame)
+        verdict = ""
+        if detector == 320:
+            verdict = f" ({'meets' if ratio >= TARGET_SPEEDUP else 'MISSES'} the {TARGET_SPEEDUP:g}x target)"
+        print(
+            f"  {detector} x {detector}, whole frame (noise drawn inline): {t_old * 1e3:6.3f} -> {t_new * 1e3:6.3f} ms"
+            f" ({ratio:4.2f}x){verdict}"
+        )
+
+        def critical(bench):  # what the real-time bench computes between exposure start and read-out
+            def frame():
+                bench.prepare_noise()
+                started = timeit.default_timer()
+                bench.get_frame()
+                return timeit.default_timer() - started
+
+            return frame
+
+        c_old, c_new, c_ratio = interleaved(critical(old), critical(new))
+        o_old, o_new, o_ratio = interleaved(image(old), image(new))
+        print(
+            f"  {detector} x {detector}, critical path (noise drawn ahead): {c_old * 1e3:6.3f} -> {c_new * 1e3:6.3f} ms"
+            f" ({c_ratio:4.2f}x); image alone {o_old * 1e3:6.3f} -> {o_new * 1e3:6.3f} ms ({o_ratio:4.2f}x)"
+        )
+
+
+def image(bench):
+    """The noise-free image at the flat that cancels the bench's static offset."""
+    flat = -bench._offset
+    return lambda: bench.intensity(flat)
+
+
+def compare_fidelities() -> None:
+    """Fourier against quadratic image, each bench timed warm as a real-time bench process times itself."""
+    print("Fourier against quadratic image (frame with its shot noise; the next frame's noise drawn apart):")
+    cases = [((60, 320), {}), ((30, 160), {}), ((16, 64), {}), ((30, 160), LIGHT_1KHZ), ((16, 64), LIGHT_1KHZ)]
+    for (pupil, detector), timing in cases:
         costs = {}
         for fidelity in ("fourier", "quadratic"):
-            config = op.BenchConfig(pupil_pixels=pupil, detector_pixels=detector, fidelity=fidelity)
-            costs[fidelity] = measure_frame_cost(op.SimulatedBench(config), n_frames=60)
+            config = op.BenchConfig(pupil_pixels=pupil, detector_pixels=detector, fidelity=fidelity, **timing)
+            costs[fidelity] = measure_frame_cost(op.SimulatedBench(config), n_frames=200)
         f, q = costs["fourier"], costs["quadratic"]
+        rate = f"{config.frame_rate:g} Hz"
+        verdict = ""
+        if detector == 160 and timing:
+            verdict = f" ({'meets' if q.frame_p50 < TARGET_QUADRATIC else 'MISSES'} the 0.3 ms target)"
         print(
-            f"{detector} x {detector} frame p50/p99: fourier {f.frame_p50 * 1e3:.3f}/{f.frame_p99 * 1e3:.3f} ms,"
-            f" quadratic {q.frame_p50 * 1e3:.3f}/{q.frame_p99 * 1e3:.3f} ms ({f.frame_p50 / q.frame_p50:.1f}x);"
-            f" noise drawn ahead p99 {f.noise_p99 * 1e3:.3f} ms"
+            f"  {detector} x {detector} at {rate}, p50/p99: fourier {f.frame_p50 * 1e3:.3f}/{f.frame_p99 * 1e3:.3f} ms,"
+            f" quadratic {q.frame_p50 * 1e3:.3f}/{q.frame_p99 * 1e3:.3f} ms ({f.frame_p50 / q.frame_p50:.1f}x)"
+            f"{verdict}; noise drawn ahead p99 {f.noise_p99 * 1e3:.3f}/{q.noise_p99 * 1e3:.3f} ms"
         )
 
 

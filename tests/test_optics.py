@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import scipy.fft
+import scipy.stats
 
 import ttlqg as tt
 from ttlqg import optics as op
@@ -62,15 +63,31 @@ def test_energy_is_conserved_through_each_propagation(bench):
 
 
 @pytest.mark.parametrize("config", [BenchConfig(), BenchConfig(pupil_pixels=30, detector_pixels=160)])
-def test_pruned_transforms_equal_the_full_propagation(config, rng):
-    """The hot path (transforms over the lit rows only) gives the detector field of fields()."""
+def test_matrix_transforms_equal_the_full_propagation(config, rng):
+    """The hot path (matrix transforms over each plane's lit part) gives the detector crop of fields()."""
     bench = op.SimulatedBench(config)
+    n, d = config.n_fft, config.detector_pixels
+    start = n // 2 - d // 2
     for _ in range(3):
         command = rng.normal(0.0, 0.3, len(config.modes))
-        full = bench.fields(command)[-1]
+        full = np.fft.fftshift(bench.fields(command)[-1])[start : start + d, start : start + d]
         fast = bench._detector_field(command)
         assert np.abs(fast - full).max() <= 1e-6 * np.abs(full).max()
-    assert bench._pupil_rows.size < config.n_fft / 3  # the pruning is real
+    boxes = bench._propagator.boxes
+    assert max(boxes["pupil"] + boxes["focal"] + boxes["lyot"]) < n / 2  # the pruning is real
+
+
+def test_matrix_transforms_without_a_mask_image_the_stopped_pupil():
+    """A mask of ones leaves no focal box: the detector sees the pupil through the stop alone."""
+    bench = op.SimulatedBench(BenchConfig(pupil_pixels=16, detector_pixels=64))
+    bench._set_masks(fpm=np.ones_like(bench._fpm))
+    assert bench._propagator.boxes["focal"] == (0, 0)
+    command = np.array([0.1, -0.2, 0.05, 0.0, 0.1])
+    pupil = bench.fields(command)[0] * bench._lyot
+    n, d = bench.config.n_fft, bench.config.detector_pixels
+    start = n // 2 - d // 2
+    expected = np.fft.fftshift(np.abs(scipy.fft.fft2(pupil, norm="ortho")) ** 2)[start : start + d, start : start + d]
+    np.testing.assert_allclose(bench.intensity(command), expected, atol=1e-6 * expected.max())
 
 
 ODD_LIGHT_BENCH = BenchConfig(pupil_pixels=16, detector_pixels=63, frame_rate=1e3, exposure=4e-4, readout_time=2e-4)
@@ -118,6 +135,34 @@ def test_shot_noise_is_poisson_for_every_mean(rng, photons_ahead):
             assert abs(np.mean(counts == k) - p) <= 5 * np.sqrt(p * (1 - p) / n) + 1e-12
 
 
+@pytest.mark.parametrize("pixels", [64, 63])  # an even and an odd pixel count
+def test_read_noise_is_gaussian_and_independent(pixels):
+    """Box-Muller read noise (SimulatedBench._draw_read_noise): N(0, sigma^2) moments, quantiles, no pairing.
+
+    Over 100 frames (~4e5 draws) the mean, variance and fourth moment are held to 5
+    standard errors, the KS distance to its 0.1% critical value, and the correlation of
+    the two draws that share a radius and an angle (the first and second halves of a
+    frame) to 5 standard errors: reusing one angle for both, or using sqrt(E) for the
+    radius, fails them.
+    """
+    config = BenchConfig(pupil_pixels=16, detector_pixels=pixels, read_noise=2.5, seed=5)
+    bench = op.SimulatedBench(config)
+    frames = []
+    for _ in range(100):
+        bench._draw_noise()
+        frames.append(bench._read_noise.reshape(-1).astype(np.float64) / config.read_noise)
+    draws = np.concatenate(frames)
+    n = draws.size
+    assert abs(draws.mean()) <= 5 / np.sqrt(n)
+    assert abs(draws.var() - 1) <= 5 * np.sqrt(2 / n)
+    assert abs(np.mean(draws**4) - 3) <= 5 * np.sqrt(96 / n)
+    assert scipy.stats.kstest(draws, "norm").statistic <= 1.95 / np.sqrt(n)
+    half = (pixels * pixels) // 2
+    pairs = np.array([(f[:half], f[-half:]) for f in frames]).transpose(1, 0, 2).reshape(2, -1)
+    assert abs(np.corrcoef(pairs)[0, 1]) <= 5 / np.sqrt(pairs.shape[1])
+    assert abs(np.corrcoef(pairs[0] ** 2, pairs[1] ** 2)[0, 1]) <= 5 / np.sqrt(pairs.shape[1])
+
+
 def test_noise_drawn_ahead_gives_the_same_frames():
     """prepare_noise() (what the real-time bench calls while idle) does not change the frames."""
     ahead, inline = op.SimulatedBench(BenchConfig(seed=7)), op.SimulatedBench(BenchConfig(seed=7))
@@ -147,7 +192,7 @@ def test_side_lobe_lies_where_the_geometry_says(bench, aligned_flat):
 
 def test_blocked_pinhole_shows_no_fringes(aligned_flat):
     blocked = op.SimulatedBench(BenchConfig())
-    blocked._set_lyot_stop(blocked._lyot_main)  # the pinhole covered
+    blocked._set_masks(stop=blocked._lyot_main)  # the pinhole covered
     open_bench = op.SimulatedBench(BenchConfig())
     geometry = op.sidelobe_geometry(open_bench.config)
     assert op.alignment_metric(blocked.intensity(aligned_flat), geometry) < 1e-6 * op.alignment_metric(
@@ -158,10 +203,9 @@ def test_blocked_pinhole_shows_no_fringes(aligned_flat):
 def test_pure_tip_moves_the_image_as_expected():
     """Without coronagraph and pinhole, tip a moves the PSF by 2a/pi lambda/D along x."""
     plain = op.SimulatedBench(BenchConfig(misalignment=(0.0, 0.0), static_aberration={}))
-    plain._fpm = np.ones_like(plain._fpm)
     n = plain.config.n_fft
     full_pupil = np.fft.ifftshift(np.hypot(*np.meshgrid(np.arange(n) - n // 2, np.arange(n) - n // 2)) <= n / 2)
-    plain._set_lyot_stop(full_pupil.astype(np.float32))
+    plain._set_masks(fpm=np.ones_like(plain._fpm), stop=full_pupil.astype(np.float32))
     y, x = np.mgrid[: plain.frame_shape[0], : plain.frame_shape[1]]
     for tip in (0.0, 0.3, -0.5):
         command = np.zeros(5)

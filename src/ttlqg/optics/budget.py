@@ -92,23 +92,33 @@ def measure_frame_cost(bench: Any, n_frames: int | None = None, warm_frames: int
         Frames timed, after ``warm_frames`` untimed ones (FFT plans, caches). Default:
         half a second of frames at the bench's rate, 40 to 400, so that the 99th
         percentile is a percentile and not one host stall among a few dozen frames.
+    warm_frames : int, optional
+        Untimed frames first.
 
     Returns
     -------
     FrameCost
+
+    Notes
+    -----
+    Timed with one BLAS thread, as the bench process runs (:class:`~ttlqg.optics.SharedBench`):
+    the image's matrix products would otherwise borrow the control loop's core.
     """
+    from threadpoolctl import threadpool_limits
+
     if n_frames is None:
         n_frames = int(np.clip(round(0.5 * bench.config.frame_rate), 40, 400))
     frames, noise = [], []
-    for index in range(warm_frames + n_frames):
-        started = time.perf_counter_ns()
-        bench.prepare_noise()
-        drawn = time.perf_counter_ns()
-        bench.get_frame()
-        done = time.perf_counter_ns()
-        if index >= warm_frames:
-            noise.append(drawn - started)
-            frames.append(done - drawn)
+    with threadpool_limits(1):  # as in the bench process, which has one core
+        for index in range(warm_frames + n_frames):
+            started = time.perf_counter_ns()
+            bench.prepare_noise()
+            drawn = time.perf_counter_ns()
+            bench.get_frame()
+            done = time.perf_counter_ns()
+            if index >= warm_frames:
+                noise.append(drawn - started)
+                frames.append(done - drawn)
     bench.restart()
     frame = np.array(frames) / 1e9
     return FrameCost(
@@ -256,13 +266,16 @@ def fit_bench(config: BenchConfig, *, headroom: float = DEFAULT_HEADROOM, n_fram
 
 
 def suggest(config: BenchConfig, cost: FrameCost, headroom: float = DEFAULT_HEADROOM) -> str:
-    """Settings that would fit, estimated from ``cost`` (Fourier cost scales as ``n_fft^2 log n_fft``)."""
-    n = config.n_fft
+    """Settings that would fit, estimated from ``cost``.
+
+    A Fourier frame's cost scales as its detector's pixel count: the noise is drawn per
+    pixel, and the last matrix transform (:mod:`ttlqg.optics.propagation`), the largest,
+    computes each pixel from the Lyot plane's rows, whose number grows with the pupil.
+    """
     fits = []
     for pupil, detector in LADDER_SIZES:
         candidate = replace(config, pupil_pixels=pupil, detector_pixels=detector, fidelity="fourier")
-        m = candidate.n_fft
-        scale = (m * m * np.log(m)) / (n * n * np.log(n)) if config.fidelity == "fourier" else np.nan
+        scale = (detector / config.detector_pixels) ** 2 if config.fidelity == "fourier" else np.nan
         if np.isfinite(scale):
             estimate = FrameCost(
                 cost.frame_p50 * scale,

@@ -242,6 +242,8 @@ def _read_channel(views: _Views, index: int) -> NDArray:
 
 def _bench_main(name: str, config_dict: dict, cpu: int | None, disturbance: NDArray | None) -> None:
     """Body of the bench process: warm up, report ready, wait for the start, one frame per period."""
+    from threadpoolctl import threadpool_limits
+
     from .budget import measure_frame_cost
     from .simulated import SimulatedBench
 
@@ -249,6 +251,8 @@ def _bench_main(name: str, config_dict: dict, cpu: int | None, disturbance: NDAr
     views: _Views | None = None
     try:
         _pin(cpu)
+        # One core is the bench's: its matrix products must not spread onto the loop's.
+        threadpool_limits(1)
         config = BenchConfig.from_dict(config_dict)
         bench = SimulatedBench(config)
         ny, nx = bench.frame_shape

@@ -1,6 +1,9 @@
 r"""A physically simulated FAST bench (Fourier optics), implementing :class:`Optics`.
 
-Image formation, each plane one FFT (``norm="ortho"``, so energy is conserved):
+Image formation, each plane one discrete Fourier transform (``norm="ortho"``, so energy is
+conserved); :meth:`SimulatedBench.fields` computes them as full FFTs in double precision,
+the frames as matrix transforms over each plane's lit part only, in single precision
+(:mod:`ttlqg.optics.propagation`, the same sums):
 
 1. **Pupil**: a circular aperture of ``pupil_pixels`` across, field
    :math:`A\,e^{i\phi}` with :math:`\phi = \sum_j (c_j + s_j + m_j) Z_j`: mirror
@@ -46,6 +49,7 @@ from numpy.typing import ArrayLike, NDArray
 from .. import _validation as check
 from ..errors import ParameterError, ShapeError
 from .config import BenchConfig
+from .propagation import MatrixPropagator
 from .protocol import DM_CHANNELS, Frame
 from .quadratic import QuadraticImage
 from .zernike import zernike_basis
@@ -98,17 +102,11 @@ class SimulatedBench:
         self._pupil_value = float(1.0 / np.sqrt(inside.sum()))
         ux, uy = x / c.sampling, y / c.sampling
         envelope = np.exp(-(ux**2 + uy**2) / (2 * c.fpm_width**2))
-        self._fpm = np.fft.ifftshift(np.exp(-2j * np.pi * c.pinhole_offset * ux * envelope)).astype(np.complex64)
+        fpm = np.fft.ifftshift(np.exp(-2j * np.pi * c.pinhole_offset * ux * envelope)).astype(np.complex64)
         main = np.hypot(px, py) <= c.lyot_diameter / 2
         pinhole = np.hypot(px - c.pinhole_offset, py) <= c.pinhole_diameter / 2
-        self._set_lyot_stop(np.fft.ifftshift((main | pinhole).astype(np.float32)))
         self._lyot_main = np.fft.ifftshift(main.astype(float))
-        # Rows the pupil and the Lyot stop light (FFT layout), for the pruned transforms.
-        self._pupil_rows = np.unique(self._pupil_index // n)
-        self._pupil_band = np.zeros((self._pupil_rows.size, n), dtype=np.complex64)
-        rows, columns = np.divmod(self._pupil_index, n)
-        self._pupil_in_band = np.searchsorted(self._pupil_rows, rows) * n + columns
-        self._grid = np.zeros((n, n), dtype=np.complex64)
+        self._set_masks(fpm, np.fft.ifftshift((main | pinhole).astype(np.float32)))
         # The centred detector crop in FFT layout: rows (and columns) -d/2 .. d/2 - 1,
         # two contiguous blocks of the grid, read without shifting the whole plane.
         half = c.detector_pixels // 2
@@ -118,6 +116,8 @@ class SimulatedBench:
         )
         self._rng = np.random.default_rng(c.seed)
         self._read_noise = np.empty(self.frame_shape, dtype=np.float32)
+        half = (self._read_noise.size + 1) // 2
+        self._box_muller = tuple(np.empty(half, dtype=np.float32) for _ in range(3))
         self._noise_ready = False
         self._channels = {name: np.zeros(len(c.modes)) for name in DM_CHANNELS}
         self._position = np.zeros(len(c.modes))
@@ -234,8 +234,8 @@ class SimulatedBench:
     def intensity(self, command: ArrayLike) -> NDArray:
         """Noise-free detector intensity for a mirror shape, normalised to unit input energy.
 
-        The bench's image model (``config.fidelity``): the Fourier optics, with pruned
-        single-precision transforms, or their second-order expansion
+        The bench's image model (``config.fidelity``): the Fourier optics, by
+        single-precision matrix transforms over the lit pixels, or their second-order expansion
         (:mod:`ttlqg.optics.quadratic`).
 
         Parameters
@@ -250,7 +250,9 @@ class SimulatedBench:
         """
         if self._quadratic is not None:
             return self._quadratic.intensity(check.as_finite(command, "command"))
-        return self._crop_intensity(self._detector_field(command))
+        field = self._detector_field(command).view(np.float32)  # interleaved real, imaginary
+        squares = np.square(field, out=field)
+        return squares[:, 0::2] + squares[:, 1::2]
 
     def exact_intensity(self, command: ArrayLike) -> NDArray:
         """The Fourier image in double precision, unpruned (:meth:`fields`), whatever the fidelity.
@@ -277,32 +279,15 @@ class SimulatedBench:
         return image
 
     def _detector_field(self, command: ArrayLike) -> NDArray:
-        """The last plane of :meth:`fields`, computed with pruned transforms (the hot path).
+        """The detector crop of :meth:`fields`' last plane, centred, in natural order (the hot path).
 
-        The pupil and the Lyot stop light only a band of rows of the grid (a fifth of it
-        on the default bench), so the first pass of the first and last 2-D transforms
-        runs over those rows alone, and so does the second pass of the inverse transform
-        between them; each 2-D transform is two 1-D passes with
-        ``norm="ortho"`` (their product is the 2-D ``ortho`` scale). Preallocated
-        buffers are transformed in place.
+        Matrix Fourier transforms over the lit parts of each plane only
+        (:mod:`ttlqg.optics.propagation`), in single precision. A buffer overwritten by
+        the next call.
         """
         coefficients = check.as_finite(command, "command").reshape(-1) + self._offset
         phase = coefficients @ self._modes + self._uncorrectable
-        band = self._pupil_band
-        band.reshape(-1)[self._pupil_in_band] = self._pupil_value * np.exp(1j * phase)
-        grid = self._grid
-        grid[:] = 0
-        grid[self._pupil_rows] = scipy.fft.fft(band, axis=1, norm="ortho")
-        focal = scipy.fft.fft(grid, axis=0, norm="ortho", overwrite_x=True)
-        focal *= self._fpm
-        # Back to the pupil: the column pass over the whole plane, the row pass only over
-        # the rows the Lyot stop lets through.
-        lit = scipy.fft.ifft(focal, axis=0, norm="ortho", overwrite_x=True)[self._lyot_rows]
-        lit = scipy.fft.ifft(lit, axis=1, norm="ortho", overwrite_x=True)
-        lit *= self._lyot_band
-        grid[:] = 0
-        grid[self._lyot_rows] = scipy.fft.fft(lit, axis=1, norm="ortho", overwrite_x=True)
-        return scipy.fft.fft(grid, axis=0, norm="ortho", overwrite_x=True)
+        return self._propagator.detector_field(self._pupil_value * np.exp(1j * phase))
 
     def fields(self, command: ArrayLike) -> tuple[NDArray, NDArray, NDArray, NDArray]:
         """The complex field in each plane (FFT layout, origin at index 0): pupil, focal, Lyot, detector.
@@ -328,11 +313,18 @@ class SimulatedBench:
         final = scipy.fft.fft2(lyot, norm="ortho")
         return pupil, focal, lyot, final
 
-    def _set_lyot_stop(self, stop: NDArray) -> None:
-        """Set the Lyot-stop transmission (FFT layout) and the rows it lights."""
-        self._lyot = stop.astype(np.float32)
-        self._lyot_rows = np.flatnonzero(self._lyot.any(axis=1))
-        self._lyot_band = self._lyot[self._lyot_rows]
+    def _set_masks(self, fpm: NDArray | None = None, stop: NDArray | None = None) -> None:
+        """Set the focal-plane mask and the Lyot-stop transmission (FFT layout; None keeps one).
+
+        Rebuilds the hot path's transforms, which hold only the parts of each plane the
+        masks light (:mod:`ttlqg.optics.propagation`).
+        """
+        if fpm is not None:
+            self._fpm = np.asarray(fpm, dtype=np.complex64)
+        if stop is not None:
+            self._lyot = np.asarray(stop, dtype=np.float32)
+        c = self.config
+        self._propagator = MatrixPropagator(c.n_fft, self._pupil_index, self._fpm, self._lyot, c.detector_pixels)
 
     def _detect(self, expected: NDArray) -> NDArray:
         """Photo-electrons for mean counts ``expected``: shot noise, read noise, saturation."""
@@ -367,9 +359,30 @@ class SimulatedBench:
         for j in range(1, arrivals.shape[0]):  # gaps to arrival times
             arrivals[j] += arrivals[j - 1]
         if self.config.read_noise > 0:
-            self._rng.standard_normal(dtype=np.float32, out=self._read_noise)
-            self._read_noise *= self.config.read_noise
+            self._draw_read_noise()
         self._noise_ready = True
+
+    def _draw_read_noise(self) -> None:
+        r"""Gaussian read noise by Box-Muller, twice as fast here as numpy's float32 normals.
+
+        With :math:`E \sim \mathrm{Exp}(1)` and :math:`\theta \sim U(0, 2\pi)`
+        independent, :math:`\sqrt{2E}\,(\cos\theta, \sin\theta)` are two independent
+        standard normals exactly (:math:`R^2 = 2E` is chi-square with two degrees of
+        freedom); the square root and the sines are vectorised in single precision.
+        """
+        out = self._read_noise.reshape(-1)
+        radius, angle, scratch = self._box_muller
+        half = radius.size
+        self._rng.standard_exponential(dtype=np.float32, out=radius)
+        self._rng.random(dtype=np.float32, out=angle)
+        np.multiply(radius, np.float32(2.0 * self.config.read_noise**2), out=radius)
+        np.sqrt(radius, out=radius)
+        np.multiply(angle, np.float32(2.0 * np.pi), out=angle)
+        np.cos(angle, out=scratch)
+        np.multiply(radius, scratch, out=out[:half])
+        np.sin(angle, out=scratch)
+        rest = out.size - half
+        np.multiply(radius[:rest], scratch[:rest], out=out[half:])
 
     def __repr__(self) -> str:
         c = self.config
