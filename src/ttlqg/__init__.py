@@ -59,6 +59,7 @@ if TYPE_CHECKING:  # the same names, eagerly, for type checkers and IDEs
         heldout_prediction_floor,
     )
     from .predictive import AdaptivePredictive, Predictive
+    from .self_tuning import SelfTuning, TuningEvent, design_from_closed_loop
     from .refine import InnovationFilter, axis_innovation_filter, prediction_errors, refine_axis
     from .riccati import DARE_METHODS, DareSolution, dare_residual, solve_dare
     from .simulate import SimulationResult, integrator_replay_variance, replay, simulate
@@ -118,6 +119,9 @@ _LAZY: dict[str, str] = {
     "fit_ridge_predictor": "prediction",
     "Predictive": "predictive",
     "AdaptivePredictive": "predictive",
+    "SelfTuning": "self_tuning",
+    "TuningEvent": "self_tuning",
+    "design_from_closed_loop": "self_tuning",
     "tune_controllers": "evaluation",
     "replay_experiment": "evaluation",
     "save_controller": "controller_file",
@@ -242,6 +246,9 @@ __all__ = [
     "fit_ridge_predictor",
     "Predictive",
     "AdaptivePredictive",
+    "SelfTuning",
+    "TuningEvent",
+    "design_from_closed_loop",
     "tune_controllers",
     "replay_experiment",
     "save_controller",

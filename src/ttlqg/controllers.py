@@ -318,6 +318,70 @@ class LQG(_Sized):
         self._phase ^= 1
         return command
 
+    def start_from(self, measurements: ArrayLike, previous_commands: ArrayLike) -> NDArray:
+        r"""Take over a running loop: estimate the state from its recent frames, return this frame's command.
+
+        Runs the estimator of the class docstring over the frames with the commands the
+        loop really applied (another controller's, for a bumpless switch), from
+        :math:`\hat x = 0`: :math:`\tilde x_j = A \hat x_{j-1} + B u_{j-1}`,
+        :math:`\hat x_j = \tilde x_j + K (y_j - C \tilde x_j - D u_{j-1})`. The estimate
+        forgets its start at the rate of the estimator's poles, :math:`(I - K C) A`
+        (:meth:`settling_frames`), so enough frames give the estimate a controller that
+        had run all along would hold. The next :meth:`step` goes on from it.
+
+        Parameters
+        ----------
+        measurements : array_like, shape (n_frames, n_measurements)
+            ``y_0 .. y_{M-1}``, the last being this frame's. A row with a NaN is a frame
+            without a measurement (a dropped frame): the estimate takes its time update alone.
+        previous_commands : array_like, shape (n_frames, n_inputs)
+            ``u_{-1} .. u_{M-2}``: row ``j`` is the command issued at the frame before ``y_j``.
+
+        Returns
+        -------
+        ndarray, shape (n_inputs,)
+            :math:`u_{M-1} = L \hat x_{M-1}`, the command for this frame (a read-only view,
+            valid until the next call, as from :meth:`step`).
+        """
+        y = np.asarray(measurements, dtype=float)
+        y = y[:, None] if y.ndim == 1 else y
+        if y.ndim != 2 or y.shape[0] < 1 or np.isinf(y).any():
+            raise ShapeError(f"measurements must be a non-empty (n, {self._p}) array without infinities, got {y.shape}")
+        u = check.as_series(previous_commands, "previous_commands", min_length=1)
+        if y.shape[1] != self._p or u.shape != (y.shape[0], self._m):
+            raise ShapeError(
+                f"measurements must have shape (n, {self._p}) and previous_commands (n, {self._m}) with the same n, "
+                f"got {y.shape} and {u.shape}"
+            )
+        plant = self.plant
+        A, B, C, D = plant.A, plant.B, plant.C, plant.D
+        x = np.zeros(self._n)
+        missing = np.isnan(y).any(axis=1)
+        for y_j, u_previous, dropped in zip(y, u, missing):
+            predicted = A @ x + B @ u_previous
+            x = predicted if dropped else predicted + self.K @ (y_j - C @ predicted - D @ u_previous)
+        _, source, _, _ = self._phases[self._phase]
+        # The buffer the next step reads holds [x_hat, u]: the layout a step leaves it in.
+        source[: self._n] = x
+        source[self._n : self._n + self._m] = self.L @ x
+        command = source[self._n : self._n + self._m].view()
+        command.setflags(write=False)
+        return command
+
+    def settling_frames(self, tolerance: float = 1e-6) -> int:
+        """Frames for the estimator's start to fade below ``tolerance`` (:meth:`start_from`).
+
+        From the spectral radius :math:`\\rho` of :math:`(I - K C) A`:
+        ``ceil(log(tolerance) / log(rho))``, at least 1.
+        """
+        plant = self.plant
+        radius = float(np.max(np.abs(np.linalg.eigvals((np.eye(self._n) - self.K @ plant.C) @ plant.A))))
+        if radius <= 0.0:
+            return 1
+        if radius >= 1.0:
+            raise ParameterError(f"the estimator does not converge (spectral radius {radius:.6g})")
+        return max(1, int(np.ceil(np.log(tolerance) / np.log(radius))))
+
     def state_space(self) -> ControllerStateSpace:
         """State :math:`\\hat x_{k-1}`: ``Ac = F``, ``Bc = K``, ``Cc = L F``, ``Dc = L K``."""
         return ControllerStateSpace(self._F.copy(), self.K.copy(), self.L @ self._F, self.L @ self.K)

@@ -1,0 +1,533 @@
+r"""Closed-loop self-tuning, as on sky: identify from the loop's own telemetry, switch bumplessly.
+
+No telescope opens its loop to tune (SPHERE's tip-tilt LQG and CANARY's regulators are
+identified from closed-loop data and re-tuned periodically). :class:`SelfTuning` is a
+controller that does the same on any loop ttlqg runs (:func:`ttlqg.simulate`,
+:func:`ttlqg.replay`, :class:`~ttlqg.realtime.Experiment` offline and in real time,
+``ttlqg run --self-tune``):
+
+1. It starts with a running controller (an integrator by default) and keeps the last
+   ``window`` seconds of its measurements :math:`y_k` and commands :math:`u_k`.
+2. Every ``interval`` seconds (or on :meth:`SelfTuning.retune`) it reconstructs the
+   pseudo-open loop, :math:`\mathrm{pol}_k = y_k - u_{k-d}` (ttlqg's convention, the
+   corrector's position adds; :func:`ttlqg.pseudo_open_loop`), identifies a disturbance
+   model from it (:func:`ttlqg.identify`, adequacy scored at the loop's delay) and
+   designs an LQG (:func:`design_from_closed_loop`).
+3. It switches only when the design is better: its predicted residual variance on the
+   identified plant (:func:`ttlqg.predicted_variance`) must be below the running
+   controller's on the same plant by ``improvement``, and the model must pass its adequacy
+   verdict (:data:`ttlqg.ADEQUACY_LIMIT`). Otherwise the running controller stays, and the
+   refusal is logged with its reason.
+4. The switch is bumpless: the new LQG takes over with the state estimate it would hold had
+   it run all along, computed from the recent frames with the commands the loop really
+   applied (:meth:`ttlqg.LQG.start_from`, over the estimator's settling time), so its first
+   command continues the loop instead of restarting it from zero.
+
+Every attempt is a :class:`TuningEvent` in :attr:`SelfTuning.events`: frame, decision,
+reason, both predicted variances, adequacy and the model (JSON-ready), which a real-time
+run saves in its telemetry metadata.
+
+The design takes seconds. ``asynchronous=False`` (offline loops) computes it at the frame it
+is due, so a seed gives the same run every time; ``asynchronous=True`` (real time) hands it
+to a worker process at the lowest CPU priority and keeps stepping the running controller;
+the switch happens at the first frame after the design arrives.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from . import _validation as check
+from .controllers import LQG, Controller, ControllerStateSpace, Integrator
+from .errors import ParameterError, TtlqgError
+
+__all__ = ["SelfTuning", "TuningEvent", "TuningDesign", "design_from_closed_loop", "DEFAULT_INTERVAL"]
+
+DEFAULT_INTERVAL = 20.0
+"""Seconds between re-tunes (the issue's 10-30 s; on sky, how fast the turbulence changes)."""
+
+DEFAULT_IMPROVEMENT = 0.02
+"""A design must be predicted better than the running controller by this fraction to be switched in.
+
+Both are scored on the plant just identified, for which the new design is optimal by
+construction: on it a new design always looks a little better (by 0.5-1% on a stationary
+disturbance, measured on the paper's models), so a switch needs a real change."""
+
+
+@dataclass(frozen=True)
+class TuningDesign:
+    """What one re-tune found (:func:`design_from_closed_loop`).
+
+    Attributes
+    ----------
+    accepted : bool
+        True when the design should replace the running controller.
+    reason : str
+        Why, in words.
+    controller : LQG or None
+        The new design (None when none could be made).
+    predicted_new, predicted_running : tuple of float or None
+        Predicted residual variance per axis of the design and of the running controller, on
+        the identified plant (units squared; ``inf`` for an unstable loop).
+    adequacy : tuple of float or None
+        Each axis's adequacy verdict at the loop's delay (1: as good as any linear predictor).
+    model : dict or None
+        The identified model (:meth:`ttlqg.DisturbanceModel.to_dict`).
+    frames_used : int
+        Pseudo-open-loop frames identified from.
+    seconds : float
+        Time the re-tune took.
+    """
+
+    accepted: bool
+    reason: str
+    controller: LQG | None = None
+    predicted_new: tuple[float, ...] | None = None
+    predicted_running: tuple[float, ...] | None = None
+    adequacy: tuple[float, ...] | None = None
+    model: dict[str, Any] | None = None
+    frames_used: int = 0
+    seconds: float = 0.0
+
+
+@dataclass(frozen=True)
+class TuningEvent:
+    """One re-tune of a :class:`SelfTuning` loop, as logged.
+
+    Attributes
+    ----------
+    requested : int
+        The last frame of the telemetry the re-tune used.
+    frame : int
+        The frame the decision took effect at: the new controller's first command when
+        accepted, the frame the refusal was known at otherwise.
+    accepted : bool
+    reason : str
+    controller : str
+        The controller running after the decision.
+    predicted_new, predicted_running, adequacy, model, frames_used, seconds
+        As in :class:`TuningDesign`.
+    """
+
+    requested: int
+    frame: int
+    accepted: bool
+    reason: str
+    controller: str
+    predicted_new: tuple[float, ...] | None = None
+    predicted_running: tuple[float, ...] | None = None
+    adequacy: tuple[float, ...] | None = None
+    model: dict[str, Any] | None = field(default=None, repr=False)
+    frames_used: int = 0
+    seconds: float = 0.0
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready (infinite variances as None)."""
+
+        def numbers(values: tuple[float, ...] | None) -> list[float | None] | None:
+            return None if values is None else [v if np.isfinite(v) else None for v in values]
+
+        return {
+            "requested": self.requested,
+            "frame": self.frame,
+            "accepted": self.accepted,
+            "reason": self.reason,
+            "controller": self.controller,
+            "predicted_new": numbers(self.predicted_new),
+            "predicted_running": numbers(self.predicted_running),
+            "adequacy": None if self.adequacy is None else list(self.adequacy),
+            "model": self.model,
+            "frames_used": self.frames_used,
+            "seconds": self.seconds,
+        }
+
+
+def _longest_finite_stretch(rows: NDArray) -> slice:
+    """The longest run of consecutive rows without a NaN."""
+    finite = np.all(np.isfinite(rows), axis=1)
+    best, start, best_slice = 0, None, slice(0, 0)
+    for index, ok in enumerate(np.append(finite, False)):
+        if ok and start is None:
+            start = index
+        elif not ok and start is not None:
+            if index - start > best:
+                best, best_slice = index - start, slice(start, index)
+            start = None
+    return best_slice
+
+
+def design_from_closed_loop(
+    residuals: NDArray,
+    commands: NDArray,
+    fs: float,
+    delay: float,
+    running: Controller,
+    *,
+    improvement: float = DEFAULT_IMPROVEMENT,
+    identify_options: Mapping[str, Any] | None = None,
+) -> TuningDesign:
+    """Identify from closed-loop telemetry, design an LQG, and decide whether it should take over.
+
+    Parameters
+    ----------
+    residuals : ndarray, shape (n_frames, n_axes)
+        The loop's measurements :math:`y_k` (NaN for frames without one).
+    commands : ndarray, shape (n_frames, n_axes)
+        The commands :math:`u_k` it issued at the same frames (corrector positions, which add).
+    fs : float
+        Frame rate in Hz.
+    delay : float
+        Loop delay in frames, ``>= 1``, whole or fractional (a command issued at frame ``k``
+        first shows in ``y_{k+delay}``; :func:`ttlqg.pseudo_open_loop`).
+    running : Controller
+        The controller in the loop now, scored on the identified plant.
+    improvement : float, optional
+        Fraction by which the design's predicted variance (summed over axes) must beat the
+        running controller's.
+    identify_options : mapping, optional
+        Passed to :func:`ttlqg.identify` (its adequacy is always scored at ``delay``).
+
+    Returns
+    -------
+    TuningDesign
+        Never raises for what the data do: a failed identification or design is a refusal
+        with its reason.
+    """
+    from .analysis import predicted_variance
+    from .errors import UnstableClosedLoopError
+    from .identify import ADEQUACY_LIMIT, identify
+    from .pol import pseudo_open_loop
+
+    started = time.perf_counter()
+    options = dict(identify_options or {})
+    whole = max(1, round(delay))  # the adequacy verdict is scored at whole frames
+    options["adequacy_delays"] = (whole,)
+
+    def refuse(reason: str, **known: Any) -> TuningDesign:
+        return TuningDesign(False, reason, seconds=time.perf_counter() - started, **known)
+
+    # Dropped frames have no measurement: the longest stretch without one is identified.
+    stretch = _longest_finite_stretch(residuals)
+    if stretch.stop - stretch.start <= delay:
+        return refuse("no stretch of measured frames longer than the delay in the window")
+    pol = pseudo_open_loop(residuals[stretch], commands[stretch], delay, commands_add=True)
+    try:
+        model = identify(pol, fs, **options)
+        controller = LQG(model.to_statespace(delay), name="LQG (self-tuned)")
+    except TtlqgError as error:
+        return refuse(f"no design from {pol.shape[0]} frames: {error}", frames_used=pol.shape[0])
+    plant = model.to_statespace(delay)
+    new = tuple(float(v) for v in predicted_variance(plant, controller))
+    try:
+        old = tuple(float(v) for v in predicted_variance(plant, running))
+    except (UnstableClosedLoopError, ParameterError):
+        old = tuple(float("inf") for _ in new)
+    adequacy = tuple(float(axis.fit.adequacy.get(whole, np.nan)) if axis.fit else np.nan for axis in model.axes)
+    known = dict(
+        predicted_new=new,
+        predicted_running=old,
+        adequacy=adequacy,
+        model=model.to_dict(),
+        frames_used=pol.shape[0],
+    )
+    worst = max((a for a in adequacy if np.isfinite(a)), default=np.nan)
+    if np.isfinite(worst) and worst > ADEQUACY_LIMIT:
+        return refuse(
+            f"the model fails its adequacy verdict at delay {whole}: it predicts the held-back tail "
+            f"{worst:.3f}x as badly as an AR predictor (limit {ADEQUACY_LIMIT:g})",
+            controller=controller,
+            **known,
+        )
+    total_new, total_old = sum(new), sum(old)
+    if not total_new < total_old * (1.0 - improvement):
+        return refuse(
+            f"the design is predicted no better than the running {running.name}: variance {total_new:.4g} "
+            f"against {total_old:.4g} (needs {improvement:.1%} less)",
+            controller=controller,
+            **known,
+        )
+    gain = "unstable" if not np.isfinite(total_old) else f"{1 - total_new / total_old:.1%} less variance"
+    return TuningDesign(
+        True,
+        f"predicted {gain} than the running {running.name}",
+        controller,
+        seconds=time.perf_counter() - started,
+        **known,
+    )
+
+
+def _lowest_priority() -> None:
+    """Worker initialiser: run only when the loop's processes leave a CPU idle, on one BLAS thread."""
+    import os
+
+    try:
+        os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
+    except (AttributeError, OSError):
+        try:
+            os.nice(19)
+        except OSError:
+            pass
+    from threadpoolctl import threadpool_limits
+
+    threadpool_limits(1)
+
+
+class SelfTuning:
+    """A controller that re-tunes itself from its own closed-loop telemetry (module docstring).
+
+    Parameters
+    ----------
+    fs : float
+        Frame rate in Hz.
+    delay : float
+        Loop delay in frames, ``>= 1`` (the measured one, fractional or whole; the
+        pseudo-open loop and the design use it).
+    initial : Controller, optional
+        The controller the loop starts with. Default ``Integrator(0.3)`` on ``n_axes`` axes.
+    n_axes : int, optional
+        Axes, when ``initial`` is not given. Default 2.
+    interval : float, optional
+        Seconds between re-tunes (:data:`DEFAULT_INTERVAL`); ``inf`` for on demand only
+        (:meth:`retune`).
+    window : float, optional
+        Seconds of telemetry each re-tune identifies from. Default ``interval`` (capped at
+        60 s when ``interval`` is infinite).
+    improvement : float, optional
+        Predicted improvement a design needs to be switched in (:data:`DEFAULT_IMPROVEMENT`).
+    identify_options : mapping, optional
+        Passed to :func:`ttlqg.identify`.
+    asynchronous : bool, optional
+        Design in a worker process while the loop runs (real time); default False (offline:
+        the design is computed at the frame it is due).
+    name : str, optional
+        Label used in results.
+    """
+
+    def __init__(
+        self,
+        fs: float,
+        delay: float,
+        *,
+        initial: Controller | None = None,
+        n_axes: int = 2,
+        interval: float = DEFAULT_INTERVAL,
+        window: float | None = None,
+        improvement: float = DEFAULT_IMPROVEMENT,
+        identify_options: Mapping[str, Any] | None = None,
+        asynchronous: bool = False,
+        name: str = "self-tuning",
+    ):
+        from .series_checks import check_sampling_frequency
+
+        self.fs = check_sampling_frequency(fs)
+        self.delay = check.real_scalar(delay, "delay")
+        if not 1.0 <= self.delay <= 1000.0:
+            raise ParameterError(f"delay must be in [1, 1000] frames (a loop acts on a later frame), got {delay!r}")
+        self.initial = initial if initial is not None else Integrator(0.3, n_inputs=check.count(n_axes, "n_axes", minimum=1))
+        if self.initial.n_inputs != self.initial.n_measurements:
+            raise ParameterError(
+                f"initial must command every axis it measures, got {self.initial.n_inputs} commands "
+                f"for {self.initial.n_measurements} measurements"
+            )
+        interval = float(interval)
+        if not interval > 0:
+            raise ParameterError(f"interval must be > 0 seconds (inf for on demand only), got {interval!r}")
+        self.interval = interval
+        if window is None:
+            window = interval if np.isfinite(interval) else 60.0
+        self.window = check.positive(window, "window")
+        self.improvement = check.real_scalar(improvement, "improvement")
+        if not 0.0 <= self.improvement < 1.0:
+            raise ParameterError(f"improvement must be in [0, 1), got {improvement!r}")
+        self.identify_options = dict(identify_options or {})
+        self.asynchronous = bool(asynchronous)
+        self.name = name
+        self._interval_frames = round(interval * self.fs) if np.isfinite(interval) else None
+        self._window_frames = max(round(self.window * self.fs), 2 * int(np.ceil(self.delay)) + 1)
+        # The history also holds the frames a design waits for in a worker, and the warm start's.
+        self._capacity = self._window_frames + max(round(5 * self.fs), 1000)
+        p = self.initial.n_measurements
+        self._y = np.full((self._capacity, p), np.nan)
+        self._u = np.zeros((self._capacity, p))
+        self._executor: Any = None
+        self.reset()
+
+    # ------------------------------------------------------------------ Controller protocol
+
+    @property
+    def n_inputs(self) -> int:
+        """Commands per frame."""
+        return self.initial.n_inputs
+
+    @property
+    def n_measurements(self) -> int:
+        """Measurements per frame."""
+        return self.initial.n_measurements
+
+    @property
+    def controller(self) -> Controller:
+        """The controller running now."""
+        return self._running
+
+    def reset(self) -> None:
+        """Back to the initial controller, with no history and no events."""
+        self.initial.reset()
+        self._running: Controller = self.initial
+        self._frame = -1
+        self._y[:] = np.nan
+        self._u[:] = 0.0
+        self._due = self._interval_frames
+        self._requested = False
+        self._pending: tuple[int, TuningDesign] | None = None
+        self._future: tuple[int, Any] | None = None
+        self.events: list[TuningEvent] = []
+
+    def step(self, y: NDArray) -> NDArray:
+        """Record ``y_k``, return ``u_k`` (from the running controller, or the new one taking over)."""
+        self._frame += 1
+        k = self._frame
+        self._y[k % self._capacity] = y
+        self._collect()
+        if self._pending is not None:
+            command = self._take_over()
+        else:
+            command = self._running.step(y)
+        self._u[k % self._capacity] = command
+        self._schedule()
+        return command
+
+    __call__ = step
+
+    def predict(self) -> NDArray:
+        """A frame without measurement: the running controller's prediction (a switch waits for a measurement)."""
+        self._frame += 1
+        k = self._frame
+        self._y[k % self._capacity] = np.nan
+        predict = getattr(self._running, "predict", None)
+        command = predict() if predict is not None else self._u[(k - 1) % self._capacity]
+        self._u[k % self._capacity] = command
+        self._collect()
+        self._schedule()
+        return command
+
+    def state_space(self) -> ControllerStateSpace:
+        """The running controller's realisation (the self-tuning loop as a whole is not linear)."""
+        return self._running.state_space()
+
+    # ------------------------------------------------------------------ tuning
+
+    def retune(self) -> None:
+        """Re-tune after the next frame, whatever the interval (on demand)."""
+        self._requested = True
+
+    def switch(self, controller: LQG, reason: str = "switched on request") -> None:
+        """Hand the loop to ``controller`` bumplessly at the next measured frame (:meth:`LQG.start_from`)."""
+        if not isinstance(controller, LQG):
+            raise ParameterError(f"controller must be a ttlqg.LQG (its state is estimated), got {type(controller).__name__}")
+        if (controller.n_inputs, controller.n_measurements) != (self.n_inputs, self.n_measurements):
+            raise ParameterError(
+                f"controller must have {self.n_inputs} commands and {self.n_measurements} measurements, "
+                f"got {controller.n_inputs} and {controller.n_measurements}"
+            )
+        self._pending = (self._frame, TuningDesign(True, reason, controller))
+
+    def _history(self, frames: int, end: int) -> tuple[NDArray, NDArray]:
+        """Measurements and commands of frames ``end - frames + 1 .. end`` (oldest first)."""
+        frames = min(frames, end + 1, self._capacity)
+        index = np.arange(end - frames + 1, end + 1) % self._capacity
+        return self._y[index].copy(), self._u[index].copy()
+
+    def _schedule(self) -> None:
+        """Start a re-tune after this frame when one is due and none is under way."""
+        k = self._frame
+        due = self._due is not None and k + 1 >= self._due
+        if not (due or self._requested) or self._pending is not None or self._future is not None:
+            return
+        if due:
+            self._due = k + 1 + self._interval_frames
+        if k + 1 < self._window_frames and not self._requested:
+            return  # not a full window yet: the next interval will have one
+        self._requested = False
+        residuals, commands = self._history(self._window_frames, k)
+        arguments = (residuals, commands, self.fs, self.delay, self._running)
+        options = {"improvement": self.improvement, "identify_options": self.identify_options}
+        if not self.asynchronous:
+            self._decide(k, design_from_closed_loop(*arguments, **options))
+            return
+        if self._executor is None:
+            import multiprocessing
+            from concurrent.futures import ProcessPoolExecutor
+
+            self._executor = ProcessPoolExecutor(
+                max_workers=1, mp_context=multiprocessing.get_context("spawn"), initializer=_lowest_priority
+            )
+        self._future = (k, self._executor.submit(design_from_closed_loop, *arguments, **options))
+
+    def _collect(self) -> None:
+        """Take a design a worker finished."""
+        if self._future is None or not self._future[1].done():
+            return
+        requested, future = self._future
+        self._future = None
+        try:
+            design = future.result()
+        except Exception as error:  # the worker's failure refuses the switch; the loop goes on
+            design = TuningDesign(False, f"the design failed in its worker: {type(error).__name__}: {error}")
+        self._decide(requested, design)
+
+    def _decide(self, requested: int, design: TuningDesign) -> None:
+        if design.accepted:
+            self._pending = (requested, design)  # taken over at the next measured frame
+            return
+        self._log(requested, self._frame, design, self._running.name)
+
+    def _take_over(self) -> NDArray:
+        """The new controller's first command, from its estimate over the recent frames."""
+        requested, design = self._pending
+        self._pending = None
+        new = design.controller
+        k = self._frame
+        frames = min(new.settling_frames(), self._capacity - 1, k + 1)
+        measurements, _ = self._history(frames, k)
+        _, previous = self._history(frames, k - 1) if k > 0 else (None, np.zeros((0, self.n_inputs)))
+        if previous.shape[0] < frames:  # the loop's first frames: no command before them
+            previous = np.vstack([np.zeros((frames - previous.shape[0], self.n_inputs)), previous])
+        command = new.start_from(measurements, previous)
+        self._running = new
+        self._log(requested, k, design, new.name)
+        return command
+
+    def _log(self, requested: int, frame: int, design: TuningDesign, running: str) -> None:
+        self.events.append(
+            TuningEvent(
+                requested=requested,
+                frame=frame,
+                accepted=design.accepted,
+                reason=design.reason,
+                controller=running,
+                predicted_new=design.predicted_new,
+                predicted_running=design.predicted_running,
+                adequacy=design.adequacy,
+                model=design.model,
+                frames_used=design.frames_used,
+                seconds=design.seconds,
+            )
+        )
+
+    def close(self) -> None:
+        """Stop the design worker (asynchronous mode); the loop can go on with what it has."""
+        if self._executor is not None:
+            self._executor.shutdown(wait=False, cancel_futures=True)
+            self._executor = None
+
+    def __repr__(self) -> str:
+        return (
+            f"SelfTuning(fs={self.fs:g}, delay={self.delay:g}, interval={self.interval:g} s, "
+            f"running={self._running.name!r}, switches={sum(e.accepted for e in self.events)})"
+        )

@@ -1,0 +1,248 @@
+"""Closed-loop self-tuning: warm start, bumpless switch, refusals, and the paper's two models."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+import ttlqg as tt
+from ttlqg.paper import identity_model, three_vibration_case
+from ttlqg.self_tuning import design_from_closed_loop
+
+
+@pytest.fixture(scope="module")
+def case():
+    return three_vibration_case()
+
+
+def test_start_from_with_own_commands_is_the_running_estimate(case):
+    """LQG.start_from over the frames an LQG ran on, with its own commands, gives its estimate and command."""
+    plant = case.plant()
+    lqg = tt.LQG(plant)
+    run = tt.simulate(plant, {"lqg": lqg}, 400, seed=3)["lqg"]
+    previous = np.vstack([np.zeros((1, 2)), run.commands[:-1]])  # u_{-1} = 0: the step's reset state
+    fresh = tt.LQG(plant)
+    command = fresh.start_from(run.residuals, previous)
+    np.testing.assert_allclose(command, run.commands[-1], rtol=1e-9, atol=1e-12 * np.abs(run.commands).max())
+    # ... and goes on as the original would have.
+    y = np.array([0.01, -0.02])
+    np.testing.assert_allclose(fresh.step(y), lqg.step(y), rtol=1e-9, atol=1e-14)
+
+
+def test_start_from_forgets_its_start_within_the_settling_frames(case):
+    """Under another controller's commands, the estimate from the last settling_frames equals the whole history's."""
+    plant = case.plant()
+    run = tt.simulate(plant, {"int": tt.Integrator(0.3)}, 6000, seed=5)["int"]
+    previous = np.vstack([np.zeros((1, 2)), run.commands[:-1]])
+    lqg = tt.LQG(plant)
+    frames = lqg.settling_frames(1e-6)
+    assert 1 < frames < 5000
+    whole = tt.LQG(plant).start_from(run.residuals, previous).copy()
+    recent = tt.LQG(plant).start_from(run.residuals[-frames:], previous[-frames:]).copy()
+    short = tt.LQG(plant).start_from(run.residuals[-frames // 20 :], previous[-frames // 20 :]).copy()
+    scale = np.abs(whole).max()
+    assert np.abs(recent - whole).max() <= 1e-4 * scale
+    assert np.abs(short - whole).max() > 10 * np.abs(recent - whole).max()  # too few frames do not settle
+
+
+def test_start_from_takes_a_dropped_frame_as_a_time_update(case):
+    plant = case.plant()
+    run = tt.simulate(plant, {"int": tt.Integrator(0.3)}, 300, seed=1)["int"]
+    previous = np.vstack([np.zeros((1, 2)), run.commands[:-1]])
+    measured = run.residuals.copy()
+    measured[150] = np.nan
+    command = tt.LQG(plant).start_from(measured, previous)
+    assert np.all(np.isfinite(command))
+    with pytest.raises(tt.ShapeError, match="measurements"):
+        tt.LQG(plant).start_from(np.full((3, 2), np.inf), np.zeros((3, 2)))
+
+
+def _forced_switch_runs(plant, new, n_switches, seed, *, warm):
+    """Residuals around repeated switches integrator -> LQG -> integrator, every 600 frames."""
+    rng = np.random.default_rng(seed)
+    tuning = tt.SelfTuning(plant.fs, 1, initial=tt.Integrator(0.3), interval=np.inf)
+    after = []
+    for index in range(n_switches):
+        run_seed = int(rng.integers(1 << 31))
+        switch_at = 600
+
+        class Forcing:  # switches the self-tuning loop to `new` at frame switch_at
+            name = "forcing"
+
+            def __init__(self):
+                self.k = -1
+
+            n_inputs = n_measurements = 2
+
+            def reset(self):
+                tuning.reset()
+                self.k = -1
+
+            def step(self, y):
+                self.k += 1
+                if self.k == switch_at:  # before this frame's step: its command is the new one's
+                    if warm:
+                        tuning.switch(new)
+                    else:
+                        new.reset()
+                        tuning._running = new  # a cold switch: the estimate starts from zero
+                return tuning.step(y)
+
+            __call__ = step
+
+            def state_space(self):
+                return tuning.state_space()
+
+        # The frame of the switch was measured under the old commands; the new controller's
+        # first command acts on the next (delay 1).
+        run = tt.simulate(plant, {"f": Forcing()}, switch_at + 51, seed=run_seed)["f"]
+        after.append(run.residuals[switch_at + 1 : switch_at + 51])
+        if warm:
+            assert tuning.events[-1].accepted and tuning.events[-1].frame == switch_at
+    return np.array(after)
+
+
+def test_switch_is_bumpless(case):
+    """The 50 frames after a switch stay within 3 sigma of the new steady state, as often as Gaussian noise does.
+
+    The frames are those the new controller's commands act on (from the one after the
+    switch, at delay 1; the switch frame's own residual is the old controller's). Over
+    20 switches (2000 residual samples), a residual beyond 3 sigma of the LQG's
+    predicted steady state is expected 0.27% of the time (5.4 samples); more than 16
+    has a probability below 1e-4 without a transient. The same switch with the new
+    LQG's estimate started from zero throws the loop off for its first frames.
+    """
+    plant = case.plant()
+    new = tt.LQG(plant)
+    sigma = np.sqrt(tt.predicted_variance(plant, new))
+    warm = _forced_switch_runs(plant, new, 20, seed=7, warm=True)
+    beyond = int(np.sum(np.abs(warm) > 3 * sigma))
+    assert beyond <= 16, f"{beyond} of {warm.size} residuals beyond 3 sigma after a bumpless switch"
+    cold = _forced_switch_runs(plant, new, 3, seed=7, warm=False)
+    assert np.sum(np.abs(cold) > 3 * sigma) >= 15  # chance alone: 0.8 of these 300 samples
+
+
+def test_refuses_a_design_predicted_worse_than_the_running_controller(case):
+    """Closed loop under the true LQG: a design from 20 s of its telemetry cannot beat it by 20%."""
+    plant = case.plant()
+    best = tt.LQG(plant)
+    run = tt.simulate(plant, {"lqg": best}, 20_000, seed=2)["lqg"]
+    design = design_from_closed_loop(run.residuals, run.commands, case.fs, case.delay, best, improvement=0.2)
+    assert not design.accepted and "no better" in design.reason
+    assert design.controller is not None and len(design.predicted_new) == 2
+    assert sum(design.predicted_new) > 0.8 * sum(design.predicted_running)
+
+
+def test_refuses_when_no_model_can_be_identified():
+    run = np.zeros((500, 2))  # a loop that measured nothing: degenerate, refused with the reason
+    design = design_from_closed_loop(run, np.zeros((500, 2)), 1000.0, 1, tt.Integrator(0.3))
+    assert not design.accepted and design.reason.startswith("no design from") and design.controller is None
+
+
+def test_self_tuning_reaches_the_true_lqg_after_its_first_switch(case):
+    """Three-vibration case, from an integrator: after the first re-tune the loop is within 5% of the true LQG.
+
+    Judged by analytic variance on the true plant (no sampling noise): the switched-in
+    design against the LQG designed from the true model. The first switch is logged with
+    its model and both predictions, and the residual after it matches its prediction.
+    """
+    plant = case.plant()
+    tuning = tt.SelfTuning(case.fs, case.delay, interval=20.0)
+    run = tt.simulate(plant, {"self": tuning}, 30_000, seed=11)["self"]
+    switches = [e for e in tuning.events if e.accepted]
+    assert switches and switches[0].frame == 20_000
+    first = switches[0]
+    assert first.model["schema"] == "ttlqg.disturbance_model" and "predicted" in first.reason
+    tuned = tuning.controller
+    achieved = tt.predicted_variance(plant, tuned).sum()
+    optimal = tt.predicted_variance(plant, tt.LQG(plant)).sum()
+    integrator = tt.predicted_variance(plant, tt.Integrator(0.3)).sum()
+    assert achieved <= 1.05 * optimal < integrator
+    settled = run.residuals[21_000:]
+    assert np.var(settled, axis=0).sum() == pytest.approx(achieved, rel=0.15)
+
+
+class Increments:
+    """A position controller driving the paper's integrating plant: ``u_k = c_k - c_{k-1}``.
+
+    The identity model's commands are increments (the plant integrates them); ttlqg's
+    loops command positions. Differencing the positions makes one the other, and its
+    realisation, on the state ``[xi_k, c_{k-1}]``, lets the closed loop on the identity
+    model be analysed exactly.
+    """
+
+    name = "increments"
+
+    def __init__(self, positions):
+        self.positions = positions
+        self.n_inputs = self.n_measurements = 1
+        self._last = np.zeros(1)
+        self._u = np.zeros(1)
+
+    def reset(self):
+        self.positions.reset()
+        self._last[:] = 0.0
+
+    def step(self, y):
+        c = self.positions.step(y)
+        np.subtract(c, self._last, out=self._u)
+        self._last[:] = c
+        return self._u
+
+    __call__ = step
+
+    def state_space(self):
+        inner = self.positions.state_space()
+        n = inner.Ac.shape[0]
+        return tt.ControllerStateSpace(
+            np.block([[inner.Ac, np.zeros((n, 1))], [inner.Cc, np.zeros((1, 1))]]),
+            np.vstack([inner.Bc, inner.Dc]),
+            np.hstack([inner.Cc, -np.eye(1)]),
+            inner.Dc,
+        )
+
+
+def test_self_tuning_on_the_identity_model():
+    """The paper's identity model (a random walk, commands integrated, two frames late): within 5% of its LQG.
+
+    The loop commands positions differenced into the model's increments (:class:`Increments`);
+    the pseudo-open loop of positions two frames late is then the random walk plus noise,
+    which identification sees. A stationary model of a random walk has no exact integral
+    action, so its loop has no finite steady-state variance to predict; it is judged on
+    the frames after its switch against the true LQG run on the same noise (paired, 30 000
+    frames: the ratio's sampling error is well under 1%).
+    """
+    plant = identity_model()
+    tuning = tt.SelfTuning(plant.fs, 2, n_axes=1, interval=60.0)
+    runs = tt.simulate(plant, {"self": Increments(tuning), "lqg": tt.LQG(plant)}, 36_000, seed=4)
+    first = next(e for e in tuning.events if e.accepted)
+    assert first.frame == 6_000
+    after = slice(first.frame + 100, None)
+    tuned = np.mean(runs["self"].residuals[after] ** 2)
+    optimal = np.mean(runs["lqg"].residuals[after] ** 2)
+    assert tuned <= 1.05 * optimal
+    assert optimal == pytest.approx((3 + np.sqrt(5)) / 2 + 1, rel=0.05)  # the two-step prediction error
+
+
+def test_events_are_json_ready_and_reset_clears_them(case):
+    import json
+
+    plant = case.plant()
+    tuning = tt.SelfTuning(case.fs, case.delay, interval=5.0)
+    tt.simulate(plant, {"self": tuning}, 5_500, seed=1)
+    assert tuning.events
+    text = json.dumps([event.to_dict() for event in tuning.events])
+    assert "reason" in text
+    tuning.reset()
+    assert tuning.events == [] and tuning.controller is tuning.initial
+
+
+def test_parameters_are_checked():
+    with pytest.raises(tt.ParameterError, match="interval"):
+        tt.SelfTuning(100.0, 1, interval=0.0)
+    with pytest.raises(tt.ParameterError, match="delay"):
+        tt.SelfTuning(100.0, 0)
+    with pytest.raises(tt.ParameterError, match="improvement"):
+        tt.SelfTuning(100.0, 1, improvement=1.5)
+    with pytest.raises(tt.ParameterError, match="controller must be a ttlqg.LQG"):
+        tt.SelfTuning(100.0, 1).switch(tt.Integrator(0.2))
