@@ -57,45 +57,47 @@ def test_start_from_takes_a_dropped_frame_as_a_time_update(case):
         tt.LQG(plant).start_from(np.full((3, 2), np.inf), np.zeros((3, 2)))
 
 
+class Forcing:
+    """Steps a self-tuning loop and hands it to ``new`` at frame ``switch_at`` (bumplessly, or cold)."""
+
+    name = "forcing"
+    n_inputs = n_measurements = 2
+
+    def __init__(self, tuning, new, switch_at, warm):
+        self.tuning, self.new, self.switch_at, self.warm = tuning, new, switch_at, warm
+        self.k = -1
+
+    def reset(self):
+        self.tuning.reset()
+        self.k = -1
+
+    def step(self, y):
+        self.k += 1
+        if self.k == self.switch_at:  # before this frame's step: its command is the new one's
+            if self.warm:
+                self.tuning.switch(self.new)
+            else:
+                self.new.reset()
+                self.tuning._running = self.new  # a cold switch: the estimate starts from zero
+        return self.tuning.step(y)
+
+    __call__ = step
+
+    def state_space(self):
+        return self.tuning.state_space()
+
+
 def _forced_switch_runs(plant, new, n_switches, seed, *, warm):
-    """Residuals around repeated switches integrator -> LQG -> integrator, every 600 frames."""
+    """Residuals of the 50 frames after each of ``n_switches`` switches from an integrator to ``new``."""
     rng = np.random.default_rng(seed)
     tuning = tt.SelfTuning(plant.fs, 1, initial=tt.Integrator(0.3), interval=np.inf)
+    switch_at = 600
     after = []
-    for index in range(n_switches):
-        run_seed = int(rng.integers(1 << 31))
-        switch_at = 600
-
-        class Forcing:  # switches the self-tuning loop to `new` at frame switch_at
-            name = "forcing"
-
-            def __init__(self):
-                self.k = -1
-
-            n_inputs = n_measurements = 2
-
-            def reset(self):
-                tuning.reset()
-                self.k = -1
-
-            def step(self, y):
-                self.k += 1
-                if self.k == switch_at:  # before this frame's step: its command is the new one's
-                    if warm:
-                        tuning.switch(new)
-                    else:
-                        new.reset()
-                        tuning._running = new  # a cold switch: the estimate starts from zero
-                return tuning.step(y)
-
-            __call__ = step
-
-            def state_space(self):
-                return tuning.state_space()
-
+    for _ in range(n_switches):
         # The frame of the switch was measured under the old commands; the new controller's
         # first command acts on the next (delay 1).
-        run = tt.simulate(plant, {"f": Forcing()}, switch_at + 51, seed=run_seed)["f"]
+        forcing = Forcing(tuning, new, switch_at, warm)
+        run = tt.simulate(plant, {"f": forcing}, switch_at + 51, seed=int(rng.integers(1 << 31)))["f"]
         after.append(run.residuals[switch_at + 1 : switch_at + 51])
         if warm:
             assert tuning.events[-1].accepted and tuning.events[-1].frame == switch_at
@@ -244,5 +246,5 @@ def test_parameters_are_checked():
         tt.SelfTuning(100.0, 0)
     with pytest.raises(tt.ParameterError, match="improvement"):
         tt.SelfTuning(100.0, 1, improvement=1.5)
-    with pytest.raises(tt.ParameterError, match="controller must be a ttlqg.LQG"):
+    with pytest.raises(tt.ParameterError, match=r"controller must be a ttlqg\.LQG"):
         tt.SelfTuning(100.0, 1).switch(tt.Integrator(0.2))

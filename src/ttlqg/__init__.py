@@ -59,9 +59,9 @@ if TYPE_CHECKING:  # the same names, eagerly, for type checkers and IDEs
         heldout_prediction_floor,
     )
     from .predictive import AdaptivePredictive, Predictive
-    from .self_tuning import SelfTuning, TuningEvent, design_from_closed_loop
     from .refine import InnovationFilter, axis_innovation_filter, prediction_errors, refine_axis
     from .riccati import DARE_METHODS, DareSolution, dare_residual, solve_dare
+    from .self_tuning import SelfTuning, TuningEvent, design_from_closed_loop
     from .simulate import SimulationResult, integrator_replay_variance, replay, simulate
     from .spectra import (
         ar_psd,

@@ -357,7 +357,7 @@ class LQG(_Sized):
         A, B, C, D = plant.A, plant.B, plant.C, plant.D
         x = np.zeros(self._n)
         missing = np.isnan(y).any(axis=1)
-        for y_j, u_previous, dropped in zip(y, u, missing):
+        for y_j, u_previous, dropped in zip(y, u, missing, strict=True):
             predicted = A @ x + B @ u_previous
             x = predicted if dropped else predicted + self.K @ (y_j - C @ predicted - D @ u_previous)
         _, source, _, _ = self._phases[self._phase]

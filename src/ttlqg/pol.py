@@ -29,9 +29,7 @@ from .models import split_delay
 __all__ = ["pseudo_open_loop"]
 
 
-def pseudo_open_loop(
-    residuals: ArrayLike, commands: ArrayLike, delay: float, *, commands_add: bool = False
-) -> NDArray:
+def pseudo_open_loop(residuals: ArrayLike, commands: ArrayLike, delay: float, *, commands_add: bool = False) -> NDArray:
     """Rebuild the open-loop disturbance: ``pol_k = residual_k + command_{k-delay}``.
 
     Parameters

@@ -329,7 +329,9 @@ class SelfTuning:
         self.delay = check.real_scalar(delay, "delay")
         if not 1.0 <= self.delay <= 1000.0:
             raise ParameterError(f"delay must be in [1, 1000] frames (a loop acts on a later frame), got {delay!r}")
-        self.initial = initial if initial is not None else Integrator(0.3, n_inputs=check.count(n_axes, "n_axes", minimum=1))
+        if initial is None:
+            initial = Integrator(0.3, n_inputs=check.count(n_axes, "n_axes", minimum=1))
+        self.initial = initial
         if self.initial.n_inputs != self.initial.n_measurements:
             raise ParameterError(
                 f"initial must command every axis it measures, got {self.initial.n_inputs} commands "
@@ -429,7 +431,9 @@ class SelfTuning:
     def switch(self, controller: LQG, reason: str = "switched on request") -> None:
         """Hand the loop to ``controller`` bumplessly at the next measured frame (:meth:`LQG.start_from`)."""
         if not isinstance(controller, LQG):
-            raise ParameterError(f"controller must be a ttlqg.LQG (its state is estimated), got {type(controller).__name__}")
+            raise ParameterError(
+                f"controller must be a ttlqg.LQG (its state is estimated), got {type(controller).__name__}"
+            )
         if (controller.n_inputs, controller.n_measurements) != (self.n_inputs, self.n_measurements):
             raise ParameterError(
                 f"controller must have {self.n_inputs} commands and {self.n_measurements} measurements, "
