@@ -194,3 +194,29 @@ def test_predict_keeps_lqg_on_the_frame_grid_when_frames_drop():
     # predicting gave 2.9 / 4.7 x.
     assert np.all(variances[True] < 0.25 * variances[False])
     assert np.all(variances[True] < 1.45 * optimum)
+
+
+@pytest.mark.parametrize("how", ["pickle", "deepcopy"])
+def test_controllers_survive_pickling_and_copying(how, rng):
+    """A pickled (a worker's design) or copied controller steps as the original: its views are rebuilt."""
+    import copy
+    import pickle
+
+    from ttlqg.paper import three_vibration_case
+
+    plant = three_vibration_case().plant()
+    train = tt.simulate(plant, {"open": tt.OpenLoop(2)}, 3000, seed=1)["open"].residuals
+    controllers = [
+        tt.Integrator(0.3),
+        tt.LQG(plant),
+        tt.Predictive.from_training(train, 1),
+        tt.AdaptivePredictive.from_training(train, 1),
+    ]
+    measurements = rng.normal(0.0, 0.1, (40, 2))
+    for original in controllers:
+        for y in measurements[:20]:
+            original.step(y)
+        twin = pickle.loads(pickle.dumps(original)) if how == "pickle" else copy.deepcopy(original)
+        for y in measurements[20:]:
+            np.testing.assert_array_equal(twin.step(y), original.step(y), err_msg=original.name)
+        np.testing.assert_array_equal(twin.predict(), original.predict(), err_msg=original.name)

@@ -172,6 +172,13 @@ class Integrator(_Sized):
         """Set the last command to zero."""
         self._u[:] = 0.0
 
+    def __setstate__(self, state: dict) -> None:
+        # The returned command is a view of the state: rebuild it, as pickling or copying
+        # gives the two arrays apart.
+        self.__dict__.update(state)
+        self._command = self._u.view()
+        self._command.setflags(write=False)
+
     def step(self, y: NDArray) -> NDArray:
         """Return ``leak * u_{k-1} - gain * y_k`` (no allocation)."""
         np.multiply(self.gain, y, out=self._scaled)
@@ -261,6 +268,12 @@ class LQG(_Sized):
         innovation = C @ P @ C.T + V
         self.K = check.freeze(np.linalg.lstsq(innovation, C @ P, rcond=None)[0].T)
         self.L = check.freeze(-self.regulator.gain)
+        self._build()
+
+    def _build(self) -> None:
+        """The fused step's matrices and its two buffers, from the plant and the gains."""
+        plant = self.plant
+        A, B, C, D = plant.A, plant.B, plant.C, plant.D
         n, p, m = plant.n_states, plant.n_outputs, plant.n_inputs
         F = (np.eye(n) - self.K @ C) @ (A + B @ self.L) - self.K @ D @ self.L
         self._F = check.freeze(F)
@@ -286,6 +299,18 @@ class LQG(_Sized):
         self._phase = 0
         closed = A + B @ self.L
         self._predictor = check.freeze(np.vstack([closed, self.L @ closed]))
+
+    def __getstate__(self) -> dict:
+        """The design, not its buffers: the step's views into them do not survive pickling or copying."""
+        state = {key: self.__dict__[key] for key in ("plant", "name", "observer", "regulator", "K", "L")}
+        state["estimate"] = self._phases[self._phase][1].copy()
+        return state
+
+    def __setstate__(self, state: dict) -> None:
+        estimate = state.pop("estimate")
+        self.__dict__.update(state)
+        self._build()  # no Riccati solve: the gains travel with the design
+        self._buffers[0][:] = estimate
 
     @property
     def state_estimate(self) -> NDArray:

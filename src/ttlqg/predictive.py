@@ -66,8 +66,19 @@ class Predictive(_Sized):
         self._zero = check.freeze(np.zeros(m))
         self._oldest = 0
         self._out = np.zeros(m)
+        Predictive._views(self)  # a subclass builds its own views once its buffers exist
+
+    def _views(self) -> None:
+        """The step's views into its buffers (rebuilt after pickling or copying, which separate them)."""
+        p, length = self._order, self._length
+        self._windows = tuple(self._lags[i : i + p].reshape(-1) for i in range(length))
+        self._rows = tuple((self._lags[i], self._lags[i + length]) for i in range(length))
         self._command = self._out.view()
         self._command.setflags(write=False)
+
+    def __setstate__(self, state: dict) -> None:
+        self.__dict__.update(state)
+        self._views()
 
     def _ring(self, length: int) -> None:
         """A doubled ring of the ``length`` newest centred pseudo-open-loop samples.
@@ -76,11 +87,8 @@ class Predictive(_Sized):
         first, are always the contiguous rows ``i .. i + p - 1`` (a precomputed view each,
         so a step allocates nothing).
         """
-        p, m = self._order, self._m
         self._length = length
-        self._lags = np.zeros((2 * length, m))
-        self._windows = tuple(self._lags[i : i + p].reshape(-1) for i in range(length))
-        self._rows = tuple((self._lags[i], self._lags[i + length]) for i in range(length))
+        self._lags = np.zeros((2 * length, self._m))
         self._position = 0
 
     @classmethod
@@ -236,12 +244,17 @@ class AdaptivePredictive(Predictive):
         self._trace_cap = 1e3 * n * self._p0  # wind-up bound: a thousand times the start
         # A longer ring: the window of d frames ago is the regressor of today's sample.
         self._ring(p + d)
-        self._past = tuple(self._lags[i + d : i + d + p].reshape(-1) for i in range(self._length))
         self._px = np.zeros(n)
         self._g = np.zeros(n)
         self._error = np.zeros(m)
         self._outer = np.zeros((n, n))
         self._update = np.zeros((n, m))
+        self._views()
+
+    def _views(self) -> None:
+        super()._views()
+        p, d = self._order, self.delay
+        self._past = tuple(self._lags[i + d : i + d + p].reshape(-1) for i in range(self._length))
         self._g_column, self._px_row, self._error_row = self._g[:, None], self._px[None, :], self._error[None, :]
 
     @property

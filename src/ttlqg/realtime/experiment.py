@@ -65,6 +65,7 @@ from ..optics.budget import (
 from ..optics.fast import sidelobe_geometry
 from ..optics.protocol import NOTE_HOST_STALL, Optics
 from ..optics.shared import BenchProcessError
+from ..self_tuning import SelfTuning
 from .clock import SCHEDULING_MODES, wait_until
 from .schedules import Schedule
 from .telemetry import (
@@ -229,15 +230,25 @@ class Experiment:
         """
         if controller.n_inputs != 2 or controller.n_measurements != 2:
             raise ShapeError(f"controller must take and return tip/tilt (2 values), got {controller.n_inputs}")
+        tuning = controller if isinstance(controller, SelfTuning) else None
+        if tuning is not None and not self.offline and not tuning.asynchronous:
+            raise ParameterError(
+                "a self-tuning controller in real time must design in its worker: SelfTuning(..., asynchronous=True) "
+                "(a synchronous design would stop the loop for seconds)"
+            )
         calibration = self.prepare()
         started = datetime.datetime.now(datetime.timezone.utc).isoformat()
         telemetry = Telemetry(self.n_frames, len(calibration.modes))
         self._realtime_metadata = {}
         with _signals_to_flag() as stop:
-            if self.offline:
-                reason = self._loop(self._bench, controller, calibration, telemetry, stop, realtime=None)
-            else:
-                reason = self._run_realtime(controller, calibration, telemetry, stop)
+            try:
+                if self.offline:
+                    reason = self._loop(self._bench, controller, calibration, telemetry, stop, realtime=None)
+                else:
+                    reason = self._run_realtime(controller, calibration, telemetry, stop)
+            finally:
+                if tuning is not None:
+                    tuning.close()
         result = ExperimentResult(telemetry.arrays(), reason, self._metadata(controller, started), self.fs)
         if output is not None:
             result.save(output)
@@ -627,6 +638,10 @@ class Experiment:
         for attribute in ("gain", "leak", "K", "L"):
             if hasattr(controller, attribute):
                 parameters[attribute] = np.asarray(getattr(controller, attribute)).tolist()
+        if isinstance(controller, SelfTuning):  # every re-tune, switched or refused, with its reason
+            parameters["initial"] = controller.initial.name
+            parameters["running"] = controller.controller.name
+            parameters["self_tuning"] = [event.to_dict() for event in controller.events]
         return {
             "controller": parameters,
             "schedule": self.schedule.describe(),
