@@ -248,3 +248,69 @@ def test_parameters_are_checked():
         tt.SelfTuning(100.0, 1, improvement=1.5)
     with pytest.raises(tt.ParameterError, match=r"controller must be a ttlqg\.LQG"):
         tt.SelfTuning(100.0, 1).switch(tt.Integrator(0.2))
+
+
+def _bench_experiment(**options):
+    """A 50 Hz long-exposure bench (fits its budget on a loaded machine) with the demo's disturbance."""
+    from ttlqg import realtime as rt
+    from ttlqg.demo import injected_disturbance
+    from ttlqg.optics import BenchConfig
+
+    config = BenchConfig(
+        seed=12, pupil_pixels=24, detector_pixels=128, frame_rate=50.0, exposure=0.01, readout_time=0.005
+    )
+    schedule = rt.Stochastic(injected_disturbance(config.frame_rate), seed=3)
+    return rt.Experiment(schedule, options.pop("duration"), config=config, **options)
+
+
+@pytest.fixture(scope="module")
+def bench_calibration():
+    return _bench_experiment(duration=0.1).prepare()
+
+
+def test_self_tuning_on_the_bench_offline_logs_its_switch_in_the_telemetry(bench_calibration, tmp_path):
+    """Offline Experiment: the first re-tune from closed loop switches to an LQG that beats the integrator."""
+    from ttlqg import realtime as rt
+
+    experiment = _bench_experiment(duration=24.0, calibration=bench_calibration, verify_alignment=False)
+    tuning = tt.SelfTuning(50.0, 1, initial=tt.Integrator(0.3), interval=12.0)
+    result = experiment.run(tuning, output=tmp_path / "run.h5")
+    assert result.completed
+    events = rt.ExperimentResult.load(tmp_path / "run.h5").metadata["controller"]["self_tuning"]
+    assert events and events[0]["accepted"] and events[0]["frame"] == 600, [e["reason"] for e in events]
+    switch = events[0]["frame"]
+    before = np.mean(result.residuals[100:switch] ** 2, axis=0).sum()
+    after = np.mean(result.residuals[switch + 25 :] ** 2, axis=0).sum()
+    assert after < before  # the injected vibrations are what an integrator cannot reject
+
+
+def test_self_tuning_in_real_time_designs_in_its_worker(bench_calibration, tmp_path):
+    """Real time: the loop keeps its frames while the worker designs; the decision lands in the telemetry."""
+    from ttlqg import realtime as rt
+
+    with pytest.raises(tt.ParameterError, match="asynchronous=True"):
+        _bench_experiment(duration=1.0, calibration=bench_calibration, offline=False).run(tt.SelfTuning(50.0, 1))
+    experiment = _bench_experiment(duration=14.0, calibration=bench_calibration, offline=False, verify_alignment=False)
+    tuning = tt.SelfTuning(50.0, 1, initial=tt.Integrator(0.3), interval=6.0, asynchronous=True)
+    result = experiment.run(tuning, output=tmp_path / "run.h5")
+    assert result.completed, result.reason
+    assert tuning._executor is None  # the worker is stopped with the run
+    events = rt.ExperimentResult.load(tmp_path / "run.h5").metadata["controller"]["self_tuning"]
+    assert events, "no re-tune came back from the worker"
+    for event in events:
+        assert 299 <= event["requested"] < event["frame"] < experiment.n_frames  # a full window first
+        assert event["seconds"] > 0 and event["reason"]
+    a = result.arrays
+    assert np.all(np.isfinite(a["command"]))
+    # A switch, where there was one, is bumpless: of the 100 residuals of the 50 frames after
+    # it, at most 3 lie beyond 3 sigma of the new steady state (measured after them; 0.27
+    # expected from Gaussian noise, 4 or more has a probability near 1e-4).
+    for event in (e for e in events if e["accepted"]):
+        k = event["frame"]
+        kept = (a["flags"] & rt.DROPPED) == 0
+        steady = result.residuals[k + 51 :][kept[k + 51 :]]
+        if steady.shape[0] < 100:
+            continue  # switched too late in the run for a steady state to compare with
+        sigma = steady.std(axis=0)
+        window = result.residuals[k + 1 : k + 51][kept[k + 1 : k + 51]]
+        assert np.sum(np.abs(window - steady.mean(axis=0)) > 3 * sigma) <= 3

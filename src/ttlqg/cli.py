@@ -549,6 +549,13 @@ def bench_linearity(config_path: Path | None, out: Path, amplitude: float) -> No
     help="Real time: run the largest bench whose measured frame cost keeps up on this machine.",
 )
 @click.option("--plot-timing", type=click.Path(path_type=Path), default=None, help="Folder for schedule/delay figures.")
+@click.option(
+    "--self-tune",
+    is_flag=True,
+    help="Start with the controller given (the integrator if none) and re-tune an LQG from the loop's own "
+    "telemetry every --tune-interval seconds, switching bumplessly when it is predicted better.",
+)
+@click.option("--tune-interval", type=float, default=20.0, show_default=True, help="Seconds between re-tunes.")
 @_reports_errors
 def run_command(
     controller_name: str | None,
@@ -567,6 +574,8 @@ def run_command(
     pin_cpus: bool,
     fit_to_machine: bool,
     plot_timing: Path | None,
+    self_tune: bool,
+    tune_interval: float,
 ) -> None:
     """Run one closed-loop experiment on the FAST bench (simulated by default)."""
     from dataclasses import replace
@@ -579,8 +588,12 @@ def run_command(
     check_outputs(
         {"--output": output}, {"--config": config_path, "--model": model_path, "--controller-file": controller_file}
     )
-    if (controller_name is None) == (controller_file is None):
-        raise ParameterError("give one of --controller or --controller-file")
+    if controller_name is not None and controller_file is not None:
+        raise ParameterError("give one of --controller or --controller-file, not both")
+    if controller_name is None and controller_file is None:
+        if not self_tune:
+            raise ParameterError("give one of --controller or --controller-file")
+        controller_name = "integrator"  # what a self-tuning loop starts from by default
     config = BenchConfig() if config_path is None else BenchConfig.from_json(str(config_path))
     if fs is not None:
         config = replace(config, frame_rate=fs)
@@ -613,6 +626,14 @@ def run_command(
                 f"the model's fs={model.fs:g} Hz differs from the frame rate {config.frame_rate:g} Hz"
             )
         controller = LQG(model.to_statespace(delay=delay))
+    if self_tune:
+        from .self_tuning import SelfTuning
+
+        if delay < 1:
+            raise NotCausalError(f"--delay must be >= 1 frame for a self-tuning loop, got {delay}")
+        controller = SelfTuning(
+            config.frame_rate, delay, initial=controller, interval=tune_interval, asynchronous=not offline
+        )
     experiment = Experiment(
         parse_schedule(schedule_spec),
         duration,
@@ -638,6 +659,9 @@ def run_command(
         + "/".join(f"{v:.2f}" for v in latency["exposure_to_command"])
         + " frames"
     )
+    for event in result.metadata["controller"].get("self_tuning", []):
+        verdict = "switched to" if event["accepted"] else "kept"
+        _stdout.print(f"re-tune at frame {event['frame']}: {verdict} {event['controller']}: {event['reason']}")
     if output is not None:
         _stderr.print(f"telemetry written to {output}")
     if plot_timing is not None:

@@ -263,9 +263,15 @@ def design_from_closed_loop(
 
 
 def _lowest_priority() -> None:
-    """Worker initialiser: run only when the loop's processes leave a CPU idle, on one BLAS thread."""
+    """Worker initialiser: run only when the loop's processes leave a CPU idle, on one BLAS thread.
+
+    The identification's warnings stay off the terminal the loop reports on: each is also a
+    flag of the model, which the event carries.
+    """
+    import logging
     import os
 
+    logging.getLogger("ttlqg").setLevel(logging.ERROR)
     try:
         os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
     except (AttributeError, OSError):
