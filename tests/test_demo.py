@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import base64
+import html
 import json
 import re
 import shutil
@@ -238,3 +239,22 @@ def test_demo_stops_when_the_disturbance_exceeds_the_linear_range():
 
     with pytest.raises(DemoError, match=r"linearity check failed: the tip linear range 0\.05 rad"):
         _check_linear_range(Narrow(), injected_disturbance(100.0))
+
+
+def test_report_has_the_self_tuning_run(demo):
+    """The self-tuning run: its telemetry holds the re-tunes the summary and the report show."""
+    summary = json.loads((demo.out / "summary.json").read_text())
+    tuning = summary["self_tuning"]
+    saved = ExperimentResult.load(demo.out / tuning["file"])
+    events = saved.metadata["controller"]["self_tuning"]
+    assert events and [e["frame"] for e in events] == [e["frame"] for e in tuning["events"]]
+    assert tuning["switches"] == [e["frame"] for e in events if e["accepted"]]
+    text = (demo.out / "report.html").read_text(encoding="utf-8")
+    assert "id='self-tuning'" in text and "id='figure-self_tuning'" in text
+    for event in events:
+        assert html.escape(event["reason"]) in text
+    if tuning["switches"]:
+        switch = tuning["switches"][0]
+        settle = summary["settle_frames"]
+        after = np.mean(saved.interpolated_residuals()[switch + settle :] ** 2, axis=0)
+        np.testing.assert_allclose(np.sqrt(after), tuning["rms_after"], rtol=1e-12)

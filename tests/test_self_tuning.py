@@ -314,3 +314,26 @@ def test_self_tuning_in_real_time_designs_in_its_worker(bench_calibration, tmp_p
         sigma = steady.std(axis=0)
         window = result.residuals[k + 1 : k + 51][kept[k + 1 : k + 51]]
         assert np.sum(np.abs(window - steady.mean(axis=0)) > 3 * sigma) <= 3
+
+
+def test_cli_run_self_tune_prints_each_re_tune(tmp_path):
+    from click.testing import CliRunner
+
+    from ttlqg import realtime as rt
+    from ttlqg.cli import cli
+    from ttlqg.optics import BenchConfig
+
+    config = tmp_path / "bench.json"
+    BenchConfig(seed=12, pupil_pixels=24, detector_pixels=128, frame_rate=50.0).to_json(str(config))
+    output = tmp_path / "run.h5"
+    arguments = ["run", "--self-tune", "--tune-interval", "8", "--schedule", "noise:tip=0.005,tilt=0.005"]
+    arguments += ["--duration", "17", "--config", str(config), "--offline", "-o", str(output)]
+    result = CliRunner().invoke(cli, arguments)
+    assert result.exit_code == 0, result.output
+    events = rt.ExperimentResult.load(output).metadata["controller"]["self_tuning"]
+    assert len(events) == 2
+    printed = " ".join(result.output.split())  # the terminal wraps long lines
+    for event in events:
+        assert f"re-tune at frame {event['frame']}: " in printed and " ".join(event["reason"].split()) in printed
+    refused = CliRunner().invoke(cli, ["run", "--duration", "1", "--config", str(config), "--offline"])
+    assert refused.exit_code == 2 and "give one of --controller or --controller-file" in refused.output

@@ -30,7 +30,7 @@ from numpy.typing import NDArray
 
 from . import __version__
 from .analysis import best_integrator, predicted_variance, variance_standard_error
-from .controllers import LQG, Controller, OpenLoop
+from .controllers import LQG, Controller, Integrator, OpenLoop
 from .disturbance import Atmosphere, AxisModel, DisturbanceModel, Vibration
 from .errors import TtlqgError
 from .identify import identify
@@ -45,6 +45,7 @@ from .outputs import write_text
 from .realtime import Experiment, NoDisturbance, StepSequence, Stochastic, estimate_delay
 from .realtime.delay import DelayEstimate
 from .realtime.telemetry import DROPPED, ExperimentResult
+from .self_tuning import SelfTuning
 from .simulate import replay
 from .spectra import empirical_rejection_transfer
 
@@ -108,6 +109,11 @@ class DemoSettings:
         of the physics).
     quick : bool
         The short version (about a minute), for tests and a first look.
+    self_tune : bool
+        Run the self-tuning loop too (:class:`ttlqg.SelfTuning`): the closed-loop run again,
+        starting from the integrator and re-tuning an LQG from its own telemetry, as on sky.
+    tune_interval_seconds : float
+        Seconds between its re-tunes (each identifies from the interval before it).
     """
 
     bench: BenchConfig = field(default_factory=lambda: BenchConfig(pupil_pixels=30, detector_pixels=160))
@@ -124,6 +130,8 @@ class DemoSettings:
     fit_to_machine: bool = True
     realtime: bool = True
     quick: bool = False
+    self_tune: bool = True
+    tune_interval_seconds: float = 10.0
 
     @classmethod
     def quick_settings(cls, **overrides: Any) -> DemoSettings:
@@ -135,6 +143,7 @@ class DemoSettings:
             delay_seconds=2.0,
             settle_seconds=0.5,
             quick=True,
+            tune_interval_seconds=3.0,
         )
         values.update(overrides)
         return cls(**values)
@@ -156,6 +165,8 @@ class DemoSettings:
             "fit_to_machine": self.fit_to_machine,
             "realtime": self.realtime,
             "quick": self.quick,
+            "self_tune": self.self_tune,
+            "tune_interval_seconds": self.tune_interval_seconds,
         }
 
 
@@ -254,6 +265,61 @@ def measured_mean_square(result: ExperimentResult, settle: int = 0) -> NDArray:
 
 
 @dataclass
+class SelfTuningRun:
+    """The self-tuning run: the loop (with its re-tunes), its telemetry and its file.
+
+    Attributes
+    ----------
+    tuning : SelfTuning
+        The loop, holding its :attr:`~ttlqg.SelfTuning.events`.
+    result : ExperimentResult
+        Its run, on the disturbance of the other closed-loop runs.
+    path : Path
+        Its telemetry file.
+    settle : int
+        Frames left out after the start and after a switch in its statistics.
+    """
+
+    tuning: SelfTuning
+    result: ExperimentResult
+    path: Path
+    settle: int = 0
+
+    @property
+    def first_switch(self) -> int | None:
+        """The frame of the first switch, or None."""
+        return next((e.frame for e in self.tuning.events if e.accepted), None)
+
+    def summary(self, lqg: ControllerRun) -> dict[str, Any]:
+        """Its numbers, JSON-ready: re-tunes, and the residual before and after the first switch.
+
+        ``after_over_lqg`` pairs the frames after the switch with the same frames of the LQG
+        run designed from the open-loop acquisition (same disturbance, same schedule).
+        """
+        residuals = self.result.interpolated_residuals()
+        switch = self.first_switch
+        out: dict[str, Any] = {
+            "events": [e.to_dict() for e in self.tuning.events],
+            "switches": [e.frame for e in self.tuning.events if e.accepted],
+            "running": self.tuning.controller.name,
+            "dropped": self.result.n_dropped,
+            "dropped_by_cause": self.result.drops_by_cause(),
+            "file": self.path.name,
+        }
+        if switch is not None:
+            before = np.mean(residuals[self.settle : switch] ** 2, axis=0)
+            after = np.mean(residuals[switch + self.settle :] ** 2, axis=0)
+            paired = np.mean(lqg.result.interpolated_residuals()[switch + self.settle :] ** 2, axis=0)
+            out.update(
+                rms_before=np.sqrt(before).tolist(),
+                rms_after=np.sqrt(after).tolist(),
+                lqg_rms_same_frames=np.sqrt(paired).tolist(),
+                after_over_lqg=(after / paired).tolist(),
+            )
+        return out
+
+
+@dataclass
 class DemoResult:
     """Everything the demo measured (module docstring); :meth:`summary` is the report's table."""
 
@@ -273,6 +339,7 @@ class DemoResult:
     started_utc: str
     figures: dict[str, Path] = field(default_factory=dict)
     bench_choice: BenchChoice | None = None
+    self_tuning: SelfTuningRun | None = None
 
     @property
     def bench(self) -> BenchConfig:
@@ -374,6 +441,7 @@ class DemoResult:
             "bench": self.bench.to_dict(),
             "bench_description": self.bench_description(),
             "bench_choice": None if self.bench_choice is None else self.bench_choice.to_dict(),
+            "self_tuning": None if self.self_tuning is None else self.self_tuning.summary(self.runs["lqg"]),
         }
 
 
@@ -502,6 +570,20 @@ def run_demo(
         runs[key].replayed = np.mean(replayed[settle:] ** 2, axis=0)
     lap("closed-loop runs")
 
+    # 5. Self-tuning from closed loop, as on sky: the same run, re-tuned from its own telemetry.
+    self_tuning = None
+    if settings.self_tune:
+        interval = settings.tune_interval_seconds
+        say(f"self-tuning: from the integrator, an LQG re-tuned every {interval:g} s from the loop's own telemetry")
+        start = Integrator(integrator.gain)
+        tuning = SelfTuning(fs, used, initial=start, interval=interval, asynchronous=settings.realtime)
+        path = folder / "closed_loop_self_tuning.h5"
+        result = _completed(closed.run(tuning, output=path), "the self-tuning run")
+        self_tuning = SelfTuningRun(tuning, result, path, settle)
+        for event in tuning.events:
+            say(f"  re-tune at {event.frame / fs:.2f} s: {'switched' if event.accepted else 'kept'}: {event.reason}")
+        lap("self-tuning run")
+
     demo = DemoResult(
         settings,
         folder,
@@ -518,6 +600,7 @@ def run_demo(
         timings,
         started,
         bench_choice=choice,
+        self_tuning=self_tuning,
     )
     from .report import write_figures, write_report
 

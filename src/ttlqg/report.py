@@ -89,6 +89,13 @@ FIGURES: dict[str, tuple[str, str, str]] = {
         "Measured against applied amplitude for each mode. Look for the straight part covering the "
         "injected disturbance (a few tenths of a radian at most) and little cross-talk.",
     ),
+    "self_tuning": (
+        "self_tuning.png",
+        "Self-tuning from closed loop",
+        "The self-tuning run's residuals with each re-tune (solid: switched, dashed: refused), and the residual "
+        "PSD before and after its first switch. Look for the vibration peaks gone after the switch and no "
+        "burst at the switch itself (a bumpless switch).",
+    ),
     "alignment": (
         "alignment.png",
         "Alignment grid search",
@@ -140,6 +147,11 @@ def write_figures(demo: DemoResult, folder: Path) -> dict[str, Path]:
         "linearity": plots.plot_linearity(demo.linearity),
         "alignment": plots.plot_alignment(demo.alignment),
     }
+    if demo.self_tuning is not None:
+        tuning = demo.self_tuning
+        figures["self_tuning"] = plots.plot_self_tuning(
+            tuning.result.interpolated_residuals(), fs, tuning.tuning.events, settle=tuning.settle
+        )
     paths = {}
     for key, figure in figures.items():
         path = folder / FIGURES[key][0]
@@ -179,6 +191,7 @@ def write_report(demo: DemoResult, path: str | Path, summary: dict[str, Any] | N
         _head(demo),
         _summary_section(summary),
         _checks_section(summary),
+        _self_tuning_section(summary),
         _figures_section(demo),
         _model_section(demo),
         _delay_section(summary),
@@ -340,6 +353,41 @@ def _checks_section(summary: dict[str, Any]) -> str:
         "their slowly wandering amplitudes make one run's variance scatter by the standard error shown "
         "beside each ratio in the summary (over 10% for an integrator in 30 s); the paired replay, on "
         "this run's own open-loop measurements, is the comparison that isolates the real-time loop.</p>"
+    )
+
+
+def _self_tuning_section(summary: dict[str, Any]) -> str:
+    tuning = summary.get("self_tuning")
+    if tuning is None:
+        return ""
+    settings = summary["settings"]
+    rows = "".join(
+        f"<tr><td>{e['frame'] / summary['fs']:.2f}</td><td>{'switched' if e['accepted'] else 'kept'}</td>"
+        f"<td>{html.escape(e['controller'])}</td><td>{e['frames_used']}</td>"
+        f"<td>{', '.join('-' if a is None else f'{a:.3f}' for a in (e['adequacy'] or []))}</td>"
+        f"<td>{html.escape(e['reason'])}</td></tr>"
+        for e in tuning["events"]
+    )
+    if "after_over_lqg" in tuning:
+        ratio = tuning["after_over_lqg"]
+        outcome = (
+            f"After its first switch the residual RMS went from {tuning['rms_before'][0]:.4f} / "
+            f"{tuning['rms_before'][1]:.4f} to <b data-key='self_tuning.rms_after'>{tuning['rms_after'][0]:.4f} / "
+            f"{tuning['rms_after'][1]:.4f} rad</b> (tip / tilt); over the same frames the LQG designed from the "
+            f"open-loop acquisition had {tuning['lqg_rms_same_frames'][0]:.4f} / "
+            f"{tuning['lqg_rms_same_frames'][1]:.4f} rad, a variance ratio of {ratio[0]:.3f} / {ratio[1]:.3f}."
+        )
+    else:
+        outcome = "No re-tune was switched in: the integrator ran the whole run (the reasons are in the table)."
+    return (
+        "<h2 id='self-tuning'>Self-tuning from closed loop</h2>"
+        f"<p>The closed-loop run again, on the same disturbance, starting from the integrator: every "
+        f"{settings['tune_interval_seconds']:g} s the loop rebuilt the pseudo-open loop from its own measurements and "
+        "commands, identified a model from it, designed an LQG and switched to it only when the design was predicted "
+        "better and passed its adequacy verdict, bumplessly (the new LQG's state estimated from the recent frames). "
+        f"{outcome} Dropped frames: {tuning['dropped']}.</p>"
+        "<table><thead><tr><th>time (s)</th><th>decision</th><th>running after</th><th>frames identified</th>"
+        "<th>adequacy</th><th>reason</th></tr></thead><tbody>" + rows + "</tbody></table>"
     )
 
 

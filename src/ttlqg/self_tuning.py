@@ -128,7 +128,7 @@ class TuningEvent:
     seconds: float = 0.0
 
     def to_dict(self) -> dict[str, Any]:
-        """JSON-ready (infinite variances as None)."""
+        """JSON-ready (infinite variances and verdicts not computed as None)."""
 
         def numbers(values: tuple[float, ...] | None) -> list[float | None] | None:
             return None if values is None else [v if np.isfinite(v) else None for v in values]
@@ -141,7 +141,7 @@ class TuningEvent:
             "controller": self.controller,
             "predicted_new": numbers(self.predicted_new),
             "predicted_running": numbers(self.predicted_running),
-            "adequacy": None if self.adequacy is None else list(self.adequacy),
+            "adequacy": numbers(self.adequacy),
             "model": self.model,
             "frames_used": self.frames_used,
             "seconds": self.seconds,
@@ -253,9 +253,10 @@ def design_from_closed_loop(
             **known,
         )
     gain = "unstable" if not np.isfinite(total_old) else f"{1 - total_new / total_old:.1%} less variance"
+    unjudged = "" if np.isfinite(worst) else f" (no adequacy verdict: {pol.shape[0]} frames hold no held-back tail)"
     return TuningDesign(
         True,
-        f"predicted {gain} than the running {running.name}",
+        f"predicted {gain} than the running {running.name}{unjudged}",
         controller,
         seconds=time.perf_counter() - started,
         **known,
