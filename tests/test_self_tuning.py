@@ -337,3 +337,26 @@ def test_cli_run_self_tune_prints_each_re_tune(tmp_path):
         assert f"re-tune at frame {event['frame']}: " in printed and " ".join(event["reason"].split()) in printed
     refused = CliRunner().invoke(cli, ["run", "--duration", "1", "--config", str(config), "--offline"])
     assert refused.exit_code == 2 and "give one of --controller or --controller-file" in refused.output
+
+
+def test_a_re_tune_bridges_short_gaps_and_avoids_long_ones(case):
+    """Dropped frames in the window: runs of <= 2 are interpolated (and counted), a longer one splits the window."""
+    from ttlqg.self_tuning import _fill_short_gaps, _longest_finite_stretch
+
+    rows = np.arange(20.0).reshape(10, 2)
+    rows[3] = np.nan
+    rows[[6, 7]] = np.nan
+    filled, count = _fill_short_gaps(rows)
+    assert count == 3
+    np.testing.assert_allclose(filled, np.arange(20.0).reshape(10, 2))  # a line is interpolated exactly
+    rows[[6, 7, 8]] = np.nan
+    filled, count = _fill_short_gaps(rows)
+    assert count == 1 and _longest_finite_stretch(filled) == slice(0, 6)
+    # A window with a drop every 150 frames is identified whole, its drops said.
+    plant = case.plant()
+    run = tt.simulate(plant, {"int": tt.Integrator(0.3)}, 6000, seed=8)["int"]
+    measured = run.residuals.copy()
+    measured[75::150] = np.nan
+    design = design_from_closed_loop(measured, run.commands, case.fs, case.delay, tt.Integrator(0.3))
+    assert design.accepted and design.frames_used == 5999 and design.frames_filled == 40
+    assert "40 dropped frames bridged" in design.reason

@@ -52,6 +52,9 @@ __all__ = ["SelfTuning", "TuningEvent", "TuningDesign", "design_from_closed_loop
 DEFAULT_INTERVAL = 20.0
 """Seconds between re-tunes (the issue's 10-30 s; on sky, how fast the turbulence changes)."""
 
+MAX_FILLED_GAP = 2
+"""Longest run of dropped frames a re-tune fills by linear interpolation (longer gaps split the window)."""
+
 DEFAULT_IMPROVEMENT = 0.02
 """A design must be predicted better than the running controller by this fraction to be switched in.
 
@@ -81,6 +84,9 @@ class TuningDesign:
         The identified model (:meth:`ttlqg.DisturbanceModel.to_dict`).
     frames_used : int
         Pseudo-open-loop frames identified from.
+    frames_filled : int
+        Dropped frames among them, bridged by linear interpolation (runs of at most
+        :data:`MAX_FILLED_GAP`).
     seconds : float
         Time the re-tune took.
     """
@@ -93,6 +99,7 @@ class TuningDesign:
     adequacy: tuple[float, ...] | None = None
     model: dict[str, Any] | None = None
     frames_used: int = 0
+    frames_filled: int = 0
     seconds: float = 0.0
 
 
@@ -111,7 +118,7 @@ class TuningEvent:
     reason : str
     controller : str
         The controller running after the decision.
-    predicted_new, predicted_running, adequacy, model, frames_used, seconds
+    predicted_new, predicted_running, adequacy, model, frames_used, frames_filled, seconds
         As in :class:`TuningDesign`.
     """
 
@@ -125,6 +132,7 @@ class TuningEvent:
     adequacy: tuple[float, ...] | None = None
     model: dict[str, Any] | None = field(default=None, repr=False)
     frames_used: int = 0
+    frames_filled: int = 0
     seconds: float = 0.0
 
     def to_dict(self) -> dict[str, Any]:
@@ -144,8 +152,28 @@ class TuningEvent:
             "adequacy": numbers(self.adequacy),
             "model": self.model,
             "frames_used": self.frames_used,
+            "frames_filled": self.frames_filled,
             "seconds": self.seconds,
         }
+
+
+def _fill_short_gaps(rows: NDArray, longest: int = MAX_FILLED_GAP) -> tuple[NDArray, int]:
+    """Rows with runs of at most ``longest`` NaN rows between measured ones filled linearly; how many were."""
+    missing = ~np.all(np.isfinite(rows), axis=1)
+    if not missing.any():
+        return rows, 0
+    filled = rows.copy()
+    count = 0
+    index = np.flatnonzero(missing)
+    starts = index[np.r_[True, np.diff(index) > 1]]
+    ends = index[np.r_[np.diff(index) > 1, True]]
+    for start, end in zip(starts, ends, strict=True):
+        if end - start + 1 > longest or start == 0 or end == rows.shape[0] - 1:
+            continue  # a long gap, or one at an edge: left for the stretch to avoid
+        weights = (np.arange(start, end + 1) - (start - 1)) / (end - start + 2)
+        filled[start : end + 1] = (1 - weights)[:, None] * rows[start - 1] + weights[:, None] * rows[end + 1]
+        count += end - start + 1
+    return filled, count
 
 
 def _longest_finite_stretch(rows: NDArray) -> slice:
@@ -212,7 +240,9 @@ def design_from_closed_loop(
     def refuse(reason: str, **known: Any) -> TuningDesign:
         return TuningDesign(False, reason, seconds=time.perf_counter() - started, **known)
 
-    # Dropped frames have no measurement: the longest stretch without one is identified.
+    # Dropped frames have no measurement: short gaps are bridged (and counted in the reason),
+    # and the longest stretch without a longer one is identified.
+    residuals, filled = _fill_short_gaps(np.asarray(residuals, dtype=float))
     stretch = _longest_finite_stretch(residuals)
     if stretch.stop - stretch.start <= delay:
         return refuse("no stretch of measured frames longer than the delay in the window")
@@ -221,7 +251,7 @@ def design_from_closed_loop(
         model = identify(pol, fs, **options)
         controller = LQG(model.to_statespace(delay), name="LQG (self-tuned)")
     except TtlqgError as error:
-        return refuse(f"no design from {pol.shape[0]} frames: {error}", frames_used=pol.shape[0])
+        return refuse(f"no design from {pol.shape[0]} frames: {error}", frames_used=pol.shape[0], frames_filled=filled)
     plant = model.to_statespace(delay)
     new = tuple(float(v) for v in predicted_variance(plant, controller))
     try:
@@ -230,6 +260,7 @@ def design_from_closed_loop(
         old = tuple(float("inf") for _ in new)
     adequacy = tuple(float(axis.fit.adequacy.get(whole, np.nan)) if axis.fit else np.nan for axis in model.axes)
     known = dict(
+        frames_filled=filled,
         predicted_new=new,
         predicted_running=old,
         adequacy=adequacy,
@@ -254,6 +285,8 @@ def design_from_closed_loop(
         )
     gain = "unstable" if not np.isfinite(total_old) else f"{1 - total_new / total_old:.1%} less variance"
     unjudged = "" if np.isfinite(worst) else f" (no adequacy verdict: {pol.shape[0]} frames hold no held-back tail)"
+    if filled:
+        unjudged += f" ({filled} dropped frames bridged)"
     return TuningDesign(
         True,
         f"predicted {gain} than the running {running.name}{unjudged}",
@@ -527,6 +560,7 @@ class SelfTuning:
                 adequacy=design.adequacy,
                 model=design.model,
                 frames_used=design.frames_used,
+                frames_filled=design.frames_filled,
                 seconds=design.seconds,
             )
         )
