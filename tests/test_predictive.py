@@ -22,45 +22,52 @@ def _open_loop(rng: np.random.Generator, n: int = 40_000) -> np.ndarray:
     return series + 0.01 * rng.standard_normal(series.shape)
 
 
-@pytest.mark.parametrize("delay", [1, 2, 3])
+@pytest.mark.parametrize("delay", [1, 2, 3, 1.4, 2.75])
 def test_in_closed_loop_the_residual_is_the_predictors_error(rng, delay):
-    """y_{k+d} = ol_{k+d} - prediction: two implementations (the loop and the regression) agree to rounding."""
+    """y_{k+d} = ol_{k+d} - prediction: two implementations (the loop and the regression) agree to rounding.
+
+    A fractional delay blends two commands into each frame's correction; the predictor is
+    then fitted on the blended window, and the loop's residual is still its error.
+    """
     data = _open_loop(rng)
     train, test = data[:20_000], data[20_000:]
     controller = tt.Predictive.from_training(train, delay)
+    assert controller.predictor.fraction == pytest.approx(delay % 1)
     run = tt.replay(test, {"predictive": controller}, delay)["predictive"]
-    errors = controller.predictor.errors(test)  # row i is sample order - 1 + delay + i
-    np.testing.assert_allclose(run.residuals[controller.order - 1 + delay :], errors, atol=1e-12)
+    errors = controller.predictor.errors(test)  # row i is sample order - 1 + delay + i (one more when fractional)
+    start = controller.order + (1 if controller.fraction else 0) - 1 + controller.delay
+    np.testing.assert_allclose(run.residuals[start:], errors, atol=1e-12)
 
 
-def test_its_state_space_reproduces_its_step_and_predicts_its_variance(rng):
+@pytest.mark.parametrize("delay", [2, 1.6])
+def test_its_state_space_reproduces_its_step_and_predicts_its_variance(rng, delay):
     data = _open_loop(rng)
-    controller = tt.Predictive.from_training(data[:20_000] - data[:20_000].mean(axis=0), 2)
+    controller = tt.Predictive.from_training(data[:20_000] - data[:20_000].mean(axis=0), delay)
     realisation = controller.state_space()
     xi = np.zeros(realisation.Ac.shape[0])
     controller.reset()
-    zero_mean = tt.Predictive(
-        tt.ARPredictor(controller.predictor.coefficients, np.zeros(2), controller.order, 2, np.zeros(2))
-    )
+    p = controller.predictor
+    zero_mean = tt.Predictive(tt.ARPredictor(p.coefficients, np.zeros(2), p.order, p.delay, np.zeros(2), p.fraction))
     for y in rng.standard_normal((200, 2)):
         expected = realisation.Cc @ xi + realisation.Dc @ y
         xi = realisation.Ac @ xi + realisation.Bc @ y
         np.testing.assert_allclose(zero_mean.step(y), expected, atol=1e-10)
     # The analytic variance on a known plant against a long simulation of that plant.
     fs = 1000.0
-    plant = tt.disturbance_model([[tt.ar_component([1.6, -0.64], 0.02)]] * 2, [0.01, 0.01], fs=fs).with_delay(2)
+    plant = tt.disturbance_model([[tt.ar_component([1.6, -0.64], 0.02)]] * 2, [0.01, 0.01], fs=fs).with_delay(delay)
     series = tt.simulate(plant, {"ol": tt.OpenLoop()}, 60_000, seed=3)
-    trained = tt.Predictive.from_training(series["ol"].residuals - series["ol"].residuals.mean(axis=0), 2)
+    trained = tt.Predictive.from_training(series["ol"].residuals - series["ol"].residuals.mean(axis=0), delay)
     predicted = tt.predicted_variance(plant, trained)
     achieved = tt.simulate(plant, {"p": trained}, 200_000, seed=4)["p"].residuals.var(axis=0)
     np.testing.assert_allclose(achieved, predicted, rtol=0.02)  # ~0.5% standard error at 200 000 frames
 
 
-def test_a_dropped_frame_is_a_measured_residual_of_zero_and_the_step_allocates_nothing(rng):
+@pytest.mark.parametrize("delay", [1, 1.5])
+def test_a_dropped_frame_is_a_measured_residual_of_zero_and_the_step_allocates_nothing(rng, delay):
     import tracemalloc
 
     data = _open_loop(rng, 10_000)
-    first, second = (tt.Predictive.from_training(data, 1) for _ in range(2))
+    first, second = (tt.Predictive.from_training(data, delay) for _ in range(2))
     for k, y in enumerate(rng.standard_normal((100, 2)) * 0.01):
         if k % 7 == 3:
             np.testing.assert_array_equal(first.predict(), second.step(np.zeros(2)))
@@ -83,8 +90,8 @@ def test_the_predictor_is_chosen_on_held_back_data_and_misuse_is_refused(rng):
     assert predictor.order in tt.prediction.RIDGE_ORDERS
     # The held-back error it reports is what the chosen pair made on the last quarter.
     assert np.all(predictor.training_variance > 0)
-    with pytest.raises(tt.ParameterError, match="whole number of frames"):
-        tt.Predictive.from_training(data, 1.5)
+    with pytest.raises(tt.ParameterError, match=r"delay must be >= 1 frame"):
+        tt.Predictive.from_training(data, 0.5)
     with pytest.raises(tt.ParameterError, match="ARPredictor"):
         tt.Predictive("not a predictor")
     with pytest.raises(tt.ShapeError, match="at least"):
@@ -164,3 +171,20 @@ def test_the_adaptive_step_allocates_nothing_and_a_dropped_frame_teaches_nothing
     np.testing.assert_array_equal(controller.coefficients, controller.predictor.coefficients)
     with pytest.raises(tt.ParameterError, match="forgetting"):
         tt.AdaptivePredictive(controller.predictor, forgetting=1.5)
+
+
+def test_the_adaptive_predictor_with_a_fractional_delay(rng):
+    """Without learning it is the batch controller; learning, its residual stays the blended regression's size."""
+    data = _open_loop(rng)
+    train, test = data[:20_000], data[20_000:]
+    fixed = tt.Predictive.from_training(train, 1.5)
+    frozen = tt.AdaptivePredictive(fixed.predictor, initial_gain=0.0)
+    runs = tt.replay(test, {"fixed": fixed, "frozen": frozen}, 1.5)
+    np.testing.assert_allclose(runs["frozen"].residuals, runs["fixed"].residuals, atol=1e-12)
+    learning = tt.AdaptivePredictive(fixed.predictor)
+    adapted = tt.replay(test, {"adaptive": learning}, 1.5)["adaptive"].residuals[100:]
+    assert np.var(adapted, axis=0).sum() <= 1.05 * np.var(runs["fixed"].residuals[100:], axis=0).sum()
+    with pytest.raises(tt.ParameterError, match="whole-frame delay"):
+        from ttlqg.controller_file import controller_document
+
+        controller_document(fixed, delay=1, fs=1000.0)

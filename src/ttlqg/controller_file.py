@@ -70,6 +70,11 @@ def controller_document(
         kind, parameters = "lqg", {"model": model.to_dict()}
     elif isinstance(controller, Predictive):
         p = controller.predictor
+        if p.fraction:
+            raise ParameterError(
+                f"a controller file holds a whole-frame delay; this predictive controller is for "
+                f"{p.delay + p.fraction:g} frames"
+            )
         kind = "predictive"
         parameters = {"coefficients": np.asarray(p.coefficients).tolist(), "mean": p.mean.tolist(), "order": p.order}
     else:

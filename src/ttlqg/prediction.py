@@ -59,6 +59,15 @@ class ARPredictor:
         Prediction horizon in frames.
     training_variance : ndarray, shape (n_axes,)
         Mean square error on the training series, units squared.
+    fraction : float
+        Fractional part ``alpha`` of the horizon, in ``[0, 1)`` (default 0). With it the
+        predictor is the command law of a loop whose correction at frame ``t`` is
+        :math:`(1 - \alpha) u_{t-d} + \alpha u_{t-d-1}` (the fractional delay of
+        :meth:`ttlqg.StateSpace.with_delay`): it predicts ``z_t`` by
+        ``coefficients`` applied to the blended window
+        :math:`(1 - \alpha) x_{t-d} + \alpha x_{t-d-1}` (:func:`fit_ridge_predictor`),
+        which is the ``order + 1`` predictor of :attr:`effective_coefficients` on
+        :math:`x_{t-d}`.
     """
 
     coefficients: NDArray
@@ -66,6 +75,12 @@ class ARPredictor:
     order: int
     delay: int
     training_variance: NDArray
+    fraction: float = 0.0
+
+    @property
+    def effective_coefficients(self) -> NDArray:
+        """The coefficients on the plain window ending ``delay`` frames back: order ``order + 1`` when fractional."""
+        return _blend(self.coefficients, self.fraction, self.n_axes) if self.fraction else self.coefficients
 
     @property
     def n_axes(self) -> int:
@@ -83,11 +98,13 @@ class ARPredictor:
         Returns
         -------
         ndarray, shape (n_samples - order - delay + 1, n_axes)
+            One row fewer with a fractional horizon (its window reaches a frame further back).
         """
-        data = check.as_series(series, "series", min_length=self.order + self.delay)
+        order = self.order + (1 if self.fraction else 0)
+        data = check.as_series(series, "series", min_length=order + self.delay)
         if data.shape[1] != self.n_axes:
             raise ShapeError(f"series must have {self.n_axes} column(s), got {data.shape[1]}")
-        return _prediction_errors(data - self.mean, self.coefficients, self.order, self.delay)
+        return _prediction_errors(data - self.mean, self.effective_coefficients, order, self.delay)
 
     def error_variance(self, series: ArrayLike) -> NDArray:
         """Mean square prediction error on ``series`` per axis, units squared."""
@@ -105,6 +122,23 @@ def lagged_regression(data: NDArray, order: int, delay: int, n_rows: int | None 
         n_rows = data.shape[0] - order - delay + 1
     lagged = np.hstack([data[order - 1 - lag : order - 1 - lag + n_rows] for lag in range(order)])
     return lagged, data[order - 1 + delay : order - 1 + delay + n_rows]
+
+
+def _blend_matrix(order: int, fraction: float, n_axes: int) -> NDArray:
+    """``T`` with ``x_blended = T^T x``: order ``order + 1`` window to the blended order ``order`` one.
+
+    :math:`(1 - \alpha)` on lags ``0 .. order - 1`` and :math:`\alpha` on lags ``1 .. order``.
+    """
+    k = order * n_axes
+    T = np.zeros((k + n_axes, k))
+    T[:k] += (1.0 - fraction) * np.eye(k)
+    T[n_axes:] += fraction * np.eye(k)
+    return T
+
+
+def _blend(coefficients: NDArray, fraction: float, n_axes: int) -> NDArray:
+    """Coefficients on the blended window as coefficients on the plain window one lag longer."""
+    return _blend_matrix(coefficients.shape[0] // n_axes, fraction, n_axes) @ coefficients
 
 
 def _prediction_errors(centred: NDArray, coefficients: NDArray, order: int, delay: int) -> NDArray:
@@ -341,7 +375,7 @@ RIDGE_STRENGTHS = (0.0, 1e-6, 1e-4, 1e-2)
 
 def fit_ridge_predictor(
     train: ArrayLike,
-    delay: int,
+    delay: float,
     *,
     orders: tuple[int, ...] = RIDGE_ORDERS,
     strengths: tuple[float, ...] = RIDGE_STRENGTHS,
@@ -358,8 +392,10 @@ def fit_ridge_predictor(
     ----------
     train : array_like, shape (n_samples, n_axes)
         Open-loop (or pseudo-open-loop) series, in units.
-    delay : int
-        Prediction horizon ``d >= 1`` in frames.
+    delay : float
+        Prediction horizon ``>= 1`` in frames, whole or fractional: ``d + alpha`` fits the
+        command law of a loop with that fractional delay (:attr:`ARPredictor.fraction`),
+        by the same regression on the blended window.
     orders : tuple of int, optional
         Candidate history lengths. Default :data:`RIDGE_ORDERS`.
     strengths : tuple of float, optional
@@ -373,7 +409,13 @@ def fit_ridge_predictor(
     ARPredictor
         ``training_variance`` is the chosen pair's error on the held-back share.
     """
-    d = check.frame_count(delay, "delay", minimum=1)
+    from .models import split_delay
+
+    horizon = check.real_scalar(delay, "delay")
+    if horizon < 1:
+        raise ParameterError(f"delay must be >= 1 frame, got {delay!r}")
+    d, fraction = split_delay(horizon)
+    extra = 1 if fraction else 0  # the blended window reaches one lag further back
     data = check.as_series(train, "train", min_length=2)
     validation = check.real_scalar(validation, "validation")
     if not 0.05 <= validation <= 0.5:
@@ -384,7 +426,9 @@ def fit_ridge_predictor(
         raise ParameterError("orders and strengths must each hold at least one value")
     n_samples, n_axes = data.shape
     split = n_samples - round(validation * n_samples)
-    usable = [p for p in candidates if split - p - d + 1 >= 10 * p * n_axes and n_samples - split > p + d]
+    usable = [
+        p for p in candidates if split - p - extra - d + 1 >= 10 * p * n_axes and n_samples - split > p + extra + d
+    ]
     if not usable:
         raise ShapeError(
             f"train must have at least {round((10 * candidates[0] * n_axes + candidates[0] + d) / (1 - validation))} "
@@ -393,25 +437,35 @@ def fit_ridge_predictor(
     head = data[:split]
     mean = head.mean(axis=0)
     largest = usable[-1]
-    gram, (cross,), _, _ = _lagged_products(head - mean, largest, [d])
+    gram, (cross,), _, _ = _lagged_products(head - mean, largest + extra, [d])
+
+    def products(gram: NDArray, cross: NDArray, p: int) -> tuple[NDArray, NDArray]:
+        """The normal equations of order ``p`` (on the blended window when fractional)."""
+        k = (p + extra) * n_axes
+        if not extra:
+            return gram[:k, :k], cross[:k]
+        T = _blend_matrix(p, fraction, n_axes)
+        return T.T @ gram[:k, :k] @ T, T.T @ cross[:k]
+
     best: tuple[float, int, float, NDArray] | None = None
     for p in usable:
-        k = p * n_axes
-        block = gram[:k, :k]
-        scale = float(np.trace(block)) / k
+        block, right = products(gram, cross, p)
+        scale = float(np.trace(block)) / block.shape[0]
         for ridge in ridges:
-            coefficients = _ridge_solve(block, cross[:k], ridge * scale)
-            context = data[split - p - d + 1 :]  # the lags reach back into the fitted part
-            held = np.mean(_prediction_errors(context - mean, coefficients, p, d) ** 2, axis=0)
+            coefficients = _ridge_solve(block, right, ridge * scale)
+            effective = _blend(coefficients, fraction, n_axes) if extra else coefficients
+            context = data[split - p - extra - d + 1 :]  # the lags reach back into the fitted part
+            held = np.mean(_prediction_errors(context - mean, effective, p + extra, d) ** 2, axis=0)
             if best is None or float(held.sum()) < best[0]:
                 best = (float(held.sum()), p, ridge, held)
     assert best is not None
     _, order, ridge, held = best
     mean = data.mean(axis=0)
-    gram, (cross,), _, _ = _lagged_products(data - mean, order, [d])
-    scale = float(np.trace(gram)) / gram.shape[0]
-    coefficients = _ridge_solve(gram, cross, ridge * scale)
-    return ARPredictor(coefficients, mean, int(order), d, held)
+    gram, (cross,), _, _ = _lagged_products(data - mean, order + extra, [d])
+    block, right = products(gram, cross, order)
+    scale = float(np.trace(block)) / block.shape[0]
+    coefficients = _ridge_solve(block, right, ridge * scale)
+    return ARPredictor(coefficients, mean, int(order), d, held, fraction)
 
 
 def _ridge_solve(gram: NDArray, cross: NDArray, ridge: float) -> NDArray:

@@ -17,8 +17,16 @@ error: in closed loop it reaches the predictor's floor by construction, whatever
 disturbance's spectrum, with no model to be wrong. A dropped frame is a measurement of
 zero residual (the best guess of :math:`z_k` is the prediction made ``d`` frames ago).
 
+A fractional delay ``d + alpha`` (:meth:`ttlqg.StateSpace.with_delay`) blends two commands
+into each frame's correction, :math:`c_k = (1 - \alpha) u_{k-d} + \alpha u_{k-d-1}`: the
+pseudo-open loop is :math:`z_k = y_k - c_k`, and since the same blend of the commands
+:math:`u = -\Theta^T x` is :math:`-\Theta^T` applied to the same blend of the windows, the
+predictor is fitted on the blended window (:attr:`ttlqg.ARPredictor.fraction`) and the
+residual is again exactly its error.
+
 As a linear system (:meth:`Predictive.state_space`, the mean left out) its state is
-the last ``p - 1`` pseudo-open-loop samples and the last ``d`` commands.
+the last ``p - 1`` pseudo-open-loop samples and the last ``d`` commands (``d + 1`` when
+the delay is fractional).
 """
 
 from __future__ import annotations
@@ -41,7 +49,8 @@ class Predictive(_Sized):
     ----------
     predictor : ARPredictor
         A predictor of the open-loop series ``predictor.delay`` frames ahead (the loop's
-        delay, whole frames), e.g. from :func:`ttlqg.fit_ridge_predictor`.
+        delay; with ``predictor.fraction`` a fractional one), e.g. from
+        :func:`ttlqg.fit_ridge_predictor`.
     name : str, optional
         Label for results.
     """
@@ -56,12 +65,16 @@ class Predictive(_Sized):
         self.predictor = predictor
         self.name = name
         self.delay = d
+        self.fraction = float(predictor.fraction)
         self._m = self._p = m
         self._order = p
         self._coefficients = check.freeze(coefficients.copy())
         self._mean = check.freeze(np.asarray(predictor.mean, dtype=float).copy())
         self._ring(p)
-        self._commands = np.zeros((d, m))  # ring of the last d commands
+        # Ring of the last d commands (d + 1 with a fractional delay, which blends two).
+        self._held = d + (1 if self.fraction else 0)
+        self._commands = np.zeros((self._held, m))
+        self._correction = np.zeros(m)
         self._sample = np.zeros(m)
         self._zero = check.freeze(np.zeros(m))
         self._oldest = 0
@@ -92,15 +105,15 @@ class Predictive(_Sized):
         self._position = 0
 
     @classmethod
-    def from_training(cls, open_loop: ArrayLike, delay: int, **options: object) -> Predictive:
+    def from_training(cls, open_loop: ArrayLike, delay: float, **options: object) -> Predictive:
         """Fit the predictor on an open-loop (or pseudo-open-loop) series and build the controller.
 
         Parameters
         ----------
         open_loop : array_like, shape (n_samples, n_axes)
             Training series, in units.
-        delay : int
-            The loop's delay in whole frames.
+        delay : float
+            The loop's delay in frames, whole or fractional.
         **options
             Passed to :func:`ttlqg.fit_ridge_predictor` (``orders``, ``strengths``,
             ``validation``).
@@ -109,9 +122,7 @@ class Predictive(_Sized):
         -------
         Predictive
         """
-        if isinstance(delay, float) and not float(delay).is_integer():
-            raise ParameterError(f"delay must be a whole number of frames for the predictive controller, got {delay}")
-        return cls(fit_ridge_predictor(open_loop, int(delay), **options))  # type: ignore[arg-type]
+        return cls(fit_ridge_predictor(open_loop, delay, **options))  # type: ignore[arg-type]
 
     @property
     def order(self) -> int:
@@ -131,9 +142,16 @@ class Predictive(_Sized):
         return self._emit()
 
     def _push(self, y: NDArray) -> NDArray:
-        """Rebuild ``z_k = y_k - u_{k-d}``, centred, into the ring; return it."""
+        """Rebuild ``z_k = y_k - u_{k-d}`` (blended with ``u_{k-d-1}`` when fractional), centred, into the ring."""
         sample = self._sample
-        np.subtract(y, self._commands[self._oldest], out=sample)  # u_{k-d}: what the mirror holds now
+        if self.fraction:  # the correction this frame saw: (1 - a) u_{k-d} + a u_{k-d-1}
+            newer = self._commands[(self._oldest + 1) % self._held]
+            np.multiply(newer, 1.0 - self.fraction, out=self._correction)
+            np.multiply(self._commands[self._oldest], self.fraction, out=sample)  # sample as scratch
+            self._correction += sample
+            np.subtract(y, self._correction, out=sample)
+        else:
+            np.subtract(y, self._commands[self._oldest], out=sample)  # u_{k-d}: what the mirror holds now
         sample -= self._mean
         self._position = (self._position - 1) % self._length
         first, second = self._rows[self._position]
@@ -147,7 +165,7 @@ class Predictive(_Sized):
         self._out += self._mean
         np.negative(self._out, out=self._out)
         self._commands[self._oldest] = self._out  # applied d frames on
-        self._oldest = (self._oldest + 1) % self.delay
+        self._oldest = (self._oldest + 1) % self._held
         return self._command
 
     def predict(self) -> NDArray:
@@ -157,34 +175,40 @@ class Predictive(_Sized):
     __call__ = step
 
     def state_space(self) -> ControllerStateSpace:
-        r"""State :math:`[z_{k-1} \dots z_{k-p+1}, u_{k-1} \dots u_{k-d}]` (centred, the mean left out).
+        r"""State :math:`[z_{k-1} \dots z_{k-p+1}, u_{k-1} \dots u_{k-h}]` (centred, the mean left out).
 
-        :math:`u_k = -\Theta_0^T (y_k - u_{k-d}) - \sum_{j \ge 1} \Theta_j^T z_{k-j}`.
+        :math:`u_k = -\Theta_0^T (y_k - c_k) - \sum_{j \ge 1} \Theta_j^T z_{k-j}` with the
+        correction :math:`c_k = u_{k-d}`, or :math:`(1 - \alpha) u_{k-d} + \alpha u_{k-d-1}` for a
+        fractional delay; ``h`` is ``d``, or ``d + 1`` when fractional.
         """
-        m, p, d = self._m, self._order, self.delay
+        m, p, d, h = self._m, self._order, self.delay, self._held
         theta = [self._coefficients[j * m : (j + 1) * m].T for j in range(p)]  # each (m, m)
-        n_z, n = (p - 1) * m, (p - 1) * m + d * m
-        last_command = slice(n_z + (d - 1) * m, n)  # u_{k-d}
+        n_z, n = (p - 1) * m, (p - 1) * m + h * m
+        # The correction this frame sees, as weights on the command states u_{k-1} .. u_{k-h}.
+        weights = {d - 1: 1.0 - self.fraction} | ({d: self.fraction} if self.fraction else {})
         C = np.zeros((m, n))
         for j in range(1, p):
             C[:, (j - 1) * m : j * m] = -theta[j]
-        C[:, last_command] += theta[0]
         D = -theta[0]
         A = np.zeros((n, n))
         B = np.zeros((n, m))
-        if p > 1:  # z_k = y_k - u_{k-d} becomes the newest lag; the others shift
-            A[0:m, last_command] = -np.eye(m)
+        for index, weight in weights.items():
+            command = slice(n_z + index * m, n_z + (index + 1) * m)
+            C[:, command] += weight * theta[0]
+            if p > 1:  # z_k = y_k - c_k becomes the newest lag
+                A[0:m, command] = -weight * np.eye(m)
+        if p > 1:
             B[0:m] = np.eye(m)
-            for j in range(1, p - 1):
+            for j in range(1, p - 1):  # the other lags shift
                 A[j * m : (j + 1) * m, (j - 1) * m : j * m] = np.eye(m)
         A[n_z : n_z + m] = C  # u_k becomes the newest command; the others shift
         B[n_z : n_z + m] = D
-        for j in range(1, d):
+        for j in range(1, h):
             A[n_z + j * m : n_z + (j + 1) * m, n_z + (j - 1) * m : n_z + j * m] = np.eye(m)
         return ControllerStateSpace(A, B, C, D)
 
     def __repr__(self) -> str:
-        return f"Predictive(order={self._order}, delay={self.delay}, n_axes={self._m})"
+        return f"Predictive(order={self._order}, delay={self.delay + self.fraction:g}, n_axes={self._m})"
 
 
 class AdaptivePredictive(Predictive):
@@ -242,8 +266,9 @@ class AdaptivePredictive(Predictive):
         self._p0 = self.initial_gain / scale
         self._gain_matrix = np.eye(n) * self._p0
         self._trace_cap = 1e3 * n * self._p0  # wind-up bound: a thousand times the start
-        # A longer ring: the window of d frames ago is the regressor of today's sample.
-        self._ring(p + d)
+        # A longer ring: the window of d frames ago (d + 1 when fractional) is the regressor of today's sample.
+        self._ring(p + d + (1 if self.fraction else 0))
+        self._blended = np.zeros(n)
         self._px = np.zeros(n)
         self._g = np.zeros(n)
         self._error = np.zeros(m)
@@ -254,7 +279,9 @@ class AdaptivePredictive(Predictive):
     def _views(self) -> None:
         super()._views()
         p, d = self._order, self.delay
+        # The regressor of today's sample: the window d frames back (and d + 1, to blend, when fractional).
         self._past = tuple(self._lags[i + d : i + d + p].reshape(-1) for i in range(self._length))
+        self._older = tuple(self._lags[i + d + 1 : i + d + 1 + p].reshape(-1) for i in range(self._length))
         self._g_column, self._px_row, self._error_row = self._g[:, None], self._px[None, :], self._error[None, :]
 
     @property
@@ -285,8 +312,17 @@ class AdaptivePredictive(Predictive):
         return self._emit()
 
     def _learn(self, sample: NDArray) -> None:
-        """One RLS update with today's sample and the window of ``d`` frames ago (class docstring)."""
+        """One RLS update with today's sample and the window of ``d`` frames ago (class docstring).
+
+        With a fractional delay the regressor is the blended window
+        :math:`(1 - \alpha) x_{k-d} + \alpha x_{k-d-1}` (:attr:`ttlqg.ARPredictor.fraction`).
+        """
         x = self._past[self._position]
+        if self.fraction:
+            np.multiply(x, 1.0 - self.fraction, out=self._blended)
+            np.multiply(self._older[self._position], self.fraction, out=self._px)  # _px as scratch
+            self._blended += self._px
+            x = self._blended
         np.dot(self._gain_matrix, x, out=self._px)
         with np.errstate(over="ignore", invalid="ignore"):
             denominator = self.forgetting + float(np.dot(x, self._px))
@@ -310,9 +346,12 @@ class AdaptivePredictive(Predictive):
     def state_space(self) -> ControllerStateSpace:
         """The linear controller it is now (its current coefficients, frozen)."""
         frozen = Predictive(
-            ARPredictor(self._coefficients.copy(), self._mean, self._order, self.delay, np.ones(self._m))
+            ARPredictor(self._coefficients.copy(), self._mean, self._order, self.delay, np.ones(self._m), self.fraction)
         )
         return frozen.state_space()
 
     def __repr__(self) -> str:
-        return f"AdaptivePredictive(order={self._order}, delay={self.delay}, forgetting={self.forgetting})"
+        return (
+            f"AdaptivePredictive(order={self._order}, delay={self.delay + self.fraction:g}, "
+            f"forgetting={self.forgetting})"
+        )
