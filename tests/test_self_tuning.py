@@ -290,7 +290,7 @@ def test_self_tuning_in_real_time_designs_in_its_worker(bench_calibration, tmp_p
 
     with pytest.raises(tt.ParameterError, match="asynchronous=True"):
         _bench_experiment(duration=1.0, calibration=bench_calibration, offline=False).run(tt.SelfTuning(50.0, 1))
-    experiment = _bench_experiment(duration=14.0, calibration=bench_calibration, offline=False, verify_alignment=False)
+    experiment = _bench_experiment(duration=16.0, calibration=bench_calibration, offline=False, verify_alignment=False)
     tuning = tt.SelfTuning(50.0, 1, initial=tt.Integrator(0.3), interval=6.0, asynchronous=True)
     result = experiment.run(tuning, output=tmp_path / "run.h5")
     assert result.completed, result.reason

@@ -29,7 +29,7 @@ run saves in its telemetry metadata.
 
 The design takes seconds. ``asynchronous=False`` (offline loops) computes it at the frame it
 is due, so a seed gives the same run every time; ``asynchronous=True`` (real time) hands it
-to a worker process at the lowest CPU priority and keeps stepping the running controller;
+to a worker process at a low CPU priority and keeps stepping the running controller;
 the switch happens at the first frame after the design arrives.
 """
 
@@ -296,8 +296,16 @@ def design_from_closed_loop(
     )
 
 
-def _lowest_priority() -> None:
-    """Worker initialiser: run only when the loop's processes leave a CPU idle, on one BLAS thread.
+DEFAULT_WORKER_NICE = 10
+"""The design worker's niceness (0-19). Measured on a 2-core VM with a third process keeping
+a CPU busy (20 s at 50 Hz): at nice 19 (or the idle class) the design never came back, the
+loop's processes taking every cycle; at nice 10 it came 2 s after it was due and the loop
+dropped no more frames than without it; at nice 0 it came in 0.25 s. Where a CPU is idle
+the niceness changes nothing."""
+
+
+def _low_priority(niceness: int) -> None:
+    """Worker initialiser: a low CPU priority, one BLAS thread, and the design's imports done.
 
     The identification's warnings stay off the terminal the loop reports on: each is also a
     flag of the model, which the event carries.
@@ -307,15 +315,17 @@ def _lowest_priority() -> None:
 
     logging.getLogger("ttlqg").setLevel(logging.ERROR)
     try:
-        os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
+        os.nice(niceness)
     except (AttributeError, OSError):
-        try:
-            os.nice(19)
-        except OSError:
-            pass
+        pass
     from threadpoolctl import threadpool_limits
 
     threadpool_limits(1)
+    from . import analysis, identify  # noqa: F401  (imported now, not when the first design is due)
+
+
+def _ready() -> None:
+    """The worker's first task: nothing, so that it starts (and imports) before a design is due."""
 
 
 class SelfTuning:
@@ -345,6 +355,9 @@ class SelfTuning:
     asynchronous : bool, optional
         Design in a worker process while the loop runs (real time); default False (offline:
         the design is computed at the frame it is due).
+    worker_nice : int, optional
+        The worker's niceness, 0-19 (:data:`DEFAULT_WORKER_NICE`): how little of a busy
+        machine's CPU the design may take from the loop.
     name : str, optional
         Label used in results.
     """
@@ -361,6 +374,7 @@ class SelfTuning:
         improvement: float = DEFAULT_IMPROVEMENT,
         identify_options: Mapping[str, Any] | None = None,
         asynchronous: bool = False,
+        worker_nice: int = DEFAULT_WORKER_NICE,
         name: str = "self-tuning",
     ):
         from .series_checks import check_sampling_frequency
@@ -389,6 +403,9 @@ class SelfTuning:
             raise ParameterError(f"improvement must be in [0, 1), got {improvement!r}")
         self.identify_options = dict(identify_options or {})
         self.asynchronous = bool(asynchronous)
+        self.worker_nice = check.count(worker_nice, "worker_nice")
+        if self.worker_nice > 19:
+            raise ParameterError(f"worker_nice must be in 0..19, got {worker_nice!r}")
         self.name = name
         self._interval_frames = round(interval * self.fs) if np.isfinite(interval) else None
         self._window_frames = max(round(self.window * self.fs), 2 * int(np.ceil(self.delay)) + 1)
@@ -398,7 +415,7 @@ class SelfTuning:
         self._y = np.full((self._capacity, p), np.nan)
         self._u = np.zeros((self._capacity, p))
         self._executor: Any = None
-        self.reset()
+        self._clear()
 
     # ------------------------------------------------------------------ Controller protocol
 
@@ -418,7 +435,16 @@ class SelfTuning:
         return self._running
 
     def reset(self) -> None:
-        """Back to the initial controller, with no history and no events."""
+        """Back to the initial controller, with no history and no events.
+
+        Asynchronous: the design worker is started here, before the loop's first frame, so
+        that its imports are done by the time the first design is due.
+        """
+        self._clear()
+        if self.asynchronous:
+            self._start_worker()
+
+    def _clear(self) -> None:
         self.initial.reset()
         self._running: Controller = self.initial
         self._frame = -1
@@ -504,14 +530,23 @@ class SelfTuning:
         if not self.asynchronous:
             self._decide(k, design_from_closed_loop(*arguments, **options))
             return
-        if self._executor is None:
-            import multiprocessing
-            from concurrent.futures import ProcessPoolExecutor
-
-            self._executor = ProcessPoolExecutor(
-                max_workers=1, mp_context=multiprocessing.get_context("spawn"), initializer=_lowest_priority
-            )
+        self._start_worker()
         self._future = (k, self._executor.submit(design_from_closed_loop, *arguments, **options))
+
+    def _start_worker(self) -> None:
+        """The design worker: one spawned process, at low priority, warmed with the design's imports."""
+        if self._executor is not None:
+            return
+        import multiprocessing
+        from concurrent.futures import ProcessPoolExecutor
+
+        self._executor = ProcessPoolExecutor(
+            max_workers=1,
+            mp_context=multiprocessing.get_context("spawn"),
+            initializer=_low_priority,
+            initargs=(self.worker_nice,),
+        )
+        self._executor.submit(_ready)  # the process starts with its first task: now, not at the first design
 
     def _collect(self) -> None:
         """Take a design a worker finished."""
