@@ -299,6 +299,13 @@ class LQG(_Sized):
         self._phase = 0
         closed = A + B @ self.L
         self._predictor = check.freeze(np.vstack([closed, self.L @ closed]))
+        # The estimator of start_from, with the commands given: x_hat_j from
+        # [x_hat_{j-1}, u_{j-1}, y_j] (measured) or [x_hat_{j-1}, u_{j-1}] (dropped).
+        update = np.eye(n) - self.K @ C
+        self._estimator = (
+            check.freeze(np.hstack([update @ A, update @ B - self.K @ D, self.K])),
+            check.freeze(np.hstack([A, B])),
+        )
 
     def __getstate__(self) -> dict:
         """The design, not its buffers: the step's views into them do not survive pickling or copying."""
@@ -378,13 +385,19 @@ class LQG(_Sized):
                 f"measurements must have shape (n, {self._p}) and previous_commands (n, {self._m}) with the same n, "
                 f"got {y.shape} and {u.shape}"
             )
-        plant = self.plant
-        A, B, C, D = plant.A, plant.B, plant.C, plant.D
-        x = np.zeros(self._n)
+        n, m = self._n, self._m
+        measured, predicted_only = self._estimator
+        # One product a frame on [x_hat_{j-1}, u_{j-1}, y_j], in one buffer.
+        stacked = np.zeros(n + m + self._p)
+        x, previous, measurement = stacked[:n], stacked[n : n + m], stacked[n + m :]
         missing = np.isnan(y).any(axis=1)
         for y_j, u_previous, dropped in zip(y, u, missing, strict=True):
-            predicted = A @ x + B @ u_previous
-            x = predicted if dropped else predicted + self.K @ (y_j - C @ predicted - D @ u_previous)
+            previous[:] = u_previous
+            if dropped:
+                x[:] = predicted_only @ stacked[: n + m]
+            else:
+                measurement[:] = y_j
+                x[:] = measured @ stacked
         _, source, _, _ = self._phases[self._phase]
         # The buffer the next step reads holds [x_hat, u]: the layout a step leaves it in.
         source[: self._n] = x

@@ -572,7 +572,8 @@ class SelfTuning:
         self._pending = None
         new = design.controller
         k = self._frame
-        frames = min(new.settling_frames(), self._capacity - 1, k + 1)
+        # Frames for the zero start to fade to 1e-4 of the state: far below its estimation error.
+        frames = min(new.settling_frames(1e-4), self._capacity - 1, k + 1)
         measurements, _ = self._history(frames, k)
         _, previous = self._history(frames, k - 1) if k > 0 else (None, np.zeros((0, self.n_inputs)))
         if previous.shape[0] < frames:  # the loop's first frames: no command before them
