@@ -360,3 +360,9 @@ def test_a_re_tune_bridges_short_gaps_and_avoids_long_ones(case):
     design = design_from_closed_loop(measured, run.commands, case.fs, case.delay, tt.Integrator(0.3))
     assert design.accepted and design.frames_used == 5999 and design.frames_filled == 40
     assert "40 dropped frames bridged" in design.reason
+    tuning = tt.SelfTuning(case.fs, case.delay, interval=np.inf)
+    tuning._decide(5999, design)
+    tuning.step(np.zeros(2))
+    import json
+
+    json.dumps(tuning.events[0].to_dict(), allow_nan=False)  # plain JSON: no numpy scalar, no NaN

@@ -142,18 +142,18 @@ class TuningEvent:
             return None if values is None else [v if np.isfinite(v) else None for v in values]
 
         return {
-            "requested": self.requested,
-            "frame": self.frame,
-            "accepted": self.accepted,
+            "requested": int(self.requested),
+            "frame": int(self.frame),
+            "accepted": bool(self.accepted),
             "reason": self.reason,
             "controller": self.controller,
             "predicted_new": numbers(self.predicted_new),
             "predicted_running": numbers(self.predicted_running),
             "adequacy": numbers(self.adequacy),
             "model": self.model,
-            "frames_used": self.frames_used,
-            "frames_filled": self.frames_filled,
-            "seconds": self.seconds,
+            "frames_used": int(self.frames_used),
+            "frames_filled": int(self.frames_filled),
+            "seconds": float(self.seconds),
         }
 
 
@@ -173,7 +173,7 @@ def _fill_short_gaps(rows: NDArray, longest: int = MAX_FILLED_GAP) -> tuple[NDAr
         weights = (np.arange(start, end + 1) - (start - 1)) / (end - start + 2)
         filled[start : end + 1] = (1 - weights)[:, None] * rows[start - 1] + weights[:, None] * rows[end + 1]
         count += end - start + 1
-    return filled, count
+    return filled, int(count)
 
 
 def _longest_finite_stretch(rows: NDArray) -> slice:
