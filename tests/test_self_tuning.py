@@ -366,3 +366,30 @@ def test_a_re_tune_bridges_short_gaps_and_avoids_long_ones(case):
     import json
 
     json.dumps(tuning.events[0].to_dict(), allow_nan=False)  # plain JSON: no numpy scalar, no NaN
+
+
+@pytest.mark.skipif(not hasattr(__import__("os"), "SCHED_IDLE"), reason="scheduling classes are Linux's")
+def test_the_design_worker_runs_idle_and_is_promoted_when_a_design_waits(case):
+    """The worker starts in the idle class; a design pending beyond promote_after moves it to the normal one."""
+    import os
+    import time
+
+    plant = case.plant()
+    run = tt.simulate(plant, {"int": tt.Integrator(0.3)}, 2100, seed=2)["int"]
+    tuning = tt.SelfTuning(case.fs, case.delay, interval=2.0, asynchronous=True, promote_after=1e-3)
+    try:
+        tuning.reset()
+        tuning.start_worker(wait=True)
+        pid = tuning._worker.result()
+        expected_nice = min(19, os.getpriority(os.PRIO_PROCESS, 0) + 10)  # os.nice adds to the parent's
+        assert os.sched_getscheduler(pid) == os.SCHED_IDLE and os.getpriority(os.PRIO_PROCESS, pid) == expected_nice
+        for y in run.residuals[:2000]:
+            tuning.step(y)
+        deadline = time.monotonic() + 60
+        while not tuning.events and time.monotonic() < deadline:
+            time.sleep(0.005)
+            tuning.step(np.zeros(2))
+        assert tuning.events and tuning.promotions == 1
+        assert os.sched_getscheduler(pid) == os.SCHED_OTHER
+    finally:
+        tuning.close()

@@ -35,6 +35,7 @@ the switch happens at the first frame after the design arrives.
 
 from __future__ import annotations
 
+import logging
 import time
 from collections.abc import Mapping
 from dataclasses import dataclass, field
@@ -48,6 +49,8 @@ from .controllers import LQG, Controller, ControllerStateSpace, Integrator
 from .errors import ParameterError, TtlqgError
 
 __all__ = ["SelfTuning", "TuningEvent", "TuningDesign", "design_from_closed_loop", "DEFAULT_INTERVAL"]
+
+logger = logging.getLogger(__name__)
 
 DEFAULT_INTERVAL = 20.0
 """Seconds between re-tunes (the issue's 10-30 s; on sky, how fast the turbulence changes)."""
@@ -297,25 +300,32 @@ def design_from_closed_loop(
 
 
 DEFAULT_WORKER_NICE = 10
-"""The design worker's niceness (0-19). Measured on a 2-core VM with a third process keeping
-a CPU busy (20 s at 50 Hz): at nice 19 (or the idle class) the design never came back, the
-loop's processes taking every cycle; at nice 10 it came 2 s after it was due and the loop
-dropped no more frames than without it; at nice 0 it came in 0.25 s. Where a CPU is idle
-the niceness changes nothing."""
+"""The design worker's niceness (0-19) once promoted out of the idle class (:class:`SelfTuning`)."""
+
+DEFAULT_PROMOTE_AFTER = 3.0
+"""Seconds a design may wait in the idle class before its worker is promoted to ``worker_nice``.
+
+Measured on a 2-core VM: with a CPU idle, a design takes 0.3-0.7 s in the idle class and the
+loop loses no frame to it; with a third process keeping a CPU busy, an idle-class worker
+got no CPU at all (the design never came back), while at nice 10 it came 2 s after it was
+due, and at nice 0 in 0.25 s."""
 
 
 def _low_priority(niceness: int) -> None:
-    """Worker initialiser: a low CPU priority, one BLAS thread, and the design's imports done.
+    """Worker initialiser: the idle scheduling class, its nice value for later, one BLAS thread, imports done.
 
-    The identification's warnings stay off the terminal the loop reports on: each is also a
-    flag of the model, which the event carries.
+    In the idle class the worker runs only on a CPU the loop's processes leave idle, so it
+    cannot delay a frame; the loop promotes it to ``niceness`` if a design waits too long
+    (:meth:`SelfTuning._collect`). The identification's warnings stay off the terminal
+    the loop reports on: each is also a flag of the model, which the event carries.
     """
     import logging
     import os
 
     logging.getLogger("ttlqg").setLevel(logging.ERROR)
     try:
-        os.nice(niceness)
+        os.nice(niceness)  # what applies after a promotion to SCHED_OTHER
+        os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
     except (AttributeError, OSError):
         pass
     from threadpoolctl import threadpool_limits
@@ -324,8 +334,22 @@ def _low_priority(niceness: int) -> None:
     from . import analysis, identify  # noqa: F401  (imported now, not when the first design is due)
 
 
-def _ready() -> None:
-    """The worker's first task: nothing, so that it starts (and imports) before a design is due."""
+def _ready() -> int:
+    """The worker's first task: its process id, so that it starts (and imports) before a design is due."""
+    import os
+
+    return os.getpid()
+
+
+def _promote(pid: int) -> bool:
+    """Move a worker from the idle class to the normal one (its nice value stays); False if not allowed."""
+    import os
+
+    try:
+        os.sched_setscheduler(pid, os.SCHED_OTHER, os.sched_param(0))
+    except (AttributeError, OSError, ProcessLookupError):
+        return False
+    return True
 
 
 class SelfTuning:
@@ -356,8 +380,11 @@ class SelfTuning:
         Design in a worker process while the loop runs (real time); default False (offline:
         the design is computed at the frame it is due).
     worker_nice : int, optional
-        The worker's niceness, 0-19 (:data:`DEFAULT_WORKER_NICE`): how little of a busy
-        machine's CPU the design may take from the loop.
+        The worker's niceness, 0-19, once promoted (:data:`DEFAULT_WORKER_NICE`).
+    promote_after : float, optional
+        Seconds a design may wait in the idle class before the worker is promoted
+        (:data:`DEFAULT_PROMOTE_AFTER`): on a machine whose CPUs are all busy the idle
+        class would never run it.
     name : str, optional
         Label used in results.
     """
@@ -375,6 +402,7 @@ class SelfTuning:
         identify_options: Mapping[str, Any] | None = None,
         asynchronous: bool = False,
         worker_nice: int = DEFAULT_WORKER_NICE,
+        promote_after: float = DEFAULT_PROMOTE_AFTER,
         name: str = "self-tuning",
     ):
         from .series_checks import check_sampling_frequency
@@ -406,6 +434,10 @@ class SelfTuning:
         self.worker_nice = check.count(worker_nice, "worker_nice")
         if self.worker_nice > 19:
             raise ParameterError(f"worker_nice must be in 0..19, got {worker_nice!r}")
+        self.promote_after = check.positive(promote_after, "promote_after")
+        self.promotions = 0
+        self._worker: Any = None  # the ready future, holding the worker's pid
+        self._submitted = 0.0
         self.name = name
         self._interval_frames = round(interval * self.fs) if np.isfinite(interval) else None
         self._window_frames = max(round(self.window * self.fs), 2 * int(np.ceil(self.delay)) + 1)
@@ -442,7 +474,7 @@ class SelfTuning:
         """
         self._clear()
         if self.asynchronous:
-            self._start_worker()
+            self.start_worker()
 
     def _clear(self) -> None:
         self.initial.reset()
@@ -530,12 +562,19 @@ class SelfTuning:
         if not self.asynchronous:
             self._decide(k, design_from_closed_loop(*arguments, **options))
             return
-        self._start_worker()
+        self.start_worker()
+        self._submitted = time.monotonic()
         self._future = (k, self._executor.submit(design_from_closed_loop, *arguments, **options))
 
-    def _start_worker(self) -> None:
-        """The design worker: one spawned process, at low priority, warmed with the design's imports."""
+    def start_worker(self, *, wait: bool = False, timeout: float = 60.0) -> None:
+        """Start the design worker (asynchronous mode): one spawned process, idle class, its imports done.
+
+        :class:`~ttlqg.realtime.Experiment` calls it with ``wait=True`` before a real-time run,
+        so that the worker's start-up is over before frame 0.
+        """
         if self._executor is not None:
+            if wait and self._worker is not None:
+                self._worker.result(timeout=timeout)
             return
         import multiprocessing
         from concurrent.futures import ProcessPoolExecutor
@@ -546,11 +585,23 @@ class SelfTuning:
             initializer=_low_priority,
             initargs=(self.worker_nice,),
         )
-        self._executor.submit(_ready)  # the process starts with its first task: now, not at the first design
+        self._worker = self._executor.submit(_ready)  # the process starts with its first task: now
+        if wait:
+            self._worker.result(timeout=timeout)
 
     def _collect(self) -> None:
-        """Take a design a worker finished."""
-        if self._future is None or not self._future[1].done():
+        """Take a design a worker finished; promote a worker the idle class has left waiting too long."""
+        if self._future is None:
+            return
+        if not self._future[1].done():
+            waited = time.monotonic() - self._submitted
+            ready = self._worker is not None and self._worker.done()
+            if not self.promotions and waited > self.promote_after and ready:  # once: it stays promoted
+                if _promote(self._worker.result()):
+                    self.promotions += 1
+                    logger.info("self-tuning worker promoted from the idle class after %.1f s", waited)
+                else:
+                    self.promote_after = float("inf")  # not allowed here: stop asking
             return
         requested, future = self._future
         self._future = None
@@ -601,11 +652,18 @@ class SelfTuning:
             )
         )
 
+    def __getstate__(self) -> dict:
+        """A copy (or a pickle) has no worker: its designs would land in the original's."""
+        state = self.__dict__.copy()
+        state.update(_executor=None, _worker=None, _future=None)
+        return state
+
     def close(self) -> None:
         """Stop the design worker (asynchronous mode); the loop can go on with what it has."""
         if self._executor is not None:
             self._executor.shutdown(wait=False, cancel_futures=True)
             self._executor = None
+            self._worker = None
 
     def __repr__(self) -> str:
         return (

@@ -237,6 +237,8 @@ class Experiment:
                 "(a synchronous design would stop the loop for seconds)"
             )
         calibration = self.prepare()
+        if tuning is not None and not self.offline:
+            tuning.start_worker(wait=True)  # its spawn and imports over before frame 0
         started = datetime.datetime.now(datetime.timezone.utc).isoformat()
         telemetry = Telemetry(self.n_frames, len(calibration.modes))
         self._realtime_metadata = {}
