@@ -29,7 +29,7 @@ run saves in its telemetry metadata.
 
 The design takes seconds. ``asynchronous=False`` (offline loops) computes it at the frame it
 is due, so a seed gives the same run every time; ``asynchronous=True`` (real time) hands it
-to a worker process at a low CPU priority and keeps stepping the running controller;
+to a worker process in the idle scheduling class and keeps stepping the running controller;
 the switch happens at the first frame after the design arrives.
 """
 
