@@ -242,6 +242,10 @@ def test_events_are_json_ready_and_reset_clears_them(case):
 def test_parameters_are_checked():
     with pytest.raises(tt.ParameterError, match="interval"):
         tt.SelfTuning(100.0, 1, interval=0.0)
+    with pytest.raises(tt.ParameterError, match="interval"):
+        tt.SelfTuning(100.0, 1, interval="10")
+    with pytest.raises(tt.ParameterError, match=r"window must hold at least 257 frames"):
+        tt.SelfTuning(100.0, 1, interval=2.0)
     with pytest.raises(tt.ParameterError, match="delay"):
         tt.SelfTuning(100.0, 0)
     with pytest.raises(tt.ParameterError, match="improvement"):

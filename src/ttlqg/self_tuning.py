@@ -36,6 +36,7 @@ the switch happens at the first frame after the design arrives.
 from __future__ import annotations
 
 import logging
+import numbers
 import time
 from collections.abc import Mapping
 from dataclasses import dataclass, field
@@ -405,6 +406,7 @@ class SelfTuning:
         promote_after: float = DEFAULT_PROMOTE_AFTER,
         name: str = "self-tuning",
     ):
+        from .identify import MIN_SAMPLES  # the designs need identify anyway
         from .series_checks import check_sampling_frequency
 
         self.fs = check_sampling_frequency(fs)
@@ -419,9 +421,9 @@ class SelfTuning:
                 f"initial must command every axis it measures, got {self.initial.n_inputs} commands "
                 f"for {self.initial.n_measurements} measurements"
             )
-        interval = float(interval)
-        if not interval > 0:
+        if isinstance(interval, bool) or not isinstance(interval, numbers.Real) or not float(interval) > 0:
             raise ParameterError(f"interval must be > 0 seconds (inf for on demand only), got {interval!r}")
+        interval = float(interval)
         self.interval = interval
         if window is None:
             window = interval if np.isfinite(interval) else 60.0
@@ -440,7 +442,13 @@ class SelfTuning:
         self._submitted = 0.0
         self.name = name
         self._interval_frames = round(interval * self.fs) if np.isfinite(interval) else None
-        self._window_frames = max(round(self.window * self.fs), 2 * int(np.ceil(self.delay)) + 1)
+        self._window_frames = round(self.window * self.fs)
+        shortest = MIN_SAMPLES + int(np.ceil(self.delay))
+        if self._window_frames < shortest:
+            raise ParameterError(
+                f"window must hold at least {shortest} frames to identify from ({shortest / self.fs:.3g} s at "
+                f"{self.fs:g} Hz), got {self.window:g} s ({self._window_frames} frames)"
+            )
         # The history also holds the frames a design waits for in a worker, and the warm start's.
         self._capacity = self._window_frames + max(round(5 * self.fs), 1000)
         p = self.initial.n_measurements
