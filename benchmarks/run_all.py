@@ -15,6 +15,7 @@ from benchmarks import (
     bench_lqg_step,
     bench_predictive_step,
     bench_realtime,
+    bench_self_tuning,
     bench_sweep,
 )
 
@@ -31,6 +32,8 @@ if __name__ == "__main__":
     bench_identify.main()
     print("\n== ttlqg sweep on Dask ==")
     bench_sweep.main()
+    print("\n== self-tuning from closed loop ==")
+    bench_self_tuning.main()
     print("\n== FAST measurement and bench ==")
     bench_fast.main()
     print("\n== real time on the shared simulated bench (short runs; see bench_realtime.py --help) ==")
