@@ -221,3 +221,21 @@ def test_variance_standard_error_matches_repeated_runs():
     # the sample standard deviation of 300 draws is itself known to about 4% (1/sqrt(2 * 300))
     assert np.std(squares, ddof=1) == pytest.approx(predicted, rel=0.15)
     assert np.mean(squares) == pytest.approx(tt.predicted_variance(plant, integrator)[0], rel=0.03)
+
+
+def test_figures_leave_the_users_backend_alone(tmp_path):
+    """Drawing and writing a figure neither sets a backend nor imports pyplot (a notebook's stays)."""
+    import subprocess
+    import sys
+
+    script = (
+        "import sys, matplotlib; matplotlib.use('svg'); import numpy as np, ttlqg as tt; from ttlqg import plots;"
+        "plant = tt.disturbance_model([[tt.ar_component([0.9], 0.1)]], [0.05], fs=100.0).with_delay(1);"
+        "runs = tt.simulate(plant, {'int': tt.Integrator(0.3, n_inputs=1)}, 2000, seed=1);"
+        "figure = plots.plot_time_series(runs, 100.0);"
+        f"figure.savefig({str(tmp_path / 'f.png')!r});"
+        "print(matplotlib.get_backend(), 'matplotlib.pyplot' in sys.modules)"
+    )
+    out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, check=True).stdout.split()
+    assert out == ["svg", "False"]
+    assert (tmp_path / "f.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"

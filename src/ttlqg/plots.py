@@ -1,16 +1,15 @@
 """Figures. matplotlib is imported here and nowhere else in ttlqg.
 
-Each function draws on a new figure and returns it; the caller saves or shows it.
+Each function draws on a new :class:`matplotlib.figure.Figure` and returns it; the caller
+writes it (``figure.savefig``, or :func:`ttlqg.outputs.save_figure`) or shows it (a notebook
+displays a returned figure). No function imports pyplot or sets a backend: a notebook's or
+a GUI's own backend is left as it is.
 """
 
 from __future__ import annotations
 
 from collections.abc import Mapping
 
-import matplotlib
-
-matplotlib.use("Agg")  # files only: the package never opens a window
-import matplotlib.pyplot as plt
 import numpy as np
 from matplotlib.figure import Figure
 
@@ -29,6 +28,15 @@ from .spectra import empirical_rejection_transfer, welch_psd
 __all__ = ["plot_psds", "plot_rejection", "plot_time_series"]
 
 AXIS_NAMES = ("tip", "tilt")
+
+
+def _subplots(*grid: int, figsize: tuple[float, float] | None = None, **options: object) -> tuple[Figure, object]:
+    """A new figure and its axes, without pyplot: the user's backend (a notebook's) is left alone.
+
+    The figure is drawn by whatever writes it (``figure.savefig`` picks a canvas by file type).
+    """
+    figure = Figure(figsize=figsize)
+    return figure, figure.subplots(*grid, **options)
 
 
 def plot_time_series(
@@ -52,7 +60,7 @@ def plot_time_series(
     matplotlib.figure.Figure
     """
     n_axes = next(iter(results.values())).residuals.shape[1]
-    figure, axes = plt.subplots(n_axes, 1, figsize=(9, 2.8 * n_axes), sharex=True, squeeze=False)
+    figure, axes = _subplots(n_axes, 1, figsize=(9, 2.8 * n_axes), sharex=True, squeeze=False)
     for name, result in results.items():
         count = min(n_samples, result.residuals.shape[0])
         time = np.arange(count) / fs
@@ -120,7 +128,7 @@ def plot_rejection(
     """
     reference = results[open_loop].residuals
     n_axes = reference.shape[1]
-    figure, axes = plt.subplots(1, n_axes, figsize=(5.5 * n_axes, 4), squeeze=False)
+    figure, axes = _subplots(1, n_axes, figsize=(5.5 * n_axes, 4), squeeze=False)
     for name, result in results.items():
         if name == open_loop:
             continue
@@ -168,7 +176,7 @@ def plot_identification(data: np.ndarray, model: DisturbanceModel, *, title: str
     expected = expected_welch_psd(model, spectrum)
     freqs = spectrum.freqs
     n_axes = model.n_axes
-    figure, axes = plt.subplots(1, n_axes, figsize=(6 * n_axes, 4.5), squeeze=False)
+    figure, axes = _subplots(1, n_axes, figsize=(6 * n_axes, 4.5), squeeze=False)
     for index, axis_model in enumerate(model.axes):
         panel = axes[0, index]
         panel.loglog(freqs, spectrum.psd[:, index], color="0.6", lw=0.7, label="data")
@@ -217,7 +225,7 @@ def plot_linearity(result: LinearityResult, *, title: str = "FAST linearity") ->
     n = len(result.modes)
     columns = min(n, 3)
     rows = int(np.ceil(n / columns))
-    figure, axes = plt.subplots(rows, columns, figsize=(4.2 * columns, 3.6 * rows), squeeze=False)
+    figure, axes = _subplots(rows, columns, figsize=(4.2 * columns, 3.6 * rows), squeeze=False)
     linear = result.linear_range()
     for i, mode in enumerate(result.modes):
         panel = axes[i // columns, i % columns]
@@ -251,7 +259,7 @@ def plot_alignment(result: AlignmentResult, *, title: str = "FAST alignment") ->
     -------
     matplotlib.figure.Figure
     """
-    figure, axes = plt.subplots(1, 2, figsize=(10, 4.2))
+    figure, axes = _subplots(1, 2, figsize=(10, 4.2))
     for panel, (name, (tips, tilts, grid)) in zip(
         axes, (("coarse", result.coarse), ("fine", result.fine)), strict=True
     ):
@@ -287,7 +295,7 @@ def plot_schedule(result: ExperimentResult, *, first: int = 0, n_frames: int = 2
     rows = slice(first, first + n_frames)
     kept = (arrays["flags"][rows] & DROPPED) == 0
     origin = arrays["exposure_start_ns"][rows][kept].min() if kept.any() else 0
-    figure, axis = plt.subplots(figsize=(10, 3.2))
+    figure, axis = _subplots(figsize=(10, 3.2))
     frames = arrays["frame"][rows][kept]
     for boundary in range(n_frames + 2):
         axis.axvline(boundary, color="0.8", lw=0.8)
@@ -327,7 +335,7 @@ def plot_delays(result: ExperimentResult) -> Figure:
         ("exposure to measurement", measured - start),
         ("measurement to DM command", command - measured),
     )
-    figure, axes = plt.subplots(1, 3, figsize=(12, 3.4))
+    figure, axes = _subplots(1, 3, figsize=(12, 3.4))
     for axis, (title, delays) in zip(axes, pairs, strict=True):
         axis.hist(delays / period, bins=50, color="tab:blue")
         axis.set_title(title)
@@ -368,7 +376,7 @@ def plot_closed_loop_psds(
     matplotlib.figure.Figure
     """
     n_axes = next(iter(residuals.values())).shape[1]
-    figure, axes = plt.subplots(1, n_axes, figsize=(5.5 * n_axes, 4), squeeze=False)
+    figure, axes = _subplots(1, n_axes, figsize=(5.5 * n_axes, 4), squeeze=False)
     for name, series in residuals.items():
         freqs, psd = welch_psd(series, fs)
         predicted = None
@@ -404,7 +412,7 @@ def plot_delay_response(estimate: DelayEstimate) -> Figure:
     matplotlib.figure.Figure
     """
     lags = np.arange(estimate.response.shape[0])
-    figure, axis = plt.subplots(figsize=(6, 3.4))
+    figure, axis = _subplots(figsize=(6, 3.4))
     for index, offset in ((0, -0.15), (1, 0.15)):
         axis.bar(
             lags + offset,
@@ -451,7 +459,7 @@ def plot_self_tuning(
     matplotlib.figure.Figure
     """
     n_axes = residuals.shape[1]
-    figure, axes = plt.subplots(n_axes + 1, 1, figsize=(9, 2.4 * n_axes + 3.2), squeeze=False)
+    figure, axes = _subplots(n_axes + 1, 1, figsize=(9, 2.4 * n_axes + 3.2), squeeze=False)
     time = np.arange(residuals.shape[0]) / fs
     switches = [e.frame for e in events if e.accepted]
     for index in range(n_axes):

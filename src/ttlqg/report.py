@@ -115,8 +115,6 @@ class _Series:
 
 def write_figures(demo: DemoResult, folder: Path) -> dict[str, Path]:
     """Draw every figure of :data:`FIGURES` into ``folder`` as PNG; return their paths."""
-    import matplotlib.pyplot as plt
-
     from . import plots
 
     fs = demo.fs
@@ -156,7 +154,6 @@ def write_figures(demo: DemoResult, folder: Path) -> dict[str, Path]:
     for key, figure in figures.items():
         path = folder / FIGURES[key][0]
         save_figure(figure, path, dpi=100)
-        plt.close(figure)
         paths[key] = path
     return paths
 
