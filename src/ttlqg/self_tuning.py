@@ -253,10 +253,10 @@ def design_from_closed_loop(
     pol = pseudo_open_loop(residuals[stretch], commands[stretch], delay, commands_add=True)
     try:
         model = identify(pol, fs, **options)
-        controller = LQG(model.to_statespace(delay), name="LQG (self-tuned)")
+        plant = model.to_statespace(delay)
+        controller = LQG(plant, name="LQG (self-tuned)")
     except TtlqgError as error:
         return refuse(f"no design from {pol.shape[0]} frames: {error}", frames_used=pol.shape[0], frames_filled=filled)
-    plant = model.to_statespace(delay)
     new = tuple(float(v) for v in predicted_variance(plant, controller))
     try:
         old = tuple(float(v) for v in predicted_variance(plant, running))
@@ -633,11 +633,13 @@ class SelfTuning:
         k = self._frame
         # Frames for the zero start to fade to 1e-4 of the state: far below its estimation error.
         frames = min(new.settling_frames(1e-4), self._capacity - 1, k + 1)
-        measurements, _ = self._history(frames, k)
-        _, previous = self._history(frames, k - 1) if k > 0 else (None, np.zeros((0, self.n_inputs)))
-        if previous.shape[0] < frames:  # the loop's first frames: no command before them
-            previous = np.vstack([np.zeros((frames - previous.shape[0], self.n_inputs)), previous])
-        command = new.start_from(measurements, previous)
+        # One window, a frame longer: each measurement with the command issued the frame before it.
+        measured, issued = self._history(frames + 1, k)
+        if measured.shape[0] == frames:  # the loop's first frame is in it: no command before that
+            issued = np.vstack([np.zeros((1, self.n_inputs)), issued])
+        else:
+            measured = measured[1:]
+        command = new.start_from(measured, issued[:-1])
         self._running = new
         self._log(requested, k, design, new.name)
         return command
