@@ -47,7 +47,7 @@ def main(argv: list[str] | None = None) -> int:
             data, fs = generator(seed=seed, **keywords)
             for delay in (1, 2):
                 cases += 1
-                result, _, _ = replay_experiment(data, fs, delay)
+                result = replay_experiment(data, fs, delay).scores
                 lqg, integrator = np.array(result["rms"]["lqg"]), np.array(result["rms"]["integrator"])
                 floor = np.array(result["floor"])
                 ok = bool(np.all(lqg <= 1.005 * integrator) and np.all(lqg <= 1.05 * floor))

@@ -53,14 +53,14 @@ def main() -> None:
     nperseg = tt.welch_window_length(N_SAMPLES)
     welch = best_of(lambda: scipy.signal.welch(data, fs=FS, window="hann", nperseg=nperseg, axis=0), 20)
     # The paper's PSD fit alone (no refinement, no verdict) is what the 2 s aim was set for.
-    fixed = best_of(lambda: tt.identify(data, FS, n_vibrations=10, refine=False, adequacy_delays=()), 3)
-    auto = best_of(lambda: tt.identify(data, FS, n_vibrations="auto", refine=False, adequacy_delays=()), 3)
-    verdict_only = best_of(lambda: tt.identify(data, FS, n_vibrations=10, refine=False), 1)
-    refined = best_of(lambda: tt.identify(data, FS, n_vibrations=10), 3)
-    plain = best_of(lambda: tt.identify(data, FS, n_vibrations=10, escalate=False), 1)
-    escalated = tt.identify(data, FS, n_vibrations=10).config["escalated_axes"]
-    refined_auto = best_of(lambda: tt.identify(data, FS, n_vibrations=10, ar_order="auto"), 1)
-    found = [len(axis.vibrations) for axis in tt.identify(data, FS, n_vibrations=10, refine=False).axes]
+    fixed = best_of(lambda: tt.identify(data, FS, n_vibrations=10, refine=False, adequacy_delays=()).model, 3)
+    auto = best_of(lambda: tt.identify(data, FS, n_vibrations="auto", refine=False, adequacy_delays=()).model, 3)
+    verdict_only = best_of(lambda: tt.identify(data, FS, n_vibrations=10, refine=False).model, 1)
+    refined = best_of(lambda: tt.identify(data, FS, n_vibrations=10).model, 3)
+    plain = best_of(lambda: tt.identify(data, FS, n_vibrations=10, escalate=False).model, 1)
+    escalated = tt.identify(data, FS, n_vibrations=10).model.config["escalated_axes"]
+    refined_auto = best_of(lambda: tt.identify(data, FS, n_vibrations=10, ar_order="auto").model, 1)
+    found = [len(axis.vibrations) for axis in tt.identify(data, FS, n_vibrations=10, refine=False).model.axes]
     print(f"scipy.signal.welch (2 axes, {N_SAMPLES} samples): {welch * 1e3:8.2f} ms")
     print(f"identify, PSD fit only, n_vibrations=10:   {fixed:8.3f} s  ({fixed / welch:7.0f} x welch), found {found}")
     print(f"identify, PSD fit only, n_vibrations=auto: {auto:8.3f} s  ({auto / welch:7.0f} x welch)")

@@ -39,7 +39,7 @@ def main(argv: list[str] | None = None) -> None:
         lqg, predictive = [], []
         for seed in range(options.seeds):
             record = tt.simulate(plant, {"ol": tt.OpenLoop()}, n, seed=100 + seed)["ol"].residuals
-            model = tt.identify(record, case.fs)
+            model = tt.identify(record, case.fs).model
             lqg.append(float(np.sum(tt.predicted_variance(plant, tt.LQG(model.to_statespace(delay=case.delay))))))
             controller = tt.Predictive.from_training(record - record.mean(axis=0), case.delay)
             predictive.append(float(np.sum(tt.predicted_variance(plant, controller))))

@@ -112,7 +112,7 @@ if __name__ == "__main__":
     parser.add_argument("--config", default=None, help="BenchConfig JSON of the simulated optics")
     arguments = parser.parse_args()
     try:
-        main(arguments.name, BenchConfig() if arguments.config is None else BenchConfig.from_json(arguments.config))
+        main(arguments.name, BenchConfig() if arguments.config is None else BenchConfig.load(arguments.config))
     except FileExistsError:
         print(f"error: a shared block named {arguments.name!r} exists already", file=sys.stderr)
         sys.exit(2)

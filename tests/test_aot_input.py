@@ -96,7 +96,7 @@ def test_the_cli_takes_the_rate_from_an_aot_file_and_refuses_a_contradiction(tmp
     path = _ttlqg_export(tmp_path, residual, command)
     result = CliRunner().invoke(cli, ["identify", str(path), "--no-refine", "-o", str(tmp_path / "m.json")])
     assert result.exit_code == 0, result.output
-    assert tt.DisturbanceModel.from_json(str(tmp_path / "m.json")).fs == pytest.approx(FS)
+    assert tt.DisturbanceModel.load(tmp_path / "m.json").fs == pytest.approx(FS)
     result = CliRunner().invoke(cli, ["replay", str(path), "--fs", "100", "--delay", "1"])
     assert result.exit_code == 2 and "disagrees with ttlqg.fits's own frame rate 200 Hz" in result.stderr
     result = CliRunner().invoke(cli, ["pol", "--residuals", str(path), "-o", str(tmp_path / "pol.npy")])

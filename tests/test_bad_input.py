@@ -143,16 +143,16 @@ def test_a_write_cut_by_a_file_size_limit_leaves_the_old_output_intact(telemetry
 
 
 def test_readers_never_see_a_partial_model_while_two_processes_write_it(tmp_path):
-    model = tt.identify(np.random.default_rng(1).standard_normal((3000, 2)), FS, refine=False)
+    model = tt.identify(np.random.default_rng(1).standard_normal((3000, 2)), FS, refine=False).model
     path = tmp_path / "model.json"
-    model.to_json(path)
+    model.save(path)
     writer = textwrap.dedent(
         f"""
         import time, ttlqg as tt
-        model = tt.DisturbanceModel.from_json({str(path)!r})
+        model = tt.DisturbanceModel.load({str(path)!r})
         end = time.monotonic() + 1.5
         while time.monotonic() < end:
-            model.to_json({str(path)!r})
+            model.save({str(path)!r})
         """
     )
     writers = [subprocess.Popen([sys.executable, "-c", writer]) for _ in range(2)]
@@ -178,7 +178,7 @@ def test_an_unexpected_exception_is_one_error_line_and_debug_shows_the_traceback
     def broken(*args, **kwargs):
         raise KeyError("surprise")
 
-    monkeypatch.setattr(importlib.import_module("ttlqg.identify"), "identify", broken)
+    monkeypatch.setattr(importlib.import_module("ttlqg.identification"), "identify", broken)
     code, stderr = _run("identify", str(telemetry), "--fs", "100")
     assert code == 2 and "KeyError" in _one_error_line(stderr)
     with pytest.raises(KeyError):
@@ -216,7 +216,7 @@ def test_the_cli_answers_help_without_importing_the_numerical_stack():
 
 def test_ttlqg_names_resolve_to_the_functions_not_to_their_modules():
     # Binding the modules (as any import of them does) must not hide the functions.
-    importlib.import_module("ttlqg.identify")
+    importlib.import_module("ttlqg.identification")
     importlib.import_module("ttlqg.simulate")
 
     assert callable(tt.identify) and callable(tt.simulate)
@@ -262,7 +262,7 @@ def test_a_sharp_line_keeps_its_variance_and_is_flagged():
     data = np.column_stack(
         [np.sin(2 * np.pi * 30 * t), 0.3 * np.sin(2 * np.pi * 47.3 * t + 1)]
     ) + 0.01 * rng.standard_normal((t.size, 2))
-    model = tt.identify(data, fs)
+    model = tt.identify(data, fs).model
     plant = model.to_statespace()
     variance = plant.output_variance() + np.diag(plant.V)
     np.testing.assert_allclose(variance, data.var(axis=0), rtol=0.1)
@@ -275,7 +275,7 @@ def test_replay_refuses_a_delay_the_data_cannot_support_before_any_fit(tmp_path,
     def never(*args, **kwargs):
         raise AssertionError("identify ran before the delay was checked")
 
-    monkeypatch.setattr(importlib.import_module("ttlqg.identify"), "identify", never)
+    monkeypatch.setattr(importlib.import_module("ttlqg.identification"), "identify", never)
     path = tmp_path / "short.npy"
     np.save(path, np.random.default_rng(0).standard_normal((600, 2)))
     code, stderr = _run("replay", str(path), "--fs", "100", "--delay", "500")
@@ -352,8 +352,8 @@ def test_controllers_and_state_spaces_refuse_what_they_cannot_do(disturbance, tm
 
 
 def test_run_lqg_with_no_delay_is_not_causal(tmp_path):
-    model = tt.identify(np.random.default_rng(1).standard_normal((3000, 2)), FS, refine=False)
-    model.to_json(tmp_path / "m.json")
+    model = tt.identify(np.random.default_rng(1).standard_normal((3000, 2)), FS, refine=False).model
+    model.save(tmp_path / "m.json")
     code, stderr = _run("run", "--controller", "lqg", "--model", str(tmp_path / "m.json"), "--delay", "0",
                         "--duration", "1", "--offline")  # fmt: skip
     assert code == 2 and ">= 1 frame" in _one_error_line(stderr)
@@ -374,15 +374,15 @@ def test_a_schedule_option_that_is_not_a_number_is_named_with_its_value():
 
 @pytest.mark.parametrize("version", [True, 1.0, "1", 2, None])
 def test_a_model_file_of_another_version_is_refused(version):
-    model = tt.identify(np.random.default_rng(1).standard_normal((3000, 2)), FS, refine=False)
+    model = tt.identify(np.random.default_rng(1).standard_normal((3000, 2)), FS, refine=False).model
     data = json.loads(model.to_json())
     data["version"] = version
-    with pytest.raises(tt.ParameterError, match="version must be the integer 1"):
+    with pytest.raises(tt.ParameterError, match=r"version must be one of \[1\]"):
         tt.DisturbanceModel.from_dict(data)
 
 
 def test_unknown_fields_are_refused_at_every_level():
-    model = tt.identify(np.random.default_rng(1).standard_normal((3000, 2)), FS, refine=False)
+    model = tt.identify(np.random.default_rng(1).standard_normal((3000, 2)), FS, refine=False).model
     base = json.loads(model.to_json())
     for where in (base, base["axes"][0], base["axes"][0]["atmosphere"]):
         where["surprise"] = 1
@@ -409,13 +409,13 @@ def test_a_noiseless_signal_is_refused_with_what_to_add():
     ],
 )
 def test_a_malformed_model_file_is_an_error_naming_the_field(tmp_path, mutate, match):
-    model = tt.identify(np.random.default_rng(1).standard_normal((3000, 2)), FS, refine=False)
+    model = tt.identify(np.random.default_rng(1).standard_normal((3000, 2)), FS, refine=False).model
     data = json.loads(model.to_json())
     mutate(data)
     path = tmp_path / "bad.json"
     path.write_text(json.dumps(data))
     with pytest.raises(tt.ParameterError, match=match):
-        tt.DisturbanceModel.from_json(str(path))
+        tt.DisturbanceModel.load(path)
     code, stderr = _run("run", "--controller", "lqg", "--model", str(path), "--duration", "1", "--offline")
     assert code == 2 and "bad.json" in _one_error_line(stderr)
 
@@ -435,7 +435,7 @@ def test_a_malformed_bench_configuration_is_an_error_naming_the_field(tmp_path, 
     path = tmp_path / "bench.json"
     path.write_text(json.dumps(config))
     with pytest.raises(tt.ParameterError, match=match):
-        tt.optics.BenchConfig.from_json(str(path))
+        tt.optics.BenchConfig.load(str(path))
     code, stderr = _run("bench", "align", "--config", str(path), "--out", str(tmp_path / "out"))
     assert code == 2 and match in _one_error_line(stderr)
 
@@ -473,7 +473,7 @@ def test_a_figure_format_matplotlib_cannot_write_is_refused_before_any_fit(telem
     def never(*args, **kwargs):
         raise AssertionError("identify ran before the figure path was checked")
 
-    monkeypatch.setattr(importlib.import_module("ttlqg.identify"), "identify", never)
+    monkeypatch.setattr(importlib.import_module("ttlqg.identification"), "identify", never)
     code, stderr = _run("identify", str(telemetry), "--fs", "100", "--plot", str(telemetry.parent / "fit.xyz"))
     assert code == 2 and "not 'xyz'" in _one_error_line(stderr)
 

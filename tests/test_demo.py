@@ -72,7 +72,7 @@ def test_demo_writes_every_file(demo):
     expected |= {"delay_steps.h5"} | {f"closed_loop_{key}.h5" for key in CONTROLLERS}
     expected |= {name for name, _, _ in FIGURES.values()}
     assert expected <= names
-    model = tt.DisturbanceModel.from_json(str(demo.out / "model.json"))
+    model = tt.DisturbanceModel.load(demo.out / "model.json")
     assert model.fs == demo.fs and model.n_axes == 2
 
 
@@ -91,7 +91,7 @@ def test_summary_table_holds_the_numbers_of_the_result_files(demo):
     cells = _parse(demo.out / "report.html").cells
     summary = json.loads((demo.out / "summary.json").read_text())
     settle = summary["settle_frames"]
-    model = tt.DisturbanceModel.from_json(str(demo.out / "model.json"))
+    model = tt.DisturbanceModel.load(demo.out / "model.json")
     plant = model.to_statespace(delay=summary["delay_used_frames"])
     for key in CONTROLLERS:
         result = ExperimentResult.load(demo.out / f"closed_loop_{key}.h5")

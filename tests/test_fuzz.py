@@ -69,7 +69,7 @@ def _mutate(document, choice: int, replacement, action: str):
 
 @pytest.fixture(scope="module")
 def model_document() -> dict:
-    model = tt.identify(np.random.default_rng(3).standard_normal((4000, 2)), FS, refine=False)
+    model = tt.identify(np.random.default_rng(3).standard_normal((4000, 2)), FS, refine=False).model
     return json.loads(model.to_json())
 
 
@@ -165,7 +165,7 @@ def test_any_series_is_refused_or_identified(data):
     frozen = series.copy()
     fs = data.draw(st.sampled_from([100.0, 917.0, 1e-3, 1e-300, 1e12]))
     try:
-        model = tt.identify(series, fs, refine=False, adequacy_delays=())
+        model = tt.identify(series, fs, refine=False, adequacy_delays=()).model
     except CONTRACT:
         pass
     else:

@@ -10,11 +10,8 @@ import scipy.special
 from tests.data_paths import KECK_POL, SEAL_OPEN_LOOP, requires_shared_data
 
 import ttlqg as tt
-from ttlqg.identify import (
-    _expected_welch_vibration_fft,
-    expected_welch_vibration,
-    welch_spectrum,
-)
+from ttlqg.identification import expected_welch_vibration, welch_spectrum
+from ttlqg.identification.spectrum import _expected_welch_vibration_fft
 from ttlqg.models import _ar_to_reflection, _reflection_to_ar
 
 FS = 1000.0
@@ -71,7 +68,7 @@ def test_synthetic_round_trip(seed):
     disturbance, truth, noise = random_case(seed)
     plant = disturbance.with_delay(1)
     series = tt.simulate(plant, {"ol": tt.OpenLoop()}, N_SAMPLES, seed=seed)["ol"].residuals
-    model = tt.identify(series, FS, n_vibrations="auto")
+    model = tt.identify(series, FS, n_vibrations="auto").model
     bin_width = FS / tt.welch_window_length(N_SAMPLES)
     for axis, (fitted, vibrations) in enumerate(zip(model.axes, truth, strict=True)):
         assert abs(fitted.noise_sigma / noise[axis] - 1) <= 0.10
@@ -98,7 +95,7 @@ def test_narrow_peak_is_flagged_and_its_variance_kept():
     vibration = tt.vibration_component(50.0, 1e-4, 0.003, FS)
     model = tt.disturbance_model([[atmosphere, vibration]], [0.03], fs=FS)
     series = tt.simulate(model.with_delay(1), {"ol": tt.OpenLoop(1)}, N_SAMPLES, seed=3)["ol"].residuals
-    fitted = tt.identify(series, FS, n_vibrations=1).axes[0].vibrations[0]
+    fitted = tt.identify(series, FS, n_vibrations=1).model.axes[0].vibrations[0]
     assert not fitted.damping_determined
     assert abs(fitted.frequency - 50.0) <= FS / 16384
     np.testing.assert_allclose(fitted.variance(FS), vibration.output_variance()[0], rtol=0.3)
@@ -111,7 +108,7 @@ def test_auto_chooses_the_true_count():
     ]
     clean = tt.disturbance_model([axis, [tt.ar_component([1.7, -0.72], 0.02)]], [0.05, 0.05], fs=fs)
     series = tt.simulate(clean.with_delay(1), {"ol": tt.OpenLoop()}, N_SAMPLES, seed=0)["ol"].residuals
-    model = tt.identify(series, fs, n_vibrations="auto")
+    model = tt.identify(series, fs, n_vibrations="auto").model
     assert len(model.axes[0].vibrations) == 3
     assert len(model.axes[1].vibrations) == 0
     for vibration, frequency in zip(
@@ -167,10 +164,10 @@ def test_reflection_parametrisation_is_stationary_and_invertible(rng):
 def test_json_round_trip_and_statespace(tmp_path, rng):
     disturbance, _, _ = random_case(1)
     series = tt.simulate(disturbance.with_delay(1), {"ol": tt.OpenLoop()}, 20_000, seed=1)["ol"].residuals
-    model = tt.identify(series, FS, n_vibrations=3, units="arcsec")
+    model = tt.identify(series, FS, n_vibrations=3, units="arcsec").model
     path = tmp_path / "model.json"
-    model.to_json(path)
-    again = tt.DisturbanceModel.from_json(path)
+    model.save(path)
+    again = tt.DisturbanceModel.load(path)
     assert again == model
     assert tt.DisturbanceModel.from_json(model.to_json()) == model
     for delay in (0, 2):
@@ -182,7 +179,7 @@ def test_json_round_trip_and_statespace(tmp_path, rng):
     np.testing.assert_allclose(model.psd(freqs), tt.statespace_psd(model.to_statespace(), freqs), rtol=1e-7)
     data = model.to_dict()
     data["version"] = 99
-    with pytest.raises(tt.ParameterError, match="version must be the integer 1"):
+    with pytest.raises(tt.ParameterError, match=r"version must be one of \[1\]"):
         tt.DisturbanceModel.from_dict(data)
 
 
@@ -214,7 +211,7 @@ def _warnings_from_ttlqg(caplog) -> list[str]:
 def test_real_data_model_follows_the_psd(path, fs, caplog):
     data = tt.read_telemetry(path)
     with caplog.at_level(logging.INFO):
-        model = tt.identify(data, fs)
+        model = tt.identify(data, fs).model
     # Whatever the fit could not settle is logged and recorded in the model, never only one of the two;
     # the atmosphere never collapses on these series.
     flagged = {f"axis {axis.name}: {flag}" for axis in model.axes for flag in axis.fit.flags}
@@ -231,9 +228,9 @@ def test_real_data_model_follows_the_psd(path, fs, caplog):
 @pytest.mark.parametrize("delay", [1, 2])
 @pytest.mark.parametrize(("path", "fs"), [(KECK_POL, 1000.0), (SEAL_OPEN_LOOP, 100.0)])
 def test_real_data_replay_lqg_reaches_the_floor(path, fs, delay):
-    from ttlqg.cli import replay_experiment
+    from ttlqg.evaluation import replay_experiment
 
-    result, _, _ = replay_experiment(tt.read_telemetry(path), fs, delay)
+    result = replay_experiment(tt.read_telemetry(path), fs, delay).scores
     lqg, integrator = np.array(result["rms"]["lqg"]), np.array(result["rms"]["integrator"])
     floor = np.array(result["floor"])
     # No worse than the integrator tuned per axis on the training part (0.5% allows for

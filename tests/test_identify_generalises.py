@@ -16,8 +16,8 @@ from tests.adversarial import FAMILY
 from tests.data_paths import SHARED_DATA
 
 import ttlqg as tt
-from ttlqg.cli import replay_experiment
-from ttlqg.identify import welch_spectrum
+from ttlqg.evaluation import replay_experiment
+from ttlqg.identification import welch_spectrum
 
 REAL_SERIES = [
     ("keck_n0088_pseudo_open_loop.npy", 1000.0),
@@ -51,7 +51,9 @@ def test_real_corpus_lqg_beats_integrator_and_reaches_the_floor(name, fs, delay)
     path = SHARED_DATA / name
     if not path.exists():
         pytest.skip(f"real telemetry {path} not found (the project's shared/ folder beside the checkout)")
-    result, _, model = replay_experiment(tt.read_telemetry(path), fs, delay)
+    replayed = replay_experiment(tt.read_telemetry(path), fs, delay)
+    result = replayed.scores
+    model = replayed.model
     _check(result, name)
     assert all(axis.fit.refined and axis.fit.adequacy for axis in model.axes)
 
@@ -71,7 +73,7 @@ def _synthetic_cases():
 @pytest.mark.parametrize(("name", "delay", "seed"), list(_synthetic_cases()))
 def test_adversarial_family_lqg_beats_integrator_and_reaches_the_floor(name, delay, seed):
     data, fs = FAMILY[name](seed=seed)
-    result, _, _ = replay_experiment(data, fs, delay)
+    result = replay_experiment(data, fs, delay).scores
     _check(result, name)
 
 
@@ -79,7 +81,7 @@ def test_midband_minimum_does_not_collapse_the_atmosphere_and_says_what_it_misse
     """The mechanism behind the collapse on another Keck night: noise level above fs/3 over most of the band."""
     data, fs = FAMILY["midband_minimum"](seed=1)
     train = data[: data.shape[0] // 2]
-    model = tt.identify(train, fs, escalate=False)
+    model = tt.identify(train, fs, escalate=False).model
     spectrum = welch_spectrum(train, fs)
     low = spectrum.freqs < 2.0
     for index, axis in enumerate(model.axes):
@@ -96,7 +98,7 @@ def test_midband_minimum_does_not_collapse_the_atmosphere_and_says_what_it_misse
 def test_replay_flags_an_lqg_worse_than_the_integrator():
     """A model with no atmosphere and no vibrations predicts nothing: its LQG commands nothing, and says so."""
     data, fs = FAMILY["broad_humps"](seed=2, seconds=20.0)
-    result, _, _ = replay_experiment(data, fs, 1, n_vibrations=0, ar_order=0, refine=False)
+    result = replay_experiment(data, fs, 1, n_vibrations=0, ar_order=0, refine=False).scores
     assert result["lqg_worse_than_integrator"] == ["tip", "tilt"]
     training = result["training"]
     replayed = training["replayed"]
@@ -108,8 +110,8 @@ def test_escalation_keeps_a_higher_order_atmosphere_only_where_the_held_back_tai
     """AR(2) cannot follow a coloured noise floor: the verdict sends the axes to BIC, the tail decides."""
     data, fs = FAMILY["midband_minimum"](seed=1)
     train = data[: data.shape[0] // 2]
-    fixed = tt.identify(train, fs, escalate=False)
-    escalated = tt.identify(train, fs)
+    fixed = tt.identify(train, fs, escalate=False).model
+    escalated = tt.identify(train, fs).model
     assert escalated.config["escalated_axes"] == ["tip", "tilt"]
     for before, after in zip(fixed.axes, escalated.axes, strict=True):
         assert max(after.fit.adequacy.values()) <= max(before.fit.adequacy.values())
@@ -118,12 +120,12 @@ def test_escalation_keeps_a_higher_order_atmosphere_only_where_the_held_back_tai
     assert any(len(a.atmosphere.coefficients) > 2 for a in escalated.axes)
     # A model the verdict finds good is left alone.
     good, fs_good = FAMILY["broad_humps"](seed=1, seconds=20.0)
-    assert tt.identify(good, fs_good).config["escalated_axes"] == []
+    assert tt.identify(good, fs_good).model.config["escalated_axes"] == []
 
 
 def test_coupled_axes_are_modelled_in_the_rotated_pair_and_the_mixing_is_consistent():
     data, fs = FAMILY["coupled_axes"](seed=1, seconds=30.0)
-    model = tt.identify(data, fs)
+    model = tt.identify(data, fs).model
     assert model.mixing is not None
     assert abs(model.config["decoupling_angle_degrees"] - 35.0) <= 2.0
     assert model.measured_axis_names == ("tip", "tilt")
@@ -147,13 +149,13 @@ def test_coupled_axes_are_modelled_in_the_rotated_pair_and_the_mixing_is_consist
     assert again.mixing == model.mixing and again.measured_axis_names == ("tip", "tilt")
     # Independent axes stay in the sensor's own frame.
     independent, fs_independent = FAMILY["broad_humps"](seed=1, seconds=20.0)
-    assert tt.identify(independent, fs_independent).mixing is None
+    assert tt.identify(independent, fs_independent).model.mixing is None
 
 
 @pytest.mark.parametrize(
     "mixing", [[[1.0, 0.1], [0.0, 1.0]], [[1.0, 0.0]], [[np.nan, 0.0], [0.0, 1.0]], [["a", 0], [0, 1]]]
 )
 def test_a_mixing_that_is_not_an_orthogonal_square_matrix_is_refused(mixing):
-    axes = tt.identify(FAMILY["broad_humps"](seed=1, seconds=20.0)[0], 1000.0, refine=False).axes
+    axes = tt.identify(FAMILY["broad_humps"](seed=1, seconds=20.0)[0], 1000.0, refine=False).model.axes
     with pytest.raises(tt.ParameterError, match="mixing"):
         tt.DisturbanceModel(axes, 1000.0, mixing=mixing)

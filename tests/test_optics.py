@@ -322,8 +322,8 @@ def test_configuration_is_validated_and_round_trips(tmp_path):
     with pytest.raises(tt.ParameterError, match="modes must be among"):
         BenchConfig(modes=("tip", "tilt", "waffle"))
     path = tmp_path / "bench.json"
-    BenchConfig(seed=5).to_json(path)
-    assert BenchConfig.from_json(path) == BenchConfig(seed=5)
+    BenchConfig(seed=5).save(path)
+    assert BenchConfig.load(path) == BenchConfig(seed=5)
 
 
 def test_commands_are_clipped_and_flagged(bench):
@@ -338,18 +338,39 @@ def test_commands_are_clipped_and_flagged(bench):
 
 
 def test_calibration_file_round_trip(tmp_path, bench, calibration):
-    from ttlqg.optics.files import read_calibration, write_calibration
-
-    path = tmp_path / "calibration.h5"
-    write_calibration(path, calibration, bench.config)
-    again = read_calibration(path)
+    path = calibration.save(tmp_path / "calibration.h5")
+    again = op.Calibration.load(path)
     image = bench.get_frame().image
     np.testing.assert_allclose(again.measure(image), calibration.measure(image), rtol=1e-12, atol=1e-15)
     import h5py
 
     with h5py.File(path) as handle:
-        assert handle.attrs["schema"] == "ttlqg.fast_calibration"
-        assert "bench_config" in handle.attrs and "software_version" in handle.attrs
+        assert handle.attrs["schema"] == "ttlqg.fast_calibration" and handle.attrs["version"] == 2
+
+
+def test_a_version_1_calibration_file_still_loads(tmp_path, bench, calibration):
+    """The first layout (ttlqg.optics.files' docstring), written here as 0.1 wrote it."""
+    import json
+
+    import h5py
+
+    path = tmp_path / "v1.h5"
+    geometry = calibration.sensor.geometry
+    with h5py.File(path, "w") as handle:
+        handle.attrs.update(schema="ttlqg.fast_calibration", version=1, software_version="0.1.0", units="rad rms",
+                            modes=json.dumps(list(calibration.modes)), created_utc="2026-01-01T00:00:00+00:00")
+        for name in ("command_matrix", "interaction", "reference_features", "best_flat", "singular_values",
+                     "validation_error", "measurement_noise"):
+            handle[name] = getattr(calibration, name)
+        group = handle.create_group("geometry")
+        group.attrs.update(shape=list(geometry.shape), center=list(geometry.center), radius=geometry.radius,
+                           central_radius=geometry.central_radius, sampling=geometry.sampling,
+                           region_radius=calibration.sensor.region_radius, n_kept=calibration.n_kept,
+                           amplitude=calibration.amplitude)  # fmt: skip
+    again = op.Calibration.load(path)
+    image = bench.get_frame().image
+    np.testing.assert_allclose(again.measure(image), calibration.measure(image), rtol=1e-12, atol=1e-15)
+    assert again.n_kept == calibration.n_kept and again.modes == calibration.modes
 
 
 def test_cli_bench_commands(tmp_path):
@@ -360,9 +381,13 @@ def test_cli_bench_commands(tmp_path):
     runner = CliRunner()
     result = runner.invoke(cli, ["bench", "linearity", "--out", str(tmp_path), "--amplitude", "0.4"])
     assert result.exit_code == 0, result.output
-    for name in ("alignment.png", "alignment.h5", "calibration.h5", "linearity.png", "linearity.json"):
+    for name in ("alignment.png", "alignment.h5", "calibration.h5", "linearity.png", "linearity.json", "setup.h5"):
         assert (tmp_path / name).stat().st_size > 1000, name
     assert "linear range" in result.output and "best flat" in result.output
+    setup = op.BenchSetup.load(tmp_path / "setup.h5")
+    assert setup.linearity is not None and setup.linearity.amplitudes.max() == pytest.approx(0.4)
+    np.testing.assert_array_equal(op.AlignmentResult.load(tmp_path / "alignment.h5").best_flat,
+                                  setup.alignment.best_flat)  # fmt: skip
     bad = tmp_path / "bad.json"
     bad.write_text('{"pinhole_offset": 1.0}')
     result = runner.invoke(cli, ["bench", "align", "--config", str(bad), "--out", str(tmp_path)])

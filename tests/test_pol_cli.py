@@ -82,7 +82,7 @@ def test_cli_identify_writes_model_and_figure(tmp_path):
         ],
     )
     assert result.exit_code == 0, result.output
-    model = tt.DisturbanceModel.from_json(model_path)
+    model = tt.DisturbanceModel.load(model_path)
     assert model.fs == 100.0 and model.n_axes == 2
     assert "frequency (Hz)" in result.output and "atmosphere AR(2)" in result.output
     assert figure.stat().st_size > 10_000
@@ -93,7 +93,9 @@ def test_cli_replay_json_schema(tmp_path):
     output = tmp_path / "result.json"
     result = CliRunner().invoke(cli, ["replay", str(SEAL_OPEN_LOOP), "--fs", "100", "--delay", "1", "-o", str(output)])
     assert result.exit_code == 0, result.output
-    data = json.loads(output.read_text())
+    document = json.loads(output.read_text())
+    assert document["schema"] == "ttlqg.replay" and document["runs"] == {}
+    data = document["scores"]
     assert set(data["rms"]) == {"openloop", "integrator", "lqg", "predictive"}
     assert all(len(values) == 2 for values in data["rms"].values()) and len(data["floor"]) == 2
     assert data["config"]["delay"] == 1 and data["model"]["schema"] == "ttlqg.disturbance_model"

@@ -113,7 +113,7 @@ def test_on_real_telemetry_the_predictive_controller_is_within_three_percent_of_
         pytest.skip(f"real telemetry {path} not found (the project's shared/ folder beside the checkout)")
     data = tt.read_telemetry(path)
     for delay in (1, 2):
-        result, _, _ = replay_experiment(data, fs, delay)
+        result = replay_experiment(data, fs, delay).scores
         ratio = np.array(result["ratio_to_floor"]["predictive"])
         assert np.all(ratio <= 1.03), (name, delay, ratio)
 

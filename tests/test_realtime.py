@@ -373,7 +373,7 @@ def small_bench_json(tmp_path_factory) -> str:
     config = BenchConfig(
         pupil_pixels=30, detector_pixels=160, frame_rate=50.0, exposure=0.01, readout_time=0.005, seed=4
     )
-    config.to_json(str(path))
+    config.save(path)
     return str(path)
 
 
@@ -449,7 +449,7 @@ def test_a_script_without_a_main_guard_is_told_why_its_run_failed(tmp_path, smal
         "import ttlqg as tt\n"
         "from ttlqg import realtime as rt\n"
         "from ttlqg.optics import BenchConfig\n"
-        f"config = BenchConfig.from_json({small_bench_json!r})\n"
+        f"config = BenchConfig.load({small_bench_json!r})\n"
         "result = rt.Experiment(rt.Sine(0.02, 2.0), 0.5, config=config, offline=False).run(tt.Integrator(0.3))\n"
         "print('REASON', result.reason)\n",
         encoding="utf-8",
@@ -472,7 +472,7 @@ def test_real_time_loop_through_an_external_shared_memory_driver(tmp_path):
 
     config = BenchConfig(pupil_pixels=24, detector_pixels=128, frame_rate=50.0, seed=6)
     config_path = tmp_path / "lab.json"
-    config.to_json(str(config_path))
+    config.save(config_path)
     name = f"ttlqg_lab_{uuid.uuid4().hex[:8]}"
     driver = Path(__file__).resolve().parent.parent / "examples" / "shared_memory_driver.py"
     process = subprocess.Popen(

@@ -7,7 +7,8 @@ import pytest
 
 import ttlqg as tt
 from ttlqg.disturbance import Atmosphere, AxisModel, Vibration
-from ttlqg.refine import _filter_riccati, axis_innovation_filter, refine_axis
+from ttlqg.identification import axis_innovation_filter, refine_axis
+from ttlqg.identification.innovations import _filter_riccati
 
 FS = 1000.0
 
@@ -107,7 +108,7 @@ def test_ar_predictor_chooses_the_order_and_scores_out_of_sample():
 
 def test_fit_quality_round_trips_flags_and_adequacy_through_json(tmp_path):
     y = np.column_stack([_series(_axis(), 20_000, seed=5), _series(_axis(), 20_000, seed=6)])
-    model = tt.identify(y, FS, n_vibrations=2)
+    model = tt.identify(y, FS, n_vibrations=2).model
     again = tt.DisturbanceModel.from_json(model.to_json())
     for before, after in zip(model.axes, again.axes, strict=True):
         assert after.fit.adequacy == pytest.approx(before.fit.adequacy)

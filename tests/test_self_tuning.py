@@ -242,7 +242,7 @@ def test_cli_run_self_tune_prints_each_re_tune(tmp_path):
     from ttlqg.optics import BenchConfig
 
     config = tmp_path / "bench.json"
-    BenchConfig(seed=12, pupil_pixels=24, detector_pixels=128, frame_rate=50.0).to_json(str(config))
+    BenchConfig(seed=12, pupil_pixels=24, detector_pixels=128, frame_rate=50.0).save(config)
     output = tmp_path / "run.h5"
     arguments = ["run", "--self-tune", "--tune-interval", "8", "--schedule", "noise:tip=0.005,tilt=0.005"]
     arguments += ["--duration", "17", "--config", str(config), "--offline", "-o", str(output)]

@@ -52,6 +52,18 @@ def test_lqg_beats_every_integrator(seed, delay):
     assert np.all(lqg <= best * (1 + 1e-9))
 
 
+def test_a_marginally_stable_loop_has_no_variance():
+    """Integrator of gain 1 at two frames of delay: z^2 - z + 1, poles at exp(+-i pi/3), on the unit circle."""
+    plant = random_disturbance(np.random.default_rng(103)).with_delay(2)
+    loop = tt.closed_loop(plant, tt.Integrator(1.0))
+    assert loop.spectral_radius == pytest.approx(1.0, abs=1e-12)
+    with pytest.raises(tt.UnstableClosedLoopError, match="marginally stable|unstable"):
+        tt.predicted_variance(plant, tt.Integrator(1.0))
+    # A scan over a grid holding that gain skips it, as any unstable candidate.
+    chosen, _ = tt.best_integrator(plant, gains=[0.5, 1.0])
+    np.testing.assert_array_equal(chosen.gain, 0.5)
+
+
 @pytest.mark.parametrize("delay", [1, 2])
 def test_lqg_reaches_the_prediction_floor(vibration_model, delay):
     plant = vibration_model.with_delay(delay)

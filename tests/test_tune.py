@@ -28,14 +28,14 @@ def test_tune_keeps_the_controller_best_on_the_held_back_part(series):
     totals = {name: float(np.sum(np.square(tuned.result["rms"][name]))) for name in TUNED}
     assert tuned.winner == min(totals, key=totals.__getitem__)
     # The winner, replayed from what tune returns, scores what tune measured.
-    again, _, _ = replay_experiment(data, fs, 1, extra={"chosen": tuned.controller})
+    again = replay_experiment(data, fs, 1, extra={"chosen": tuned.controller}).scores
     np.testing.assert_allclose(again["rms"]["chosen"], tuned.result["rms"][tuned.winner], rtol=0.01)
 
 
 @pytest.mark.parametrize("kind", TUNED)
 def test_every_kind_of_controller_file_reads_back_to_the_same_commands(series, tmp_path, kind, rng):
     data, fs = series
-    model = tt.identify(data[: data.shape[0] // 2], fs, refine=False)
+    model = tt.identify(data[: data.shape[0] // 2], fs, refine=False).model
     controller = {
         "integrator": lambda: tt.Integrator([0.3, 0.4], 0.99),
         "lqg": lambda: tt.LQG(model.to_statespace(delay=2)),
@@ -81,9 +81,7 @@ def test_the_tune_file_runs_in_replay_and_on_the_bench(series, tmp_path):
     assert "file" in replayed.output
     # On the bench: a controller file for the bench's rate runs like any other controller.
     bench = tmp_path / "bench.json"
-    BenchConfig(pupil_pixels=30, detector_pixels=160, frame_rate=50.0, exposure=0.01, readout_time=0.005).to_json(
-        str(bench)
-    )
+    BenchConfig(pupil_pixels=30, detector_pixels=160, frame_rate=50.0, exposure=0.01, readout_time=0.005).save(bench)
     save_controller(tmp_path / "i.json", tt.Integrator(0.3), delay=1, fs=50.0)
     run = CliRunner().invoke(cli, ["run", "--controller-file", str(tmp_path / "i.json"), "--duration", "1",
                                    "--config", str(bench), "--offline", "-o", str(tmp_path / "run.h5")])  # fmt: skip

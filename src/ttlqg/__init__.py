@@ -39,7 +39,15 @@ if TYPE_CHECKING:  # the same names, eagerly, for type checkers and IDEs
         UnstableClosedLoopError,
     )
     from .evaluation import replay_experiment, tune_controllers
-    from .identify import ADEQUACY_LIMIT, identify
+    from .identification import (
+        ADEQUACY_LIMIT,
+        IdentificationResult,
+        InnovationFilter,
+        axis_innovation_filter,
+        identify,
+        prediction_errors,
+        refine_axis,
+    )
     from .io import read_telemetry, read_telemetry_and_rate
     from .models import (
         StateSpace,
@@ -59,7 +67,6 @@ if TYPE_CHECKING:  # the same names, eagerly, for type checkers and IDEs
         heldout_prediction_floor,
     )
     from .predictive import AdaptivePredictive, Predictive
-    from .refine import InnovationFilter, axis_innovation_filter, prediction_errors, refine_axis
     from .riccati import DARE_METHODS, DareSolution, dare_residual, solve_dare
     from .self_tuning import SelfTuning, TuningEvent, design_from_closed_loop
     from .simulate import SimulationResult, integrator_replay_variance, replay, simulate
@@ -102,8 +109,9 @@ _LAZY: dict[str, str] = {
     "TelemetryFormatError": "errors",
     "TtlqgError": "errors",
     "UnstableClosedLoopError": "errors",
-    "ADEQUACY_LIMIT": "identify",
-    "identify": "identify",
+    "ADEQUACY_LIMIT": "identification",
+    "IdentificationResult": "identification",
+    "identify": "identification",
     "read_telemetry": "io",
     "read_telemetry_and_rate": "io",
     "StateSpace": "models",
@@ -128,10 +136,10 @@ _LAZY: dict[str, str] = {
     "load_controller": "controller_file",
     "fit_ar_predictor": "prediction",
     "heldout_prediction_floor": "prediction",
-    "InnovationFilter": "refine",
-    "axis_innovation_filter": "refine",
-    "prediction_errors": "refine",
-    "refine_axis": "refine",
+    "InnovationFilter": "identification",
+    "axis_innovation_filter": "identification",
+    "prediction_errors": "identification",
+    "refine_axis": "identification",
     "DARE_METHODS": "riccati",
     "DareSolution": "riccati",
     "dare_residual": "riccati",
@@ -153,10 +161,10 @@ _LAZY: dict[str, str] = {
 class _Package(types.ModuleType):
     """The package's module type: a submodule never takes the name of the function it holds.
 
-    ``ttlqg.identify`` and ``ttlqg.simulate`` are functions that live in modules of the
-    same name. Importing such a module binds it as an attribute of the package, which
-    would hide the function once the lazy lookup below had returned it; this keeps the
-    function, as the eager imports did.
+    ``ttlqg.simulate`` is a function that lives in a module of the same name. Importing
+    such a module binds it as an attribute of the package, which would hide the function
+    once the lazy lookup below had returned it; this keeps the function, as the eager
+    imports did.
     """
 
     def __setattr__(self, name: str, value: Any) -> None:
@@ -234,6 +242,7 @@ __all__ = [
     "empirical_rejection_transfer",
     # identification and telemetry
     "identify",
+    "IdentificationResult",
     "ADEQUACY_LIMIT",
     "refine_axis",
     "prediction_errors",

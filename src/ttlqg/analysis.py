@@ -20,6 +20,7 @@ enters the state only at :math:`k+1`, the residual variance is
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass
 
 import numpy as np
@@ -43,7 +44,11 @@ __all__ = [
     "variance_standard_error",
     "prediction_floor",
     "rejection_transfer",
+    "INTEGRATOR_GAINS",
 ]
+
+INTEGRATOR_GAINS = np.round(np.arange(0.01, 2.0, 0.01), 2)
+"""The integrator gains every scan tries (:func:`best_integrator`, :func:`ttlqg.evaluation.replay_experiment`)."""
 
 
 @dataclass(frozen=True)
@@ -89,10 +94,21 @@ class ClosedLoop:
             )
 
     def state_covariance(self) -> NDArray:
-        """Steady-state covariance of the closed-loop state (raises if unstable)."""
+        """Steady-state covariance of the closed-loop state (raises if unstable or marginally stable)."""
         self.require_stable()
         drive = self.process_feed @ self.W @ self.process_feed.T + self.noise_feed @ self.V @ self.noise_feed.T
-        sigma = scipy.linalg.solve_discrete_lyapunov(self.A, drive)
+        with warnings.catch_warnings():
+            # scipy warns when two eigenvalues multiply to 1 (and perturbs them): for a loop
+            # that passed the radius test, that is poles on the unit circle to rounding,
+            # e.g. an integrator of gain exactly 1 with two frames of delay (z^2 - z + 1).
+            warnings.simplefilter("error", RuntimeWarning)
+            try:
+                sigma = scipy.linalg.solve_discrete_lyapunov(self.A, drive)
+            except RuntimeWarning as error:
+                raise UnstableClosedLoopError(
+                    f"the closed loop is marginally stable (spectral radius {self.spectral_radius:.17g}, poles on "
+                    f"the unit circle to rounding): it has no steady-state variance ({error})"
+                ) from None
         return 0.5 * (sigma + sigma.T)
 
 
@@ -347,7 +363,7 @@ def best_integrator(
     plant : StateSpace
         Strictly proper plant.
     gains : array_like, optional
-        Candidate gains (same on every axis). Default 200 values in ``(0, 2)``; unstable ones are skipped.
+        Candidate gains (same on every axis). Default :data:`INTEGRATOR_GAINS`; unstable ones are skipped.
     leak : float, optional
         Leak of every candidate. Default 1.
     per_axis : bool, optional
@@ -370,7 +386,7 @@ def best_integrator(
     UnstableClosedLoopError
         If no candidate gives a stable loop.
     """
-    grid = np.linspace(0.01, 1.99, 200) if gains is None else check.as_finite(gains, "gains").reshape(-1)
+    grid = INTEGRATOR_GAINS if gains is None else check.as_finite(gains, "gains").reshape(-1)
     margin = check.positive(gain_margin, "gain_margin")
     if margin < 1.0:
         raise ParameterError(f"gain_margin must be >= 1, got {margin}")

@@ -21,7 +21,7 @@ import datetime
 import json
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -33,13 +33,11 @@ from .analysis import best_integrator, predicted_variance, variance_standard_err
 from .controllers import LQG, Controller, Integrator, OpenLoop
 from .disturbance import Atmosphere, AxisModel, DisturbanceModel, Vibration
 from .errors import TtlqgError
-from .identify import identify
+from .identification import IdentificationResult, identify
 from .models import StateSpace
-from .optics import BenchConfig, Calibration, FastSensor, SimulatedBench, align, calibrate, measure_linearity
+from .optics import BenchConfig, Calibration, SimulatedBench, bring_up
 from .optics.align import AlignmentResult
 from .optics.budget import BenchChoice, fit_bench
-from .optics.fast import sidelobe_geometry
-from .optics.files import write_calibration
 from .optics.linearity import LinearityResult
 from .outputs import write_text
 from .realtime import Experiment, NoDisturbance, StepSequence, Stochastic, estimate_delay
@@ -330,7 +328,7 @@ class DemoResult:
     linearity: LinearityResult
     injected: DisturbanceModel
     open_loop: ExperimentResult
-    model: DisturbanceModel
+    identification: IdentificationResult
     delay: DelayEstimate
     delay_run: ExperimentResult
     plant: StateSpace
@@ -340,6 +338,11 @@ class DemoResult:
     figures: dict[str, Path] = field(default_factory=dict)
     bench_choice: BenchChoice | None = None
     self_tuning: SelfTuningRun | None = None
+
+    @property
+    def model(self) -> DisturbanceModel:
+        """The model identified from the open-loop acquisition (``identification.model``)."""
+        return self.identification.model
 
     @property
     def bench(self) -> BenchConfig:
@@ -493,14 +496,12 @@ def run_demo(
     # 1. Bench start-up.
     say(f"bench: {config.detector_pixels} x {config.detector_pixels} detector at {fs:g} Hz; aligning")
     bench = SimulatedBench(config)
-    geometry = sidelobe_geometry(config)
     try:
-        alignment = align(bench.fourier_twin(), geometry)
-        calibration = calibrate(bench, FastSensor(geometry), alignment.best_flat)
+        setup = bring_up(bench, config, through="linearity")
     except TtlqgError as error:
         raise DemoError(f"bench start-up failed: {error}") from error
-    write_calibration(folder / "calibration.h5", calibration, config)
-    linearity = measure_linearity(bench, calibration)
+    alignment, calibration, linearity = setup.alignment, setup.calibration, setup.linearity
+    calibration.save(folder / "calibration.h5")
     injected = injected_disturbance(fs)
     _check_linear_range(linearity, injected)
     lap("bench start-up")
@@ -520,9 +521,12 @@ def run_demo(
     )
     open_loop = _completed(acquisition.run(OpenLoop(2), output=folder / "openloop_acquisition.h5"), "acquisition")
     data = open_loop.residuals - open_loop.residuals.mean(axis=0)
-    model = identify(data, fs, n_vibrations=settings.n_vibrations, ar_order=settings.ar_order, refine=settings.refine)
-    model = replace(model, units="rad rms")
-    model.to_json(folder / "model.json")
+    identification = identify(
+        data, fs, units="rad rms", n_vibrations=settings.n_vibrations, ar_order=settings.ar_order,
+        refine=settings.refine,
+    )  # fmt: skip
+    model = identification.model
+    model.save(folder / "model.json")
     lap("acquisition and identification")
     found = ", ".join(
         f"{axis.name}: " + (" ".join(f"{v.frequency:.2f}" for v in axis.vibrations) or "none") + " Hz"
@@ -592,7 +596,7 @@ def run_demo(
         linearity,
         injected,
         open_loop,
-        model,
+        identification,
         delay,
         delay_run,
         plant,

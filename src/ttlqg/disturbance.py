@@ -1,6 +1,6 @@
 """The identified disturbance model: per axis an atmosphere, vibrations and noise.
 
-A :class:`DisturbanceModel` is what :func:`ttlqg.identify` returns and what a user can
+A :class:`DisturbanceModel` is what :func:`ttlqg.identify` finds (``.model`` of its result) and what a user can
 also write by hand. It turns into the state-space model of the paper
 (:meth:`DisturbanceModel.to_statespace`) and round-trips through JSON.
 
@@ -50,7 +50,7 @@ from numpy.typing import ArrayLike, NDArray
 from . import _validation as check
 from .errors import ParameterError
 from .models import StateSpace, ar_component, disturbance_model, vibration_component
-from .outputs import write_text
+from .persistence import Document, dumps
 from .spectra import ar_psd, vibration_psd
 
 __all__ = ["Vibration", "Atmosphere", "FitQuality", "AxisModel", "DisturbanceModel", "SCHEMA", "SCHEMA_VERSION"]
@@ -134,7 +134,7 @@ class FitQuality:
         optimiser's floor, a component that explains nothing. Empty for a clean fit;
         each flag was also logged as a WARNING.
     refined : bool
-        True when the time-domain refinement (:mod:`ttlqg.refine`) set the parameters.
+        True when the time-domain refinement (:mod:`ttlqg.identification.refine`) set the parameters.
     log_likelihood : float or None
         Gaussian log-likelihood of the series under the axis model (nats), when refined.
     adequacy : dict of int to float
@@ -187,7 +187,7 @@ class AxisModel:
 
 
 @dataclass(frozen=True)
-class DisturbanceModel:
+class DisturbanceModel(Document):
     """A multi-axis disturbance model with its sampling frequency.
 
     Attributes
@@ -204,6 +204,11 @@ class DisturbanceModel:
         Orthogonal ``(n_axes, n_axes)`` matrix from the model's axes to the measured
         ones (module docstring); None (default) when they are the same.
     """
+
+    SCHEMA = SCHEMA
+    VERSION = SCHEMA_VERSION
+    READS = (SCHEMA_VERSION,)
+    WHAT = "disturbance model"
 
     axes: tuple[AxisModel, ...]
     fs: float
@@ -339,38 +344,28 @@ class DisturbanceModel:
 
     def to_dict(self) -> dict[str, Any]:
         """The model as a JSON-ready dictionary (module docstring)."""
-        from . import __version__
-
         return {
-            "schema": SCHEMA,
-            "version": SCHEMA_VERSION,
+            **self.header(),
             "fs": self.fs,
             "units": self.units,
             "axes": [_axis_to_dict(axis) for axis in self.axes],
             "mixing": None if self.mixing is None else [list(row) for row in self.mixing],
             "config": self.config,
-            "software_version": __version__,
         }
 
-    def to_json(self, path: str | None = None, *, indent: int = 2) -> str:
-        """Serialise to JSON; also write it to ``path`` when given.
+    def to_json(self, *, indent: int | None = 2) -> str:
+        """The model as JSON text (:meth:`save` writes it to a file).
 
         Parameters
         ----------
-        path : str or path-like, optional
-            File to write.
-        indent : int, optional
+        indent : int or None, optional
             JSON indentation.
 
         Returns
         -------
         str
-            The JSON text.
         """
-        text = json.dumps(self.to_dict(), indent=indent, default=_json_default)
-        if path is not None:
-            write_text(path, text + "\n")  # atomic: a failed write leaves the old file whole
-        return text
+        return dumps(self.to_dict(), indent=indent)
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> DisturbanceModel:
@@ -385,11 +380,7 @@ class DisturbanceModel:
         -------
         DisturbanceModel
         """
-        if not isinstance(data, dict) or data.get("schema") != SCHEMA:
-            raise ParameterError(f"not a ttlqg disturbance model: schema must be {SCHEMA!r}")
-        version = data.get("version")
-        if type(version) is not int or version != SCHEMA_VERSION:  # not True, not 1.0: exactly the integer
-            raise ParameterError(f"version must be the integer {SCHEMA_VERSION}, got {version!r}")
+        cls.check(data)
         _fields(data, "model", ("schema", "version", "fs", "axes"), ("units", "config", "mixing", "software_version"))
         axes_data = data["axes"]
         if not isinstance(axes_data, list) or not axes_data:
@@ -404,35 +395,23 @@ class DisturbanceModel:
         return cls(axes=axes, fs=_number(data["fs"], "fs"), units=units, config=config, mixing=data.get("mixing"))
 
     @classmethod
-    def from_json(cls, text_or_path: str) -> DisturbanceModel:
-        """Read a model from JSON text or from a file path.
+    def from_json(cls, text: str) -> DisturbanceModel:
+        """Read a model from JSON text (:meth:`load` reads a file).
 
         Parameters
         ----------
-        text_or_path : str or path-like
-            JSON text (starting with ``{``) or the path of a file holding it.
+        text : str
+            JSON text, as :meth:`to_json` writes it.
 
         Returns
         -------
         DisturbanceModel
         """
-        text = str(text_or_path)
-        source = "model JSON text"
-        if not text.lstrip().startswith("{"):
-            source = text
-            try:
-                with open(text, encoding="utf-8") as handle:
-                    text = handle.read()
-            except UnicodeDecodeError as error:
-                raise ParameterError(f"{source}: not a text (JSON) file ({error.reason})") from error
         try:
             data = json.loads(text)
-        except json.JSONDecodeError as error:
-            raise ParameterError(f"{source}: not valid JSON ({error})") from error
-        try:
-            return cls.from_dict(data)
-        except ParameterError as error:
-            raise ParameterError(f"{source}: {error}") from error
+        except (json.JSONDecodeError, TypeError) as error:
+            raise ParameterError(f"model JSON text: not valid JSON ({error})") from error
+        return cls.from_dict(data)
 
     @classmethod
     def from_components(
@@ -583,11 +562,3 @@ def _axis_from_dict(data: Any, where: str = "axes[0]") -> AxisModel:
         name,
         fit,
     )
-
-
-def _json_default(value: Any) -> Any:
-    if isinstance(value, np.generic):
-        return value.item()
-    if isinstance(value, np.ndarray):
-        return value.tolist()
-    raise TypeError(f"cannot write {type(value).__name__} to JSON")

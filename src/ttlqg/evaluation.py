@@ -11,19 +11,31 @@ replayed, and any axis where it is worse is flagged.
 
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass
+from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from . import __version__
+from .analysis import INTEGRATOR_GAINS
 from .errors import ParameterError, ShapeError
+from .persistence import Document, to_jsonable, write_document
 
 if TYPE_CHECKING:
     from .disturbance import DisturbanceModel
     from .simulate import SimulationResult
 
-__all__ = ["replay_experiment", "tune_controllers", "TuneResult", "TUNED", "MAX_REPLAY_DELAY", "INTEGRATOR_GAINS"]
+__all__ = [
+    "replay_experiment",
+    "ReplayResult",
+    "tune_controllers",
+    "TuneResult",
+    "TUNED",
+    "MAX_REPLAY_DELAY",
+    "INTEGRATOR_GAINS",
+]
 
 TUNED = ("integrator", "lqg", "predictive")
 """The controllers :func:`tune_controllers` chooses among."""
@@ -31,8 +43,83 @@ TUNED = ("integrator", "lqg", "predictive")
 MAX_REPLAY_DELAY = 100
 """Largest loop delay (frames) ``replay`` designs for: the LQG gains two states per frame of
 delay, and 100 frames (0.1 s at 1 kHz) is beyond any AO loop."""
-INTEGRATOR_GAINS = np.round(np.arange(0.01, 2.0, 0.01), 2)
-"""Gain grid the replay command scans for the integrator, per axis."""
+
+@dataclass(frozen=True)
+class ReplayResult(Document):
+    """What :func:`replay_experiment` measured.
+
+    Attributes
+    ----------
+    scores : dict
+        JSON-ready: ``rms`` (``openloop``, ``integrator``, ``lqg``, ``predictive`` and any
+        extra controller: one value per axis, on the test part), ``floor`` (RMS of the
+        d-step prediction error per axis, on the test part), ``ratio_to_floor``,
+        ``integrator_gain``, ``training`` (predicted and replayed RMS of the integrator
+        and the LQG on the training part), ``lqg_worse_than_integrator`` (axis names),
+        ``warnings``, ``model`` (its document), ``config``.
+    runs : dict of str to SimulationResult
+        Each controller's replay on the test part.
+    model : DisturbanceModel
+        The model identified on the training part.
+    """
+
+    SCHEMA = "ttlqg.replay"
+    WHAT = "replay result"
+
+    scores: dict[str, Any]
+    runs: dict[str, SimulationResult]
+    model: DisturbanceModel
+
+    @property
+    def delay(self) -> int:
+        """Loop delay in frames."""
+        return int(self.scores["config"]["delay"])
+
+    @property
+    def fs(self) -> float:
+        """Sampling frequency in Hz."""
+        return float(self.scores["config"]["fs"])
+
+    @property
+    def axis_names(self) -> list[str]:
+        """The measured axes."""
+        return list(self.scores["config"]["axis_names"])
+
+    def plot(self, *, title: str = "") -> Any:
+        """Rejection transfer functions: replayed (the test part against open loop) and predicted."""
+        from .controllers import LQG, Integrator
+        from .plots import plot_rejection
+
+        plant = self.model.to_statespace(delay=self.delay)
+        controllers = {"integrator": Integrator(self.scores["integrator_gain"]), "lqg": LQG(plant)}
+        return plot_rejection(self.runs, "openloop", self.fs, plant=plant, controllers=controllers, title=title)
+
+    def to_dict(self) -> dict[str, Any]:
+        """Header, the scores and every run."""
+        runs = {name: run.to_dict() for name, run in self.runs.items()}
+        return {**self.header(), "scores": self.scores, "runs": runs}
+
+    def save(self, path: str | os.PathLike[str]) -> Path:
+        """Write to ``path``: ``.h5``/``.hdf5`` holds the scores and every run; JSON the scores alone.
+
+        The runs are the test part's series of every controller, megabytes as JSON
+        text: a JSON file is the summary, and :meth:`load` gives it back without runs.
+        """
+        document = self.to_dict()
+        if Path(path).suffix.lower() not in (".h5", ".hdf5"):
+            document["runs"] = {}
+        return write_document(path, document)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> ReplayResult:
+        """Build from :meth:`to_dict` output (or a file's)."""
+        from .disturbance import DisturbanceModel
+        from .simulate import SimulationResult
+
+        cls.check(data)
+        scores = data["scores"]
+        runs = {name: SimulationResult.from_dict(run) for name, run in data["runs"].items()}
+        return cls(scores, runs, DisturbanceModel.from_dict(scores["model"]))
 
 
 def replay_experiment(
@@ -46,7 +133,7 @@ def replay_experiment(
     refine: bool = True,
     floor_order: int | str = "aic",
     extra: dict[str, Any] | None = None,
-) -> tuple[dict[str, Any], dict[str, Any], DisturbanceModel]:
+) -> ReplayResult:
     """Identify and tune on a training part, then replay every controller on the rest.
 
     Parameters
@@ -74,17 +161,8 @@ def replay_experiment(
 
     Returns
     -------
-    result : dict
-        JSON-ready: ``rms`` (``openloop``, ``integrator``, ``lqg``, ``predictive``: one
-        value per axis),
-        ``floor`` (RMS of the d-step prediction error per axis, on the test part),
-        ``ratio_to_floor``, ``integrator_gain``, ``training`` (predicted and replayed
-        RMS of the integrator and the LQG on the training part),
-        ``lqg_worse_than_integrator`` (axis names), ``warnings``, ``model``, ``config``.
-    runs : dict
-        The :class:`~ttlqg.SimulationResult` of each controller on the test part.
-    model : DisturbanceModel
-        The model identified on the training part.
+    ReplayResult
+        The scores (JSON-ready), the runs on the test part and the model.
     """
     from . import _validation as check
     from .io import DEFAULT_MIN_SAMPLES as MIN_SAMPLES
@@ -116,12 +194,12 @@ def replay_experiment(
     check_resolvable(data[split:], names)
     train, test = data[:split], data[split:]
     from .controllers import LQG, Integrator, OpenLoop
-    from .identify import identify
+    from .identification import identify
     from .prediction import fit_ar_predictor
     from .predictive import Predictive
     from .simulate import integrator_replay_variance, replay
 
-    model = identify(train, fs, n_vibrations=n_vibrations, ar_order=ar_order, refine=refine)
+    model = identify(train, fs, n_vibrations=n_vibrations, ar_order=ar_order, refine=refine).model
     plant = model.to_statespace(delay=delay)
     centred_train = train - train.mean(axis=0)
     variances = integrator_replay_variance(centred_train, INTEGRATOR_GAINS, delay)
@@ -174,7 +252,7 @@ def replay_experiment(
         "training": training,
         "lqg_worse_than_integrator": worse,
         "warnings": warnings,
-        "model": model.to_dict(),
+        "model": to_jsonable(model.to_dict()),  # JSON-ready: the adequacy's integer keys as text
         "config": {
             "fs": fs,
             "delay": delay,
@@ -191,7 +269,7 @@ def replay_experiment(
             "software_version": __version__,
         },
     }
-    return result, runs, model
+    return ReplayResult(result, runs, model)
 
 
 def _part(run: SimulationResult, part: slice) -> SimulationResult:
@@ -277,7 +355,8 @@ def tune_controllers(data: np.ndarray, fs: float, delay: int, **options: Any) ->
     from .controllers import LQG, Integrator
     from .predictive import Predictive
 
-    result, _, model = replay_experiment(data, fs, delay, **options)
+    replayed = replay_experiment(data, fs, delay, **options)
+    result, model = replayed.scores, replayed.model
     totals = {name: float(np.sum(np.square(result["rms"][name]))) for name in TUNED}
     winner = min(totals, key=totals.__getitem__)
     split = result["config"]["n_train"]

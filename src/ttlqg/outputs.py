@@ -23,7 +23,18 @@ from typing import Any
 
 from .errors import ParameterError
 
-__all__ = ["atomic_path", "write_text", "save_figure", "check_outputs", "check_figure_path", "same_file"]
+__all__ = [
+    "atomic_path",
+    "write_text",
+    "write_series",
+    "save_figure",
+    "check_outputs",
+    "check_figure_path",
+    "same_file",
+]
+
+SERIES_SUFFIXES = (".npy", ".csv", ".txt")
+"""The formats :func:`write_series` writes."""
 
 
 @contextlib.contextmanager
@@ -74,6 +85,28 @@ def write_text(path: str | os.PathLike[str], text: str) -> None:
     """Write ``text`` (UTF-8) to ``path`` atomically (:func:`atomic_path`)."""
     with atomic_path(path) as temporary:
         temporary.write_text(text, encoding="utf-8")
+
+
+def write_series(path: str | os.PathLike[str], series: Any, *, header: str = "") -> None:
+    """Write a series atomically: ``.npy`` (binary), ``.csv`` or ``.txt`` (comma-separated, full precision).
+
+    Raises
+    ------
+    ParameterError
+        Another suffix.
+    """
+    import numpy as np
+
+    destination = Path(path)
+    suffix = destination.suffix.lower()
+    if suffix not in SERIES_SUFFIXES:
+        raise ParameterError(f"output must end in .npy, .csv or .txt, got {destination.name!r}")
+    with atomic_path(destination) as temporary:
+        if suffix == ".npy":
+            with open(temporary, "wb") as handle:  # a file object: np.save adds no ".npy" of its own
+                np.save(handle, series)
+        else:
+            np.savetxt(temporary, series, delimiter=",", header=header, fmt="%.17g")
 
 
 def save_figure(figure: Any, path: str | os.PathLike[str], **options: Any) -> None:

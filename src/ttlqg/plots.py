@@ -9,14 +9,13 @@ a GUI's own backend is left as it is.
 from __future__ import annotations
 
 from collections.abc import Mapping
+from typing import TYPE_CHECKING
 
 import numpy as np
 from matplotlib.figure import Figure
 
 from .analysis import closed_loop_psd, rejection_transfer
 from .controllers import Controller
-from .disturbance import DisturbanceModel
-from .identify import expected_welch_psd, welch_spectrum
 from .models import StateSpace
 from .optics.align import AlignmentResult
 from .optics.linearity import LinearityResult
@@ -24,6 +23,9 @@ from .realtime.delay import DelayEstimate
 from .realtime.telemetry import DROPPED, ExperimentResult
 from .simulate import SimulationResult
 from .spectra import empirical_rejection_transfer, welch_psd
+
+if TYPE_CHECKING:
+    from .identification import IdentificationResult
 
 __all__ = ["plot_psds", "plot_rejection", "plot_time_series"]
 
@@ -153,15 +155,14 @@ def plot_rejection(
     return figure
 
 
-def plot_identification(data: np.ndarray, model: DisturbanceModel, *, title: str = "") -> Figure:
+def plot_identification(result: IdentificationResult, *, title: str = "") -> Figure:
     """Data PSD against the identified model, with each component, one panel per axis.
 
     Parameters
     ----------
-    data : ndarray, shape (n_samples, n_axes)
-        The series the model was identified on.
-    model : DisturbanceModel
-        The identified model.
+    result : IdentificationResult
+        What :func:`ttlqg.identify` returned: the model and the spectrum it was fitted
+        to (in the model's axes, which a mixing rotates).
     title : str, optional
         Figure title.
 
@@ -171,9 +172,8 @@ def plot_identification(data: np.ndarray, model: DisturbanceModel, *, title: str
         Grey: data (Welch); black: the model's expected Welch estimate; coloured
         dashed: atmosphere, each vibration and noise (true PSDs).
     """
-    # With a mixing the model's axes are rotated ones: show the data in them too.
-    spectrum = welch_spectrum(model.to_model_axes(data), model.fs)
-    expected = expected_welch_psd(model, spectrum)
+    model, spectrum = result.model, result.spectrum
+    expected = result.model_psd
     freqs = spectrum.freqs
     n_axes = model.n_axes
     figure, axes = _subplots(1, n_axes, figsize=(6 * n_axes, 4.5), squeeze=False)

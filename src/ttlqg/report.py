@@ -121,7 +121,6 @@ def write_figures(demo: DemoResult, folder: Path) -> dict[str, Path]:
     series = {key: _Series(run.residuals, run.rms) for key, run in demo.runs.items()}
     controllers = {key: run.controller for key, run in demo.runs.items()}
     marks = {i: [v.frequency for v in axis.vibrations] for i, axis in enumerate(demo.injected.axes)}
-    open_loop = demo.open_loop.residuals - demo.open_loop.residuals.mean(axis=0)
     lqg = demo.runs["lqg"].result
     figures = {
         "closed_loop_psd": plots.plot_closed_loop_psds(
@@ -135,7 +134,7 @@ def write_figures(demo: DemoResult, folder: Path) -> dict[str, Path]:
         "rejection": plots.plot_rejection(
             series, "openloop", fs, plant=demo.plant, controllers=controllers, title="rejection transfer functions"
         ),
-        "identification": plots.plot_identification(open_loop, demo.model, title="open-loop acquisition"),
+        "identification": plots.plot_identification(demo.identification, title="open-loop acquisition"),
         "time_series": plots.plot_time_series(
             series, fs, n_samples=min(300, lqg.residuals.shape[0]), title="residuals, same disturbance"
         ),
@@ -499,6 +498,6 @@ def _files_section(demo: DemoResult) -> str:
     return (
         "<h2 id='files'>Files</h2><p class='small'>Beside this report: telemetry (HDF5, "
         "<code>ttlqg.realtime.ExperimentResult.load</code>), the identified model (JSON, "
-        "<code>DisturbanceModel.from_json</code>), the calibration, <code>summary.json</code> with every "
+        "<code>DisturbanceModel.load</code>), the calibration, <code>summary.json</code> with every "
         "number above, and PNG copies of the figures.</p><ul>" + items + "</ul>"
     )

@@ -233,7 +233,7 @@ def design_from_closed_loop(
     """
     from .analysis import predicted_variance
     from .errors import UnstableClosedLoopError
-    from .identify import ADEQUACY_LIMIT, identify
+    from .identification import ADEQUACY_LIMIT, identify
     from .pol import pseudo_open_loop
 
     started = time.perf_counter()
@@ -252,7 +252,7 @@ def design_from_closed_loop(
         return refuse("no stretch of measured frames longer than the delay in the window")
     pol = pseudo_open_loop(residuals[stretch], commands[stretch], delay, commands_add=True)
     try:
-        model = identify(pol, fs, **options)
+        model = identify(pol, fs, **options).model
         plant = model.to_statespace(delay)
         controller = LQG(plant, name="LQG (self-tuned)")
     except TtlqgError as error:
@@ -406,7 +406,7 @@ class SelfTuning:
         promote_after: float = DEFAULT_PROMOTE_AFTER,
         name: str = "self-tuning",
     ):
-        from .identify import MIN_SAMPLES  # the designs need identify anyway
+        from .identification import MIN_SAMPLES  # the designs need identify anyway
         from .series_checks import check_sampling_frequency
 
         self.fs = check_sampling_frequency(fs)

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 from collections.abc import Mapping
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -19,12 +20,13 @@ from .analysis import check_loop
 from .controllers import Controller
 from .errors import ParameterError, ShapeError
 from .models import StateSpace, split_delay
+from .persistence import Document, as_array
 
 __all__ = ["SimulationResult", "replay", "simulate"]
 
 
 @dataclass(frozen=True)
-class SimulationResult:
+class SimulationResult(Document):
     """One controller's closed-loop run.
 
     Attributes
@@ -40,10 +42,27 @@ class SimulationResult:
         without added noise, where the recorded series already holds its noise).
     """
 
+    SCHEMA = "ttlqg.simulation"
+    WHAT = "simulation result"
+
     name: str
     residuals: NDArray
     commands: NDArray
     noiseless_residuals: NDArray | None = None
+
+    def to_dict(self) -> dict[str, Any]:
+        """Header and every field (``save`` to ``.h5`` for the arrays)."""
+        return {**self.header(), "name": self.name, "residuals": self.residuals, "commands": self.commands,
+                "noiseless_residuals": self.noiseless_residuals}  # fmt: skip
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> SimulationResult:
+        """Build from :meth:`to_dict` output (or a file's)."""
+        cls.check(data)
+        noiseless = data.get("noiseless_residuals")
+        return cls(str(data["name"]), as_array(data["residuals"], "residuals", ndim=2),
+                   as_array(data["commands"], "commands", ndim=2),
+                   None if noiseless is None else as_array(noiseless, "noiseless_residuals", ndim=2))  # fmt: skip
 
     @property
     def rms(self) -> NDArray:

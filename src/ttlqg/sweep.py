@@ -270,7 +270,9 @@ def _replay_rows(cell: SweepCell, base: dict[str, Any]) -> list[dict[str, Any]]:
 
     data, own = read_telemetry_and_rate(cell.path)
     fs = resolve_rate(base["file"], cell.fs, own)
-    result, _, model = replay_experiment(data, fs, cell.delay, **cell.options)
+    replayed = replay_experiment(data, fs, cell.delay, **cell.options)
+    result = replayed.scores
+    model = replayed.model
     names = result["config"]["axis_names"]
     integrator = result["rms"]["integrator"]
     worse = set(result["lqg_worse_than_integrator"])

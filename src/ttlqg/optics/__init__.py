@@ -13,6 +13,7 @@ from .config import BenchConfig
 from .fast import FastSensor, SidelobeGeometry, sidelobe_geometry, validate_frame
 from .linearity import LinearityResult, measure_linearity
 from .protocol import DM_CHANNELS, Frame, Optics
+from .setup import BenchSetup, bring_up
 from .shared import BenchProcessError, SharedBench, SharedMemoryOptics
 from .simulated import SimulatedBench
 from .zernike import MODE_NAMES, zernike_basis
@@ -40,6 +41,8 @@ __all__ = [
     "check_alignment",
     "LinearityResult",
     "measure_linearity",
+    "BenchSetup",
+    "bring_up",
     "zernike_basis",
     "MODE_NAMES",
 ]

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import logging
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import scipy.fft
@@ -23,6 +24,7 @@ from numpy.typing import NDArray
 
 from .. import _validation as check
 from ..errors import TtlqgError
+from ..persistence import Document, as_array
 from .calibration import Calibration, average_frames, calibrate
 from .fast import FastSensor, SidelobeGeometry, validate_frame
 from .protocol import Optics
@@ -37,7 +39,7 @@ class AlignmentError(TtlqgError, RuntimeError):
 
 
 @dataclass(frozen=True)
-class AlignmentResult:
+class AlignmentResult(Document):
     """Outcome of :func:`align`.
 
     Attributes
@@ -50,10 +52,33 @@ class AlignmentResult:
         Averaged image at the best flat.
     """
 
+    SCHEMA = "ttlqg.fast_alignment"
+    WHAT = "alignment"
+
     best_flat: NDArray
     coarse: tuple[NDArray, NDArray, NDArray]
     fine: tuple[NDArray, NDArray, NDArray]
     image: NDArray
+
+    def to_dict(self) -> dict[str, Any]:
+        """Header, best flat (rad rms), image (photo-electrons) and both searches (``save`` to ``.h5``)."""
+        searches = {
+            name: {"tip": tips, "tilt": tilts, "fringe_power": grid}
+            for name, (tips, tilts, grid) in (("coarse", self.coarse), ("fine", self.fine))
+        }
+        return {**self.header(), "best_flat": self.best_flat, "image": self.image, **searches}
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> AlignmentResult:
+        """Build from :meth:`to_dict` output (or a file's)."""
+        cls.check(data)
+
+        def search(name: str) -> tuple[NDArray, NDArray, NDArray]:
+            part = data[name]
+            return tuple(as_array(part[key], f"{name}.{key}") for key in ("tip", "tilt", "fringe_power"))  # type: ignore[return-value]
+
+        return cls(as_array(data["best_flat"], "best_flat", ndim=1), search("coarse"), search("fine"),
+                   as_array(data["image"], "image", ndim=2))  # fmt: skip
 
 
 def alignment_metric(image: NDArray, geometry: SidelobeGeometry) -> float:

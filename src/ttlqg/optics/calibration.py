@@ -16,18 +16,31 @@ from __future__ import annotations
 
 import logging
 from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
 from .. import _validation as check
 from ..errors import ParameterError, ShapeError, TtlqgError
-from .fast import FastSensor, validate_frame
+from ..persistence import Document, as_array
+from .fast import FastSensor, SidelobeGeometry, validate_frame
 from .protocol import Optics
 
 __all__ = ["Calibration", "CalibrationError", "LinearMeasurement", "calibrate", "average_frames"]
 
 logger = logging.getLogger(__name__)
+
+_ARRAYS = (
+    "best_flat",
+    "reference_features",
+    "interaction",
+    "command_matrix",
+    "singular_values",
+    "validation_error",
+    "measurement_noise",
+)
 
 
 class CalibrationError(TtlqgError, RuntimeError):
@@ -63,7 +76,7 @@ class LinearMeasurement:
 
 
 @dataclass(frozen=True)
-class Calibration:
+class Calibration(Document):
     """A calibrated FAST sensor.
 
     Attributes
@@ -94,6 +107,11 @@ class Calibration:
         and residual non-linearity included).
     """
 
+    SCHEMA = "ttlqg.fast_calibration"
+    VERSION = 2
+    READS = (2,)  # version 1, the first HDF5 layout, is read by :meth:`load` (ttlqg.optics.files)
+    WHAT = "FAST calibration"
+
     sensor: FastSensor
     modes: tuple[str, ...]
     best_flat: NDArray
@@ -118,8 +136,51 @@ class Calibration:
             np.ascontiguousarray(matrix, dtype=dtype), constant.astype(dtype), self.sensor.geometry.shape
         )
 
-    def to_dict(self) -> dict:
-        """Self-describing summary for calibration files (matrices are stored separately)."""
+    def to_dict(self) -> dict[str, Any]:
+        """Header, every array, the sensor's geometry and region (``save`` to ``.h5``)."""
+        g = self.sensor.geometry
+        geometry = {"shape": list(g.shape), "center": list(g.center), "radius": g.radius,
+                    "central_radius": g.central_radius, "sampling": g.sampling}  # fmt: skip
+        return {
+            **self.header(),
+            "units": "mirror command units (radians RMS of wavefront phase on the simulated bench)",
+            "modes": list(self.modes),
+            "geometry": geometry,
+            "region_radius": self.sensor.region_radius,
+            "n_kept": self.n_kept,
+            "amplitude": self.amplitude,
+            **{name: getattr(self, name) for name in _ARRAYS},
+        }
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> Calibration:
+        """Build from :meth:`to_dict` output (or a file's)."""
+        cls.check(data)
+        g = data["geometry"]
+        geometry = SidelobeGeometry(
+            shape=tuple(int(v) for v in g["shape"]),
+            center=tuple(float(v) for v in g["center"]),
+            radius=float(g["radius"]),
+            central_radius=float(g["central_radius"]),
+            sampling=float(g["sampling"]),
+        )
+        return cls(
+            sensor=FastSensor(geometry, float(data["region_radius"])),
+            modes=tuple(str(m) for m in data["modes"]),
+            n_kept=int(data["n_kept"]),
+            amplitude=float(data["amplitude"]),
+            **{name: as_array(data[name], name) for name in _ARRAYS},
+        )
+
+    @classmethod
+    def load(cls, path: str | Path) -> Calibration:
+        """Read a file written by :meth:`save`, or a version-1 calibration file."""
+        from .files import is_version_1, read_calibration
+
+        return read_calibration(path) if is_version_1(path) else super().load(path)
+
+    def summary(self) -> dict[str, Any]:
+        """What the calibration found, JSON-ready, for metadata (the matrices are in :meth:`save`'s file)."""
         from .. import __version__
 
         return {

@@ -7,13 +7,12 @@ frames. Geometry is in units of the pupil diameter D (Lyot plane) or of lambda/D
 
 from __future__ import annotations
 
-import json
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
 from .. import _validation as check
 from ..errors import ParameterError
-from ..outputs import write_text
+from ..persistence import Document
 from .zernike import MODE_NAMES
 
 __all__ = ["BenchConfig", "FIDELITIES", "MAX_PUPIL_PIXELS"]
@@ -26,7 +25,7 @@ FIDELITIES = ("fourier", "quadratic")
 
 
 @dataclass(frozen=True)
-class BenchConfig:
+class BenchConfig(Document):
     """Everything that defines the simulated bench.
 
     Attributes
@@ -81,6 +80,9 @@ class BenchConfig:
         (:mod:`ttlqg.optics.quadratic`: one matrix product a frame, exact to second
         order, its error growing as the cube of the distance from the flat).
     """
+
+    SCHEMA = "ttlqg.bench_config"
+    WHAT = "bench configuration"
 
     pupil_pixels: int = 60
     pixels_per_lambda_over_d: float = 5.4
@@ -199,20 +201,30 @@ class BenchConfig:
         return self.n_fft / self.pupil_pixels
 
     def to_dict(self) -> dict[str, Any]:
-        """All fields, JSON-ready."""
-        data = asdict(self)
+        """The header (:mod:`ttlqg.persistence`) and all fields, JSON-ready."""
+        data = {**self.header(), **asdict(self)}
         data["modes"] = list(self.modes)
         data["misalignment"] = list(self.misalignment)
         return data
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> BenchConfig:
-        """Build from :meth:`to_dict` output (unknown keys are an error)."""
+        """Build from :meth:`to_dict` output (unknown keys are an error).
+
+        A dictionary without a header is read as the first files were written: the
+        fields alone.
+        """
+        if not isinstance(data, dict):
+            raise ParameterError(f"a bench configuration is a JSON object, got {type(data).__name__}")
+        values = dict(data)
+        if "schema" in values:
+            cls.check(values)
+            for key in ("schema", "version", "software_version"):
+                values.pop(key, None)
         names = set(cls.__dataclass_fields__)
-        unknown = sorted(set(data) - names)
+        unknown = sorted(set(values) - names)
         if unknown:
             raise ParameterError(f"unknown bench configuration keys {unknown}; known: {sorted(names)}")
-        values = dict(data)
         if isinstance(values.get("modes"), str):
             raise ParameterError(f"modes must be a list of mode names, got {values['modes']!r:.60}")
         if "modes" in values:
@@ -220,22 +232,3 @@ class BenchConfig:
         if "misalignment" in values:
             values["misalignment"] = tuple(values["misalignment"])
         return cls(**values)
-
-    @classmethod
-    def from_json(cls, path: str) -> BenchConfig:
-        """Read a configuration file written by :meth:`to_json`."""
-        try:
-            with open(path, encoding="utf-8") as handle:
-                data = json.load(handle)
-        except (json.JSONDecodeError, UnicodeDecodeError) as error:
-            raise ParameterError(f"{path}: not a valid bench configuration JSON file ({error})") from error
-        if not isinstance(data, dict):
-            raise ParameterError(f"{path}: a bench configuration is a JSON object, got {type(data).__name__}")
-        try:
-            return cls.from_dict(data)
-        except ParameterError as error:
-            raise ParameterError(f"{path}: {error}") from error
-
-    def to_json(self, path: str) -> None:
-        """Write the configuration as JSON."""
-        write_text(path, json.dumps(self.to_dict(), indent=2) + "\n")

@@ -1,6 +1,8 @@
-"""Calibration files: one self-describing HDF5 file per calibration.
+"""Calibration files of version 1, the first layout: read so that old calibrations still load.
 
-Layout (all arrays float64; attributes are JSON strings or scalars)::
+:meth:`ttlqg.optics.Calibration.save` writes version 2 (:mod:`ttlqg.persistence`: the
+same arrays, the rest as one JSON document). Version 1 held all arrays as float64
+datasets and the rest as attributes (JSON strings or scalars)::
 
     /                       attrs: schema="ttlqg.fast_calibration", version=1,
                                    software_version, units, modes (JSON),
@@ -21,19 +23,16 @@ the image centre (row-major order), which :class:`~ttlqg.optics.FastSensor` rebu
 
 from __future__ import annotations
 
-import datetime
 import json
 from pathlib import Path
 
 import numpy as np
 
 from ..errors import TelemetryFormatError
-from ..outputs import atomic_path
 from .calibration import Calibration
-from .config import BenchConfig
 from .fast import FastSensor, SidelobeGeometry
 
-__all__ = ["write_calibration", "read_calibration", "CALIBRATION_SCHEMA"]
+__all__ = ["read_calibration", "is_version_1", "CALIBRATION_SCHEMA"]
 
 CALIBRATION_SCHEMA = "ttlqg.fast_calibration"
 _ARRAYS = (
@@ -47,37 +46,19 @@ _ARRAYS = (
 )
 
 
-def write_calibration(path: str | Path, calibration: Calibration, config: BenchConfig | None = None) -> None:
-    """Write a calibration (module docstring) to ``path``."""
+def is_version_1(path: str | Path) -> bool:
+    """Whether ``path`` is an HDF5 calibration file of version 1 (no JSON document)."""
     import h5py
 
-    from .. import __version__
-
-    geometry = calibration.sensor.geometry
-    with atomic_path(path) as temporary, h5py.File(temporary, "w") as handle:
-        handle.attrs["schema"] = CALIBRATION_SCHEMA
-        handle.attrs["version"] = 1
-        handle.attrs["software_version"] = __version__
-        handle.attrs["units"] = "mirror command units (radians RMS of wavefront phase on the simulated bench)"
-        handle.attrs["modes"] = json.dumps(list(calibration.modes))
-        handle.attrs["created_utc"] = datetime.datetime.now(datetime.timezone.utc).isoformat()
-        if config is not None:
-            handle.attrs["bench_config"] = json.dumps(config.to_dict())
-        for name in _ARRAYS:
-            handle[name] = getattr(calibration, name)
-        group = handle.create_group("geometry")
-        group.attrs["shape"] = list(geometry.shape)
-        group.attrs["center"] = list(geometry.center)
-        group.attrs["radius"] = geometry.radius
-        group.attrs["central_radius"] = geometry.central_radius
-        group.attrs["sampling"] = geometry.sampling
-        group.attrs["region_radius"] = calibration.sensor.region_radius
-        group.attrs["n_kept"] = calibration.n_kept
-        group.attrs["amplitude"] = calibration.amplitude
+    try:
+        with h5py.File(path, "r") as handle:
+            return handle.attrs.get("schema") == CALIBRATION_SCHEMA and "document" not in handle.attrs
+    except OSError:  # not HDF5, or missing: the general reader says which
+        return False
 
 
 def read_calibration(path: str | Path) -> Calibration:
-    """Read a calibration written by :func:`write_calibration`."""
+    """Read a version-1 calibration file (module docstring)."""
     import h5py
 
     with h5py.File(path, "r") as handle:

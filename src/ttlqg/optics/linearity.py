@@ -8,12 +8,14 @@ response saturates (the paper's linearity figure).
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
 from .. import _validation as check
 from ..errors import ParameterError
+from ..persistence import Document, as_array
 from .calibration import Calibration, average_frames
 from .protocol import Optics
 
@@ -21,7 +23,7 @@ __all__ = ["LinearityResult", "measure_linearity"]
 
 
 @dataclass(frozen=True)
-class LinearityResult:
+class LinearityResult(Document):
     """Responses of a linearity sweep.
 
     Attributes
@@ -36,10 +38,25 @@ class LinearityResult:
         Allowed slope error and cross-talk defining the linear range.
     """
 
+    SCHEMA = "ttlqg.fast_linearity"
+    WHAT = "linearity sweep"
+
     modes: tuple[str, ...]
     amplitudes: NDArray
     response: NDArray
     tolerance: float
+
+    def to_dict(self) -> dict[str, Any]:
+        """Header and every field (:mod:`ttlqg.persistence`)."""
+        return {**self.header(), "modes": list(self.modes), "amplitudes": self.amplitudes,
+                "response": self.response, "tolerance": self.tolerance}  # fmt: skip
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> LinearityResult:
+        """Build from :meth:`to_dict` output (or a file's)."""
+        cls.check(data)
+        return cls(tuple(str(m) for m in data["modes"]), as_array(data["amplitudes"], "amplitudes", ndim=1),
+                   as_array(data["response"], "response", ndim=3), float(data["tolerance"]))  # fmt: skip
 
     def gain(self) -> NDArray:
         """``measured / applied`` of each swept mode, shape (n_modes, n_amplitudes) (NaN at 0)."""

@@ -52,7 +52,7 @@ from numpy.typing import NDArray
 from .. import _validation as check
 from ..controllers import Controller
 from ..errors import ParameterError, ShapeError
-from ..optics import BenchConfig, Calibration, FastSensor, SimulatedBench, align, calibrate, check_alignment
+from ..optics import BenchConfig, Calibration, SimulatedBench, bring_up, check_alignment
 from ..optics.budget import (
     DEFAULT_HEADROOM,
     BenchChoice,
@@ -62,7 +62,6 @@ from ..optics.budget import (
     fit_bench,
     suggest,
 )
-from ..optics.fast import sidelobe_geometry
 from ..optics.protocol import NOTE_HOST_STALL, Optics
 from ..optics.shared import BenchProcessError
 from ..self_tuning import SelfTuning
@@ -204,10 +203,7 @@ class Experiment:
         """Align and calibrate on the simulated bench (once), or run the alignment check."""
         optics = self._external or self._bench
         if self.calibration is None:
-            geometry = sidelobe_geometry(self.config)
-            searched = optics if self._bench is None else self._bench.fourier_twin()
-            best = align(searched, geometry).best_flat
-            self.calibration = calibrate(optics, FastSensor(geometry), best)
+            self.calibration = bring_up(optics, self.config, through="calibrate").calibration
         elif self.verify_alignment:
             self.calibration = check_alignment(optics, self.calibration)
         return self.calibration
@@ -659,7 +655,7 @@ class Experiment:
             "software_version": __version__,
             "host": platform.node(),
             "start_utc": started,
-            "calibration": None if self.calibration is None else self.calibration.to_dict(),
+            "calibration": None if self.calibration is None else self.calibration.summary(),
         }
 
 

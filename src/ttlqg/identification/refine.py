@@ -1,307 +1,32 @@
-r"""Time-domain refinement of a disturbance model by its prediction error.
-
-What an LQG's residual depends on is how well its model predicts the next frames, not
-how well its PSD follows a Welch estimate on a log scale. Each axis of a
-:class:`~ttlqg.DisturbanceModel` is a sum of AR processes (the atmosphere and the
-vibrations, see :func:`ttlqg.ar_component`) plus white measurement noise, so its
-steady-state Kalman predictor is a fixed linear filter, the **innovation filter**
-
-.. math::
-
-    e_k = y_k - C \hat x_{k|k-1}, \qquad
-    H(z) = \frac{\prod_i a_i(z)}{\det(I - z^{-1}(A - K_p C))},
-
-whose zeros are the poles of the components (:math:`a_i` their AR polynomials) and
-whose poles are those of the predictor :math:`A - K_p C`, with
-:math:`K_p = A P C^T / (C P C^T + \sigma_v^2)` from the filter Riccati equation. It is
-run as a cascade of second-order sections (:func:`scipy.signal.sosfilt`), so one pass
-over 100 000 samples costs milliseconds; the same innovations come out of the
-state-space recursion to rounding (``tests/test_refine.py``).
-
-Under the model the innovations are white with variance :math:`s = C P C^T +
-\sigma_v^2`, and the Gaussian log-likelihood of the series (conditional on the first
-``burn_in`` samples, which the zero-state filter needs to settle) is
-
-.. math::
-
-    -2 \ln L = M \ln(2 \pi s) + \sum_k e_k^2 / s .
-
-Scaling every variance of the model by one factor leaves :math:`e_k` unchanged and
-scales :math:`s`, so that factor is profiled out: the maximum-likelihood model
-minimises the mean square one-step prediction error :math:`\overline{e^2}` over the
-remaining parameters (the prediction-error method), and the common scale then makes
-:math:`s = \overline{e^2}`. That is a least-squares problem in the innovations, solved
-by a bounded Levenberg-Marquardt on the normal equations over stationary
-parametrisations (reflection coefficients in (-1, 1), log damping, log sigmas). As an option the
-``d``-step prediction error :math:`\sum_{j<d} \psi_j e_{k-j}` (:math:`\psi_0 = 1`,
-:math:`\psi_j = C A^{j-1} K_p`) is minimised instead, which is what an LQG with ``d``
-frames of delay is judged by when the model cannot be exactly right.
-"""
+"""Time-domain refinement: the prediction-error fit of an axis (:mod:`.innovations`)."""
 
 from __future__ import annotations
 
-import cmath
 import logging
-from collections.abc import Callable, Sequence
+from collections.abc import Callable
 from dataclasses import dataclass, replace
 
 import numpy as np
 import scipy.optimize
-import scipy.signal
 from numpy.typing import ArrayLike, NDArray
 
-from . import _validation as check
-from .disturbance import Atmosphere, AxisModel, DisturbanceModel
-from .errors import ParameterError, ShapeError
-from .models import _ar_to_reflection, _reflection_to_ar, vibration_coefficients
-from .spectra import ar_psd, welch_window_length
+from .. import _validation as check
+from ..disturbance import Atmosphere, AxisModel
+from ..errors import ParameterError, ShapeError
+from ..models import _ar_to_reflection, _reflection_to_ar, vibration_coefficients
+from ..spectra import ar_psd, welch_window_length
+from .innovations import innovation_filter
 
-__all__ = [
-    "InnovationFilter",
-    "RefinedAxis",
-    "innovation_filter",
-    "axis_innovation_filter",
-    "prediction_errors",
-    "refine_axis",
-    "refine_atmosphere",
-    "MIN_DAMPING",
-    "MAX_DAMPING",
-]
+__all__ = ["RefinedAxis", "refine_axis", "refine_atmosphere", "MIN_DAMPING", "MAX_DAMPING"]
 
 logger = logging.getLogger(__name__)
+
 
 MIN_DAMPING = 1e-5
 MAX_DAMPING = 0.5
 _KAPPA_BOUND = 0.9999  # reflection coefficients stay strictly inside (-1, 1)
 _SIGMA_BELOW, _SIGMA_ABOVE = 30.0, 5.0  # log sigma within [ln std(y) - 30, ln std(y) + 5], whatever the start
-_RELATIVE_NOISE_FLOOR = 1e-12  # a noiseless axis gets this share of its variance as noise (keeps s > 0)
 
-
-@dataclass(frozen=True)
-class InnovationFilter:
-    """The steady-state Kalman predictor of one axis as a linear filter.
-
-    Attributes
-    ----------
-    sos : ndarray, shape (n_sections, 6)
-        Second-order sections of :math:`H(z)` (``y`` in, one-step innovations out).
-    variance : float
-        Innovation variance :math:`s = C P C^T + \\sigma_v^2` the model predicts, units squared.
-    impulse : ndarray, shape (max_delay,)
-        :math:`\\psi_0 = 1, \\psi_1, \\dots`: the d-step error is :math:`\\sum_{j<d} \\psi_j e_{k-j}`.
-    radius : float
-        Largest pole modulus of the predictor (how slowly it forgets its start).
-    """
-
-    sos: NDArray
-    variance: float
-    impulse: NDArray
-    radius: float
-
-    def errors(self, series: NDArray, delay: int = 1) -> NDArray:
-        """``delay``-step prediction errors of a centred 1-D series, from a zero state.
-
-        Parameters
-        ----------
-        series : ndarray, shape (n_samples,)
-            Zero-mean series, in units.
-        delay : int, optional
-            Prediction horizon in frames, ``1 <= delay <= impulse.size``.
-
-        Returns
-        -------
-        ndarray, shape (n_samples,)
-            In units; the first samples carry the filter's start-up transient.
-        """
-        innovations = scipy.signal.sosfilt(self.sos, series)
-        if delay == 1:
-            return innovations
-        if delay > self.impulse.size:
-            raise ParameterError(f"delay must be <= {self.impulse.size} for this filter, got {delay}")
-        return scipy.signal.lfilter(self.impulse[:delay], [1.0], innovations)
-
-    def burn_in(self, n_samples: int) -> int:
-        """Samples to leave out of a criterion while the zero-state filter settles (at most a tenth)."""
-        settle = 3.0 / max(1.0 - self.radius, 1e-12)
-        return int(min(n_samples // 10, np.ceil(settle)))
-
-
-def _filter_riccati(A: NDArray, C: NDArray, W: NDArray, v: float) -> NDArray:
-    """Stabilising solution of the filter DARE :math:`P = A P A^T - A P C^T (C P C^T + v)^{-1} C P A^T + W`.
-
-    Structure-preserving doubling (Chu, Fan and Lin 2005) on the dual control
-    equation: quadratic convergence, a few dozen small products, no Schur
-    decomposition; checked against :func:`ttlqg.solve_dare` in the tests.
-    """
-    n = A.shape[0]
-    identity = np.eye(n)
-    Ak = A.T.copy()
-    G = np.outer(C, C) / v
-    H = W.copy()
-    for _ in range(64):
-        M = identity + G @ H
-        solved = np.linalg.solve(M, np.hstack([Ak, G]))
-        MA, MG = solved[:, :n], solved[:, n:]
-        H_next = H + Ak.T @ H @ MA
-        G = G + Ak @ MG @ Ak.T
-        Ak = Ak @ MA
-        change = np.abs(H_next - H).max()
-        H = 0.5 * (H_next + H_next.T)
-        if change <= 1e-13 * max(np.abs(H).max(), 1e-300):
-            break
-    return H
-
-
-def _ar_sections(coefficients: NDArray) -> list[NDArray]:
-    """Second-order sections (numerator rows ``[1, b1, b2]``) of ``1 - sum a_j z^-j``."""
-    if coefficients.size == 2:
-        return [np.array([1.0, -coefficients[0], -coefficients[1]])]
-    if coefficients.size == 1:
-        return [np.array([1.0, -coefficients[0], 0.0])]
-    return _root_sections(np.roots(np.concatenate([[1.0], -coefficients])))
-
-
-def _root_sections(roots: NDArray) -> list[NDArray]:
-    """Monic sections of ``prod (1 - r z^-1)``: conjugate pairs together, real roots two at a time."""
-    upper = roots[roots.imag > 0]
-    real = np.sort(roots[roots.imag == 0].real)
-    sections = [np.array([1.0, -2.0 * r.real, abs(r) ** 2]) for r in upper]
-    for i in range(0, real.size - 1, 2):
-        sections.append(np.array([1.0, -(real[i] + real[i + 1]), real[i] * real[i + 1]]))
-    if real.size % 2:
-        sections.append(np.array([1.0, -real[-1], 0.0]))
-    return sections
-
-
-def _section_root(section: NDArray) -> complex:
-    """One root of a monic section (the upper one of a pair), for pairing zeros with poles."""
-    b1, b2 = float(section[1]), float(section[2])
-    if b2 == 0.0:
-        return complex(-b1)
-    return (-b1 + cmath.sqrt(b1 * b1 - 4.0 * b2)) / 2.0
-
-
-def innovation_filter(
-    components: Sequence[tuple[NDArray, float]], noise_sigma: float, *, max_delay: int = 1
-) -> InnovationFilter:
-    """Innovation filter of a sum of AR components plus white noise (module docstring).
-
-    Parameters
-    ----------
-    components : sequence of (ndarray, float)
-        ``(coefficients, sigma)`` of each AR component (``x_k = sum a_j x_{k-j} + sigma e_k``).
-    noise_sigma : float
-        Measurement noise standard deviation, units.
-    max_delay : int, optional
-        Longest prediction horizon the filter will be asked for. Default 1.
-
-    Returns
-    -------
-    InnovationFilter
-    """
-    if not components:
-        components = [(np.zeros(1), 0.0)]
-    orders = [np.asarray(a, dtype=float).size for a, _ in components]
-    n = int(sum(orders))
-    A = np.zeros((n, n))
-    W = np.zeros((n, n))
-    C = np.zeros(n)
-    start = 0
-    for (a, sigma), p in zip(components, orders, strict=True):
-        A[start, start : start + p] = a
-        A[start + 1 : start + p, start : start + p - 1] += np.eye(p - 1)
-        W[start, start] = sigma**2
-        C[start] = 1.0
-        start += p
-    v = noise_sigma**2
-    scale = max(float(np.trace(W)), v, np.finfo(float).tiny)
-    v = max(v, _RELATIVE_NOISE_FLOOR * scale)
-    P = _filter_riccati(A, C, W, v)
-    PC = P @ C
-    variance = float(C @ PC + v)
-    gain = A @ PC / variance
-    poles = np.linalg.eigvals(A - np.outer(gain, C))
-    numerators = [section for a, _ in components for section in _ar_sections(np.asarray(a, dtype=float))]
-    denominators = _root_sections(poles)
-    # Each zero section with its nearest pole section: the cascade's intermediate signals stay small.
-    cost = np.abs(np.subtract.outer([_section_root(s) for s in numerators], [_section_root(s) for s in denominators]))
-    rows, columns = scipy.optimize.linear_sum_assignment(cost)
-    sos = np.array([np.concatenate([numerators[i], denominators[j]]) for i, j in zip(rows, columns, strict=True)])
-    impulse = np.empty(max_delay)
-    impulse[0] = 1.0
-    propagated = gain
-    for j in range(1, max_delay):
-        impulse[j] = C @ propagated
-        propagated = A @ propagated
-    return InnovationFilter(sos, variance, impulse, float(np.max(np.abs(poles), initial=0.0)))
-
-
-def _axis_components(axis: AxisModel, fs: float) -> list[tuple[NDArray, float]]:
-    components = []
-    if axis.atmosphere is not None:
-        components.append((np.asarray(axis.atmosphere.coefficients, dtype=float), axis.atmosphere.sigma))
-    for v in axis.vibrations:
-        components.append((np.array(vibration_coefficients(v.frequency, v.damping, fs)), v.sigma))
-    return components
-
-
-def axis_innovation_filter(axis: AxisModel, fs: float, *, max_delay: int = 1) -> InnovationFilter:
-    """:func:`innovation_filter` of one axis of a model.
-
-    Parameters
-    ----------
-    axis : AxisModel
-        The axis.
-    fs : float
-        Sampling frequency in Hz.
-    max_delay : int, optional
-        Longest prediction horizon needed. Default 1.
-
-    Returns
-    -------
-    InnovationFilter
-    """
-    return innovation_filter(_axis_components(axis, fs), axis.noise_sigma, max_delay=max_delay)
-
-
-def prediction_errors(model: DisturbanceModel, data: ArrayLike, delay: int = 1) -> NDArray:
-    """The model's ``delay``-step Kalman prediction errors on a series, per measured axis.
-
-    The filter starts from a zero state on the centred series; leave out the first
-    samples (:meth:`InnovationFilter.burn_in`) when scoring.
-
-    Parameters
-    ----------
-    model : DisturbanceModel
-        The model.
-    data : array_like, shape (n_samples, n_axes)
-        Open-loop series, in the model's units (the series mean is removed).
-    delay : int, optional
-        Prediction horizon in frames. Default 1.
-
-    Returns
-    -------
-    ndarray, shape (n_samples, n_axes)
-        Prediction errors in units, on the measured axes (with a mixing, the model's
-        predictions of its own axes turned into the measured ones).
-    """
-    series = check.as_series(data, "data", min_length=1)
-    d = check.frame_count(delay, "delay", minimum=1)
-    if series.shape[1] != model.n_axes:
-        raise ShapeError(f"data must have {model.n_axes} column(s) to match the model, got {series.shape[1]}")
-    own = model.to_model_axes(series)
-    centred = own - own.mean(axis=0)
-    errors = np.column_stack(
-        [
-            axis_innovation_filter(axis, model.fs, max_delay=d).errors(centred[:, i], d)
-            for i, axis in enumerate(model.axes)
-        ]
-    )
-    # The model's axes are independent: its prediction of the measured axes is M times theirs.
-    return errors if model.mixing is None else errors @ model.mixing_matrix.T
-
-
-# --------------------------------------------------------------------------- the fit
 
 
 @dataclass(frozen=True)
@@ -322,6 +47,15 @@ class RefinedAxis:
         Parameters the fit left on a bound (see the flags of :class:`~ttlqg.FitQuality`).
     n_evaluations : int
         Filter passes the fit used.
+    n_scored : int
+        Samples the criterion was computed on (after the filter's burn-in).
+    parameter_names : tuple of str
+        The fit's parameters, in the order of ``covariance``: the atmosphere's
+        reflection coefficients and log sigma, each vibration's frequency (Hz), log
+        damping and log sigma, then the noise's log sigma (sigmas in units).
+    covariance : ndarray or None, shape (n_parameters, n_parameters)
+        Their covariance from the Gauss-Newton curvature (None when some parameters
+        were held or the fit kept its start).
     """
 
     axis: AxisModel
@@ -331,6 +65,8 @@ class RefinedAxis:
     at_bounds: tuple[str, ...]
     n_evaluations: int
     n_scored: int
+    parameter_names: tuple[str, ...] = ()
+    covariance: NDArray | None = None
 
 
 @dataclass(frozen=True)
@@ -549,7 +285,8 @@ def refine_axis(
     mean_square = float(np.mean(one_step**2))
     # The common scale the criterion cannot see: it makes the predicted innovation variance the measured one.
     scale = float(np.sqrt(mean_square / fitted_filter.variance))
-    stderr = None if jacobian is None else _standard_errors(jacobian, mean_square * scored, scored, layout)
+    covariance = None if jacobian is None else _covariance(jacobian, mean_square * scored, scored, layout)
+    stderr = None if covariance is None else _standard_errors(covariance)
     at_bounds = tuple(
         name
         for name, value, low, high in zip(layout.names, theta, layout.lower, layout.upper, strict=True)
@@ -558,7 +295,9 @@ def refine_axis(
     # The PSD's resolution, as the PSD fit judges determinacy (the flag means the same either way).
     refined = _axis_from(theta, layout, axis, scale, stderr, fs / welch_window_length(y.size))
     log_likelihood = -0.5 * scored * (np.log(2 * np.pi * mean_square) + 1.0)
-    return RefinedAxis(refined, float(log_likelihood), cost, start_cost, at_bounds, evaluations, scored)
+    return RefinedAxis(
+        refined, float(log_likelihood), cost, start_cost, at_bounds, evaluations, scored, layout.names, covariance
+    )
 
 
 def refine_atmosphere(axis: AxisModel, series: ArrayLike, fs: float, *, max_iterations: int = 20) -> RefinedAxis:
@@ -740,18 +479,24 @@ def _forward_jacobian(residuals: Callable[[NDArray], NDArray], theta: NDArray, r
     return jacobian
 
 
-def _standard_errors(jacobian: NDArray, sum_of_squares: float, scored: int, layout: _Layout) -> NDArray:
-    """One-sigma errors from the Gauss-Newton curvature of the concentrated likelihood.
+def _covariance(jacobian: NDArray, sum_of_squares: float, scored: int, layout: _Layout) -> NDArray:
+    """Covariance of the parameters from the Gauss-Newton curvature of the concentrated likelihood.
 
     ``jacobian`` is that of ``e / sqrt(M)``; the common scale of the sigmas, which the
-    criterion does not see, adds its own variance ``1 / (2 M)`` to every log sigma.
+    criterion does not see, adds its own variance ``1 / (2 M)`` to every log sigma
+    (and the same covariance between any two of them).
     """
     J = np.asarray(jacobian) * np.sqrt(scored)
     information = J.T @ J
     covariance = (sum_of_squares / scored) * np.linalg.pinv(information, rcond=1e-10)
-    variance = np.diag(covariance).copy()
-    for index, name in enumerate(layout.names):
-        if name.endswith("sigma"):
-            variance[index] += 1.0 / (2.0 * scored)
+    covariance = 0.5 * (covariance + covariance.T)  # pinv is symmetric only to rounding
+    sigmas = np.array([name.endswith("sigma") for name in layout.names])
+    covariance[np.ix_(sigmas, sigmas)] += 1.0 / (2.0 * scored)
+    return covariance
+
+
+def _standard_errors(covariance: NDArray) -> NDArray:
+    """One-sigma errors: the square roots of the covariance's diagonal (NaN where not positive)."""
+    variance = np.diag(covariance)
     with np.errstate(invalid="ignore"):
         return np.where(variance > 0, np.sqrt(np.abs(variance)), np.nan)

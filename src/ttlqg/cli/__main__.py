@@ -1,0 +1,5 @@
+"""``python -m ttlqg.cli``: the ``ttlqg`` command."""
+
+from . import main
+
+main()

@@ -1,0 +1,176 @@
+"""The ``ttlqg`` command group: its error boundary and the options several commands share.
+
+Every command exits 0 on success; on bad input it prints one line ``error: ...`` to
+stderr and exits 2 (``--debug`` shows the traceback instead).
+"""
+
+from __future__ import annotations
+
+import logging
+import sys
+from collections.abc import Callable
+from functools import wraps
+from pathlib import Path
+from typing import Any
+
+import click
+import numpy as np
+from rich.console import Console
+
+from .. import __version__
+from ..errors import TtlqgError
+
+# The numerical modules (scipy, lmfit, matplotlib behind them) are imported where a
+# command uses them, so that `ttlqg --help` and argument errors answer at once.
+
+__all__ = ["cli", "main", "reports_errors", "apply", "stdout", "stderr"]
+
+stdout = Console()
+stderr = Console(stderr=True)
+
+
+def _one_line(text: str) -> str:
+    return " ".join(str(text).split())
+
+
+def _describe(error: BaseException) -> str:
+    """One line for an exception: its own message for ttlqg, file and value errors, else with its type."""
+    if isinstance(error, MemoryError):
+        return "not enough memory for this input (" + (_one_line(str(error)) or "MemoryError") + ")"
+    if isinstance(error, TtlqgError | OSError | ValueError):
+        return _one_line(str(error)) or type(error).__name__
+    return f"{type(error).__name__}: {_one_line(str(error))} (unexpected; --debug shows the traceback)"
+
+
+def reports_errors(command: Callable[..., Any]) -> Callable[..., Any]:
+    """The CLI's error boundary: any exception becomes one ``error:`` line on stderr and exit status 2.
+
+    Click's own errors (usage, bad parameters) pass through to :class:`_OneLineErrors`,
+    which prints them the same way. ``--debug`` re-raises instead, for the traceback.
+    """
+
+    @wraps(command)
+    def wrapper(*args: Any, **kwargs: Any) -> Any:
+        debug = click.get_current_context().find_root().params.get("debug", False)
+        try:
+            return command(*args, **kwargs)
+        except click.ClickException:
+            raise
+        except Exception as error:
+            if debug:
+                raise
+            click.echo(f"error: {_describe(error)}", err=True)
+            sys.exit(2)
+
+    return wrapper
+
+
+class _OneLineErrors(click.Group):
+    """A command group whose usage errors are one ``error:`` line and exit 2, as every other error.
+
+    ``--help`` and ``--version`` still print in full and exit 0.
+    """
+
+    def main(self, args: Any = None, prog_name: str | None = None, complete_var: str | None = None,
+             standalone_mode: bool = True, **extra: Any) -> Any:  # fmt: skip
+        if not standalone_mode:
+            return super().main(args, prog_name, complete_var, standalone_mode=False, **extra)
+        try:
+            result = super().main(args, prog_name, complete_var, standalone_mode=False, **extra)
+        except click.ClickException as error:
+            click.echo(f"error: {_one_line(error.format_message())}", err=True)
+            sys.exit(2)
+        except click.exceptions.Abort:
+            click.echo("error: interrupted", err=True)
+            sys.exit(2)
+        sys.exit(result if isinstance(result, int) else 0)
+
+
+@click.group(cls=_OneLineErrors)
+@click.version_option(__version__, prog_name="ttlqg")
+@click.option("--debug", is_flag=True, help="Show tracebacks and debug logging.")
+@click.option("-v", "--verbose", is_flag=True, help="Log what the fits decide.")
+def cli(debug: bool, verbose: bool) -> None:
+    """Optimal (LQG) tip-tilt control: identification and replay of telemetry."""
+    level = logging.DEBUG if debug else logging.INFO if verbose else logging.WARNING
+    logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s")
+    # Library warnings (numpy's RuntimeWarnings on trial steps, astropy's header notes)
+    # are for developers: logged with -v or --debug, not printed in a user's terminal.
+    logging.captureWarnings(True)
+    logging.getLogger("py.warnings").setLevel(logging.DEBUG if debug else logging.INFO if verbose else logging.ERROR)
+
+
+def main() -> None:
+    """Entry point of the ``ttlqg`` command."""
+    cli(prog_name="ttlqg")
+
+
+def apply(options: list[Callable[..., Any]]) -> Callable[..., Any]:
+    """Decorate a command with a list of options, in order."""
+
+    def decorate(function: Callable[..., Any]) -> Callable[..., Any]:
+        for option in reversed(options):
+            function = option(function)
+        return function
+
+    return decorate
+
+
+def count_or_auto(value: str, option: str) -> int | str:
+    """The value of an option that takes a non-negative integer or ``auto``."""
+    if value == "auto":
+        return value
+    try:
+        count = int(value)
+    except ValueError:
+        count = -1
+    if count < 0:
+        raise click.BadParameter(f"{option} must be a non-negative integer or 'auto', got {value!r}")
+    return count
+
+
+telemetry_options = [
+    click.option("--fs", type=float, default=None, help="Sampling frequency in Hz (AOT files carry their own)."),
+    click.option("--dataset", default=None, help="HDF5 dataset, FITS HDU, or AOT loop to read."),
+    click.option(
+        "--loop-delay", type=int, default=None, help="AOT closed loop: its delay in whole frames (default: the file's)."
+    ),
+    click.option("--drop-nonfinite", is_flag=True, help="Drop samples holding NaN/inf instead of failing."),
+]
+
+
+def model_options(n_vibrations: str = "10") -> list[Callable[..., Any]]:
+    """The identification options; ``n_vibrations`` is the default of ``--n-vibrations``."""
+    return [
+        click.option(
+            "--n-vibrations", default=n_vibrations, show_default=True, help="Vibrations per axis, or 'auto' (BIC)."
+        ),
+        click.option(
+            "--ar-order", default="2", show_default=True, help="Order of the atmospheric AR model, or 'auto' (BIC)."
+        ),
+        click.option(
+            "--refine/--no-refine",
+            default=True,
+            show_default=True,
+            help="Refine the PSD fit by the series' time-domain likelihood.",
+        ),
+    ]
+
+
+def identification(n_vibrations: str, ar_order: str, refine: bool) -> dict[str, Any]:
+    """The identification keywords of :func:`model_options`, parsed."""
+    return {
+        "n_vibrations": count_or_auto(n_vibrations, "--n-vibrations"),
+        "ar_order": count_or_auto(ar_order, "--ar-order"),
+        "refine": refine,
+    }
+
+
+def read_with_rate(
+    file: Path, fs: float | None, dataset: str | None, drop_nonfinite: bool, loop_delay: int | None
+) -> tuple[np.ndarray, float]:
+    """The series of FILE and its sampling frequency: ``--fs``, or the file's own (AOT), never two that disagree."""
+    from ..io import read_telemetry_and_rate, resolve_rate
+
+    data, own = read_telemetry_and_rate(file, dataset=dataset, drop_nonfinite=drop_nonfinite, loop_delay=loop_delay)
+    return data, resolve_rate(file.name, fs, own, option="--fs")

@@ -1,0 +1,90 @@
+"""The CLI's tables: results as the terminal shows them (rich), nothing computed here."""
+
+from __future__ import annotations
+
+from typing import Any
+
+from rich.table import Table
+
+__all__ = ["floor_table", "linearity_table", "sweep_table", "demo_table", "run_summary"]
+
+
+def floor_table(
+    title: str, axis_names: list[str], rows: list[tuple[str, list[tuple[float, str]]]], floor: list[float]
+) -> Table:
+    """RMS and RMS / floor per axis, one row per controller, then the floor itself.
+
+    ``rows`` holds each controller's label and, per axis, its RMS with a mark to print
+    after it (``""``, or ``" (!)"`` for an LQG worse than the integrator).
+    """
+    table = Table(title=title)
+    table.add_column("controller")
+    for name in axis_names:
+        table.add_column(f"{name} rms", justify="right")
+        table.add_column(f"{name} / floor", justify="right")
+    for label, values in rows:
+        cells = []
+        for (rms, mark), limit in zip(values, floor, strict=True):
+            cells += [f"{rms:.4g}{mark}", f"{rms / limit:.3f}"]
+        table.add_row(label, *cells)
+    table.add_row("prediction floor", *[cell for limit in floor for cell in (f"{limit:.4g}", "1")])
+    return table
+
+
+def linearity_table(linearity: Any) -> Table:
+    """Per mode: linear range, slope and worst cross-talk over that range."""
+    ranges = linearity.linear_range()
+    table = Table(title="linearity (slopes fitted over the linear range)")
+    for column in ("mode", "linear range (rad rms)", "slope", "worst cross-talk"):
+        table.add_column(column, justify="right")
+    for i, mode in enumerate(linearity.modes):
+        own, cross = linearity.slopes(max(ranges[i], linearity.amplitudes[linearity.amplitudes > 0][1]))
+        table.add_row(mode, f"{ranges[i]:.2f}", f"{own[i]:.3f}", f"{cross[i]:.3f}")
+    return table
+
+
+def sweep_table(result: Any, n_cells: int) -> Table:
+    """The LQG's rows of a sweep: per file, axis and delay, its ratios to the integrator and the floor."""
+    lqg = result.table[(result.table["controller"] == "lqg") & result.table["error"].isna()]
+    table = Table(title=f"LQG in {n_cells} cell(s): {result.computed} run, {result.skipped} already done")
+    for column in ("file", "axis", "delay", "LQG / integrator", "LQG / floor"):
+        table.add_column(column, justify="right")
+    for _, row in lqg.iterrows():
+        table.add_row(row["file"], str(row["axis"]), str(row["delay"]), f"{row['ratio_to_integrator']:.3f}",
+                      f"{row['ratio_to_floor']:.3f}")  # fmt: skip
+    return table
+
+
+def demo_table(summary: dict[str, Any], fs: float) -> Table:
+    """The demo's closed-loop runs: RMS, achieved over predicted, drops and latency per controller."""
+    table = Table(title=f"closed loop on the simulated bench ({fs:g} Hz, delay {summary['delay_used_frames']:g})")
+    for column in ("controller", "rms tip", "rms tilt", "achieved/predicted", "dropped", "p50/p99 latency"):
+        table.add_column(column, justify="right")
+    for run in summary["controllers"].values():
+        latency = run["exposure_to_command_frames"]
+        table.add_row(
+            run["name"],
+            f"{run['rms'][0]:.4g}",
+            f"{run['rms'][1]:.4g}",
+            " / ".join(f"{r:.3f}" for r in run["achieved_over_predicted"]),
+            f"{run['dropped']}/{run['frames']}",
+            f"{latency[0]:.2f}/{latency[1]:.2f}",
+        )
+    return table
+
+
+def run_summary(name: str, result: Any) -> list[str]:
+    """A bench run in lines: RMS, drops by cause, latency, then each re-tune of a self-tuning loop."""
+    latency = result.latency_percentiles()
+    lines = [
+        f"{name}: rms tip {result.rms[0]:.4g}, tilt {result.rms[1]:.4g} rad; dropped "
+        f"{result.n_dropped}/{result.arrays['frame'].size} frames"
+        + "".join(f", {cause} {count}" for cause, count in result.drops_by_cause().items() if count)
+        + "; exposure-to-command p50/p99/max "
+        + "/".join(f"{v:.2f}" for v in latency["exposure_to_command"])
+        + " frames"
+    ]
+    for event in result.metadata["controller"].get("self_tuning", []):
+        verdict = "switched to" if event["accepted"] else "kept"
+        lines.append(f"re-tune at frame {event['frame']}: {verdict} {event['controller']}: {event['reason']}")
+    return lines

@@ -1,0 +1,218 @@
+"""Commands on telemetry files: identify, replay, tune, sweep, pol, export-aot."""
+
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+from typing import Any
+
+import click
+
+from ..errors import ParameterError
+from ..outputs import check_figure_path, check_outputs, save_figure, write_series
+from .app import apply, cli, identification, model_options, read_with_rate, reports_errors, stderr, stdout
+from .app import telemetry_options as telemetry
+from .tables import floor_table, sweep_table
+
+__all__ = ["identify_command", "replay_command", "tune_command", "sweep_command", "pol_command"]
+
+
+@cli.command("identify")
+@click.argument("file", type=click.Path(path_type=Path))
+@apply(telemetry + model_options())
+@click.option("-o", "--output", type=click.Path(path_type=Path), default=None, help="Write the model as JSON.")
+@click.option("--result", type=click.Path(path_type=Path), default=None,
+              help="Write the whole result (model, spectrum, fits): .h5 or .json.")  # fmt: skip
+@click.option("--plot", type=click.Path(path_type=Path), default=None, help="Write the PSD fit figure (PNG).")
+@click.option("--units", default="units", help="Measurement units, recorded in the model.")
+@reports_errors
+def identify_command(file: Path, fs: float | None, dataset: str | None, loop_delay: int | None, drop_nonfinite: bool,
+                     n_vibrations: str, ar_order: str, refine: bool, output: Path | None, result: Path | None,
+                     plot: Path | None, units: str) -> None:  # fmt: skip
+    """Identify a disturbance model from open-loop telemetry FILE."""
+    from .. import identification as workflow
+
+    check_outputs({"--output": output, "--result": result, "--plot": plot}, {"FILE": file})
+    check_figure_path("--plot", plot)
+    data, fs = read_with_rate(file, fs, dataset, drop_nonfinite, loop_delay)
+    with stderr.status(f"identifying {data.shape[0]} samples x {data.shape[1]} axes"):
+        found = workflow.identify(data, fs, units=units, **identification(n_vibrations, ar_order, refine))
+    stdout.print(found.report(), highlight=False)
+    for path, what in ((output, "model"), (result, "identification result")):
+        if path is not None:
+            (found.model if what == "model" else found).save(path)
+            stderr.print(f"{what} written to {path}")
+    if plot is not None:
+        save_figure(found.plot(title=file.name), plot, dpi=120)
+        stderr.print(f"figure written to {plot}")
+
+
+@cli.command("replay")
+@click.argument("file", type=click.Path(path_type=Path))
+@apply(telemetry + model_options())
+@click.option("--delay", type=int, required=True, help="Loop delay in frames (>= 1).")
+@click.option("--train-fraction", type=float, default=0.5, show_default=True, help="Share used to identify and tune.")
+@click.option("-o", "--output", type=click.Path(path_type=Path), default=None,
+              help="Write the result: .json the scores, .h5 the scores and every run.")  # fmt: skip
+@click.option("--plot", type=click.Path(path_type=Path), default=None, help="Write rejection transfer functions (PNG).")
+@click.option("--controller-file", type=click.Path(path_type=Path), default=None,
+              help="Also replay a controller from `ttlqg tune` (its row is 'file').")  # fmt: skip
+@reports_errors
+def replay_command(file: Path, fs: float | None, dataset: str | None, loop_delay: int | None, drop_nonfinite: bool,
+                   n_vibrations: str, ar_order: str, refine: bool, delay: int, train_fraction: float,
+                   output: Path | None, plot: Path | None, controller_file: Path | None) -> None:  # fmt: skip
+    """Identify on the first part of FILE, then replay open loop, integrator, LQG and predictive on the rest."""
+    from ..evaluation import replay_experiment
+
+    check_outputs({"--output": output, "--plot": plot}, {"FILE": file, "--controller-file": controller_file})
+    check_figure_path("--plot", plot)
+    extra = {}
+    if controller_file is not None:
+        from ..controller_file import load_controller
+
+        extra["file"], document = load_controller(controller_file)
+        if document["delay"] != delay:
+            raise ParameterError(f"{controller_file.name} is for a delay of {document['delay']} frames, not {delay}")
+    data, fs = read_with_rate(file, fs, dataset, drop_nonfinite, loop_delay)
+    with stderr.status("identifying on the training part, replaying on the test part"):
+        replay = replay_experiment(data, fs, delay, train_fraction=train_fraction, extra=extra,
+                                   **identification(n_vibrations, ar_order, refine))  # fmt: skip
+    scores = replay.scores
+    worse = set(scores["lqg_worse_than_integrator"])
+    rows = [
+        (key, [(rms, " (!)" if key == "lqg" and name in worse else "") for rms, name in
+               zip(scores["rms"][key], replay.axis_names, strict=True)])
+        for key in ("openloop", "integrator", "lqg", "predictive", *extra)
+    ]  # fmt: skip
+    title = f"{file.name}: replay on the test part, delay {delay}"
+    stdout.print(floor_table(title, replay.axis_names, rows, scores["floor"]))
+    stdout.print(f"integrator gain per axis (tuned on the training part): {scores['integrator_gain']}")
+    stdout.print("prediction floor: an AR predictor (order by AIC) trained on the training part, scored on the test "
+                 "part")  # fmt: skip
+    if output is not None:
+        replay.save(output)
+        stderr.print(f"result written to {output}")
+    for warning in scores["warnings"]:
+        stderr.print(f"warning: {warning}")
+    if plot is not None:
+        save_figure(replay.plot(title=file.name), plot, dpi=120)
+        stderr.print(f"figure written to {plot}")
+
+
+@cli.command("tune")
+@click.argument("file", type=click.Path(path_type=Path))
+@apply(telemetry + model_options())
+@click.option("--delay", type=int, required=True, help="Loop delay in frames (>= 1).")
+@click.option("--train-fraction", type=float, default=0.5, show_default=True, help="Share used to train.")
+@click.option("-o", "--output", type=click.Path(path_type=Path), required=True, help="Controller file (JSON).")
+@reports_errors
+def tune_command(file: Path, fs: float | None, dataset: str | None, loop_delay: int | None, drop_nonfinite: bool,
+                 n_vibrations: str, ar_order: str, refine: bool, delay: int, train_fraction: float,
+                 output: Path) -> None:  # fmt: skip
+    """Train integrator, LQG and predictive on the first part of FILE, score them on the rest, write the best."""
+    from ..controller_file import save_controller
+    from ..evaluation import TUNED, tune_controllers
+
+    check_outputs({"--output": output}, {"FILE": file})
+    data, fs = read_with_rate(file, fs, dataset, drop_nonfinite, loop_delay)
+    with stderr.status("training on the first part, scoring on the rest"):
+        tuned = tune_controllers(data, fs, delay, train_fraction=train_fraction,
+                                 **identification(n_vibrations, ar_order, refine))  # fmt: skip
+    scores = tuned.scores()
+    rows = [(key + (" (chosen)" if key == tuned.winner else ""), [(rms, "") for rms in scores["rms"][key]])
+            for key in TUNED]  # fmt: skip
+    title = f"{file.name}: held-back part, delay {delay} (RMS, and / floor)"
+    stdout.print(floor_table(title, scores["axis_names"], rows, scores["floor"]))
+    save_controller(output, tuned.controller, delay=delay, fs=fs, model=tuned.model, scores=scores)
+    stderr.print(f"{tuned.winner} controller written to {output} (ttlqg run --controller-file, ttlqg replay)")
+
+
+@cli.command("sweep")
+@click.argument("files", nargs=-1, required=True)
+@click.option("--delay", "delays", type=int, multiple=True, default=(1,), show_default=True, help="Loop delay(s).")
+@click.option("--fs", type=float, default=None, help="Sampling frequency in Hz (AOT files carry their own).")
+@click.option("--n-vibrations", "n_vibrations", multiple=True, default=("10",), show_default=True,
+              help="Vibrations per axis, or 'auto'; repeat for a grid.")  # fmt: skip
+@click.option("--ar-order", "ar_orders", multiple=True, default=("2",), show_default=True,
+              help="Atmosphere AR order, or 'auto'; repeat for a grid.")  # fmt: skip
+@click.option("--refine/--no-refine", default=True, show_default=True, help="Time-domain refinement.")
+@click.option("--out", type=click.Path(path_type=Path), default=Path("sweep_output"), show_default=True,
+              help="Output folder; a sweep run again with it skips finished cells.")  # fmt: skip
+@click.option("--workers", type=int, default=None, help="Local Dask workers (default: one per CPU).")
+@click.option("--scheduler", default=None, help="Address of a running Dask scheduler, e.g. tcp://host:8786.")
+@reports_errors
+def sweep_command(files: tuple[str, ...], delays: tuple[int, ...], fs: float | None, n_vibrations: tuple[str, ...],
+                  ar_orders: tuple[str, ...], refine: bool, out: Path, workers: int | None,
+                  scheduler: str | None) -> None:  # fmt: skip
+    """Replay every FILE (paths or globs; PATTERN@HZ gives a rate) at every delay and option set, on Dask.
+
+    One table (Parquet and CSV) and an HTML summary in --out; run again with the same
+    --out, a sweep skips the cells it finished.
+    """
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+    from ..sweep import expand_paths, plan_sweep, run_sweep
+
+    if workers is not None and workers < 1:
+        raise ParameterError(f"--workers must be >= 1, got {workers}")
+    options = [identification(n, a, refine) for n in n_vibrations for a in ar_orders]
+    # The scheduler runs in this process: its routine notes are for -v, not for the terminal.
+    verbose = logging.getLogger().level <= logging.INFO
+    logging.getLogger("distributed").setLevel(logging.INFO if verbose else logging.ERROR)
+    cells = plan_sweep(expand_paths(files), delays, options, fs=fs)
+    columns = (TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn())
+    with Progress(*columns, console=stderr, transient=False) as bar:
+        task = bar.add_task("sweep", total=len(cells))
+
+        def advance(done: int, total: int, cell: Any, rows: list[dict[str, Any]]) -> None:
+            bar.update(task, completed=done, description=f"{Path(cell.path).name} d={cell.delay}")
+
+        result = run_sweep(cells, out, scheduler=scheduler, n_workers=workers, progress=advance)
+        bar.update(task, completed=len(cells), description="sweep")
+    stdout.print(sweep_table(result, len(cells)))
+    for _, row in result.table[result.table["error"].notna()].iterrows():
+        stderr.print(f"warning: cell {row['file']} delay {row['delay']} failed: {row['error']}")
+    stderr.print(f"table, summary and cells written to {out} ({result.seconds:.1f} s, {result.workers} workers)")
+
+
+@cli.command("pol")
+@click.option("--residuals", type=click.Path(path_type=Path), required=True,
+              help="Closed-loop residuals file, or an AOT file.")  # fmt: skip
+@click.option("--commands", type=click.Path(path_type=Path), default=None, help="Applied commands file (not for AOT).")
+@click.option("--delay", type=int, default=None, help="Loop delay in frames (AOT: default the file's).")
+@click.option("-o", "--output", type=click.Path(path_type=Path), required=True, help="Output file: .npy, .csv or .txt.")
+@click.option("--commands-add", is_flag=True, help="Commands are corrector positions that add to the residual "
+              "(ttlqg runs); default: they subtract (AO telemetry).")  # fmt: skip
+@reports_errors
+def pol_command(residuals: Path, commands: Path | None, delay: int | None, output: Path, commands_add: bool) -> None:
+    """Rebuild pseudo-open-loop telemetry: pol_k = residual_k + command_{k-delay}.
+
+    An AO Telemetry (AOT) file holds both series, its loop's delay and its sign
+    convention: give it as --residuals alone.
+    """
+    from ..outputs import SERIES_SUFFIXES
+    from ..pol import pseudo_open_loop_from_files
+
+    check_outputs({"--output": output}, {"--residuals": residuals, "--commands": commands})
+    if output.suffix.lower() not in SERIES_SUFFIXES:  # before the work: the format is known from the name
+        raise ParameterError(f"--output must end in .npy, .csv or .txt, got {output.name!r}")
+    pol = pseudo_open_loop_from_files(residuals, commands, delay, commands_add=commands_add)
+    write_series(output, pol, header=f"pseudo-open-loop of {residuals.name}, one column per axis")
+    stderr.print(f"pseudo-open-loop {pol.shape} written to {output}")
+
+
+@cli.command("export-aot")
+@click.argument("run", type=click.Path(path_type=Path))
+@click.option("-o", "--output", type=click.Path(path_type=Path), required=True, help="AOT FITS file to write.")
+@reports_errors
+def export_aot_command(run: Path, output: Path) -> None:
+    """Write a run's telemetry (HDF5) in the AO Telemetry standard (FITS, needs aotpy)."""
+    from ..realtime import ExperimentResult
+    from ..realtime.aot import export_aot
+
+    check_outputs({"--output": output}, {"RUN": run})
+    try:
+        export_aot(ExperimentResult.load(run), output)
+    except ImportError as error:
+        raise click.ClickException(str(error)) from error
+    stderr.print(f"AOT file written to {output}")

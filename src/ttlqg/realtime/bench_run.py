@@ -1,0 +1,178 @@
+"""One closed-loop run on the FAST bench, from the choices ``ttlqg run`` offers.
+
+:class:`ControllerChoice` says which controller closes the loop (by kind, from a model
+file, or from a controller file written by ``ttlqg tune``, optionally self-tuning);
+:func:`run_on_bench` brings the bench up, runs it and returns the telemetry.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+import numpy as np
+
+from ..controllers import Controller
+from ..errors import NotCausalError, ParameterError
+from ..evaluation import MAX_REPLAY_DELAY
+from ..optics import BenchConfig
+from .experiment import Experiment
+from .schedules import parse_schedule
+from .telemetry import ExperimentResult
+
+__all__ = ["ControllerChoice", "run_on_bench", "CONTROLLER_KINDS"]
+
+CONTROLLER_KINDS = ("openloop", "integrator", "lqg")
+"""The controllers :class:`ControllerChoice` builds by name."""
+
+N_CORRECTED = 2
+"""Modes the loop corrects: tip and tilt (the first two of the bench's modes)."""
+
+
+@dataclass(frozen=True)
+class ControllerChoice:
+    """Which controller a bench run closes the loop with.
+
+    Attributes
+    ----------
+    kind : {"openloop", "integrator", "lqg"}
+        The controller by name (ignored when ``file`` is given).
+    file : Path, optional
+        A controller file written by ``ttlqg tune`` (:func:`ttlqg.load_controller`).
+    gain, leak : float
+        The integrator's gain and leak.
+    model : Path, optional
+        Model JSON (from ``ttlqg identify``) the LQG is designed from.
+    delay : int
+        Loop delay in frames the LQG (and a self-tuning loop) is designed for.
+    self_tune : bool
+        Start with the controller above and re-tune an LQG from the loop's own telemetry
+        (:class:`ttlqg.SelfTuning`).
+    tune_interval : float
+        Seconds between re-tunes.
+    """
+
+    kind: str = "integrator"
+    file: Path | None = None
+    gain: float = 0.3
+    leak: float = 1.0
+    model: Path | None = None
+    delay: int = 1
+    self_tune: bool = False
+    tune_interval: float = 20.0
+
+    def build(self, fs: float, *, realtime: bool) -> Controller:
+        """The controller, checked against the bench's frame rate ``fs`` (Hz).
+
+        Parameters
+        ----------
+        fs : float
+            The bench's frame rate in Hz: a model or controller file must be for it.
+        realtime : bool
+            Whether the loop runs in real time (a self-tuning loop then designs in a worker).
+
+        Raises
+        ------
+        ParameterError
+            An unknown kind, an LQG without a model, a file for another frame rate.
+        NotCausalError
+            An LQG or self-tuning loop with a delay under one frame.
+        """
+        # Looked up when called (not bound at import), as a driver's test may patch them.
+        from ..controller_file import load_controller
+        from ..controllers import LQG, Integrator, OpenLoop
+        from ..disturbance import DisturbanceModel
+
+        controller: Controller
+        if self.file is not None:
+            controller, document = load_controller(self.file)
+            if not np.isclose(document["fs"], fs):
+                raise ParameterError(
+                    f"{self.file.name} is for {document['fs']:g} Hz, the bench runs at {fs:g} Hz "
+                    "(set the bench's frame rate to the file's)"
+                )
+        elif self.kind == "openloop":
+            controller = OpenLoop(N_CORRECTED)
+        elif self.kind == "integrator":
+            controller = Integrator(self.gain, self.leak)
+        elif self.kind == "lqg":
+            if self.model is None:
+                raise ParameterError("an LQG needs a model: a model JSON file from `ttlqg identify`")
+            self._check_delay("an LQG that closes a loop")
+            model = DisturbanceModel.load(self.model)
+            if not np.isclose(model.fs, fs):
+                raise ParameterError(f"the model's fs={model.fs:g} Hz differs from the frame rate {fs:g} Hz")
+            controller = LQG(model.to_statespace(delay=self.delay))
+        else:
+            raise ParameterError(f"kind must be one of {list(CONTROLLER_KINDS)}, got {self.kind!r}")
+        if self.self_tune:
+            from ..self_tuning import SelfTuning
+
+            self._check_delay("a self-tuning loop")
+            controller = SelfTuning(fs, self.delay, initial=controller, interval=self.tune_interval,
+                                    asynchronous=realtime)  # fmt: skip
+        return controller
+
+    def _check_delay(self, what: str) -> None:
+        if self.delay > MAX_REPLAY_DELAY:
+            raise ParameterError(f"delay must be at most {MAX_REPLAY_DELAY} frames, got {self.delay}")
+        if self.delay < 1:
+            raise NotCausalError(
+                f"delay must be >= 1 frame for {what}, got {self.delay}: a command computed from frame k "
+                "cannot act on frame k"
+            )
+
+
+def run_on_bench(
+    choice: ControllerChoice,
+    duration: float,
+    *,
+    schedule: str = "none",
+    config: BenchConfig | None = None,
+    frame_rate: float | None = None,
+    offline: bool = False,
+    scheduling: str = "sleep-spin",
+    pin_cpus: bool = False,
+    fit_to_machine: bool = True,
+    output: str | Path | None = None,
+    progress: Callable[[str], None] | None = None,
+) -> ExperimentResult:
+    """Bring the bench up (align, calibrate) and run one closed loop on it.
+
+    Parameters
+    ----------
+    choice : ControllerChoice
+        The controller.
+    duration : float
+        Seconds of closed loop.
+    schedule : str, optional
+        The injected disturbance (:func:`ttlqg.realtime.parse_schedule`). Default none.
+    config : BenchConfig, optional
+        The bench (default: the simulated SEAL-like bench).
+    frame_rate : float, optional
+        Frame rate in Hz, replacing the configuration's.
+    offline, scheduling, pin_cpus, fit_to_machine
+        As :class:`~ttlqg.realtime.Experiment`.
+    output : path, optional
+        Telemetry HDF5 file (written even when the run ends early).
+    progress : callable, optional
+        Called with a line of text at each stage.
+
+    Returns
+    -------
+    ExperimentResult
+    """
+    say = progress or (lambda line: None)
+    config = config or BenchConfig()
+    if frame_rate is not None:
+        config = replace(config, frame_rate=frame_rate)
+    controller = choice.build(float(config.frame_rate), realtime=not offline)
+    experiment = Experiment(parse_schedule(schedule), duration, config=config, offline=offline,
+                            scheduling=scheduling, pin_cpus=pin_cpus, fit_to_machine=fit_to_machine)  # fmt: skip
+    if experiment.bench_choice is not None:
+        say(f"bench: {experiment.bench_choice.describe()}")
+    say("aligning and calibrating the bench")
+    experiment.prepare()
+    say(f"running {controller.name} for {duration:g} s ({'offline' if offline else 'real time'})")
+    return experiment.run(controller, output=output)
