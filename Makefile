@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 DEMO_OUT ?= demo_output
 
-.PHONY: demo demo-quick paper test bench lint clean
+.PHONY: demo demo-quick paper test bench lint docs clean
 
 $(BIN)/activate:
 	$(PYTHON) -m venv $(VENV)
@@ -31,6 +31,14 @@ test: $(VENV)/.installed-test
 	$(BIN)/ruff check src tests examples benchmarks
 	$(BIN)/python -m pytest
 
+$(VENV)/.installed-docs: pyproject.toml $(BIN)/activate
+	$(BIN)/python -m pip install --quiet -e '.[docs]'
+	touch $@ $(VENV)/.installed
+
+# The documentation site in docs/_build/html; -W: a warning fails the build (as in CI).
+docs: $(VENV)/.installed-docs
+	$(BIN)/python -m sphinx -W --keep-going -b html docs docs/_build/html
+
 bench: $(VENV)/.installed
 	$(BIN)/python benchmarks/run_all.py
 
@@ -38,4 +46,4 @@ lint: $(VENV)/.installed-test
 	$(BIN)/ruff check src tests examples benchmarks
 
 clean:
-	rm -rf $(VENV) $(DEMO_OUT) paper_output build src/*.egg-info .pytest_cache .ruff_cache
+	rm -rf $(VENV) $(DEMO_OUT) paper_output build src/*.egg-info .pytest_cache .ruff_cache docs/_build docs/_generated

@@ -18,7 +18,7 @@ import ttlqg as tt
 from ttlqg.cli import cli
 from ttlqg.demo import DemoSettings, injected_disturbance, measured_mean_square, run_demo
 from ttlqg.realtime import ExperimentResult
-from ttlqg.report import FIGURES
+from ttlqg.report import FIGURES, write_demo
 
 CONTROLLERS = ("openloop", "integrator", "lqg")
 
@@ -30,7 +30,21 @@ def demo(tmp_path_factory):
     (The real-time loop itself is tested by tests/test_realtime.py; its timing by
     benchmarks/bench_realtime.py.)
     """
-    return run_demo(tmp_path_factory.mktemp("demo"), DemoSettings.quick_settings(realtime=False))
+    folder = tmp_path_factory.mktemp("demo")
+    result = run_demo(DemoSettings.quick_settings(realtime=False), telemetry_folder=folder)
+    _WRITTEN_BY_THE_RUNS.extend(sorted(p.name for p in folder.iterdir()))
+    write_demo(result, folder)
+    return result
+
+
+_WRITTEN_BY_THE_RUNS: list[str] = []
+
+
+def test_run_demo_writes_only_the_runs_telemetry_and_write_demo_the_rest(demo):
+    """run_demo computes; its runs save their telemetry as they go (a failure keeps it); write_demo writes the rest."""
+    runs = [run.file for run in demo.runs.values()] + [demo.self_tuning.file]
+    assert _WRITTEN_BY_THE_RUNS == sorted(["openloop_acquisition.h5", "delay_steps.h5", *runs])
+    assert tt.IdentificationResult.load(demo.telemetry_folder / "identification.h5") == demo.identification
 
 
 class _Report(HTMLParser):
@@ -67,34 +81,34 @@ def _parse(path) -> _Report:
 
 
 def test_demo_writes_every_file(demo):
-    names = {p.name for p in demo.out.iterdir()}
+    names = {p.name for p in demo.telemetry_folder.iterdir()}
     expected = {"report.html", "summary.json", "model.json", "calibration.h5", "openloop_acquisition.h5"}
     expected |= {"delay_steps.h5"} | {f"closed_loop_{key}.h5" for key in CONTROLLERS}
     expected |= {name for name, _, _ in FIGURES.values()}
     assert expected <= names
-    model = tt.DisturbanceModel.load(demo.out / "model.json")
+    model = tt.DisturbanceModel.load(demo.telemetry_folder / "model.json")
     assert model.fs == demo.fs and model.n_axes == 2
 
 
 def test_report_is_self_contained_and_embeds_every_figure(demo):
-    report = _parse(demo.out / "report.html")
+    report = _parse(demo.telemetry_folder / "report.html")
     assert len(report.images) == len(FIGURES)
     for source in report.images:
         assert source.startswith("data:image/png;base64,")
         assert base64.b64decode(source.split(",", 1)[1])[:8] == b"\x89PNG\r\n\x1a\n"
-    text = (demo.out / "report.html").read_text(encoding="utf-8")
+    text = (demo.telemetry_folder / "report.html").read_text(encoding="utf-8")
     assert not re.search(r"(src|href)=['\"]?(https?:)?//", text), "the report must not reach the network"
 
 
 def test_summary_table_holds_the_numbers_of_the_result_files(demo):
     """Every number of the summary table, recomputed from the HDF5 files, the model JSON and summary.json."""
-    cells = _parse(demo.out / "report.html").cells
-    summary = json.loads((demo.out / "summary.json").read_text())
+    cells = _parse(demo.telemetry_folder / "report.html").cells
+    summary = json.loads((demo.telemetry_folder / "summary.json").read_text())
     settle = summary["settle_frames"]
-    model = tt.DisturbanceModel.load(demo.out / "model.json")
+    model = tt.DisturbanceModel.load(demo.telemetry_folder / "model.json")
     plant = model.to_statespace(delay=summary["delay_used_frames"])
     for key in CONTROLLERS:
-        result = ExperimentResult.load(demo.out / f"closed_loop_{key}.h5")
+        result = ExperimentResult.load(demo.telemetry_folder / f"closed_loop_{key}.h5")
         assert result.completed
         achieved = measured_mean_square(result, settle)
         parameters = result.metadata["controller"]
@@ -115,7 +129,7 @@ def test_summary_table_holds_the_numbers_of_the_result_files(demo):
             value, _ = cells[f"{key}.predicted_rms.{axis}"]
             assert value == pytest.approx(np.sqrt(predicted[a]), rel=1e-9)
             if key != "openloop":  # replayed on the paired open-loop run's measurements
-                open_loop = ExperimentResult.load(demo.out / "closed_loop_openloop.h5")
+                open_loop = ExperimentResult.load(demo.telemetry_folder / "closed_loop_openloop.h5")
                 replayed = tt.replay(open_loop.interpolated_residuals(), {key: controller}, plant.delay)[key]
                 expected = achieved[a] / np.mean(replayed.residuals[settle:, a] ** 2)
                 assert cells[f"{key}.achieved_over_replayed.{axis}"][0] == pytest.approx(expected, rel=1e-9)
@@ -125,22 +139,23 @@ def test_summary_table_holds_the_numbers_of_the_result_files(demo):
         latency = result.latency_percentiles()["exposure_to_command"]
         for name, expected in zip(("p50", "p99", "max"), latency, strict=True):
             assert cells[f"{key}.latency.{name}"][0] == pytest.approx(expected, rel=1e-12)
-    lqg_rms = np.sqrt(measured_mean_square(ExperimentResult.load(demo.out / "closed_loop_lqg.h5"), settle))
+    lqg_rms = np.sqrt(measured_mean_square(ExperimentResult.load(demo.telemetry_folder / "closed_loop_lqg.h5"), settle))
     for key in ("openloop", "integrator"):
-        other = np.sqrt(measured_mean_square(ExperimentResult.load(demo.out / f"closed_loop_{key}.h5"), settle))
+        saved = ExperimentResult.load(demo.telemetry_folder / f"closed_loop_{key}.h5")
+        other = np.sqrt(measured_mean_square(saved, settle))
         for a, axis in enumerate(("tip", "tilt")):
             assert cells[f"improvement.{key}.{axis}"][0] == pytest.approx(other[a] / lqg_rms[a], rel=1e-12)
     assert cells["delay.frames"][0] == pytest.approx(summary["delay"]["frames"])
 
 
 def test_report_says_which_bench_ran_and_why(demo):
-    text = (demo.out / "report.html").read_text(encoding="utf-8")
+    text = (demo.telemetry_folder / "report.html").read_text(encoding="utf-8")
     lead = re.search(r"<span id='bench-choice'>Bench: ([^<]*)</span>", text)
     assert lead is not None
     bench = demo.bench
     assert lead.group(1).startswith(f"a {bench.detector_pixels} x {bench.detector_pixels} fourier bench")
     assert "offline" in lead.group(1) and "offline" in text
-    summary = json.loads((demo.out / "summary.json").read_text())
+    summary = json.loads((demo.telemetry_folder / "summary.json").read_text())
     assert summary["bench"]["detector_pixels"] == bench.detector_pixels
     assert summary["bench_description"] == demo.bench_description()
 
@@ -166,7 +181,7 @@ def test_demo_fitted_to_the_machine_records_its_choice(monkeypatch, tmp_path):
 
     monkeypatch.setattr(demo_module, "SimulatedBench", stop_after_choice)
     with pytest.raises(RuntimeError, match="stop here"):
-        run_demo(tmp_path, settings)
+        run_demo(settings)
     assert captured["config"] == chosen  # every stage runs on the chosen bench
     choice = fake_fit(settings.bench)
     assert "does not keep up on this machine (a frame takes 9.00 ms (p99))" in choice.describe()
@@ -208,7 +223,7 @@ def test_report_renders_in_headless_chromium(demo, tmp_path):
     browser = _browser()
     if browser is None:
         pytest.skip("no Chromium found (.ci/run installs Debian's chromium package where it can)")
-    url = (demo.out / "report.html").resolve().as_uri()
+    url = (demo.telemetry_folder / "report.html").resolve().as_uri()
     flags = [browser, "--headless", "--no-sandbox", "--disable-gpu", "--hide-scrollbars", f"--user-data-dir={tmp_path}"]
     dom = subprocess.run(
         [*flags, "--virtual-time-budget=10000", "--dump-dom", url], capture_output=True, text=True, timeout=120
@@ -243,13 +258,13 @@ def test_demo_stops_when_the_disturbance_exceeds_the_linear_range():
 
 def test_report_has_the_self_tuning_run(demo):
     """The self-tuning run: its telemetry holds the re-tunes the summary and the report show."""
-    summary = json.loads((demo.out / "summary.json").read_text())
+    summary = json.loads((demo.telemetry_folder / "summary.json").read_text())
     tuning = summary["self_tuning"]
-    saved = ExperimentResult.load(demo.out / tuning["file"])
+    saved = ExperimentResult.load(demo.telemetry_folder / tuning["file"])
     events = saved.metadata["controller"]["self_tuning"]
     assert events and [e["frame"] for e in events] == [e["frame"] for e in tuning["events"]]
     assert tuning["switches"] == [e["frame"] for e in events if e["accepted"]]
-    text = (demo.out / "report.html").read_text(encoding="utf-8")
+    text = (demo.telemetry_folder / "report.html").read_text(encoding="utf-8")
     assert "id='self-tuning'" in text and "id='figure-self_tuning'" in text
     for event in events:
         assert html.escape(event["reason"]) in text

@@ -57,7 +57,7 @@ def test_a_marginally_stable_loop_has_no_variance():
     plant = random_disturbance(np.random.default_rng(103)).with_delay(2)
     loop = tt.closed_loop(plant, tt.Integrator(1.0))
     assert loop.spectral_radius == pytest.approx(1.0, abs=1e-12)
-    with pytest.raises(tt.UnstableClosedLoopError, match="marginally stable|unstable"):
+    with pytest.raises(tt.UnstableClosedLoopError, match=r"marginally stable|unstable"):
         tt.predicted_variance(plant, tt.Integrator(1.0))
     # A scan over a grid holding that gain skips it, as any unstable candidate.
     chosen, _ = tt.best_integrator(plant, gains=[0.5, 1.0])

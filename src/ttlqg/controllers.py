@@ -205,8 +205,8 @@ class Integrator(_Sized):
 class LQG(_Sized):
     r"""Linear-quadratic-Gaussian controller with the measurement as the cost.
 
-    Design (paper, section 2.1 and appendix B, with the sign conventions of
-    ``METHOD_NOTES.md``):
+    Design (paper, section 2.1 and appendix B, with its sign slips corrected: the
+    conventions of :mod:`ttlqg.models`):
 
     .. math::
 

@@ -9,16 +9,18 @@
    identification never saw): open loop, integrator (per-axis gains chosen by predicted
    variance, with a 6 dB gain margin), LQG.
 5. Residual RMS, improvement ratios, predicted vs achieved variance, dropped frames,
-   latency; figures; telemetry files; the model; ``report.html`` (:mod:`ttlqg.report`).
+   latency.
 
-Everything lands in one folder; :func:`run_demo` returns a :class:`DemoResult` that holds
-the numbers the report shows.
+:func:`run_demo` computes and returns a :class:`DemoResult`, which holds every run and
+the numbers the report shows; it writes nothing but, when asked, each run's telemetry
+as it runs (so a run that fails leaves it). :func:`ttlqg.report.write_demo` writes the
+rest into one folder: figures, the model, the calibration, ``summary.json`` and
+``report.html``.
 """
 
 from __future__ import annotations
 
 import datetime
-import json
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -31,7 +33,7 @@ from numpy.typing import NDArray
 from . import __version__
 from .analysis import best_integrator, predicted_variance, variance_standard_error
 from .controllers import LQG, Controller, Integrator, OpenLoop
-from .disturbance import Atmosphere, AxisModel, DisturbanceModel, Vibration
+from .disturbance import AXIS_NAMES, Atmosphere, AxisModel, DisturbanceModel, Vibration
 from .errors import TtlqgError
 from .identification import IdentificationResult, identify
 from .models import StateSpace
@@ -39,13 +41,17 @@ from .optics import BenchConfig, Calibration, SimulatedBench, bring_up
 from .optics.align import AlignmentResult
 from .optics.budget import BenchChoice, fit_bench
 from .optics.linearity import LinearityResult
-from .outputs import write_text
 from .realtime import Experiment, NoDisturbance, StepSequence, Stochastic, estimate_delay
 from .realtime.delay import DelayEstimate
-from .realtime.telemetry import DROPPED, ExperimentResult
+from .realtime.telemetry import ExperimentResult
 from .self_tuning import SelfTuning
 from .simulate import replay
 from .spectra import empirical_rejection_transfer
+
+ACQUISITION_FILE = "openloop_acquisition.h5"
+"""The open-loop acquisition's telemetry file, in the demo's folder."""
+DELAY_FILE = "delay_steps.h5"
+"""The delay measurement's telemetry file."""
 
 __all__ = [
     "DemoError",
@@ -56,8 +62,6 @@ __all__ = [
     "measured_mean_square",
     "run_demo",
 ]
-
-CONTROLLER_KEYS = ("openloop", "integrator", "lqg")
 
 
 class DemoError(TtlqgError, RuntimeError):
@@ -204,8 +208,8 @@ class ControllerRun:
         Its telemetry.
     predicted : ndarray, shape (2,)
         Predicted measured-residual variance per axis (identified model, measured delay).
-    path : Path
-        The telemetry file.
+    file : str
+        Name of its telemetry file in the demo's folder.
     settle : int
         Leading frames left out of the statistics.
     predicted_stderr : ndarray, shape (2,) or None
@@ -222,7 +226,7 @@ class ControllerRun:
     controller: Controller
     result: ExperimentResult
     predicted: NDArray
-    path: Path
+    file: str
     settle: int = 0
     predicted_stderr: NDArray | None = None
     replayed: NDArray | None = None
@@ -257,7 +261,7 @@ def measured_mean_square(result: ExperimentResult, settle: int = 0) -> NDArray:
     -------
     ndarray, shape (2,)
     """
-    kept = (result.arrays["flags"] & DROPPED) == 0
+    kept = result.kept
     kept[:settle] = False
     return np.mean(result.residuals[kept] ** 2, axis=0)
 
@@ -272,15 +276,15 @@ class SelfTuningRun:
         The loop, holding its :attr:`~ttlqg.SelfTuning.events`.
     result : ExperimentResult
         Its run, on the disturbance of the other closed-loop runs.
-    path : Path
-        Its telemetry file.
+    file : str
+        Name of its telemetry file in the demo's folder.
     settle : int
         Frames left out after the start and after a switch in its statistics.
     """
 
     tuning: SelfTuning
     result: ExperimentResult
-    path: Path
+    file: str
     settle: int = 0
 
     @property
@@ -302,7 +306,7 @@ class SelfTuningRun:
             "running": self.tuning.controller.name,
             "dropped": self.result.n_dropped,
             "dropped_by_cause": self.result.drops_by_cause(),
-            "file": self.path.name,
+            "file": self.file,
         }
         if switch is not None:
             before = np.mean(residuals[self.settle : switch] ** 2, axis=0)
@@ -322,7 +326,6 @@ class DemoResult:
     """Everything the demo measured (module docstring); :meth:`summary` is the report's table."""
 
     settings: DemoSettings
-    out: Path
     alignment: AlignmentResult
     calibration: Calibration
     linearity: LinearityResult
@@ -335,7 +338,7 @@ class DemoResult:
     runs: dict[str, ControllerRun]
     timings: dict[str, float]
     started_utc: str
-    figures: dict[str, Path] = field(default_factory=dict)
+    telemetry_folder: Path | None = None
     bench_choice: BenchChoice | None = None
     self_tuning: SelfTuningRun | None = None
 
@@ -401,7 +404,7 @@ class DemoResult:
                 "frames": n,
                 "exposure_to_command_frames": latency["exposure_to_command"],
                 "exposure_to_measurement_frames": latency["exposure_to_measurement"],
-                "file": run.path.name,
+                "file": run.file,
                 "reason": run.result.reason,
             }
         rms = {key: np.array(value["rms"]) for key, value in controllers.items()}
@@ -428,7 +431,7 @@ class DemoResult:
             "started_utc": self.started_utc,
             "fs": self.fs,
             "units": "rad rms (mirror command units); variances in rad^2",
-            "axis_names": ["tip", "tilt"],
+            "axis_names": list(AXIS_NAMES),
             "controllers": controllers,
             "improvement": {"over_lqg": lqg_ratio},
             "integrator_gain": np.asarray(self.runs["integrator"].controller.gain).tolist(),
@@ -449,16 +452,20 @@ class DemoResult:
 
 
 def run_demo(
-    out: str | Path, settings: DemoSettings | None = None, *, progress: Callable[[str], None] | None = None
+    settings: DemoSettings | None = None,
+    *,
+    telemetry_folder: str | Path | None = None,
+    progress: Callable[[str], None] | None = None,
 ) -> DemoResult:
-    """Run the whole experiment (module docstring) and write its files and report to ``out``.
+    """Run the whole experiment (module docstring); :func:`ttlqg.report.write_demo` writes it.
 
     Parameters
     ----------
-    out : str or Path
-        Output folder (created).
     settings : DemoSettings, optional
         Default: the full demo.
+    telemetry_folder : str or Path, optional
+        Where each run writes its telemetry as it runs (created): a run that fails
+        leaves its telemetry there. Default: kept in memory only.
     progress : callable, optional
         Called with a line of text as each stage starts and ends.
 
@@ -473,8 +480,12 @@ def run_demo(
     """
     settings = settings or DemoSettings()
     say = progress or (lambda line: None)
-    folder = Path(out)
-    folder.mkdir(parents=True, exist_ok=True)
+    folder = None if telemetry_folder is None else Path(telemetry_folder)
+    if folder is not None:
+        folder.mkdir(parents=True, exist_ok=True)
+
+    def output(name: str) -> Path | None:
+        return None if folder is None else folder / name
     choice = None
     config = settings.bench
     if settings.realtime and settings.fit_to_machine:
@@ -501,7 +512,6 @@ def run_demo(
     except TtlqgError as error:
         raise DemoError(f"bench start-up failed: {error}") from error
     alignment, calibration, linearity = setup.alignment, setup.calibration, setup.linearity
-    calibration.save(folder / "calibration.h5")
     injected = injected_disturbance(fs)
     _check_linear_range(linearity, injected)
     lap("bench start-up")
@@ -519,14 +529,13 @@ def run_demo(
         calibration=calibration,
         verify_alignment=False,
     )
-    open_loop = _completed(acquisition.run(OpenLoop(2), output=folder / "openloop_acquisition.h5"), "acquisition")
+    open_loop = _completed(acquisition.run(OpenLoop(2), output=output(ACQUISITION_FILE)), "acquisition")
     data = open_loop.residuals - open_loop.residuals.mean(axis=0)
     identification = identify(
         data, fs, units="rad rms", n_vibrations=settings.n_vibrations, ar_order=settings.ar_order,
         refine=settings.refine,
     )  # fmt: skip
     model = identification.model
-    model.save(folder / "model.json")
     lap("acquisition and identification")
     found = ", ".join(
         f"{axis.name}: " + (" ".join(f"{v.frequency:.2f}" for v in axis.vibrations) or "none") + " Hz"
@@ -538,7 +547,7 @@ def run_demo(
     say(f"delay: {settings.delay_seconds:g} s random step sequence in real time")
     delay_experiment = _realtime(settings, config, NoDisturbance(), settings.delay_seconds, calibration)
     steps = StepSequence(delay_experiment.n_frames, amplitude=0.03, seed=settings.seed)
-    delay_run = _completed(delay_experiment.run(steps, output=folder / "delay_steps.h5"), "delay measurement")
+    delay_run = _completed(delay_experiment.run(steps, output=output(DELAY_FILE)), "delay measurement")
     delay = estimate_delay(delay_run)
     used = max(1.0, round(delay.frames, 2))
     plant = model.to_statespace(delay=used)
@@ -556,10 +565,10 @@ def run_demo(
     for key, controller in controllers.items():
         mode = "in real time" if settings.realtime else "offline"
         say(f"closed loop: {controller.name}, {settings.closed_loop_seconds:g} s {mode}")
-        path = folder / f"closed_loop_{key}.h5"
-        result = _completed(closed.run(controller, output=path), f"the {controller.name} run")
-        run = ControllerRun(key, controller, result, predicted_variance(plant, controller), path, settle)
-        n_kept = int(np.count_nonzero((result.arrays["flags"][settle:] & DROPPED) == 0))
+        file = f"closed_loop_{key}.h5"
+        result = _completed(closed.run(controller, output=output(file)), f"the {controller.name} run")
+        run = ControllerRun(key, controller, result, predicted_variance(plant, controller), file, settle)
+        n_kept = int(np.count_nonzero(result.kept[settle:]))
         run.predicted_stderr = variance_standard_error(plant, controller, max(n_kept, 1))
         runs[key] = run
         say(
@@ -581,16 +590,15 @@ def run_demo(
         say(f"self-tuning: from the integrator, an LQG re-tuned every {interval:g} s from the loop's own telemetry")
         start = Integrator(integrator.gain)
         tuning = SelfTuning(fs, used, initial=start, interval=interval, asynchronous=settings.realtime)
-        path = folder / "closed_loop_self_tuning.h5"
-        result = _completed(closed.run(tuning, output=path), "the self-tuning run")
-        self_tuning = SelfTuningRun(tuning, result, path, settle)
+        file = "closed_loop_self_tuning.h5"
+        result = _completed(closed.run(tuning, output=output(file)), "the self-tuning run")
+        self_tuning = SelfTuningRun(tuning, result, file, settle)
         for event in tuning.events:
             say(f"  re-tune at {event.frame / fs:.2f} s: {'switched' if event.accepted else 'kept'}: {event.reason}")
         lap("self-tuning run")
 
-    demo = DemoResult(
+    return DemoResult(
         settings,
-        folder,
         alignment,
         calibration,
         linearity,
@@ -605,18 +613,8 @@ def run_demo(
         started,
         bench_choice=choice,
         self_tuning=self_tuning,
+        telemetry_folder=folder,
     )
-    from .report import write_figures, write_report
-
-    say("figures and report")
-    demo.figures = write_figures(demo, folder)
-    lap("figures")
-    summary = demo.summary()
-    write_text(folder / "summary.json", json.dumps(summary, indent=1) + "\n")
-    write_report(demo, folder / "report.html", summary)
-    lap("report")
-    say(f"report written to {folder / 'report.html'}")
-    return demo
 
 
 def _realtime(

@@ -40,7 +40,6 @@ are the measured ones.
 from __future__ import annotations
 
 import json
-from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -412,40 +411,6 @@ class DisturbanceModel(Document):
         except (json.JSONDecodeError, TypeError) as error:
             raise ParameterError(f"model JSON text: not valid JSON ({error})") from error
         return cls.from_dict(data)
-
-    @classmethod
-    def from_components(
-        cls,
-        atmospheres: Sequence[Atmosphere | None],
-        vibrations: Sequence[Sequence[Vibration]],
-        noise_sigma: Sequence[float],
-        fs: float,
-    ) -> DisturbanceModel:
-        """Assemble a model by hand, one entry per axis.
-
-        Parameters
-        ----------
-        atmospheres : sequence of Atmosphere or None
-            Per axis.
-        vibrations : sequence of sequence of Vibration
-            Per axis.
-        noise_sigma : sequence of float
-            Per axis, in units.
-        fs : float
-            Sampling frequency in Hz.
-
-        Returns
-        -------
-        DisturbanceModel
-        """
-        if not len(atmospheres) == len(vibrations) == len(noise_sigma):
-            raise ParameterError("atmospheres, vibrations and noise_sigma must have one entry per axis")
-        names = AXIS_NAMES if len(atmospheres) == 2 else tuple(f"axis{i}" for i in range(len(atmospheres)))
-        axes = tuple(
-            AxisModel(atm, tuple(vibs), float(noise), name=name)
-            for atm, vibs, noise, name in zip(atmospheres, vibrations, noise_sigma, names, strict=True)
-        )
-        return cls(axes=axes, fs=fs)
 
 
 def _axis_to_dict(axis: AxisModel) -> dict[str, Any]:

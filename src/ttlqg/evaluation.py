@@ -20,6 +20,7 @@ import numpy as np
 
 from . import __version__
 from .analysis import INTEGRATOR_GAINS
+from .disturbance import AXIS_NAMES
 from .errors import ParameterError, ShapeError
 from .persistence import Document, to_jsonable, write_document
 
@@ -165,8 +166,7 @@ def replay_experiment(
         The scores (JSON-ready), the runs on the test part and the model.
     """
     from . import _validation as check
-    from .io import DEFAULT_MIN_SAMPLES as MIN_SAMPLES
-    from .series_checks import check_resolvable, check_sampling_frequency
+    from .series_checks import MIN_SAMPLES, check_resolvable, check_sampling_frequency
 
     # Every check that needs no fit comes first: a bad delay is refused in microseconds, not minutes.
     fs = check_sampling_frequency(fs)
@@ -189,7 +189,7 @@ def replay_experiment(
             f"the prediction floor needs 20 samples per frame of delay; never more than {MAX_REPLAY_DELAY}), "
             f"got {delay}"
         )
-    names = ("tip", "tilt") if data.shape[1] == 2 else tuple(f"axis{i}" for i in range(data.shape[1]))
+    names = AXIS_NAMES if data.shape[1] == len(AXIS_NAMES) else tuple(f"axis{i}" for i in range(data.shape[1]))
     check_resolvable(data[:split], names)
     check_resolvable(data[split:], names)
     train, test = data[:split], data[split:]

@@ -23,6 +23,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from .errors import NonFiniteError, ParameterError, ShapeError, TelemetryFormatError
+from .series_checks import MIN_SAMPLES
 
 __all__ = [
     "read_telemetry",
@@ -39,7 +40,7 @@ logger = logging.getLogger(__name__)
 TEXT_SUFFIXES = (".csv", ".txt", ".dat", ".tsv")
 FITS_SUFFIXES = (".fits", ".fit", ".fts", ".fits.gz")
 HDF5_SUFFIXES = (".h5", ".hdf5", ".hdf")
-DEFAULT_MIN_SAMPLES = 256
+DEFAULT_MIN_SAMPLES = MIN_SAMPLES
 _MAX_AXES = 8
 
 

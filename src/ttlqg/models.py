@@ -50,9 +50,37 @@ __all__ = [
     "parallel",
     "vibration_coefficients",
     "vibration_component",
+    "covariance_factor",
 ]
 
 logger = logging.getLogger(__name__)
+
+
+def covariance_factor(covariance: NDArray, *, drop_null: bool = True) -> NDArray:
+    """A factor ``G`` with ``G G^T = covariance`` (eigen-decomposition: singular covariances too).
+
+    Parameters
+    ----------
+    covariance : ndarray, shape (n, n)
+        Symmetric positive semi-definite.
+    drop_null : bool, optional
+        Drop the directions with no variance (below 1e-14 of the largest), so ``G`` is
+        ``(n, rank)``: what a spectrum needs. False keeps all ``n`` columns (negative
+        rounding clipped to zero), so that a simulation draws the same number of normals
+        whatever the rank. Default True.
+
+    Returns
+    -------
+    ndarray, shape (n, rank) or (n, n)
+    """
+    if not drop_null:
+        values, vectors = np.linalg.eigh(covariance)
+        return vectors * np.sqrt(np.clip(values, 0.0, None))
+    if covariance.size == 0:
+        return np.zeros((covariance.shape[0], 0))
+    values, vectors = np.linalg.eigh(0.5 * (covariance + covariance.T))
+    keep = values > 1e-14 * max(values.max(initial=0.0), np.finfo(float).tiny)
+    return vectors[:, keep] * np.sqrt(values[keep])
 
 
 def split_delay(delay: float) -> tuple[int, float]:

@@ -16,11 +16,12 @@ from matplotlib.figure import Figure
 
 from .analysis import closed_loop_psd, rejection_transfer
 from .controllers import Controller
+from .disturbance import AXIS_NAMES
 from .models import StateSpace
 from .optics.align import AlignmentResult
 from .optics.linearity import LinearityResult
 from .realtime.delay import DelayEstimate
-from .realtime.telemetry import DROPPED, ExperimentResult
+from .realtime.telemetry import ExperimentResult
 from .simulate import SimulationResult
 from .spectra import empirical_rejection_transfer, welch_psd
 
@@ -29,7 +30,6 @@ if TYPE_CHECKING:
 
 __all__ = ["plot_psds", "plot_rejection", "plot_time_series"]
 
-AXIS_NAMES = ("tip", "tilt")
 
 
 def _subplots(*grid: int, figsize: tuple[float, float] | None = None, **options: object) -> tuple[Figure, object]:
@@ -293,7 +293,7 @@ def plot_schedule(result: ExperimentResult, *, first: int = 0, n_frames: int = 2
     arrays = result.arrays
     period = 1e9 / result.fs
     rows = slice(first, first + n_frames)
-    kept = (arrays["flags"][rows] & DROPPED) == 0
+    kept = result.kept[rows]
     origin = arrays["exposure_start_ns"][rows][kept].min() if kept.any() else 0
     figure, axis = _subplots(figsize=(10, 3.2))
     frames = arrays["frame"][rows][kept]
@@ -328,7 +328,7 @@ def plot_delays(result: ExperimentResult) -> Figure:
     """
     arrays = result.arrays
     period = 1e9 / result.fs
-    kept = ((arrays["flags"] & DROPPED) == 0) & (arrays["command_ns"] > 0)
+    kept = result.kept & (arrays["command_ns"] > 0)
     start, measured, command = (arrays[n][kept] for n in ("exposure_start_ns", "measured_ns", "command_ns"))
     pairs = (
         ("exposure to DM command", command - start),

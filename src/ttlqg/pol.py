@@ -2,7 +2,7 @@ r"""Pseudo-open-loop reconstruction from closed-loop telemetry.
 
 Two sign conventions meet here, and the function takes either:
 
-* **AO telemetry** (Keck's files in ``../shared/data``, and the default): the recorded
+* **AO telemetry** (Keck II's tip-tilt files, and the default): the recorded
   command is the correction, which the corrector *subtracts* from the disturbance,
   :math:`y_k = \mathrm{ol}_k - c_{k-d}`, so :math:`\mathrm{pol}_k = y_k + c_{k-d}`.
 * **ttlqg's own runs** (:func:`ttlqg.simulate`, :func:`ttlqg.replay`): the command is

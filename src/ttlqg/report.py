@@ -1,5 +1,8 @@
-"""The demo's HTML report: one self-contained file (figures embedded as PNG data URIs, no network).
+"""The demo's files and HTML report: one self-contained file (figures embedded as PNG data URIs, no network).
 
+:func:`write_demo` writes everything a :class:`~ttlqg.demo.DemoResult` holds into one
+folder: each run's telemetry (unless it is there already), the calibration, the model and
+its identification, the figures, ``summary.json`` and the report.
 :func:`write_figures` draws every figure of a :class:`~ttlqg.demo.DemoResult` into PNG
 files; :func:`write_report` writes ``report.html``: the summary table first (RMS per
 axis and controller, achieved over predicted variance, dropped frames, latency), the
@@ -16,22 +19,25 @@ from __future__ import annotations
 
 import base64
 import html
+import json
 import platform
+import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from . import __version__
+from .disturbance import AXIS_NAMES
+from .identification.report import plus_minus
 from .outputs import save_figure, write_text
-from .realtime.telemetry import DROPPED
 
 if TYPE_CHECKING:
     from .demo import DemoResult
 
-__all__ = ["FIGURES", "write_figures", "write_report"]
+__all__ = ["FIGURES", "write_demo", "write_figures", "write_report"]
 
-AXES = ("tip", "tilt")
 
 # key: (file name, title, caption: what to look for)
 FIGURES: dict[str, tuple[str, str, str]] = {
@@ -113,6 +119,49 @@ class _Series:
         self.rms = rms
 
 
+def write_demo(demo: DemoResult, folder: str | Path, *, progress: Callable[[str], None] | None = None) -> Path:
+    """Write a demo's files and report into ``folder`` (module docstring); nothing is recomputed.
+
+    Parameters
+    ----------
+    demo : DemoResult
+        What :func:`ttlqg.demo.run_demo` returned.
+    folder : str or Path
+        Output folder (created). Telemetry already written there by the runs is kept.
+    progress : callable, optional
+        Called with a line of text as each stage starts.
+
+    Returns
+    -------
+    Path
+        The report.
+    """
+    from .demo import ACQUISITION_FILE, DELAY_FILE
+
+    say = progress or (lambda line: None)
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    telemetry = {ACQUISITION_FILE: demo.open_loop, DELAY_FILE: demo.delay_run}
+    telemetry |= {run.file: run.result for run in demo.runs.values()}
+    if demo.self_tuning is not None:
+        telemetry[demo.self_tuning.file] = demo.self_tuning.result
+    for name, result in telemetry.items():
+        if demo.telemetry_folder is None or Path(demo.telemetry_folder).resolve() != folder.resolve():
+            result.save(folder / name)
+    demo.calibration.save(folder / "calibration.h5")
+    demo.model.save(folder / "model.json")
+    demo.identification.save(folder / "identification.h5")
+    say("figures and report")
+    start = time.perf_counter()
+    figures = write_figures(demo, folder)
+    demo.timings["figures"] = round(time.perf_counter() - start, 2)
+    summary = demo.summary()
+    write_text(folder / "summary.json", json.dumps(summary, indent=1) + "\n")
+    report = write_report(demo, folder / "report.html", summary, figures=figures)
+    say(f"report written to {report}")
+    return report
+
+
 def write_figures(demo: DemoResult, folder: Path) -> dict[str, Path]:
     """Draw every figure of :data:`FIGURES` into ``folder`` as PNG; return their paths."""
     from . import plots
@@ -160,22 +209,31 @@ def write_figures(demo: DemoResult, folder: Path) -> dict[str, Path]:
 def _schedule_start(result: Any) -> int:
     """The first of 20 frames to show: around the first dropped frame if there is one, else frame 100."""
     n = result.arrays["frame"].size
-    dropped = np.flatnonzero(result.arrays["flags"] & DROPPED)
+    dropped = np.flatnonzero(~result.kept)
     start = int(dropped[0]) - 8 if dropped.size else 100
     return int(min(max(start, 0), max(n - 20, 0)))
 
 
-def write_report(demo: DemoResult, path: str | Path, summary: dict[str, Any] | None = None) -> Path:
+def write_report(
+    demo: DemoResult,
+    path: str | Path,
+    summary: dict[str, Any] | None = None,
+    *,
+    figures: dict[str, Path] | None = None,
+) -> Path:
     """Write the self-contained HTML report of a demo run (module docstring).
 
     Parameters
     ----------
     demo : DemoResult
-        The run, with its figures drawn (:func:`write_figures`).
+        The run.
     path : str or Path
-        The HTML file.
+        The HTML file; the files section lists the files beside it.
     summary : dict, optional
         ``demo.summary()`` if already computed.
+    figures : dict of str to Path, optional
+        The PNG files of :func:`write_figures`, embedded; without them the report has no
+        figures section.
 
     Returns
     -------
@@ -188,11 +246,11 @@ def write_report(demo: DemoResult, path: str | Path, summary: dict[str, Any] | N
         _summary_section(summary),
         _checks_section(summary),
         _self_tuning_section(summary),
-        _figures_section(demo),
+        _figures_section(figures or {}),
         _model_section(demo),
         _delay_section(summary),
         _configuration_section(demo, summary),
-        _files_section(demo),
+        _files_section(path.parent),
         "</main></body></html>\n",
     ]
     write_text(path, "\n".join(parts))
@@ -255,15 +313,15 @@ def _summary_section(summary: dict[str, Any]) -> str:
     rows = []
     for key, run in summary["controllers"].items():
         cells = [f"<td class='name'>{html.escape(run['name'])}</td>"]
-        for a, axis in enumerate(AXES):
+        for a, axis in enumerate(AXIS_NAMES):
             cells.append(_cell(f"{key}.rms.{axis}", run["rms"][a]))
-        for a, axis in enumerate(AXES):
+        for a, axis in enumerate(AXIS_NAMES):
             cells.append(_cell(f"{key}.predicted_rms.{axis}", float(np.sqrt(run["predicted_variance"][a]))))
-        for a, axis in enumerate(AXES):
+        for a, axis in enumerate(AXIS_NAMES):
             ratio = run["achieved_over_predicted"][a]
             spread = run["predicted_variance_stderr"][a] / run["predicted_variance"][a]
             cells.append(_cell(f"{key}.achieved_over_predicted.{axis}", ratio, f"{ratio:.3f} &plusmn; {spread:.2f}"))
-        for a, axis in enumerate(AXES):
+        for a, axis in enumerate(AXIS_NAMES):
             if run["achieved_over_replayed"] is None:
                 cells.append("<td>&mdash;</td>")
                 continue
@@ -281,7 +339,7 @@ def _summary_section(summary: dict[str, Any]) -> str:
         f"<tr><td class='name'>{html.escape(summary['controllers'][key]['name'])} / LQG</td>"
         + "".join(
             _cell(f"improvement.{key}.{axis}", improvement[key][a], f"{improvement[key][a]:.2f}")
-            for a, axis in enumerate(AXES)
+            for a, axis in enumerate(AXIS_NAMES)
         )
         + "</tr>"
         for key in ("openloop", "integrator")
@@ -316,6 +374,16 @@ def _summary_section(summary: dict[str, Any]) -> str:
     )
 
 
+def _integrator_scatter(summary: dict[str, Any]) -> str:
+    """The integrator's relative standard error of the predicted variance, in words, for this run's length."""
+    run = summary["controllers"]["integrator"]
+    seconds = summary["settings"]["closed_loop_seconds"]
+    if run["predicted_variance_stderr"] is None:
+        return f"for the integrator in {seconds:g} s"
+    share = max(e / v for e, v in zip(run["predicted_variance_stderr"], run["predicted_variance"], strict=True))
+    return f"up to {100 * share:.0f}% for the integrator in these {seconds:g} s runs"
+
+
 def _checks_section(summary: dict[str, Any]) -> str:
     labels = {
         "lqg_below_integrator": "LQG residual RMS below the integrator's on both axes",
@@ -347,7 +415,7 @@ def _checks_section(summary: dict[str, Any]) -> str:
         "within two bins of the vibration's frequency. The analytic prediction is an average over "
         "realisations of the disturbance: an integrator lets the lightly damped vibrations through, and "
         "their slowly wandering amplitudes make one run's variance scatter by the standard error shown "
-        "beside each ratio in the summary (over 10% for an integrator in 30 s); the paired replay, on "
+        f"beside each ratio in the summary ({_integrator_scatter(summary)}); the paired replay, on "
         "this run's own open-loop measurements, is the comparison that isolates the real-time loop.</p>"
     )
 
@@ -387,10 +455,10 @@ def _self_tuning_section(summary: dict[str, Any]) -> str:
     )
 
 
-def _figures_section(demo: DemoResult) -> str:
+def _figures_section(figures: dict[str, Path]) -> str:
     blocks = ["<h2 id='figures'>Figures</h2>"]
     for number, (key, (_, title, caption)) in enumerate(FIGURES.items(), start=1):
-        figure_path = demo.figures.get(key)
+        figure_path = figures.get(key)
         if figure_path is None:
             continue
         encoded = base64.b64encode(Path(figure_path).read_bytes()).decode("ascii")
@@ -399,12 +467,6 @@ def _figures_section(demo: DemoResult) -> str:
             f"<figcaption><b>Figure {number}. {html.escape(title)}.</b> {html.escape(caption)}</figcaption></figure>"
         )
     return "\n".join(blocks)
-
-
-def _pm(value: float, error: float | None, digits: int = 4) -> str:
-    if error is None or not np.isfinite(error):
-        return f"{value:.{digits}g}"
-    return f"{value:.{digits}g} &plusmn; {error:.2g}"
 
 
 def _model_section(demo: DemoResult) -> str:
@@ -427,16 +489,17 @@ def _model_section(demo: DemoResult) -> str:
             )
             note = "" if v.damping_determined else " (narrower than the PSD resolution)"
             rows.append(
-                f"<tr><td>{_pm(v.frequency, v.frequency_stderr, 5)}</td><td>{_pm(v.damping, v.damping_stderr)}{note}"
-                f"</td><td>{_pm(v.sigma, v.sigma_stderr)}</td><td>{v.variance(demo.fs) ** 0.5:.4g}</td>"
+                f"<tr><td>{plus_minus(v.frequency, v.frequency_stderr, 5)}</td>"
+                f"<td>{plus_minus(v.damping, v.damping_stderr)}{note}</td>"
+                f"<td>{plus_minus(v.sigma, v.sigma_stderr)}</td><td>{v.variance(demo.fs) ** 0.5:.4g}</td>"
                 f"<td class='name'>{injected}</td></tr>"
             )
         atmosphere = axis.atmosphere
         atm_text = "none"
         if atmosphere is not None:
             errors = atmosphere.coefficients_stderr or (None,) * len(atmosphere.coefficients)
-            coefficients = ", ".join(_pm(c, e) for c, e in zip(atmosphere.coefficients, errors, strict=True))
-            atm_text = f"a = ({coefficients}), sigma = {_pm(atmosphere.sigma, atmosphere.sigma_stderr)}"
+            coefficients = ", ".join(plus_minus(c, e) for c, e in zip(atmosphere.coefficients, errors, strict=True))
+            atm_text = f"a = ({coefficients}), sigma = {plus_minus(atmosphere.sigma, atmosphere.sigma_stderr)}"
         true_atm = truth.atmosphere
         true_text = "none" if true_atm is None else f"a = {true_atm.coefficients}, sigma = {true_atm.sigma:g}"
         fit = "" if axis.fit is None else f" Fit: log-PSD RMS {axis.fit.log_psd_rms:.3f} over {axis.fit.n_bins} bins."
@@ -447,7 +510,7 @@ def _model_section(demo: DemoResult) -> str:
             + ("".join(rows) or "<tr><td colspan='5'>no vibration found</td></tr>")
             + "</tbody></table>"
             f"<p class='small'>Atmosphere AR: {atm_text} (injected {html.escape(true_text)}). Measurement noise "
-            f"sigma {_pm(axis.noise_sigma, axis.noise_sigma_stderr)} rad.{fit}</p>"
+            f"sigma {plus_minus(axis.noise_sigma, axis.noise_sigma_stderr)} rad.{fit}</p>"
         )
     return "\n".join(blocks)
 
@@ -474,8 +537,6 @@ def _delay_section(summary: dict[str, Any]) -> str:
 
 
 def _configuration_section(demo: DemoResult, summary: dict[str, Any]) -> str:
-    import json
-
     timings = "".join(
         f"<tr><td class='name'>{html.escape(stage)}</td><td>{seconds:.1f}</td></tr>"
         for stage, seconds in summary["timings_s"].items()
@@ -492,12 +553,13 @@ def _configuration_section(demo: DemoResult, summary: dict[str, Any]) -> str:
     )
 
 
-def _files_section(demo: DemoResult) -> str:
-    names = sorted(p.name for p in demo.out.iterdir() if p.is_file() and p.suffix in (".h5", ".json", ".png"))
+def _files_section(folder: Path) -> str:
+    names = sorted(p.name for p in folder.iterdir() if p.is_file() and p.suffix in (".h5", ".json", ".png"))
     items = "".join(f"<li><a href='{html.escape(n)}'>{html.escape(n)}</a></li>" for n in names)
     return (
         "<h2 id='files'>Files</h2><p class='small'>Beside this report: telemetry (HDF5, "
         "<code>ttlqg.realtime.ExperimentResult.load</code>), the identified model (JSON, "
-        "<code>DisturbanceModel.load</code>), the calibration, <code>summary.json</code> with every "
+        "<code>DisturbanceModel.load</code>) and its identification (<code>IdentificationResult.load</code>: "
+        "the spectrum and the fits), the calibration, <code>summary.json</code> with every "
         "number above, and PNG copies of the figures.</p><ul>" + items + "</ul>"
     )

@@ -14,7 +14,19 @@ from numpy.typing import NDArray
 from . import _validation as check
 from .errors import ParameterError
 
-__all__ = ["check_resolvable", "check_sampling_frequency", "MIN_FS", "MAX_FS", "RESOLUTION", "MIN_SCALE", "MAX_SCALE"]
+__all__ = [
+    "check_resolvable",
+    "check_sampling_frequency",
+    "MIN_SAMPLES",
+    "MIN_FS",
+    "MAX_FS",
+    "RESOLUTION",
+    "MIN_SCALE",
+    "MAX_SCALE",
+]
+
+MIN_SAMPLES = 256
+"""Shortest series ttlqg identifies, and reads by default (a few Welch segments of the paper's window)."""
 
 MIN_FS, MAX_FS = 1e-6, 1e9
 """Sampling frequencies (Hz) :func:`identify` accepts: far beyond any telemetry, inside float64's comfort."""

@@ -19,7 +19,7 @@ from . import _validation as check
 from .analysis import check_loop
 from .controllers import Controller
 from .errors import ParameterError, ShapeError
-from .models import StateSpace, split_delay
+from .models import StateSpace, covariance_factor, split_delay
 from .persistence import Document, as_array
 
 __all__ = ["SimulationResult", "replay", "simulate"]
@@ -278,10 +278,8 @@ def integrator_replay_variance(open_loop: ArrayLike, gains: ArrayLike, delay: in
 
 def _gaussian(covariance: NDArray, n_steps: int, rng: np.random.Generator) -> NDArray:
     """Draws of N(0, covariance), shape (n_steps, dim); works for singular covariances."""
-    dim = covariance.shape[0]
-    values, vectors = np.linalg.eigh(covariance)
-    factor = vectors * np.sqrt(np.clip(values, 0.0, None))
-    return rng.standard_normal((n_steps, dim)) @ factor.T
+    factor = covariance_factor(covariance, drop_null=False)  # every column: the same draws whatever the rank
+    return rng.standard_normal((n_steps, covariance.shape[0])) @ factor.T
 
 
 def _initial_state(plant: StateSpace, initial_state: str | ArrayLike, rng: np.random.Generator) -> NDArray:

@@ -4,7 +4,7 @@ All PSDs here are **one-sided** densities in units squared per Hz on ``[0, fs/2]
 integrating one over frequency gives the variance (Parseval). For white noise of
 variance :math:`s^2` the level is :math:`2 s^2 / f_s`. The paper's model formula
 :math:`\sigma^2 / f_s / |\cdot|^2` is the two-sided level; the factor 2 is applied
-here (``METHOD_NOTES.md``).
+here (one of the paper's normalisation slips, corrected).
 """
 
 from __future__ import annotations
@@ -16,7 +16,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from . import _validation as check
 from .errors import ParameterError, ShapeError
-from .models import StateSpace, vibration_coefficients
+from .models import StateSpace, covariance_factor, vibration_coefficients
 
 __all__ = [
     "ar_psd",
@@ -244,11 +244,11 @@ def noise_driven_psd(
         PSD in units squared per Hz.
     """
     n, p = A.shape[0], C.shape[0]
-    factor = _psd_factor(W)
+    factor = covariance_factor(W)
     to_w = frequency_response(A, factor, C, np.zeros((p, factor.shape[1])), freqs, fs)
     power = np.sum(np.abs(to_w) ** 2, axis=2)
     feed = np.zeros((n, p)) if noise_feed is None else noise_feed
-    noise_factor = _psd_factor(V)
+    noise_factor = covariance_factor(V)
     to_v = frequency_response(A, feed @ noise_factor, C, noise_factor, freqs, fs)
     power += np.sum(np.abs(to_v) ** 2, axis=2)
     return 2.0 / fs * power
@@ -284,15 +284,6 @@ def empirical_rejection_transfer(closed_loop: ArrayLike, open_loop: ArrayLike, f
     freqs, closed_psd = welch_psd(closed, fs, nperseg=window)
     _, open_psd = welch_psd(opened, fs, nperseg=window)
     return freqs, closed_psd / open_psd
-
-
-def _psd_factor(covariance: NDArray) -> NDArray:
-    """A factor ``G`` with ``G G^T = covariance``, dropping null directions."""
-    if covariance.size == 0:
-        return np.zeros((covariance.shape[0], 0))
-    values, vectors = np.linalg.eigh(0.5 * (covariance + covariance.T))
-    keep = values > 1e-14 * max(values.max(initial=0.0), np.finfo(float).tiny)
-    return vectors[:, keep] * np.sqrt(values[keep])
 
 
 def _sampling_frequency(model: StateSpace, fs: float | None) -> float:

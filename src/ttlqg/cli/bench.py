@@ -162,6 +162,7 @@ def demo_command(out: Path, quick: bool, n_vibrations: str, ar_order: str, refin
                  closed_loop_seconds: float | None, scheduling: str, pin_cpus: bool, fit_to_machine: bool) -> None:
     """The paper's experiment on the simulated FAST bench, end to end, with an HTML report."""
     from ..demo import DemoSettings, run_demo
+    from ..report import write_demo
 
     options: dict[str, Any] = dict(**identification(n_vibrations, ar_order, refine), seed=seed, scheduling=scheduling,
                                    pin_cpus=pin_cpus, fit_to_machine=fit_to_machine)
@@ -170,7 +171,11 @@ def demo_command(out: Path, quick: bool, n_vibrations: str, ar_order: str, refin
     settings = DemoSettings.quick_settings(**options) if quick else DemoSettings(**options)
     start = time.perf_counter()
     # Plain lines, no spinner: a refresh thread would take the GIL from the real-time loop.
-    demo = run_demo(out, settings, progress=lambda line: stderr.print(f"[{time.perf_counter() - start:5.1f} s] {line}"))
+    def progress(line: str) -> None:
+        stderr.print(f"[{time.perf_counter() - start:5.1f} s] {line}")
+
+    demo = run_demo(settings, telemetry_folder=out, progress=progress)
+    write_demo(demo, out, progress=progress)
     summary = demo.summary()
     stdout.print(demo_table(summary, demo.fs))
     for key, ok in summary["checks"].items():

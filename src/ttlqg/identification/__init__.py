@@ -1,6 +1,6 @@
 r"""Identification of a disturbance model from open-loop telemetry (paper, section 2.2).
 
-Per axis, on the one-sided Welch PSD with the paper's window (``METHOD_NOTES.md``):
+Per axis, on the one-sided Welch PSD with the paper's window (:func:`ttlqg.welch_psd`):
 
 1. **Power law**: a line in log-log space over ``band`` (default ``[fs/120, 0.49 fs]``;
    the paper's ends at ``fs/3``, which hides lines in the noise band); points more than

@@ -15,9 +15,11 @@ if TYPE_CHECKING:
 __all__ = ["identification_report", "plus_minus"]
 
 
-def plus_minus(value: float, error: float | None) -> str:
-    """``value ± error`` to 4 and 2 significant digits (the value alone without a finite error)."""
-    return f"{value:.4g}" if error is None or not np.isfinite(error) else f"{value:.4g} ± {error:.2g}"
+def plus_minus(value: float, error: float | None, digits: int = 4) -> str:
+    """``value ± error`` to ``digits`` and 2 significant digits (the value alone without a finite error)."""
+    if error is None or not np.isfinite(error):
+        return f"{value:.{digits}g}"
+    return f"{value:.{digits}g} ± {error:.2g}"
 
 
 def identification_report(result: IdentificationResult) -> str:

@@ -12,12 +12,11 @@ from .. import _validation as check
 from ..disturbance import AxisModel, DisturbanceModel
 from ..errors import ParameterError
 from ..models import vibration_coefficients
+from ..series_checks import MIN_SAMPLES
 from ..spectra import ar_psd, welch_psd, welch_window_length
 
 __all__ = ["WelchSpectrum", "welch_spectrum", "expected_welch_vibration", "expected_welch_psd", "MIN_SAMPLES"]
 
-MIN_SAMPLES = 256
-"""Shortest series the identification accepts (:func:`ttlqg.identify`)."""
 
 _HANN_OVERLAP_CORRELATION = 0.1667  # Welch (1967): correlation of 50%-overlapped Hann segments
 HANN_BANDWIDTH_BINS = 1.5

@@ -194,7 +194,7 @@ def check_alignment(
     calibration : Calibration
         Current calibration.
     threshold : float, optional
-        Largest accepted |coefficient| as a fraction of ``max_command``. Default 1e-3.
+        Largest accepted ``|coefficient|`` as a fraction of ``max_command``. Default 1e-3.
         A coefficient within four times the calibration's ``measurement_noise`` is not
         distinguishable from zero and is never counted as misalignment.
     attempts : int, optional

@@ -64,16 +64,6 @@ class LinearityResult(Document):
         with np.errstate(invalid="ignore", divide="ignore"):
             return np.where(self.amplitudes != 0, own / self.amplitudes, np.nan)
 
-    def cross_talk(self) -> NDArray:
-        """Largest ``|other mode| / |applied|`` per swept mode and amplitude (NaN at 0)."""
-        n = len(self.modes)
-        worst = np.empty((n, self.amplitudes.size))
-        for i in range(n):
-            others = np.delete(self.response[i], i, axis=1)
-            with np.errstate(invalid="ignore", divide="ignore"):
-                worst[i] = np.where(self.amplitudes != 0, np.abs(others).max(axis=1) / np.abs(self.amplitudes), np.nan)
-        return worst
-
     def slopes(self, reach: float) -> tuple[NDArray, NDArray]:
         """Least-squares slopes (through 0) over ``|amplitude| <= reach``.
 

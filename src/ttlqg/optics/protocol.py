@@ -14,7 +14,6 @@ from __future__ import annotations
 
 from typing import NamedTuple, Protocol, runtime_checkable
 
-import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 __all__ = ["Frame", "Optics", "DM_CHANNELS", "NOTE_BENCH_SLOW", "NOTE_HOST_STALL"]
@@ -92,7 +91,3 @@ class Optics(Protocol):
     def dm_shape(self) -> NDArray:
         """The commanded mirror shape: the clipped sum of all channels."""
 
-
-def empty_command(n_modes: int) -> NDArray:
-    """A zero command for ``n_modes`` modes."""
-    return np.zeros(n_modes)

@@ -114,6 +114,9 @@ class SharedMemoryOptics:
         (default 0): a caller that wakes just before a frame is due sets it to catch the
         frame within microseconds instead of a sleep's overshoot, then sleeps if the
         frame is late.
+    poll_interval : float
+        Seconds slept between polls after the spin window, when not spinning (default
+        0.2 ms; a real-time run sets it from the frame rate).
     """
 
     def __init__(
@@ -133,7 +136,7 @@ class SharedMemoryOptics:
         self._last_counter = int(self._views.header[7])
         self._exposure = float("nan")
         self._spin = bool(spin)
-        self._poll = 0.0002  # seconds between polls when not spinning
+        self.poll_interval = 0.0002
         self.spin_window = 0.0
 
     @property
@@ -204,7 +207,7 @@ class SharedMemoryOptics:
             if now > deadline:
                 raise BenchProcessError(f"no new frame within {self._timeout:g} s: is the bench process running?")
             if not self._spin and now > spin_until:
-                time.sleep(self._poll)
+                time.sleep(self.poll_interval)
 
     @property
     def name(self) -> str:

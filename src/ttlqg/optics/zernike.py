@@ -40,7 +40,7 @@ def zernike_basis(names: tuple[str, ...], rho: NDArray, theta: NDArray) -> NDArr
 
     Returns
     -------
-    ndarray, shape (n_modes, *rho.shape)
+    ndarray, shape (n_modes,) + rho.shape
         Mode values (unit RMS over the unit disc).
     """
     formulas = {

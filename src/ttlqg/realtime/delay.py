@@ -28,7 +28,7 @@ from .. import _validation as check
 from ..controllers import ControllerStateSpace
 from ..errors import ParameterError, ShapeError
 from ..models import split_delay
-from .telemetry import DROPPED, ExperimentResult
+from .telemetry import ExperimentResult
 
 __all__ = ["DelayEstimate", "StepSequence", "estimate_delay"]
 
@@ -177,7 +177,7 @@ def estimate_delay(result: ExperimentResult, *, n_lags: int = 4) -> DelayEstimat
     J = check.count(n_lags, "n_lags", minimum=1)
     y = result.residuals
     u = result.arrays["command"]
-    kept = (result.arrays["flags"] & DROPPED) == 0
+    kept = result.kept
     rows = np.flatnonzero(kept[J:]) + J
     if rows.size < 10 * (J + 2):
         raise ShapeError(f"a delay fit with n_lags={J} needs at least {10 * (J + 2)} measured frames, got {rows.size}")

@@ -43,6 +43,7 @@ import platform
 import signal
 import time
 from collections.abc import Iterator
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -263,7 +264,7 @@ class Experiment:
         calibration: Calibration,
         telemetry: Telemetry,
         stop: dict,
-        realtime: dict | None,
+        realtime: _LoopTiming | None,
     ) -> str:
         n_modes = len(calibration.modes)
         measure = calibration.linear_measurement(np.float32)
@@ -279,13 +280,13 @@ class Experiment:
         predict = getattr(controller, "predict", None)  # optional: a frame without measurement
         reason = "completed"
         next_frame = 0  # the frame the controller's next step is for
-        base = realtime["first_counter"] if realtime is not None else None  # offline: this run's first frame
+        base = realtime.first_counter if realtime is not None else None  # offline: this run's first frame
         woke_late = 0  # how late the loop's last wait returned (ns): a host stall when long
         if realtime is not None:
-            slack = period - realtime["ready_after_ns"]
+            slack = period - realtime.ready_after_ns
             stalled = slack // 2  # a process that lost its CPU this long cannot make its deadline
-            computed_stall = realtime["loop_stall_ns"]
-            writer = realtime["disturbance_process"]
+            computed_stall = realtime.loop_stall_ns
+            writer = realtime.disturbance_process
 
         def advance(row: int) -> str | None:
             """Frame ``row`` gets no measurement: the controller predicts over it (or holds)."""
@@ -313,8 +314,8 @@ class Experiment:
                     if writer is not None and not writer.is_alive():
                         return _death("disturbance", writer.exitcode, telemetry.n_done)
                     # Sleep until just before the next frame is due, then poll.
-                    due = realtime["start_ns"] + telemetry.n_done * period + realtime["ready_after_ns"]
-                    woke_late = wait_until(due - realtime["lead_ns"], self.scheduling, margin_ns=realtime["margin_ns"])
+                    due = realtime.start_ns + telemetry.n_done * period + realtime.ready_after_ns
+                    woke_late = wait_until(due - realtime.lead_ns, self.scheduling, margin_ns=realtime.margin_ns)
                     # Warm the cache: the measurement matrix (2 MB at 320 x 320) is evicted
                     # by the bench's transforms between frames, and read cold it costs
                     # 5-8x its warm time; one product on the last image, while waiting,
@@ -372,7 +373,7 @@ class Experiment:
                     # the mirror the controller's prediction for it now, so frame k + 2
                     # sees the command it would have had.
                     if k + 1 < self.n_frames:
-                        image_late = frame.ready_ns - frame.exposure_start_ns > realtime["ready_after_ns"] + slack // 2
+                        image_late = frame.ready_ns - frame.exposure_start_ns > realtime.ready_after_ns + slack // 2
                         if image_late:
                             cause = DROP_HOST if frame.note & NOTE_HOST_STALL else DROP_BENCH
                         else:
@@ -391,9 +392,9 @@ class Experiment:
         except Exception as error:
             reason = f"{type(error).__name__}: {error}"
         finally:
-            if realtime is not None and realtime["disturbance_process"] is not None:
+            if realtime is not None and realtime.disturbance_process is not None:
                 # The disturbance channel belongs to its process: stop it before the flat.
-                _stop_process(realtime["disturbance_process"])
+                _stop_process(realtime.disturbance_process)
             _flat(optics, calibration)
         return reason
 
@@ -425,7 +426,7 @@ class Experiment:
         frame: Any,
         coefficients: NDArray,
         correction: NDArray,
-        realtime: dict | None,
+        realtime: _LoopTiming | None,
         received: int,
         measured: int,
         commanded: int,
@@ -442,7 +443,7 @@ class Experiment:
             telemetry.received_ns[k] = received
             telemetry.measured_ns[k] = measured
             telemetry.command_ns[k] = commanded
-            times = realtime["disturbance_times"]
+            times = realtime.disturbance_times
             telemetry.disturbance_ns[k] = frame.exposure_start_ns if times is None else times[k]
         telemetry.measurement[k] = coefficients
         telemetry.command[k] = correction[:2]
@@ -536,20 +537,20 @@ class Experiment:
                 "first_counter": first,
                 "disturbance_writer": "bench process" if fold else "writer process",
             }
-            realtime = {
-                "disturbance_process": writer,
-                "disturbance_times": arrival,
-                "start_ns": start_ns,
-                "first_counter": first,
-                "ready_after_ns": ready_after,
-                "lead_ns": min(300_000, period_ns // 20),
-                "margin_ns": min(1_000_000, period_ns // 10),
-                "loop_stall_ns": round(3e9 * loop_cost) + 100_000,
-            }
-            optics._poll = min(0.0002, 0.02 / self.fs)
+            realtime = _LoopTiming(
+                disturbance_process=writer,
+                disturbance_times=arrival,
+                start_ns=start_ns,
+                first_counter=first,
+                ready_after_ns=ready_after,
+                lead_ns=min(300_000, period_ns // 20),
+                margin_ns=min(1_000_000, period_ns // 10),
+                loop_stall_ns=round(3e9 * loop_cost) + 100_000,
+            )
+            optics.poll_interval = min(0.0002, 0.02 / self.fs)
             # The loop wakes lead_ns before each frame is due: poll without sleeping
             # through that lead and as long again, so a frame on time is caught at once.
-            optics.spin_window = 2 * realtime["lead_ns"] / 1e9
+            optics.spin_window = 2 * realtime.lead_ns / 1e9
             reason = self._loop(optics, controller, calibration, telemetry, stop, realtime)
             if shared is not None and not shared.alive():
                 if reason == "completed" or reason.startswith("BenchProcessError"):
@@ -657,6 +658,37 @@ class Experiment:
             "start_utc": started,
             "calibration": None if self.calibration is None else self.calibration.summary(),
         }
+
+
+@dataclass(frozen=True)
+class _LoopTiming:
+    """The real-time loop's clock and its partners, fixed when frame 0 is scheduled.
+
+    Attributes
+    ----------
+    disturbance_process : multiprocessing.Process or None
+        The disturbance writer (None when the bench folds the disturbance in).
+    disturbance_times : ndarray or None
+        Where the writer records when each frame's disturbance landed (ns).
+    start_ns, first_counter : int
+        Monotonic time of frame 0's exposure start, and the bench's frame counter then.
+    ready_after_ns : int
+        Exposure start to image ready, ns.
+    lead_ns, margin_ns : int
+        The loop wakes ``lead_ns`` before a frame is due; ``margin_ns`` is the sleep's
+        allowance before spinning (:func:`ttlqg.realtime.wait_until`).
+    loop_stall_ns : int
+        A wake-up later than this was the host's stall, not the loop's own cost.
+    """
+
+    disturbance_process: Any
+    disturbance_times: NDArray | None
+    start_ns: int
+    first_counter: int
+    ready_after_ns: int
+    lead_ns: int
+    margin_ns: int
+    loop_stall_ns: int
 
 
 def _death(name: str, exitcode: int | None, frames_done: int) -> str:

@@ -44,6 +44,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from ..disturbance import AXIS_NAMES
 from ..errors import TelemetryFormatError
 from ..outputs import atomic_path
 
@@ -128,9 +129,14 @@ class ExperimentResult:
         return self.arrays["measurement"][:, :2]
 
     @property
+    def kept(self) -> NDArray:
+        """Frames that were measured and commanded (not flagged :data:`DROPPED`), shape ``(n_frames,)``."""
+        return (self.arrays["flags"] & DROPPED) == 0
+
+    @property
     def rms(self) -> NDArray:
         """RMS of the measured tip/tilt over frames not dropped."""
-        kept = (self.arrays["flags"] & DROPPED) == 0
+        kept = self.kept
         return np.sqrt(np.mean(self.residuals[kept] ** 2, axis=0))
 
     def interpolated_residuals(self) -> NDArray:
@@ -140,7 +146,7 @@ class ExperimentResult:
         percent of frames dropped the filled values bias the PSD far less than zeros would.
         """
         residuals = self.residuals.copy()
-        kept = (self.arrays["flags"] & DROPPED) == 0
+        kept = self.kept
         if kept.all() or not kept.any():
             return residuals
         index = np.arange(residuals.shape[0])
@@ -151,15 +157,14 @@ class ExperimentResult:
     @property
     def n_dropped(self) -> int:
         """Frames flagged as dropped."""
-        return int(np.count_nonzero(self.arrays["flags"] & DROPPED))
+        return int(np.count_nonzero(~self.kept))
 
     def drops_by_cause(self) -> dict[str, int]:
         """Dropped frames per cause (module docstring); every name present, zeros included.
 
         Files written before causes were recorded count all their drops as ``"unknown"``.
         """
-        flags = self.arrays["flags"]
-        dropped = (flags & DROPPED) != 0
+        dropped = ~self.kept
         causes = self.arrays.get("drop_cause")
         counts = {name: 0 for name in DROP_CAUSES.values()}
         if causes is None:
@@ -181,7 +186,7 @@ class ExperimentResult:
         controller and mirror write included).
         """
         period = 1e9 / self.fs
-        kept = ((self.arrays["flags"] & DROPPED) == 0) & (self.arrays["command_ns"] > 0)
+        kept = self.kept & (self.arrays["command_ns"] > 0)
         spans = (
             ("exposure_to_command", "exposure_start_ns", "command_ns"),
             ("exposure_to_measurement", "exposure_start_ns", "measured_ns"),
@@ -207,7 +212,7 @@ class ExperimentResult:
             handle.attrs["reason"] = self.reason
             handle.attrs["fs"] = self.fs
             handle.attrs["metadata"] = json.dumps(self.metadata, default=_json_default)
-            handle.attrs["axis_names"] = json.dumps(["tip", "tilt"])
+            handle.attrs["axis_names"] = json.dumps(list(AXIS_NAMES))
             handle.attrs["units"] = "mirror command units (rad rms on the simulated bench); times in ns"
             for name, values in self.arrays.items():
                 handle[name] = values
