@@ -2,11 +2,15 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 from hypothesis import settings
+from tests.adversarial import FAMILY
 
 import ttlqg as tt
+from ttlqg.optics import BenchConfig
 
 # Reproducible property tests: the same examples on every machine and every run.
 settings.register_profile("ttlqg", derandomize=True, deadline=None, max_examples=25)
@@ -39,3 +43,28 @@ def random_disturbance(
 @pytest.fixture
 def disturbance(rng: np.random.Generator) -> tt.StateSpace:
     return random_disturbance(rng)
+
+
+@pytest.fixture(scope="module")
+def small_bench_json(tmp_path_factory) -> str:
+    path = tmp_path_factory.mktemp("bench") / "bench.json"
+    # A long exposure, as SLOW: the real-time run fits its budget even with the bench
+    # pinned to a CPU another process keeps busy.
+    config = BenchConfig(
+        pupil_pixels=30, detector_pixels=160, frame_rate=50.0, exposure=0.01, readout_time=0.005, seed=4
+    )
+    config.save(path)
+    return str(path)
+
+
+@pytest.fixture(scope="module")
+def broad_humps():
+    data, fs = FAMILY["broad_humps"](seed=4, seconds=20.0)
+    return data, fs
+
+
+@pytest.fixture
+def telemetry(tmp_path: Path) -> Path:
+    path = tmp_path / "x.npy"
+    np.save(path, np.random.default_rng(0).standard_normal((3000, 2)))
+    return path

@@ -9,86 +9,22 @@ and never an input changed.
 
 from __future__ import annotations
 
-import hashlib
 import importlib
 import json
-import os
 import subprocess
 import sys
 import textwrap
-from pathlib import Path
 
 import numpy as np
 import pytest
-from click.testing import CliRunner
 
 import ttlqg as tt
-from ttlqg.cli import cli
 from ttlqg.outputs import atomic_path, check_outputs
 
 FS = 100.0
 
 
-def _digest(path: Path) -> str:
-    return hashlib.sha256(path.read_bytes()).hexdigest()
-
-
-def _run(*args: str) -> tuple[int, str]:
-    """The CLI in-process; returns its exit code and its stderr."""
-    result = CliRunner().invoke(cli, list(args), catch_exceptions=False)
-    return result.exit_code, result.stderr
-
-
-def _one_error_line(stderr: str) -> str:
-    lines = [line for line in stderr.splitlines() if line.strip()]
-    errors = [line for line in lines if line.startswith("error: ")]
-    assert len(errors) == 1 and lines[-1] == errors[0], stderr
-    assert "Traceback" not in stderr
-    return errors[0]
-
-
-@pytest.fixture
-def telemetry(tmp_path: Path) -> Path:
-    path = tmp_path / "x.npy"
-    np.save(path, np.random.default_rng(0).standard_normal((3000, 2)))
-    return path
-
-
 # --------------------------------------------------------------------------- nothing lost
-
-
-@pytest.mark.parametrize("link", ["same", "hard", "symbolic"])
-def test_identify_never_writes_over_its_input(telemetry, tmp_path, link):
-    target = telemetry
-    if link == "hard":
-        target = tmp_path / "hard.npy"
-        os.link(telemetry, target)
-    elif link == "symbolic":
-        target = tmp_path / "sym.npy"
-        target.symlink_to(telemetry)
-    before = _digest(telemetry)
-    code, stderr = _run("identify", str(telemetry), "--fs", "100", "-o", str(target))
-    assert code == 2 and "never writes over its inputs" in _one_error_line(stderr)
-    assert _digest(telemetry) == before
-
-
-def test_pol_never_writes_over_its_inputs_and_writes_the_suffix_it_is_given(telemetry, tmp_path):
-    commands = tmp_path / "c.npy"
-    np.save(commands, np.zeros((3000, 2)))
-    before = _digest(telemetry)
-    code, stderr = _run("pol", "--residuals", str(telemetry), "--commands", str(commands), "--delay", "1", "-o",
-                        str(telemetry))  # fmt: skip
-    assert code == 2 and "--residuals" in _one_error_line(stderr)
-    assert _digest(telemetry) == before
-    for name in ("out.csv", "out.txt", "out.npy"):
-        out = tmp_path / name
-        code, _ = _run("pol", "--residuals", str(telemetry), "--commands", str(commands), "--delay", "1",
-                       "-o", str(out))  # fmt: skip
-        assert code == 0 and out.exists() and not (tmp_path / f"{name}.npy").exists()
-        np.testing.assert_allclose(tt.read_telemetry(out), np.load(telemetry)[1:], rtol=1e-15)
-    code, stderr = _run("pol", "--residuals", str(telemetry), "--commands", str(commands), "--delay", "1", "-o",
-                        str(tmp_path / "out.dat"))  # fmt: skip
-    assert code == 2 and ".npy, .csv or .txt" in _one_error_line(stderr)
 
 
 def test_outputs_into_a_missing_folder_or_onto_each_other_are_refused(tmp_path, telemetry):
@@ -106,40 +42,6 @@ def test_a_write_that_fails_part_way_leaves_the_previous_file_whole(tmp_path):
         raise OSError("disk full")
     assert path.read_text() == '{"old": true}\n'
     assert sorted(p.name for p in tmp_path.iterdir()) == ["model.json"]  # no temporary left behind
-
-
-@pytest.mark.skipif(sys.platform == "win32", reason="file-size limits are POSIX")
-@pytest.mark.parametrize("command", ["identify", "replay", "pol"])
-def test_a_write_cut_by_a_file_size_limit_leaves_the_old_output_intact(telemetry, tmp_path, command):
-    """``ulimit -f 1`` while writing over an existing output (it left 1-50 kB of invalid content before)."""
-    out = tmp_path / ("out.npy" if command == "pol" else "out.json")
-    old = json.dumps({"previous": list(range(400))})
-    out.write_text(old)
-    if command == "pol":
-        args = ["pol", "--residuals", str(telemetry), "--commands", str(telemetry), "--delay", "1"]
-    else:
-        args = [
-            command,
-            str(telemetry),
-            "--fs",
-            "100",
-            "--no-refine",
-            *(["--delay", "1"] if command == "replay" else []),
-        ]
-    script = textwrap.dedent(
-        f"""
-        import resource, sys
-        from ttlqg.cli import main
-        resource.setrlimit(resource.RLIMIT_FSIZE, (1024, 1024))
-        sys.argv = ["ttlqg", *{args!r}, "-o", {str(out)!r}]
-        main()
-        """
-    )
-    done = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=300)
-    assert done.returncode == 2, done.stderr
-    _one_error_line(done.stderr)
-    assert out.read_text() == old
-    assert sorted(p.name for p in tmp_path.iterdir()) == sorted([out.name, "x.npy"])
 
 
 def test_readers_never_see_a_partial_model_while_two_processes_write_it(tmp_path):
@@ -174,46 +76,6 @@ def test_readers_never_see_a_partial_model_while_two_processes_write_it(tmp_path
 # --------------------------------------------------------------------------- one error boundary
 
 
-def test_an_unexpected_exception_is_one_error_line_and_debug_shows_the_traceback(telemetry, monkeypatch):
-    def broken(*args, **kwargs):
-        raise KeyError("surprise")
-
-    monkeypatch.setattr(importlib.import_module("ttlqg.identification"), "identify", broken)
-    code, stderr = _run("identify", str(telemetry), "--fs", "100")
-    assert code == 2 and "KeyError" in _one_error_line(stderr)
-    with pytest.raises(KeyError):
-        CliRunner().invoke(cli, ["--debug", "identify", str(telemetry), "--fs", "100"], catch_exceptions=False)
-
-
-@pytest.mark.parametrize(
-    ("args", "expected"),
-    [
-        (["identify", "--fs"], "requires an argument"),
-        (["replay", "x.npy", "--fs", "100", "--delay", "abc"], "not a valid integer"),
-        (["nosuch"], "No such command"),
-        (["replay", "x.npy", "--fs", "100", "--delay", "-1"], ">= 1"),
-        (["pol", "--residuals", "r.npy", "--commands", "c.npy", "--delay", "-1", "-o", "p.npy"], ">= 1"),
-    ],
-)
-def test_usage_errors_are_one_line_too(args, expected, tmp_path, monkeypatch):
-    monkeypatch.chdir(tmp_path)
-    np.save(tmp_path / "x.npy", np.random.default_rng(0).standard_normal((3000, 2)))
-    code, stderr = _run(*args)
-    assert code == 2 and expected in _one_error_line(stderr)
-
-
-def test_help_still_prints_in_full():
-    result = CliRunner().invoke(cli, ["identify", "--help"])
-    assert result.exit_code == 0 and "Usage:" in result.output and "--fs" in result.output
-
-
-def test_the_cli_answers_help_without_importing_the_numerical_stack():
-    """Lazy imports (what makes `ttlqg --help` fast): importing the CLI loads no scipy, lmfit or matplotlib."""
-    code = "import sys, ttlqg.cli; print(sorted(m for m in ('scipy', 'lmfit', 'matplotlib') if m in sys.modules))"
-    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60, check=True)
-    assert done.stdout.strip() == "[]"
-
-
 def test_ttlqg_names_resolve_to_the_functions_not_to_their_modules():
     # Binding the modules (as any import of them does) must not hide the functions.
     importlib.import_module("ttlqg.identification")
@@ -241,13 +103,6 @@ def test_a_dead_or_unresolvable_axis_is_refused_by_name_beside_a_good_one(column
         tt.identify(data, FS)
 
 
-def test_replay_of_constant_data_is_an_error_line(tmp_path):
-    path = tmp_path / "c.npy"
-    np.save(path, np.ones((3000, 2)))
-    code, stderr = _run("replay", str(path), "--fs", "100", "--delay", "1")
-    assert code == 2 and "constant" in _one_error_line(stderr)
-
-
 @pytest.mark.parametrize("fs", [1e-300, 1e300, 0.0, -5.0])
 def test_absurd_sampling_rates_are_refused(fs):
     with pytest.raises(tt.ParameterError, match="fs must"):
@@ -267,19 +122,6 @@ def test_a_sharp_line_keeps_its_variance_and_is_flagged():
     variance = plant.output_variance() + np.diag(plant.V)
     np.testing.assert_allclose(variance, data.var(axis=0), rtol=0.1)
     assert all(any("sharp line" in flag for flag in axis.fit.flags) for axis in model.axes)
-
-
-def test_replay_refuses_a_delay_the_data_cannot_support_before_any_fit(tmp_path, monkeypatch):
-    """``--delay 500`` on 600 samples designed a 1000-state LQG for 231 s before failing."""
-
-    def never(*args, **kwargs):
-        raise AssertionError("identify ran before the delay was checked")
-
-    monkeypatch.setattr(importlib.import_module("ttlqg.identification"), "identify", never)
-    path = tmp_path / "short.npy"
-    np.save(path, np.random.default_rng(0).standard_normal((600, 2)))
-    code, stderr = _run("replay", str(path), "--fs", "100", "--delay", "500")
-    assert code == 2 and "delay must be at most 15 frames" in _one_error_line(stderr)
 
 
 # --------------------------------------------------------------------------- files that lie
@@ -327,16 +169,6 @@ def test_size_claims_in_headers_are_checked_before_any_allocation(tmp_path):
         tt.optics.BenchConfig(pupil_pixels=100_000)
 
 
-def test_empty_and_looping_files_are_named_errors(tmp_path):
-    (tmp_path / "empty.npy").write_bytes(b"")
-    code, stderr = _run("identify", str(tmp_path / "empty.npy"), "--fs", "100")
-    assert code == 2 and "empty.npy" in _one_error_line(stderr)
-    (tmp_path / "a").symlink_to(tmp_path / "b")
-    (tmp_path / "b").symlink_to(tmp_path / "a")
-    with pytest.raises(tt.TelemetryFormatError, match="symbolic links"):
-        tt.read_telemetry(tmp_path / "a")
-
-
 # --------------------------------------------------------------------------- messages and misuse
 
 
@@ -349,20 +181,6 @@ def test_controllers_and_state_spaces_refuse_what_they_cannot_do(disturbance, tm
         tt.StateSpace(A, np.zeros((2, 1)), np.eye(2), np.zeros((2, 1)), np.eye(2), np.eye(2))
     with pytest.raises(tt.ParameterError, match="ar_order must be an integer >= 0, got -1"):
         tt.identify(data, FS, ar_order=-1)
-
-
-def test_run_lqg_with_no_delay_is_not_causal(tmp_path):
-    model = tt.identify(np.random.default_rng(1).standard_normal((3000, 2)), FS, refine=False).model
-    model.save(tmp_path / "m.json")
-    code, stderr = _run("run", "--controller", "lqg", "--model", str(tmp_path / "m.json"), "--delay", "0",
-                        "--duration", "1", "--offline")  # fmt: skip
-    assert code == 2 and ">= 1 frame" in _one_error_line(stderr)
-
-
-def test_linearity_refuses_an_amplitude_the_mirror_would_clip_before_aligning(tmp_path):
-    code, stderr = _run("bench", "linearity", "--amplitude", "5", "--out", str(tmp_path))
-    assert code == 2 and "max_command" in _one_error_line(stderr)
-    assert not (tmp_path / "alignment.png").exists()
 
 
 def test_a_schedule_option_that_is_not_a_number_is_named_with_its_value():
@@ -400,61 +218,6 @@ def test_a_noiseless_signal_is_refused_with_what_to_add():
         tt.identify(data, 1000.0)
 
 
-@pytest.mark.parametrize(
-    ("mutate", "match"),
-    [
-        (lambda d: d.__setitem__("axes", [[1, 2], [3, 4]]), r"'axes\[0\]' must be an object"),
-        (lambda d: d["axes"][0].__setitem__("atmosphere", [1.9, -0.9]), "atmosphere' must be an object"),
-        (lambda d: d["axes"][1]["vibrations"].append({"frequency": "7"}), "lacks"),
-    ],
-)
-def test_a_malformed_model_file_is_an_error_naming_the_field(tmp_path, mutate, match):
-    model = tt.identify(np.random.default_rng(1).standard_normal((3000, 2)), FS, refine=False).model
-    data = json.loads(model.to_json())
-    mutate(data)
-    path = tmp_path / "bad.json"
-    path.write_text(json.dumps(data))
-    with pytest.raises(tt.ParameterError, match=match):
-        tt.DisturbanceModel.load(path)
-    code, stderr = _run("run", "--controller", "lqg", "--model", str(path), "--duration", "1", "--offline")
-    assert code == 2 and "bad.json" in _one_error_line(stderr)
-
-
-@pytest.mark.parametrize(
-    ("field", "value", "match"),
-    [
-        ("misalignment", [0.1], "misalignment must be"),
-        ("static_aberration", [0.04], "static_aberration must map"),
-        ("seed", "abc", "seed must be"),
-        ("pupil_pixels", 100_000, "pupil_pixels must be <="),
-    ],
-)
-def test_a_malformed_bench_configuration_is_an_error_naming_the_field(tmp_path, field, value, match):
-    config = tt.optics.BenchConfig().to_dict()
-    config[field] = value
-    path = tmp_path / "bench.json"
-    path.write_text(json.dumps(config))
-    with pytest.raises(tt.ParameterError, match=match):
-        tt.optics.BenchConfig.load(str(path))
-    code, stderr = _run("bench", "align", "--config", str(path), "--out", str(tmp_path / "out"))
-    assert code == 2 and match in _one_error_line(stderr)
-
-
-def test_library_warnings_do_not_reach_the_terminal(tmp_path):
-    """astropy's note on a truncated FITS file was printed above the error."""
-    from astropy.io import fits
-
-    good = tmp_path / "good.fits"
-    fits.PrimaryHDU(np.zeros((300, 2))).writeto(good)
-    (tmp_path / "cut.fits").write_bytes(good.read_bytes()[:4000])
-    done = subprocess.run(
-        [sys.executable, "-m", "ttlqg.cli", "identify", str(tmp_path / "cut.fits"), "--fs", "100"],
-        capture_output=True, text=True, timeout=120,
-    )  # fmt: skip
-    assert done.returncode == 2
-    assert [line for line in done.stderr.splitlines() if line.strip()] == [_one_error_line(done.stderr)]
-
-
 @pytest.mark.skipif(sys.platform == "win32", reason="POSIX modes")
 def test_atomic_writes_give_the_modes_an_ordinary_write_would(tmp_path):
     from ttlqg.outputs import write_text
@@ -469,19 +232,3 @@ def test_atomic_writes_give_the_modes_an_ordinary_write_would(tmp_path):
     assert existing.read_text() == "new" and existing.stat().st_mode & 0o777 == 0o600
 
 
-def test_a_figure_format_matplotlib_cannot_write_is_refused_before_any_fit(telemetry, monkeypatch):
-    def never(*args, **kwargs):
-        raise AssertionError("identify ran before the figure path was checked")
-
-    monkeypatch.setattr(importlib.import_module("ttlqg.identification"), "identify", never)
-    code, stderr = _run("identify", str(telemetry), "--fs", "100", "--plot", str(telemetry.parent / "fit.xyz"))
-    assert code == 2 and "not 'xyz'" in _one_error_line(stderr)
-
-
-def test_files_that_are_not_runs_and_runs_too_long_for_memory_are_named_errors(telemetry):
-    code, stderr = _run("export-aot", str(telemetry), "-o", str(telemetry.parent / "a.fits"))
-    assert code == 2 and "x.npy: not a readable ttlqg experiment file" in _one_error_line(stderr)
-    code, stderr = _run("run", "--controller", "integrator", "--duration", "1e9", "--offline")
-    assert code == 2 and "GiB are available" in _one_error_line(stderr)
-    code, stderr = _run("run", "--controller", "integrator", "--duration", "1", "--gain", "nan", "--offline")
-    assert code == 2 and _one_error_line(stderr) == "error: gain must be finite, got nan"

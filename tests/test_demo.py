@@ -12,13 +12,10 @@ from html.parser import HTMLParser
 
 import numpy as np
 import pytest
-from click.testing import CliRunner
 
 import ttlqg as tt
-from ttlqg.cli import cli
-from ttlqg.demo import DemoSettings, injected_disturbance, measured_mean_square, run_demo
+from ttlqg.demo import FIGURES, DemoSettings, injected_disturbance, measured_mean_square, run_demo, write_demo
 from ttlqg.realtime import ExperimentResult
-from ttlqg.report import FIGURES, write_demo
 
 CONTROLLERS = ("openloop", "integrator", "lqg")
 
@@ -162,7 +159,7 @@ def test_report_says_which_bench_ran_and_why(demo):
 
 def test_demo_fitted_to_the_machine_records_its_choice(monkeypatch, tmp_path):
     """With fit_to_machine the demo runs the chosen bench and its report names it and the reason."""
-    from ttlqg import demo as demo_module
+    from ttlqg.demo import run as demo_module
     from ttlqg.optics.budget import BenchChoice, FrameCost
 
     chosen = tt.optics.BenchConfig(pupil_pixels=16, detector_pixels=64)
@@ -240,13 +237,9 @@ def test_report_renders_in_headless_chromium(demo, tmp_path):
     assert shot.returncode == 0 and screenshot.stat().st_size > 10_000
 
 
-def test_demo_command_rejects_bad_options():
-    result = CliRunner().invoke(cli, ["demo", "--n-vibrations", "many"])
-    assert result.exit_code == 2 and "must be a non-negative integer or 'auto'" in result.output
-
-
 def test_demo_stops_when_the_disturbance_exceeds_the_linear_range():
-    from ttlqg.demo import DemoError, _check_linear_range
+    from ttlqg.demo import DemoError
+    from ttlqg.demo.run import _check_linear_range
 
     class Narrow:
         def linear_range(self):

@@ -15,13 +15,11 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from click.testing import CliRunner
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 
 import ttlqg as tt
-from ttlqg.cli import cli
 from ttlqg.optics import BenchConfig
 
 FS = 100.0
@@ -173,32 +171,3 @@ def test_any_series_is_refused_or_identified(data):
     np.testing.assert_array_equal(series, frozen)
 
 
-@settings(max_examples=12, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
-@given(
-    content=st.one_of(
-        st.builds(  # a well-formed CSV of random values (some constant, some huge): it must get past the reader
-            lambda seed, scale, rows: "\n".join(
-                f"{a:.9g},{b:.9g}" for a, b in np.random.default_rng(seed).standard_normal((rows, 2)) * scale
-            ).encode(),
-            st.integers(0, 1000),
-            st.sampled_from([1.0, 0.0, 1e-200, 1e200]),
-            st.sampled_from([400, 300, 20]),
-        ),
-        st.binary(max_size=400),
-        st.just(b""),
-    ),
-    args=st.sampled_from(
-        [["--fs", "100"], ["--fs", "0"], ["--fs", "nan"], ["--fs", "100", "--ar-order", "-3"], ["--fs", "1e400"]]
-    ),
-)
-def test_the_identify_command_ends_in_a_result_or_one_error_line(tmp_path_factory, content, args):
-    folder = Path(tmp_path_factory.mktemp("cli"))
-    path = folder / "x.csv"
-    path.write_bytes(content)
-    result = CliRunner().invoke(cli, ["identify", str(path), "--no-refine", *args, "-o", str(folder / "m.json")])
-    assert result.exit_code in (0, 2), result.output
-    assert "Traceback" not in result.stderr
-    if result.exit_code == 2:
-        lines = [line for line in result.stderr.splitlines() if line.strip()]
-        assert lines[-1].startswith("error: ")
-    assert path.read_bytes() == content

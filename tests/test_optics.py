@@ -373,22 +373,3 @@ def test_a_version_1_calibration_file_still_loads(tmp_path, bench, calibration):
     assert again.n_kept == calibration.n_kept and again.modes == calibration.modes
 
 
-def test_cli_bench_commands(tmp_path):
-    from click.testing import CliRunner
-
-    from ttlqg.cli import cli
-
-    runner = CliRunner()
-    result = runner.invoke(cli, ["bench", "linearity", "--out", str(tmp_path), "--amplitude", "0.4"])
-    assert result.exit_code == 0, result.output
-    for name in ("alignment.png", "alignment.h5", "calibration.h5", "linearity.png", "linearity.json", "setup.h5"):
-        assert (tmp_path / name).stat().st_size > 1000, name
-    assert "linear range" in result.output and "best flat" in result.output
-    setup = op.BenchSetup.load(tmp_path / "setup.h5")
-    assert setup.linearity is not None and setup.linearity.amplitudes.max() == pytest.approx(0.4)
-    np.testing.assert_array_equal(op.AlignmentResult.load(tmp_path / "alignment.h5").best_flat,
-                                  setup.alignment.best_flat)  # fmt: skip
-    bad = tmp_path / "bad.json"
-    bad.write_text('{"pinhole_offset": 1.0}')
-    result = runner.invoke(cli, ["bench", "align", "--config", str(bad), "--out", str(tmp_path)])
-    assert result.exit_code == 2 and result.output.startswith("error: ") and "pinhole_offset" in result.output

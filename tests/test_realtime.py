@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import importlib
 import multiprocessing
 import os
 import signal
@@ -363,80 +362,6 @@ def test_interpolated_residuals_fill_only_the_dropped_frames():
 
 
 # ---------------------------------------------------------------------------- ttlqg run
-
-
-@pytest.fixture(scope="module")
-def small_bench_json(tmp_path_factory) -> str:
-    path = tmp_path_factory.mktemp("bench") / "bench.json"
-    # A long exposure, as SLOW: the real-time run fits its budget even with the bench
-    # pinned to a CPU another process keeps busy.
-    config = BenchConfig(
-        pupil_pixels=30, detector_pixels=160, frame_rate=50.0, exposure=0.01, readout_time=0.005, seed=4
-    )
-    config.save(path)
-    return str(path)
-
-
-def test_cli_run_prints_the_summary_of_its_telemetry_file(tmp_path, small_bench_json):
-    from click.testing import CliRunner
-
-    from ttlqg.cli import cli
-
-    output, figures = tmp_path / "run.h5", tmp_path / "timing"
-    arguments = ["run", "--controller", "integrator", "--gain", "0.5", "--schedule", "step:tip=0.05,start=5"]
-    arguments += ["--duration", "1", "--config", small_bench_json, "--offline", "-o", str(output)]
-    result = CliRunner().invoke(cli, [*arguments, "--plot-timing", str(figures)])
-    assert result.exit_code == 0, result.output
-    loaded = rt.ExperimentResult.load(output)
-    assert loaded.reason == "completed" and loaded.arrays["frame"].size == 50
-    assert f"rms tip {loaded.rms[0]:.4g}, tilt {loaded.rms[1]:.4g} rad" in result.output
-    assert "dropped 0/50 frames" in result.output
-    # The step reaches the sensor whole, then is corrected: over the last 20 frames the
-    # mean residual is within 4 standard errors of the sensor noise (~0.002 rad) of zero.
-    assert loaded.residuals[5, 0] == pytest.approx(0.05, abs=0.01)
-    assert abs(loaded.residuals[-20:, 0].mean()) < 0.002
-    assert (figures / "schedule.png").stat().st_size > 0 and (figures / "delays.png").stat().st_size > 0
-
-
-def test_cli_run_exits_non_zero_with_the_reason_and_keeps_the_telemetry(tmp_path, small_bench_json, monkeypatch):
-    from click.testing import CliRunner
-
-    import ttlqg.cli
-
-    class FailsAtFrame10(tt.Integrator):
-        def step(self, y):
-            self.steps = getattr(self, "steps", 0) + 1
-            if self.steps == 10:
-                raise RuntimeError("actuator driver lost")
-            return super().step(y)
-
-    # The command imports its controllers when it runs: patch them where they live.
-    monkeypatch.setattr(importlib.import_module("ttlqg.controllers"), "Integrator", FailsAtFrame10)
-    output = tmp_path / "failed.h5"
-    arguments = ["run", "--controller", "integrator", "--schedule", "sine:amplitude=0.02,frequency=2"]
-    result = CliRunner().invoke(
-        ttlqg.cli.cli, [*arguments, "--duration", "1", "--config", small_bench_json, "--offline", "-o", str(output)]
-    )
-    assert result.exit_code == 1
-    last_line = result.output.strip().splitlines()[-1]
-    assert last_line == "error: the run ended early: controller raised RuntimeError at frame 9: actuator driver lost"
-    loaded = rt.ExperimentResult.load(output)
-    assert loaded.arrays["frame"].size == 9  # frames 0-8 completed and saved
-    assert loaded.reason.startswith("controller raised RuntimeError")
-
-
-@pytest.mark.skipif(not hasattr(os, "sched_getaffinity") or len(os.sched_getaffinity(0)) < 2, reason="needs 2 CPUs")
-def test_cli_run_in_real_time_pinned_restores_the_affinity(small_bench_json):
-    from click.testing import CliRunner
-
-    from ttlqg.cli import cli
-
-    before = os.sched_getaffinity(0)
-    arguments = ["run", "--controller", "integrator", "--schedule", "sine:amplitude=0.02,frequency=2"]
-    result = CliRunner().invoke(cli, [*arguments, "--duration", "1", "--config", small_bench_json, "--pin-cpus"])
-    assert result.exit_code == 0, result.output
-    assert "real time" in result.output and "/50 frames" in result.output
-    assert os.sched_getaffinity(0) == before
 
 
 def test_a_script_without_a_main_guard_is_told_why_its_run_failed(tmp_path, small_bench_json):

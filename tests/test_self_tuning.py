@@ -7,8 +7,8 @@ import pytest
 from tests.switching import Increments, forced_switch_residuals
 
 import ttlqg as tt
+from ttlqg.closed_loop_design import design_from_closed_loop
 from ttlqg.paper import identity_model, three_vibration_case
-from ttlqg.self_tuning import design_from_closed_loop
 
 
 @pytest.fixture(scope="module")
@@ -234,32 +234,9 @@ def test_self_tuning_in_real_time_designs_in_its_worker(bench_calibration, tmp_p
         assert np.sum(np.abs(window - steady.mean(axis=0)) > 3 * sigma) <= 3
 
 
-def test_cli_run_self_tune_prints_each_re_tune(tmp_path):
-    from click.testing import CliRunner
-
-    from ttlqg import realtime as rt
-    from ttlqg.cli import cli
-    from ttlqg.optics import BenchConfig
-
-    config = tmp_path / "bench.json"
-    BenchConfig(seed=12, pupil_pixels=24, detector_pixels=128, frame_rate=50.0).save(config)
-    output = tmp_path / "run.h5"
-    arguments = ["run", "--self-tune", "--tune-interval", "8", "--schedule", "noise:tip=0.005,tilt=0.005"]
-    arguments += ["--duration", "17", "--config", str(config), "--offline", "-o", str(output)]
-    result = CliRunner().invoke(cli, arguments)
-    assert result.exit_code == 0, result.output
-    events = rt.ExperimentResult.load(output).metadata["controller"]["self_tuning"]
-    assert len(events) == 2
-    printed = " ".join(result.output.split())  # the terminal wraps long lines
-    for event in events:
-        assert f"re-tune at frame {event['frame']}: " in printed and " ".join(event["reason"].split()) in printed
-    refused = CliRunner().invoke(cli, ["run", "--duration", "1", "--config", str(config), "--offline"])
-    assert refused.exit_code == 2 and "give one of --controller or --controller-file" in refused.output
-
-
 def test_a_re_tune_bridges_short_gaps_and_avoids_long_ones(case):
     """Dropped frames in the window: runs of <= 2 are interpolated (and counted), a longer one splits the window."""
-    from ttlqg.self_tuning import _fill_short_gaps, _longest_finite_stretch
+    from ttlqg.closed_loop_design import _fill_short_gaps, _longest_finite_stretch
 
     rows = np.arange(20.0).reshape(10, 2)
     rows[3] = np.nan

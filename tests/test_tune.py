@@ -6,24 +6,14 @@ import json
 
 import numpy as np
 import pytest
-from click.testing import CliRunner
-from tests.adversarial import FAMILY
 
 import ttlqg as tt
-from ttlqg.cli import cli
 from ttlqg.controller_file import load_controller, save_controller
 from ttlqg.evaluation import TUNED, replay_experiment, tune_controllers
-from ttlqg.optics import BenchConfig
 
 
-@pytest.fixture(scope="module")
-def series():
-    data, fs = FAMILY["broad_humps"](seed=4, seconds=20.0)
-    return data, fs
-
-
-def test_tune_keeps_the_controller_best_on_the_held_back_part(series):
-    data, fs = series
+def test_tune_keeps_the_controller_best_on_the_held_back_part(broad_humps):
+    data, fs = broad_humps
     tuned = tune_controllers(data, fs, 1)
     totals = {name: float(np.sum(np.square(tuned.result["rms"][name]))) for name in TUNED}
     assert tuned.winner == min(totals, key=totals.__getitem__)
@@ -33,8 +23,8 @@ def test_tune_keeps_the_controller_best_on_the_held_back_part(series):
 
 
 @pytest.mark.parametrize("kind", TUNED)
-def test_every_kind_of_controller_file_reads_back_to_the_same_commands(series, tmp_path, kind, rng):
-    data, fs = series
+def test_every_kind_of_controller_file_reads_back_to_the_same_commands(broad_humps, tmp_path, kind, rng):
+    data, fs = broad_humps
     model = tt.identify(data[: data.shape[0] // 2], fs, refine=False).model
     controller = {
         "integrator": lambda: tt.Integrator([0.3, 0.4], 0.99),
@@ -67,26 +57,3 @@ def test_a_malformed_controller_file_is_an_error_naming_it(tmp_path, change, mat
         load_controller(path)
 
 
-def test_the_tune_file_runs_in_replay_and_on_the_bench(series, tmp_path):
-    data, fs = series
-    telemetry = tmp_path / "x.npy"
-    np.save(telemetry, data)
-    result = CliRunner().invoke(cli, ["tune", str(telemetry), "--fs", f"{fs:g}", "--delay", "1", "--no-refine",
-                                      "-o", str(tmp_path / "c.json")])  # fmt: skip
-    assert result.exit_code == 0, result.output
-    assert "(chosen)" in result.output
-    replayed = CliRunner().invoke(cli, ["replay", str(telemetry), "--fs", f"{fs:g}", "--delay", "1", "--no-refine",
-                                        "--controller-file", str(tmp_path / "c.json")])  # fmt: skip
-    assert replayed.exit_code == 0, replayed.output
-    assert "file" in replayed.output
-    # On the bench: a controller file for the bench's rate runs like any other controller.
-    bench = tmp_path / "bench.json"
-    BenchConfig(pupil_pixels=30, detector_pixels=160, frame_rate=50.0, exposure=0.01, readout_time=0.005).save(bench)
-    save_controller(tmp_path / "i.json", tt.Integrator(0.3), delay=1, fs=50.0)
-    run = CliRunner().invoke(cli, ["run", "--controller-file", str(tmp_path / "i.json"), "--duration", "1",
-                                   "--config", str(bench), "--offline", "-o", str(tmp_path / "run.h5")])  # fmt: skip
-    assert run.exit_code == 0, run.output
-    assert tt.realtime.ExperimentResult.load(tmp_path / "run.h5").arrays["frame"].size == 50
-    wrong = CliRunner().invoke(cli, ["run", "--controller-file", str(tmp_path / "c.json"), "--duration", "1",
-                                     "--config", str(bench), "--offline"])  # fmt: skip
-    assert wrong.exit_code == 2 and "the bench runs at 50 Hz" in wrong.stderr

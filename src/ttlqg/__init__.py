@@ -25,6 +25,7 @@ if TYPE_CHECKING:  # the same names, eagerly, for type checkers and IDEs
         rejection_transfer,
         variance_standard_error,
     )
+    from .closed_loop_design import TuningEvent, design_from_closed_loop
     from .controller_file import load_controller, save_controller
     from .controllers import LQG, Controller, ControllerStateSpace, Integrator, OpenLoop
     from .disturbance import Atmosphere, AxisModel, DisturbanceModel, FitQuality, Vibration
@@ -68,7 +69,7 @@ if TYPE_CHECKING:  # the same names, eagerly, for type checkers and IDEs
     )
     from .predictive import AdaptivePredictive, Predictive
     from .riccati import DARE_METHODS, DareSolution, dare_residual, solve_dare
-    from .self_tuning import SelfTuning, TuningEvent, design_from_closed_loop
+    from .self_tuning import SelfTuning
     from .simulate import SimulationResult, integrator_replay_variance, replay, simulate
     from .spectra import (
         ar_psd,
@@ -128,8 +129,8 @@ _LAZY: dict[str, str] = {
     "Predictive": "predictive",
     "AdaptivePredictive": "predictive",
     "SelfTuning": "self_tuning",
-    "TuningEvent": "self_tuning",
-    "design_from_closed_loop": "self_tuning",
+    "TuningEvent": "closed_loop_design",
+    "design_from_closed_loop": "closed_loop_design",
     "tune_controllers": "evaluation",
     "replay_experiment": "evaluation",
     "save_controller": "controller_file",

@@ -161,8 +161,7 @@ def run_command(controller_name: str | None, controller_file: Path | None, gain:
 def demo_command(out: Path, quick: bool, n_vibrations: str, ar_order: str, refine: bool, seed: int,
                  closed_loop_seconds: float | None, scheduling: str, pin_cpus: bool, fit_to_machine: bool) -> None:
     """The paper's experiment on the simulated FAST bench, end to end, with an HTML report."""
-    from ..demo import DemoSettings, run_demo
-    from ..report import write_demo
+    from ..demo import DemoSettings, run_demo, write_demo
 
     options: dict[str, Any] = dict(**identification(n_vibrations, ar_order, refine), seed=seed, scheduling=scheduling,
                                    pin_cpus=pin_cpus, fit_to_machine=fit_to_machine)

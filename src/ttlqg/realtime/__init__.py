@@ -5,6 +5,7 @@ Depends on the core and on :mod:`ttlqg.optics`; nothing below depends on it.
 
 from __future__ import annotations
 
+from .bench_run import ControllerChoice, run_on_bench
 from .clock import SCHEDULING_MODES, wait_until
 from .delay import DelayEstimate, StepSequence, estimate_delay
 from .experiment import Experiment
@@ -24,6 +25,8 @@ from .telemetry import CLIPPED, DROPPED, NONFINITE, ExperimentResult, Telemetry
 
 __all__ = [
     "Experiment",
+    "ControllerChoice",
+    "run_on_bench",
     "DelayEstimate",
     "StepSequence",
     "estimate_delay",

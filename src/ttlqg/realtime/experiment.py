@@ -33,17 +33,13 @@ result says why the run ended.
 from __future__ import annotations
 
 import contextlib
-import copy
 import datetime
 import gc
 import logging
 import multiprocessing
 import os
 import platform
-import signal
 import time
-from collections.abc import Iterator
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -63,19 +59,14 @@ from ..optics.budget import (
     fit_bench,
     suggest,
 )
-from ..optics.protocol import NOTE_HOST_STALL, Optics
+from ..optics.protocol import Optics
 from ..optics.shared import BenchProcessError
 from ..self_tuning import SelfTuning
-from .clock import SCHEDULING_MODES, wait_until
+from .clock import SCHEDULING_MODES
+from .loop import LoopTiming, _warm_loop, control_loop
+from .processes import _death, _disturbance_main, _signals_to_flag, _stop_process
 from .schedules import Schedule
 from .telemetry import (
-    CLIPPED,
-    DROP_BENCH,
-    DROP_HOST,
-    DROP_LOOP,
-    DROP_STARTUP,
-    DROPPED,
-    NONFINITE,
     ExperimentResult,
     Telemetry,
 )
@@ -242,7 +233,7 @@ class Experiment:
         with _signals_to_flag() as stop:
             try:
                 if self.offline:
-                    reason = self._loop(self._bench, controller, calibration, telemetry, stop, realtime=None)
+                    reason = control_loop(self, self._bench, controller, calibration, telemetry, stop, realtime=None)
                 else:
                     reason = self._run_realtime(controller, calibration, telemetry, stop)
             finally:
@@ -254,201 +245,6 @@ class Experiment:
         if reason != "completed":
             logger.warning("experiment ended early: %s", reason)
         return result
-
-    # ------------------------------------------------------------------ loops
-
-    def _loop(
-        self,
-        optics: Optics,
-        controller: Controller,
-        calibration: Calibration,
-        telemetry: Telemetry,
-        stop: dict,
-        realtime: _LoopTiming | None,
-    ) -> str:
-        n_modes = len(calibration.modes)
-        measure = calibration.linear_measurement(np.float32)
-        coefficients = np.empty(n_modes, dtype=np.float32)
-        warm = np.empty(n_modes, dtype=np.float32)
-        last_image = np.zeros(optics.frame_shape, dtype=np.float32)
-        correction = np.zeros(n_modes)
-        disturbance = np.zeros(n_modes)
-        limit = optics.max_command
-        period = round(1e9 / self.fs)
-        _flat(optics, calibration)
-        controller.reset()
-        predict = getattr(controller, "predict", None)  # optional: a frame without measurement
-        reason = "completed"
-        next_frame = 0  # the frame the controller's next step is for
-        base = realtime.first_counter if realtime is not None else None  # offline: this run's first frame
-        woke_late = 0  # how late the loop's last wait returned (ns): a host stall when long
-        if realtime is not None:
-            slack = period - realtime.ready_after_ns
-            stalled = slack // 2  # a process that lost its CPU this long cannot make its deadline
-            computed_stall = realtime.loop_stall_ns
-            writer = realtime.disturbance_process
-
-        def advance(row: int) -> str | None:
-            """Frame ``row`` gets no measurement: the controller predicts over it (or holds)."""
-            if predict is not None:
-                try:
-                    command = predict()
-                except Exception as error:
-                    return f"controller raised {type(error).__name__} at frame {row}: {error}"
-                if not np.all(np.isfinite(command)):
-                    return f"non-finite command at frame {row}"
-                correction[:2] = np.clip(command, -limit, limit)
-            if row < self.n_frames:
-                telemetry.command[row] = correction[:2]
-            return None
-
-        try:
-            while telemetry.n_done < self.n_frames:
-                if stop["signal"]:
-                    return f"interrupted by {stop['signal']}"
-                if realtime is None:
-                    k = telemetry.n_done
-                    disturbance[:2] = self.disturbance[k]
-                    optics.set_dm("disturbance", disturbance)
-                else:
-                    if writer is not None and not writer.is_alive():
-                        return _death("disturbance", writer.exitcode, telemetry.n_done)
-                    # Sleep until just before the next frame is due, then poll.
-                    due = realtime.start_ns + telemetry.n_done * period + realtime.ready_after_ns
-                    woke_late = wait_until(due - realtime.lead_ns, self.scheduling, margin_ns=realtime.margin_ns)
-                    # Warm the cache: the measurement matrix (2 MB at 320 x 320) is evicted
-                    # by the bench's transforms between frames, and read cold it costs
-                    # 5-8x its warm time; one product on the last image, while waiting,
-                    # brings it back before the frame arrives.
-                    measure(last_image, out=warm)
-                frame = optics.get_frame()
-                wall = time.monotonic_ns()
-                if base is None:
-                    base = frame.counter
-                if frame.counter < base:  # a free-running camera's frame from before this run
-                    continue
-                k = frame.counter - base
-                if k > telemetry.n_done:  # published frames the loop missed: a host stall if it woke late
-                    missed_by_loop = DROP_HOST if realtime is not None and woke_late > stalled else DROP_LOOP
-                    self._missed(telemetry, k, frame, missed_by_loop)
-                if k >= self.n_frames:
-                    telemetry.n_done = self.n_frames
-                    break
-                if k < next_frame:  # dropped to get back on the grid after a late command
-                    telemetry.flags[k] |= DROPPED
-                    telemetry.frame[k] = k
-                    telemetry.n_done = k + 1
-                    continue
-                while next_frame < k:  # frames that went by unseen: the controller steps over them
-                    failure = advance(next_frame)
-                    if failure:
-                        return failure
-                    next_frame += 1
-                image = frame.image if frame.image.dtype == np.float32 else frame.image.astype(np.float32)
-                measure(image, out=coefficients)
-                measured = time.monotonic_ns()
-                last_image = image
-                if not np.all(np.isfinite(coefficients)):
-                    telemetry.flags[k] |= NONFINITE
-                    self._record(telemetry, k, frame, coefficients, correction, realtime, wall, measured, measured)
-                    return f"non-finite measurement at frame {k}"
-                try:
-                    command = controller.step(coefficients[:2].astype(np.float64))
-                except Exception as error:
-                    return f"controller raised {type(error).__name__} at frame {k}: {error}"
-                if not np.all(np.isfinite(command)):
-                    telemetry.flags[k] |= NONFINITE
-                    self._record(telemetry, k, frame, coefficients, correction, realtime, wall, measured, measured)
-                    return f"non-finite command at frame {k}"
-                clipped = np.clip(command, -limit, limit)
-                if np.any(clipped != command):
-                    telemetry.flags[k] |= CLIPPED
-                correction[:2] = clipped
-                optics.set_dm("correction", correction)
-                commanded = time.monotonic_ns()
-                self._record(telemetry, k, frame, coefficients, correction, realtime, wall, measured, commanded)
-                next_frame = k + 1
-                if realtime is not None and commanded > frame.exposure_start_ns + period:
-                    # The command missed frame k + 1: drop that frame (paper, 3.4), and give
-                    # the mirror the controller's prediction for it now, so frame k + 2
-                    # sees the command it would have had.
-                    if k + 1 < self.n_frames:
-                        image_late = frame.ready_ns - frame.exposure_start_ns > realtime.ready_after_ns + slack // 2
-                        if image_late:
-                            cause = DROP_HOST if frame.note & NOTE_HOST_STALL else DROP_BENCH
-                        else:
-                            lost_cpu = (
-                                woke_late > stalled
-                                or wall - frame.ready_ns > stalled
-                                or commanded - wall > computed_stall
-                            )
-                            cause = DROP_HOST if lost_cpu else DROP_LOOP
-                        telemetry.drop_cause[k + 1] = cause
-                    failure = advance(k + 1)
-                    if failure:
-                        return failure
-                    optics.set_dm("correction", correction)
-                    next_frame = k + 2
-        except Exception as error:
-            reason = f"{type(error).__name__}: {error}"
-        finally:
-            if realtime is not None and realtime.disturbance_process is not None:
-                # The disturbance channel belongs to its process: stop it before the flat.
-                _stop_process(realtime.disturbance_process)
-            _flat(optics, calibration)
-        return reason
-
-    def _missed(self, telemetry: Telemetry, k: int, frame: Any, loop: int) -> None:
-        """Rows ``n_done .. k - 1`` never reached the loop: flag them dropped, each with its cause.
-
-        The camera says how many frames it skipped just before ``frame`` and why
-        (``Frame.skipped``, ``Frame.note``); the rows before those it published, and the
-        loop missed them: ``loop`` is their cause (``DROP_HOST`` when the loop woke late,
-        ``DROP_LOOP`` otherwise, counted as start-up before the loop's first frame).
-        """
-        first = telemetry.n_done
-        skipped_from = max(first, k - frame.skipped)
-        camera = DROP_HOST if frame.note & NOTE_HOST_STALL else DROP_BENCH
-        for missed in range(first, min(k, self.n_frames)):
-            telemetry.flags[missed] |= DROPPED
-            telemetry.frame[missed] = missed
-            if telemetry.drop_cause[missed]:
-                continue  # a late command's drop, already attributed
-            if missed >= skipped_from:
-                telemetry.drop_cause[missed] = camera
-            else:  # published, and the loop missed it: before its first frame, the start-up's fault
-                telemetry.drop_cause[missed] = DROP_STARTUP if first == 0 and loop == DROP_LOOP else loop
-
-    def _record(
-        self,
-        telemetry: Telemetry,
-        k: int,
-        frame: Any,
-        coefficients: NDArray,
-        correction: NDArray,
-        realtime: _LoopTiming | None,
-        received: int,
-        measured: int,
-        commanded: int,
-    ) -> None:
-        telemetry.frame[k] = k
-        telemetry.exposure_start_ns[k] = frame.exposure_start_ns
-        telemetry.image_ready_ns[k] = frame.ready_ns
-        if realtime is None:  # offline: the bench's simulated clock plus the real compute time
-            telemetry.received_ns[k] = frame.ready_ns
-            telemetry.measured_ns[k] = frame.ready_ns + (measured - received)
-            telemetry.command_ns[k] = frame.ready_ns + (commanded - received)
-            telemetry.disturbance_ns[k] = frame.exposure_start_ns
-        else:
-            telemetry.received_ns[k] = received
-            telemetry.measured_ns[k] = measured
-            telemetry.command_ns[k] = commanded
-            times = realtime.disturbance_times
-            telemetry.disturbance_ns[k] = frame.exposure_start_ns if times is None else times[k]
-        telemetry.measurement[k] = coefficients
-        telemetry.command[k] = correction[:2]
-        telemetry.disturbance[k] = self.disturbance[k]
-        telemetry.n_done = k + 1
 
     def _run_realtime(self, controller: Controller, calibration: Calibration, telemetry: Telemetry, stop: dict) -> str:
         from multiprocessing import shared_memory
@@ -537,7 +333,7 @@ class Experiment:
                 "first_counter": first,
                 "disturbance_writer": "bench process" if fold else "writer process",
             }
-            realtime = _LoopTiming(
+            realtime = LoopTiming(
                 disturbance_process=writer,
                 disturbance_times=arrival,
                 start_ns=start_ns,
@@ -551,7 +347,7 @@ class Experiment:
             # The loop wakes lead_ns before each frame is due: poll without sleeping
             # through that lead and as long again, so a frame on time is caught at once.
             optics.spin_window = 2 * realtime.lead_ns / 1e9
-            reason = self._loop(optics, controller, calibration, telemetry, stop, realtime)
+            reason = control_loop(self, optics, controller, calibration, telemetry, stop, realtime)
             if shared is not None and not shared.alive():
                 if reason == "completed" or reason.startswith("BenchProcessError"):
                     reason = _death("bench", shared.exitcode, telemetry.n_done)  # the cause, not the symptom
@@ -658,145 +454,3 @@ class Experiment:
             "start_utc": started,
             "calibration": None if self.calibration is None else self.calibration.summary(),
         }
-
-
-@dataclass(frozen=True)
-class _LoopTiming:
-    """The real-time loop's clock and its partners, fixed when frame 0 is scheduled.
-
-    Attributes
-    ----------
-    disturbance_process : multiprocessing.Process or None
-        The disturbance writer (None when the bench folds the disturbance in).
-    disturbance_times : ndarray or None
-        Where the writer records when each frame's disturbance landed (ns).
-    start_ns, first_counter : int
-        Monotonic time of frame 0's exposure start, and the bench's frame counter then.
-    ready_after_ns : int
-        Exposure start to image ready, ns.
-    lead_ns, margin_ns : int
-        The loop wakes ``lead_ns`` before a frame is due; ``margin_ns`` is the sleep's
-        allowance before spinning (:func:`ttlqg.realtime.wait_until`).
-    loop_stall_ns : int
-        A wake-up later than this was the host's stall, not the loop's own cost.
-    """
-
-    disturbance_process: Any
-    disturbance_times: NDArray | None
-    start_ns: int
-    first_counter: int
-    ready_after_ns: int
-    lead_ns: int
-    margin_ns: int
-    loop_stall_ns: int
-
-
-def _death(name: str, exitcode: int | None, frames_done: int) -> str:
-    """Why a run ended when one of its processes is gone, in one line."""
-    reason = f"the {name} process died (exit code {exitcode})"
-    if frames_done == 0:
-        # The usual cause: a script without a main guard. Spawned processes import it, and
-        # multiprocessing refuses to start a process while the script is being imported.
-        reason += (
-            " before the first frame; a script that starts real-time runs must start them under"
-            " `if __name__ == '__main__':` (the processes are spawned and import the script)"
-        )
-    return reason
-
-
-def _warm_loop(calibration: Calibration, controller: Controller, frame_shape: tuple[int, int]) -> float:
-    """Run the loop's per-frame work on a copy of the controller; return its warm cost (s, the worst of 25).
-
-    The first products and steps of a fresh process are several times slower than warm
-    ones (caches, lazily allocated pages); done here they stay out of frame 0.
-    """
-    measure = calibration.linear_measurement(np.float32)
-    image = np.zeros(frame_shape, dtype=np.float32)
-    out = np.empty(len(calibration.modes), dtype=np.float32)
-    twin = copy.deepcopy(controller)
-    worst = 0
-    for _ in range(25):
-        started = time.perf_counter_ns()
-        measure(image, out=out)
-        twin.step(out[:2].astype(np.float64))
-        worst = max(worst, time.perf_counter_ns() - started)
-    return worst / 1e9
-
-
-def _stop_process(process: multiprocessing.process.BaseProcess) -> None:
-    if process.is_alive():
-        process.terminate()
-    process.join(timeout=2.0)
-
-
-def _flat(optics: Optics, calibration: Calibration) -> None:
-    zero = np.zeros(len(calibration.modes))
-    for channel in ("correction", "disturbance", "calibration"):
-        optics.set_dm(channel, zero)
-    optics.set_dm("flat", calibration.best_flat)
-
-
-@contextlib.contextmanager
-def _signals_to_flag() -> Iterator[dict]:
-    """SIGINT and SIGTERM set a flag the loop reads (only in the main thread)."""
-    flag: dict = {"signal": None}
-
-    def handler(number: int, _frame: object) -> None:
-        flag["signal"] = signal.Signals(number).name
-
-    previous = {}
-    try:
-        for number in (signal.SIGINT, signal.SIGTERM):
-            previous[number] = signal.signal(number, handler)
-    except ValueError:  # not the main thread: no handlers, the loop still ends safely
-        previous = {}
-    try:
-        yield flag
-    finally:
-        for number, old in previous.items():
-            signal.signal(number, old)
-
-
-def _disturbance_main(
-    name: str,
-    modes: tuple[str, ...],
-    max_command: float,
-    values: NDArray,
-    fs: float,
-    times_name: str,
-    lead: int,
-) -> None:
-    """The disturbance writer: frame k's value just before its exposure start on the common clock.
-
-    Its block holds the write time of every frame, then two control words: its ready flag
-    (set here once attached) and the exposure start of frame 0 (set by the control loop
-    after the ready barrier).
-    """
-    from multiprocessing import shared_memory
-
-    from ..optics.shared import SharedMemoryOptics
-
-    signal.signal(signal.SIGINT, signal.SIG_IGN)  # the control process decides when to stop
-    optics = SharedMemoryOptics(name, modes, max_command)
-    block = shared_memory.SharedMemory(name=times_name)
-    n = values.shape[0]
-    words = np.ndarray((n + 2,), dtype=np.int64, buffer=block.buf)
-    arrival, control = words[:n], words[n:]
-    period = round(1e9 / fs)
-    command = np.zeros(len(modes))
-    try:
-        control[0] = 1  # ready
-        while not control[1]:
-            time.sleep(0.001)
-        start_ns = int(control[1])
-        for k in range(n):
-            # A helper never spins for long: on two cores only the control loop may;
-            # it sleeps only, early enough (lead) to absorb its overshoot.
-            wait_until(start_ns + k * period - lead, "sleep-spin", margin_ns=0)
-            command[:2] = values[k]
-            optics.set_dm("disturbance", command)
-            arrival[k] = time.monotonic_ns()
-    finally:
-        del arrival, control, words
-        block.close()
-        optics.close()

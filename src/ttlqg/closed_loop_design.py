@@ -1,0 +1,268 @@
+r"""One re-tune of a closed loop: identify from its telemetry, design an LQG, decide (:class:`TuningEvent`).
+
+:func:`design_from_closed_loop` is the pure function :class:`ttlqg.SelfTuning` runs at
+each re-tune (in its worker, in real time): from the measurements and the commands the
+loop applied it rebuilds the pseudo-open loop, identifies a model, designs the LQG and
+says whether it is worth switching to (a :class:`TuningDesign`), with the reason.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from .controllers import LQG, Controller
+from .errors import ParameterError, TtlqgError
+
+__all__ = ["TuningDesign", "TuningEvent", "design_from_closed_loop", "MAX_FILLED_GAP", "DEFAULT_IMPROVEMENT"]
+
+logger = logging.getLogger(__name__)
+
+MAX_FILLED_GAP = 2
+"""Longest run of dropped frames a re-tune fills by linear interpolation (longer gaps split the window)."""
+
+DEFAULT_IMPROVEMENT = 0.02
+"""A design must be predicted better than the running controller by this fraction to be switched in.
+
+Both are scored on the plant just identified, for which the new design is optimal by
+construction: on it a new design always looks a little better (by 0.5-1% on a stationary
+disturbance, measured on the paper's models), so a switch needs a real change."""
+
+
+@dataclass(frozen=True)
+class TuningDesign:
+    """What one re-tune found (:func:`design_from_closed_loop`).
+
+    Attributes
+    ----------
+    accepted : bool
+        True when the design should replace the running controller.
+    reason : str
+        Why, in words.
+    controller : LQG or None
+        The new design (None when none could be made).
+    predicted_new, predicted_running : tuple of float or None
+        Predicted residual variance per axis of the design and of the running controller, on
+        the identified plant (units squared; ``inf`` for an unstable loop).
+    adequacy : tuple of float or None
+        Each axis's adequacy verdict at the loop's delay (1: as good as any linear predictor).
+    model : dict or None
+        The identified model (:meth:`ttlqg.DisturbanceModel.to_dict`).
+    frames_used : int
+        Pseudo-open-loop frames identified from.
+    frames_filled : int
+        Dropped frames among them, bridged by linear interpolation (runs of at most
+        :data:`MAX_FILLED_GAP`).
+    seconds : float
+        Time the re-tune took.
+    """
+
+    accepted: bool
+    reason: str
+    controller: LQG | None = None
+    predicted_new: tuple[float, ...] | None = None
+    predicted_running: tuple[float, ...] | None = None
+    adequacy: tuple[float, ...] | None = None
+    model: dict[str, Any] | None = None
+    frames_used: int = 0
+    frames_filled: int = 0
+    seconds: float = 0.0
+
+
+@dataclass(frozen=True)
+class TuningEvent:
+    """One re-tune of a :class:`SelfTuning` loop, as logged.
+
+    Attributes
+    ----------
+    requested : int
+        The last frame of the telemetry the re-tune used.
+    frame : int
+        The frame the decision took effect at: the new controller's first command when
+        accepted, the frame the refusal was known at otherwise.
+    accepted : bool
+    reason : str
+    controller : str
+        The controller running after the decision.
+    predicted_new, predicted_running, adequacy, model, frames_used, frames_filled, seconds
+        As in :class:`TuningDesign`.
+    """
+
+    requested: int
+    frame: int
+    accepted: bool
+    reason: str
+    controller: str
+    predicted_new: tuple[float, ...] | None = None
+    predicted_running: tuple[float, ...] | None = None
+    adequacy: tuple[float, ...] | None = None
+    model: dict[str, Any] | None = field(default=None, repr=False)
+    frames_used: int = 0
+    frames_filled: int = 0
+    seconds: float = 0.0
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready (infinite variances and verdicts not computed as None)."""
+
+        def numbers(values: tuple[float, ...] | None) -> list[float | None] | None:
+            return None if values is None else [v if np.isfinite(v) else None for v in values]
+
+        return {
+            "requested": int(self.requested),
+            "frame": int(self.frame),
+            "accepted": bool(self.accepted),
+            "reason": self.reason,
+            "controller": self.controller,
+            "predicted_new": numbers(self.predicted_new),
+            "predicted_running": numbers(self.predicted_running),
+            "adequacy": numbers(self.adequacy),
+            "model": self.model,
+            "frames_used": int(self.frames_used),
+            "frames_filled": int(self.frames_filled),
+            "seconds": float(self.seconds),
+        }
+
+
+def _fill_short_gaps(rows: NDArray, longest: int = MAX_FILLED_GAP) -> tuple[NDArray, int]:
+    """Rows with runs of at most ``longest`` NaN rows between measured ones filled linearly; how many were."""
+    missing = ~np.all(np.isfinite(rows), axis=1)
+    if not missing.any():
+        return rows, 0
+    filled = rows.copy()
+    count = 0
+    index = np.flatnonzero(missing)
+    starts = index[np.r_[True, np.diff(index) > 1]]
+    ends = index[np.r_[np.diff(index) > 1, True]]
+    for start, end in zip(starts, ends, strict=True):
+        if end - start + 1 > longest or start == 0 or end == rows.shape[0] - 1:
+            continue  # a long gap, or one at an edge: left for the stretch to avoid
+        weights = (np.arange(start, end + 1) - (start - 1)) / (end - start + 2)
+        filled[start : end + 1] = (1 - weights)[:, None] * rows[start - 1] + weights[:, None] * rows[end + 1]
+        count += end - start + 1
+    return filled, int(count)
+
+
+def _longest_finite_stretch(rows: NDArray) -> slice:
+    """The longest run of consecutive rows without a NaN."""
+    finite = np.all(np.isfinite(rows), axis=1)
+    best, start, best_slice = 0, None, slice(0, 0)
+    for index, ok in enumerate(np.append(finite, False)):
+        if ok and start is None:
+            start = index
+        elif not ok and start is not None:
+            if index - start > best:
+                best, best_slice = index - start, slice(start, index)
+            start = None
+    return best_slice
+
+
+def design_from_closed_loop(
+    residuals: NDArray,
+    commands: NDArray,
+    fs: float,
+    delay: float,
+    running: Controller,
+    *,
+    improvement: float = DEFAULT_IMPROVEMENT,
+    identify_options: Mapping[str, Any] | None = None,
+) -> TuningDesign:
+    """Identify from closed-loop telemetry, design an LQG, and decide whether it should take over.
+
+    Parameters
+    ----------
+    residuals : ndarray, shape (n_frames, n_axes)
+        The loop's measurements :math:`y_k` (NaN for frames without one).
+    commands : ndarray, shape (n_frames, n_axes)
+        The commands :math:`u_k` it issued at the same frames (corrector positions, which add).
+    fs : float
+        Frame rate in Hz.
+    delay : float
+        Loop delay in frames, ``>= 1``, whole or fractional (a command issued at frame ``k``
+        first shows in ``y_{k+delay}``; :func:`ttlqg.pseudo_open_loop`).
+    running : Controller
+        The controller in the loop now, scored on the identified plant.
+    improvement : float, optional
+        Fraction by which the design's predicted variance (summed over axes) must beat the
+        running controller's.
+    identify_options : mapping, optional
+        Passed to :func:`ttlqg.identify` (its adequacy is always scored at ``delay``).
+
+    Returns
+    -------
+    TuningDesign
+        Never raises for what the data do: a failed identification or design is a refusal
+        with its reason.
+    """
+    from .analysis import predicted_variance
+    from .errors import UnstableClosedLoopError
+    from .identification import ADEQUACY_LIMIT, identify
+    from .pol import pseudo_open_loop
+
+    started = time.perf_counter()
+    options = dict(identify_options or {})
+    whole = max(1, round(delay))  # the adequacy verdict is scored at whole frames
+    options["adequacy_delays"] = (whole,)
+
+    def refuse(reason: str, **known: Any) -> TuningDesign:
+        return TuningDesign(False, reason, seconds=time.perf_counter() - started, **known)
+
+    # Dropped frames have no measurement: short gaps are bridged (and counted in the reason),
+    # and the longest stretch without a longer one is identified.
+    residuals, filled = _fill_short_gaps(np.asarray(residuals, dtype=float))
+    stretch = _longest_finite_stretch(residuals)
+    if stretch.stop - stretch.start <= delay:
+        return refuse("no stretch of measured frames longer than the delay in the window")
+    pol = pseudo_open_loop(residuals[stretch], commands[stretch], delay, commands_add=True)
+    try:
+        model = identify(pol, fs, **options).model
+        plant = model.to_statespace(delay)
+        controller = LQG(plant, name="LQG (self-tuned)")
+    except TtlqgError as error:
+        return refuse(f"no design from {pol.shape[0]} frames: {error}", frames_used=pol.shape[0], frames_filled=filled)
+    new = tuple(float(v) for v in predicted_variance(plant, controller))
+    try:
+        old = tuple(float(v) for v in predicted_variance(plant, running))
+    except (UnstableClosedLoopError, ParameterError):
+        old = tuple(float("inf") for _ in new)
+    adequacy = tuple(float(axis.fit.adequacy.get(whole, np.nan)) if axis.fit else np.nan for axis in model.axes)
+    known = dict(
+        frames_filled=filled,
+        predicted_new=new,
+        predicted_running=old,
+        adequacy=adequacy,
+        model=model.to_dict(),
+        frames_used=pol.shape[0],
+    )
+    worst = max((a for a in adequacy if np.isfinite(a)), default=np.nan)
+    if np.isfinite(worst) and worst > ADEQUACY_LIMIT:
+        return refuse(
+            f"the model fails its adequacy verdict at delay {whole}: it predicts the held-back tail "
+            f"{worst:.3f}x as badly as an AR predictor (limit {ADEQUACY_LIMIT:g})",
+            controller=controller,
+            **known,
+        )
+    total_new, total_old = sum(new), sum(old)
+    if not total_new < total_old * (1.0 - improvement):
+        return refuse(
+            f"the design is predicted no better than the running {running.name}: variance {total_new:.4g} "
+            f"against {total_old:.4g} (needs {improvement:.1%} less)",
+            controller=controller,
+            **known,
+        )
+    gain = "unstable" if not np.isfinite(total_old) else f"{1 - total_new / total_old:.1%} less variance"
+    unjudged = "" if np.isfinite(worst) else f" (no adequacy verdict: {pol.shape[0]} frames hold no held-back tail)"
+    if filled:
+        unjudged += f" ({filled} dropped frames bridged)"
+    return TuningDesign(
+        True,
+        f"predicted {gain} than the running {running.name}{unjudged}",
+        controller,
+        seconds=time.perf_counter() - started,
+        **known,
+    )

@@ -1,0 +1,61 @@
+"""Writing a demo: every file and the report into one folder."""
+
+from __future__ import annotations
+
+import json
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+from ..outputs import write_text
+from .figures import write_figures
+from .report import write_report
+from .settings import ACQUISITION_FILE, DELAY_FILE
+
+if TYPE_CHECKING:
+    from .result import DemoResult
+
+__all__ = ["write_demo"]
+
+
+def write_demo(demo: DemoResult, folder: str | Path, *, progress: Callable[[str], None] | None = None) -> Path:
+    """Write a demo's files and report into ``folder`` (module docstring); nothing is recomputed.
+
+    Parameters
+    ----------
+    demo : DemoResult
+        What :func:`ttlqg.demo.run_demo` returned.
+    folder : str or Path
+        Output folder (created). Telemetry already written there by the runs is kept.
+    progress : callable, optional
+        Called with a line of text as each stage starts.
+
+    Returns
+    -------
+    Path
+        The report.
+    """
+
+    say = progress or (lambda line: None)
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    telemetry = {ACQUISITION_FILE: demo.open_loop, DELAY_FILE: demo.delay_run}
+    telemetry |= {run.file: run.result for run in demo.runs.values()}
+    if demo.self_tuning is not None:
+        telemetry[demo.self_tuning.file] = demo.self_tuning.result
+    for name, result in telemetry.items():
+        if demo.telemetry_folder is None or Path(demo.telemetry_folder).resolve() != folder.resolve():
+            result.save(folder / name)
+    demo.calibration.save(folder / "calibration.h5")
+    demo.model.save(folder / "model.json")
+    demo.identification.save(folder / "identification.h5")
+    say("figures and report")
+    start = time.perf_counter()
+    figures = write_figures(demo, folder)
+    demo.timings["figures"] = round(time.perf_counter() - start, 2)
+    summary = demo.summary()
+    write_text(folder / "summary.json", json.dumps(summary, indent=1) + "\n")
+    report = write_report(demo, folder / "report.html", summary, figures=figures)
+    say(f"report written to {report}")
+    return report

@@ -1,0 +1,285 @@
+"""What the demo measured: each run and the whole :class:`DemoResult`, with the report's numbers."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from .. import __version__
+from ..controllers import Controller
+from ..disturbance import AXIS_NAMES, DisturbanceModel
+from ..identification import IdentificationResult
+from ..models import StateSpace
+from ..optics import BenchConfig, Calibration
+from ..optics.align import AlignmentResult
+from ..optics.budget import BenchChoice
+from ..optics.linearity import LinearityResult
+from ..realtime.delay import DelayEstimate
+from ..realtime.telemetry import ExperimentResult
+from ..self_tuning import SelfTuning
+from ..spectra import empirical_rejection_transfer
+from .settings import DemoSettings
+
+__all__ = ["DemoResult", "ControllerRun", "SelfTuningRun", "measured_mean_square"]
+
+
+@dataclass
+class ControllerRun:
+    """One real-time closed-loop run.
+
+    Attributes
+    ----------
+    key : str
+        ``"openloop"``, ``"integrator"`` or ``"lqg"``.
+    controller : Controller
+        What ran.
+    result : ExperimentResult
+        Its telemetry.
+    predicted : ndarray, shape (2,)
+        Predicted measured-residual variance per axis (identified model, measured delay).
+    file : str
+        Name of its telemetry file in the demo's folder.
+    settle : int
+        Leading frames left out of the statistics.
+    predicted_stderr : ndarray, shape (2,) or None
+        Standard error of the achieved mean square about ``predicted`` for a run of this
+        length (:func:`ttlqg.variance_standard_error`): how far one realisation may
+        fall from the prediction by chance.
+    replayed : ndarray, shape (2,) or None
+        The variance the same controller reaches when replayed (:func:`ttlqg.replay`,
+        measured delay) on the paired open-loop run's measurements: the prediction
+        for this realisation of the disturbance, free of its sampling fluctuation.
+    """
+
+    key: str
+    controller: Controller
+    result: ExperimentResult
+    predicted: NDArray
+    file: str
+    settle: int = 0
+    predicted_stderr: NDArray | None = None
+    replayed: NDArray | None = None
+
+    @property
+    def residuals(self) -> NDArray:
+        """Measured tip/tilt after the settling frames, dropped frames interpolated (for spectra)."""
+        return self.result.interpolated_residuals()[self.settle :]
+
+    @property
+    def achieved(self) -> NDArray:
+        """Mean square of the measured residual per axis, frames not dropped, after the settling frames."""
+        return measured_mean_square(self.result, self.settle)
+
+    @property
+    def rms(self) -> NDArray:
+        """Square root of :attr:`achieved`."""
+        return np.sqrt(self.achieved)
+
+
+def measured_mean_square(result: ExperimentResult, settle: int = 0) -> NDArray:
+    """Mean square of a run's measured tip/tilt over frames not dropped, from frame ``settle`` on.
+
+    Parameters
+    ----------
+    result : ExperimentResult
+        The run.
+    settle : int, optional
+        Leading frames left out.
+
+    Returns
+    -------
+    ndarray, shape (2,)
+    """
+    kept = result.kept
+    kept[:settle] = False
+    return np.mean(result.residuals[kept] ** 2, axis=0)
+
+
+@dataclass
+class SelfTuningRun:
+    """The self-tuning run: the loop (with its re-tunes), its telemetry and its file.
+
+    Attributes
+    ----------
+    tuning : SelfTuning
+        The loop, holding its :attr:`~ttlqg.SelfTuning.events`.
+    result : ExperimentResult
+        Its run, on the disturbance of the other closed-loop runs.
+    file : str
+        Name of its telemetry file in the demo's folder.
+    settle : int
+        Frames left out after the start and after a switch in its statistics.
+    """
+
+    tuning: SelfTuning
+    result: ExperimentResult
+    file: str
+    settle: int = 0
+
+    @property
+    def first_switch(self) -> int | None:
+        """The frame of the first switch, or None."""
+        return next((e.frame for e in self.tuning.events if e.accepted), None)
+
+    def summary(self, lqg: ControllerRun) -> dict[str, Any]:
+        """Its numbers, JSON-ready: re-tunes, and the residual before and after the first switch.
+
+        ``after_over_lqg`` pairs the frames after the switch with the same frames of the LQG
+        run designed from the open-loop acquisition (same disturbance, same schedule).
+        """
+        residuals = self.result.interpolated_residuals()
+        switch = self.first_switch
+        out: dict[str, Any] = {
+            "events": [e.to_dict() for e in self.tuning.events],
+            "switches": [e.frame for e in self.tuning.events if e.accepted],
+            "running": self.tuning.controller.name,
+            "dropped": self.result.n_dropped,
+            "dropped_by_cause": self.result.drops_by_cause(),
+            "file": self.file,
+        }
+        if switch is not None:
+            before = np.mean(residuals[self.settle : switch] ** 2, axis=0)
+            after = np.mean(residuals[switch + self.settle :] ** 2, axis=0)
+            paired = np.mean(lqg.result.interpolated_residuals()[switch + self.settle :] ** 2, axis=0)
+            out.update(
+                rms_before=np.sqrt(before).tolist(),
+                rms_after=np.sqrt(after).tolist(),
+                lqg_rms_same_frames=np.sqrt(paired).tolist(),
+                after_over_lqg=(after / paired).tolist(),
+            )
+        return out
+
+
+@dataclass
+class DemoResult:
+    """Everything the demo measured (module docstring); :meth:`summary` is the report's table."""
+
+    settings: DemoSettings
+    alignment: AlignmentResult
+    calibration: Calibration
+    linearity: LinearityResult
+    injected: DisturbanceModel
+    open_loop: ExperimentResult
+    identification: IdentificationResult
+    delay: DelayEstimate
+    delay_run: ExperimentResult
+    plant: StateSpace
+    runs: dict[str, ControllerRun]
+    timings: dict[str, float]
+    started_utc: str
+    telemetry_folder: Path | None = None
+    bench_choice: BenchChoice | None = None
+    self_tuning: SelfTuningRun | None = None
+
+    @property
+    def model(self) -> DisturbanceModel:
+        """The model identified from the open-loop acquisition (``identification.model``)."""
+        return self.identification.model
+
+    @property
+    def bench(self) -> BenchConfig:
+        """The bench that ran (the requested one, or the one chosen to fit the machine)."""
+        return self.bench_choice.config if self.bench_choice is not None else self.settings.bench
+
+    @property
+    def fs(self) -> float:
+        """Frame rate in Hz."""
+        return float(self.bench.frame_rate)
+
+    def bench_description(self) -> str:
+        """Which bench ran and why, in one sentence (the report's lead paragraph)."""
+        c = self.bench
+        size = f"{c.detector_pixels} x {c.detector_pixels} {c.fidelity} bench"
+        if not self.settings.realtime:
+            return f"a {size}, every run offline"
+        if self.bench_choice is None:
+            return f"the requested {size} (not fitted to the machine)"
+        return self.bench_choice.describe()
+
+    def notch_depths(self) -> list[dict[str, Any]]:
+        """Closed-loop / open-loop PSD (dB) at each injected vibration, per controller."""
+        reference = self.runs["openloop"].residuals
+        rejection = {
+            key: empirical_rejection_transfer(self.runs[key].residuals, reference, self.fs)
+            for key in ("integrator", "lqg")
+        }
+        rows = []
+        for axis_index, axis in enumerate(self.injected.axes):
+            for vibration in axis.vibrations:
+                row: dict[str, Any] = {"axis": axis.name, "frequency": vibration.frequency}
+                for key, (freqs, ratio) in rejection.items():
+                    near = np.abs(freqs - vibration.frequency) <= max(2 * (freqs[1] - freqs[0]), 0.3)
+                    row[key] = float(10 * np.log10(np.min(ratio[near, axis_index])))
+                rows.append(row)
+        return rows
+
+    def summary(self) -> dict[str, Any]:
+        """The numbers of the report, JSON-ready."""
+        controllers = {}
+        for key, run in self.runs.items():
+            latency = run.result.latency_percentiles()
+            n = int(run.result.arrays["frame"].size)
+            controllers[key] = {
+                "name": run.controller.name,
+                "rms": run.rms.tolist(),
+                "achieved_variance": run.achieved.tolist(),
+                "predicted_variance": run.predicted.tolist(),
+                "achieved_over_predicted": (run.achieved / run.predicted).tolist(),
+                "predicted_variance_stderr": None if run.predicted_stderr is None else run.predicted_stderr.tolist(),
+                "replayed_variance": None if run.replayed is None else run.replayed.tolist(),
+                "achieved_over_replayed": None if run.replayed is None else (run.achieved / run.replayed).tolist(),
+                "dropped": run.result.n_dropped,
+                "dropped_by_cause": run.result.drops_by_cause(),
+                "frames": n,
+                "exposure_to_command_frames": latency["exposure_to_command"],
+                "exposure_to_measurement_frames": latency["exposure_to_measurement"],
+                "file": run.file,
+                "reason": run.result.reason,
+            }
+        rms = {key: np.array(value["rms"]) for key, value in controllers.items()}
+        settle = next(iter(self.runs.values())).settle
+        lqg_ratio = {key: (rms[key] / rms["lqg"]).tolist() for key in ("openloop", "integrator")}
+        closed = [self.runs[key] for key in ("integrator", "lqg")]
+
+        def every(condition: Callable[[ControllerRun], NDArray]) -> bool:
+            """The condition holds on both axes of the integrator and of the LQG run."""
+            return bool(all(np.all(condition(run)) for run in closed))
+
+        checks = {
+            "lqg_below_integrator": bool(np.all(rms["lqg"] < rms["integrator"])),
+            "achieved_within_10_percent": every(lambda run: np.abs(run.achieved / run.predicted - 1) <= 0.10),
+            "achieved_within_2_standard_errors": every(
+                lambda run: np.abs(run.achieved - run.predicted) <= 2 * run.predicted_stderr
+            ),
+            "achieved_within_10_percent_of_replay": every(lambda run: np.abs(run.achieved / run.replayed - 1) <= 0.10),
+        }
+        notches = self.notch_depths()
+        checks["vibrations_notched_by_lqg"] = bool(all(row["lqg"] <= -10.0 for row in notches))
+        return {
+            "software_version": __version__,
+            "started_utc": self.started_utc,
+            "fs": self.fs,
+            "units": "rad rms (mirror command units); variances in rad^2",
+            "axis_names": list(AXIS_NAMES),
+            "controllers": controllers,
+            "improvement": {"over_lqg": lqg_ratio},
+            "integrator_gain": np.asarray(self.runs["integrator"].controller.gain).tolist(),
+            "delay": self.delay.to_dict(),
+            "delay_used_frames": float(self.plant.delay),
+            "settle_frames": settle,
+            "checks": checks,
+            "notch_depth_db": notches,
+            "linear_range": self.linearity.linear_range().tolist(),
+            "best_flat": self.calibration.best_flat.tolist(),
+            "timings_s": self.timings,
+            "settings": self.settings.to_dict(),
+            "bench": self.bench.to_dict(),
+            "bench_description": self.bench_description(),
+            "bench_choice": None if self.bench_choice is None else self.bench_choice.to_dict(),
+            "self_tuning": None if self.self_tuning is None else self.self_tuning.summary(self.runs["lqg"]),
+        }

@@ -1,0 +1,227 @@
+"""The demo's run: every stage, computed, nothing written but the runs' own telemetry."""
+
+from __future__ import annotations
+
+import datetime
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ..analysis import best_integrator, predicted_variance, variance_standard_error
+from ..controllers import LQG, Controller, Integrator, OpenLoop
+from ..disturbance import DisturbanceModel
+from ..errors import TtlqgError
+from ..identification import identify
+from ..optics import BenchConfig, Calibration, SimulatedBench, bring_up
+from ..optics.budget import fit_bench
+from ..optics.linearity import LinearityResult
+from ..realtime import Experiment, NoDisturbance, StepSequence, Stochastic, estimate_delay
+from ..realtime.telemetry import ExperimentResult
+from ..self_tuning import SelfTuning
+from ..simulate import replay
+from .result import ControllerRun, DemoResult, SelfTuningRun
+from .settings import ACQUISITION_FILE, DELAY_FILE, DemoError, DemoSettings, injected_disturbance
+
+__all__ = ["run_demo"]
+
+
+def run_demo(
+    settings: DemoSettings | None = None,
+    *,
+    telemetry_folder: str | Path | None = None,
+    progress: Callable[[str], None] | None = None,
+) -> DemoResult:
+    """Run the whole experiment (module docstring); :func:`ttlqg.demo.write_demo` writes it.
+
+    Parameters
+    ----------
+    settings : DemoSettings, optional
+        Default: the full demo.
+    telemetry_folder : str or Path, optional
+        Where each run writes its telemetry as it runs (created): a run that fails
+        leaves its telemetry there. Default: kept in memory only.
+    progress : callable, optional
+        Called with a line of text as each stage starts and ends.
+
+    Returns
+    -------
+    DemoResult
+
+    Raises
+    ------
+    DemoError
+        If a stage fails (alignment, calibration, linearity, a run ending early).
+    """
+    settings = settings or DemoSettings()
+    say = progress or (lambda line: None)
+    folder = None if telemetry_folder is None else Path(telemetry_folder)
+    if folder is not None:
+        folder.mkdir(parents=True, exist_ok=True)
+
+    def output(name: str) -> Path | None:
+        return None if folder is None else folder / name
+    choice = None
+    config = settings.bench
+    if settings.realtime and settings.fit_to_machine:
+        say(f"bench: measuring the frame cost of the {config.detector_pixels} x {config.detector_pixels} bench here")
+        choice = fit_bench(config)
+        config = choice.config
+        say(f"bench: {choice.describe()}")
+    fs = float(config.frame_rate)
+    started = datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")
+    timings: dict[str, float] = {}
+    clock = time.perf_counter()
+
+    def lap(stage: str) -> None:
+        nonlocal clock
+        now = time.perf_counter()
+        timings[stage] = round(now - clock, 2)
+        clock = now
+
+    # 1. Bench start-up.
+    say(f"bench: {config.detector_pixels} x {config.detector_pixels} detector at {fs:g} Hz; aligning")
+    bench = SimulatedBench(config)
+    try:
+        setup = bring_up(bench, config, through="linearity")
+    except TtlqgError as error:
+        raise DemoError(f"bench start-up failed: {error}") from error
+    alignment, calibration, linearity = setup.alignment, setup.calibration, setup.linearity
+    injected = injected_disturbance(fs)
+    _check_linear_range(linearity, injected)
+    lap("bench start-up")
+    say(
+        f"aligned (best flat tip {calibration.best_flat[0]:+.3f}, tilt {calibration.best_flat[1]:+.3f} rad), "
+        f"calibrated, linear range tip/tilt {linearity.linear_range()[0]:.2f}/{linearity.linear_range()[1]:.2f} rad"
+    )
+
+    # 2. Open-loop acquisition and identification.
+    say(f"open loop: {settings.open_loop_seconds:g} s offline acquisition")
+    acquisition = Experiment(
+        Stochastic(injected, seed=settings.seed),
+        settings.open_loop_seconds,
+        config=config,
+        calibration=calibration,
+        verify_alignment=False,
+    )
+    open_loop = _completed(acquisition.run(OpenLoop(2), output=output(ACQUISITION_FILE)), "acquisition")
+    data = open_loop.residuals - open_loop.residuals.mean(axis=0)
+    identification = identify(
+        data, fs, units="rad rms", n_vibrations=settings.n_vibrations, ar_order=settings.ar_order,
+        refine=settings.refine,
+    )  # fmt: skip
+    model = identification.model
+    lap("acquisition and identification")
+    found = ", ".join(
+        f"{axis.name}: " + (" ".join(f"{v.frequency:.2f}" for v in axis.vibrations) or "none") + " Hz"
+        for axis in model.axes
+    )
+    say(f"identified vibrations {found}")
+
+    # 3. The loop delay, measured in real time.
+    say(f"delay: {settings.delay_seconds:g} s random step sequence in real time")
+    delay_experiment = _realtime(settings, config, NoDisturbance(), settings.delay_seconds, calibration)
+    steps = StepSequence(delay_experiment.n_frames, amplitude=0.03, seed=settings.seed)
+    delay_run = _completed(delay_experiment.run(steps, output=output(DELAY_FILE)), "delay measurement")
+    delay = estimate_delay(delay_run)
+    used = max(1.0, round(delay.frames, 2))
+    plant = model.to_statespace(delay=used)
+    lap("delay measurement")
+    say(f"measured delay {delay.frames:.3f} +- {delay.stderr:.3f} frames; LQG designed for {used:g}")
+
+    # 4. Closed loop in real time, paired on one schedule.
+    integrator, _ = best_integrator(plant, per_axis=True, gain_margin=2.0)
+    controllers: dict[str, Controller] = {"openloop": OpenLoop(2), "integrator": integrator, "lqg": LQG(plant)}
+    closed = _realtime(
+        settings, config, Stochastic(injected, seed=settings.seed + 1), settings.closed_loop_seconds, calibration
+    )
+    runs = {}
+    settle = round(settings.settle_seconds * fs)
+    for key, controller in controllers.items():
+        mode = "in real time" if settings.realtime else "offline"
+        say(f"closed loop: {controller.name}, {settings.closed_loop_seconds:g} s {mode}")
+        file = f"closed_loop_{key}.h5"
+        result = _completed(closed.run(controller, output=output(file)), f"the {controller.name} run")
+        run = ControllerRun(key, controller, result, predicted_variance(plant, controller), file, settle)
+        n_kept = int(np.count_nonzero(result.kept[settle:]))
+        run.predicted_stderr = variance_standard_error(plant, controller, max(n_kept, 1))
+        runs[key] = run
+        say(
+            f"  rms tip {run.rms[0]:.4f}, tilt {run.rms[1]:.4f} rad "
+            f"(predicted {np.sqrt(run.predicted[0]):.4f}, {np.sqrt(run.predicted[1]):.4f}); "
+            f"dropped {result.n_dropped}/{result.arrays['frame'].size} "
+            f"({', '.join(f'{k} {v}' for k, v in result.drops_by_cause().items() if v) or 'none'})"
+        )
+    reference = runs["openloop"].result.interpolated_residuals()
+    for key in ("integrator", "lqg"):
+        replayed = replay(reference, {key: controllers[key]}, used)[key].residuals
+        runs[key].replayed = np.mean(replayed[settle:] ** 2, axis=0)
+    lap("closed-loop runs")
+
+    # 5. Self-tuning from closed loop, as on sky: the same run, re-tuned from its own telemetry.
+    self_tuning = None
+    if settings.self_tune:
+        interval = settings.tune_interval_seconds
+        say(f"self-tuning: from the integrator, an LQG re-tuned every {interval:g} s from the loop's own telemetry")
+        start = Integrator(integrator.gain)
+        tuning = SelfTuning(fs, used, initial=start, interval=interval, asynchronous=settings.realtime)
+        file = "closed_loop_self_tuning.h5"
+        result = _completed(closed.run(tuning, output=output(file)), "the self-tuning run")
+        self_tuning = SelfTuningRun(tuning, result, file, settle)
+        for event in tuning.events:
+            say(f"  re-tune at {event.frame / fs:.2f} s: {'switched' if event.accepted else 'kept'}: {event.reason}")
+        lap("self-tuning run")
+
+    return DemoResult(
+        settings,
+        alignment,
+        calibration,
+        linearity,
+        injected,
+        open_loop,
+        identification,
+        delay,
+        delay_run,
+        plant,
+        runs,
+        timings,
+        started,
+        bench_choice=choice,
+        self_tuning=self_tuning,
+        telemetry_folder=folder,
+    )
+
+
+def _realtime(
+    settings: DemoSettings, config: BenchConfig, schedule: Any, duration: float, calibration: Calibration
+) -> Experiment:
+    return Experiment(
+        schedule,
+        duration,
+        config=config,
+        calibration=calibration,
+        offline=not settings.realtime,
+        scheduling=settings.scheduling,
+        verify_alignment=False,
+        pin_cpus=settings.pin_cpus,
+    )
+
+
+def _completed(result: ExperimentResult, what: str) -> ExperimentResult:
+    if not result.completed:
+        raise DemoError(f"{what} ended early: {result.reason}")
+    return result
+
+
+def _check_linear_range(linearity: LinearityResult, injected: DisturbanceModel) -> None:
+    """The injected disturbance must stay well inside the sensor's linear range (4 sigma)."""
+    ranges = linearity.linear_range()
+    for index, axis in enumerate(injected.axes):
+        rms = float(np.sqrt(injected.to_statespace().output_variance()[index]))
+        if 4 * rms > ranges[index]:
+            raise DemoError(
+                f"linearity check failed: the {axis.name} linear range {ranges[index]:.3g} rad is below "
+                f"4 x the injected rms {rms:.3g} rad"
+            )

@@ -1,0 +1,147 @@
+"""What the demo runs: its settings, the disturbance it injects, its error and file names."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+from ..disturbance import Atmosphere, AxisModel, DisturbanceModel, Vibration
+from ..errors import TtlqgError
+from ..optics import BenchConfig
+
+__all__ = ["DemoSettings", "DemoError", "injected_disturbance", "ACQUISITION_FILE", "DELAY_FILE"]
+
+ACQUISITION_FILE = "openloop_acquisition.h5"
+"""The open-loop acquisition's telemetry file, in the demo's folder."""
+DELAY_FILE = "delay_steps.h5"
+"""The delay measurement's telemetry file."""
+
+
+class DemoError(TtlqgError, RuntimeError):
+    """A stage of the demo failed; the message says which and why."""
+
+
+@dataclass(frozen=True)
+class DemoSettings:
+    """What the demo runs.
+
+    Attributes
+    ----------
+    bench : BenchConfig
+        The simulated bench: the SEAL-like optics on a 160 x 160 detector (30 pupil
+        pixels) by default, ``quick`` 128 x 128. The 320 x 320 bench takes ~5 ms of the
+        10 ms frame to simulate on one core of a 2-core VM, and host stalls then make
+        enough of its frames late to drop 0.5-2% of them; at 160 x 160 (2 ms) the
+        real-time runs measure the controllers, not the simulator.
+    open_loop_seconds : float
+        Open-loop acquisition for identification (offline).
+    closed_loop_seconds : float
+        Each real-time closed-loop run.
+    delay_seconds : float
+        The real-time step-sequence run that measures the delay.
+    settle_seconds : float
+        Start of each closed-loop run left out of the statistics (the loop converging
+        from a zero state onto a disturbance already under way).
+    n_vibrations : int or "auto"
+        Vibrations per axis for :func:`ttlqg.identify` (the paper fixed them to match the
+        injected model; ``"auto"`` chooses by BIC).
+    ar_order : int or "auto"
+        Order of the atmosphere's AR model.
+    refine : bool
+        Refine the identification by the time-domain likelihood (:func:`ttlqg.identify`).
+    seed : int
+        Seed of the injected disturbance (acquisition ``seed``, closed loop ``seed + 1``).
+    scheduling : {"sleep-spin", "spin"}
+        How the real-time loop waits for its deadlines.
+    pin_cpus : bool
+        Pin the bench and control processes to separate CPUs.
+    fit_to_machine : bool
+        Measure the bench's frame cost here first and run the largest bench that keeps
+        up in real time (:func:`ttlqg.optics.fit_bench`; the choice is in the report).
+    realtime : bool
+        Run the delay measurement and the closed loops in real time (the demo's point);
+        False runs them offline on the bench's simulated clock (deterministic: for tests
+        of the physics).
+    quick : bool
+        The short version (about a minute), for tests and a first look.
+    self_tune : bool
+        Run the self-tuning loop too (:class:`ttlqg.SelfTuning`): the closed-loop run again,
+        starting from the integrator and re-tuning an LQG from its own telemetry, as on sky.
+    tune_interval_seconds : float
+        Seconds between its re-tunes (each identifies from the interval before it).
+    """
+
+    bench: BenchConfig = field(default_factory=lambda: BenchConfig(pupil_pixels=30, detector_pixels=160))
+    open_loop_seconds: float = 100.0
+    closed_loop_seconds: float = 30.0
+    delay_seconds: float = 5.0
+    settle_seconds: float = 1.0
+    n_vibrations: int | str = "auto"
+    ar_order: int | str = 2
+    refine: bool = True
+    seed: int = 1
+    scheduling: str = "sleep-spin"
+    pin_cpus: bool = False
+    fit_to_machine: bool = True
+    realtime: bool = True
+    quick: bool = False
+    self_tune: bool = True
+    tune_interval_seconds: float = 10.0
+
+    @classmethod
+    def quick_settings(cls, **overrides: Any) -> DemoSettings:
+        """About a minute on two cores: a 128 x 128 bench, 30 s of open loop, 8 s per controller."""
+        values: dict[str, Any] = dict(
+            bench=BenchConfig(pupil_pixels=24, detector_pixels=128),
+            open_loop_seconds=30.0,
+            closed_loop_seconds=8.0,
+            delay_seconds=2.0,
+            settle_seconds=0.5,
+            quick=True,
+            tune_interval_seconds=3.0,
+        )
+        values.update(overrides)
+        return cls(**values)
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready."""
+        return {
+            "bench": self.bench.to_dict(),
+            "open_loop_seconds": self.open_loop_seconds,
+            "closed_loop_seconds": self.closed_loop_seconds,
+            "delay_seconds": self.delay_seconds,
+            "settle_seconds": self.settle_seconds,
+            "n_vibrations": self.n_vibrations,
+            "ar_order": self.ar_order,
+            "refine": self.refine,
+            "seed": self.seed,
+            "scheduling": self.scheduling,
+            "pin_cpus": self.pin_cpus,
+            "fit_to_machine": self.fit_to_machine,
+            "realtime": self.realtime,
+            "quick": self.quick,
+            "self_tune": self.self_tune,
+            "tune_interval_seconds": self.tune_interval_seconds,
+        }
+
+
+def injected_disturbance(fs: float) -> DisturbanceModel:
+    """The disturbance the demo puts on the mirror: AR(2) atmosphere and vibrations per axis.
+
+    Tip carries the paper's 9 Hz vibration, tilt one at 14 Hz and one at 27 Hz, each
+    axis about 0.03 rad RMS in total: a tenth of the FAST linear range, as the paper's
+    discussion asks of a controlled experiment. No measurement noise: the bench adds its own.
+
+    Parameters
+    ----------
+    fs : float
+        Frame rate in Hz (frequencies above ``0.45 fs`` are left out).
+    """
+    atmosphere = Atmosphere((1.8, -0.81), 0.0012)
+    tip = (Vibration(9.0, 0.02, 0.00225),)
+    tilt = (Vibration(14.0, 0.02, 0.003), Vibration(27.0, 0.03, 0.0043))
+    axes = []
+    for name, vibrations in (("tip", tip), ("tilt", tilt)):
+        kept = tuple(v for v in vibrations if v.frequency < 0.45 * fs)
+        axes.append(AxisModel(atmosphere, kept, 0.0, name=name))
+    return DisturbanceModel(tuple(axes), fs, units="rad rms", config={"injected": True})

@@ -1,0 +1,288 @@
+"""The control loop of an :class:`~ttlqg.realtime.Experiment`: one frame after another, offline or in real time.
+
+:func:`control_loop` is the per-frame work the experiment's module docstring describes
+(measure, control, clip, command, timestamp, attribute every drop); :class:`LoopTiming`
+holds the real-time clock it keeps to; the mirror goes flat however the loop ends.
+"""
+
+from __future__ import annotations
+
+import copy
+import time
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from ..controllers import Controller
+from ..optics import Calibration
+from ..optics.protocol import NOTE_HOST_STALL, Optics
+from .clock import wait_until
+from .processes import _death, _stop_process
+from .telemetry import (
+    CLIPPED,
+    DROP_BENCH,
+    DROP_HOST,
+    DROP_LOOP,
+    DROP_STARTUP,
+    DROPPED,
+    NONFINITE,
+    Telemetry,
+)
+
+if TYPE_CHECKING:
+    from .experiment import Experiment
+
+__all__ = ["control_loop", "LoopTiming"]
+
+
+@dataclass(frozen=True)
+class LoopTiming:
+    """The real-time loop's clock and its partners, fixed when frame 0 is scheduled.
+
+    Attributes
+    ----------
+    disturbance_process : multiprocessing.Process or None
+        The disturbance writer (None when the bench folds the disturbance in).
+    disturbance_times : ndarray or None
+        Where the writer records when each frame's disturbance landed (ns).
+    start_ns, first_counter : int
+        Monotonic time of frame 0's exposure start, and the bench's frame counter then.
+    ready_after_ns : int
+        Exposure start to image ready, ns.
+    lead_ns, margin_ns : int
+        The loop wakes ``lead_ns`` before a frame is due; ``margin_ns`` is the sleep's
+        allowance before spinning (:func:`ttlqg.realtime.wait_until`).
+    loop_stall_ns : int
+        A wake-up later than this was the host's stall, not the loop's own cost.
+    """
+
+    disturbance_process: Any
+    disturbance_times: NDArray | None
+    start_ns: int
+    first_counter: int
+    ready_after_ns: int
+    lead_ns: int
+    margin_ns: int
+    loop_stall_ns: int
+
+
+def control_loop(
+    experiment: Experiment,
+    optics: Optics,
+    controller: Controller,
+    calibration: Calibration,
+    telemetry: Telemetry,
+    stop: dict,
+    realtime: LoopTiming | None,
+) -> str:
+    n_modes = len(calibration.modes)
+    measure = calibration.linear_measurement(np.float32)
+    coefficients = np.empty(n_modes, dtype=np.float32)
+    warm = np.empty(n_modes, dtype=np.float32)
+    last_image = np.zeros(optics.frame_shape, dtype=np.float32)
+    correction = np.zeros(n_modes)
+    disturbance = np.zeros(n_modes)
+    limit = optics.max_command
+    period = round(1e9 / experiment.fs)
+    _flat(optics, calibration)
+    controller.reset()
+    predict = getattr(controller, "predict", None)  # optional: a frame without measurement
+    reason = "completed"
+    next_frame = 0  # the frame the controller's next step is for
+    base = realtime.first_counter if realtime is not None else None  # offline: this run's first frame
+    woke_late = 0  # how late the loop's last wait returned (ns): a host stall when long
+    if realtime is not None:
+        slack = period - realtime.ready_after_ns
+        stalled = slack // 2  # a process that lost its CPU this long cannot make its deadline
+        computed_stall = realtime.loop_stall_ns
+        writer = realtime.disturbance_process
+
+    def advance(row: int) -> str | None:
+        """Frame ``row`` gets no measurement: the controller predicts over it (or holds)."""
+        if predict is not None:
+            try:
+                command = predict()
+            except Exception as error:
+                return f"controller raised {type(error).__name__} at frame {row}: {error}"
+            if not np.all(np.isfinite(command)):
+                return f"non-finite command at frame {row}"
+            correction[:2] = np.clip(command, -limit, limit)
+        if row < experiment.n_frames:
+            telemetry.command[row] = correction[:2]
+        return None
+
+    try:
+        while telemetry.n_done < experiment.n_frames:
+            if stop["signal"]:
+                return f"interrupted by {stop['signal']}"
+            if realtime is None:
+                k = telemetry.n_done
+                disturbance[:2] = experiment.disturbance[k]
+                optics.set_dm("disturbance", disturbance)
+            else:
+                if writer is not None and not writer.is_alive():
+                    return _death("disturbance", writer.exitcode, telemetry.n_done)
+                # Sleep until just before the next frame is due, then poll.
+                due = realtime.start_ns + telemetry.n_done * period + realtime.ready_after_ns
+                woke_late = wait_until(due - realtime.lead_ns, experiment.scheduling, margin_ns=realtime.margin_ns)
+                # Warm the cache: the measurement matrix (2 MB at 320 x 320) is evicted
+                # by the bench's transforms between frames, and read cold it costs
+                # 5-8x its warm time; one product on the last image, while waiting,
+                # brings it back before the frame arrives.
+                measure(last_image, out=warm)
+            frame = optics.get_frame()
+            wall = time.monotonic_ns()
+            if base is None:
+                base = frame.counter
+            if frame.counter < base:  # a free-running camera's frame from before this run
+                continue
+            k = frame.counter - base
+            if k > telemetry.n_done:  # published frames the loop missed: a host stall if it woke late
+                missed_by_loop = DROP_HOST if realtime is not None and woke_late > stalled else DROP_LOOP
+                _missed(experiment, telemetry, k, frame, missed_by_loop)
+            if k >= experiment.n_frames:
+                telemetry.n_done = experiment.n_frames
+                break
+            if k < next_frame:  # dropped to get back on the grid after a late command
+                telemetry.flags[k] |= DROPPED
+                telemetry.frame[k] = k
+                telemetry.n_done = k + 1
+                continue
+            while next_frame < k:  # frames that went by unseen: the controller steps over them
+                failure = advance(next_frame)
+                if failure:
+                    return failure
+                next_frame += 1
+            image = frame.image if frame.image.dtype == np.float32 else frame.image.astype(np.float32)
+            measure(image, out=coefficients)
+            measured = time.monotonic_ns()
+            last_image = image
+            if not np.all(np.isfinite(coefficients)):
+                telemetry.flags[k] |= NONFINITE
+                _record(experiment, telemetry, k, frame, coefficients, correction, realtime, wall, measured, measured)
+                return f"non-finite measurement at frame {k}"
+            try:
+                command = controller.step(coefficients[:2].astype(np.float64))
+            except Exception as error:
+                return f"controller raised {type(error).__name__} at frame {k}: {error}"
+            if not np.all(np.isfinite(command)):
+                telemetry.flags[k] |= NONFINITE
+                _record(experiment, telemetry, k, frame, coefficients, correction, realtime, wall, measured, measured)
+                return f"non-finite command at frame {k}"
+            clipped = np.clip(command, -limit, limit)
+            if np.any(clipped != command):
+                telemetry.flags[k] |= CLIPPED
+            correction[:2] = clipped
+            optics.set_dm("correction", correction)
+            commanded = time.monotonic_ns()
+            _record(experiment, telemetry, k, frame, coefficients, correction, realtime, wall, measured, commanded)
+            next_frame = k + 1
+            if realtime is not None and commanded > frame.exposure_start_ns + period:
+                # The command missed frame k + 1: drop that frame (paper, 3.4), and give
+                # the mirror the controller's prediction for it now, so frame k + 2
+                # sees the command it would have had.
+                if k + 1 < experiment.n_frames:
+                    image_late = frame.ready_ns - frame.exposure_start_ns > realtime.ready_after_ns + slack // 2
+                    if image_late:
+                        cause = DROP_HOST if frame.note & NOTE_HOST_STALL else DROP_BENCH
+                    else:
+                        lost_cpu = (
+                            woke_late > stalled
+                            or wall - frame.ready_ns > stalled
+                            or commanded - wall > computed_stall
+                        )
+                        cause = DROP_HOST if lost_cpu else DROP_LOOP
+                    telemetry.drop_cause[k + 1] = cause
+                failure = advance(k + 1)
+                if failure:
+                    return failure
+                optics.set_dm("correction", correction)
+                next_frame = k + 2
+    except Exception as error:
+        reason = f"{type(error).__name__}: {error}"
+    finally:
+        if realtime is not None and realtime.disturbance_process is not None:
+            # The disturbance channel belongs to its process: stop it before the flat.
+            _stop_process(realtime.disturbance_process)
+        _flat(optics, calibration)
+    return reason
+
+def _missed(experiment: Experiment, telemetry: Telemetry, k: int, frame: Any, loop: int) -> None:
+    """Rows ``n_done .. k - 1`` never reached the loop: flag them dropped, each with its cause.
+
+    The camera says how many frames it skipped just before ``frame`` and why
+    (``Frame.skipped``, ``Frame.note``); the rows before those it published, and the
+    loop missed them: ``loop`` is their cause (``DROP_HOST`` when the loop woke late,
+    ``DROP_LOOP`` otherwise, counted as start-up before the loop's first frame).
+    """
+    first = telemetry.n_done
+    skipped_from = max(first, k - frame.skipped)
+    camera = DROP_HOST if frame.note & NOTE_HOST_STALL else DROP_BENCH
+    for missed in range(first, min(k, experiment.n_frames)):
+        telemetry.flags[missed] |= DROPPED
+        telemetry.frame[missed] = missed
+        if telemetry.drop_cause[missed]:
+            continue  # a late command's drop, already attributed
+        if missed >= skipped_from:
+            telemetry.drop_cause[missed] = camera
+        else:  # published, and the loop missed it: before its first frame, the start-up's fault
+            telemetry.drop_cause[missed] = DROP_STARTUP if first == 0 and loop == DROP_LOOP else loop
+
+def _record(
+    experiment: Experiment,
+    telemetry: Telemetry,
+    k: int,
+    frame: Any,
+    coefficients: NDArray,
+    correction: NDArray,
+    realtime: LoopTiming | None,
+    received: int,
+    measured: int,
+    commanded: int,
+) -> None:
+    telemetry.frame[k] = k
+    telemetry.exposure_start_ns[k] = frame.exposure_start_ns
+    telemetry.image_ready_ns[k] = frame.ready_ns
+    if realtime is None:  # offline: the bench's simulated clock plus the real compute time
+        telemetry.received_ns[k] = frame.ready_ns
+        telemetry.measured_ns[k] = frame.ready_ns + (measured - received)
+        telemetry.command_ns[k] = frame.ready_ns + (commanded - received)
+        telemetry.disturbance_ns[k] = frame.exposure_start_ns
+    else:
+        telemetry.received_ns[k] = received
+        telemetry.measured_ns[k] = measured
+        telemetry.command_ns[k] = commanded
+        times = realtime.disturbance_times
+        telemetry.disturbance_ns[k] = frame.exposure_start_ns if times is None else times[k]
+    telemetry.measurement[k] = coefficients
+    telemetry.command[k] = correction[:2]
+    telemetry.disturbance[k] = experiment.disturbance[k]
+    telemetry.n_done = k + 1
+
+
+def _warm_loop(calibration: Calibration, controller: Controller, frame_shape: tuple[int, int]) -> float:
+    """Run the loop's per-frame work on a copy of the controller; return its warm cost (s, the worst of 25).
+
+    The first products and steps of a fresh process are several times slower than warm
+    ones (caches, lazily allocated pages); done here they stay out of frame 0.
+    """
+    measure = calibration.linear_measurement(np.float32)
+    image = np.zeros(frame_shape, dtype=np.float32)
+    out = np.empty(len(calibration.modes), dtype=np.float32)
+    twin = copy.deepcopy(controller)
+    worst = 0
+    for _ in range(25):
+        started = time.perf_counter_ns()
+        measure(image, out=out)
+        twin.step(out[:2].astype(np.float64))
+        worst = max(worst, time.perf_counter_ns() - started)
+    return worst / 1e9
+
+
+def _flat(optics: Optics, calibration: Calibration) -> None:
+    zero = np.zeros(len(calibration.modes))
+    for channel in ("correction", "disturbance", "calibration"):
+        optics.set_dm(channel, zero)
+    optics.set_dm("flat", calibration.best_flat)
