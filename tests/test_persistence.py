@@ -13,8 +13,10 @@ import pytest
 
 import ttlqg as tt
 from ttlqg import optics as op
-from ttlqg.evaluation import ReplayResult, replay_experiment
+from ttlqg.closed_loop_design import TuningEvent
+from ttlqg.evaluation import ReplayResult, TuneResult, replay_experiment, tune_controllers
 from ttlqg.persistence import Document, read_document, to_jsonable
+from ttlqg.sweep import SweepResult
 
 FS = 1000.0
 
@@ -113,6 +115,39 @@ def test_simulation_and_replay_results(tmp_path, series):
     assert again.model == replay.model
     summary = ReplayResult.load(replay.save(tmp_path / "replay.json"))  # JSON: the scores, not the series
     assert summary.scores == json.loads(json.dumps(replay.scores)) and summary.runs == {}
+
+
+def test_tune_result_rebuilds_its_controller(tmp_path, series):
+    tuned = tune_controllers(series, FS, 1, n_vibrations=2, refine=False)
+    round_trips(tuned, tmp_path, suffixes=(".json",))
+    again = TuneResult.load(tuned.save(tmp_path / "tune.json"))
+    assert again.winner == tuned.winner and again.model == tuned.model
+    y = np.random.default_rng(5).standard_normal((50, 2))
+    first = [tuned.controller.step(row).copy() for row in y]
+    second = [again.controller.step(row).copy() for row in y]
+    np.testing.assert_allclose(second, first, rtol=1e-12, atol=1e-15)
+
+
+def test_sweep_result(tmp_path):
+    import pandas as pd
+
+    table = pd.DataFrame({"file": ["a.npy", "a.npy"], "delay": [1, 2], "controller": ["lqg", "lqg"],
+                          "ratio_to_floor": [0.995, 1.01], "error": [None, "fit failed"]})  # fmt: skip
+    result = SweepResult(table, tmp_path, computed=2, skipped=0, failed=1, seconds=1.5, workers=2)
+    round_trips(result, tmp_path, suffixes=(".json",))
+    again = SweepResult.load(result.save(tmp_path / "sweep.json"))
+    pd.testing.assert_frame_equal(again.table, table)
+
+
+def test_delay_estimate_and_tuning_event(tmp_path):
+    rng = np.random.default_rng(2)
+    estimate = tt.realtime.DelayEstimate(1.07, np.array([1.06, 1.08]), 0.01, rng.standard_normal((5, 2)),
+                                         rng.random((5, 2)), 3000)  # fmt: skip
+    round_trips(estimate, tmp_path)
+    event = TuningEvent(1000, 1003, True, "predicted 5% less variance", "LQG (self-tuned)", (1.0, 2.0),
+                        (3.0, float("inf")), None, {"schema": "ttlqg.disturbance_model"}, 500, 1, 0.4)  # fmt: skip
+    document = json.loads(json.dumps(event.to_dict(), allow_nan=False))
+    assert TuningEvent.from_dict(document) == event
 
 
 def test_experiment_result(tmp_path):

@@ -107,6 +107,19 @@ class TuningEvent:
     frames_filled: int = 0
     seconds: float = 0.0
 
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> TuningEvent:
+        """Build from :meth:`to_dict` output (as saved in a run's metadata; None back to infinity)."""
+
+        def numbers(values: list[float | None] | None) -> tuple[float, ...] | None:
+            return None if values is None else tuple(float("inf") if v is None else float(v) for v in values)
+
+        return cls(int(data["requested"]), int(data["frame"]), bool(data["accepted"]), str(data["reason"]),
+                   str(data["controller"]), numbers(data.get("predicted_new")),
+                   numbers(data.get("predicted_running")), numbers(data.get("adequacy")), data.get("model"),
+                   int(data.get("frames_used", 0)), int(data.get("frames_filled", 0)),
+                   float(data.get("seconds", 0.0)))  # fmt: skip
+
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready (infinite variances and verdicts not computed as None)."""
 

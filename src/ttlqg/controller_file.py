@@ -29,7 +29,13 @@ import numpy as np
 from .errors import ParameterError, TtlqgError
 from .outputs import write_text
 
-__all__ = ["save_controller", "load_controller", "controller_document", "CONTROLLER_SCHEMA"]
+__all__ = [
+    "save_controller",
+    "load_controller",
+    "controller_document",
+    "controller_from_document",
+    "CONTROLLER_SCHEMA",
+]
 
 CONTROLLER_SCHEMA = "ttlqg.controller"
 VERSION = 1
@@ -133,29 +139,43 @@ def load_controller(path: str | Path) -> tuple[Any, dict[str, Any]]:
     ParameterError
         Not a controller file, another version, an unknown kind or field, a wrong value.
     """
+    path = Path(path)
+    try:
+        document = json.loads(path.read_text(encoding="utf-8"))
+    except (json.JSONDecodeError, UnicodeDecodeError) as error:
+        raise ParameterError(f"{path}: not a valid controller JSON file ({error})") from error
+    try:
+        return controller_from_document(document), document
+    except ParameterError as error:
+        raise ParameterError(f"{path}: {error}") from error
+
+
+def controller_from_document(document: Any) -> Any:
+    """The controller a :func:`controller_document` describes, ready to step.
+
+    Raises
+    ------
+    ParameterError
+        Not a controller document, another version, an unknown kind or field, a wrong value.
+    """
     from . import _validation as check
     from .controllers import LQG, Integrator
     from .disturbance import DisturbanceModel
     from .prediction import ARPredictor
     from .predictive import Predictive
 
-    path = Path(path)
-    try:
-        document = json.loads(path.read_text(encoding="utf-8"))
-    except (json.JSONDecodeError, UnicodeDecodeError) as error:
-        raise ParameterError(f"{path}: not a valid controller JSON file ({error})") from error
     if not isinstance(document, dict) or document.get("schema") != CONTROLLER_SCHEMA:
-        raise ParameterError(f"{path}: not a ttlqg controller file (schema must be {CONTROLLER_SCHEMA!r})")
+        raise ParameterError(f"not a ttlqg controller file (schema must be {CONTROLLER_SCHEMA!r})")
     version = document.get("version")
     if type(version) is not int or version != VERSION:
-        raise ParameterError(f"{path}: version must be the integer {VERSION}, got {version!r}")
+        raise ParameterError(f"version must be the integer {VERSION}, got {version!r}")
     known = {"schema", "version", "kind", "delay", "fs", "parameters", "scores", "software_version"}
     unknown = sorted(set(document) - known)
     if unknown:
-        raise ParameterError(f"{path}: unknown field(s) {unknown}")
+        raise ParameterError(f"unknown field(s) {unknown}")
     kind = document.get("kind")
     if kind not in KINDS:
-        raise ParameterError(f"{path}: kind must be one of {KINDS}, got {kind!r}")
+        raise ParameterError(f"kind must be one of {KINDS}, got {kind!r}")
     try:
         delay = check.frame_count(document.get("delay"), "delay", minimum=1)
         fs = check.positive(document.get("fs"), "fs")
@@ -175,7 +195,9 @@ def load_controller(path: str | Path) -> tuple[Any, dict[str, Any]]:
             order = check.count(parameters["order"], "order", minimum=1)
             controller = Predictive(ARPredictor(coefficients, mean, order, delay, np.zeros(mean.size)))
     except KeyError as error:
-        raise ParameterError(f"{path}: {kind} parameters lack {error}") from error
+        raise ParameterError(f"{kind} parameters lack {error}") from error
+    except ParameterError:
+        raise
     except TtlqgError as error:
-        raise ParameterError(f"{path}: {error}") from error
-    return controller, document
+        raise ParameterError(str(error)) from error
+    return controller

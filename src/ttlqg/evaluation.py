@@ -297,7 +297,7 @@ def _training_comparison(
 
 
 @dataclass(frozen=True)
-class TuneResult:
+class TuneResult(Document):
     """What :func:`tune_controllers` measured and chose.
 
     Attributes
@@ -313,10 +313,34 @@ class TuneResult:
         :func:`replay_experiment`'s result, whose scores the choice was made on.
     """
 
+    SCHEMA = "ttlqg.tune"
+    WHAT = "tune result"
+
     winner: str
     controller: Any
     model: Any
     result: dict[str, Any]
+
+    def to_dict(self) -> dict[str, Any]:
+        """Header, the winner, its controller document (as ``ttlqg tune`` writes it), the model and the scores."""
+        from .controller_file import controller_document
+
+        config = self.result["config"]
+        controller = controller_document(self.controller, delay=config["delay"], fs=config["fs"], model=self.model)
+        return {**self.header(), "winner": self.winner, "controller": controller, "model": self.model.to_dict(),
+                "result": self.result}  # fmt: skip
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> TuneResult:
+        """Build from :meth:`to_dict` output (or a file's); the controller is rebuilt from its document."""
+        from .controller_file import controller_from_document
+        from .disturbance import DisturbanceModel
+
+        cls.check(data)
+        if data["winner"] not in TUNED:
+            raise ParameterError(f"winner must be one of {list(TUNED)}, got {data['winner']!r}")
+        controller = controller_from_document(data["controller"])
+        return cls(data["winner"], controller, DisturbanceModel.from_dict(data["model"]), data["result"])
 
     def scores(self) -> dict[str, Any]:
         """Held-back RMS, their ratio to the floor per controller, and the floor: JSON-ready."""

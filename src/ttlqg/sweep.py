@@ -35,6 +35,7 @@ from typing import Any
 
 from .errors import ParameterError
 from .outputs import write_text
+from .persistence import Document
 
 __all__ = ["SweepCell", "SweepResult", "plan_sweep", "run_cell", "run_sweep", "expand_paths", "CONTROLLERS"]
 
@@ -96,7 +97,7 @@ class SweepCell:
 
 
 @dataclass(frozen=True)
-class SweepResult:
+class SweepResult(Document):
     """What a sweep wrote and did.
 
     Attributes
@@ -113,6 +114,9 @@ class SweepResult:
         Dask workers that ran it.
     """
 
+    SCHEMA = "ttlqg.sweep"
+    WHAT = "sweep result"
+
     table: Any
     folder: Path
     computed: int
@@ -121,10 +125,32 @@ class SweepResult:
     seconds: float
     workers: int
 
+    def to_dict(self) -> dict[str, Any]:
+        """Header, the table column by column, and the counts (the table is also ``sweep.parquet``)."""
+        # Missing values (no error, a ratio not computed) as JSON null, not NaN.
+        table = {name: [None if _missing(v) else v for v in self.table[name].tolist()] for name in self.table.columns}
+        return {**self.header(), "columns": list(self.table.columns), "table": table, "folder": str(self.folder),
+                "computed": self.computed, "skipped": self.skipped, "failed": self.failed,
+                "seconds": self.seconds, "workers": self.workers}  # fmt: skip
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> SweepResult:
+        """Build from :meth:`to_dict` output (or a file's; needs pandas)."""
+        import pandas as pd
+
+        cls.check(data)
+        table = pd.DataFrame({name: list(data["table"][name]) for name in data["columns"]}, columns=data["columns"])
+        return cls(table, Path(data["folder"]), int(data["computed"]), int(data["skipped"]), int(data["failed"]),
+                   float(data["seconds"]), int(data["workers"]))  # fmt: skip
+
     @property
     def files(self) -> dict[str, Path]:
         """The files written: table (Parquet, CSV) and summary (HTML)."""
         return {name: self.folder / name for name in ("sweep.parquet", "sweep.csv", "summary.html")}
+
+
+def _missing(value: Any) -> bool:
+    return value is None or (isinstance(value, float) and value != value)
 
 
 def expand_paths(patterns: Iterable[str]) -> list[tuple[str, float | None]]:

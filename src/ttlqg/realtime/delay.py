@@ -28,6 +28,7 @@ from .. import _validation as check
 from ..controllers import ControllerStateSpace
 from ..errors import ParameterError, ShapeError
 from ..models import split_delay
+from ..persistence import Document, as_array
 from .telemetry import ExperimentResult
 
 __all__ = ["DelayEstimate", "StepSequence", "estimate_delay"]
@@ -99,7 +100,7 @@ class StepSequence:
 
 
 @dataclass(frozen=True)
-class DelayEstimate:
+class DelayEstimate(Document):
     """A measured loop delay.
 
     Attributes
@@ -117,6 +118,9 @@ class DelayEstimate:
     n_frames : int
         Frames used in the fit.
     """
+
+    SCHEMA = "ttlqg.delay_estimate"
+    WHAT = "delay estimate"
 
     frames: float
     per_axis: NDArray
@@ -140,9 +144,18 @@ class DelayEstimate:
         """Sum of the response per axis: the loop's static gain (1 for a calibrated sensor)."""
         return self.response.sum(axis=0)
 
+    @classmethod
+    def from_dict(cls, data: dict) -> DelayEstimate:
+        """Build from :meth:`to_dict` output (or a file's; ``gain`` is derived, not read)."""
+        cls.check(data)
+        return cls(float(data["frames"]), as_array(data["per_axis"], "per_axis", ndim=1), float(data["stderr"]),
+                   as_array(data["response"], "response", ndim=2),
+                   as_array(data["response_stderr"], "response_stderr", ndim=2), int(data["n_frames"]))  # fmt: skip
+
     def to_dict(self) -> dict:
-        """JSON-ready."""
+        """Header and every field, JSON-ready, with the static gain."""
         return {
+            **self.header(),
             "frames": self.frames,
             "per_axis": self.per_axis.tolist(),
             "stderr": self.stderr,
