@@ -20,7 +20,7 @@ __all__ = ["write_demo"]
 
 
 def write_demo(demo: DemoResult, folder: str | Path, *, progress: Callable[[str], None] | None = None) -> Path:
-    """Write a demo's files and report into ``folder`` (module docstring); nothing is recomputed.
+    """Write a demo's files and report into ``folder`` (:mod:`ttlqg.demo`); nothing is recomputed.
 
     Parameters
     ----------

@@ -157,7 +157,7 @@ class SelfTuningRun:
 
 @dataclass
 class DemoResult:
-    """Everything the demo measured (module docstring); :meth:`summary` is the report's table."""
+    """Everything the demo measured (:mod:`ttlqg.demo`); :meth:`summary` is the report's table."""
 
     settings: DemoSettings
     alignment: AlignmentResult

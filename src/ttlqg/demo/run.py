@@ -34,7 +34,7 @@ def run_demo(
     telemetry_folder: str | Path | None = None,
     progress: Callable[[str], None] | None = None,
 ) -> DemoResult:
-    """Run the whole experiment (module docstring); :func:`ttlqg.demo.write_demo` writes it.
+    """Run the whole experiment (:mod:`ttlqg.demo`); :func:`ttlqg.demo.write_demo` writes it.
 
     Parameters
     ----------

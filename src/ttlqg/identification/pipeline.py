@@ -60,7 +60,7 @@ def identify(
 ) -> IdentificationResult:
     """Identify a disturbance model from open-loop telemetry.
 
-    The PSD fit of the module docstring gives a first model; the time-domain
+    The PSD fit of :mod:`ttlqg.identification` gives a first model; the time-domain
     refinement (:mod:`ttlqg.identification.refine`) then maximises the series' Gaussian likelihood
     under it. The adequacy verdict (``model.axes[i].fit.adequacy``) is computed
     with a model identified without the last ``holdout`` of the series, scored on that
@@ -107,7 +107,7 @@ def identify(
         Largest order ``ar_order="auto"`` considers. Default :data:`MAX_AUTO_AR_ORDER`.
     decouple : bool, optional
         For two axes: model them in the rotated pair the disturbance is independent in,
-        when that gains more than :data:`DECOUPLING_GAIN` (module docstring; the
+        when that gains more than :data:`DECOUPLING_GAIN` (:mod:`ttlqg.identification`; the
         rotation is chosen on the training part). Default True.
     escalate : bool, optional
         With a fixed ``ar_order`` and refinement: an axis whose verdict exceeds

@@ -1,4 +1,28 @@
-"""Time-domain refinement: the prediction-error fit of an axis (:mod:`.innovations`)."""
+r"""Time-domain refinement of a disturbance model by its prediction error.
+
+What an LQG's residual depends on is how well its model predicts the next frames, not
+how well its PSD follows a Welch estimate on a log scale. The innovations are those of
+the axis's steady-state Kalman predictor (:mod:`ttlqg.identification.innovations`).
+
+Under the model the innovations are white with variance :math:`s = C P C^T +
+\sigma_v^2`, and the Gaussian log-likelihood of the series (conditional on the first
+``burn_in`` samples, which the zero-state filter needs to settle) is
+
+.. math::
+
+    -2 \ln L = M \ln(2 \pi s) + \sum_k e_k^2 / s .
+
+Scaling every variance of the model by one factor leaves :math:`e_k` unchanged and
+scales :math:`s`, so that factor is profiled out: the maximum-likelihood model
+minimises the mean square one-step prediction error :math:`\overline{e^2}` over the
+remaining parameters (the prediction-error method), and the common scale then makes
+:math:`s = \overline{e^2}`. That is a least-squares problem in the innovations, solved
+by a bounded Levenberg-Marquardt on the normal equations over stationary
+parametrisations (reflection coefficients in (-1, 1), log damping, log sigmas). As an option the
+``d``-step prediction error :math:`\sum_{j<d} \psi_j e_{k-j}` (:math:`\psi_0 = 1`,
+:math:`\psi_j = C A^{j-1} K_p`) is minimised instead, which is what an LQG with ``d``
+frames of delay is judged by when the model cannot be exactly right.
+"""
 
 from __future__ import annotations
 
