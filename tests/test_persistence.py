@@ -178,6 +178,20 @@ def test_a_file_of_another_schema_or_version_is_a_named_error(tmp_path, series):
         read_document(tmp_path / "missing.json")
 
 
+def test_a_file_missing_a_field_or_with_a_field_of_the_wrong_form_is_a_named_error(tmp_path, small_setup):
+    path = small_setup.alignment.save(tmp_path / "alignment.json")
+    document = json.loads(path.read_text())
+    del document["fine"]
+    path.write_text(json.dumps(document))
+    with pytest.raises(tt.ParameterError, match=r"alignment\.json: not a complete ttlqg alignment: field 'fine'"):
+        op.AlignmentResult.load(path)
+    document = json.loads(small_setup.linearity.save(tmp_path / "linearity.json").read_text())
+    document["response"] = "not numbers"
+    path.write_text(json.dumps(document))
+    with pytest.raises(tt.ParameterError, match="field 'response' must be an array of numbers"):
+        op.LinearityResult.load(path)
+
+
 def test_the_one_encoder():
     assert to_jsonable({"a": np.float32(1.5), "b": (np.arange(2), None), 3: np.bool_(True)}) == {
         "a": 1.5, "b": [[0, 1], None], "3": True}  # fmt: skip

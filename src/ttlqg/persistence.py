@@ -24,7 +24,6 @@ from __future__ import annotations
 import dataclasses
 import enum
 import json
-import math
 import os
 from pathlib import Path
 from typing import Any, ClassVar, TypeVar
@@ -257,10 +256,15 @@ class Document:
     def load(cls: type[D], path: str | os.PathLike[str]) -> D:
         """Read a file written by :meth:`save` (or by an older version this one reads)."""
         data = read_document(path, cls.WHAT)
+        name = Path(path).name
         try:
             return cls.from_dict(data)
         except ParameterError as error:
-            raise ParameterError(f"{Path(path).name}: {error}") from error
+            raise ParameterError(f"{name}: {error}") from error
+        except KeyError as error:  # a field the type's from_dict needs
+            raise ParameterError(f"{name}: not a complete ttlqg {cls.WHAT}: field {error} is missing") from error
+        except (TypeError, ValueError, IndexError, AttributeError) as error:
+            raise ParameterError(f"{name}: a field of this ttlqg {cls.WHAT} has the wrong form ({error})") from error
 
 
 def as_array(value: Any, name: str, *, dtype: Any = float, ndim: int | None = None) -> np.ndarray:
@@ -272,11 +276,3 @@ def as_array(value: Any, name: str, *, dtype: Any = float, ndim: int | None = No
     if ndim is not None and array.ndim != ndim:
         raise ParameterError(f"field {name!r} must have {ndim} dimension(s), got shape {array.shape}")
     return array
-
-
-def finite_or_none(value: float | None) -> float | None:
-    """``value`` as a float, with NaN and infinities as None (strict JSON has neither)."""
-    if value is None:
-        return None
-    number = float(value)
-    return number if math.isfinite(number) else None

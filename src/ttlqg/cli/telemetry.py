@@ -37,7 +37,7 @@ def identify_command(file: Path, fs: float | None, dataset: str | None, loop_del
     data, fs = read_with_rate(file, fs, dataset, drop_nonfinite, loop_delay)
     with stderr.status(f"identifying {data.shape[0]} samples x {data.shape[1]} axes"):
         found = workflow.identify(data, fs, units=units, **identification(n_vibrations, ar_order, refine))
-    stdout.print(found.report(), highlight=False)
+    click.echo(found.report())  # plain text: no markup, no wrapping inside a table row
     for path, what in ((output, "model"), (result, "identification result")):
         if path is not None:
             (found.model if what == "model" else found).save(path)

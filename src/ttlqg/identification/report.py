@@ -99,7 +99,8 @@ def _adequacy_lines(axis: AxisModel) -> list[str]:
     if worst > ADEQUACY_LIMIT:
         lines.append(
             f"  the model predicts {worst:.3g}x worse than a data-driven predictor: it leaves performance on the "
-            "table. Try --ar-order auto, --n-vibrations auto, a longer series, or check the flags below "
+            "table. Try ar_order='auto' or n_vibrations='auto' (--ar-order auto, --n-vibrations auto), a longer "
+            "series, or check the flags below "
             "(a predictor coupled across axes can exploit tip-tilt correlations this model does not have)."
         )
     else:
