@@ -7,7 +7,8 @@ import pytest
 
 import ttlqg as tt
 from ttlqg import optics as op
-from ttlqg.optics.shared import BenchProcessError, SharedBench, SharedMemoryOptics
+from ttlqg.optics.shared import BenchProcessError, SharedMemoryOptics
+from ttlqg.optics.shared_bench import SharedBench
 
 
 def test_shared_bench_publishes_frames_and_sums_channels():

@@ -14,7 +14,8 @@ from .fast import FastSensor, SidelobeGeometry, sidelobe_geometry, validate_fram
 from .linearity import LinearityResult, measure_linearity
 from .protocol import DM_CHANNELS, Frame, Optics
 from .setup import BenchSetup, bring_up
-from .shared import BenchProcessError, SharedBench, SharedMemoryOptics
+from .shared import BenchProcessError, SharedMemoryOptics
+from .shared_bench import SharedBench
 from .simulated import SimulatedBench
 from .zernike import MODE_NAMES, zernike_basis
 

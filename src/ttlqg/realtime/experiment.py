@@ -249,7 +249,8 @@ class Experiment:
     def _run_realtime(self, controller: Controller, calibration: Calibration, telemetry: Telemetry, stop: dict) -> str:
         from multiprocessing import shared_memory
 
-        from ..optics.shared import SharedBench, SharedMemoryOptics
+        from ..optics.shared import SharedMemoryOptics
+        from ..optics.shared_bench import SharedBench
 
         if self._external is not None and not isinstance(self._external, SharedMemoryOptics):
             raise ParameterError(

@@ -1,0 +1,320 @@
+"""The simulated bench in its own process, behind the shared-memory layout of :mod:`ttlqg.optics.shared`.
+
+:class:`SharedBench` starts the process (spawned: it imports ttlqg afresh), which warms
+up, measures its frame cost, reports ready and then publishes one frame per period on
+the common clock; :class:`~ttlqg.optics.SharedMemoryOptics` is how a client reads it.
+"""
+
+from __future__ import annotations
+
+import logging
+import multiprocessing
+import os
+import time
+from multiprocessing import shared_memory
+from typing import Any
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from .. import _validation as check
+from .._deadline import sleep_then_spin
+from ..errors import ShapeError
+from .config import BenchConfig
+from .protocol import DM_CHANNELS, NOTE_BENCH_SLOW, NOTE_HOST_STALL
+
+__all__ = ["SharedBench", "SharedMemoryOptics", "BenchProcessError", "MAGIC", "LAYOUT_VERSION"]
+
+from .shared import (
+    _HEADER_WORDS,
+    LAYOUT_VERSION,
+    MAGIC,
+    BenchProcessError,
+    SharedMemoryOptics,
+    _layout,
+    _read_channel,
+    _Views,
+)
+
+__all__ = ["SharedBench"]
+
+logger = logging.getLogger(__name__)
+
+
+def _bench_main(name: str, config_dict: dict, cpu: int | None, disturbance: NDArray | None) -> None:
+    """Body of the bench process: warm up, report ready, wait for the start, one frame per period."""
+    from threadpoolctl import threadpool_limits
+
+    from .budget import measure_frame_cost
+    from .simulated import SimulatedBench
+
+    block = shared_memory.SharedMemory(name=name)
+    views: _Views | None = None
+    try:
+        _pin(cpu)
+        # One core is the bench's: its matrix products must not spread onto the loop's.
+        threadpool_limits(1)
+        config = BenchConfig.from_dict(config_dict)
+        bench = SimulatedBench(config)
+        ny, nx = bench.frame_shape
+        views = _Views(block, ny, nx, len(config.modes), len(DM_CHANNELS))
+        header = views.header
+        # Warm: FFT plans, buffers and caches exist and the frame cost on this machine is
+        # known before anyone waits for a frame (the first frame computed cold came
+        # 2-5 ms late and was dropped).
+        cost = measure_frame_cost(bench)
+        header[16:20] = [round(1e9 * v) for v in (cost.frame_p50, cost.frame_p99, cost.frame_max, cost.noise_p99)]
+        header[22] = cost.n_frames
+        header[13] = 1  # ready
+        while not header[10] and not header[14]:
+            time.sleep(0.001)
+        if header[10]:
+            return
+        header[13] = 2
+        _run_frames(bench, views, int(header[14]), disturbance, cost)
+    except BaseException:
+        if views is not None:
+            views.header[13] = 3
+        raise
+    finally:
+        del views
+        block.close()
+
+
+def _run_frames(bench: Any, views: _Views, start_ns: int, disturbance: NDArray | None, cost: Any) -> None:
+    """Frame ``k`` exposed at ``start_ns + k period``, published at its read-out time, until a stop request.
+
+    ``disturbance`` (``(n, 2)`` tip/tilt), when given, goes on the bench's disturbance
+    channel at each exposure start, exactly (frames past its end see none); otherwise the
+    shared disturbance channel is read like the others. ``cost`` is the bench's warm
+    :class:`~ttlqg.optics.budget.FrameCost`: a frame or a noise draw that took much
+    longer lost its CPU on the way (a host stall, not the bench's computation).
+    """
+    config = bench.config
+    period = round(1e9 / config.frame_rate)
+    exposure = round(1e9 * config.exposure)
+    readout = round(1e9 * (config.exposure + config.readout_time))
+    slack = period - readout
+    ready_by = readout + slack // 2  # latest useful image, from its exposure start
+    # A frame half again as long as the slowest warm one, or a noise draw twice its warm
+    # p99, lost its CPU on the way.
+    stalled_ns = round(1.5e9 * cost.frame_max) + 100_000
+    noise_stalled_ns = round(2e9 * cost.noise_p99) + 100_000
+    # The simulated bench is the heavy process: it spins between frames to keep its core.
+    # (On this kind of VM a frame computed right after a sleep takes 20-80% longer than
+    # one computed on a busy core; the light control loop sleeps instead.)
+    margin = period
+    n_modes = len(config.modes)
+    injected = np.zeros(n_modes)
+    own = DM_CHANNELS.index("disturbance") if disturbance is not None else -1
+    bench.prepare_noise()
+
+    def draw_noise() -> int:
+        """Draw the next frame's noise; return how long it took (ns)."""
+        started = time.monotonic_ns()
+        bench.prepare_noise()
+        return time.monotonic_ns() - started
+
+    noise_ns = 0  # measured at each draw
+    skipped, note = 0, 0  # frames skipped before the next one published, and why
+    header = views.header
+    k = 0
+    while not header[10]:
+        exposure_start = start_ns + k * period
+        woke_late = sleep_then_spin(exposure_start, margin)
+        for index, channel in enumerate(DM_CHANNELS):
+            if index == own:
+                injected[:2] = disturbance[k] if k < disturbance.shape[0] else 0.0
+                bench.set_dm(channel, injected)
+            else:
+                bench.set_dm(channel, _read_channel(views, index))
+        computing = time.monotonic_ns()
+        frame = bench.get_frame()  # its own clock runs in step: frame k at k / frame_rate
+        done = time.monotonic_ns()
+        compute_ns = done - computing
+        header[12] = compute_ns
+        # The next frame's image-independent noise, while this one waits for its
+        # read-out time, if it fits twice over; after publishing otherwise (there it
+        # eats into the gap before the next exposure, which it can overrun).
+        drawn = done + 2 * noise_ns < exposure_start + readout
+        if drawn:
+            noise_ns = draw_noise()
+        sleep_then_spin(exposure_start + readout, margin)
+        stall = woke_late > slack // 2 or compute_ns > stalled_ns
+        header[6] += 1
+        views.frame[:] = frame.image
+        header[7], header[8], header[9] = k, exposure_start, time.monotonic_ns()
+        header[20], header[21] = skipped, note | (NOTE_HOST_STALL if stall else 0)
+        header[6] += 1
+        header[11] = time.monotonic_ns()
+        skipped, note = 0, 0
+        if not drawn:
+            noise_ns = draw_noise()
+        k += 1
+        # Late for the next exposure start: still read the mirror and deliver that frame
+        # if, computed as long as the last one, it is ready within half the loop's slack
+        # (the mirror channels do not change before its exposure ends, but for a late
+        # command, whose frame the loop drops anyway); otherwise skip to the next frame
+        # boundary, or a bench whose frames take most of the read-out time never catches up.
+        now = time.monotonic_ns()
+        late = now - (start_ns + k * period)
+        if late > 0 and (late + compute_ns > ready_by or late > exposure):
+            resume = (now - start_ns) // period + 1
+            skipped = resume - k
+            # Whose fault: the host's when this frame or its noise draw lost the CPU,
+            # the bench's own computation otherwise.
+            note = NOTE_HOST_STALL if (stall or noise_ns > noise_stalled_ns) else NOTE_BENCH_SLOW
+            k = resume
+
+
+def _pin(cpu: int | None) -> None:
+    """Pin the calling process to one CPU where the OS allows (Linux); a no-op otherwise."""
+    if cpu is not None and hasattr(os, "sched_setaffinity"):
+        try:
+            os.sched_setaffinity(0, {cpu})
+        except OSError as error:
+            logger.warning("could not pin to CPU %d: %s", cpu, error)
+
+
+class SharedBench:
+    """Run a simulated bench in its own process behind shared memory (a context manager).
+
+    Entering spawns the process, which imports, builds the bench, warms it and measures
+    its frame cost (:func:`~ttlqg.optics.budget.measure_frame_cost`), then reports ready
+    and waits: frame 0 comes only after :meth:`start`.
+
+    Parameters
+    ----------
+    config : BenchConfig, optional
+        The bench.
+    cpu : int, optional
+        Pin the bench process to this CPU (Linux), away from the control loop's.
+    disturbance : array_like, shape (n, 2), optional
+        Tip/tilt the bench process itself puts on its disturbance channel at the exposure
+        start of frames ``0 .. n - 1`` (exactly on time, no writer process); without it
+        the shared disturbance channel is read like the others.
+
+    Examples
+    --------
+    >>> with SharedBench() as shared:          # doctest: +SKIP
+    ...     cost = shared.wait_ready()
+    ...     shared.start()
+    ...     frame = shared.optics().get_frame()
+    """
+
+    def __init__(
+        self, config: BenchConfig | None = None, *, cpu: int | None = None, disturbance: ArrayLike | None = None
+    ):
+        self.config = config or BenchConfig()
+        self.cpu = cpu
+        self.disturbance = None if disturbance is None else check.as_finite(disturbance, "disturbance")
+        if self.disturbance is not None and (self.disturbance.ndim != 2 or self.disturbance.shape[1] != 2):
+            raise ShapeError(f"disturbance must have shape (n, 2), got {self.disturbance.shape}")
+        self.start_ns: int | None = None
+        self._block: shared_memory.SharedMemory | None = None
+        self._process: multiprocessing.process.BaseProcess | None = None
+        self._clients: list[SharedMemoryOptics] = []
+
+    @property
+    def name(self) -> str:
+        """Name of the shared block."""
+        if self._block is None:
+            raise BenchProcessError("the shared bench is not running")
+        return self._block.name
+
+    def __enter__(self) -> SharedBench:
+        c = self.config
+        ny = nx = c.detector_pixels
+        _, _, size = _layout(ny, nx, len(c.modes), len(DM_CHANNELS))
+        self._block = shared_memory.SharedMemory(create=True, size=size)
+        views = _Views(self._block, ny, nx, len(c.modes), len(DM_CHANNELS))
+        views.header[:] = 0
+        views.header[:6] = [MAGIC, LAYOUT_VERSION, ny, nx, len(c.modes), len(DM_CHANNELS)]
+        views.header[7] = -1
+        views.header[15] = 1  # this driver waits for a start request
+        views.channel_seq[:] = 0
+        views.channels[:] = 0.0
+        del views
+        context = multiprocessing.get_context("spawn")
+        self._process = context.Process(
+            target=_bench_main,
+            args=(self._block.name, c.to_dict(), self.cpu, self.disturbance),
+            name="ttlqg-bench",
+            daemon=True,
+        )
+        try:
+            self._process.start()
+        except BaseException:
+            self.close()
+            raise
+        return self
+
+    def _header(self) -> NDArray:
+        return np.ndarray((_HEADER_WORDS,), dtype="<i8", buffer=self._block.buf) if self._block else np.zeros(0)
+
+    def wait_ready(self, timeout: float = 60.0) -> Any:
+        """Wait until the bench process is warm; return its measured :class:`~ttlqg.optics.budget.FrameCost`.
+
+        Raises
+        ------
+        BenchProcessError
+            The process died, failed, or was not ready within ``timeout`` seconds.
+        """
+        from .budget import FrameCost
+
+        deadline = time.monotonic() + check.positive(timeout, "timeout")
+        header = self._header()
+        while int(header[13]) != 1:
+            if int(header[13]) == 3 or not self.alive():
+                raise BenchProcessError(f"the bench process failed while starting (exit code {self.exitcode})")
+            if time.monotonic() > deadline:
+                raise BenchProcessError(f"the bench process was not ready within {timeout:g} s")
+            time.sleep(0.002)
+        p50, p99, worst, noise = (int(v) / 1e9 for v in header[16:20])
+        return FrameCost(p50, p99, worst, noise, int(header[22]))
+
+    def start(self, start_ns: int | None = None) -> int:
+        """Ask for frame 0's exposure to start at ``start_ns`` (default: 50 ms from now); return it."""
+        when = time.monotonic_ns() + 50_000_000 if start_ns is None else int(start_ns)
+        self._header()[14] = when
+        self.start_ns = when
+        return when
+
+    def optics(self, *, timeout: float = 5.0, spin: bool = False) -> SharedMemoryOptics:
+        """A client attached to the running bench (``timeout``: seconds :meth:`get_frame` waits)."""
+        client = SharedMemoryOptics(self.name, self.config.modes, self.config.max_command, timeout=timeout, spin=spin)
+        client._exposure = self.config.exposure
+        self._clients.append(client)
+        return client
+
+    @property
+    def exitcode(self) -> int | None:
+        """The bench process's exit code: None while it runs, negative for a signal."""
+        return None if self._process is None else self._process.exitcode
+
+    def alive(self) -> bool:
+        """True while the bench process runs."""
+        return self._process is not None and self._process.is_alive()
+
+    def __exit__(self, *exc_info: object) -> None:
+        self.close()
+
+    def close(self) -> None:
+        """Stop the bench process, detach every client and remove the shared block."""
+        if self._block is None:
+            return
+        header = np.ndarray((_HEADER_WORDS,), dtype="<i8", buffer=self._block.buf)
+        header[10] = 1
+        del header
+        if self._process is not None and self._process.pid is not None:
+            self._process.join(timeout=5.0)
+            if self._process.is_alive():
+                logger.warning("bench process did not stop in 5 s; terminating it")
+                self._process.terminate()
+                self._process.join(timeout=2.0)
+        for client in self._clients:
+            client.close()
+        self._clients.clear()
+        self._block.close()
+        self._block.unlink()
+        self._block = None
