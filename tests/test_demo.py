@@ -44,6 +44,17 @@ def test_run_demo_writes_only_the_runs_telemetry_and_write_demo_the_rest(demo):
     assert tt.IdentificationResult.load(demo.telemetry_folder / "identification.h5") == demo.identification
 
 
+def test_the_whole_result_saves_and_loads_with_the_same_summary_and_report(demo, tmp_path):
+    """demo.h5 holds every part; the loaded result gives the same numbers and writes the report again."""
+    from ttlqg.demo import DemoResult
+
+    again = DemoResult.load(demo.telemetry_folder / "demo.h5")
+    summary = json.loads(json.dumps(demo.summary()))
+    assert json.loads(json.dumps(again.summary())) == summary
+    report = write_demo(again, tmp_path)
+    assert _parse(report).cells == _parse(demo.telemetry_folder / "report.html").cells
+
+
 class _Report(HTMLParser):
     """Collects the data-key cells, the images and every link of a report."""
 

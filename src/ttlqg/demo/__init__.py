@@ -29,7 +29,7 @@ from .files import write_demo
 from .report import write_report
 from .result import ControllerRun, DemoResult, SelfTuningRun, measured_mean_square
 from .run import run_demo
-from .settings import ACQUISITION_FILE, DELAY_FILE, DemoError, DemoSettings, injected_disturbance
+from .settings import ACQUISITION_FILE, DELAY_FILE, DEMO_FILE, DemoError, DemoSettings, injected_disturbance
 
 __all__ = [
     "DemoSettings",
@@ -46,4 +46,5 @@ __all__ = [
     "FIGURES",
     "ACQUISITION_FILE",
     "DELAY_FILE",
+    "DEMO_FILE",
 ]

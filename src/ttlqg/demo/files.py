@@ -11,7 +11,7 @@ from typing import TYPE_CHECKING
 from ..outputs import write_text
 from .figures import write_figures
 from .report import write_report
-from .settings import ACQUISITION_FILE, DELAY_FILE
+from .settings import ACQUISITION_FILE, DELAY_FILE, DEMO_FILE
 
 if TYPE_CHECKING:
     from .result import DemoResult
@@ -54,6 +54,7 @@ def write_demo(demo: DemoResult, folder: str | Path, *, progress: Callable[[str]
     start = time.perf_counter()
     figures = write_figures(demo, folder)
     demo.timings["figures"] = round(time.perf_counter() - start, 2)
+    demo.save(folder / DEMO_FILE)  # everything in one file: DemoResult.load gives it back
     summary = demo.summary()
     write_text(folder / "summary.json", json.dumps(summary, indent=1) + "\n")
     report = write_report(demo, folder / "report.html", summary, figures=figures)

@@ -11,17 +11,19 @@ import numpy as np
 from numpy.typing import NDArray
 
 from .. import __version__
+from ..closed_loop_design import TuningEvent
 from ..controllers import Controller
 from ..disturbance import AXIS_NAMES, DisturbanceModel
+from ..errors import ParameterError
 from ..identification import IdentificationResult
 from ..models import StateSpace
 from ..optics import BenchConfig, Calibration
 from ..optics.align import AlignmentResult
 from ..optics.budget import BenchChoice
 from ..optics.linearity import LinearityResult
+from ..persistence import Document, as_array
 from ..realtime.delay import DelayEstimate
 from ..realtime.telemetry import ExperimentResult
-from ..self_tuning import SelfTuning
 from ..spectra import empirical_rejection_transfer
 from .settings import DemoSettings
 
@@ -65,6 +67,37 @@ class ControllerRun:
     predicted_stderr: NDArray | None = None
     replayed: NDArray | None = None
 
+    def to_dict(self) -> dict[str, Any]:
+        """Every field; the controller as its kind and gains (it is rebuilt on the plant by :meth:`from_dict`)."""
+        controller: dict[str, Any] = {"kind": self.key}
+        if self.key == "integrator":
+            controller |= {"gain": np.asarray(self.controller.gain).tolist(), "leak": float(self.controller.leak)}
+        return {"key": self.key, "controller": controller, "result": self.result.to_dict(), "predicted": self.predicted,
+                "file": self.file, "settle": self.settle, "predicted_stderr": self.predicted_stderr,
+                "replayed": self.replayed}  # fmt: skip
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any], plant: StateSpace) -> ControllerRun:
+        """Build from :meth:`to_dict` output; the LQG is designed again on ``plant`` (the same gains)."""
+        from ..controllers import LQG, Integrator, OpenLoop
+
+        kind = data["controller"]["kind"]
+        if kind == "openloop":
+            controller: Controller = OpenLoop(plant.n_inputs)
+        elif kind == "integrator":
+            controller = Integrator(data["controller"]["gain"], data["controller"]["leak"])
+        elif kind == "lqg":
+            controller = LQG(plant)
+        else:
+            raise ParameterError(f"a demo run's controller is openloop, integrator or lqg, got {kind!r}")
+
+        def optional(name: str) -> NDArray | None:
+            return None if data.get(name) is None else as_array(data[name], name)
+
+        return cls(str(data["key"]), controller, ExperimentResult.from_dict(data["result"]),
+                   as_array(data["predicted"], "predicted"), str(data["file"]), int(data["settle"]),
+                   optional("predicted_stderr"), optional("replayed"))  # fmt: skip
+
     @property
     def residuals(self) -> NDArray:
         """Measured tip/tilt after the settling frames, dropped frames interpolated (for spectra)."""
@@ -102,12 +135,14 @@ def measured_mean_square(result: ExperimentResult, settle: int = 0) -> NDArray:
 
 @dataclass
 class SelfTuningRun:
-    """The self-tuning run: the loop (with its re-tunes), its telemetry and its file.
+    """The self-tuning run: its re-tunes, the controller it ended with, its telemetry and its file.
 
     Attributes
     ----------
-    tuning : SelfTuning
-        The loop, holding its :attr:`~ttlqg.SelfTuning.events`.
+    events : list of TuningEvent
+        Every re-tune of the loop (:attr:`ttlqg.SelfTuning.events`).
+    running : str
+        The name of the controller running at the end.
     result : ExperimentResult
         Its run, on the disturbance of the other closed-loop runs.
     file : str
@@ -116,15 +151,27 @@ class SelfTuningRun:
         Frames left out after the start and after a switch in its statistics.
     """
 
-    tuning: SelfTuning
+    events: list[TuningEvent]
+    running: str
     result: ExperimentResult
     file: str
     settle: int = 0
 
+    def to_dict(self) -> dict[str, Any]:
+        """Every field (the events as :meth:`TuningEvent.to_dict`)."""
+        return {"events": [e.to_dict() for e in self.events], "running": self.running,
+                "result": self.result.to_dict(), "file": self.file, "settle": self.settle}  # fmt: skip
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> SelfTuningRun:
+        """Build from :meth:`to_dict` output."""
+        return cls([TuningEvent.from_dict(e) for e in data["events"]], str(data["running"]),
+                   ExperimentResult.from_dict(data["result"]), str(data["file"]), int(data["settle"]))  # fmt: skip
+
     @property
     def first_switch(self) -> int | None:
         """The frame of the first switch, or None."""
-        return next((e.frame for e in self.tuning.events if e.accepted), None)
+        return next((e.frame for e in self.events if e.accepted), None)
 
     def summary(self, lqg: ControllerRun) -> dict[str, Any]:
         """Its numbers, JSON-ready: re-tunes, and the residual before and after the first switch.
@@ -135,9 +182,9 @@ class SelfTuningRun:
         residuals = self.result.interpolated_residuals()
         switch = self.first_switch
         out: dict[str, Any] = {
-            "events": [e.to_dict() for e in self.tuning.events],
-            "switches": [e.frame for e in self.tuning.events if e.accepted],
-            "running": self.tuning.controller.name,
+            "events": [e.to_dict() for e in self.events],
+            "switches": [e.frame for e in self.events if e.accepted],
+            "running": self.running,
             "dropped": self.result.n_dropped,
             "dropped_by_cause": self.result.drops_by_cause(),
             "file": self.file,
@@ -156,8 +203,16 @@ class SelfTuningRun:
 
 
 @dataclass
-class DemoResult:
-    """Everything the demo measured (:mod:`ttlqg.demo`); :meth:`summary` is the report's table."""
+class DemoResult(Document):
+    """Everything the demo measured (:mod:`ttlqg.demo`); :meth:`summary` is the report's table.
+
+    ``save("demo.h5")`` keeps all of it in one file (every run's telemetry as datasets);
+    :meth:`load` gives back a result whose :meth:`summary` is the same, and from which
+    the report can be written again (:func:`ttlqg.demo.write_demo`).
+    """
+
+    SCHEMA = "ttlqg.demo"
+    WHAT = "demo result"
 
     settings: DemoSettings
     alignment: AlignmentResult
@@ -180,6 +235,54 @@ class DemoResult:
     def model(self) -> DisturbanceModel:
         """The model identified from the open-loop acquisition (``identification.model``)."""
         return self.identification.model
+
+    def to_dict(self) -> dict[str, Any]:
+        """Header and every part's own document; the plant as the delay it was designed for."""
+        return {
+            **self.header(),
+            "settings": self.settings.to_dict(),
+            "alignment": self.alignment.to_dict(),
+            "calibration": self.calibration.to_dict(),
+            "linearity": self.linearity.to_dict(),
+            "injected": self.injected.to_dict(),
+            "open_loop": self.open_loop.to_dict(),
+            "identification": self.identification.to_dict(),
+            "delay": self.delay.to_dict(),
+            "delay_run": self.delay_run.to_dict(),
+            "plant_delay": float(self.plant.delay),
+            "runs": {key: run.to_dict() for key, run in self.runs.items()},
+            "timings": dict(self.timings),
+            "started_utc": self.started_utc,
+            "telemetry_folder": None if self.telemetry_folder is None else str(self.telemetry_folder),
+            "bench_choice": None if self.bench_choice is None else self.bench_choice.to_dict(),
+            "self_tuning": None if self.self_tuning is None else self.self_tuning.to_dict(),
+        }
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> DemoResult:
+        """Build from :meth:`to_dict` output (or a file's); the plant is the identified model at its delay."""
+        cls.check(data)
+        identification = IdentificationResult.from_dict(data["identification"])
+        plant = identification.model.to_statespace(delay=float(data["plant_delay"]))
+        choice, tuning, folder = data.get("bench_choice"), data.get("self_tuning"), data.get("telemetry_folder")
+        return cls(
+            DemoSettings.from_dict(data["settings"]),
+            AlignmentResult.from_dict(data["alignment"]),
+            Calibration.from_dict(data["calibration"]),
+            LinearityResult.from_dict(data["linearity"]),
+            DisturbanceModel.from_dict(data["injected"]),
+            ExperimentResult.from_dict(data["open_loop"]),
+            identification,
+            DelayEstimate.from_dict(data["delay"]),
+            ExperimentResult.from_dict(data["delay_run"]),
+            plant,
+            {key: ControllerRun.from_dict(run, plant) for key, run in data["runs"].items()},
+            {key: float(value) for key, value in data["timings"].items()},
+            str(data["started_utc"]),
+            None if folder is None else Path(folder),
+            None if choice is None else BenchChoice.from_dict(choice),
+            None if tuning is None else SelfTuningRun.from_dict(tuning),
+        )
 
     @property
     def bench(self) -> BenchConfig:

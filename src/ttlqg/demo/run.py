@@ -169,7 +169,7 @@ def run_demo(
         tuning = SelfTuning(fs, used, initial=start, interval=interval, asynchronous=settings.realtime)
         file = "closed_loop_self_tuning.h5"
         result = _completed(closed.run(tuning, output=output(file)), "the self-tuning run")
-        self_tuning = SelfTuningRun(tuning, result, file, settle)
+        self_tuning = SelfTuningRun(list(tuning.events), tuning.controller.name, result, file, settle)
         for event in tuning.events:
             say(f"  re-tune at {event.frame / fs:.2f} s: {'switched' if event.accepted else 'kept'}: {event.reason}")
         lap("self-tuning run")

@@ -9,12 +9,14 @@ from ..disturbance import Atmosphere, AxisModel, DisturbanceModel, Vibration
 from ..errors import TtlqgError
 from ..optics import BenchConfig
 
-__all__ = ["DemoSettings", "DemoError", "injected_disturbance", "ACQUISITION_FILE", "DELAY_FILE"]
+__all__ = ["DemoSettings", "DemoError", "injected_disturbance", "ACQUISITION_FILE", "DELAY_FILE", "DEMO_FILE"]
 
 ACQUISITION_FILE = "openloop_acquisition.h5"
 """The open-loop acquisition's telemetry file, in the demo's folder."""
 DELAY_FILE = "delay_steps.h5"
 """The delay measurement's telemetry file."""
+DEMO_FILE = "demo.h5"
+"""The whole result in one file (:meth:`ttlqg.demo.DemoResult.load`)."""
 
 
 class DemoError(TtlqgError, RuntimeError):
@@ -101,6 +103,13 @@ class DemoSettings:
             tune_interval_seconds=3.0,
         )
         values.update(overrides)
+        return cls(**values)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> DemoSettings:
+        """Build from :meth:`to_dict` output."""
+        values = dict(data)
+        values["bench"] = BenchConfig.from_dict(values["bench"])
         return cls(**values)
 
     def to_dict(self) -> dict[str, Any]:

@@ -70,6 +70,12 @@ class FrameCost:
     noise_p99: float
     n_frames: int
 
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> FrameCost:
+        """Build from :meth:`to_dict` output."""
+        return cls(float(data["frame_p50"]), float(data["frame_p99"]), float(data["frame_max"]),
+                   float(data["noise_p99"]), int(data["n_frames"]))  # fmt: skip
+
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready."""
         return {
@@ -206,6 +212,13 @@ class BenchChoice:
             f"a {what} ({measured}): the requested {r.detector_pixels} x {r.detector_pixels} {r.fidelity} bench "
             f"does not keep up on this machine ({first['shortfall']})"
         )
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> BenchChoice:
+        """Build from :meth:`to_dict` output (``changed`` and ``description`` are derived, not read)."""
+        return cls(BenchConfig.from_dict(data["config"]), BenchConfig.from_dict(data["requested"]),
+                   FrameCost.from_dict(data["cost"]), list(data.get("tried", [])),
+                   float(data.get("headroom", DEFAULT_HEADROOM)))  # fmt: skip
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready (the configurations as :meth:`BenchConfig.to_dict`)."""

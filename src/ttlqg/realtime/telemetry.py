@@ -123,6 +123,22 @@ class ExperimentResult:
         """True for a normal end."""
         return self.reason == "completed"
 
+    def to_dict(self) -> dict[str, Any]:
+        """The run as a document to nest in another (:mod:`ttlqg.persistence`; :meth:`save` is its own file)."""
+        from ..persistence import header, to_jsonable
+
+        return {**header(SCHEMA, 1), "arrays": dict(self.arrays), "reason": self.reason,
+                "metadata": to_jsonable(self.metadata, lenient=True), "fs": self.fs}  # fmt: skip
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> ExperimentResult:
+        """Build from :meth:`to_dict` output (arrays from lists or datasets)."""
+        from ..persistence import check_header
+
+        check_header(data, SCHEMA, (1,), "experiment")
+        arrays = {name: np.asarray(values) for name, values in data["arrays"].items()}
+        return cls(arrays, str(data["reason"]), dict(data["metadata"]), float(data["fs"]))
+
     @property
     def residuals(self) -> NDArray:
         """Measured tip/tilt, shape ``(n_frames, 2)``."""
