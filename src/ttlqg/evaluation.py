@@ -22,7 +22,7 @@ from . import __version__
 from .analysis import INTEGRATOR_GAINS
 from .disturbance import AXIS_NAMES
 from .errors import ParameterError, ShapeError
-from .persistence import Document, to_jsonable, write_document
+from .persistence import Document, is_hdf5_path, to_jsonable, write_document
 
 if TYPE_CHECKING:
     from .disturbance import DisturbanceModel
@@ -107,7 +107,7 @@ class ReplayResult(Document):
         text: a JSON file is the summary, and :meth:`load` gives it back without runs.
         """
         document = self.to_dict()
-        if Path(path).suffix.lower() not in (".h5", ".hdf5"):
+        if not is_hdf5_path(path):
             document["runs"] = {}
         return write_document(path, document)
 

@@ -41,6 +41,7 @@ __all__ = [
     "read_document",
     "write_document",
     "as_array",
+    "is_hdf5_path",
 ]
 
 _ARRAY_KEY = "__hdf5_dataset__"  # in an HDF5 file's document: where an array went
@@ -123,6 +124,11 @@ def check_header(data: Any, schema: str, reads: tuple[int, ...], what: str) -> i
     return version
 
 
+def is_hdf5_path(path: str | os.PathLike[str]) -> bool:
+    """Whether :func:`write_document` writes ``path`` as HDF5 (a ``.h5`` or ``.hdf5`` suffix)."""
+    return Path(path).suffix.lower() in _HDF5_SUFFIXES
+
+
 def write_document(path: str | os.PathLike[str], document: dict[str, Any]) -> Path:
     """Write a document atomically: HDF5 for a ``.h5``/``.hdf5`` path, JSON for any other.
 
@@ -134,7 +140,7 @@ def write_document(path: str | os.PathLike[str], document: dict[str, Any]) -> Pa
     from .outputs import atomic_path, write_text
 
     destination = Path(path)
-    if destination.suffix.lower() not in _HDF5_SUFFIXES:
+    if not is_hdf5_path(destination):
         write_text(destination, dumps(document) + "\n")
         return destination
     import h5py

@@ -38,9 +38,9 @@ def identify_command(file: Path, fs: float | None, dataset: str | None, loop_del
     with stderr.status(f"identifying {data.shape[0]} samples x {data.shape[1]} axes"):
         found = workflow.identify(data, fs, units=units, **identification(n_vibrations, ar_order, refine))
     click.echo(found.report())  # plain text: no markup, no wrapping inside a table row
-    for path, what in ((output, "model"), (result, "identification result")):
+    for path, document, what in ((output, found.model, "model"), (result, found, "identification result")):
         if path is not None:
-            (found.model if what == "model" else found).save(path)
+            document.save(path)
             stderr.print(f"{what} written to {path}")
     if plot is not None:
         save_figure(found.plot(title=file.name), plot, dpi=120)

@@ -44,8 +44,9 @@ def write_demo(demo: DemoResult, folder: str | Path, *, progress: Callable[[str]
     telemetry |= {run.file: run.result for run in demo.runs.values()}
     if demo.self_tuning is not None:
         telemetry[demo.self_tuning.file] = demo.self_tuning.result
-    for name, result in telemetry.items():
-        if demo.telemetry_folder is None or Path(demo.telemetry_folder).resolve() != folder.resolve():
+    written = demo.telemetry_folder is not None and Path(demo.telemetry_folder).resolve() == folder.resolve()
+    if not written:  # the runs wrote their telemetry here as they ran otherwise
+        for name, result in telemetry.items():
             result.save(folder / name)
     demo.calibration.save(folder / "calibration.h5")
     demo.model.save(folder / "model.json")

@@ -138,14 +138,11 @@ class Calibration(Document):
 
     def to_dict(self) -> dict[str, Any]:
         """Header, every array, the sensor's geometry and region (``save`` to ``.h5``)."""
-        g = self.sensor.geometry
-        geometry = {"shape": list(g.shape), "center": list(g.center), "radius": g.radius,
-                    "central_radius": g.central_radius, "sampling": g.sampling}  # fmt: skip
         return {
             **self.header(),
             "units": "mirror command units (radians RMS of wavefront phase on the simulated bench)",
             "modes": list(self.modes),
-            "geometry": geometry,
+            "geometry": self.sensor.geometry.to_dict(),
             "region_radius": self.sensor.region_radius,
             "n_kept": self.n_kept,
             "amplitude": self.amplitude,
@@ -156,16 +153,8 @@ class Calibration(Document):
     def from_dict(cls, data: dict[str, Any]) -> Calibration:
         """Build from :meth:`to_dict` output (or a file's)."""
         cls.check(data)
-        g = data["geometry"]
-        geometry = SidelobeGeometry(
-            shape=tuple(int(v) for v in g["shape"]),
-            center=tuple(float(v) for v in g["center"]),
-            radius=float(g["radius"]),
-            central_radius=float(g["central_radius"]),
-            sampling=float(g["sampling"]),
-        )
         return cls(
-            sensor=FastSensor(geometry, float(data["region_radius"])),
+            sensor=FastSensor(SidelobeGeometry.from_dict(data["geometry"]), float(data["region_radius"])),
             modes=tuple(str(m) for m in data["modes"]),
             n_kept=int(data["n_kept"]),
             amplitude=float(data["amplitude"]),

@@ -15,7 +15,9 @@ Every step is linear in the image.
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import scipy.fft
@@ -51,6 +53,22 @@ class SidelobeGeometry:
     radius: float
     central_radius: float
     sampling: float
+
+    def to_dict(self) -> dict[str, Any]:
+        """Every field, JSON-ready."""
+        return {"shape": list(self.shape), "center": list(self.center), "radius": self.radius,
+                "central_radius": self.central_radius, "sampling": self.sampling}  # fmt: skip
+
+    @classmethod
+    def from_dict(cls, values: Mapping[str, Any]) -> SidelobeGeometry:
+        """Build from :meth:`to_dict` output, or any mapping with its keys (an HDF5 group's attributes)."""
+        return cls(
+            shape=tuple(int(v) for v in values["shape"]),
+            center=tuple(float(v) for v in values["center"]),
+            radius=float(values["radius"]),
+            central_radius=float(values["central_radius"]),
+            sampling=float(values["sampling"]),
+        )
 
     def sidelobe_mask(self) -> NDArray:
         """Boolean mask of the side lobe, in FFT layout (zero frequency at index 0)."""

@@ -29,21 +29,12 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import TelemetryFormatError
-from .calibration import Calibration
+from .calibration import _ARRAYS, Calibration
 from .fast import FastSensor, SidelobeGeometry
 
 __all__ = ["read_calibration", "is_version_1", "CALIBRATION_SCHEMA"]
 
 CALIBRATION_SCHEMA = "ttlqg.fast_calibration"
-_ARRAYS = (
-    "command_matrix",
-    "interaction",
-    "reference_features",
-    "best_flat",
-    "singular_values",
-    "validation_error",
-    "measurement_noise",
-)
 
 
 def is_version_1(path: str | Path) -> bool:
@@ -65,14 +56,7 @@ def read_calibration(path: str | Path) -> Calibration:
         if handle.attrs.get("schema") != CALIBRATION_SCHEMA:
             raise TelemetryFormatError(f"{Path(path).name}: not a ttlqg FAST calibration file")
         group = handle["geometry"].attrs
-        geometry = SidelobeGeometry(
-            shape=tuple(int(v) for v in group["shape"]),
-            center=tuple(float(v) for v in group["center"]),
-            radius=float(group["radius"]),
-            central_radius=float(group["central_radius"]),
-            sampling=float(group["sampling"]),
-        )
-        sensor = FastSensor(geometry, float(group["region_radius"]))
+        sensor = FastSensor(SidelobeGeometry.from_dict(group), float(group["region_radius"]))
         arrays = {name: np.array(handle[name]) for name in _ARRAYS}
         return Calibration(
             sensor=sensor,
