@@ -7,7 +7,8 @@ the FFT chain on the 320 x 320 frame and under 100 microseconds; the simulated 3
 frame at least 2x faster than today's (the bench of commit 8dcfdba, kept in
 benchmarks/frame_baseline.py and timed in alternating blocks with this one); a 160 x 160
 quadratic frame at 1 kHz under 0.3 ms. Frames are timed with one BLAS thread, as the
-bench process runs.
+bench process runs, with the shot-noise sampler the package picks (compiled when numba
+is installed; both samplers are timed against each other first).
 """
 
 from __future__ import annotations
@@ -18,6 +19,7 @@ import numpy as np
 from threadpoolctl import threadpool_limits
 
 from ttlqg import optics as op
+from ttlqg.optics import photons
 from ttlqg.optics.budget import measure_frame_cost
 
 try:
@@ -70,8 +72,42 @@ def main() -> None:
             f"shot + read noise on the critical path: numpy Poisson per pixel {poisson * 1e3:5.2f} ms, "
             f"arrivals prepared ahead {detect * 1e3:5.2f} ms ({poisson / detect:4.1f}x)"
         )
+        compare_samplers()
         compare_with_baseline()
         compare_fidelities()
+
+
+def compare_samplers() -> None:
+    """The shot-noise sampler's two implementations (same counts), on the images of two benches."""
+    if not photons.compiled_available():
+        print("shot noise, compiled sampler: numba is not installed (pip install 'ttlqg[fast]'); numpy's only")
+        return
+    print("shot noise on the critical path (the next frame's part drawn apart), numpy against compiled, interleaved:")
+    quadratic = op.BenchConfig(pupil_pixels=30, detector_pixels=160, fidelity="quadratic", **LIGHT_1KHZ)
+    for label, config in (("320 x 320 at 100 Hz", op.BenchConfig()), ("160 x 160 quadratic at 1 kHz", quadratic)):
+        bench = op.SimulatedBench(config)
+        c = bench.config
+        image = (bench.intensity(-bench._offset) * (c.source_flux * c.exposure)).astype(np.float32)
+        numpy_, compiled = (  # the same counts, from the same seed
+            photons.ShotNoise.for_image(image, np.random.default_rng(1), compiled=f) for f in (False, True)
+        )
+        t_numpy, t_compiled, ratio = interleaved(sample_time(numpy_, image), sample_time(compiled, image))
+        lit = float(np.mean(numpy_._first < image.reshape(-1)))
+        times = f"{t_numpy * 1e3:6.3f} -> {t_compiled * 1e3:6.3f} ms ({ratio:4.2f}x)"
+        print(f"  {label}: {times}, {100 * lit:.0f}% of the pixels lit")
+
+
+def sample_time(sampler, image):
+    """A function drawing the next frame's part ahead, then returning the time of the image's part."""
+    out = np.empty_like(image)
+
+    def draw() -> float:
+        sampler.prepare()
+        started = timeit.default_timer()
+        sampler.sample(image, out)
+        return timeit.default_timer() - started
+
+    return draw
 
 
 def interleaved(first, second, rounds: int = 15, frames: int = 10) -> tuple[float, float, float]:

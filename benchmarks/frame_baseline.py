@@ -32,7 +32,7 @@ class BaselineBench(SimulatedBench):
     """
 
     def __init__(self, config: BenchConfig | None = None):
-        super().__init__(config, photons_ahead=1)  # the arrivals drawn ahead are not used here
+        super().__init__(config)
         n = self.config.n_fft
         # Rows the pupil and the Lyot stop light (FFT layout), for the pruned transforms.
         self._pupil_rows = np.unique(self._pupil_index // n)

@@ -9,7 +9,10 @@ import scipy.stats
 
 import ttlqg as tt
 from ttlqg import optics as op
+from ttlqg.errors import ParameterError
+from ttlqg.optics import photons
 from ttlqg.optics.config import BenchConfig
+from ttlqg.optics.photons import compiled_available, poisson_table
 
 
 @pytest.fixture(scope="module")
@@ -106,19 +109,23 @@ def test_intensity_is_the_centred_crop_of_the_detector_plane(config, rng):
         assert np.allclose(bench.intensity(command), expected, rtol=1e-5, atol=1e-6 * expected.max())
 
 
-@pytest.mark.parametrize("photons_ahead", [1, 3, 8])
-def test_shot_noise_is_poisson_for_every_mean(rng, photons_ahead):
-    """The arrivals drawn ahead (module docstring) give Poisson counts: mean, variance, P(0), P(1).
+SAMPLERS = [False, pytest.param(True, marks=pytest.mark.skipif(not compiled_available(), reason="numba missing"))]
 
-    Tolerances are 5 standard errors of each estimate over 200 x 4096 draws; drawing
-    K + Poisson(lambda) instead of K + Poisson(lambda - T_K) moves the mean by ~K for the
-    bright pixels, and comparing T_1 with 1 instead of lambda breaks P(0), each far beyond them.
+
+@pytest.mark.parametrize("compiled", SAMPLERS, ids=["numpy", "compiled"])
+def test_shot_noise_is_poisson_for_every_mean(compiled):
+    """The bench's shot noise (ttlqg.optics.photons) is Poisson: mean, variance, P(0), P(1).
+
+    Tolerances are 5 standard errors of each estimate over 200 x 4096 draws. The means
+    cover every branch: dark pixels, the table, its edge, the small remainder, numpy's
+    sampler beyond. Drawing Poisson(mu) instead of 1 + Poisson(lambda - E_1) for a lit
+    pixel, or dropping the remainder below the table's step, moves them far beyond.
     """
     config = BenchConfig(pupil_pixels=16, detector_pixels=64, read_noise=0.0, seed=3)
-    bench = op.SimulatedBench(config, photons_ahead=photons_ahead)
-    assert bench.photons_ahead == photons_ahead
-    means = np.array([0.0, 1e-3, 0.05, 0.7, 3.0, 40.0, 2500.0, 1e5])
-    expected = np.repeat(means, 64 * 64 // means.size).reshape(64, 64)
+    bench = op.SimulatedBench(config, compiled_noise=compiled)
+    assert bench.shot_noise_sampler == ("compiled" if compiled else "numpy")
+    means = np.array([0.0, 1e-3, 0.05, 0.7, 3.0, 7.0 + 1 / 32, 29.97, 40.0, 2500.0, 1e5])
+    expected = np.repeat(means, 64 * 64 // means.size + 1)[: 64 * 64].reshape(64, 64)
     frames = np.array([bench._detect(expected) for _ in range(200)])
     for value in means:
         counts = frames[:, expected == value].ravel()
@@ -133,6 +140,39 @@ def test_shot_noise_is_poisson_for_every_mean(rng, photons_ahead):
         for k in (0, 1):
             p = np.exp(-value) * value**k  # k! = 1 for k = 0, 1
             assert abs(np.mean(counts == k) - p) <= 5 * np.sqrt(p * (1 - p) / n) + 1e-12
+
+
+def test_table_inversion_is_the_poisson_quantile(rng):
+    """PoissonTable.invert is scipy's Poisson quantile draw by draw, far tail included (the bisection)."""
+    table = poisson_table()
+    n_means = table.cdf.size // table.support
+    row = rng.integers(0, n_means, 20000)
+    uniform = rng.random(20000)
+    uniform[:200] = 1.0 - rng.random(200) * 1e-12  # the far tail: past the forward steps
+    uniform[200:210] = 0.0  # scipy's quantile of 0 is -1 (the support's edge); the draw is 0
+    expected = np.maximum(scipy.stats.poisson.ppf(uniform, row * table.step), 0)
+    assert np.array_equal(table.invert(row, uniform), expected)
+
+
+@pytest.mark.skipif(not compiled_available(), reason="numba missing")
+def test_the_compiled_sampler_gives_numpys_counts(rng):
+    """Same seed, same counts: the compiled loop and numpy's vectorised sums, pools topped up or not."""
+    means = np.concatenate([[0.0, 1e-4, 0.3, 2.0, 11.0, 29.99, 30.0, 31.0, 400.0, 5e4], rng.exponential(5.0, 5000)])
+    image = rng.permutation(np.repeat(means, 3)).astype(np.float32)
+    for expected_lit in (10.0, 1e5):  # pools far too small (topped up in the frame), and ample
+        samplers = [
+            photons.ShotNoise(image.size, np.random.default_rng(4), expected_lit, compiled=c) for c in (False, True)
+        ]
+        for _ in range(5):
+            first, second = (s.sample(image, np.empty(image.size, np.float32)) for s in samplers)
+            assert np.array_equal(first, second)
+
+
+def test_compiled_sampler_without_numba_is_refused(monkeypatch):
+    monkeypatch.setattr(photons, "_compiled_kernel", lambda: None)
+    with pytest.raises(ParameterError, match="numba"):
+        photons.ShotNoise(16, np.random.default_rng(0), 4.0, compiled=True)
+    assert photons.ShotNoise(16, np.random.default_rng(0), 4.0).sampler == "numpy"
 
 
 @pytest.mark.parametrize("pixels", [64, 63])  # an even and an odd pixel count

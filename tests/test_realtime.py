@@ -29,8 +29,12 @@ def test_integrator_corrects_a_step(calibration):
     result = _experiment(rt.Step((0.05, -0.03), start=20), 1.0, calibration).run(tt.Integrator(0.5))
     assert result.completed and result.n_dropped == 0
     residual = result.residuals
-    # The frame of the step sees it whole; the loop then removes it (delay ~1 frame).
-    np.testing.assert_allclose(residual[20], [0.05, -0.03], atol=0.01)
+    # The frame of the step sees it whole, to within its noise (5 standard deviations of
+    # the corrected residual, about 0.025 rad in tilt: one frame's estimate is that noisy);
+    # the loop then removes it (delay ~1 frame).
+    noise = residual[40:].std(axis=0)
+    assert np.all(np.abs(residual[20] - [0.05, -0.03]) <= 5 * noise)
+    assert np.all(np.abs(residual[19]) <= 5 * noise)  # and not the frame before
     assert np.all(np.abs(residual[40:].mean(axis=0)) < 0.003)
     np.testing.assert_allclose(result.arrays["command"][60:].mean(axis=0), [-0.05, 0.03], atol=0.005)
 

@@ -62,6 +62,9 @@ class FrameCost:
         The next frame's image-independent noise, drawn while the bench is idle.
     n_frames : int
         Frames timed.
+    sampler : str
+        The bench's shot-noise sampler (``"compiled"`` or ``"numpy"``,
+        :mod:`ttlqg.optics.photons`); empty when not known.
     """
 
     frame_p50: float
@@ -69,12 +72,13 @@ class FrameCost:
     frame_max: float
     noise_p99: float
     n_frames: int
+    sampler: str = ""
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> FrameCost:
         """Build from :meth:`to_dict` output."""
         return cls(float(data["frame_p50"]), float(data["frame_p99"]), float(data["frame_max"]),
-                   float(data["noise_p99"]), int(data["n_frames"]))  # fmt: skip
+                   float(data["noise_p99"]), int(data["n_frames"]), str(data.get("sampler", "")))  # fmt: skip
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready."""
@@ -84,6 +88,7 @@ class FrameCost:
             "frame_max": self.frame_max,
             "noise_p99": self.noise_p99,
             "n_frames": self.n_frames,
+            "sampler": self.sampler,
         }
 
 
@@ -133,6 +138,7 @@ def measure_frame_cost(bench: Any, n_frames: int | None = None, warm_frames: int
         float(frame.max()),
         float(np.percentile(np.array(noise) / 1e9, 99)),
         n_frames,
+        str(getattr(bench, "shot_noise_sampler", "")),
     )
 
 
@@ -203,7 +209,8 @@ class BenchChoice:
         """One sentence for logs and reports."""
         c = self.config
         what = f"{c.detector_pixels} x {c.detector_pixels} {c.fidelity} bench at {c.frame_rate:g} Hz"
-        measured = f"{1e3 * self.cost.frame_p99:.2f} ms a frame (p99)"
+        sampler = f", {self.cost.sampler} shot noise" if self.cost.sampler else ""
+        measured = f"{1e3 * self.cost.frame_p99:.2f} ms a frame (p99{sampler})"
         if not self.changed:
             return f"the requested {what}: {measured} on this machine, within its budget"
         r = self.requested
@@ -296,6 +303,7 @@ def suggest(config: BenchConfig, cost: FrameCost, headroom: float = DEFAULT_HEAD
                 cost.frame_max * scale,
                 cost.noise_p99 * scale,
                 cost.n_frames,
+                cost.sampler,
             )
             if budget_shortfall(candidate, estimate, headroom) is None:
                 fits.append(

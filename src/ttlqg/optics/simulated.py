@@ -17,17 +17,10 @@ the frames as matrix transforms over each plane's lit part only, in single preci
    square crop, in photo-electrons (``source_flux * exposure`` photons enter the pupil),
    with Poisson noise, Gaussian read noise and optional saturation.
 
-Shot noise is drawn exactly, in two parts so that most of it is off the critical path
-(:meth:`SimulatedBench.prepare_noise`, called while the bench is idle): a pixel with
-mean count :math:`\lambda` counts the points of a unit-rate Poisson process that fall in
-:math:`[0, \lambda]`. Its first ``K`` points :math:`T_1 < \dots < T_K` (sums of
-:math:`\mathrm{Exp}(1)` gaps) do not depend on the image and are drawn in advance; the
-pixel counts the :math:`T_j \le \lambda` when :math:`T_K > \lambda`, else
-:math:`K + \mathrm{Poisson}(\lambda - T_K)` (the process restarts at its K-th point). In a
-coronagraphic image most pixels see a few photons per frame at most, so only the few
-brighter ones need a Poisson draw when the image is known. ``K``
-(``photons_ahead``) is chosen from the flat image's counts, within what the draws ahead
-may cost of the frame period.
+Shot noise is drawn exactly, most of it off the critical path
+(:meth:`SimulatedBench.prepare_noise`, called while the bench is idle): each pixel's first
+photon arrival, and the uniforms that invert tabulated Poisson distributions for the pixels
+that see one (:mod:`ttlqg.optics.photons`). The read noise is drawn ahead too.
 
 The interference of the halo with the pinhole beam puts fringes on the image; in its
 Fourier transform they form side lobes at :math:`\pm\xi_0` (:mod:`ttlqg.optics.fast`).
@@ -49,6 +42,7 @@ from numpy.typing import ArrayLike, NDArray
 from .. import _validation as check
 from ..errors import ParameterError, ShapeError
 from .config import BenchConfig
+from .photons import ShotNoise
 from .propagation import MatrixPropagator
 from .protocol import DM_CHANNELS, Frame
 from .quadratic import QuadraticImage
@@ -66,13 +60,12 @@ class SimulatedBench:
     ----------
     config : BenchConfig, optional
         The bench; SEAL-like defaults if omitted.
-    photons_ahead : int, optional
-        Photon arrivals per pixel drawn ahead of each frame (module docstring; >= 1).
-        Default: the 90th percentile of the flat image's counts, at most 8, and no more
-        than 30% of the frame period's worth of draws (at about 10 ns a draw).
+    compiled_noise : bool, optional
+        Draw the shot noise with the compiled sampler (:mod:`ttlqg.optics.photons`; the
+        same counts as numpy's, faster). Default: when numba is installed.
     """
 
-    def __init__(self, config: BenchConfig | None = None, *, photons_ahead: int | None = None):
+    def __init__(self, config: BenchConfig | None = None, *, compiled_noise: bool | None = None):
         self.config = config or BenchConfig()
         c = self.config
         n, pupil = c.n_fft, c.pupil_pixels
@@ -128,13 +121,14 @@ class SimulatedBench:
         self._quadratic: QuadraticImage | None = None
         if c.fidelity == "quadratic":  # expanded around the flat that cancels the static offset
             self._quadratic = QuadraticImage(self, -self._offset)
-        if photons_ahead is None:
-            counts = self.intensity(-self._offset) * (c.source_flux * c.exposure)
-            wanted = int(np.clip(np.ceil(np.percentile(counts, 90)), 1, 8))
-            affordable = int(0.3 / c.frame_rate / 10e-9) // counts.size
-            photons_ahead = max(1, min(wanted, affordable))
-        self.photons_ahead = check.count(photons_ahead, "photons_ahead", minimum=1)
-        self._arrivals = np.empty((self.photons_ahead, *self.frame_shape), dtype=np.float32)
+        # The shot-noise pools are sized for the image at the flat (most frames are near it).
+        flat_counts = self.exact_intensity(-self._offset) * (c.source_flux * c.exposure)
+        self._shot_noise = ShotNoise.for_image(flat_counts, self._rng, compiled=compiled_noise)
+
+    @property
+    def shot_noise_sampler(self) -> str:
+        """Which shot-noise sampler runs: ``"compiled"`` (numba) or ``"numpy"`` (the same counts)."""
+        return self._shot_noise.sampler
 
     def fourier_twin(self) -> SimulatedBench:
         """This bench with the full Fourier image (itself when it has it).
@@ -147,7 +141,8 @@ class SimulatedBench:
             return self
         from dataclasses import replace
 
-        return SimulatedBench(replace(self.config, fidelity="fourier"))
+        compiled = self.shot_noise_sampler == "compiled"
+        return SimulatedBench(replace(self.config, fidelity="fourier"), compiled_noise=compiled)
 
     def restart(self) -> None:
         """Put the bench's clock and mirror back to their state at construction (frame 0 next).
@@ -331,13 +326,8 @@ class SimulatedBench:
         c = self.config
         self.prepare_noise()  # drawn ahead already, or now
         self._noise_ready = False
-        arrivals = self._arrivals
-        image = (arrivals[0] <= expected).astype(np.float32)
-        for later in arrivals[1:]:  # photons counted from the arrivals drawn ahead
-            image += later <= expected
-        last = arrivals[-1]
-        over = np.flatnonzero(last <= expected)  # at least K photons: the rest drawn now
-        image.reshape(-1)[over] += self._rng.poisson(expected.reshape(-1)[over] - last.reshape(-1)[over])
+        image = np.empty(self.frame_shape, dtype=np.float32)
+        self._shot_noise.sample(np.asarray(expected, dtype=np.float32), image)
         if c.read_noise > 0:
             image += self._read_noise
         if c.full_well is not None:
@@ -354,10 +344,7 @@ class SimulatedBench:
             self._draw_noise()
 
     def _draw_noise(self) -> None:
-        arrivals = self._arrivals
-        self._rng.standard_exponential(dtype=np.float32, out=arrivals)
-        for j in range(1, arrivals.shape[0]):  # gaps to arrival times
-            arrivals[j] += arrivals[j - 1]
+        self._shot_noise.prepare()
         if self.config.read_noise > 0:
             self._draw_read_noise()
         self._noise_ready = True

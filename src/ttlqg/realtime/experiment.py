@@ -448,6 +448,8 @@ class Experiment:
             "scheduling": self.scheduling,
             "disturbance_lead_ns": self._disturbance_lead_ns(),
             "fit_to_machine": None if self.bench_choice is None else self.bench_choice.to_dict(),
+            # The simulated bench's shot-noise sampler (the bench process imports the same packages).
+            "shot_noise_sampler": None if self._bench is None else self._bench.shot_noise_sampler,
             "headroom": self.headroom,
             "realtime": self._realtime_metadata,
             "software_version": __version__,
