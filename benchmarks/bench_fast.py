@@ -70,7 +70,7 @@ def main() -> None:
         detect = float(np.percentile(detect, 10))
         print(
             f"shot + read noise on the critical path: numpy Poisson per pixel {poisson * 1e3:5.2f} ms, "
-            f"arrivals prepared ahead {detect * 1e3:5.2f} ms ({poisson / detect:4.1f}x)"
+            f"the bench's (its part drawn ahead) {detect * 1e3:5.2f} ms ({poisson / detect:4.1f}x)"
         )
         compare_samplers()
         compare_with_baseline()

@@ -5,9 +5,9 @@
 three planes of pruned FFTs in single precision (the full 2-D inverse transform between
 the focal plane and the Lyot stop), the image cropped in double precision, numpy's Poisson
 after a first photon drawn ahead, and numpy's float32 normals for the read noise.
-Everything else (geometry, mirror, clock, ``get_frame``) is the package's, unchanged since,
-so ``benchmarks/bench_fast.py`` times the two hot paths against each other in the same
-run. Not part of the package; nothing else imports it.
+Everything else (geometry, mirror, clock, ``get_frame``) is the package's own, shared by
+both, so ``benchmarks/bench_fast.py`` times the two hot paths against each other in the
+same run. Not part of the package; nothing else imports it.
 """
 
 from __future__ import annotations

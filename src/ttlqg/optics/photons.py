@@ -97,7 +97,8 @@ class PoissonTable:
         fractions = np.arange(self.levels) / self.levels
         guide = np.array([np.searchsorted(row, fractions, side="left") for row in cdf])
         self.cdf = np.ascontiguousarray(cdf).reshape(-1)
-        self.guide = guide.astype(np.int32).reshape(-1)  # small: the look-ups stay in cache
+        # As small as the support allows: the look-ups should stay in cache.
+        self.guide = guide.astype(np.uint8 if self.support <= 256 else np.int32).reshape(-1)
 
     def invert(self, row: NDArray, uniform: NDArray) -> NDArray:
         """The smallest ``k`` with ``cdf[row, k] >= uniform``, element by element.
@@ -115,7 +116,7 @@ class PoissonTable:
             Poisson(``g * step``) draws.
         """
         start = row * self.support
-        k = self.guide[row * self.levels + (uniform * self.levels).astype(np.int64)]
+        k = self.guide[row * self.levels + (uniform * self.levels).astype(np.int64)].astype(np.int64)
         behind = np.flatnonzero(self.cdf[start + k] < uniform)
         for _ in range(_SEARCH_STEPS):  # most draws are within a step or two of the guide
             if not behind.size:

@@ -34,6 +34,7 @@ exposure. A command set after frame ``k`` is read thus acts on frame ``k + 1``.
 from __future__ import annotations
 
 import logging
+import math
 
 import numpy as np
 import scipy.fft
@@ -214,12 +215,13 @@ class SimulatedBench:
         start = self._counter / c.frame_rate
         target = self.dm_shape()
         tau = c.dm_time_constant
+        lag = self._position - target  # the mirror relaxes towards its target (scalar decays: cheap)
         if start > self._time:
-            self._position = target + (self._position - target) * np.exp(-(start - self._time) / tau)
+            lag *= math.exp(-(start - self._time) / tau)
         exposure = self._exposure
-        fraction = tau / exposure * (1.0 - np.exp(-exposure / tau))
-        mean_position = target + (self._position - target) * fraction
-        self._position = target + (self._position - target) * np.exp(-exposure / tau)
+        decay = math.exp(-exposure / tau)
+        mean_position = target + lag * (tau / exposure * (1.0 - decay))  # its mean over the exposure
+        self._position = target + lag * decay
         image = self._detect(self.intensity(mean_position) * (c.source_flux * exposure))
         self._time = start + exposure + c.readout_time
         return Frame(image, self._counter, round(start * 1e9), round(self._time * 1e9))
