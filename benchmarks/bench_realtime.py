@@ -14,7 +14,8 @@ Run: python benchmarks/bench_realtime.py [--frames-100hz 10000] [--frames-1khz 2
 2. The same at 100 Hz on the demo's 160 x 160 bench.
 3. 1 kHz, a lightweight 64 x 64 bench (Fourier and quadratic image), both scheduling
    modes, unpinned and pinned: dropped-frame fraction (target at most 1% where the host
-   probe shows no stall longer than the loop's slack); and the 160 x 160 quadratic bench.
+   probe shows no stall longer than the loop's slack); and the 128 x 128 and 160 x 160
+   quadratic benches.
 4. The disturbance written by the bench process itself (default) against a separate
    writer process (the path a lab's own optics take), on the demo's bench.
 
@@ -160,8 +161,10 @@ def main(frames_100hz: int = 2000, frames_1khz: int = 5000, probe_seconds: float
             for mode in ("sleep-spin", "spin"):
                 label = f"1 kHz, 64x64 {fidelity}, {mode}{', pinned' if pin else ''}"
                 runs.append((label, config, frames_1khz, mode, pin, True))
-    quadratic_160 = replace(light, pupil_pixels=30, detector_pixels=160, fidelity="quadratic")
-    runs.append(("1 kHz, 160x160 quadratic, sleep-spin, pinned", quadratic_160, frames_1khz, "sleep-spin", True, True))
+    for pupil, detector in ((24, 128), (30, 160)):  # the larger quadratic benches: refused where they do not fit
+        quadratic = replace(light, pupil_pixels=pupil, detector_pixels=detector, fidelity="quadratic")
+        label = f"1 kHz, {detector}x{detector} quadratic, sleep-spin, pinned"
+        runs.append((label, quadratic, frames_1khz, "sleep-spin", True, True))
     for label, config, n_frames, mode, pin, fold in runs:
         report(label, run(config, n_frames, mode, pin=pin, fold=fold), config)
     print(f"host stalls after:{host_stalls(probe_seconds)}")

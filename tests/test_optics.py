@@ -12,7 +12,7 @@ from ttlqg import optics as op
 from ttlqg.errors import ParameterError
 from ttlqg.optics import photons
 from ttlqg.optics.config import BenchConfig
-from ttlqg.optics.photons import compiled_available, poisson_table
+from ttlqg.optics.photons import compiled_available, poisson_tables
 
 
 @pytest.fixture(scope="module")
@@ -124,7 +124,7 @@ def test_shot_noise_is_poisson_for_every_mean(compiled):
     config = BenchConfig(pupil_pixels=16, detector_pixels=64, read_noise=0.0, seed=3)
     bench = op.SimulatedBench(config, compiled_noise=compiled)
     assert bench.shot_noise_sampler == ("compiled" if compiled else "numpy")
-    means = np.array([0.0, 1e-3, 0.05, 0.7, 3.0, 7.0 + 1 / 32, 29.97, 40.0, 2500.0, 1e5])
+    means = np.array([0.0, 1e-3, 0.05, 0.7, 3.0, 7.0 + 1 / 32, 29.97, 40.0, 300.0, 2500.0, 1e5])
     expected = np.repeat(means, 64 * 64 // means.size + 1)[: 64 * 64].reshape(64, 64)
     frames = np.array([bench._detect(expected) for _ in range(200)])
     for value in means:
@@ -142,26 +142,30 @@ def test_shot_noise_is_poisson_for_every_mean(compiled):
             assert abs(np.mean(counts == k) - p) <= 5 * np.sqrt(p * (1 - p) / n) + 1e-12
 
 
-def test_table_inversion_is_the_poisson_quantile(rng):
-    """PoissonTable.invert is scipy's Poisson quantile draw by draw, far tail included (the bisection)."""
-    table = poisson_table()
-    n_means = table.cdf.size // table.support
-    row = rng.integers(0, n_means, 20000)
+@pytest.mark.parametrize("which", [0, 1], ids=["fine", "coarse"])
+def test_table_inversion_is_the_poisson_quantile(rng, which):
+    """PoissonTable.invert is scipy's Poisson quantile draw by draw, far tails included (the bisection)."""
+    table = poisson_tables()[which]
+    row = rng.integers(0, table.means.size, 20000)
     uniform = rng.random(20000)
-    uniform[:200] = 1.0 - rng.random(200) * 1e-12  # the far tail: past the forward steps
-    uniform[200:210] = 0.0  # scipy's quantile of 0 is -1 (the support's edge); the draw is 0
-    expected = np.maximum(scipy.stats.poisson.ppf(uniform, row * table.step), 0)
+    uniform[:200] = 1.0 - rng.random(200) * 1e-12  # the far upper tail: past the forward steps
+    uniform[200:300] = rng.random(100) * 1e-12  # the far lower tail (the coarse rows' windows start above 0)
+    uniform[300:310] = 0.0  # scipy's quantile of 0 is -1 (the support's edge); the draw is the window's start
+    expected = scipy.stats.poisson.ppf(uniform, table.means[row])
+    expected[300:310] = table.offset[row[300:310]]
     assert np.array_equal(table.invert(row, uniform), expected)
 
 
 @pytest.mark.skipif(not compiled_available(), reason="numba missing")
 def test_the_compiled_sampler_gives_numpys_counts(rng):
     """Same seed, same counts: the compiled loop and numpy's vectorised sums, pools topped up or not."""
-    means = np.concatenate([[0.0, 1e-4, 0.3, 2.0, 11.0, 29.99, 30.0, 31.0, 400.0, 5e4], rng.exponential(5.0, 5000)])
+    means = np.concatenate([[0.0, 1e-4, 0.3, 2.0, 11.0, 29.99, 30.0, 31.0, 400.0, 527.9, 528.0, 5e4],
+                            rng.exponential(5.0, 4000), rng.exponential(200.0, 1000)])
     image = rng.permutation(np.repeat(means, 3)).astype(np.float32)
-    for expected_lit in (10.0, 1e5):  # pools far too small (topped up in the frame), and ample
+    for expected in (10.0, 1e5):  # pools far too small (topped up in the frame), and ample
         samplers = [
-            photons.ShotNoise(image.size, np.random.default_rng(4), expected_lit, compiled=c) for c in (False, True)
+            photons.ShotNoise(image.size, np.random.default_rng(4), expected, expected, compiled=c)
+            for c in (False, True)
         ]
         for _ in range(5):
             first, second = (s.sample(image, np.empty(image.size, np.float32)) for s in samplers)

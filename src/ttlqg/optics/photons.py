@@ -16,14 +16,16 @@ before the image is known (while a real-time bench waits for its next exposure):
    with :math:`U` uniform, from the cumulative distributions :math:`F_{gh}` tabulated once
    on the grid of means :math:`g h` (:class:`PoissonTable`; a guide table indexed by
    :math:`\lfloor M U \rfloor` starts each search within a step or two of its answer).
+   Brighter pixels split once more, :math:`\mu = q H + \mu'`: a coarse table on the means
+   :math:`q H` draws the first part with a uniform of its own, the fine table the rest.
 3. **The small remainder** :math:`\delta < h` is zero unless a second arrival
    :math:`E_2 < \delta` (probability below :math:`h`), and is then
    :math:`1 + \mathrm{Poisson}(\delta - E_2)`, drawn by numpy.
 
-Means :math:`\mu` beyond the table (:data:`TABLE_LIMIT`) are drawn by numpy's Poisson: a
-few per cent of the pixels of a bright frame. :math:`E_1` is drawn for every pixel;
-:math:`U` and :math:`E_2` only for the pixels that see a photon, from pools sized for the
-bench's flat image and topped up in the frame when a frame lights more pixels.
+Means :math:`\mu` beyond both tables (:data:`COARSE_LIMIT`) are drawn by numpy's Poisson:
+the core of a bright image. :math:`E_1` is drawn for every pixel; the uniforms and
+:math:`E_2` only for the pixels that see a photon, from pools sized for the bench's flat
+image and topped up in the frame when a frame lights more pixels.
 
 Two implementations of the same sums: numpy's vectorised one, always there, and a compiled
 loop over the pixels (numba, the ``fast`` extra: ``pip install 'ttlqg[fast]'``), where a
@@ -46,81 +48,96 @@ from typing import Any
 
 import numpy as np
 import scipy.stats
-from numpy.typing import NDArray
+from numpy.typing import ArrayLike, NDArray
 
 from .. import _validation as check
 from ..errors import ParameterError
 
-__all__ = ["PoissonTable", "ShotNoise", "poisson_table", "compiled_available", "TABLE_LIMIT", "TABLE_STEP"]
+__all__ = ["PoissonTable", "ShotNoise", "poisson_tables", "compiled_available", "TABLE_LIMIT", "TABLE_STEP",
+           "COARSE_STEP", "COARSE_LIMIT"]  # fmt: skip
 
 TABLE_LIMIT = 30.0
-"""Remainder means :math:`\\mu` from here up are drawn by numpy (its PTRS rejection sampler)."""
+"""Remainder means :math:`\\mu` below this are drawn from the fine table alone."""
 TABLE_STEP = 1.0 / 16.0
-"""Spacing :math:`h` of the tabulated means: the remainder :math:`\\delta < h` needs a draw with probability < h."""
+"""Spacing :math:`h` of the fine table's means: the remainder :math:`\\delta < h` needs a draw with probability < h."""
 GUIDE_LEVELS = 128
-"""Guide-table entries per tabulated mean (:math:`M`)."""
+"""Guide-table entries per mean of the fine table (:math:`M`)."""
+COARSE_STEP = 16.0
+"""Spacing :math:`H` of the coarse table's means :math:`H, 2H, \\dots`."""
+COARSE_ROWS = 32
+"""Means in the coarse table: remainders up to :data:`COARSE_LIMIT` use it."""
+COARSE_LIMIT = COARSE_STEP * (COARSE_ROWS + 1)
+"""Remainder means :math:`\\mu` from here up are drawn by numpy (its PTRS rejection sampler)."""
+COARSE_LEVELS = 256
+"""Guide-table entries per mean of the coarse table."""
 _SEARCH_STEPS = 2
 """Forward steps from the guide before the last few searches bisect instead."""
 
 
 class PoissonTable:
-    """Cumulative Poisson distributions on a grid of means, with guide tables for inversion.
+    """Cumulative Poisson distributions for a list of means, with guide tables for inversion.
+
+    Each row holds the distribution over a window of counts ``offset + 0 .. support - 1``
+    that leaves out less than 1e-20 of its probability on either side.
 
     Parameters
     ----------
-    limit : float
-        Largest tabulated mean (exclusive): means ``g * step`` for ``g * step < limit``.
-    step : float
-        Grid spacing of the means.
+    means : array_like
+        The tabulated means (>= 0).
     levels : int
         Guide-table entries per mean.
 
     Attributes
     ----------
+    offset : ndarray of int64, shape (n_means,)
+        First count of each row's window.
     cdf : ndarray, shape (n_means * support,)
-        Row ``g``: :math:`P(X \\le k)` for :math:`X \\sim \\mathrm{Poisson}(g h)`, ``k = 0 ..
-        support - 1``, the last entry set to exactly 1 (the tail beyond it is below 1e-30).
+        Row ``g``: :math:`P(X \\le \\mathrm{offset}_g + i)` for :math:`X \\sim
+        \\mathrm{Poisson}(\\mathrm{means}_g)`, the last entry set to exactly 1.
     guide : ndarray, shape (n_means * levels,)
-        Row ``g``, entry ``j``: the smallest ``k`` with ``cdf[g, k] >= j / levels``.
+        Row ``g``, entry ``j``: the smallest ``i`` with ``cdf[g, i] >= j / levels``.
     """
 
-    def __init__(self, limit: float = TABLE_LIMIT, step: float = TABLE_STEP, levels: int = GUIDE_LEVELS):
-        self.limit = check.positive(limit, "limit")
-        self.step = check.positive(step, "step")
+    def __init__(self, means: ArrayLike, levels: int):
+        self.means = check.as_finite(means, "means").reshape(-1)
+        if np.any(self.means < 0):
+            raise ParameterError("means must be >= 0")
         self.levels = check.count(levels, "levels", minimum=1)
-        n_means = int(np.ceil(self.limit / self.step))
-        self.support = int(np.ceil(self.limit + 12.0 * np.sqrt(self.limit) + 20.0))
-        means = np.arange(n_means) * self.step
-        cdf = scipy.stats.poisson.cdf(np.arange(self.support)[None, :], means[:, None])
+        spread = 10.0 * np.sqrt(self.means)  # beyond 10 sigma (and the margins) less than 1e-20 remains
+        self.offset = np.maximum(np.floor(self.means - spread - 10.0), 0).astype(np.int64)
+        last = np.ceil(self.means + spread + 20.0).astype(np.int64)
+        self.support = int(np.max(last - self.offset) + 1)
+        counts = self.offset[:, None] + np.arange(self.support)[None, :]
+        cdf = scipy.stats.poisson.cdf(counts, self.means[:, None])
         cdf = np.maximum.accumulate(cdf, axis=1)  # nondecreasing to the last bit, so every search agrees
         cdf[:, -1] = 1.0
         fractions = np.arange(self.levels) / self.levels
         guide = np.array([np.searchsorted(row, fractions, side="left") for row in cdf])
         self.cdf = np.ascontiguousarray(cdf).reshape(-1)
         # As small as the support allows: the look-ups should stay in cache.
-        self.guide = guide.astype(np.uint8 if self.support <= 256 else np.int32).reshape(-1)
+        self.guide = guide.astype(np.uint8 if self.support <= 256 else np.uint16).reshape(-1)
 
     def invert(self, row: NDArray, uniform: NDArray) -> NDArray:
-        """The smallest ``k`` with ``cdf[row, k] >= uniform``, element by element.
+        """Draws by inversion: ``offset[row] + i`` with the smallest ``i`` where ``cdf[row, i] >= uniform``.
 
         Parameters
         ----------
         row : ndarray of int
-            Index ``g`` of each draw's mean, ``0 <= g < n_means``.
+            Index ``g`` of each draw's mean.
         uniform : ndarray of float64
             Uniforms in [0, 1).
 
         Returns
         -------
         ndarray of int64
-            Poisson(``g * step``) draws.
+            Poisson(``means[g]``) draws.
         """
         start = row * self.support
         k = self.guide[row * self.levels + (uniform * self.levels).astype(np.int64)].astype(np.int64)
         behind = np.flatnonzero(self.cdf[start + k] < uniform)
         for _ in range(_SEARCH_STEPS):  # most draws are within a step or two of the guide
             if not behind.size:
-                return k
+                break
             k[behind] += 1
             behind = behind[self.cdf[start[behind] + k[behind]] < uniform[behind]]
         if behind.size:  # the far tail of a few: bisect between k and the last entry (which is 1)
@@ -132,60 +149,85 @@ class PoissonTable:
                 low = np.where(short, middle + 1, low)
                 high = np.where(short, high, middle)
             k[behind] = low
-        return k
+        return self.offset[row] + k
 
 
 @cache
-def poisson_table(limit: float = TABLE_LIMIT, step: float = TABLE_STEP, levels: int = GUIDE_LEVELS) -> PoissonTable:
-    """The process's shared :class:`PoissonTable` (built once: about 10 ms and 0.7 MB)."""
-    return PoissonTable(limit, step, levels)
+def poisson_tables() -> tuple[PoissonTable, PoissonTable]:
+    """The process's shared tables, built once (about 20 ms, 0.6 MB): the fine one and the coarse one.
+
+    Fine: means ``g h`` for ``g h <`` :data:`TABLE_LIMIT`. Coarse: means ``q H`` for ``q = 1
+    ..`` :data:`COARSE_ROWS`.
+    """
+    fine = PoissonTable(np.arange(int(np.ceil(TABLE_LIMIT / TABLE_STEP))) * TABLE_STEP, GUIDE_LEVELS)
+    coarse = PoissonTable(COARSE_STEP * np.arange(1, COARSE_ROWS + 1), COARSE_LEVELS)
+    return fine, coarse
 
 
 @cache
 def _compiled_kernel() -> Any:
-    """The numba loop of :meth:`ShotNoise.sample`, or None without numba (compiled on first call, cached on disk)."""
+    """The numba loops of :meth:`ShotNoise.sample`, or None without numba (compiled on first call, cached on disk)."""
     try:
         import numba
     except ImportError:
         return None
 
     @numba.njit(cache=True, nogil=True)
-    def lit_count(mean, first):  # pragma: no cover - compiled
+    def lit_count(mean, first, limit, coarse_limit):  # pragma: no cover - compiled
         lit = 0
+        coarse = 0
         for i in range(mean.size):
-            lit += first[i] < mean[i]
-        return lit
+            if first[i] < mean[i]:
+                lit += 1
+                remainder = mean[i] - first[i]
+                coarse += (remainder >= limit) and (remainder < coarse_limit)
+        return lit, coarse
 
     @numba.njit(cache=True, nogil=True)
-    def invert(mean, first, uniform, second, cdf, guide, support, levels, scale, step, limit,
+    def search(cdf, guide, support, levels, row, u):  # pragma: no cover - compiled
+        start = row * support
+        k = np.int64(guide[row * levels + int(u * levels)])
+        while cdf[start + k] < u:
+            k += 1
+        return k
+
+    @numba.njit(cache=True, nogil=True)
+    def invert(mean, first, uniform, second, coarse_uniform, fine, coarse, limits,
                counts, bright, bright_mean, extra, extra_mean):  # fmt: skip  # pragma: no cover - compiled
         # The numpy implementation's sums, pixel by pixel, in its order (ShotNoise._sample_numpy).
+        fine_cdf, fine_guide, fine_support, fine_levels = fine
+        coarse_cdf, coarse_guide, coarse_support, coarse_levels, coarse_offset = coarse
+        limit, coarse_limit, scale, coarse_scale, step, coarse_step = limits
         n_bright = 0
         n_extra = 0
         j = 0  # the lit pixel's index into the pools
+        c = 0  # the coarse pixel's index into its pool
         for i in range(mean.size):
             if not first[i] < mean[i]:
                 counts[i] = 0.0
                 continue
             remainder = mean[i] - first[i]  # float32, as numpy's
-            if remainder >= limit:
+            if remainder >= coarse_limit:
                 bright[n_bright] = i
                 bright_mean[n_bright] = remainder
                 n_bright += 1
                 j += 1
                 continue
-            u = uniform[j]
+            base = 1
+            if remainder >= limit:
+                q = int(remainder * coarse_scale)
+                base += coarse_offset[q - 1] + search(coarse_cdf, coarse_guide, coarse_support, coarse_levels,
+                                                      q - 1, coarse_uniform[c])  # fmt: skip
+                c += 1
+                remainder = remainder - np.float32(q * coarse_step)
             row = int(remainder * scale)
-            start = row * support
-            k = guide[row * levels + int(u * levels)]
-            while cdf[start + k] < u:
-                k += 1
+            k = search(fine_cdf, fine_guide, fine_support, fine_levels, row, uniform[j])
             small = np.float64(remainder) - row * np.float64(step)
             if second[j] < small:
                 extra[n_extra] = i
                 extra_mean[n_extra] = small - np.float64(second[j])
                 n_extra += 1
-            counts[i] = 1 + k
+            counts[i] = base + k
             j += 1
         return n_bright, n_extra
 
@@ -209,35 +251,51 @@ class ShotNoise:
         order, so a seed gives the same counts whether or not :meth:`prepare` ran ahead.
     expected_lit : float
         Pixels expected to see a photon in a frame (the pools' size, with a margin).
+    expected_coarse : float, optional
+        Of them, pixels expected to need the coarse table (its pool's size, with a margin).
     compiled : bool, optional
         Use the compiled loop (numba). Default: when numba is installed. True without
         numba is an error.
     """
 
-    def __init__(self, n_pixels: int, rng: np.random.Generator, expected_lit: float, *, compiled: bool | None = None):
+    def __init__(self, n_pixels: int, rng: np.random.Generator, expected_lit: float, expected_coarse: float = 0.0,
+                 *, compiled: bool | None = None):  # fmt: skip
         self.n_pixels = check.count(n_pixels, "n_pixels", minimum=1)
         self.rng = rng
-        self.table = poisson_table()
+        self.fine, self.coarse = poisson_tables()
         kernel = _compiled_kernel() if compiled is None or compiled else None
         if compiled and kernel is None:
             raise ParameterError("compiled=True needs numba (pip install 'ttlqg[fast]'), which is not installed")
         self._kernel = kernel
-        if kernel is not None:  # the loop's output buffers: at most one entry per pixel
+        if kernel is not None:  # the loop's arguments, and its output buffers (at most one entry per pixel)
+            fine, coarse = self.fine, self.coarse
+            self._tables = (
+                (fine.cdf, fine.guide, fine.support, fine.levels),
+                (coarse.cdf, coarse.guide, coarse.support, coarse.levels, coarse.offset),
+                (np.float32(TABLE_LIMIT), np.float32(COARSE_LIMIT), np.float32(1.0 / TABLE_STEP),
+                 np.float32(1.0 / COARSE_STEP), TABLE_STEP, COARSE_STEP),
+            )  # fmt: skip
             self._bright = np.empty(n_pixels, dtype=np.int64)
             self._bright_mean = np.empty(n_pixels, dtype=np.float64)
             self._extra = np.empty(n_pixels, dtype=np.int64)
             self._extra_mean = np.empty(n_pixels, dtype=np.float64)
-        pool = int(min(n_pixels, np.ceil(1.25 * float(expected_lit) + 64)))
+
+        def pool(expected: float) -> int:
+            return int(min(n_pixels, np.ceil(1.25 * float(expected) + 64)))
+
         self._first = np.empty(n_pixels, dtype=np.float32)
-        self._uniform = np.empty(pool, dtype=np.float64)
-        self._second = np.empty(pool, dtype=np.float32)
+        self._uniform = np.empty(pool(expected_lit), dtype=np.float64)
+        self._second = np.empty(pool(expected_lit), dtype=np.float32)
+        self._coarse_uniform = np.empty(pool(expected_coarse), dtype=np.float64)
         self.ready = False
 
     @classmethod
     def for_image(cls, expected: NDArray, rng: np.random.Generator, *, compiled: bool | None = None) -> ShotNoise:
         """A sampler sized for images like ``expected`` (mean counts per pixel)."""
         counts = np.asarray(expected, dtype=np.float64).reshape(-1)
-        return cls(counts.size, rng, float(np.sum(-np.expm1(-counts))), compiled=compiled)
+        lit = float(np.sum(-np.expm1(-counts)))
+        coarse = float(np.count_nonzero((counts >= TABLE_LIMIT) & (counts < COARSE_LIMIT + 1)))
+        return cls(counts.size, rng, lit, coarse, compiled=compiled)
 
     @property
     def sampler(self) -> str:
@@ -245,12 +303,13 @@ class ShotNoise:
         return "numpy" if self._kernel is None else "compiled"
 
     def prepare(self) -> None:
-        """Draw the image-independent part of the next frame: E_1 per pixel, the pools of U and E_2."""
+        """Draw the image-independent part of the next frame: E_1 per pixel, the pools of uniforms and E_2."""
         if self.ready:
             return
         self.rng.standard_exponential(dtype=np.float32, out=self._first)
         self.rng.random(out=self._uniform)
         self.rng.standard_exponential(dtype=np.float32, out=self._second)
+        self.rng.random(out=self._coarse_uniform)
         self.ready = True
 
     def sample(self, expected: NDArray, out: NDArray) -> NDArray:
@@ -278,34 +337,41 @@ class ShotNoise:
         return out
 
     def _sample_numpy(self, mean: NDArray, counts: NDArray) -> None:
-        table, rng, first = self.table, self.rng, self._first
+        fine, coarse, rng, first = self.fine, self.coarse, self.rng, self._first
         lit = np.flatnonzero(first < mean)
         counts.fill(0.0)
         if not lit.size:
             return
         remainder = mean[lit] - first[lit]  # the count is 1 + Poisson(remainder)
         uniform, second = self._pools(lit.size)
-        bright = np.flatnonzero(remainder >= table.limit)
-        if bright.size:  # beyond the table: numpy's sampler
+        draws = np.ones(lit.size, dtype=np.int64)
+        middle = np.flatnonzero((remainder >= TABLE_LIMIT) & (remainder < COARSE_LIMIT))
+        if middle.size:  # Poisson(q H) from the coarse table, the rest from the fine one
+            q = (remainder[middle] * np.float32(1.0 / COARSE_STEP)).astype(np.int64)
+            draws[middle] += coarse.invert(q - 1, self._coarse_pool(middle.size))
+            remainder[middle] -= (q * COARSE_STEP).astype(np.float32)
+        bright = np.flatnonzero(remainder >= COARSE_LIMIT)
+        if bright.size:  # beyond the tables: numpy's sampler
             drawn = rng.poisson(remainder[bright]).astype(np.float32)
             remainder[bright] = 0.0
-        row = (remainder * np.float32(1.0 / table.step)).astype(np.int64)
-        draws = table.invert(row, uniform)
-        small = remainder - row * np.float64(table.step)
+        row = (remainder * np.float32(1.0 / TABLE_STEP)).astype(np.int64)
+        draws += fine.invert(row, uniform)
+        small = remainder - row * np.float64(TABLE_STEP)
         extra = np.flatnonzero(second < small)  # a photon in the small remainder too
         if extra.size:
             draws[extra] += 1 + rng.poisson(small[extra] - second[extra])
-        values = (draws + 1).astype(np.float32)
+        values = draws.astype(np.float32)
         if bright.size:
             values[bright] = 1.0 + drawn
         counts[lit] = values
 
     def _sample_compiled(self, mean: NDArray, counts: NDArray) -> None:
-        table, rng = self.table, self.rng
+        rng = self.rng
         lit_count, invert = self._kernel
-        uniform, second = self._pools(lit_count(mean, self._first))
-        n_bright, n_extra = invert(mean, self._first, uniform, second, table.cdf, table.guide, table.support,
-                                   table.levels, np.float32(1.0 / table.step), table.step, np.float32(table.limit),
+        n_lit, n_coarse = lit_count(mean, self._first, np.float32(TABLE_LIMIT), np.float32(COARSE_LIMIT))
+        uniform, second = self._pools(n_lit)
+        coarse_uniform = self._coarse_pool(n_coarse)
+        n_bright, n_extra = invert(mean, self._first, uniform, second, coarse_uniform, *self._tables,
                                    counts, self._bright, self._bright_mean, self._extra, self._extra_mean)  # fmt: skip
         if n_bright:  # numpy's draws in the numpy implementation's order: the bright pixels, then the extras
             counts[self._bright[:n_bright]] = 1.0 + rng.poisson(self._bright_mean[:n_bright]).astype(np.float32)
@@ -321,3 +387,10 @@ class ShotNoise:
         uniform = np.concatenate([self._uniform, self.rng.random(more)])
         second = np.concatenate([self._second, self.rng.standard_exponential(more, dtype=np.float32)])
         return uniform, second
+
+    def _coarse_pool(self, needed: int) -> NDArray:
+        """``needed`` uniforms for the coarse table: its pool, topped up now if short."""
+        have = self._coarse_uniform.size
+        if needed <= have:
+            return self._coarse_uniform[:needed]
+        return np.concatenate([self._coarse_uniform, self.rng.random(needed - have)])
