@@ -172,7 +172,13 @@ def _compiled_kernel() -> Any:
     except ImportError:
         return None
 
-    @numba.njit(cache=True, nogil=True)
+    def jit(function: Any) -> Any:
+        try:  # compiled once, then loaded from numba's cache (__pycache__, or the user's cache directory)
+            return numba.njit(cache=True, nogil=True)(function)
+        except RuntimeError:  # no writable cache anywhere: compile in memory, once per process
+            return numba.njit(nogil=True)(function)
+
+    @jit
     def lit_count(mean, first, limit, coarse_limit):  # pragma: no cover - compiled
         lit = 0
         coarse = 0
@@ -183,7 +189,7 @@ def _compiled_kernel() -> Any:
                 coarse += (remainder >= limit) and (remainder < coarse_limit)
         return lit, coarse
 
-    @numba.njit(cache=True, nogil=True)
+    @jit
     def search(cdf, guide, support, levels, row, u):  # pragma: no cover - compiled
         start = row * support
         k = np.int64(guide[row * levels + int(u * levels)])
@@ -191,7 +197,7 @@ def _compiled_kernel() -> Any:
             k += 1
         return k
 
-    @numba.njit(cache=True, nogil=True)
+    @jit
     def invert(mean, first, uniform, second, coarse_uniform, fine, coarse, limits,
                counts, bright, bright_mean, extra, extra_mean):  # fmt: skip  # pragma: no cover - compiled
         # The numpy implementation's sums, pixel by pixel, in its order (ShotNoise._sample_numpy).
