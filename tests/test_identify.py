@@ -239,3 +239,23 @@ def test_real_data_replay_lqg_reaches_the_floor(path, fs, delay):
     assert np.all(lqg <= 1.10 * floor), (lqg, floor)
     assert set(result) >= {"rms", "floor", "model", "config"}
     assert set(result["rms"]) == {"openloop", "integrator", "lqg", "predictive"}
+
+
+def test_a_peak_on_a_rising_excess_gets_a_width_without_a_warning():
+    """Where the smoothed excess still rises past the peak's neighbourhood, scipy finds no strict
+    maximum (prominence 0, a RuntimeWarning subclass); the width is floored at one bin, silently.
+
+    Closed-loop telemetry gave such a spectrum to the self-tuning's identification, which the
+    warning then stopped.
+    """
+    import types
+
+    from ttlqg.identification.psd_fit import _largest_peak
+
+    n = 120
+    known = np.ones(n)
+    psd = known + 0.01 * np.arange(n)  # an excess rising through the band
+    psd[50] += 0.02  # a bin that stands out of it, but less than the rise over the 5-bin smoothing
+    spectrum = types.SimpleNamespace(log_bias=0.0)
+    peak = _largest_peak(spectrum, psd, known, np.ones(n, dtype=bool), 0.0, [])
+    assert peak is not None and peak.index == 50 and peak.width_bins == 1.0

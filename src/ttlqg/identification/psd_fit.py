@@ -140,8 +140,10 @@ def _largest_peak(
     near = np.arange(max(index - 3, 1), min(index + 4, smoothed.size - 1))
     top = int(near[np.argmax(smoothed[near])])
     with warnings.catch_warnings():
-        # A flat excess has width 0 (floored below); scipy warns of it with a RuntimeWarning subclass.
+        # A flat excess (no strict maximum near the peak after smoothing: prominence 0) has
+        # width 0, floored below; scipy warns of either with a RuntimeWarning subclass.
         warnings.filterwarnings("ignore", message="some peaks have a width of 0", category=RuntimeWarning)
+        warnings.filterwarnings("ignore", message="some peaks have a prominence of 0", category=RuntimeWarning)
         width = float(scipy.signal.peak_widths(smoothed, [top], rel_height=0.5)[0][0])
     return _Peak(index, float(excess[index]), max(width, 1.0))
 
