@@ -300,6 +300,7 @@ class ShotNoise:
         """A sampler sized for images like ``expected`` (mean counts per pixel)."""
         counts = np.asarray(expected, dtype=np.float64).reshape(-1)
         lit = float(np.sum(-np.expm1(-counts)))
+        # The coarse table sees the remainder lambda - E_1: a pixel a little above its limit often lands in it.
         coarse = float(np.count_nonzero((counts >= TABLE_LIMIT) & (counts < COARSE_LIMIT + 1)))
         return cls(counts.size, rng, lit, coarse, compiled=compiled)
 
@@ -386,17 +387,18 @@ class ShotNoise:
 
     def _pools(self, needed: int) -> tuple[NDArray, NDArray]:
         """``needed`` uniforms and second arrivals: the pools drawn ahead, topped up now if short."""
-        have = self._uniform.size
-        if needed <= have:
-            return self._uniform[:needed], self._second[:needed]
-        more = needed - have
-        uniform = np.concatenate([self._uniform, self.rng.random(more)])
-        second = np.concatenate([self._second, self.rng.standard_exponential(more, dtype=np.float32)])
+        rng = self.rng
+        uniform = _topped_up(self._uniform, needed, rng.random)
+        second = _topped_up(self._second, needed, lambda more: rng.standard_exponential(more, dtype=np.float32))
         return uniform, second
 
     def _coarse_pool(self, needed: int) -> NDArray:
         """``needed`` uniforms for the coarse table: its pool, topped up now if short."""
-        have = self._coarse_uniform.size
-        if needed <= have:
-            return self._coarse_uniform[:needed]
-        return np.concatenate([self._coarse_uniform, self.rng.random(needed - have)])
+        return _topped_up(self._coarse_uniform, needed, self.rng.random)
+
+
+def _topped_up(pool: NDArray, needed: int, draw: Any) -> NDArray:
+    """The first ``needed`` numbers of ``pool``, with ``draw(missing)`` fresh ones after it when it is short."""
+    if needed <= pool.size:
+        return pool[:needed]
+    return np.concatenate([pool, draw(needed - pool.size)])
