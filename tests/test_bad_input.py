@@ -19,7 +19,7 @@ import numpy as np
 import pytest
 
 import ttlqg as tt
-from ttlqg.outputs import atomic_path, check_outputs
+from ttlqg.outputs import atomic_path, check_outputs, remove_orphaned_temporaries
 
 FS = 100.0
 
@@ -42,6 +42,31 @@ def test_a_write_that_fails_part_way_leaves_the_previous_file_whole(tmp_path):
         raise OSError("disk full")
     assert path.read_text() == '{"old": true}\n'
     assert sorted(p.name for p in tmp_path.iterdir()) == ["model.json"]  # no temporary left behind
+
+
+def test_the_temporary_of_a_writer_killed_mid_write_is_recognised_and_cleared(tmp_path):
+    path = tmp_path / "cell.json"
+    path.write_text('{"old": true}\n')
+    killed = textwrap.dedent(
+        f"""
+        import os
+        from ttlqg.outputs import atomic_path
+        with atomic_path({str(path)!r}) as temporary:
+            temporary.write_text('{{"half')
+            os._exit(9)  # as SIGKILL: no clean-up runs
+        """
+    )
+    assert subprocess.run([sys.executable, "-c", killed]).returncode == 9
+    (orphan,) = (p for p in tmp_path.iterdir() if p.name != "cell.json")
+    assert orphan.name.startswith(".cell.json.") and orphan.name.endswith(".tmp.json")
+    for other in (".gitignore", ".cell.json.tmp", "cell.json.abcdefgh.tmp.json", ".x.ABCDEFGH.tmp.json"):
+        (tmp_path / other).write_text("not a temporary of ours\n")
+    assert remove_orphaned_temporaries(tmp_path) == []  # younger than a minute: a writer may still be at work
+    assert remove_orphaned_temporaries(tmp_path, older_than_s=0) == [orphan]
+    assert path.read_text() == '{"old": true}\n'
+    assert len(list(tmp_path.iterdir())) == 5
+    with pytest.raises(tt.ParameterError, match="older_than_s"):
+        remove_orphaned_temporaries(tmp_path, older_than_s=float("nan"))
 
 
 def test_readers_never_see_a_partial_model_while_two_processes_write_it(tmp_path):

@@ -87,27 +87,35 @@ def test_a_failing_cell_is_recorded_with_its_error_and_the_sweep_goes_on(tmp_pat
 
 def test_a_killed_sweep_resumes_without_losing_or_repeating_a_cell(tmp_path):
     paths = _synthetic(tmp_path, names=("broad_humps", "one_over_f", "drifting_vibration"), seconds=40.0)
+    cells = plan_sweep(expand_paths(paths), [1, 2])
     out = tmp_path / "out"
     command = [sys.executable, "-m", "ttlqg.cli", "sweep", *paths, "--delay", "1", "--delay", "2", "--workers", "1",
                "--out", str(out)]  # fmt: skip
     process = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
     store = out / "cells"
+    finished = [store / f"{cell.key}.json" for cell in cells]  # not the hidden temporary of a cell being written
+
+    def done() -> dict[str, int]:
+        return {path.name: path.stat().st_mtime_ns for path in finished if path.exists()}
+
     deadline = time.monotonic() + 240
     try:
-        while time.monotonic() < deadline and process.poll() is None:
-            if store.exists() and any(store.glob("*.json")):
-                break
+        while time.monotonic() < deadline and process.poll() is None and not done():
             time.sleep(0.05)
     finally:
         os.killpg(process.pid, signal.SIGKILL)  # the sweep and its Dask workers, mid-way
         process.wait(timeout=60)
-    before = {path.name: path.stat().st_mtime_ns for path in store.glob("*.json")}
+    before = done()
     assert 1 <= len(before) < 6, "the sweep should have been killed with some cells done and some not"
-    cells = plan_sweep(expand_paths(paths), [1, 2])
+    # What a kill in the middle of a cell's write leaves: its temporary, which the resumed sweep clears.
+    orphan = store / f".{cells[-1].key}.json.abcd_123.tmp.json"
+    orphan.write_text('{"rows": [')
+    os.utime(orphan, (time.time() - 3600, time.time() - 3600))
     result = run_sweep(cells, out, n_workers=1)
     assert result.skipped == len(before) and result.computed == 6 - len(before)
     _check_table(result, cells)
-    assert {path.name: path.stat().st_mtime_ns for path in store.glob("*.json") if path.name in before} == before
+    assert {name: done()[name] for name in before} == before  # the finished cells were not written again
+    assert sorted(path.name for path in store.iterdir()) == sorted(path.name for path in finished)
     assert result.table.groupby("cell").size().eq(2 * 4).all()  # axes x controllers, once each
     again = run_sweep(cells, out, n_workers=1)  # nothing left to do
     assert again.computed == 0 and again.skipped == 6 and again.workers == 0

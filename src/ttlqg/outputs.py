@@ -5,7 +5,10 @@ temporary file in the destination's own folder (same file system, so the final
 :func:`os.replace` is atomic), flushed to disk, and only then renamed over the
 destination. A write that fails part-way (a full disk, a file-size limit, an
 interrupt) leaves the previous file as it was and no temporary behind; a reader sees
-either the old file or the new one, never a partial one.
+either the old file or the new one, never a partial one. Only a process killed outright
+(SIGKILL, a power cut) can leave its temporary behind: a hidden name,
+``.<name>.<8 characters>.tmp<suffix>``, that no reader takes for the destination;
+:func:`remove_orphaned_temporaries` clears them from a folder that a writer resumes.
 
 :func:`check_outputs` refuses, before any work is done, an output that is one of the
 command's inputs (compared by resolved path and by device and inode, so a hard link or
@@ -16,7 +19,9 @@ from __future__ import annotations
 
 import contextlib
 import os
+import re
 import tempfile
+import time
 from collections.abc import Iterator, Mapping
 from pathlib import Path
 from typing import Any
@@ -25,6 +30,7 @@ from .errors import ParameterError
 
 __all__ = [
     "atomic_path",
+    "remove_orphaned_temporaries",
     "write_text",
     "write_series",
     "save_figure",
@@ -79,6 +85,44 @@ def atomic_path(path: str | os.PathLike[str], *, create: bool = True) -> Iterato
         with contextlib.suppress(OSError):
             temporary.unlink()
         raise
+
+
+_TEMPORARY_NAME = re.compile(r"^\..+\.[a-z0-9_]{8}\.tmp(\.[^.]*)?$")
+""":func:`atomic_path`'s temporary names: ``tempfile.mkstemp``'s eight characters between the prefix and suffix."""
+
+
+def remove_orphaned_temporaries(folder: str | os.PathLike[str], *, older_than_s: float = 60.0) -> list[Path]:
+    """Remove the temporaries that writers killed mid-write left in ``folder``.
+
+    Parameters
+    ----------
+    folder : str or path-like
+        The folder (not searched recursively); a missing folder holds none.
+    older_than_s : float, optional
+        Only temporaries last modified at least this long ago (s, default 60) are
+        removed, so that a writer still at work beside this one keeps its file: a
+        temporary lives for the milliseconds to seconds one write takes.
+
+    Returns
+    -------
+    list of pathlib.Path
+        The files removed.
+    """
+    if not older_than_s >= 0:
+        raise ParameterError(f"older_than_s must be >= 0 seconds, got {older_than_s!r}")
+    directory = Path(folder)
+    if not directory.is_dir():
+        return []
+    cutoff = time.time() - older_than_s
+    removed = []
+    for entry in directory.iterdir():
+        if not _TEMPORARY_NAME.match(entry.name):
+            continue
+        with contextlib.suppress(OSError):  # gone already, or not ours to remove
+            if entry.is_file() and entry.stat().st_mtime <= cutoff:
+                entry.unlink()
+                removed.append(entry)
+    return removed
 
 
 def write_text(path: str | os.PathLike[str], text: str) -> None:

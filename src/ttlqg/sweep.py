@@ -11,7 +11,8 @@ processes with one thread each, sized to the machine, by default, or an existing
 scheduler (``scheduler="tcp://host:port"``). Each finished cell is written at once, by
 the driver alone, as ``cells/<key>.json`` in the output folder (atomically: see
 :mod:`ttlqg.outputs`); a sweep started again with the same output skips the cells
-already there, so a killed sweep loses at most the cells that were running. At the end
+already there, so a killed sweep loses at most the cells that were running (and clears
+the temporary a kill mid-write left in ``cells/``). At the end
 the rows of every cell of the grid, in the grid's order, make one tidy table,
 ``sweep.parquet`` and ``sweep.csv``, and a self-contained HTML summary
 (:mod:`ttlqg.sweep_report`).
@@ -34,7 +35,7 @@ from pathlib import Path
 from typing import Any
 
 from .errors import ParameterError
-from .outputs import write_text
+from .outputs import remove_orphaned_temporaries, write_text
 from .persistence import Document
 
 __all__ = ["SweepCell", "SweepResult", "plan_sweep", "run_cell", "run_sweep", "expand_paths", "CONTROLLERS"]
@@ -377,6 +378,7 @@ def run_sweep(
     folder = Path(output)
     store = folder / "cells"
     store.mkdir(parents=True, exist_ok=True)
+    remove_orphaned_temporaries(store)  # a sweep killed while it wrote a cell (module docstring)
     start = time.perf_counter()
     pending = [cell for cell in cells if not (store / f"{cell.key}.json").exists()]
     skipped = len(cells) - len(pending)
