@@ -162,10 +162,10 @@ def test_the_compiled_sampler_gives_numpys_counts(rng):
     means = np.concatenate([[0.0, 1e-4, 0.3, 2.0, 11.0, 29.99, 30.0, 31.0, 400.0, 527.9, 528.0, 5e4],
                             rng.exponential(5.0, 4000), rng.exponential(200.0, 1000)])
     image = rng.permutation(np.repeat(means, 3)).astype(np.float32)
-    for expected in (10.0, 1e5):  # pools far too small (topped up in the frame), and ample
+    # Pools far too small (topped up in the frame), only the coarse one too small, and ample.
+    for lit, coarse in ((10.0, 10.0), (1e5, 10.0), (1e5, 1e5)):
         samplers = [
-            photons.ShotNoise(image.size, np.random.default_rng(4), expected, expected, compiled=c)
-            for c in (False, True)
+            photons.ShotNoise(image.size, np.random.default_rng(4), lit, coarse, compiled=c) for c in (False, True)
         ]
         for _ in range(5):
             first, second = (s.sample(image, np.empty(image.size, np.float32)) for s in samplers)

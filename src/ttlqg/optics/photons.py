@@ -200,7 +200,10 @@ def _compiled_kernel() -> Any:
     @jit
     def invert(mean, first, uniform, second, coarse_uniform, fine, coarse, limits,
                counts, bright, bright_mean, extra, extra_mean):  # fmt: skip  # pragma: no cover - compiled
-        # The numpy implementation's sums, pixel by pixel, in its order (ShotNoise._sample_numpy).
+        # The numpy implementation's sums, pixel by pixel, in its order (ShotNoise._sample_numpy),
+        # with the pools as they are: at the first lit pixel a pool cannot serve it stops and
+        # returns that pixel's index (mean.size when it went through), so the caller tops the
+        # pools up and starts again. The pools are then read in the same order from the start.
         fine_cdf, fine_guide, fine_support, fine_levels = fine
         coarse_cdf, coarse_guide, coarse_support, coarse_levels, coarse_offset = coarse
         limit, coarse_limit, scale, coarse_scale, step, coarse_step = limits
@@ -212,6 +215,8 @@ def _compiled_kernel() -> Any:
             if not first[i] < mean[i]:
                 counts[i] = 0.0
                 continue
+            if j >= uniform.size:
+                return n_bright, n_extra, i
             remainder = mean[i] - first[i]  # float32, as numpy's
             if remainder >= coarse_limit:
                 bright[n_bright] = i
@@ -221,6 +226,8 @@ def _compiled_kernel() -> Any:
                 continue
             base = 1
             if remainder >= limit:
+                if c >= coarse_uniform.size:
+                    return n_bright, n_extra, i
                 q = int(remainder * coarse_scale)
                 base += coarse_offset[q - 1] + search(coarse_cdf, coarse_guide, coarse_support, coarse_levels,
                                                       q - 1, coarse_uniform[c])  # fmt: skip
@@ -235,7 +242,7 @@ def _compiled_kernel() -> Any:
                 n_extra += 1
             counts[i] = base + k
             j += 1
-        return n_bright, n_extra
+        return n_bright, n_extra, mean.size
 
     return lit_count, invert
 
@@ -375,11 +382,16 @@ class ShotNoise:
     def _sample_compiled(self, mean: NDArray, counts: NDArray) -> None:
         rng = self.rng
         lit_count, invert = self._kernel
-        n_lit, n_coarse = lit_count(mean, self._first, np.float32(TABLE_LIMIT), np.float32(COARSE_LIMIT))
-        uniform, second = self._pools(n_lit)
-        coarse_uniform = self._coarse_pool(n_coarse)
-        n_bright, n_extra = invert(mean, self._first, uniform, second, coarse_uniform, *self._tables,
-                                   counts, self._bright, self._bright_mean, self._extra, self._extra_mean)  # fmt: skip
+        buffers = (counts, self._bright, self._bright_mean, self._extra, self._extra_mean)
+        # One pass with the pools drawn ahead; a frame that lights more pixels than they
+        # hold is counted, the pools are topped up as the numpy sums top them up, and the
+        # pass runs again (the same numbers in the same order: the same counts).
+        pools = (self._uniform, self._second, self._coarse_uniform)
+        n_bright, n_extra, stopped = invert(mean, self._first, *pools, *self._tables, *buffers)
+        if stopped < mean.size:
+            n_lit, n_coarse = lit_count(mean, self._first, np.float32(TABLE_LIMIT), np.float32(COARSE_LIMIT))
+            pools = (*self._pools(n_lit), self._coarse_pool(n_coarse))
+            n_bright, n_extra, stopped = invert(mean, self._first, *pools, *self._tables, *buffers)
         if n_bright:  # numpy's draws in the numpy implementation's order: the bright pixels, then the extras
             counts[self._bright[:n_bright]] = 1.0 + rng.poisson(self._bright_mean[:n_bright]).astype(np.float32)
         if n_extra:
