@@ -14,7 +14,7 @@ from ttlqg.optics.budget import (
     fit_bench,
     measure_frame_cost,
 )
-from ttlqg.optics.quadratic import expansion_error
+from ttlqg.optics.quadratic import QuadraticImage, expansion_error
 
 SMALL = BenchConfig(pupil_pixels=24, detector_pixels=128, seed=2)
 
@@ -35,6 +35,34 @@ def test_quadratic_image_is_the_fourier_image_to_second_order(quadratic):
     assert errors[0] < 1e-5  # relative to the peak intensity
     # At the expansion point the model is the exact image (up to float32 rounding).
     assert expansion_error(quadratic, quadratic._quadratic, np.zeros(5)) < 1e-6
+
+
+def test_the_expansion_in_tip_and_tilt_for_held_modes_is_the_full_expansion():
+    """With the other modes held, six images replace 21: the same intensity, to float32 rounding."""
+    fourier = SimulatedBench(BenchConfig(pupil_pixels=16, detector_pixels=64, seed=2))
+    model = QuadraticImage(fourier, -fourier._offset)
+    basis = model._basis.astype(np.float64)
+    pairs = [(i, j) for i in range(5) for j in range(i, 5)]
+
+    def full(command, scale):  # the expansion as its docstring writes it, in double precision
+        a = command - model.center
+        monomials = np.concatenate([[1.0], a, [a[i] * a[j] for i, j in pairs]])
+        return np.maximum(scale * monomials @ basis, 0.0).reshape(model.frame_shape)
+
+    rng = np.random.default_rng(8)
+    held = [rng.normal(0.0, 0.03, 3), rng.normal(0.0, 0.03, 3)]
+    # Held twice running, then reduced; another held value takes the full sum (until it is held twice),
+    # and the first again finds its six images still built.
+    sequence = [held[0]] * 4 + [held[1]] + [held[0]] * 3
+    reduced = []
+    for scale, amplitudes in zip([1.0, 3e4] * 4, sequence, strict=True):
+        command = model.center + np.concatenate([rng.normal(0.0, 0.05, 2), amplitudes])
+        expected = full(command, scale)
+        np.testing.assert_allclose(model.intensity(command, scale=scale), expected, rtol=0,
+                                   atol=2e-6 * expected.max())  # fmt: skip
+        used = model._reduced_for  # the held amplitudes the six images are for, if any
+        reduced.append(used is not None and np.allclose(used, amplitudes, rtol=0, atol=1e-12))
+    assert reduced == [False, True, True, True, False, True, True, True]
 
 
 def test_quadratic_bench_frames_follow_the_fourier_bench(quadratic):

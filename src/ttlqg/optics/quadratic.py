@@ -25,10 +25,21 @@ alignment searches far from the flat see a smooth bowl rather than the optics.
 
 The expansion point is the flat that cancels the bench's static aberration and
 misalignment in the mirror's modes: what alignment finds on the Fourier bench.
+
+In a run the loop moves tip and tilt (the first :data:`VARIABLES` modes) and the mirror
+holds the others at the flat. With the held amplitudes :math:`h` fixed, the expansion is
+a quadratic in tip and tilt alone, with images of its own:
+:math:`I_0 + \sum_k g_k h_k + \tfrac12 \sum H_{kl} h_k h_l` for the constant, :math:`g_i +
+\sum_k H_{ik} h_k` for each variable, :math:`H_{ij}` for their products: six images instead
+of 21, so a frame streams 0.6 MB of basis instead of 2.1 MB (more than a core's 2 MB
+cache, where the shot noise's tables must stay). Those six are built once the held
+amplitudes are the same two frames running, and used while they stay; a frame that
+changes them uses the full expansion. The two agree to single-precision rounding (tested).
 """
 
 from __future__ import annotations
 
+import math
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -40,7 +51,10 @@ from ..errors import ShapeError
 if TYPE_CHECKING:
     from .simulated import SimulatedBench
 
-__all__ = ["QuadraticImage", "expansion_error"]
+__all__ = ["QuadraticImage", "expansion_error", "VARIABLES"]
+
+VARIABLES = 2
+"""Modes the loop moves frame to frame (tip and tilt, first in the mirror's order); the rest are held."""
 
 
 class QuadraticImage:
@@ -94,13 +108,25 @@ class QuadraticImage:
         self._monomials = np.empty(len(rows), dtype=np.float32)
         self._pixels = np.empty(self._basis.shape[1], dtype=np.float32)
         self.frame_shape: tuple[int, int] = shape
+        # The expansion in the variables alone for held amplitudes (module docstring).
+        v = min(VARIABLES, n)
+        self._variables = v
+        self._factors = [()] + [(i,) for i in range(n)] + pairs  # each term's modes, in the basis's order
+        reduced_pairs = [(i, j) for i in range(v) for j in range(i, v)]
+        self._reduced_factors = [()] + [(i,) for i in range(v)] + reduced_pairs
+        self._reduced_pairs = (np.array([i for i, _ in reduced_pairs], dtype=int),
+                               np.array([j for _, j in reduced_pairs], dtype=int))  # fmt: skip
+        self._reduced_basis: NDArray | None = None
+        self._reduced_for: tuple[float, ...] | None = None  # the held amplitudes it was built for
+        self._last_held: tuple[float, ...] | None = None
+        self._reduced_monomials = np.empty(len(self._reduced_factors), dtype=np.float32)
 
     @property
     def n_terms(self) -> int:
         """Images in the expansion: ``1 + n + n (n + 1) / 2``."""
         return self._basis.shape[0]
 
-    def intensity(self, command: ArrayLike) -> NDArray:
+    def intensity(self, command: ArrayLike, *, scale: float = 1.0) -> NDArray:
         """The expanded intensity at mirror shape ``command`` (fraction of the input energy per pixel).
 
         Parameters
@@ -108,6 +134,9 @@ class QuadraticImage:
         command : array_like, shape (n_modes,)
             Mirror shape, radians RMS per mode (the same convention as the Fourier bench's
             :meth:`~ttlqg.optics.SimulatedBench.intensity`).
+        scale : float, optional
+            Multiplies the image (the bench's photons per frame, for mean counts), folded
+            into the monomials: no pass over the pixels of its own.
 
         Returns
         -------
@@ -116,14 +145,39 @@ class QuadraticImage:
             an internal buffer, overwritten by the next call.
         """
         a = np.asarray(command, dtype=np.float64).reshape(-1) - self.center
+        held = tuple(a[self._variables :].tolist())
+        if held != self._reduced_for and held == self._last_held:  # held two frames running: reduce
+            self._reduce(held)
+        self._last_held = held
+        if held == self._reduced_for:
+            terms, basis, pairs = self._reduced_monomials, self._reduced_basis, self._reduced_pairs
+            a = a[: self._variables]
+        else:
+            terms, basis, pairs = self._monomials, self._basis, (self._first, self._second)
         n = a.size
-        terms = self._monomials
-        terms[0] = 1.0
-        terms[1 : n + 1] = a
-        terms[n + 1 :] = a[self._first] * a[self._second]
-        np.matmul(terms, self._basis, out=self._pixels)
+        terms[0] = scale
+        terms[1 : n + 1] = scale * a
+        terms[n + 1 :] = scale * (a[pairs[0]] * a[pairs[1]])
+        np.matmul(terms, basis, out=self._pixels)
         np.maximum(self._pixels, 0.0, out=self._pixels)
         return self._pixels.reshape(self.frame_shape)
+
+    def _reduce(self, held: tuple[float, ...]) -> None:
+        """Build the images of the expansion in the variables for held amplitudes ``held``.
+
+        Each term of the full expansion is a product of modes; its held factors, evaluated,
+        make it a multiple of one monomial of the variables, whose image it adds to
+        (accumulated in double precision).
+        """
+        v = self._variables
+        values = dict(enumerate(held, start=v))
+        row = {factors: index for index, factors in enumerate(self._reduced_factors)}
+        weights = np.zeros((len(self._reduced_factors), len(self._factors)))
+        for term, factors in enumerate(self._factors):
+            variable = tuple(i for i in factors if i < v)
+            weights[row[variable], term] = math.prod(values[i] for i in factors if i >= v)
+        self._reduced_basis = np.ascontiguousarray(weights @ self._basis.astype(np.float64), dtype=np.float32)
+        self._reduced_for = held
 
 
 def expansion_error(bench: SimulatedBench, model: QuadraticImage, offset: ArrayLike) -> float:

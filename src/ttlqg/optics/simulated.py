@@ -222,7 +222,13 @@ class SimulatedBench:
         decay = math.exp(-exposure / tau)
         mean_position = target + lag * (tau / exposure * (1.0 - decay))  # its mean over the exposure
         self._position = target + lag * decay
-        image = self._detect(self.intensity(mean_position) * (c.source_flux * exposure))
+        photons = c.source_flux * exposure
+        if self._quadratic is not None:  # the photons folded into its monomials (a pass fewer)
+            expected = self._quadratic.intensity(check.as_finite(mean_position, "command"), scale=photons)
+        else:
+            expected = self.intensity(mean_position)  # a new array: scaled in place
+            expected *= np.float32(photons)
+        image = self._detect(expected)
         self._time = start + exposure + c.readout_time
         return Frame(image, self._counter, round(start * 1e9), round(self._time * 1e9))
 
