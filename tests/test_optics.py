@@ -142,6 +142,24 @@ def test_shot_noise_is_poisson_for_every_mean(compiled):
             assert abs(np.mean(counts == k) - p) <= 5 * np.sqrt(p * (1 - p) / n) + 1e-12
 
 
+def test_exponentials_by_inversion_are_exp1():
+    """photons.standard_exponential: Exp(1) moments, distribution and tail; finite, bounded by 24 ln 2.
+
+    5 standard errors over 2 million draws (the tail probabilities at 10 mean lambda in the
+    hundreds of pixels of a frame).
+    """
+    draws = photons.standard_exponential(np.random.default_rng(11), np.empty(2_000_000, np.float32))
+    n = draws.size
+    assert draws.dtype == np.float32 and np.all(np.isfinite(draws))
+    assert draws.min() >= 0 and draws.max() <= 24 * np.log(2) + 1e-5
+    assert abs(draws.mean() - 1.0) <= 5 / np.sqrt(n)
+    assert abs(draws.var() - 1.0) <= 5 * np.sqrt(8 / n)  # the fourth central moment of Exp(1) is 9
+    for x in (0.01, 1.0, 5.0, 10.0):
+        p = np.exp(-x)
+        assert abs(np.mean(draws > x) - p) <= 5 * np.sqrt(p * (1 - p) / n)
+    assert scipy.stats.kstest(draws[:200_000], "expon").pvalue > 1e-4
+
+
 @pytest.mark.parametrize("which", [0, 1], ids=["fine", "coarse"])
 def test_table_inversion_is_the_poisson_quantile(rng, which):
     """PoissonTable.invert is scipy's Poisson quantile draw by draw, far tails included (the bisection)."""

@@ -34,6 +34,11 @@ pixel's look-ups cost a few nanoseconds instead of a pass of numpy per step
 same order, so they give the same counts (tested draw by draw); :attr:`ShotNoise.sampler`
 says which one runs.
 
+The arrivals :math:`E_1, E_2` are exponentials by inversion, :math:`-\log(1 - U)` of a
+float32 uniform (:func:`standard_exponential`: two thirds of numpy's own float32 exponential's
+cost here), so their probabilities are those of the uniform, multiples of :math:`2^{-24}`,
+and none lies beyond :math:`24 \ln 2 = 16.6` (:math:`P < 6 \times 10^{-8}`).
+
 Exact up to rounding: of the tabulated distributions (float64, ``scipy.stats.poisson``), of
 the uniforms (float64) and of the arrivals (float32, as the image): no approximation in the
 distribution of the counts
@@ -53,8 +58,8 @@ from numpy.typing import ArrayLike, NDArray
 from .. import _validation as check
 from ..errors import ParameterError
 
-__all__ = ["PoissonTable", "ShotNoise", "poisson_tables", "compiled_available", "TABLE_LIMIT", "TABLE_STEP",
-           "COARSE_STEP", "COARSE_LIMIT"]  # fmt: skip
+__all__ = ["PoissonTable", "ShotNoise", "poisson_tables", "compiled_available", "standard_exponential",
+           "TABLE_LIMIT", "TABLE_STEP", "COARSE_STEP", "COARSE_LIMIT"]  # fmt: skip
 
 TABLE_LIMIT = 30.0
 """Remainder means :math:`\\mu` below this are drawn from the fine table alone."""
@@ -72,6 +77,31 @@ COARSE_LEVELS = 256
 """Guide-table entries per mean of the coarse table."""
 _SEARCH_STEPS = 2
 """Forward steps from the guide before the last few searches bisect instead."""
+
+
+def standard_exponential(rng: np.random.Generator, out: NDArray) -> NDArray:
+    """Fill ``out`` (float32) with Exp(1) draws by inversion: :math:`-\\log(1 - U)`, ``U`` a float32 uniform.
+
+    ``1 - U`` lies in :math:`(0, 1]`, so every draw is finite, at most :math:`24 \\ln 2`. A
+    uniform and three vectorised passes cost less than numpy's float32 ziggurat here
+    (``benchmarks/bench_fast.py``).
+
+    Parameters
+    ----------
+    rng : numpy.random.Generator
+        The generator (one float32 uniform per draw).
+    out : ndarray, float32
+        Written in place.
+
+    Returns
+    -------
+    ndarray
+        ``out``.
+    """
+    rng.random(dtype=np.float32, out=out)
+    np.subtract(np.float32(1.0), out, out=out)
+    np.log(out, out=out)
+    return np.negative(out, out=out)
 
 
 class PoissonTable:
@@ -320,9 +350,9 @@ class ShotNoise:
         """Draw the image-independent part of the next frame: E_1 per pixel, the pools of uniforms and E_2."""
         if self.ready:
             return
-        self.rng.standard_exponential(dtype=np.float32, out=self._first)
+        standard_exponential(self.rng, self._first)
         self.rng.random(out=self._uniform)
-        self.rng.standard_exponential(dtype=np.float32, out=self._second)
+        standard_exponential(self.rng, self._second)
         self.rng.random(out=self._coarse_uniform)
         self.ready = True
 
@@ -401,7 +431,7 @@ class ShotNoise:
         """``needed`` uniforms and second arrivals: the pools drawn ahead, topped up now if short."""
         rng = self.rng
         uniform = _topped_up(self._uniform, needed, rng.random)
-        second = _topped_up(self._second, needed, lambda more: rng.standard_exponential(more, dtype=np.float32))
+        second = _topped_up(self._second, needed, lambda more: standard_exponential(rng, np.empty(more, np.float32)))
         return uniform, second
 
     def _coarse_pool(self, needed: int) -> NDArray:

@@ -43,7 +43,7 @@ from numpy.typing import ArrayLike, NDArray
 from .. import _validation as check
 from ..errors import ParameterError, ShapeError
 from .config import BenchConfig
-from .photons import ShotNoise
+from .photons import ShotNoise, standard_exponential
 from .propagation import MatrixPropagator
 from .protocol import DM_CHANNELS, Frame
 from .quadratic import QuadraticImage
@@ -363,12 +363,15 @@ class SimulatedBench:
         With :math:`E \sim \mathrm{Exp}(1)` and :math:`\theta \sim U(0, 2\pi)`
         independent, :math:`\sqrt{2E}\,(\cos\theta, \sin\theta)` are two independent
         standard normals exactly (:math:`R^2 = 2E` is chi-square with two degrees of
-        freedom); the square root and the sines are vectorised in single precision.
+        freedom); the square root and the sines are vectorised in single precision. ``E``
+        is drawn by inversion of a float32 uniform
+        (:func:`~ttlqg.optics.photons.standard_exponential`), so no draw lies beyond
+        :math:`\sqrt{48 \ln 2} = 5.8` standard deviations (:math:`P = 8 \times 10^{-9}`).
         """
         out = self._read_noise.reshape(-1)
         radius, angle, scratch = self._box_muller
         half = radius.size
-        self._rng.standard_exponential(dtype=np.float32, out=radius)
+        standard_exponential(self._rng, radius)
         self._rng.random(dtype=np.float32, out=angle)
         np.multiply(radius, np.float32(2.0 * self.config.read_noise**2), out=radius)
         np.sqrt(radius, out=radius)
