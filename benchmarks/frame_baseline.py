@@ -44,6 +44,10 @@ class BaselineBench(SimulatedBench):
         self._lyot_band = self._lyot[self._lyot_rows]
         self._first_photon = np.empty(self.frame_shape)
 
+    def _expected_counts(self, command: NDArray, photons: float) -> NDArray:
+        """Mean counts per pixel (8dcfdba: the intensity times the photons, a pass of its own)."""
+        return self.intensity(command) * photons
+
     def intensity(self, command: ArrayLike) -> NDArray:
         """Noise-free detector intensity (8dcfdba: the crop of the pruned FFT planes, float64)."""
         final = self._detector_field(command)

@@ -57,6 +57,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from .. import _validation as check
 from ..errors import ParameterError
+from ._compiled import jit as compiled_jit
 
 __all__ = ["PoissonTable", "ShotNoise", "poisson_tables", "compiled_available", "standard_exponential",
            "TABLE_LIMIT", "TABLE_STEP", "COARSE_STEP", "COARSE_LIMIT"]  # fmt: skip
@@ -196,17 +197,10 @@ def poisson_tables() -> tuple[PoissonTable, PoissonTable]:
 
 @cache
 def _compiled_kernel() -> Any:
-    """The numba loops of :meth:`ShotNoise.sample`, or None without numba (compiled on first call, cached on disk)."""
-    try:
-        import numba
-    except ImportError:
+    """The numba loops of :meth:`ShotNoise.sample`, or None without numba (:func:`ttlqg.optics._compiled.jit`)."""
+    jit = compiled_jit()
+    if jit is None:
         return None
-
-    def jit(function: Any) -> Any:
-        try:  # compiled once, then loaded from numba's cache (__pycache__, or the user's cache directory)
-            return numba.njit(cache=True, nogil=True)(function)
-        except RuntimeError:  # no writable cache anywhere: compile in memory, once per process
-            return numba.njit(nogil=True)(function)
 
     @jit
     def lit_count(mean, first, limit, coarse_limit):  # pragma: no cover - compiled

@@ -42,6 +42,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from .. import _validation as check
 from ..errors import ParameterError, ShapeError
+from ._compiled import power_kernel
 from .config import BenchConfig
 from .photons import ShotNoise, standard_exponential
 from .propagation import MatrixPropagator
@@ -113,7 +114,9 @@ class SimulatedBench:
         half = (self._read_noise.size + 1) // 2
         self._box_muller = tuple(np.empty(half, dtype=np.float32) for _ in range(3))
         self._noise_ready = False
-        self._channels = {name: np.zeros(len(c.modes)) for name in DM_CHANNELS}
+        # The channels as rows of one array (one sum a frame), each also by name.
+        self._channel_rows = np.zeros((len(DM_CHANNELS), len(c.modes)))
+        self._channels = dict(zip(DM_CHANNELS, self._channel_rows, strict=True))
         self._position = np.zeros(len(c.modes))
         self._exposure = c.exposure
         self._time = 0.0
@@ -125,6 +128,7 @@ class SimulatedBench:
         # The shot-noise pools are sized for the image at the flat (most frames are near it).
         flat_counts = self.exact_intensity(-self._offset) * (c.source_flux * c.exposure)
         self._shot_noise = ShotNoise.for_image(flat_counts, self._rng, compiled=compiled_noise)
+        self._power_kernel = power_kernel() if self._shot_noise.sampler == "compiled" else None
 
     @property
     def shot_noise_sampler(self) -> str:
@@ -203,10 +207,10 @@ class SimulatedBench:
 
     def dm_shape(self) -> NDArray:
         """The commanded shape: the sum of the channels clipped to ``max_command``."""
-        total = sum(self._channels.values())
+        total = self._channel_rows.sum(axis=0)  # row by row, in the channels' order
         limit = self.config.max_command
-        self.clipped = bool(np.any(np.abs(total) > limit))
-        return np.clip(total, -limit, limit)
+        self.clipped = bool(np.abs(total).max() > limit)
+        return np.clip(total, -limit, limit, out=total)
 
     def get_frame(self) -> Frame:
         """Expose, read and return the next frame (advancing the simulated clock)."""
@@ -222,17 +226,22 @@ class SimulatedBench:
         decay = math.exp(-exposure / tau)
         mean_position = target + lag * (tau / exposure * (1.0 - decay))  # its mean over the exposure
         self._position = target + lag * decay
-        photons = c.source_flux * exposure
-        if self._quadratic is not None:  # the photons folded into its monomials (a pass fewer)
-            expected = self._quadratic.intensity(check.as_finite(mean_position, "command"), scale=photons)
-        else:
-            expected = self.intensity(mean_position)  # a new array: scaled in place
-            expected *= np.float32(photons)
-        image = self._detect(expected)
+        image = self._detect(self._expected_counts(mean_position, c.source_flux * exposure))
         self._time = start + exposure + c.readout_time
         return Frame(image, self._counter, round(start * 1e9), round(self._time * 1e9))
 
     # ------------------------------------------------------------------ physics
+
+    def _expected_counts(self, command: NDArray, photons: float) -> NDArray:
+        """Mean photo-electrons per pixel for mirror shape ``command`` (the hot path's image).
+
+        :meth:`intensity` times ``photons`` (the photons a frame sends through the pupil),
+        with the product folded into the image's own pass: the quadratic image's monomials,
+        or the Fourier image's squared modulus.
+        """
+        if self._quadratic is not None:
+            return self._quadratic.intensity(command, scale=photons)
+        return self._power(self._detector_field(command), photons)
 
     def intensity(self, command: ArrayLike) -> NDArray:
         """Noise-free detector intensity for a mirror shape, normalised to unit input energy.
@@ -253,9 +262,24 @@ class SimulatedBench:
         """
         if self._quadratic is not None:
             return self._quadratic.intensity(check.as_finite(command, "command"))
-        field = self._detector_field(command).view(np.float32)  # interleaved real, imaginary
-        squares = np.square(field, out=field)
-        return squares[:, 0::2] + squares[:, 1::2]
+        return self._power(self._detector_field(command), 1.0)
+
+    def _power(self, field: NDArray, scale: float) -> NDArray:
+        """``scale |field|^2`` as a new float32 array (``field``, the hot path's buffer, is overwritten).
+
+        One compiled pass where the shot noise is compiled too, else numpy's three; the
+        same float32 operations either way (:func:`ttlqg.optics._compiled.power_kernel`).
+        """
+        if self._power_kernel is not None:
+            image = np.empty(field.shape, dtype=np.float32)
+            self._power_kernel(field, np.float32(scale), image)
+            return image
+        parts = field.view(np.float32)  # interleaved real, imaginary
+        squares = np.square(parts, out=parts)
+        image = squares[:, 0::2] + squares[:, 1::2]
+        if scale != 1.0:
+            image *= np.float32(scale)
+        return image
 
     def exact_intensity(self, command: ArrayLike) -> NDArray:
         """The Fourier image in double precision, unpruned (:meth:`fields`), whatever the fidelity.
