@@ -223,7 +223,7 @@ def _compiled_kernel() -> Any:
 
     @jit
     def invert(mean, first, uniform, second, coarse_uniform, fine, coarse, limits,
-               counts, bright, bright_mean, extra, extra_mean):  # fmt: skip  # pragma: no cover - compiled
+               counts, bright, bright_mean, extra, extra_mean, lit):  # fmt: skip  # pragma: no cover - compiled
         # The numpy implementation's sums, pixel by pixel, in its order (ShotNoise._sample_numpy),
         # with the pools as they are: at the first lit pixel a pool cannot serve it stops and
         # returns that pixel's index (mean.size when it went through), so the caller tops the
@@ -235,10 +235,15 @@ def _compiled_kernel() -> Any:
         n_extra = 0
         j = 0  # the lit pixel's index into the pools
         c = 0  # the coarse pixel's index into its pool
+        # The lit pixels first, without a branch: which pixels see a photon is random, and a
+        # mispredicted branch per lit pixel cost a third of the loop.
+        n_lit = 0
         for i in range(mean.size):
-            if not first[i] < mean[i]:
-                counts[i] = 0.0
-                continue
+            counts[i] = 0.0
+            lit[n_lit] = i
+            n_lit += first[i] < mean[i]
+        for index in range(n_lit):
+            i = lit[index]
             if j >= uniform.size:
                 return n_bright, n_extra, i
             remainder = mean[i] - first[i]  # float32, as numpy's
@@ -316,6 +321,7 @@ class ShotNoise:
             self._bright_mean = np.empty(n_pixels, dtype=np.float64)
             self._extra = np.empty(n_pixels, dtype=np.int64)
             self._extra_mean = np.empty(n_pixels, dtype=np.float64)
+            self._lit = np.empty(n_pixels, dtype=np.int32 if n_pixels < 2**31 else np.int64)
 
         def pool(expected: float) -> int:
             return int(min(n_pixels, np.ceil(1.25 * float(expected) + 64)))
@@ -406,7 +412,7 @@ class ShotNoise:
     def _sample_compiled(self, mean: NDArray, counts: NDArray) -> None:
         rng = self.rng
         lit_count, invert = self._kernel
-        buffers = (counts, self._bright, self._bright_mean, self._extra, self._extra_mean)
+        buffers = (counts, self._bright, self._bright_mean, self._extra, self._extra_mean, self._lit)
         # One pass with the pools drawn ahead; a frame that lights more pixels than they
         # hold is counted, the pools are topped up as the numpy sums top them up, and the
         # pass runs again (the same numbers in the same order: the same counts).
