@@ -160,6 +160,32 @@ def test_exponentials_by_inversion_are_exp1():
     assert scipy.stats.kstest(draws[:200_000], "expon").pvalue > 1e-4
 
 
+@pytest.mark.parametrize("compiled", SAMPLERS, ids=["numpy", "compiled"])
+def test_shot_noise_counts_have_the_poisson_distribution(compiled):
+    """The whole histogram, where the small remainder's arrivals matter most (chi-square, seeded).
+
+    At 0.06 photons a pixel reads 2 or more only through the small remainder's second
+    arrival (1.7e-3 of the draws, about 170 of 100 000): without it the test fails at once.
+    """
+    means = np.array([0.06, 1.03, 5.06, 29.999])
+    image = np.repeat(means, 1024).astype(np.float32)
+    noise = photons.ShotNoise.for_image(image, np.random.default_rng(21), compiled=compiled)
+    frames = np.array([noise.sample(image, np.empty(image.size, np.float32)) for _ in range(100)])
+    for index, value in enumerate(means):
+        counts = frames[:, index * 1024 : (index + 1) * 1024].ravel().astype(np.int64)
+        edges = np.arange(int(scipy.stats.poisson.ppf(1 - 1e-6, value)) + 1)  # bins 0 .. K-1, then >= K
+        observed = np.bincount(np.minimum(counts, edges[-1]), minlength=edges.size)
+        expected = scipy.stats.poisson.pmf(edges, value) * counts.size
+        expected[-1] = scipy.stats.poisson.sf(edges[-1] - 1, value) * counts.size
+        keep = expected >= 5  # pool the sparse tail into the last kept bin
+        last = np.flatnonzero(keep)[-1]
+        observed = np.append(observed[:last], observed[last:].sum())
+        expected = np.append(expected[:last], expected[last:].sum())
+        if value < 0.1:
+            assert observed[2:].sum() > 100  # the remainder's arrivals are there
+        assert scipy.stats.chisquare(observed, expected).pvalue > 1e-4, (value, observed, expected.round(1))
+
+
 @pytest.mark.parametrize("which", [0, 1], ids=["fine", "coarse"])
 def test_table_inversion_is_the_poisson_quantile(rng, which):
     """PoissonTable.invert is scipy's Poisson quantile draw by draw, far tails included (the bisection)."""
