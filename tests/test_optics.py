@@ -112,6 +112,18 @@ def test_intensity_is_the_centred_crop_of_the_detector_plane(config, rng):
 SAMPLERS = [False, pytest.param(True, marks=pytest.mark.skipif(not compiled_available(), reason="numba missing"))]
 
 
+@pytest.mark.skipif(not compiled_available(), reason="numba missing")
+def test_the_compiled_squared_modulus_is_numpys(rng):
+    """The Fourier image's |field|^2 and photons, one compiled pass or numpy's three: the same floats."""
+    config = BenchConfig(pupil_pixels=16, detector_pixels=64, seed=1)
+    benches = [op.SimulatedBench(config, compiled_noise=compiled) for compiled in (False, True)]
+    command = rng.normal(0.0, 0.1, len(config.modes))
+    numpy_image, compiled_image = (bench.intensity(command) for bench in benches)
+    assert compiled_image.dtype == np.float32 and np.array_equal(numpy_image, compiled_image)
+    numpy_counts, compiled_counts = (bench._expected_counts(command, 3.7e5) for bench in benches)
+    assert np.array_equal(numpy_counts, compiled_counts)
+
+
 @pytest.mark.parametrize("compiled", SAMPLERS, ids=["numpy", "compiled"])
 def test_shot_noise_is_poisson_for_every_mean(compiled):
     """The bench's shot noise (ttlqg.optics.photons) is Poisson: mean, variance, P(0), P(1).
