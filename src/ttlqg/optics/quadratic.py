@@ -31,8 +31,8 @@ holds the others at the flat. With the held amplitudes :math:`h` fixed, the expa
 a quadratic in tip and tilt alone, with images of its own:
 :math:`I_0 + \sum_k g_k h_k + \tfrac12 \sum H_{kl} h_k h_l` for the constant, :math:`g_i +
 \sum_k H_{ik} h_k` for each variable, :math:`H_{ij}` for their products: six images instead
-of 21, so a frame streams 0.6 MB of basis instead of 2.1 MB (more than a core's 2 MB
-cache, where the shot noise's tables must stay). Those six are built once the held
+of 21, so a frame streams 0.6 MB of basis instead of 2.1 MB (more than the 2 MB cache
+of a core on the machines measured, where the shot noise's tables must stay too). Those six are built once the held
 amplitudes are the same two frames running, and used while they stay; a frame that
 changes them uses the full expansion. The two agree to single-precision rounding (tested).
 """
