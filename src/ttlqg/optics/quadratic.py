@@ -103,8 +103,7 @@ class QuadraticImage:
                 )
                 rows.append(cross / (4 * h * h))
         self._basis = np.ascontiguousarray(np.array(rows), dtype=np.float32)  # (terms, pixels)
-        self._first = np.array([i for i, _ in pairs])
-        self._second = np.array([j for _, j in pairs])
+        self._pairs = _pair_indices(pairs)
         self._monomials = np.empty(len(rows), dtype=np.float32)
         self._pixels = np.empty(self._basis.shape[1], dtype=np.float32)
         self.frame_shape: tuple[int, int] = shape
@@ -114,8 +113,7 @@ class QuadraticImage:
         self._factors = [()] + [(i,) for i in range(n)] + pairs  # each term's modes, in the basis's order
         reduced_pairs = [(i, j) for i in range(v) for j in range(i, v)]
         self._reduced_factors = [()] + [(i,) for i in range(v)] + reduced_pairs
-        self._reduced_pairs = (np.array([i for i, _ in reduced_pairs], dtype=int),
-                               np.array([j for _, j in reduced_pairs], dtype=int))  # fmt: skip
+        self._reduced_pairs = _pair_indices(reduced_pairs)
         self._reduced_basis: NDArray | None = None
         self._reduced_for: tuple[float, ...] | None = None  # the held amplitudes it was built for
         self._last_held: tuple[float, ...] | None = None
@@ -153,7 +151,7 @@ class QuadraticImage:
             terms, basis, pairs = self._reduced_monomials, self._reduced_basis, self._reduced_pairs
             a = a[: self._variables]
         else:
-            terms, basis, pairs = self._monomials, self._basis, (self._first, self._second)
+            terms, basis, pairs = self._monomials, self._basis, self._pairs
         n = a.size
         terms[0] = scale
         terms[1 : n + 1] = scale * a
@@ -178,6 +176,11 @@ class QuadraticImage:
             weights[row[variable], term] = math.prod(values[i] for i in factors if i >= v)
         self._reduced_basis = np.ascontiguousarray(weights @ self._basis.astype(np.float64), dtype=np.float32)
         self._reduced_for = held
+
+
+def _pair_indices(pairs: list[tuple[int, int]]) -> tuple[NDArray, NDArray]:
+    """The first and the second mode of each pair, as index arrays (for the monomials ``a_i a_j``)."""
+    return np.array([i for i, _ in pairs], dtype=int), np.array([j for _, j in pairs], dtype=int)
 
 
 def expansion_error(bench: SimulatedBench, model: QuadraticImage, offset: ArrayLike) -> float:
