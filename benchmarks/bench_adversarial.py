@@ -23,7 +23,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from tests.adversarial import FAMILY
 
-from ttlqg.evaluation import replay_experiment
+from ttlqg.tuning.evaluation import replay_experiment
 
 
 def main(argv: list[str] | None = None) -> int:

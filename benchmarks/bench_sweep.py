@@ -21,7 +21,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from ttlqg.sweep import expand_paths, plan_sweep, run_cell, run_sweep
+from ttlqg.tuning.sweep import expand_paths, plan_sweep, run_cell, run_sweep
 
 SHARED = Path(__file__).resolve().parents[2] / "shared" / "data"
 REAL = {

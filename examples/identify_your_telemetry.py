@@ -18,7 +18,7 @@ import argparse
 from pathlib import Path
 
 import ttlqg as tt
-from ttlqg.evaluation import replay_experiment
+from ttlqg.tuning.evaluation import replay_experiment
 
 EXAMPLE = Path(__file__).parent / "data" / "synthetic_openloop_100hz.npy"
 

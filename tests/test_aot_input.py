@@ -8,8 +8,8 @@ from click.testing import CliRunner
 
 import ttlqg as tt
 from ttlqg.cli import cli
-from ttlqg.realtime.aot import export_aot
 from ttlqg.realtime.telemetry import ExperimentResult
+from ttlqg.telemetry.aot import export_aot
 
 aotpy = pytest.importorskip("aotpy")
 

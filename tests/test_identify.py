@@ -228,7 +228,7 @@ def test_real_data_model_follows_the_psd(path, fs, caplog):
 @pytest.mark.parametrize("delay", [1, 2])
 @pytest.mark.parametrize(("path", "fs"), [(KECK_POL, 1000.0), (SEAL_OPEN_LOOP, 100.0)])
 def test_real_data_replay_lqg_reaches_the_floor(path, fs, delay):
-    from ttlqg.evaluation import replay_experiment
+    from ttlqg.tuning.evaluation import replay_experiment
 
     result = replay_experiment(tt.read_telemetry(path), fs, delay).scores
     lqg, integrator = np.array(result["rms"]["lqg"]), np.array(result["rms"]["integrator"])

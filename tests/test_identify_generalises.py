@@ -16,8 +16,8 @@ from tests.adversarial import FAMILY
 from tests.data_paths import SHARED_DATA
 
 import ttlqg as tt
-from ttlqg.evaluation import replay_experiment
 from ttlqg.identification import welch_spectrum
+from ttlqg.tuning.evaluation import replay_experiment
 
 REAL_SERIES = [
     ("keck_n0088_pseudo_open_loop.npy", 1000.0),

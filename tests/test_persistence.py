@@ -13,10 +13,10 @@ import pytest
 
 import ttlqg as tt
 from ttlqg import optics as op
-from ttlqg.closed_loop_design import TuningEvent
-from ttlqg.evaluation import ReplayResult, TuneResult, replay_experiment, tune_controllers
 from ttlqg.persistence import Document, read_document, to_jsonable
-from ttlqg.sweep import SweepResult
+from ttlqg.tuning.closed_loop_design import TuningEvent
+from ttlqg.tuning.evaluation import ReplayResult, TuneResult, replay_experiment, tune_controllers
+from ttlqg.tuning.sweep import SweepResult
 
 FS = 1000.0
 

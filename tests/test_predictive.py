@@ -7,7 +7,7 @@ import pytest
 from tests.data_paths import SHARED_DATA
 
 import ttlqg as tt
-from ttlqg.evaluation import replay_experiment
+from ttlqg.tuning.evaluation import replay_experiment
 
 
 def _open_loop(rng: np.random.Generator, n: int = 40_000) -> np.ndarray:

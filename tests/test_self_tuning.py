@@ -7,8 +7,8 @@ import pytest
 from tests.switching import Increments, forced_switch_residuals
 
 import ttlqg as tt
-from ttlqg.closed_loop_design import design_from_closed_loop
 from ttlqg.paper import identity_model, three_vibration_case
+from ttlqg.tuning.closed_loop_design import design_from_closed_loop
 
 
 @pytest.fixture(scope="module")
@@ -236,7 +236,7 @@ def test_self_tuning_in_real_time_designs_in_its_worker(bench_calibration, tmp_p
 
 def test_a_re_tune_bridges_short_gaps_and_avoids_long_ones(case):
     """Dropped frames in the window: runs of <= 2 are interpolated (and counted), a longer one splits the window."""
-    from ttlqg.closed_loop_design import _fill_short_gaps, _longest_finite_stretch
+    from ttlqg.tuning.closed_loop_design import _fill_short_gaps, _longest_finite_stretch
 
     rows = np.arange(20.0).reshape(10, 2)
     rows[3] = np.nan

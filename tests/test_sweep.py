@@ -16,7 +16,7 @@ from tests.adversarial import FAMILY
 from tests.data_paths import SHARED_DATA
 
 import ttlqg as tt
-from ttlqg.sweep import TABLE_COLUMNS, expand_paths, plan_sweep, run_sweep
+from ttlqg.tuning.sweep import TABLE_COLUMNS, expand_paths, plan_sweep, run_sweep
 
 pytest.importorskip("distributed")
 pytest.importorskip("pyarrow")

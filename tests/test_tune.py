@@ -9,7 +9,7 @@ import pytest
 
 import ttlqg as tt
 from ttlqg.controller_file import load_controller, save_controller
-from ttlqg.evaluation import TUNED, replay_experiment, tune_controllers
+from ttlqg.tuning.evaluation import TUNED, replay_experiment, tune_controllers
 
 
 def test_tune_keeps_the_controller_best_on_the_held_back_part(broad_humps):

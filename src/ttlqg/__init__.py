@@ -10,9 +10,10 @@ from __future__ import annotations
 import sys
 import types
 from importlib import import_module
-from importlib.metadata import PackageNotFoundError, version
 from importlib.util import find_spec
 from typing import TYPE_CHECKING, Any
+
+from ._version import __version__
 
 if TYPE_CHECKING:  # the same names, eagerly, for type checkers and IDEs
     from .analysis import (
@@ -25,7 +26,6 @@ if TYPE_CHECKING:  # the same names, eagerly, for type checkers and IDEs
         rejection_transfer,
         variance_standard_error,
     )
-    from .closed_loop_design import TuningEvent, design_from_closed_loop
     from .controller_file import load_controller, save_controller
     from .controllers import LQG, Controller, ControllerStateSpace, Integrator, OpenLoop
     from .disturbance import Atmosphere, AxisModel, DisturbanceModel, FitQuality, Vibration
@@ -39,7 +39,6 @@ if TYPE_CHECKING:  # the same names, eagerly, for type checkers and IDEs
         TtlqgError,
         UnstableClosedLoopError,
     )
-    from .evaluation import replay_experiment, tune_controllers
     from .identification import (
         ADEQUACY_LIMIT,
         IdentificationResult,
@@ -49,7 +48,6 @@ if TYPE_CHECKING:  # the same names, eagerly, for type checkers and IDEs
         prediction_errors,
         refine_axis,
     )
-    from .io import read_telemetry, read_telemetry_and_rate
     from .models import (
         StateSpace,
         ar_component,
@@ -59,7 +57,6 @@ if TYPE_CHECKING:  # the same names, eagerly, for type checkers and IDEs
         vibration_coefficients,
         vibration_component,
     )
-    from .pol import pseudo_open_loop
     from .prediction import (
         ARPredictor,
         decoupling_rotation,
@@ -69,7 +66,6 @@ if TYPE_CHECKING:  # the same names, eagerly, for type checkers and IDEs
     )
     from .predictive import AdaptivePredictive, Predictive
     from .riccati import DARE_METHODS, DareSolution, dare_residual, solve_dare
-    from .self_tuning import SelfTuning
     from .simulate import SimulationResult, integrator_replay_variance, replay, simulate
     from .spectra import (
         ar_psd,
@@ -80,6 +76,11 @@ if TYPE_CHECKING:  # the same names, eagerly, for type checkers and IDEs
         welch_psd,
         welch_window_length,
     )
+    from .telemetry.pol import pseudo_open_loop
+    from .telemetry.readers import read_telemetry, read_telemetry_and_rate
+    from .tuning.closed_loop_design import TuningEvent, design_from_closed_loop
+    from .tuning.evaluation import replay_experiment, tune_controllers
+    from .tuning.self_tuning import SelfTuning
 
 # Names resolve on first use (PEP 562), so `ttlqg --help` and argument errors need not
 # import scipy, lmfit and matplotlib: each name below loads its module when asked for.
@@ -113,8 +114,8 @@ _LAZY: dict[str, str] = {
     "ADEQUACY_LIMIT": "identification",
     "IdentificationResult": "identification",
     "identify": "identification",
-    "read_telemetry": "io",
-    "read_telemetry_and_rate": "io",
+    "read_telemetry": "telemetry.readers",
+    "read_telemetry_and_rate": "telemetry.readers",
     "StateSpace": "models",
     "ar_component": "models",
     "block_diagonal": "models",
@@ -122,17 +123,17 @@ _LAZY: dict[str, str] = {
     "parallel": "models",
     "vibration_coefficients": "models",
     "vibration_component": "models",
-    "pseudo_open_loop": "pol",
+    "pseudo_open_loop": "telemetry.pol",
     "ARPredictor": "prediction",
     "decoupling_rotation": "prediction",
     "fit_ridge_predictor": "prediction",
     "Predictive": "predictive",
     "AdaptivePredictive": "predictive",
-    "SelfTuning": "self_tuning",
-    "TuningEvent": "closed_loop_design",
-    "design_from_closed_loop": "closed_loop_design",
-    "tune_controllers": "evaluation",
-    "replay_experiment": "evaluation",
+    "SelfTuning": "tuning.self_tuning",
+    "TuningEvent": "tuning.closed_loop_design",
+    "design_from_closed_loop": "tuning.closed_loop_design",
+    "tune_controllers": "tuning.evaluation",
+    "replay_experiment": "tuning.evaluation",
     "save_controller": "controller_file",
     "load_controller": "controller_file",
     "fit_ar_predictor": "prediction",
@@ -180,7 +181,7 @@ sys.modules[__name__].__class__ = _Package
 def __getattr__(name: str) -> Any:
     module = _LAZY.get(name)
     if module is None:
-        # A submodule (tt.optics, tt.io): as after `import ttlqg.optics`, which the eager
+        # A submodule (tt.optics, tt.telemetry): as after `import ttlqg.optics`, which the eager
         # package imported as a side effect.
         if not name.startswith("_") and find_spec(f"{__name__}.{name}") is not None:
             return import_module(f".{name}", __name__)
@@ -194,10 +195,6 @@ def __dir__() -> list[str]:
     return sorted(set(globals()) | set(_LAZY))
 
 
-try:
-    __version__ = version("ttlqg")
-except PackageNotFoundError:  # pragma: no cover - running from a source tree
-    __version__ = "0+unknown"
 
 __all__ = [
     "__version__",

@@ -64,7 +64,7 @@ def controller_document(
     -------
     dict
     """
-    from . import __version__
+    from ._version import __version__
     from .controllers import LQG, Integrator
     from .predictive import Predictive
 

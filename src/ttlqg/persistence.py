@@ -102,7 +102,7 @@ def dumps(document: Any, *, indent: int | None = 2, lenient: bool = False) -> st
 
 def header(schema: str, version: int) -> dict[str, Any]:
     """The first keys of a saved document: schema, version and the software that wrote it."""
-    from . import __version__
+    from ._version import __version__
 
     return {"schema": schema, "version": version, "software_version": __version__}
 

@@ -17,7 +17,7 @@ import click
 import numpy as np
 from rich.console import Console
 
-from .. import __version__
+from .._version import __version__
 from ..errors import TtlqgError
 
 # The numerical modules (scipy, lmfit, matplotlib behind them) are imported where a
@@ -170,7 +170,7 @@ def read_with_rate(
     file: Path, fs: float | None, dataset: str | None, drop_nonfinite: bool, loop_delay: int | None
 ) -> tuple[np.ndarray, float]:
     """The series of FILE and its sampling frequency: ``--fs``, or the file's own (AOT), never two that disagree."""
-    from ..io import read_telemetry_and_rate, resolve_rate
+    from ..telemetry.readers import read_telemetry_and_rate, resolve_rate
 
     data, own = read_telemetry_and_rate(file, dataset=dataset, drop_nonfinite=drop_nonfinite, loop_delay=loop_delay)
     return data, resolve_rate(file.name, fs, own, option="--fs")

@@ -39,7 +39,7 @@ def bench_group() -> None:
 def _bring_up(config_path: Path | None, out: Path, through: str, amplitude: float = 0.5) -> Any:
     """The bench brought up to ``through``, each stage's files and figure written to ``out``."""
     from ..optics import BenchConfig, SimulatedBench, bring_up
-    from ..plots import plot_alignment, plot_linearity
+    from ..optics.figures import plot_alignment, plot_linearity
 
     config = BenchConfig() if config_path is None else BenchConfig.load(config_path)
     out.mkdir(parents=True, exist_ok=True)
@@ -140,7 +140,7 @@ def run_command(controller_name: str | None, controller_file: Path | None, gain:
     if output is not None:
         stderr.print(f"telemetry written to {output}")
     if plot_timing is not None:
-        from ..plots import plot_delays, plot_schedule
+        from ..realtime.figures import plot_delays, plot_schedule
 
         plot_timing.mkdir(parents=True, exist_ok=True)
         save_figure(plot_schedule(result), plot_timing / "schedule.png", dpi=110)

@@ -62,7 +62,7 @@ def replay_command(file: Path, fs: float | None, dataset: str | None, loop_delay
                    n_vibrations: str, ar_order: str, refine: bool, delay: int, train_fraction: float,
                    output: Path | None, plot: Path | None, controller_file: Path | None) -> None:  # fmt: skip
     """Identify on the first part of FILE, then replay open loop, integrator, LQG and predictive on the rest."""
-    from ..evaluation import replay_experiment
+    from ..tuning.evaluation import replay_experiment
 
     check_outputs({"--output": output, "--plot": plot}, {"FILE": file, "--controller-file": controller_file})
     check_figure_path("--plot", plot)
@@ -111,7 +111,7 @@ def tune_command(file: Path, fs: float | None, dataset: str | None, loop_delay: 
                  output: Path) -> None:  # fmt: skip
     """Train integrator, LQG and predictive on the first part of FILE, score them on the rest, write the best."""
     from ..controller_file import save_controller
-    from ..evaluation import TUNED, tune_controllers
+    from ..tuning.evaluation import TUNED, tune_controllers
 
     check_outputs({"--output": output}, {"FILE": file})
     data, fs = read_with_rate(file, fs, dataset, drop_nonfinite, loop_delay)
@@ -151,7 +151,7 @@ def sweep_command(files: tuple[str, ...], delays: tuple[int, ...], fs: float | N
     """
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
-    from ..sweep import expand_paths, plan_sweep, run_sweep
+    from ..tuning.sweep import expand_paths, plan_sweep, run_sweep
 
     if workers is not None and workers < 1:
         raise ParameterError(f"--workers must be >= 1, got {workers}")
@@ -191,7 +191,7 @@ def pol_command(residuals: Path, commands: Path | None, delay: int | None, outpu
     convention: give it as --residuals alone.
     """
     from ..outputs import SERIES_SUFFIXES
-    from ..pol import pseudo_open_loop_from_files
+    from ..telemetry.readers import pseudo_open_loop_from_files
 
     check_outputs({"--output": output}, {"--residuals": residuals, "--commands": commands})
     if output.suffix.lower() not in SERIES_SUFFIXES:  # before the work: the format is known from the name
@@ -208,7 +208,7 @@ def pol_command(residuals: Path, commands: Path | None, delay: int | None, outpu
 def export_aot_command(run: Path, output: Path) -> None:
     """Write a run's telemetry (HDF5) in the AO Telemetry standard (FITS, needs aotpy)."""
     from ..realtime import ExperimentResult
-    from ..realtime.aot import export_aot
+    from ..telemetry.aot import export_aot
 
     check_outputs({"--output": output}, {"RUN": run})
     try:

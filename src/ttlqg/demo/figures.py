@@ -97,7 +97,12 @@ class _Series:
 
 def write_figures(demo: DemoResult, folder: Path) -> dict[str, Path]:
     """Draw every figure of :data:`FIGURES` into ``folder`` as PNG; return their paths."""
+    # matplotlib loads when figures are drawn, not when a saved demo is read back.
     from .. import plots
+    from ..identification.figures import plot_identification
+    from ..optics.figures import plot_alignment, plot_linearity
+    from ..realtime.figures import plot_delay_response, plot_delays, plot_schedule
+    from ..tuning.figures import plot_self_tuning
 
     fs = demo.fs
     series = {key: _Series(run.residuals, run.rms) for key, run in demo.runs.items()}
@@ -116,19 +121,19 @@ def write_figures(demo: DemoResult, folder: Path) -> dict[str, Path]:
         "rejection": plots.plot_rejection(
             series, "openloop", fs, plant=demo.plant, controllers=controllers, title="rejection transfer functions"
         ),
-        "identification": plots.plot_identification(demo.identification, title="open-loop acquisition"),
+        "identification": plot_identification(demo.identification, title="open-loop acquisition"),
         "time_series": plots.plot_time_series(
             series, fs, n_samples=min(300, lqg.residuals.shape[0]), title="residuals, same disturbance"
         ),
-        "schedule": plots.plot_schedule(lqg, first=_schedule_start(lqg)),
-        "delays": plots.plot_delays(lqg),
-        "delay_response": plots.plot_delay_response(demo.delay),
-        "linearity": plots.plot_linearity(demo.linearity),
-        "alignment": plots.plot_alignment(demo.alignment),
+        "schedule": plot_schedule(lqg, first=_schedule_start(lqg)),
+        "delays": plot_delays(lqg),
+        "delay_response": plot_delay_response(demo.delay),
+        "linearity": plot_linearity(demo.linearity),
+        "alignment": plot_alignment(demo.alignment),
     }
     if demo.self_tuning is not None:
         tuning = demo.self_tuning
-        figures["self_tuning"] = plots.plot_self_tuning(
+        figures["self_tuning"] = plot_self_tuning(
             tuning.result.interpolated_residuals(), fs, tuning.events, settle=tuning.settle
         )
     paths = {}

@@ -22,7 +22,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from .. import __version__
+from .._version import __version__
 from ..disturbance import AXIS_NAMES
 from ..identification.report import plus_minus
 from ..outputs import write_text

@@ -10,8 +10,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from .. import __version__
-from ..closed_loop_design import TuningEvent
+from .._version import __version__
 from ..controllers import Controller
 from ..disturbance import AXIS_NAMES, DisturbanceModel
 from ..errors import ParameterError
@@ -25,6 +24,7 @@ from ..persistence import Document, as_array
 from ..realtime.delay import DelayEstimate
 from ..realtime.telemetry import ExperimentResult
 from ..spectra import empirical_rejection_transfer
+from ..tuning.closed_loop_design import TuningEvent
 from .settings import DemoSettings
 
 __all__ = ["DemoResult", "ControllerRun", "SelfTuningRun", "measured_mean_square"]

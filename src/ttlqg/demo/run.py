@@ -20,8 +20,8 @@ from ..optics.budget import fit_bench
 from ..optics.linearity import LinearityResult
 from ..realtime import Experiment, NoDisturbance, StepSequence, Stochastic, estimate_delay
 from ..realtime.telemetry import ExperimentResult
-from ..self_tuning import SelfTuning
 from ..simulate import replay
+from ..tuning.self_tuning import SelfTuning
 from .result import ControllerRun, DemoResult, SelfTuningRun
 from .settings import ACQUISITION_FILE, DELAY_FILE, DemoError, DemoSettings, injected_disturbance
 

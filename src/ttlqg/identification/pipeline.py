@@ -15,7 +15,7 @@ from ..disturbance import AXIS_NAMES, Atmosphere, AxisModel, DisturbanceModel
 from ..errors import ParameterError, ShapeError
 from ..models import _reflection_to_ar
 from ..prediction import decoupling_rotation, fit_ar_predictors, rotation_matrix
-from ..series_checks import check_resolvable, check_sampling_frequency
+from ..telemetry.checks import check_resolvable, check_sampling_frequency
 from .components import _levinson_reflection
 from .innovations import axis_innovation_filter
 from .psd_fit import _identify_axis

@@ -124,7 +124,7 @@ class IdentificationResult(Document):
 
     def plot(self, *, title: str = "") -> Figure:
         """Data PSD against the model's expected estimate and each component (:mod:`ttlqg.plots`)."""
-        from ..plots import plot_identification
+        from .figures import plot_identification
 
         return plot_identification(self, title=title)
 

@@ -12,8 +12,8 @@ from .. import _validation as check
 from ..disturbance import AxisModel, DisturbanceModel
 from ..errors import ParameterError
 from ..models import vibration_coefficients
-from ..series_checks import MIN_SAMPLES
 from ..spectra import ar_psd, welch_psd, welch_window_length
+from ..telemetry.checks import MIN_SAMPLES
 
 __all__ = ["WelchSpectrum", "welch_spectrum", "expected_welch_vibration", "expected_welch_psd", "MIN_SAMPLES"]
 

@@ -23,9 +23,11 @@ import numpy as np
 from numpy.typing import NDArray
 
 from .. import _validation as check
+from .._version import __version__
 from ..errors import ParameterError, ShapeError, TtlqgError
 from ..persistence import Document, as_array
 from .fast import FastSensor, SidelobeGeometry, validate_frame
+from .files import is_version_1, read_calibration_fields
 from .protocol import Optics
 
 __all__ = ["Calibration", "CalibrationError", "LinearMeasurement", "calibrate", "average_frames"]
@@ -164,13 +166,11 @@ class Calibration(Document):
     @classmethod
     def load(cls, path: str | Path) -> Calibration:
         """Read a file written by :meth:`save`, or a version-1 calibration file."""
-        from .files import is_version_1, read_calibration
-
-        return read_calibration(path) if is_version_1(path) else super().load(path)
+        return cls(**read_calibration_fields(path)) if is_version_1(path) else super().load(path)
 
     def summary(self) -> dict[str, Any]:
         """What the calibration found, JSON-ready, for metadata (the matrices are in :meth:`save`'s file)."""
-        from .. import __version__
+
 
         return {
             "modes": list(self.modes),

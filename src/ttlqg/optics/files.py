@@ -25,16 +25,27 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
 from ..errors import TelemetryFormatError
-from .calibration import _ARRAYS, Calibration
 from .fast import FastSensor, SidelobeGeometry
 
-__all__ = ["read_calibration", "is_version_1", "CALIBRATION_SCHEMA"]
+__all__ = ["read_calibration_fields", "is_version_1", "CALIBRATION_SCHEMA", "VERSION_1_ARRAYS"]
 
 CALIBRATION_SCHEMA = "ttlqg.fast_calibration"
+
+VERSION_1_ARRAYS = (
+    "best_flat",
+    "reference_features",
+    "interaction",
+    "command_matrix",
+    "singular_values",
+    "validation_error",
+    "measurement_noise",
+)
+"""The datasets of version 1, frozen with it: today's calibration may hold other arrays."""
 
 
 def is_version_1(path: str | Path) -> bool:
@@ -48,8 +59,15 @@ def is_version_1(path: str | Path) -> bool:
         return False
 
 
-def read_calibration(path: str | Path) -> Calibration:
-    """Read a version-1 calibration file (module docstring)."""
+def read_calibration_fields(path: str | Path) -> dict[str, Any]:
+    """Read a version-1 calibration file (module docstring) as the fields of :class:`~ttlqg.optics.Calibration`.
+
+    Returns
+    -------
+    dict
+        ``sensor``, ``modes``, ``n_kept``, ``amplitude`` and the arrays of
+        :data:`VERSION_1_ARRAYS`: the calibration's keyword arguments.
+    """
     import h5py
 
     with h5py.File(path, "r") as handle:
@@ -57,11 +75,10 @@ def read_calibration(path: str | Path) -> Calibration:
             raise TelemetryFormatError(f"{Path(path).name}: not a ttlqg FAST calibration file")
         group = handle["geometry"].attrs
         sensor = FastSensor(SidelobeGeometry.from_dict(group), float(group["region_radius"]))
-        arrays = {name: np.array(handle[name]) for name in _ARRAYS}
-        return Calibration(
-            sensor=sensor,
-            modes=tuple(json.loads(handle.attrs["modes"])),
-            n_kept=int(group["n_kept"]),
-            amplitude=float(group["amplitude"]),
-            **arrays,
-        )
+        return {
+            "sensor": sensor,
+            "modes": tuple(json.loads(handle.attrs["modes"])),
+            "n_kept": int(group["n_kept"]),
+            "amplitude": float(group["amplitude"]),
+            **{name: np.array(handle[name]) for name in VERSION_1_ARRAYS},
+        }

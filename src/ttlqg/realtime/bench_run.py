@@ -15,8 +15,8 @@ import numpy as np
 
 from ..controllers import Controller
 from ..errors import NotCausalError, ParameterError
-from ..evaluation import MAX_REPLAY_DELAY
 from ..optics import BenchConfig
+from ..tuning.evaluation import MAX_REPLAY_DELAY
 from .experiment import Experiment
 from .schedules import parse_schedule
 from .telemetry import ExperimentResult
@@ -107,7 +107,7 @@ class ControllerChoice:
         else:
             raise ParameterError(f"kind must be one of {list(CONTROLLER_KINDS)}, got {self.kind!r}")
         if self.self_tune:
-            from ..self_tuning import SelfTuning
+            from ..tuning.self_tuning import SelfTuning
 
             self._check_delay("a self-tuning loop")
             controller = SelfTuning(fs, self.delay, initial=controller, interval=self.tune_interval,

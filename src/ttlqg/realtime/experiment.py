@@ -61,15 +61,12 @@ from ..optics.budget import (
 )
 from ..optics.protocol import Optics
 from ..optics.shared import BenchProcessError
-from ..self_tuning import SelfTuning
+from ..tuning.self_tuning import SelfTuning
 from .clock import SCHEDULING_MODES
 from .loop import LoopTiming, _warm_loop, control_loop
 from .processes import _death, _disturbance_main, _signals_to_flag, _stop_process
 from .schedules import Schedule
-from .telemetry import (
-    ExperimentResult,
-    Telemetry,
-)
+from .telemetry import ExperimentResult, Telemetry
 
 __all__ = ["Experiment"]
 
@@ -160,7 +157,7 @@ class Experiment:
         # Cheap checks before the costly ones (timing the bench): the run must fit in memory.
         rate = check.positive(frame_rate if frame_rate is not None else self.config.frame_rate, "frame_rate")
         frames = check.positive(duration, "duration") * rate
-        from ..io import available_memory
+        from .._memory import available_memory
 
         if frames * TELEMETRY_BYTES_PER_FRAME > available_memory():
             raise ParameterError(
@@ -428,7 +425,7 @@ class Experiment:
         return (period - exposure) - readout // 2 if readout else (period - exposure) // 2
 
     def _metadata(self, controller: Controller, started: str) -> dict:
-        from .. import __version__
+        from .._version import __version__
 
         parameters: dict[str, Any] = {"name": controller.name, "type": type(controller).__name__}
         for attribute in ("gain", "leak", "K", "L"):

@@ -20,16 +20,7 @@ from ..optics import Calibration
 from ..optics.protocol import NOTE_HOST_STALL, Optics
 from .clock import wait_until
 from .processes import _death, _stop_process
-from .telemetry import (
-    CLIPPED,
-    DROP_BENCH,
-    DROP_HOST,
-    DROP_LOOP,
-    DROP_STARTUP,
-    DROPPED,
-    NONFINITE,
-    Telemetry,
-)
+from .telemetry import CLIPPED, DROP_BENCH, DROP_HOST, DROP_LOOP, DROP_STARTUP, DROPPED, NONFINITE, Telemetry
 
 if TYPE_CHECKING:
     from .experiment import Experiment

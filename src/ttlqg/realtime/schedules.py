@@ -267,7 +267,7 @@ def _parse_one(text: str) -> Schedule:
     elif kind == "noise":
         schedule = WhiteNoise((number("tip", 0.01), number("tilt", 0.01)), int(number("seed", 0)))
     elif kind == "file":
-        from ..io import read_telemetry
+        from ..telemetry.readers import read_telemetry
 
         path = options.pop("path", "")
         schedule = Replay(read_telemetry(path, min_samples=1), name=path)

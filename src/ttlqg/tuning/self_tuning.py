@@ -44,15 +44,10 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from . import _validation as check
-from .closed_loop_design import (
-    DEFAULT_IMPROVEMENT,
-    TuningDesign,
-    TuningEvent,
-    design_from_closed_loop,
-)
-from .controllers import LQG, Controller, ControllerStateSpace, Integrator
-from .errors import ParameterError
+from .. import _validation as check
+from ..controllers import LQG, Controller, ControllerStateSpace, Integrator
+from ..errors import ParameterError
+from .closed_loop_design import DEFAULT_IMPROVEMENT, TuningDesign, TuningEvent, design_from_closed_loop
 
 __all__ = ["SelfTuning", "DEFAULT_INTERVAL"]
 
@@ -94,7 +89,8 @@ def _low_priority(niceness: int) -> None:
     from threadpoolctl import threadpool_limits
 
     threadpool_limits(1)
-    from . import analysis, identify  # noqa: F401  (imported now, not when the first design is due)
+    from .. import analysis  # noqa: F401  (imported now, not when the first design is due)
+    from ..identification import identify  # noqa: F401  (imported now, not when the first design is due)
 
 
 def _ready() -> int:
@@ -168,8 +164,8 @@ class SelfTuning:
         promote_after: float = DEFAULT_PROMOTE_AFTER,
         name: str = "self-tuning",
     ):
-        from .identification import MIN_SAMPLES  # the designs need identify anyway
-        from .series_checks import check_sampling_frequency
+        from ..identification import MIN_SAMPLES  # the designs need identify anyway
+        from ..telemetry.checks import check_sampling_frequency
 
         self.fs = check_sampling_frequency(fs)
         self.delay = check.real_scalar(delay, "delay")

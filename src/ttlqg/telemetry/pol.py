@@ -19,15 +19,14 @@ neighbouring commands as :meth:`ttlqg.StateSpace.with_delay` does,
 from __future__ import annotations
 
 import numbers
-from pathlib import Path
 
 from numpy.typing import ArrayLike, NDArray
 
-from . import _validation as check
-from .errors import ParameterError, ShapeError
-from .models import split_delay
+from .. import _validation as check
+from ..errors import ShapeError
+from ..models import split_delay
 
-__all__ = ["pseudo_open_loop", "pseudo_open_loop_from_files"]
+__all__ = ["pseudo_open_loop"]
 
 
 def pseudo_open_loop(residuals: ArrayLike, commands: ArrayLike, delay: float, *, commands_add: bool = False) -> NDArray:
@@ -66,48 +65,3 @@ def pseudo_open_loop(residuals: ArrayLike, commands: ArrayLike, delay: float, *,
     if alpha:
         earlier = (1.0 - alpha) * earlier + alpha * u[: n - d - 1]
     return y[first:] - earlier if commands_add else y[first:] + earlier
-
-
-def pseudo_open_loop_from_files(
-    residuals: str | Path, commands: str | Path | None = None, delay: int | None = None, *, commands_add: bool = False
-) -> NDArray:
-    """The pseudo-open loop of telemetry files: residuals and commands, or one AO Telemetry file.
-
-    Parameters
-    ----------
-    residuals : path
-        Closed-loop residuals (any format :func:`ttlqg.read_telemetry` reads), or an AOT
-        FITS file, which holds both series, its loop's delay and its sign convention.
-    commands : path, optional
-        The applied commands (not with an AOT file).
-    delay : int, optional
-        Loop delay in frames (required without AOT; with AOT, default the file's).
-    commands_add : bool, optional
-        The commands add to the residual (ttlqg's runs); default they subtract (AO
-        telemetry). Not with an AOT file, which says which.
-
-    Returns
-    -------
-    ndarray, shape (n_samples, n_axes)
-
-    Raises
-    ------
-    ParameterError
-        Commands or their sign given with an AOT file, or missing without one.
-    """
-    from .aot_input import is_aot_file
-    from .io import FITS_SUFFIXES, read_telemetry, read_telemetry_and_rate
-
-    if delay is not None:
-        check.frame_count(delay, "delay", minimum=1)
-    residuals = Path(residuals)
-    if residuals.name.lower().endswith(FITS_SUFFIXES) and is_aot_file(residuals):
-        if commands is not None or commands_add:
-            raise ParameterError(
-                f"{residuals.name} is an AOT file: it holds its commands and their sign; give no commands"
-            )
-        series, _ = read_telemetry_and_rate(residuals, loop_delay=delay)
-        return series
-    if commands is None or delay is None:
-        raise ParameterError("commands and delay are required unless the residuals file is an AOT file")
-    return pseudo_open_loop(read_telemetry(residuals), read_telemetry(commands), delay, commands_add=commands_add)

@@ -11,8 +11,8 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import NDArray
 
-from . import _validation as check
-from .errors import ParameterError
+from .. import _validation as check
+from ..errors import ParameterError
 
 __all__ = [
     "check_resolvable",

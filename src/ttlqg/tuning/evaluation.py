@@ -18,15 +18,15 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from . import __version__
-from .analysis import INTEGRATOR_GAINS
-from .disturbance import AXIS_NAMES
-from .errors import ParameterError, ShapeError
-from .persistence import Document, is_hdf5_path, to_jsonable, write_document
+from .._version import __version__
+from ..analysis import INTEGRATOR_GAINS
+from ..disturbance import AXIS_NAMES
+from ..errors import ParameterError, ShapeError
+from ..persistence import Document, is_hdf5_path, to_jsonable, write_document
 
 if TYPE_CHECKING:
-    from .disturbance import DisturbanceModel
-    from .simulate import SimulationResult
+    from ..disturbance import DisturbanceModel
+    from ..simulate import SimulationResult
 
 __all__ = [
     "replay_experiment",
@@ -88,8 +88,8 @@ class ReplayResult(Document):
 
     def plot(self, *, title: str = "") -> Any:
         """Rejection transfer functions: replayed (the test part against open loop) and predicted."""
-        from .controllers import LQG, Integrator
-        from .plots import plot_rejection
+        from ..controllers import LQG, Integrator
+        from ..plots import plot_rejection
 
         plant = self.model.to_statespace(delay=self.delay)
         controllers = {"integrator": Integrator(self.scores["integrator_gain"]), "lqg": LQG(plant)}
@@ -114,8 +114,8 @@ class ReplayResult(Document):
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> ReplayResult:
         """Build from :meth:`to_dict` output (or a file's)."""
-        from .disturbance import DisturbanceModel
-        from .simulate import SimulationResult
+        from ..disturbance import DisturbanceModel
+        from ..simulate import SimulationResult
 
         cls.check(data)
         scores = data["scores"]
@@ -165,8 +165,8 @@ def replay_experiment(
     ReplayResult
         The scores (JSON-ready), the runs on the test part and the model.
     """
-    from . import _validation as check
-    from .series_checks import MIN_SAMPLES, check_resolvable, check_sampling_frequency
+    from .. import _validation as check
+    from ..telemetry.checks import MIN_SAMPLES, check_resolvable, check_sampling_frequency
 
     # Every check that needs no fit comes first: a bad delay is refused in microseconds, not minutes.
     fs = check_sampling_frequency(fs)
@@ -193,11 +193,11 @@ def replay_experiment(
     check_resolvable(data[:split], names)
     check_resolvable(data[split:], names)
     train, test = data[:split], data[split:]
-    from .controllers import LQG, Integrator, OpenLoop
-    from .identification import identify
-    from .prediction import fit_ar_predictor
-    from .predictive import Predictive
-    from .simulate import integrator_replay_variance, replay
+    from ..controllers import LQG, Integrator, OpenLoop
+    from ..identification import identify
+    from ..prediction import fit_ar_predictor
+    from ..predictive import Predictive
+    from ..simulate import integrator_replay_variance, replay
 
     model = identify(train, fs, n_vibrations=n_vibrations, ar_order=ar_order, refine=refine).model
     plant = model.to_statespace(delay=delay)
@@ -274,7 +274,7 @@ def replay_experiment(
 
 def _part(run: SimulationResult, part: slice) -> SimulationResult:
     """The samples ``part`` of a run."""
-    from .simulate import SimulationResult
+    from ..simulate import SimulationResult
 
     noiseless = None if run.noiseless_residuals is None else run.noiseless_residuals[part]
     return SimulationResult(run.name, run.residuals[part], run.commands[part], noiseless)
@@ -284,8 +284,8 @@ def _training_comparison(
     plant: Any, controllers: dict[str, Any], runs: dict[str, SimulationResult]
 ) -> dict[str, dict[str, list[float]]]:
     """RMS of the integrator and the LQG on the training part: predicted by the model and replayed."""
-    from .analysis import predicted_variance
-    from .errors import UnstableClosedLoopError
+    from ..analysis import predicted_variance
+    from ..errors import UnstableClosedLoopError
 
     predicted = {}
     for name in ("integrator", "lqg"):
@@ -323,7 +323,7 @@ class TuneResult(Document):
 
     def to_dict(self) -> dict[str, Any]:
         """Header, the winner, its controller document (as ``ttlqg tune`` writes it), the model and the scores."""
-        from .controller_file import controller_document
+        from ..controller_file import controller_document
 
         config = self.result["config"]
         controller = controller_document(self.controller, delay=config["delay"], fs=config["fs"], model=self.model)
@@ -333,8 +333,8 @@ class TuneResult(Document):
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> TuneResult:
         """Build from :meth:`to_dict` output (or a file's); the controller is rebuilt from its document."""
-        from .controller_file import controller_from_document
-        from .disturbance import DisturbanceModel
+        from ..controller_file import controller_from_document
+        from ..disturbance import DisturbanceModel
 
         cls.check(data)
         if data["winner"] not in TUNED:
@@ -376,8 +376,8 @@ def tune_controllers(data: np.ndarray, fs: float, delay: int, **options: Any) ->
     -------
     TuneResult
     """
-    from .controllers import LQG, Integrator
-    from .predictive import Predictive
+    from ..controllers import LQG, Integrator
+    from ..predictive import Predictive
 
     replayed = replay_experiment(data, fs, delay, **options)
     result, model = replayed.scores, replayed.model

@@ -34,9 +34,9 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
-from .errors import ParameterError
-from .outputs import remove_orphaned_temporaries, write_text
-from .persistence import Document
+from ..errors import ParameterError
+from ..outputs import remove_orphaned_temporaries, write_text
+from ..persistence import Document
 
 __all__ = ["SweepCell", "SweepResult", "plan_sweep", "run_cell", "run_sweep", "expand_paths", "CONTROLLERS"]
 
@@ -209,7 +209,7 @@ def plan_sweep(
     -------
     list of SweepCell
     """
-    from . import _validation as check
+    from .. import _validation as check
 
     if not paths:
         raise ParameterError("paths must name at least one telemetry file")
@@ -269,7 +269,7 @@ def run_cell(cell: SweepCell) -> list[dict[str, Any]]:
     """
     from threadpoolctl import threadpool_limits
 
-    from . import __version__
+    from .._version import __version__
 
     start = time.perf_counter()
     base = {
@@ -292,8 +292,8 @@ def run_cell(cell: SweepCell) -> list[dict[str, Any]]:
 
 
 def _replay_rows(cell: SweepCell, base: dict[str, Any]) -> list[dict[str, Any]]:
+    from ..telemetry.readers import read_telemetry_and_rate, resolve_rate
     from .evaluation import replay_experiment
-    from .io import read_telemetry_and_rate, resolve_rate
 
     data, own = read_telemetry_and_rate(cell.path)
     fs = resolve_rate(base["file"], cell.fs, own)
@@ -423,7 +423,7 @@ def run_sweep(
 
 
 def _write_table(table: Any, folder: Path) -> None:
-    from .outputs import atomic_path
+    from ..outputs import atomic_path
 
     with atomic_path(folder / "sweep.parquet") as temporary:
         table.to_parquet(temporary, index=False)

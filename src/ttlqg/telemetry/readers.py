@@ -6,13 +6,14 @@ transposed, with a logged note. Anything that is not a finite numeric series of 
 least ``min_samples`` samples raises a typed error that says what was found; non-finite
 samples are never interpolated: ``drop_nonfinite=True`` removes those rows, with a
 warning (this joins the samples around each gap, so use it only for sparse glitches).
+:func:`pseudo_open_loop_from_files` rebuilds the open loop from residual and command files
+(or one AOT file).
 """
 
 from __future__ import annotations
 
 import contextlib
 import logging
-import os
 import re
 import warnings
 from collections.abc import Iterator
@@ -22,12 +23,16 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from .errors import NonFiniteError, ParameterError, ShapeError, TelemetryFormatError
-from .series_checks import MIN_SAMPLES
+from .. import _validation as check
+from .._memory import available_memory
+from ..errors import NonFiniteError, ParameterError, ShapeError, TelemetryFormatError
+from .checks import MIN_SAMPLES
+from .pol import pseudo_open_loop
 
 __all__ = [
     "read_telemetry",
     "read_telemetry_and_rate",
+    "pseudo_open_loop_from_files",
     "resolve_rate",
     "TEXT_SUFFIXES",
     "FITS_SUFFIXES",
@@ -136,7 +141,7 @@ def read_telemetry_and_rate(
     elif name.endswith(TEXT_SUFFIXES):
         raw = _read_text(path)
     elif name.endswith(FITS_SUFFIXES):
-        from .aot_input import is_aot_file, read_aot
+        from .aot import is_aot_file, read_aot
 
         if is_aot_file(path):
             aot = read_aot(path, loop=dataset, delay=loop_delay)
@@ -151,6 +156,50 @@ def read_telemetry_and_rate(
         known = (".npy", *TEXT_SUFFIXES, *FITS_SUFFIXES, *HDF5_SUFFIXES)
         raise TelemetryFormatError(f"{path.name}: unknown file type; expected one of {', '.join(known)}")
     return _as_series(raw, path.name, drop_nonfinite=drop_nonfinite, min_samples=min_samples), None
+
+
+def pseudo_open_loop_from_files(
+    residuals: str | Path, commands: str | Path | None = None, delay: int | None = None, *, commands_add: bool = False
+) -> NDArray:
+    """The pseudo-open loop of telemetry files: residuals and commands, or one AO Telemetry file.
+
+    Parameters
+    ----------
+    residuals : path
+        Closed-loop residuals (any format :func:`ttlqg.read_telemetry` reads), or an AOT
+        FITS file, which holds both series, its loop's delay and its sign convention.
+    commands : path, optional
+        The applied commands (not with an AOT file).
+    delay : int, optional
+        Loop delay in frames (required without AOT; with AOT, default the file's).
+    commands_add : bool, optional
+        The commands add to the residual (ttlqg's runs); default they subtract (AO
+        telemetry). Not with an AOT file, which says which.
+
+    Returns
+    -------
+    ndarray, shape (n_samples, n_axes)
+
+    Raises
+    ------
+    ParameterError
+        Commands or their sign given with an AOT file, or missing without one.
+    """
+    from .aot import is_aot_file
+
+    if delay is not None:
+        check.frame_count(delay, "delay", minimum=1)
+    residuals = Path(residuals)
+    if residuals.name.lower().endswith(FITS_SUFFIXES) and is_aot_file(residuals):
+        if commands is not None or commands_add:
+            raise ParameterError(
+                f"{residuals.name} is an AOT file: it holds its commands and their sign; give no commands"
+            )
+        series, _ = read_telemetry_and_rate(residuals, loop_delay=delay)
+        return series
+    if commands is None or delay is None:
+        raise ParameterError("commands and delay are required unless the residuals file is an AOT file")
+    return pseudo_open_loop(read_telemetry(residuals), read_telemetry(commands), delay, commands_add=commands_add)
 
 
 def _as_series(raw: np.ndarray, label: str, *, drop_nonfinite: bool, min_samples: int) -> NDArray:
@@ -214,21 +263,6 @@ def resolve_rate(name: str, given: float | None, own: float | None, *, option: s
     if own is not None and given is not None and abs(given / own - 1.0) > 1e-6:
         raise ParameterError(f"{option} {given:g} Hz disagrees with {name}'s own frame rate {own:g} Hz")
     return float(own if given is None else given)
-
-
-def available_memory() -> int:
-    """Bytes of memory this process can still allocate, as far as the system says (Linux: MemAvailable)."""
-    try:
-        with open("/proc/meminfo", encoding="ascii") as handle:
-            for line in handle:
-                if line.startswith("MemAvailable:"):
-                    return int(line.split()[1]) * 1024
-    except (OSError, ValueError, IndexError):
-        pass
-    try:
-        return int(os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE"))
-    except (ValueError, OSError, AttributeError):
-        return 1 << 62  # unknown: no limit of our own
 
 
 def check_declared_size(label: str, shape: tuple[int, ...], itemsize: int, *, stored: int | None = None) -> None:

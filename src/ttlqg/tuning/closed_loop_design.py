@@ -17,8 +17,8 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from .controllers import LQG, Controller
-from .errors import ParameterError, TtlqgError
+from ..controllers import LQG, Controller
+from ..errors import ParameterError, TtlqgError
 
 __all__ = ["TuningDesign", "TuningEvent", "design_from_closed_loop", "MAX_FILLED_GAP", "DEFAULT_IMPROVEMENT"]
 
@@ -212,10 +212,10 @@ def design_from_closed_loop(
         Never raises for what the data do: a failed identification or design is a refusal
         with its reason.
     """
-    from .analysis import predicted_variance
-    from .errors import UnstableClosedLoopError
-    from .identification import ADEQUACY_LIMIT, identify
-    from .pol import pseudo_open_loop
+    from ..analysis import predicted_variance
+    from ..errors import UnstableClosedLoopError
+    from ..identification import ADEQUACY_LIMIT, identify
+    from ..telemetry.pol import pseudo_open_loop
 
     started = time.perf_counter()
     options = dict(identify_options or {})

@@ -1,4 +1,4 @@
-"""AO Telemetry (AOT) files in: a tip/tilt loop's series, its frame rate and its delay.
+"""AO Telemetry (AOT) files in and out: a tip/tilt loop's series, its frame rate and its delay.
 
 AOT is the FITS-based telemetry standard ESO distributes AO data in; ``aotpy`` (the
 optional ``aot`` extra) reads it. A file holds an :class:`aotpy.AOSystem` with its
@@ -13,22 +13,34 @@ pseudo-open-loop series with the loop's delay (:func:`ttlqg.pseudo_open_loop`):
   to whole frames, unless one is given;
 * the commands follow the AO convention (the correction subtracts) unless the file's
   metadata say ``TTLQG-COMMANDS = add``, as ttlqg's own exporter writes for its runs,
-  whose corrector position adds (:mod:`ttlqg.pol`).
+  whose corrector position adds (:mod:`ttlqg.telemetry.pol`).
+
+:func:`export_aot` writes a real-time run the other way. AOT has no focal-plane sensor
+type: the FAST sensor is written as a one-subaperture Shack-Hartmann sensor (its two
+"slopes" are the tip/tilt measurement), the mirror's tip/tilt channel as a tip-tilt
+mirror, and the loop with its commands, frame rate and timestamps, and the metadata key
+:data:`COMMANDS_KEY` saying that the commands add. Reader and writer share that key here.
 """
 
 from __future__ import annotations
 
+import datetime
+import json
 import warnings
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from numpy.typing import NDArray
 
-from .errors import TelemetryFormatError
+from ..errors import TelemetryFormatError
+from ..outputs import atomic_path
 
-__all__ = ["AOTTelemetry", "read_aot", "is_aot_file", "COMMANDS_KEY"]
+if TYPE_CHECKING:
+    from ..realtime.telemetry import ExperimentResult
+
+__all__ = ["AOTTelemetry", "read_aot", "is_aot_file", "export_aot", "COMMANDS_KEY"]
 
 COMMANDS_KEY = "TTLQG-COMMANDS"
 """Metadata key ttlqg's exporter sets to ``add``: its commands add to the measurement."""
@@ -208,3 +220,61 @@ def _loop_delay(chosen: Any, name: str, delay: int | None) -> int:
             "give it (--loop-delay, in whole frames)"
         )
     return max(1, round(float(chosen.delay)))
+
+
+def export_aot(result: ExperimentResult, path: str | Path) -> None:
+    """Write ``result`` as an AOT FITS file.
+
+    Parameters
+    ----------
+    result : ExperimentResult
+        A run (for example ``ExperimentResult.load("run.h5")``).
+    path : str or Path
+        Output FITS file.
+    """
+    try:
+        import aotpy
+    except ImportError as error:
+        raise ImportError("AOT export needs aotpy: pip install 'ttlqg[aot]'") from error
+    arrays = result.arrays
+    start_text = result.metadata.get("start_utc")
+    start = datetime.datetime.fromisoformat(start_text) if start_text else None
+    seconds = (arrays["exposure_start_ns"] - arrays["exposure_start_ns"][:1].min(initial=0)) / 1e9
+    time = aotpy.Time("loop frames", timestamps=seconds.tolist(), frame_numbers=arrays["frame"].astype(float).tolist())
+    system = aotpy.AOSystem(
+        ao_mode="SCAO",
+        name="ttlqg FAST tip/tilt loop",
+        date_beginning=start,
+        config=json.dumps({"reason": result.reason, **result.metadata}, default=str)[:60000],
+    )
+    system.main_telescope = aotpy.MainTelescope("FAST bench")
+    source = aotpy.NaturalGuideStar("bench source")
+    system.sources = [source]
+    measurements = np.ascontiguousarray(arrays["measurement"][:, :2, None])
+    # AOT's sensor types are concrete (Shack-Hartmann, pyramid): a one-subaperture
+    # Shack-Hartmann carries a tip/tilt measurement with the right shape and meaning.
+    sensor = aotpy.ShackHartmann(
+        "FAST tip/tilt",
+        source=source,
+        n_valid_subapertures=1,
+        measurements=aotpy.Image("FAST tip/tilt measurements", data=measurements, unit="rad", time=time),
+    )
+    system.wavefront_sensors = [sensor]
+    mirror = aotpy.TipTiltMirror("DM tip/tilt", telescope=system.main_telescope)
+    system.wavefront_correctors = [mirror]
+    loop = aotpy.ControlLoop(
+        "tip/tilt loop",
+        input_sensor=sensor,
+        commanded_corrector=mirror,
+        commands=aotpy.Image("tip/tilt commands", data=np.ascontiguousarray(arrays["command"]), unit="rad", time=time),
+        framerate=float(result.fs),
+        closed=True,
+        # A command computed from frame k acts on frame k + 1 (the timing convention).
+        delay=1.0,
+    )
+    system.loops = [loop]
+    # ttlqg's commands are corrector positions that add to the measurement, where AO
+    # telemetry's corrections subtract: say so, for readers that rebuild the open loop.
+    system.metadata = [aotpy.Metadatum(COMMANDS_KEY, "add", "commands add to the measurement")]
+    with atomic_path(path, create=False) as temporary:
+        system.write_to_file(str(temporary))

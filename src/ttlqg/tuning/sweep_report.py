@@ -14,8 +14,8 @@ import io
 from pathlib import Path
 from typing import Any
 
-from . import __version__
-from .outputs import write_text
+from .._version import __version__
+from ..outputs import write_text
 
 __all__ = ["write_sweep_report"]
 

@@ -1,0 +1,118 @@
+"""A real-time run's figures: the paper's schedule and delay histograms, and the measured delay response.
+
+Drawn as :mod:`ttlqg.plots` draws (a new figure, no pyplot).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from matplotlib.figure import Figure
+
+from ..disturbance import AXIS_NAMES
+from ..plots import subplots
+from .delay import DelayEstimate
+from .telemetry import ExperimentResult
+
+__all__ = ["plot_schedule", "plot_delays", "plot_delay_response"]
+
+
+def plot_schedule(result: ExperimentResult, *, first: int = 0, n_frames: int = 20) -> Figure:
+    """The paper's schedule figure: exposure, measurement and command per frame against frame boundaries.
+
+    Parameters
+    ----------
+    result : ExperimentResult
+        A run's telemetry.
+    first, n_frames : int, optional
+        Frames shown.
+
+    Returns
+    -------
+    matplotlib.figure.Figure
+        For the loop to be in sync every frame's three dots lie before the next vertical line.
+    """
+    arrays = result.arrays
+    period = 1e9 / result.fs
+    rows = slice(first, first + n_frames)
+    kept = result.kept[rows]
+    origin = arrays["exposure_start_ns"][rows][kept].min() if kept.any() else 0
+    figure, axis = subplots(figsize=(10, 3.2))
+    frames = arrays["frame"][rows][kept]
+    for boundary in range(n_frames + 2):
+        axis.axvline(boundary, color="0.8", lw=0.8)
+    for name, color, label in (
+        ("exposure_start_ns", "tab:blue", "exposure"),
+        ("measured_ns", "tab:orange", "measurement"),
+        ("command_ns", "tab:green", "DM command"),
+    ):
+        times = (arrays[name][rows][kept] - origin) / period
+        axis.plot(times, frames - frames.min() if frames.size else frames, "o", color=color, ms=4, label=label)
+    axis.set_xlabel("time (frames)")
+    axis.set_ylabel("frame")
+    axis.legend(fontsize=8, loc="upper left")
+    axis.set_title(f"schedule, frames {first}-{first + n_frames - 1} ({result.n_dropped} dropped in the run)")
+    figure.tight_layout()
+    return figure
+
+
+def plot_delays(result: ExperimentResult) -> Figure:
+    """The paper's three delay histograms, in frames: exposure to command, to measurement, measurement to command.
+
+    Parameters
+    ----------
+    result : ExperimentResult
+        A run's telemetry.
+
+    Returns
+    -------
+    matplotlib.figure.Figure
+    """
+    arrays = result.arrays
+    period = 1e9 / result.fs
+    kept = result.kept & (arrays["command_ns"] > 0)
+    start, measured, command = (arrays[n][kept] for n in ("exposure_start_ns", "measured_ns", "command_ns"))
+    pairs = (
+        ("exposure to DM command", command - start),
+        ("exposure to measurement", measured - start),
+        ("measurement to DM command", command - measured),
+    )
+    figure, axes = subplots(1, 3, figsize=(12, 3.4))
+    for axis, (title, delays) in zip(axes, pairs, strict=True):
+        axis.hist(delays / period, bins=50, color="tab:blue")
+        axis.set_title(title)
+        axis.set_xlabel("delay (frames)")
+    axes[0].set_ylabel("count")
+    figure.tight_layout()
+    return figure
+
+
+def plot_delay_response(estimate: DelayEstimate) -> Figure:
+    """The measured command-to-measurement response ``h_j`` per lag, with its centre (the delay).
+
+    Parameters
+    ----------
+    estimate : DelayEstimate
+        From :func:`ttlqg.realtime.estimate_delay`.
+
+    Returns
+    -------
+    matplotlib.figure.Figure
+    """
+    lags = np.arange(estimate.response.shape[0])
+    figure, axis = subplots(figsize=(6, 3.4))
+    for index, offset in ((0, -0.15), (1, 0.15)):
+        axis.bar(
+            lags + offset,
+            estimate.response[:, index],
+            width=0.3,
+            yerr=2 * estimate.response_stderr[:, index],
+            label=f"{AXIS_NAMES[index]} (centre {estimate.per_axis[index]:.3f})",
+        )
+    axis.axvline(estimate.frames, color="k", ls="--", lw=0.9, label=f"delay {estimate.frames:.3f} frames")
+    axis.set_xlabel("lag j (frames)")
+    axis.set_ylabel("response $h_j$")
+    axis.set_xticks(lags)
+    axis.legend(fontsize=8)
+    axis.set_title("measured response to a command, per lag (error bars: 2 sigma)")
+    figure.tight_layout()
+    return figure
