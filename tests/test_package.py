@@ -1,9 +1,12 @@
-"""The package's shape: no module imports, at import time, one that imports it back.
+"""The package's shape: layers in a stated order, no module reaching up, no cycle.
 
-A cycle makes the import order matter and hides which module depends on which; the
-layers (core, identification, evaluation, optics, real time, demo, CLI) each import only
-those below them. Imports inside functions and under ``TYPE_CHECKING`` are not import
-time and are left out.
+The folder tree is the dependency order: the base (errors, validation, files), the core
+(models, Riccati, controllers, analysis, simulation, predictors, core figures), then
+``telemetry/``, ``identification/``, ``optics/``, ``tuning/``, ``realtime/``, ``demo/``
+and ``cli/``, each importing only from its own layer and those below it. Every import
+counts, inside a function too: moving an import into a function defers it (to keep
+``ttlqg --help`` fast), it does not remove the dependency. Imports under
+``TYPE_CHECKING`` are for annotations only and are left out.
 """
 
 from __future__ import annotations
@@ -11,9 +14,40 @@ from __future__ import annotations
 import ast
 from pathlib import Path
 
+import pytest
+
 import ttlqg
 
 PACKAGE = Path(ttlqg.__file__).parent
+
+BASE = ("errors", "_validation", "_version", "_memory", "_deadline", "outputs", "persistence")
+CORE = (
+    "models",
+    "riccati",
+    "spectra",
+    "disturbance",
+    "controllers",
+    "analysis",
+    "simulate",
+    "prediction",
+    "predictive",
+    "controller_file",
+    "plots",
+    "paper",
+)
+LAYERS: tuple[tuple[str, ...], ...] = (
+    tuple(f"ttlqg.{name}" for name in BASE),
+    tuple(f"ttlqg.{name}" for name in CORE),
+    ("ttlqg.telemetry",),
+    ("ttlqg.identification",),
+    ("ttlqg.optics",),
+    ("ttlqg.tuning",),
+    ("ttlqg.realtime",),
+    ("ttlqg.demo",),
+    ("ttlqg.cli",),
+    ("ttlqg",),  # the package's lazy namespace (tt.*), above everything it re-exports
+)
+"""Lowest first: a module may import from its own layer and the layers before it."""
 
 
 def _module_name(path: Path) -> str:
@@ -21,31 +55,58 @@ def _module_name(path: Path) -> str:
     return ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
 
 
-def _import_time_imports(tree: ast.Module, *, every: bool = False) -> list[ast.ImportFrom]:
-    if every:  # imports inside functions too
-        return [node for node in ast.walk(tree) if isinstance(node, ast.ImportFrom) and node.level]
-    found = []
-    for node in tree.body:
-        if isinstance(node, ast.If) and "TYPE_CHECKING" in ast.unparse(node.test):
-            continue
-        for sub in ast.walk(node) if isinstance(node, ast.If | ast.Try) else [node]:
-            if isinstance(sub, ast.ImportFrom) and sub.level:
-                found.append(sub)
+def _is_type_checking(node: ast.AST) -> bool:
+    return isinstance(node, ast.If) and "TYPE_CHECKING" in ast.unparse(node.test)
+
+
+def _imports(tree: ast.Module, *, import_time: bool) -> list[ast.ImportFrom | ast.Import]:
+    """Every import of ``tree`` except under ``TYPE_CHECKING`` (``import_time``: not inside functions either)."""
+    found: list[ast.ImportFrom | ast.Import] = []
+
+    def visit(node: ast.AST) -> None:
+        for child in ast.iter_child_nodes(node):
+            if _is_type_checking(child):
+                continue
+            if import_time and isinstance(child, ast.FunctionDef | ast.AsyncFunctionDef | ast.Lambda):
+                continue
+            if isinstance(child, ast.ImportFrom | ast.Import):
+                found.append(child)
+            visit(child)
+
+    visit(tree)
     return found
 
 
-def import_graph(*, every: bool = False) -> dict[str, set[str]]:
-    """Module -> the package modules it imports at import time (``every``: anywhere), by relative imports."""
+def import_graph(*, import_time: bool = False) -> dict[str, set[str]]:
+    """Module -> the package modules it imports (``import_time``: only those at import time)."""
     paths = {_module_name(path): path for path in PACKAGE.rglob("*.py")}
     graph: dict[str, set[str]] = {name: set() for name in paths}
     for name, path in paths.items():
         package = name if path.name == "__init__.py" else name.rsplit(".", 1)[0]
-        for node in _import_time_imports(ast.parse(path.read_text(encoding="utf-8")), every=every):
-            base = package.split(".")[: len(package.split(".")) - (node.level - 1)]
-            target = ".".join(base + ([node.module] if node.module else []))
-            submodules = [f"{target}.{alias.name}" for alias in node.names if f"{target}.{alias.name}" in paths]
-            graph[name] |= {module for module in (submodules or [target]) if module in paths and module != name}
+        for node in _imports(ast.parse(path.read_text(encoding="utf-8")), import_time=import_time):
+            if isinstance(node, ast.Import):
+                targets = [alias.name for alias in node.names]
+            else:
+                if node.level:
+                    parts = package.split(".")
+                    base = ".".join(parts[: len(parts) - (node.level - 1)] + ([node.module] if node.module else []))
+                elif node.module and node.module.split(".")[0] == "ttlqg":
+                    base = node.module
+                else:
+                    continue
+                submodules = [f"{base}.{alias.name}" for alias in node.names if f"{base}.{alias.name}" in paths]
+                targets = submodules or [base]
+            graph[name] |= {target for target in targets if target in paths and target != name}
     return graph
+
+
+def layer_of(module: str) -> int:
+    """Index in :data:`LAYERS` of the layer ``module`` belongs to."""
+    for index, members in enumerate(LAYERS):
+        for member in members:
+            if module == member or (member != "ttlqg" and module.startswith(member + ".")):
+                return index
+    raise LookupError(f"{module} is in no layer: add it to LAYERS in tests/test_package.py")
 
 
 def cycles(graph: dict[str, set[str]]) -> list[list[str]]:
@@ -80,20 +141,63 @@ def cycles(graph: dict[str, set[str]]) -> list[list[str]]:
     return found
 
 
-def test_no_module_imports_one_that_imports_it_back():
+def upward_imports(graph: dict[str, set[str]]) -> list[str]:
+    """Every edge from a module to one in a later layer, as ``"a -> b"``."""
+    return sorted(
+        f"{module} -> {target}"
+        for module, targets in graph.items()
+        for target in targets
+        if layer_of(target) > layer_of(module)
+    )
+
+
+def test_every_module_has_a_layer():
     graph = import_graph()
-    assert len(graph) > 50 and "ttlqg.demo.report" in graph["ttlqg.demo.files"]
+    assert len(graph) > 80
+    for module in graph:
+        layer_of(module)
+
+
+def test_no_import_anywhere_makes_a_cycle():
+    graph = import_graph()  # imports inside functions count
+    assert "ttlqg.demo.report" in graph["ttlqg.demo.files"]
+    assert "ttlqg.telemetry.aot" in graph["ttlqg.telemetry.readers"]  # an import inside a function
     assert cycles(graph) == []
 
 
-def test_the_cycle_finder_finds_a_cycle():
+def test_no_module_imports_one_in_a_layer_above_it():
+    assert upward_imports(import_graph()) == []
+
+
+def test_the_layer_check_finds_an_upward_import_and_a_cycle():
     assert cycles({"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": {"a"}}) == [["a", "b", "c"]]
+    graph = {"ttlqg.plots": {"ttlqg.optics.align"}, "ttlqg.optics.align": {"ttlqg.errors"}, "ttlqg.errors": set()}
+    assert upward_imports(graph) == ["ttlqg.plots -> ttlqg.optics.align"]
+    with pytest.raises(LookupError, match="no layer"):
+        layer_of("ttlqg.somewhere_new")
+
+
+def test_imports_inside_functions_are_seen_and_type_checking_ones_are_not():
+    tree = ast.parse(
+        "from typing import TYPE_CHECKING\n"
+        "if TYPE_CHECKING:\n    from .hidden import X\n"
+        "def f():\n    from .deferred import Y\n"
+    )
+    every = {node.module for node in _imports(tree, import_time=False) if isinstance(node, ast.ImportFrom)}
+    at_import = {node.module for node in _imports(tree, import_time=True) if isinstance(node, ast.ImportFrom)}
+    assert every == {"typing", "deferred"} and at_import == {"typing"}
 
 
 def test_the_report_depends_on_the_demo_result_never_the_reverse():
-    graph = import_graph(every=True)  # not even inside a function, as run_demo once did
+    graph = import_graph()  # not even inside a function, as run_demo once did
     writers = {"ttlqg.demo.report", "ttlqg.demo.figures", "ttlqg.demo.files"}
     for computing in ("ttlqg.demo.settings", "ttlqg.demo.run", "ttlqg.demo.result"):
         assert not graph[computing] & writers, computing
-    assert not any(module.startswith("ttlqg.cli") for name in graph if not name.startswith("ttlqg.cli")
-                   for module in graph[name])  # fmt: skip
+
+
+def test_the_core_draws_no_bench_and_imports_no_process_machinery():
+    core = [module for module in import_graph() if layer_of(module) <= 1]
+    for module in core:
+        source = (PACKAGE / Path(*module.split(".")[1:])).with_suffix(".py").read_text(encoding="utf-8")
+        for forbidden in ("multiprocessing", "shared_memory"):
+            assert forbidden not in source, (module, forbidden)
