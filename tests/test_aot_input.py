@@ -85,7 +85,7 @@ def test_ttlqg_exports_and_another_tools_file_read_back_to_the_same_open_loop(tm
     theirs = _other_tool(tmp_path, residual, -command)  # their correction is minus our corrector position
     expected = open_loop[1:]  # pol exists from frame `delay` on
     for path in (ours, theirs):
-        data, fs = tt.io.read_telemetry_and_rate(path)
+        data, fs = tt.telemetry.read_telemetry_and_rate(path)
         assert fs == pytest.approx(FS)
         np.testing.assert_allclose(data, expected, atol=1e-12)
         np.testing.assert_allclose(tt.read_telemetry(path), expected, atol=1e-12)
@@ -128,7 +128,7 @@ def test_aot_files_that_cannot_give_a_tip_tilt_series_say_why(tmp_path, options,
 def test_a_named_loop_and_a_given_delay_choose_among_several(tmp_path):
     open_loop, residual, command = _closed_loop()
     path = _other_tool(tmp_path, residual, -command, loops=("tip/tilt", "tip/tilt"), delay=None)
-    data, _ = tt.io.read_telemetry_and_rate(path, dataset="loop1", loop_delay=1)
+    data, _ = tt.telemetry.read_telemetry_and_rate(path, dataset="loop1", loop_delay=1)
     np.testing.assert_allclose(data, open_loop[1:], atol=1e-12)
     with pytest.raises(tt.TelemetryFormatError, match="no control loop 'loop9'"):
-        tt.io.read_telemetry_and_rate(path, dataset="loop9", loop_delay=1)
+        tt.telemetry.read_telemetry_and_rate(path, dataset="loop9", loop_delay=1)

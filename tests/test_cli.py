@@ -156,8 +156,8 @@ def test_cli_run_exits_non_zero_with_the_reason_and_keeps_the_telemetry(tmp_path
                 raise RuntimeError("actuator driver lost")
             return super().step(y)
 
-    # The command imports its controllers when it runs: patch them where they live.
-    monkeypatch.setattr(importlib.import_module("ttlqg.controllers"), "Integrator", FailsAtFrame10)
+    # The command builds its controller from the registry when it runs: patch the kind there.
+    monkeypatch.setitem(importlib.import_module("ttlqg.controllers")._KINDS, "integrator", FailsAtFrame10)
     output = tmp_path / "failed.h5"
     arguments = ["run", "--controller", "integrator", "--schedule", "sine:amplitude=0.02,frequency=2"]
     result = CliRunner().invoke(

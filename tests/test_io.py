@@ -29,7 +29,7 @@ def test_npy_big_endian_float32_is_promoted(tmp_path, series):
 def test_two_by_n_is_transposed_with_a_note(tmp_path, series, caplog):
     path = tmp_path / "tt.npy"
     np.save(path, series.T)
-    with caplog.at_level(logging.INFO, logger="ttlqg.io"):
+    with caplog.at_level(logging.INFO, logger="ttlqg.telemetry.readers"):
         data = tt.read_telemetry(path)
     assert data.shape == (1000, 2)
     assert "transposed" in caplog.text
@@ -133,7 +133,7 @@ def test_drop_nonfinite(tmp_path, series, caplog):
     holes[[3, 9], 1] = np.nan
     path = tmp_path / "holes.npy"
     np.save(path, holes)
-    with caplog.at_level(logging.WARNING, logger="ttlqg.io"):
+    with caplog.at_level(logging.WARNING, logger="ttlqg.telemetry.readers"):
         data = tt.read_telemetry(path, drop_nonfinite=True)
     assert data.shape == (998, 2) and "dropped 2 sample(s)" in caplog.text
     result = CliRunner().invoke(cli, ["identify", str(path), "--fs", "1000", "--drop-nonfinite", "--n-vibrations", "0"])

@@ -115,6 +115,20 @@ def test_simulation_and_replay_results(tmp_path, series):
     assert again.model == replay.model
     summary = ReplayResult.load(replay.save(tmp_path / "replay.json"))  # JSON: the scores, not the series
     assert summary.scores == json.loads(json.dumps(replay.scores)) and summary.runs == {}
+    assert summary.config == replay.config and summary.config.options.n_vibrations == 2
+    np.testing.assert_array_equal(summary.ratio_to_floor["lqg"], replay.ratio_to_floor["lqg"])
+
+
+def test_a_replay_file_of_the_first_layout_still_loads(tmp_path, series):
+    replay = replay_experiment(series, FS, 1, n_vibrations=2, refine=False)
+    old = json.loads(json.dumps({**replay.header(), "scores": replay.scores}))
+    config = old["scores"]["config"]
+    del config["identify"]  # the first layout kept the three options replay forwarded, and no more
+    config.update(n_vibrations=2, ar_order=2, refine=False)
+    (tmp_path / "old.json").write_text(json.dumps({**old, "runs": {}}))
+    loaded = ReplayResult.load(tmp_path / "old.json")
+    assert loaded.config.options == tt.IdentifyOptions(n_vibrations=2, refine=False)
+    assert loaded.rms["lqg"].tolist() == replay.rms["lqg"].tolist() and loaded.warnings == replay.warnings
 
 
 def test_tune_result_rebuilds_its_controller(tmp_path, series):

@@ -42,6 +42,7 @@ if TYPE_CHECKING:  # the same names, eagerly, for type checkers and IDEs
     from .identification import (
         ADEQUACY_LIMIT,
         IdentificationResult,
+        IdentifyOptions,
         InnovationFilter,
         axis_innovation_filter,
         identify,
@@ -113,6 +114,7 @@ _LAZY: dict[str, str] = {
     "UnstableClosedLoopError": "errors",
     "ADEQUACY_LIMIT": "identification",
     "IdentificationResult": "identification",
+    "IdentifyOptions": "identification",
     "identify": "identification",
     "read_telemetry": "telemetry.readers",
     "read_telemetry_and_rate": "telemetry.readers",
@@ -241,6 +243,7 @@ __all__ = [
     # identification and telemetry
     "identify",
     "IdentificationResult",
+    "IdentifyOptions",
     "ADEQUACY_LIMIT",
     "refine_axis",
     "prediction_errors",

@@ -2,7 +2,7 @@
 
 Schema ``ttlqg.controller``, version 1::
 
-    {"schema": "ttlqg.controller", "version": 1, "kind": "integrator" | "lqg" | "predictive",
+    {"schema": "ttlqg.controller", "version": 1, "kind": "integrator" | "lqg" | "predictive" | ...,
      "delay": 1,                      # frames the controller was designed for
      "fs": 1000.0,                    # Hz
      "parameters": {...},             # per kind, below
@@ -13,6 +13,13 @@ Schema ``ttlqg.controller``, version 1::
 - ``lqg``: ``{"model": <a ttlqg.disturbance_model document>}``; the LQG is designed on
   ``model.to_statespace(delay)`` when read.
 - ``predictive``: ``{"coefficients": [[...]], "mean": [...], "order": p}``
+- ``adaptive-predictive``: the same, with ``training_variance``, ``forgetting`` and
+  ``initial_gain``
+- ``openloop``: ``{"n_inputs": 2}``
+
+Each kind's class writes and reads its own ``parameters`` (``parameters()`` and
+``from_parameters``: the registry of :mod:`ttlqg.controllers`); this module writes the
+header around them and checks it (:func:`ttlqg.persistence.check_header`).
 
 Files are written atomically (:mod:`ttlqg.outputs`) and read strictly: an unknown kind,
 version or field is an error naming it.
@@ -20,26 +27,31 @@ version or field is an error naming it.
 
 from __future__ import annotations
 
+import copy
 import json
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
+from . import _validation as check
+from . import predictive  # noqa: F401  (its kinds register on import: the registry is complete here)
+from .controllers import LQG, controller_class, controller_kinds, kind_of
 from .errors import ParameterError, TtlqgError
 from .outputs import write_text
+from .persistence import check_header, header
 
 __all__ = [
     "save_controller",
     "load_controller",
     "controller_document",
     "controller_from_document",
+    "controller_kinds",
     "CONTROLLER_SCHEMA",
 ]
 
 CONTROLLER_SCHEMA = "ttlqg.controller"
 VERSION = 1
-KINDS = ("integrator", "lqg", "predictive")
+READS = (1,)
+_FIELDS = frozenset({"schema", "version", "kind", "delay", "fs", "parameters", "scores", "software_version"})
 
 
 def controller_document(
@@ -49,14 +61,16 @@ def controller_document(
 
     Parameters
     ----------
-    controller : Integrator, LQG or Predictive
-        The controller.
+    controller : Controller
+        A controller of a registered kind (:func:`controller_kinds`); its class writes
+        its own ``parameters``.
     delay : int
         Frames of loop delay it is for.
     fs : float
         Sampling frequency in Hz.
     model : DisturbanceModel, optional
-        For an LQG: the model it was designed on (required).
+        For an LQG built from a plant alone: the model it was designed on (an LQG built
+        by :meth:`ttlqg.LQG.from_model`, or by a workflow, keeps its own).
     scores : dict, optional
         What was measured of it, kept as it is.
 
@@ -64,36 +78,17 @@ def controller_document(
     -------
     dict
     """
-    from ._version import __version__
-    from .controllers import LQG, Integrator
-    from .predictive import Predictive
-
-    if isinstance(controller, Integrator):
-        kind, parameters = "integrator", {"gain": controller.gain.tolist(), "leak": controller.leak}
-    elif isinstance(controller, LQG):
-        if model is None:
-            raise ParameterError("model must be given to save an LQG (the file holds the model, not the gains)")
-        kind, parameters = "lqg", {"model": model.to_dict()}
-    elif isinstance(controller, Predictive):
-        p = controller.predictor
-        if p.fraction:
-            raise ParameterError(
-                f"a controller file holds a whole-frame delay; this predictive controller is for "
-                f"{p.delay + p.fraction:g} frames"
-            )
-        kind = "predictive"
-        parameters = {"coefficients": np.asarray(p.coefficients).tolist(), "mean": p.mean.tolist(), "order": p.order}
-    else:
-        raise ParameterError(f"controller must be an Integrator, LQG or Predictive, got {type(controller).__name__}")
+    kind = kind_of(controller)
+    if kind == LQG.KIND and controller.model is None and model is not None:
+        controller = copy.copy(controller)
+        controller.model = model
     return {
-        "schema": CONTROLLER_SCHEMA,
-        "version": VERSION,
+        **header(CONTROLLER_SCHEMA, VERSION),
         "kind": kind,
         "delay": int(delay),
         "fs": float(fs),
-        "parameters": parameters,
+        "parameters": controller.parameters(),
         "scores": scores or {},
-        "software_version": __version__,
     }
 
 
@@ -158,46 +153,16 @@ def controller_from_document(document: Any) -> Any:
     ParameterError
         Not a controller document, another version, an unknown kind or field, a wrong value.
     """
-    from . import _validation as check
-    from .controllers import LQG, Integrator
-    from .disturbance import DisturbanceModel
-    from .prediction import ARPredictor
-    from .predictive import Predictive
-
-    if not isinstance(document, dict) or document.get("schema") != CONTROLLER_SCHEMA:
-        raise ParameterError(f"not a ttlqg controller file (schema must be {CONTROLLER_SCHEMA!r})")
-    version = document.get("version")
-    if type(version) is not int or version != VERSION:
-        raise ParameterError(f"version must be the integer {VERSION}, got {version!r}")
-    known = {"schema", "version", "kind", "delay", "fs", "parameters", "scores", "software_version"}
-    unknown = sorted(set(document) - known)
+    check_header(document, CONTROLLER_SCHEMA, READS, "controller file")
+    unknown = sorted(set(document) - _FIELDS)
     if unknown:
         raise ParameterError(f"unknown field(s) {unknown}")
-    kind = document.get("kind")
-    if kind not in KINDS:
-        raise ParameterError(f"kind must be one of {KINDS}, got {kind!r}")
+    cls = controller_class(document.get("kind"))
     try:
         delay = check.frame_count(document.get("delay"), "delay", minimum=1)
         fs = check.positive(document.get("fs"), "fs")
-        parameters = document["parameters"]
-        if not isinstance(parameters, dict):
-            raise ParameterError("parameters must be an object")
-        if kind == "integrator":
-            controller: Any = Integrator(parameters["gain"], parameters.get("leak", 1.0))
-        elif kind == "lqg":
-            model = DisturbanceModel.from_dict(parameters["model"])
-            if not np.isclose(model.fs, fs):
-                raise ParameterError(f"the model's fs {model.fs:g} Hz differs from the file's {fs:g} Hz")
-            controller = LQG(model.to_statespace(delay=delay))
-        else:
-            coefficients = check.as_finite(parameters["coefficients"], "coefficients")
-            mean = check.as_finite(parameters["mean"], "mean").reshape(-1)
-            order = check.count(parameters["order"], "order", minimum=1)
-            controller = Predictive(ARPredictor(coefficients, mean, order, delay, np.zeros(mean.size)))
-    except KeyError as error:
-        raise ParameterError(f"{kind} parameters lack {error}") from error
+        return cls.from_parameters(document.get("parameters"), delay=delay, fs=fs)
     except ParameterError:
         raise
     except TtlqgError as error:
         raise ParameterError(str(error)) from error
-    return controller

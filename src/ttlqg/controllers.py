@@ -19,22 +19,46 @@ them, valid until the next call: copy it if you keep it longer.
 a controller that a frame went by without a measurement and returns the command for
 it: a real-time loop that drops a frame calls it, so the controller stays on the frame
 grid and the mirror gets the best command it can have without that frame.
+
+**Kinds.** Each concrete controller class is one *kind* (``"integrator"``, ``"lqg"``, ...),
+registered by :func:`register_controller`: the class says how it is designed from what
+a workflow has (:class:`DesignInputs`: a model, gains, a training series), how it is
+written to a controller file and read back (``parameters``/``from_parameters``), and
+which workflows use it (replayed and swept, a candidate of ``tune``, buildable without
+training data). ``ttlqg replay``, ``tune``, ``sweep``, ``run`` and the controller files
+all read the registry (:func:`controller_kinds`), so a new kind is one class.
 """
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass
-from typing import Protocol, runtime_checkable
+from typing import Any, ClassVar, Protocol, TypeVar, runtime_checkable
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from . import _validation as check
+from .disturbance import DisturbanceModel
 from .errors import ParameterError, ShapeError
 from .models import StateSpace
 from .riccati import DareSolution, solve_dare
 
-__all__ = ["LQG", "Controller", "ControllerStateSpace", "Integrator", "OpenLoop"]
+__all__ = [
+    "LQG",
+    "Controller",
+    "ControllerStateSpace",
+    "Integrator",
+    "OpenLoop",
+    "DesignInputs",
+    "register_controller",
+    "controller_kinds",
+    "controller_class",
+    "kind_of",
+    "check_parameters",
+]
+
+K = TypeVar("K", bound=type)
 
 
 @dataclass(frozen=True)
@@ -74,6 +98,142 @@ class Controller(Protocol):
         """The controller as a linear system."""
 
 
+@dataclass(frozen=True)
+class DesignInputs:
+    """What a controller of any kind can be designed from; each workflow fills in what it has.
+
+    Attributes
+    ----------
+    n_axes : int
+        Number of measured (and corrected) axes.
+    delay : int
+        Loop delay in whole frames.
+    fs : float, optional
+        Sampling frequency in Hz.
+    model : DisturbanceModel, optional
+        The identified disturbance model (an LQG is designed on it).
+    plant : StateSpace, optional
+        ``model.to_statespace(delay)`` when the workflow has built it already (one build
+        serves every controller and the predicted variances).
+    gain : float or array_like, optional
+        Integrator gain, one or one per axis (the tuned gains of a replay).
+    leak : float
+        Integrator leak. Default 1.
+    training : ndarray, shape (n_samples, n_axes), optional
+        An open-loop (or pseudo-open-loop) series, as the loop will see it, for the kinds
+        that learn from data (:attr:`TRAINED` kinds).
+    """
+
+    n_axes: int
+    delay: int
+    fs: float | None = None
+    model: DisturbanceModel | None = None
+    plant: StateSpace | None = None
+    gain: float | ArrayLike | None = None
+    leak: float = 1.0
+    training: NDArray | None = None
+
+    def require(self, field: str, kind: str) -> Any:
+        """The value of ``field``, or a :class:`ParameterError` saying that ``kind`` needs it."""
+        value = getattr(self, field)
+        if value is None:
+            needs = {
+                "model": "a disturbance model (a model file from `ttlqg identify`, or DisturbanceModel.load)",
+                "gain": "a gain",
+                "training": "an open-loop training series (or a controller file from `ttlqg tune`)",
+            }
+            raise ParameterError(f"the {kind} controller needs {needs.get(field, field)}")
+        return value
+
+
+_KINDS: dict[str, type] = {}
+
+
+def register_controller(cls: K) -> K:
+    """Class decorator: make ``cls`` a controller kind, under its ``KIND``.
+
+    The class sets ``KIND`` (its name in files and on the command line), the flags
+    ``REPLAYED`` (a row of every replay and sweep), ``TUNED`` (a candidate of
+    :func:`ttlqg.tune_controllers`) and ``TRAINED`` (its design needs a training
+    series, so it cannot be built by name on the bench), and defines
+    ``design(inputs: DesignInputs)`` (a class method), ``parameters()`` (its controller
+    file's ``parameters``, JSON-ready) and ``from_parameters(parameters, *, delay, fs)``.
+
+    Raises
+    ------
+    ParameterError
+        No ``KIND``, a kind taken by another class, or a missing method.
+    """
+    kind = getattr(cls, "KIND", None)
+    if not isinstance(kind, str) or not kind:
+        raise ParameterError(f"{cls.__name__} must set KIND (a non-empty str) to be registered")
+    if kind in _KINDS and _KINDS[kind].__qualname__ != cls.__qualname__:
+        raise ParameterError(f"controller kind {kind!r} is taken by {_KINDS[kind].__name__}")
+    for method in ("design", "parameters", "from_parameters"):
+        if not callable(getattr(cls, method, None)):
+            raise ParameterError(f"{cls.__name__} must define {method}() to be a controller kind")
+    _KINDS[kind] = cls
+    return cls
+
+
+def controller_kinds(
+    *, replayed: bool | None = None, tuned: bool | None = None, trained: bool | None = None
+) -> tuple[str, ...]:
+    """The registered kinds, in registration order, optionally only those with the given flags.
+
+    The kinds of :mod:`ttlqg.predictive` join when that module is imported (as
+    :mod:`ttlqg.controller_file` does): ask there for the complete list.
+    """
+    wanted = {"REPLAYED": replayed, "TUNED": tuned, "TRAINED": trained}
+    return tuple(
+        kind
+        for kind, cls in _KINDS.items()
+        if all(flag is None or bool(getattr(cls, name)) == flag for name, flag in wanted.items())
+    )
+
+
+def controller_class(kind: str) -> type:
+    """The class registered as ``kind``.
+
+    Raises
+    ------
+    ParameterError
+        An unknown kind (the known ones are listed).
+    """
+    if kind not in _KINDS:
+        raise ParameterError(f"kind must be one of {list(_KINDS)}, got {kind!r:.60}")
+    return _KINDS[kind]
+
+
+def kind_of(controller: object) -> str:
+    """The registered kind of ``controller`` (its exact class: a subclass is a kind of its own).
+
+    Raises
+    ------
+    ParameterError
+        A controller whose class is not a registered kind.
+    """
+    for kind, cls in _KINDS.items():
+        if type(controller) is cls:
+            return kind
+    raise ParameterError(
+        f"controller must be one of the registered kinds {[c.__name__ for c in _KINDS.values()]}, "
+        f"got {type(controller).__name__}"
+    )
+
+
+def check_parameters(parameters: Any, kind: str, required: tuple[str, ...], optional: tuple[str, ...] = ()) -> None:
+    """Refuse a kind's ``parameters`` that is not an object, lacks a field or has an unknown one."""
+    if not isinstance(parameters, Mapping):
+        raise ParameterError("parameters must be an object")
+    missing = [name for name in required if name not in parameters]
+    if missing:
+        raise ParameterError(f"{kind} parameters lack {missing}")
+    unknown = sorted(set(parameters) - set(required) - set(optional))
+    if unknown:
+        raise ParameterError(f"unknown field(s) {unknown} in the {kind} parameters")
+
+
 class _Sized:
     """Sizes shared by the concrete controllers: ``_m`` commands from ``_p`` measurements."""
 
@@ -91,6 +251,7 @@ class _Sized:
         return self._p
 
 
+@register_controller
 class OpenLoop(_Sized):
     """No correction: ``u_k = 0``.
 
@@ -99,6 +260,26 @@ class OpenLoop(_Sized):
     n_inputs : int, optional
         Number of commands (and measurements). Default 2 (tip and tilt).
     """
+
+    KIND: ClassVar[str] = "openloop"
+    REPLAYED: ClassVar[bool] = True
+    TUNED: ClassVar[bool] = False
+    TRAINED: ClassVar[bool] = False
+
+    @classmethod
+    def design(cls, inputs: DesignInputs) -> OpenLoop:
+        """No correction on ``inputs.n_axes`` axes."""
+        return cls(inputs.n_axes)
+
+    def parameters(self) -> dict[str, Any]:
+        """The controller file's parameters: the number of axes."""
+        return {"n_inputs": self._m}
+
+    @classmethod
+    def from_parameters(cls, parameters: Mapping[str, Any], *, delay: int, fs: float) -> OpenLoop:
+        """Read back :meth:`parameters`."""
+        check_parameters(parameters, cls.KIND, (), ("n_inputs",))
+        return cls(parameters.get("n_inputs", 2))
 
     def __init__(self, n_inputs: int = 2):
         self._m = self._p = check.count(n_inputs, "n_inputs", minimum=1)
@@ -127,6 +308,7 @@ class OpenLoop(_Sized):
         return f"OpenLoop(n_inputs={self._m})"
 
 
+@register_controller
 class Integrator(_Sized):
     r"""Leaky integrator :math:`u_k = \ell\, u_{k-1} - g\, y_k`.
 
@@ -141,6 +323,26 @@ class Integrator(_Sized):
     n_inputs : int, optional
         Number of axes when ``gain`` is a scalar. Default 2 (tip and tilt).
     """
+
+    KIND: ClassVar[str] = "integrator"
+    REPLAYED: ClassVar[bool] = True
+    TUNED: ClassVar[bool] = True
+    TRAINED: ClassVar[bool] = False
+
+    @classmethod
+    def design(cls, inputs: DesignInputs) -> Integrator:
+        """The integrator of ``inputs.gain`` and ``inputs.leak`` on ``inputs.n_axes`` axes."""
+        return cls(inputs.require("gain", cls.KIND), inputs.leak, n_inputs=inputs.n_axes)
+
+    def parameters(self) -> dict[str, Any]:
+        """The controller file's parameters: ``gain`` (one per axis) and ``leak``."""
+        return {"gain": self.gain.tolist(), "leak": self.leak}
+
+    @classmethod
+    def from_parameters(cls, parameters: Mapping[str, Any], *, delay: int, fs: float) -> Integrator:
+        """Read back :meth:`parameters`."""
+        check_parameters(parameters, cls.KIND, ("gain",), ("leak",))
+        return cls(parameters["gain"], parameters.get("leak", 1.0))
 
     def __init__(self, gain: float | ArrayLike, leak: float = 1.0, *, n_inputs: int | None = None):
         gains = check.as_finite(gain, "gain")
@@ -202,6 +404,7 @@ class Integrator(_Sized):
         return f"Integrator(gain={self.gain.tolist()}, leak={self.leak})"
 
 
+@register_controller
 class LQG(_Sized):
     r"""Linear-quadratic-Gaussian controller with the measurement as the cost.
 
@@ -243,6 +446,9 @@ class LQG(_Sized):
         Design model, usually ``disturbance_model(...).with_delay(d)``.
     name : str, optional
         Label used in results. Default ``"LQG"``.
+    model : DisturbanceModel, optional
+        The disturbance model ``plant`` was built from (:meth:`from_model` keeps it): what a
+        controller file holds, since the gains follow from it.
     **dare_options
         Passed to :func:`ttlqg.solve_dare` (``methods``, ``rtol``, ``max_iterations``).
 
@@ -254,13 +460,23 @@ class LQG(_Sized):
         LQR gain.
     observer, regulator : DareSolution
         The verified Riccati solutions behind ``K`` and ``L``.
+    model : DisturbanceModel or None
+        The model the design came from, where known.
     """
 
-    def __init__(self, plant: StateSpace, *, name: str = "LQG", **dare_options: object):
+    KIND: ClassVar[str] = "lqg"
+    REPLAYED: ClassVar[bool] = True
+    TUNED: ClassVar[bool] = True
+    TRAINED: ClassVar[bool] = False
+
+    def __init__(
+        self, plant: StateSpace, *, name: str = "LQG", model: DisturbanceModel | None = None, **dare_options: object
+    ):
         if not isinstance(plant, StateSpace):
             raise ParameterError(f"plant must be a ttlqg.StateSpace, got {type(plant).__name__}")
         A, B, C, D, W, V = plant.A, plant.B, plant.C, plant.D, plant.W, plant.V
         self.plant = plant
+        self.model = model
         self.name = name
         self.observer: DareSolution = solve_dare(A.T, C.T, W, V, **dare_options)
         self.regulator: DareSolution = solve_dare(A, B, C.T @ C, D.T @ D, C.T @ D, **dare_options)
@@ -307,14 +523,62 @@ class LQG(_Sized):
             check.freeze(np.hstack([A, B])),
         )
 
+    @classmethod
+    def from_model(cls, model: DisturbanceModel, delay: float, **options: Any) -> LQG:
+        """The LQG designed on ``model.to_statespace(delay=delay)``, keeping the model.
+
+        Parameters
+        ----------
+        model : DisturbanceModel
+            The disturbance model.
+        delay : float
+            Loop delay in frames (whole, or fractional: :meth:`ttlqg.StateSpace.with_delay`).
+        **options
+            Passed to :class:`LQG` (``name``, the Riccati options).
+        """
+        return cls(model.to_statespace(delay=delay), model=model, **options)
+
+    @classmethod
+    def design(cls, inputs: DesignInputs) -> LQG:
+        """The LQG on ``inputs.plant`` (or the model at ``inputs.delay``), keeping the model."""
+        model = inputs.require("model", cls.KIND)
+        plant = inputs.plant if inputs.plant is not None else model.to_statespace(delay=inputs.delay)
+        return cls(plant, model=model)
+
+    def parameters(self) -> dict[str, Any]:
+        """The controller file's parameters: the model (the gains follow from it and the delay).
+
+        Raises
+        ------
+        ParameterError
+            An LQG built from a plant alone (no model to write): build it with
+            :meth:`from_model`, or pass ``model=``.
+        """
+        if self.model is None:
+            raise ParameterError(
+                "this LQG was built from a plant alone: a controller file holds the model, not the gains "
+                "(build it with LQG.from_model(model, delay), or pass model=)"
+            )
+        return {"model": self.model.to_dict()}
+
+    @classmethod
+    def from_parameters(cls, parameters: Mapping[str, Any], *, delay: int, fs: float) -> LQG:
+        """Design the LQG on the file's model at the file's delay; the model must be for ``fs``."""
+        check_parameters(parameters, cls.KIND, ("model",))
+        model = DisturbanceModel.from_dict(parameters["model"])
+        if not np.isclose(model.fs, fs):
+            raise ParameterError(f"the model's fs {model.fs:g} Hz differs from the file's {fs:g} Hz")
+        return cls.from_model(model, delay)
+
     def __getstate__(self) -> dict:
         """The design, not its buffers: the step's views into them do not survive pickling or copying."""
-        state = {key: self.__dict__[key] for key in ("plant", "name", "observer", "regulator", "K", "L")}
+        state = {key: self.__dict__[key] for key in ("plant", "model", "name", "observer", "regulator", "K", "L")}
         state["estimate"] = self._phases[self._phase][1].copy()
         return state
 
     def __setstate__(self, state: dict) -> None:
         estimate = state.pop("estimate")
+        state.setdefault("model", None)  # pickled before LQG kept its model
         self.__dict__.update(state)
         self._build()  # no Riccati solve: the gains travel with the design
         self._buffers[0][:] = estimate

@@ -52,11 +52,27 @@ from .models import StateSpace, ar_component, disturbance_model, vibration_compo
 from .persistence import Document, dumps
 from .spectra import ar_psd, vibration_psd
 
-__all__ = ["Vibration", "Atmosphere", "FitQuality", "AxisModel", "DisturbanceModel", "SCHEMA", "SCHEMA_VERSION"]
+__all__ = [
+    "Vibration",
+    "Atmosphere",
+    "FitQuality",
+    "AxisModel",
+    "DisturbanceModel",
+    "default_axis_names",
+    "AXIS_NAMES",
+    "SCHEMA",
+    "SCHEMA_VERSION",
+]
 
 SCHEMA = "ttlqg.disturbance_model"
 SCHEMA_VERSION = 1
 AXIS_NAMES = ("tip", "tilt")
+"""The names of two axes, the tip/tilt case ttlqg is for."""
+
+
+def default_axis_names(n_axes: int) -> tuple[str, ...]:
+    """The names ttlqg gives ``n_axes`` axes that were not named: ``tip, tilt`` for two, else ``axis0, axis1, ...``."""
+    return AXIS_NAMES if n_axes == len(AXIS_NAMES) else tuple(f"axis{i}" for i in range(n_axes))
 
 
 @dataclass(frozen=True)

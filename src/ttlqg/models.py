@@ -51,9 +51,14 @@ __all__ = [
     "vibration_coefficients",
     "vibration_component",
     "covariance_factor",
+    "MAX_DESIGN_DELAY",
 ]
 
 logger = logging.getLogger(__name__)
+
+MAX_DESIGN_DELAY = 100
+"""Largest loop delay (frames) ttlqg designs for: the design model gains two states per
+frame of delay, and 100 frames (0.1 s at 1 kHz) is beyond any AO loop."""
 
 
 def covariance_factor(covariance: NDArray, *, drop_null: bool = True) -> NDArray:

@@ -19,7 +19,7 @@ from matplotlib.figure import Figure
 
 from .analysis import closed_loop_psd, rejection_transfer
 from .controllers import Controller
-from .disturbance import AXIS_NAMES
+from .disturbance import default_axis_names
 from .models import StateSpace
 from .simulate import SimulationResult
 from .spectra import empirical_rejection_transfer, welch_psd
@@ -158,8 +158,8 @@ def plot_rejection(
 
 
 def axis_label(index: int, n_axes: int) -> str:
-    """The name of axis ``index`` of ``n_axes``: "tip"/"tilt" for two axes, else "axis i"."""
-    return AXIS_NAMES[index] if n_axes == len(AXIS_NAMES) else f"axis {index}"
+    """The name of axis ``index`` of ``n_axes`` (:func:`~ttlqg.disturbance.default_axis_names`)."""
+    return default_axis_names(n_axes)[index]
 
 
 def plot_closed_loop_psds(

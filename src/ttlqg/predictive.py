@@ -31,17 +31,21 @@ the delay is fractional).
 
 from __future__ import annotations
 
+from collections.abc import Mapping
+from typing import Any, ClassVar
+
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from . import _validation as check
-from .controllers import ControllerStateSpace, _Sized
+from .controllers import ControllerStateSpace, DesignInputs, _Sized, check_parameters, register_controller
 from .errors import ParameterError, ShapeError
 from .prediction import ARPredictor, fit_ridge_predictor
 
 __all__ = ["Predictive", "AdaptivePredictive"]
 
 
+@register_controller
 class Predictive(_Sized):
     """The predictive controller of the module docstring, from a ``delay``-step predictor.
 
@@ -54,6 +58,48 @@ class Predictive(_Sized):
     name : str, optional
         Label for results.
     """
+
+    KIND: ClassVar[str] = "predictive"
+    REPLAYED: ClassVar[bool] = True
+    TUNED: ClassVar[bool] = True
+    TRAINED: ClassVar[bool] = True
+
+    @classmethod
+    def design(cls, inputs: DesignInputs) -> Predictive:
+        """Trained on ``inputs.training`` for ``inputs.delay`` (:meth:`from_training`)."""
+        return cls.from_training(inputs.require("training", cls.KIND), inputs.delay)
+
+    def parameters(self) -> dict[str, Any]:
+        """The controller file's parameters: the predictor's ``coefficients``, ``mean`` and ``order``.
+
+        Raises
+        ------
+        ParameterError
+            A fractional delay (a controller file holds a whole-frame delay).
+        """
+        p = self.predictor
+        if p.fraction:
+            raise ParameterError(
+                f"a controller file holds a whole-frame delay; this predictive controller is for "
+                f"{p.delay + p.fraction:g} frames"
+            )
+        return {"coefficients": np.asarray(p.coefficients).tolist(), "mean": np.asarray(p.mean).tolist(),
+                "order": p.order}  # fmt: skip
+
+    @classmethod
+    def _predictor_from(cls, parameters: Mapping[str, Any], delay: int, optional: tuple[str, ...] = ()) -> ARPredictor:
+        check_parameters(parameters, cls.KIND, ("coefficients", "mean", "order"), ("training_variance", *optional))
+        coefficients = check.as_finite(parameters["coefficients"], "coefficients")
+        mean = check.as_finite(parameters["mean"], "mean").reshape(-1)
+        order = check.count(parameters["order"], "order", minimum=1)
+        variance = parameters.get("training_variance")
+        variance = np.zeros(mean.size) if variance is None else check.as_finite(variance, "training_variance")
+        return ARPredictor(coefficients, mean, order, delay, variance.reshape(-1))
+
+    @classmethod
+    def from_parameters(cls, parameters: Mapping[str, Any], *, delay: int, fs: float) -> Predictive:
+        """Read back :meth:`parameters` for the file's ``delay``."""
+        return cls(cls._predictor_from(parameters, delay))
 
     def __init__(self, predictor: ARPredictor, *, name: str = "predictive"):
         if not isinstance(predictor, ARPredictor):
@@ -211,6 +257,7 @@ class Predictive(_Sized):
         return f"Predictive(order={self._order}, delay={self.delay + self.fraction:g}, n_axes={self._m})"
 
 
+@register_controller
 class AdaptivePredictive(Predictive):
     r"""The predictive controller with its predictor updated on line by recursive least squares.
 
@@ -243,6 +290,31 @@ class AdaptivePredictive(Predictive):
     name : str, optional
         Label for results.
     """
+
+    KIND: ClassVar[str] = "adaptive-predictive"
+    # Not yet a row of replay, sweep and tune: flipping these two adds it to all three.
+    REPLAYED: ClassVar[bool] = False
+    TUNED: ClassVar[bool] = False
+    TRAINED: ClassVar[bool] = True
+
+    @classmethod
+    def design(cls, inputs: DesignInputs) -> AdaptivePredictive:
+        """Started from the batch predictor trained on ``inputs.training`` for ``inputs.delay``."""
+        return cls(fit_ridge_predictor(inputs.require("training", cls.KIND), inputs.delay))
+
+    def parameters(self) -> dict[str, Any]:
+        """The starting predictor (as :class:`Predictive`'s, with its ``training_variance``, which scales
+        the first updates), ``forgetting`` and ``initial_gain``."""
+        variance = np.asarray(self.predictor.training_variance, dtype=float).tolist()
+        return {**super().parameters(), "training_variance": variance, "forgetting": self.forgetting,
+                "initial_gain": self.initial_gain}  # fmt: skip
+
+    @classmethod
+    def from_parameters(cls, parameters: Mapping[str, Any], *, delay: int, fs: float) -> AdaptivePredictive:
+        """Read back :meth:`parameters` for the file's ``delay``."""
+        predictor = cls._predictor_from(parameters, delay, ("forgetting", "initial_gain"))
+        return cls(predictor, forgetting=parameters.get("forgetting", 0.9995),
+                   initial_gain=parameters.get("initial_gain", 1e-3))  # fmt: skip
 
     def __init__(
         self,

@@ -11,7 +11,7 @@ import sys
 from collections.abc import Callable
 from functools import wraps
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import click
 import numpy as np
@@ -19,6 +19,9 @@ from rich.console import Console
 
 from .._version import __version__
 from ..errors import TtlqgError
+
+if TYPE_CHECKING:
+    from ..identification import IdentifyOptions
 
 # The numerical modules (scipy, lmfit, matplotlib behind them) are imported where a
 # command uses them, so that `ttlqg --help` and argument errors answer at once.
@@ -116,6 +119,36 @@ def apply(options: list[Callable[..., Any]]) -> Callable[..., Any]:
     return decorate
 
 
+class RegistryChoice(click.Choice):
+    """A choice among names a registry lists, read when the option is used or shown, not at import.
+
+    ``ttlqg --help`` and argument errors must not import scipy (the controllers do): the
+    names come from ``names()`` the first time click needs them.
+    """
+
+    def __init__(self, names: Callable[[], tuple[str, ...]]) -> None:
+        self._names = names
+        self._resolved: tuple[str, ...] | None = None
+        super().__init__((), case_sensitive=True)
+
+    @property  # type: ignore[override]
+    def choices(self) -> tuple[str, ...]:
+        if self._resolved is None:
+            self._resolved = tuple(self._names())
+        return self._resolved
+
+    @choices.setter
+    def choices(self, value: Any) -> None:  # click's constructor sets it; the registry is the truth
+        pass
+
+
+def bench_controller_kinds() -> tuple[str, ...]:
+    """The kinds ``ttlqg run --controller`` offers (:func:`ttlqg.realtime.bench_run.bench_kinds`)."""
+    from ..realtime.bench_run import bench_kinds
+
+    return bench_kinds()
+
+
 def count_or_auto(value: str, option: str) -> int | str:
     """The value of an option that takes a non-negative integer or ``auto``."""
     if value == "auto":
@@ -157,13 +190,15 @@ def model_options(n_vibrations: str = "10") -> list[Callable[..., Any]]:
     ]
 
 
-def identification(n_vibrations: str, ar_order: str, refine: bool) -> dict[str, Any]:
-    """The identification keywords of :func:`model_options`, parsed."""
-    return {
-        "n_vibrations": count_or_auto(n_vibrations, "--n-vibrations"),
-        "ar_order": count_or_auto(ar_order, "--ar-order"),
-        "refine": refine,
-    }
+def identification(n_vibrations: str, ar_order: str, refine: bool) -> IdentifyOptions:
+    """The identification options of :func:`model_options`, parsed."""
+    from ..identification import IdentifyOptions
+
+    return IdentifyOptions(
+        n_vibrations=count_or_auto(n_vibrations, "--n-vibrations"),
+        ar_order=count_or_auto(ar_order, "--ar-order"),
+        refine=refine,
+    )
 
 
 def read_with_rate(

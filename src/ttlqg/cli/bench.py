@@ -12,7 +12,17 @@ import numpy as np
 
 from ..errors import ParameterError
 from ..outputs import check_outputs, save_figure
-from .app import apply, cli, identification, model_options, reports_errors, stderr, stdout
+from .app import (
+    RegistryChoice,
+    apply,
+    bench_controller_kinds,
+    cli,
+    identification,
+    model_options,
+    reports_errors,
+    stderr,
+    stdout,
+)
 from .tables import demo_table, linearity_table, run_summary
 
 __all__ = ["bench_group", "run_command", "demo_command"]
@@ -92,7 +102,7 @@ def bench_linearity(config_path: Path | None, out: Path, amplitude: float) -> No
 
 
 @cli.command("run")
-@click.option("--controller", "controller_name", type=click.Choice(["openloop", "integrator", "lqg"]), default=None,
+@click.option("--controller", "controller_name", type=RegistryChoice(bench_controller_kinds), default=None,
               help="Controller to run (or --controller-file).")
 @click.option("--controller-file", type=click.Path(path_type=Path), default=None,
               help="Run a controller written by `ttlqg tune` instead.")
@@ -163,8 +173,9 @@ def demo_command(out: Path, quick: bool, n_vibrations: str, ar_order: str, refin
     """The paper's experiment on the simulated FAST bench, end to end, with an HTML report."""
     from ..demo import DemoSettings, run_demo, write_demo
 
-    options: dict[str, Any] = dict(**identification(n_vibrations, ar_order, refine), seed=seed, scheduling=scheduling,
-                                   pin_cpus=pin_cpus, fit_to_machine=fit_to_machine)
+    identify = identification(n_vibrations, ar_order, refine).replace(units="rad rms")
+    options: dict[str, Any] = dict(identify=identify, seed=seed, scheduling=scheduling, pin_cpus=pin_cpus,
+                                   fit_to_machine=fit_to_machine)  # fmt: skip
     if closed_loop_seconds is not None:
         options["closed_loop_seconds"] = closed_loop_seconds
     settings = DemoSettings.quick_settings(**options) if quick else DemoSettings(**options)

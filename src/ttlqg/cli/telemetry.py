@@ -36,7 +36,8 @@ def identify_command(file: Path, fs: float | None, dataset: str | None, loop_del
     check_figure_path("--plot", plot)
     data, fs = read_with_rate(file, fs, dataset, drop_nonfinite, loop_delay)
     with stderr.status(f"identifying {data.shape[0]} samples x {data.shape[1]} axes"):
-        found = workflow.identify(data, fs, units=units, **identification(n_vibrations, ar_order, refine))
+        options = identification(n_vibrations, ar_order, refine).replace(units=units)
+        found = workflow.identify(data, fs, **options.kwargs())
     click.echo(found.report())  # plain text: no markup, no wrapping inside a table row
     for path, document, what in ((output, found.model, "model"), (result, found, "identification result")):
         if path is not None:
@@ -76,23 +77,22 @@ def replay_command(file: Path, fs: float | None, dataset: str | None, loop_delay
     data, fs = read_with_rate(file, fs, dataset, drop_nonfinite, loop_delay)
     with stderr.status("identifying on the training part, replaying on the test part"):
         replay = replay_experiment(data, fs, delay, train_fraction=train_fraction, extra=extra,
-                                   **identification(n_vibrations, ar_order, refine))  # fmt: skip
-    scores = replay.scores
-    worse = set(scores["lqg_worse_than_integrator"])
+                                   options=identification(n_vibrations, ar_order, refine))  # fmt: skip
+    worse = set(replay.lqg_worse_than_integrator)
     rows = [
         (key, [(rms, " (!)" if key == "lqg" and name in worse else "") for rms, name in
-               zip(scores["rms"][key], replay.axis_names, strict=True)])
-        for key in ("openloop", "integrator", "lqg", "predictive", *extra)
+               zip(replay.rms[key].tolist(), replay.axis_names, strict=True)])
+        for key in replay.rms
     ]  # fmt: skip
     title = f"{file.name}: replay on the test part, delay {delay}"
-    stdout.print(floor_table(title, replay.axis_names, rows, scores["floor"]))
-    stdout.print(f"integrator gain per axis (tuned on the training part): {scores['integrator_gain']}")
+    stdout.print(floor_table(title, replay.axis_names, rows, replay.floor.tolist()))
+    stdout.print(f"integrator gain per axis (tuned on the training part): {replay.integrator_gain.tolist()}")
     stdout.print("prediction floor: an AR predictor (order by AIC) trained on the training part, scored on the test "
                  "part")  # fmt: skip
     if output is not None:
         replay.save(output)
         stderr.print(f"result written to {output}")
-    for warning in scores["warnings"]:
+    for warning in replay.warnings:
         stderr.print(f"warning: {warning}")
     if plot is not None:
         save_figure(replay.plot(title=file.name), plot, dpi=120)
@@ -110,17 +110,17 @@ def tune_command(file: Path, fs: float | None, dataset: str | None, loop_delay: 
                  n_vibrations: str, ar_order: str, refine: bool, delay: int, train_fraction: float,
                  output: Path) -> None:  # fmt: skip
     """Train integrator, LQG and predictive on the first part of FILE, score them on the rest, write the best."""
-    from ..controller_file import save_controller
-    from ..tuning.evaluation import TUNED, tune_controllers
+    from ..controller_file import controller_kinds, save_controller
+    from ..tuning.evaluation import tune_controllers
 
     check_outputs({"--output": output}, {"FILE": file})
     data, fs = read_with_rate(file, fs, dataset, drop_nonfinite, loop_delay)
     with stderr.status("training on the first part, scoring on the rest"):
         tuned = tune_controllers(data, fs, delay, train_fraction=train_fraction,
-                                 **identification(n_vibrations, ar_order, refine))  # fmt: skip
+                                 options=identification(n_vibrations, ar_order, refine))  # fmt: skip
     scores = tuned.scores()
     rows = [(key + (" (chosen)" if key == tuned.winner else ""), [(rms, "") for rms in scores["rms"][key]])
-            for key in TUNED]  # fmt: skip
+            for key in controller_kinds(tuned=True)]  # fmt: skip
     title = f"{file.name}: held-back part, delay {delay} (RMS, and / floor)"
     stdout.print(floor_table(title, scores["axis_names"], rows, scores["floor"]))
     save_controller(output, tuned.controller, delay=delay, fs=fs, model=tuned.model, scores=scores)

@@ -294,7 +294,8 @@ def _model_section(demo: DemoResult) -> str:
     cfg = demo.model.config
     blocks.append(
         f"<p class='small'>From {cfg.get('n_samples', '?')} open-loop frames, n_vibrations="
-        f"{html.escape(str(demo.settings.n_vibrations))}, AR order {demo.settings.ar_order}; uncertainties are "
+        f"{html.escape(str(demo.settings.identify.n_vibrations))}, AR order {demo.settings.identify.ar_order}; "
+        "uncertainties are "
         "one standard error. The injected values are shown beside (the bench's own measurement noise is not "
         "injected: it is the noise the identification finds).</p>"
     )

@@ -108,10 +108,7 @@ def run_demo(
     )
     open_loop = _completed(acquisition.run(OpenLoop(2), output=output(ACQUISITION_FILE)), "acquisition")
     data = open_loop.residuals - open_loop.residuals.mean(axis=0)
-    identification = identify(
-        data, fs, units="rad rms", n_vibrations=settings.n_vibrations, ar_order=settings.ar_order,
-        refine=settings.refine,
-    )  # fmt: skip
+    identification = identify(data, fs, **settings.identify.kwargs())
     model = identification.model
     lap("acquisition and identification")
     found = ", ".join(

@@ -7,6 +7,7 @@ from typing import Any
 
 from ..disturbance import Atmosphere, AxisModel, DisturbanceModel, Vibration
 from ..errors import TtlqgError
+from ..identification import IdentifyOptions
 from ..optics import BenchConfig
 
 __all__ = ["DemoSettings", "DemoError", "injected_disturbance", "ACQUISITION_FILE", "DELAY_FILE", "DEMO_FILE"]
@@ -44,13 +45,10 @@ class DemoSettings:
     settle_seconds : float
         Start of each closed-loop run left out of the statistics (the loop converging
         from a zero state onto a disturbance already under way).
-    n_vibrations : int or "auto"
-        Vibrations per axis for :func:`ttlqg.identify` (the paper fixed them to match the
-        injected model; ``"auto"`` chooses by BIC).
-    ar_order : int or "auto"
-        Order of the atmosphere's AR model.
-    refine : bool
-        Refine the identification by the time-domain likelihood (:func:`ttlqg.identify`).
+    identify : IdentifyOptions
+        How the open-loop acquisition is identified (:func:`ttlqg.identify`): by default
+        ``n_vibrations="auto"`` (BIC; the paper fixed the count to match the injected
+        model), an AR(2) atmosphere, refined, in ``rad rms``.
     seed : int
         Seed of the injected disturbance (acquisition ``seed``, closed loop ``seed + 1``).
     scheduling : {"sleep-spin", "spin"}
@@ -78,9 +76,7 @@ class DemoSettings:
     closed_loop_seconds: float = 30.0
     delay_seconds: float = 5.0
     settle_seconds: float = 1.0
-    n_vibrations: int | str = "auto"
-    ar_order: int | str = 2
-    refine: bool = True
+    identify: IdentifyOptions = field(default_factory=lambda: IdentifyOptions(n_vibrations="auto", units="rad rms"))
     seed: int = 1
     scheduling: str = "sleep-spin"
     pin_cpus: bool = False
@@ -110,6 +106,12 @@ class DemoSettings:
         """Build from :meth:`to_dict` output."""
         values = dict(data)
         values["bench"] = BenchConfig.from_dict(values["bench"])
+        if "identify" in values:
+            values["identify"] = IdentifyOptions.from_dict(values["identify"])
+        else:  # written before the options were kept whole: the three the demo had
+            values["identify"] = IdentifyOptions(n_vibrations=values.pop("n_vibrations"),
+                                                 ar_order=values.pop("ar_order"), refine=values.pop("refine"),
+                                                 units="rad rms")  # fmt: skip
         return cls(**values)
 
     def to_dict(self) -> dict[str, Any]:
@@ -120,9 +122,7 @@ class DemoSettings:
             "closed_loop_seconds": self.closed_loop_seconds,
             "delay_seconds": self.delay_seconds,
             "settle_seconds": self.settle_seconds,
-            "n_vibrations": self.n_vibrations,
-            "ar_order": self.ar_order,
-            "refine": self.refine,
+            "identify": self.identify.to_dict(),
             "seed": self.seed,
             "scheduling": self.scheduling,
             "pin_cpus": self.pin_cpus,

@@ -44,13 +44,15 @@ The modules, in the order the pipeline uses them: :mod:`.spectrum` (Welch statis
 a model's expected Welch estimate), :mod:`.psd_fit` (one axis: power law, noise, peaks),
 :mod:`.components` (the atmosphere and vibration fits), :mod:`.fitting` (bounded least
 squares and its errors), :mod:`.innovations` and :mod:`.refine` (the time-domain fit),
-:mod:`.quality` (flags, goodness of fit, the adequacy limit), :mod:`.pipeline`
+:mod:`.quality` (flags, goodness of fit, the adequacy limit), :mod:`.options`
+(:class:`IdentifyOptions`, the options every workflow passes on), :mod:`.pipeline`
 (:func:`identify`), :mod:`.result` (:class:`IdentificationResult`) and :mod:`.report`.
 """
 
 from __future__ import annotations
 
 from .innovations import InnovationFilter, axis_innovation_filter, innovation_filter, prediction_errors
+from .options import IdentifyOptions
 from .pipeline import DECOUPLING_GAIN, MAX_AUTO_AR_ORDER, identify
 from .quality import ADEQUACY_LIMIT
 from .refine import RefinedAxis, refine_atmosphere, refine_axis
@@ -59,6 +61,7 @@ from .spectrum import MIN_SAMPLES, WelchSpectrum, expected_welch_psd, expected_w
 
 __all__ = [
     "identify",
+    "IdentifyOptions",
     "IdentificationResult",
     "AxisFit",
     "MIN_SAMPLES",

@@ -11,7 +11,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from .. import _validation as check
-from ..disturbance import AXIS_NAMES, Atmosphere, AxisModel, DisturbanceModel
+from ..disturbance import Atmosphere, AxisModel, DisturbanceModel, default_axis_names
 from ..errors import ParameterError, ShapeError
 from ..models import _reflection_to_ar
 from ..prediction import decoupling_rotation, fit_ar_predictors, rotation_matrix
@@ -126,7 +126,7 @@ def identify(
     fs = check_sampling_frequency(fs)
     series = check.as_series(data, "data", min_length=MIN_SAMPLES)
     n_axes = series.shape[1]
-    names = axis_names or (AXIS_NAMES if n_axes == 2 else tuple(f"axis{i}" for i in range(n_axes)))
+    names = axis_names or default_axis_names(n_axes)
     if len(names) != n_axes:
         raise ShapeError(f"axis_names must have {n_axes} entries, got {len(names)}")
     check_resolvable(series, names)

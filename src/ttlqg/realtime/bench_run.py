@@ -13,18 +13,23 @@ from pathlib import Path
 
 import numpy as np
 
-from ..controllers import Controller
+from ..controller_file import controller_kinds, load_controller
+from ..controllers import Controller, DesignInputs, controller_class
+from ..disturbance import DisturbanceModel
 from ..errors import NotCausalError, ParameterError
+from ..models import MAX_DESIGN_DELAY
 from ..optics import BenchConfig
-from ..tuning.evaluation import MAX_REPLAY_DELAY
 from .experiment import Experiment
 from .schedules import parse_schedule
 from .telemetry import ExperimentResult
 
-__all__ = ["ControllerChoice", "run_on_bench", "CONTROLLER_KINDS"]
+__all__ = ["ControllerChoice", "run_on_bench", "bench_kinds"]
 
-CONTROLLER_KINDS = ("openloop", "integrator", "lqg")
-"""The controllers :class:`ControllerChoice` builds by name."""
+
+def bench_kinds() -> tuple[str, ...]:
+    """The controller kinds :class:`ControllerChoice` builds by name: every registered kind that needs no
+    training series (a trained kind comes from a controller file written by ``ttlqg tune``)."""
+    return controller_kinds(trained=False)
 
 N_CORRECTED = 2
 """Modes the loop corrects: tip and tilt (the first two of the bench's modes)."""
@@ -36,8 +41,8 @@ class ControllerChoice:
 
     Attributes
     ----------
-    kind : {"openloop", "integrator", "lqg"}
-        The controller by name (ignored when ``file`` is given).
+    kind : str
+        The controller by name, one of :func:`bench_kinds` (ignored when ``file`` is given).
     file : Path, optional
         A controller file written by ``ttlqg tune`` (:func:`ttlqg.load_controller`).
     gain, leak : float
@@ -79,11 +84,6 @@ class ControllerChoice:
         NotCausalError
             An LQG or self-tuning loop with a delay under one frame.
         """
-        # Looked up when called (not bound at import), as a driver's test may patch them.
-        from ..controller_file import load_controller
-        from ..controllers import LQG, Integrator, OpenLoop
-        from ..disturbance import DisturbanceModel
-
         controller: Controller
         if self.file is not None:
             controller, document = load_controller(self.file)
@@ -92,20 +92,17 @@ class ControllerChoice:
                     f"{self.file.name} is for {document['fs']:g} Hz, the bench runs at {fs:g} Hz "
                     "(set the bench's frame rate to the file's)"
                 )
-        elif self.kind == "openloop":
-            controller = OpenLoop(N_CORRECTED)
-        elif self.kind == "integrator":
-            controller = Integrator(self.gain, self.leak)
-        elif self.kind == "lqg":
-            if self.model is None:
-                raise ParameterError("an LQG needs a model: a model JSON file from `ttlqg identify`")
-            self._check_delay("an LQG that closes a loop")
-            model = DisturbanceModel.load(self.model)
-            if not np.isclose(model.fs, fs):
-                raise ParameterError(f"the model's fs={model.fs:g} Hz differs from the frame rate {fs:g} Hz")
-            controller = LQG(model.to_statespace(delay=self.delay))
         else:
-            raise ParameterError(f"kind must be one of {list(CONTROLLER_KINDS)}, got {self.kind!r}")
+            if self.kind not in bench_kinds():
+                raise ParameterError(f"kind must be one of {list(bench_kinds())}, got {self.kind!r}")
+            model = None
+            if self.model is not None:  # read and checked whenever given, never ignored
+                self._check_delay("a controller designed from a model")
+                model = DisturbanceModel.load(self.model)
+                if not np.isclose(model.fs, fs):
+                    raise ParameterError(f"the model's fs={model.fs:g} Hz differs from the frame rate {fs:g} Hz")
+            inputs = DesignInputs(N_CORRECTED, self.delay, fs, model=model, gain=self.gain, leak=self.leak)
+            controller = controller_class(self.kind).design(inputs)
         if self.self_tune:
             from ..tuning.self_tuning import SelfTuning
 
@@ -115,8 +112,8 @@ class ControllerChoice:
         return controller
 
     def _check_delay(self, what: str) -> None:
-        if self.delay > MAX_REPLAY_DELAY:
-            raise ParameterError(f"delay must be at most {MAX_REPLAY_DELAY} frames, got {self.delay}")
+        if self.delay > MAX_DESIGN_DELAY:
+            raise ParameterError(f"delay must be at most {MAX_DESIGN_DELAY} frames, got {self.delay}")
         if self.delay < 1:
             raise NotCausalError(
                 f"delay must be >= 1 frame for {what}, got {self.delay}: a command computed from frame k "

@@ -14,10 +14,42 @@ The layer above identification and below the real-time runner:
 - :mod:`.figures`: the self-tuning figure.
 """
 
-from .closed_loop_design import TuningDesign, TuningEvent, design_from_closed_loop
-from .evaluation import ReplayResult, TuneResult, replay_experiment, tune_controllers
-from .self_tuning import SelfTuning
-from .sweep import SweepCell, SweepResult, plan_sweep, run_sweep
+from importlib import import_module
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:  # the same names, eagerly, for type checkers and IDEs
+    from .closed_loop_design import TuningDesign, TuningEvent, design_from_closed_loop
+    from .evaluation import ReplayResult, TuneResult, replay_experiment, tune_controllers
+    from .self_tuning import SelfTuning
+    from .sweep import SweepCell, SweepResult, plan_sweep, run_sweep
+
+# Names resolve on first use (PEP 562): the real-time processes import .self_tuning and
+# must not load the identification (lmfit) that .evaluation needs when they start.
+_LAZY = {
+    "TuningDesign": "closed_loop_design",
+    "TuningEvent": "closed_loop_design",
+    "design_from_closed_loop": "closed_loop_design",
+    "ReplayResult": "evaluation",
+    "TuneResult": "evaluation",
+    "replay_experiment": "evaluation",
+    "tune_controllers": "evaluation",
+    "SelfTuning": "self_tuning",
+    "SweepCell": "sweep",
+    "SweepResult": "sweep",
+    "plan_sweep": "sweep",
+    "run_sweep": "sweep",
+}
+
+
+def __getattr__(name: str) -> Any:
+    if name not in _LAZY:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    return getattr(import_module(f".{_LAZY[name]}", __name__), name)
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(_LAZY))
+
 
 __all__ = [
     "replay_experiment",

@@ -12,13 +12,18 @@ import logging
 import time
 from collections.abc import Mapping
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from numpy.typing import NDArray
 
+from ..analysis import predicted_variance
 from ..controllers import LQG, Controller
-from ..errors import ParameterError, TtlqgError
+from ..errors import ParameterError, TtlqgError, UnstableClosedLoopError
+from ..telemetry.pol import pseudo_open_loop
+
+if TYPE_CHECKING:
+    from ..identification import IdentifyOptions
 
 __all__ = ["TuningDesign", "TuningEvent", "design_from_closed_loop", "MAX_FILLED_GAP", "DEFAULT_IMPROVEMENT"]
 
@@ -183,7 +188,7 @@ def design_from_closed_loop(
     running: Controller,
     *,
     improvement: float = DEFAULT_IMPROVEMENT,
-    identify_options: Mapping[str, Any] | None = None,
+    identify_options: IdentifyOptions | Mapping[str, Any] | None = None,
 ) -> TuningDesign:
     """Identify from closed-loop telemetry, design an LQG, and decide whether it should take over.
 
@@ -203,8 +208,8 @@ def design_from_closed_loop(
     improvement : float, optional
         Fraction by which the design's predicted variance (summed over axes) must beat the
         running controller's.
-    identify_options : mapping, optional
-        Passed to :func:`ttlqg.identify` (its adequacy is always scored at ``delay``).
+    identify_options : IdentifyOptions or mapping, optional
+        How to identify (:func:`ttlqg.identify`; its adequacy is always scored at ``delay``).
 
     Returns
     -------
@@ -212,15 +217,15 @@ def design_from_closed_loop(
         Never raises for what the data do: a failed identification or design is a refusal
         with its reason.
     """
-    from ..analysis import predicted_variance
-    from ..errors import UnstableClosedLoopError
-    from ..identification import ADEQUACY_LIMIT, identify
-    from ..telemetry.pol import pseudo_open_loop
+    # Deferred, not for a cycle: the real-time processes import this module (through
+    # SelfTuning) and must not load lmfit when they start; the design worker loads it.
+    from ..identification import ADEQUACY_LIMIT, IdentifyOptions, identify
 
     started = time.perf_counter()
-    options = dict(identify_options or {})
+    given = identify_options if identify_options is not None else IdentifyOptions()
+    options = given if isinstance(given, IdentifyOptions) else IdentifyOptions(**given)
     whole = max(1, round(delay))  # the adequacy verdict is scored at whole frames
-    options["adequacy_delays"] = (whole,)
+    options = options.replace(adequacy_delays=(whole,))
 
     def refuse(reason: str, **known: Any) -> TuningDesign:
         return TuningDesign(False, reason, seconds=time.perf_counter() - started, **known)
@@ -233,9 +238,9 @@ def design_from_closed_loop(
         return refuse("no stretch of measured frames longer than the delay in the window")
     pol = pseudo_open_loop(residuals[stretch], commands[stretch], delay, commands_add=True)
     try:
-        model = identify(pol, fs, **options).model
+        model = identify(pol, fs, **options.kwargs()).model
         plant = model.to_statespace(delay)
-        controller = LQG(plant, name="LQG (self-tuned)")
+        controller = LQG(plant, name="LQG (self-tuned)", model=model)
     except TtlqgError as error:
         return refuse(f"no design from {pol.shape[0]} frames: {error}", frames_used=pol.shape[0], frames_filled=filled)
     new = tuple(float(v) for v in predicted_variance(plant, controller))

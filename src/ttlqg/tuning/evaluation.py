@@ -12,38 +12,142 @@ replayed, and any axis where it is worse is flagged.
 from __future__ import annotations
 
 import os
-from dataclasses import dataclass
+from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
+from numpy.typing import NDArray
 
+from .. import _validation as check
 from .._version import __version__
-from ..analysis import INTEGRATOR_GAINS
-from ..disturbance import AXIS_NAMES
-from ..errors import ParameterError, ShapeError
-from ..persistence import Document, is_hdf5_path, to_jsonable, write_document
-
-if TYPE_CHECKING:
-    from ..disturbance import DisturbanceModel
-    from ..simulate import SimulationResult
+from ..analysis import INTEGRATOR_GAINS, predicted_variance
+from ..controller_file import controller_document, controller_from_document, controller_kinds
+from ..controllers import Controller, DesignInputs, controller_class
+from ..disturbance import DisturbanceModel, default_axis_names
+from ..errors import ParameterError, ShapeError, UnstableClosedLoopError
+from ..identification import IdentifyOptions, identify
+from ..models import MAX_DESIGN_DELAY, StateSpace
+from ..persistence import Document, as_array, is_hdf5_path, to_jsonable, write_document
+from ..plots import plot_rejection
+from ..prediction import fit_ar_predictor
+from ..simulate import SimulationResult, integrator_replay_variance, replay
+from ..telemetry.checks import MIN_SAMPLES, check_resolvable, check_sampling_frequency
 
 __all__ = [
     "replay_experiment",
     "ReplayResult",
+    "ReplayConfig",
+    "TrainingComparison",
     "tune_controllers",
     "TuneResult",
-    "TUNED",
     "MAX_REPLAY_DELAY",
     "INTEGRATOR_GAINS",
+    "FLOOR_DESCRIPTION",
 ]
 
-TUNED = ("integrator", "lqg", "predictive")
-"""The controllers :func:`tune_controllers` chooses among."""
+MAX_REPLAY_DELAY = MAX_DESIGN_DELAY
+"""Largest loop delay (frames) ``replay`` designs for (:data:`ttlqg.models.MAX_DESIGN_DELAY`)."""
 
-MAX_REPLAY_DELAY = 100
-"""Largest loop delay (frames) ``replay`` designs for: the LQG gains two states per frame of
-delay, and 100 frames (0.1 s at 1 kHz) is beyond any AO loop."""
+FLOOR_DESCRIPTION = "AR predictor (order by AIC unless given) trained on the training part, scored on the test part"
+"""How the replay's floor is computed, as its results say it."""
+
+COMPARED = ("integrator", "lqg")
+"""The two controllers compared on the training part (predicted by the model and replayed)."""
+
+
+def _per_axis(values: Any, name: str) -> NDArray:
+    return check.freeze(as_array(values, name, ndim=1).copy())
+
+
+@dataclass(frozen=True)
+class TrainingComparison:
+    """RMS of the integrator and the LQG on the training part, per axis: predicted by the model and replayed.
+
+    Attributes
+    ----------
+    predicted, replayed : dict of str to ndarray, shape (n_axes,)
+        Keyed ``"integrator"`` and ``"lqg"``; a predicted RMS is ``inf`` where the
+        closed loop is unstable on the model.
+    """
+
+    predicted: dict[str, NDArray]
+    replayed: dict[str, NDArray]
+
+    def to_dict(self) -> dict[str, dict[str, list[float]]]:
+        """JSON-ready."""
+        return {how: {name: values.tolist() for name, values in getattr(self, how).items()}
+                for how in ("predicted", "replayed")}  # fmt: skip
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> TrainingComparison:
+        """Build from :meth:`to_dict` output."""
+        return cls(*({name: _per_axis(values, f"training.{how}.{name}") for name, values in data[how].items()}
+                     for how in ("predicted", "replayed")))  # fmt: skip
+
+
+@dataclass(frozen=True)
+class ReplayConfig:
+    """How a replay was run: the split, the delay, the identification's options, the floor.
+
+    Attributes
+    ----------
+    fs : float
+        Sampling frequency in Hz.
+    delay : int
+        Loop delay in frames.
+    train_fraction : float
+        Leading share of the series the model was identified and the integrator tuned on.
+    n_train, n_test : int
+        Samples in the training and the test part.
+    options : IdentifyOptions
+        What the model was identified with.
+    floor_order : int
+        Order of the floor's AR predictor.
+    axis_names : tuple of str
+        The measured axes.
+    software_version : str
+        The ttlqg that ran it.
+    """
+
+    fs: float
+    delay: int
+    train_fraction: float
+    n_train: int
+    n_test: int
+    options: IdentifyOptions
+    floor_order: int
+    axis_names: tuple[str, ...]
+    software_version: str = __version__
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready, with the floor's description."""
+        return {
+            "fs": self.fs,
+            "delay": self.delay,
+            "train_fraction": self.train_fraction,
+            "n_train": self.n_train,
+            "n_test": self.n_test,
+            "identify": self.options.to_dict(),
+            "floor_order": self.floor_order,
+            "floor": FLOOR_DESCRIPTION,
+            "floor_units": "rms",
+            "axis_names": list(self.axis_names),
+            "software_version": self.software_version,
+        }
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> ReplayConfig:
+        """Build from :meth:`to_dict` output, or a file written before the options were recorded whole."""
+        if "identify" in data:
+            options = IdentifyOptions.from_dict(data["identify"])
+        else:  # the first layout: the three options replay forwarded
+            options = IdentifyOptions(n_vibrations=data["n_vibrations"], ar_order=data["ar_order"],
+                                      refine=data["refine"])  # fmt: skip
+        return cls(float(data["fs"]), int(data["delay"]), float(data["train_fraction"]), int(data["n_train"]),
+                   int(data["n_test"]), options, int(data["floor_order"]), tuple(data["axis_names"]),
+                   str(data.get("software_version", "")))  # fmt: skip
+
 
 @dataclass(frozen=True)
 class ReplayResult(Document):
@@ -51,48 +155,93 @@ class ReplayResult(Document):
 
     Attributes
     ----------
-    scores : dict
-        JSON-ready: ``rms`` (``openloop``, ``integrator``, ``lqg``, ``predictive`` and any
-        extra controller: one value per axis, on the test part), ``floor`` (RMS of the
-        d-step prediction error per axis, on the test part), ``ratio_to_floor``,
-        ``integrator_gain``, ``training`` (predicted and replayed RMS of the integrator
-        and the LQG on the training part), ``lqg_worse_than_integrator`` (axis names),
-        ``warnings``, ``model`` (its document), ``config``.
-    runs : dict of str to SimulationResult
-        Each controller's replay on the test part.
+    rms : dict of str to ndarray, shape (n_axes,)
+        Residual RMS per axis on the test part, per controller (the replayed kinds,
+        ``openloop``, ``integrator``, ``lqg``, ``predictive``, and any extra one).
+    floor : ndarray, shape (n_axes,)
+        RMS of the d-step prediction error per axis on the test part
+        (:data:`FLOOR_DESCRIPTION`).
+    integrator_gain : ndarray, shape (n_axes,)
+        The integrator's gain per axis, tuned on the training part.
+    training : TrainingComparison
+        The integrator against the LQG on the training part.
+    lqg_worse_than_integrator : tuple of str
+        Axes where the LQG is worse than the integrator on the training part.
+    warnings : tuple of str
+        Those axes and every flag of the model, as sentences.
     model : DisturbanceModel
         The model identified on the training part.
+    config : ReplayConfig
+        How the replay was run.
+    runs : dict of str to SimulationResult
+        Each controller's replay on the test part (empty when read from JSON).
+    controllers : dict of str to Controller
+        The controllers replayed, reset (not saved: empty when read from a file).
+        :func:`tune_controllers` and :meth:`plot` use them instead of designing again.
+
+    See Also
+    --------
+    replay_experiment : what makes it.
+    TuneResult : the choice made on it.
     """
 
     SCHEMA = "ttlqg.replay"
     WHAT = "replay result"
 
-    scores: dict[str, Any]
-    runs: dict[str, SimulationResult]
+    rms: dict[str, NDArray]
+    floor: NDArray
+    integrator_gain: NDArray
+    training: TrainingComparison
+    lqg_worse_than_integrator: tuple[str, ...]
+    warnings: tuple[str, ...]
     model: DisturbanceModel
+    config: ReplayConfig
+    runs: dict[str, SimulationResult] = field(default_factory=dict)
+    controllers: dict[str, Controller] = field(default_factory=dict, compare=False, repr=False)
+
+    @property
+    def ratio_to_floor(self) -> dict[str, NDArray]:
+        """Each controller's RMS over the floor, per axis."""
+        return {name: values / self.floor for name, values in self.rms.items()}
 
     @property
     def delay(self) -> int:
         """Loop delay in frames."""
-        return int(self.scores["config"]["delay"])
+        return self.config.delay
 
     @property
     def fs(self) -> float:
         """Sampling frequency in Hz."""
-        return float(self.scores["config"]["fs"])
+        return self.config.fs
 
     @property
     def axis_names(self) -> list[str]:
         """The measured axes."""
-        return list(self.scores["config"]["axis_names"])
+        return list(self.config.axis_names)
+
+    @property
+    def scores(self) -> dict[str, Any]:
+        """Every number, JSON-ready: what a ``.json`` result file holds under ``scores``."""
+        return {
+            "rms": {name: values.tolist() for name, values in self.rms.items()},
+            "floor": self.floor.tolist(),
+            "ratio_to_floor": {name: values.tolist() for name, values in self.ratio_to_floor.items()},
+            "integrator_gain": self.integrator_gain.tolist(),
+            "training": self.training.to_dict(),
+            "lqg_worse_than_integrator": list(self.lqg_worse_than_integrator),
+            "warnings": list(self.warnings),
+            "model": to_jsonable(self.model.to_dict()),  # JSON-ready: the adequacy's integer keys as text
+            "config": self.config.to_dict(),
+        }
 
     def plot(self, *, title: str = "") -> Any:
         """Rejection transfer functions: replayed (the test part against open loop) and predicted."""
-        from ..controllers import LQG, Integrator
-        from ..plots import plot_rejection
-
         plant = self.model.to_statespace(delay=self.delay)
-        controllers = {"integrator": Integrator(self.scores["integrator_gain"]), "lqg": LQG(plant)}
+        controllers = {name: self.controllers[name] for name in COMPARED if name in self.controllers}
+        if len(controllers) < len(COMPARED):  # read from a file: the controllers are designed again
+            inputs = DesignInputs(self.model.n_measured, self.delay, self.fs, model=self.model, plant=plant,
+                                  gain=self.integrator_gain)  # fmt: skip
+            controllers = {name: controller_class(name).design(inputs) for name in COMPARED}
         return plot_rejection(self.runs, "openloop", self.fs, plant=plant, controllers=controllers, title=title)
 
     def to_dict(self) -> dict[str, Any]:
@@ -113,14 +262,20 @@ class ReplayResult(Document):
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> ReplayResult:
-        """Build from :meth:`to_dict` output (or a file's)."""
-        from ..disturbance import DisturbanceModel
-        from ..simulate import SimulationResult
-
+        """Build from :meth:`to_dict` output (or a file's, either layout)."""
         cls.check(data)
         scores = data["scores"]
-        runs = {name: SimulationResult.from_dict(run) for name, run in data["runs"].items()}
-        return cls(scores, runs, DisturbanceModel.from_dict(scores["model"]))
+        return cls(
+            rms={name: _per_axis(values, f"rms.{name}") for name, values in scores["rms"].items()},
+            floor=_per_axis(scores["floor"], "floor"),
+            integrator_gain=_per_axis(scores["integrator_gain"], "integrator_gain"),
+            training=TrainingComparison.from_dict(scores["training"]),
+            lqg_worse_than_integrator=tuple(scores["lqg_worse_than_integrator"]),
+            warnings=tuple(scores["warnings"]),
+            model=DisturbanceModel.from_dict(scores["model"]),
+            config=ReplayConfig.from_dict(scores["config"]),
+            runs={name: SimulationResult.from_dict(run) for name, run in data["runs"].items()},
+        )
 
 
 def replay_experiment(
@@ -129,13 +284,18 @@ def replay_experiment(
     delay: int,
     *,
     train_fraction: float = 0.5,
-    n_vibrations: int | str = 10,
-    ar_order: int | str = 2,
-    refine: bool = True,
+    options: IdentifyOptions | None = None,
+    n_vibrations: int | str | None = None,
+    ar_order: int | str | None = None,
+    refine: bool | None = None,
     floor_order: int | str = "aic",
-    extra: dict[str, Any] | None = None,
+    extra: dict[str, Controller] | None = None,
 ) -> ReplayResult:
     """Identify and tune on a training part, then replay every controller on the rest.
+
+    Every registered kind that is ``REPLAYED`` (:func:`ttlqg.controller_file.controller_kinds`:
+    open loop, integrator, LQG, predictive) is designed on the training part from the
+    same :class:`~ttlqg.controllers.DesignInputs` and replayed through the whole series.
 
     Parameters
     ----------
@@ -147,31 +307,50 @@ def replay_experiment(
         Loop delay in frames.
     train_fraction : float, optional
         Leading share of the series used to identify the model and tune the integrator.
-    n_vibrations : int or "auto", optional
-        Passed to :func:`ttlqg.identify`.
-    ar_order : int or "auto", optional
-        Passed to :func:`ttlqg.identify`.
-    refine : bool, optional
-        Passed to :func:`ttlqg.identify`.
-    extra : dict of str to Controller, optional
-        More controllers to replay beside the four (e.g. one read from a controller
-        file), by name; their rows join ``rms`` and ``ratio_to_floor``.
+    options : IdentifyOptions, optional
+        How to identify (default :class:`IdentifyOptions()`, :func:`ttlqg.identify`'s defaults).
+    n_vibrations, ar_order, refine : optional
+        Shorthands: each given one replaces that option of ``options``.
     floor_order : int or "aic", optional
         Order of the d-step AR predictor that sets the floor (trained on the training
         part, scored on the test part); ``"aic"`` (default) chooses it.
+    extra : dict of str to Controller, optional
+        More controllers to replay beside the registered ones (e.g. one read from a
+        controller file), by name; their rows join ``rms`` and ``ratio_to_floor``.
 
     Returns
     -------
     ReplayResult
-        The scores (JSON-ready), the runs on the test part and the model.
-    """
-    from .. import _validation as check
-    from ..telemetry.checks import MIN_SAMPLES, check_resolvable, check_sampling_frequency
+        The scores, the runs on the test part, the model and the controllers.
 
+    See Also
+    --------
+    tune_controllers : the same comparison, keeping the best controller.
+    ttlqg.tuning.sweep.run_sweep : many replays over files, delays and options.
+    ttlqg.identify : the identification on the training part.
+
+    Examples
+    --------
+    >>> import numpy as np, ttlqg as tt
+    >>> rng = np.random.default_rng(0)
+    >>> t = np.arange(6000) / 100.0
+    >>> data = np.column_stack([np.sin(2 * np.pi * 9 * t), np.cos(2 * np.pi * 14 * t)])
+    >>> data = data + 0.1 * rng.standard_normal(data.shape)
+    >>> result = tt.replay_experiment(data, 100.0, 1, n_vibrations=1, refine=False)
+    >>> sorted(result.rms)
+    ['integrator', 'lqg', 'openloop', 'predictive']
+    >>> bool(np.all(result.ratio_to_floor["lqg"] < 1.1))
+    True
+    """
     # Every check that needs no fit comes first: a bad delay is refused in microseconds, not minutes.
     fs = check_sampling_frequency(fs)
     data = check.as_series(data, "data", min_length=2)
     delay = check.frame_count(delay, "delay", minimum=1)
+    given = {name: value for name, value in (("n_vibrations", n_vibrations), ("ar_order", ar_order),
+                                              ("refine", refine)) if value is not None}  # fmt: skip
+    if options is not None and not isinstance(options, IdentifyOptions):
+        raise ParameterError(f"options must be an IdentifyOptions, got {type(options).__name__}")
+    options = (options or IdentifyOptions()).replace(**given)
     train_fraction = check.real_scalar(train_fraction, "train_fraction")
     if not 0.05 <= train_fraction <= 0.95:
         raise ParameterError(f"train_fraction must be in [0.05, 0.95], got {train_fraction}")
@@ -189,52 +368,45 @@ def replay_experiment(
             f"the prediction floor needs 20 samples per frame of delay; never more than {MAX_REPLAY_DELAY}), "
             f"got {delay}"
         )
-    names = AXIS_NAMES if data.shape[1] == len(AXIS_NAMES) else tuple(f"axis{i}" for i in range(data.shape[1]))
+    names = options.axis_names or default_axis_names(data.shape[1])
     check_resolvable(data[:split], names)
     check_resolvable(data[split:], names)
-    train, test = data[:split], data[split:]
-    from ..controllers import LQG, Integrator, OpenLoop
-    from ..identification import identify
-    from ..prediction import fit_ar_predictor
-    from ..predictive import Predictive
-    from ..simulate import integrator_replay_variance, replay
-
-    model = identify(train, fs, n_vibrations=n_vibrations, ar_order=ar_order, refine=refine).model
+    train = data[:split]
+    model = identify(train, fs, **options.kwargs()).model
     plant = model.to_statespace(delay=delay)
     centred_train = train - train.mean(axis=0)
     variances = integrator_replay_variance(centred_train, INTEGRATOR_GAINS, delay)
     gains = INTEGRATOR_GAINS[np.argmin(variances, axis=0)]
     # One continuous run over the whole series (centred by the training mean, all the
     # controllers know), scored on the test part: the controllers enter it settled, as
-    # the floor's predictor does with its lags in the training part.
-    centred = data - train.mean(axis=0)
-    controllers = {
-        "openloop": OpenLoop(data.shape[1]),
-        "integrator": Integrator(gains),
-        "lqg": LQG(plant),
-        # The data-driven alternative, trained on the same part: no model, a predictor.
-        "predictive": Predictive.from_training(centred_train, delay),
+    # the floor's predictor does with its lags in the training part. The data-driven
+    # kinds are trained on the same part: no model, a predictor.
+    inputs = DesignInputs(data.shape[1], delay, fs, model=model, plant=plant, gain=gains, training=centred_train)
+    controllers: dict[str, Controller] = {
+        kind: controller_class(kind).design(inputs) for kind in controller_kinds(replayed=True)
     }
     for name, controller in (extra or {}).items():
         if name in controllers:
             raise ParameterError(f"extra controller name {name!r} is taken; choose another")
         controllers[name] = controller
+    centred = data - train.mean(axis=0)
     whole = replay(centred, controllers, delay)
+    for controller in controllers.values():
+        controller.reset()  # handed on (to tune, to the plot) as designed, not as the replay left them
     runs = {name: _part(run, slice(split, None)) for name, run in whole.items()}
     predictor = fit_ar_predictor(train, delay, order=floor_order)
     context = split - predictor.order - delay + 1  # the predictor's lags reach back into the training part
     floor = np.sqrt(predictor.error_variance(data[context:]))
-    rms = {name: runs[name].rms.tolist() for name in controllers}
     settled = slice(split // 10, split)  # the first tenth of the training part lets the controllers settle
     training = _training_comparison(plant, controllers, {name: _part(run, settled) for name, run in whole.items()})
-    names = list(model.measured_axis_names)
+    measured = model.measured_axis_names
     worse, warnings = [], []
-    for i, name in enumerate(names):
+    for i, name in enumerate(measured):
         reasons = [
             how
             for how in ("predicted", "replayed")
             # 0.5%: a tie (an f^-4 spectrum, where an integrator is near optimal) is not a verdict.
-            if training[how]["lqg"][i] > training[how]["integrator"][i] * 1.005
+            if getattr(training, how)["lqg"][i] > getattr(training, how)["integrator"][i] * 1.005
         ]
         if reasons:
             worse.append(name)
@@ -244,56 +416,38 @@ def replay_experiment(
             )
     for axis in model.axes:
         warnings += [f"axis {axis.name}: {flag}" for flag in (axis.fit.flags if axis.fit else ())]
-    result = {
-        "rms": rms,
-        "floor": floor.tolist(),
-        "ratio_to_floor": {name: (np.array(values) / floor).tolist() for name, values in rms.items()},
-        "integrator_gain": gains.tolist(),
-        "training": training,
-        "lqg_worse_than_integrator": worse,
-        "warnings": warnings,
-        "model": to_jsonable(model.to_dict()),  # JSON-ready: the adequacy's integer keys as text
-        "config": {
-            "fs": fs,
-            "delay": delay,
-            "train_fraction": train_fraction,
-            "n_train": int(split),
-            "n_test": int(test.shape[0]),
-            "n_vibrations": n_vibrations,
-            "ar_order": ar_order,
-            "refine": refine,
-            "floor_order": predictor.order,
-            "floor": "AR predictor (order by AIC unless given) trained on the training part, scored on the test part",
-            "floor_units": "rms",
-            "axis_names": names,
-            "software_version": __version__,
-        },
-    }
-    return ReplayResult(result, runs, model)
+    config = ReplayConfig(fs, delay, train_fraction, int(split), int(n_test), options, predictor.order, measured)
+    return ReplayResult(
+        rms={name: check.freeze(runs[name].rms.copy()) for name in controllers},
+        floor=check.freeze(floor),
+        integrator_gain=check.freeze(gains.copy()),
+        training=training,
+        lqg_worse_than_integrator=tuple(worse),
+        warnings=tuple(warnings),
+        model=model,
+        config=config,
+        runs=runs,
+        controllers=controllers,
+    )
 
 
 def _part(run: SimulationResult, part: slice) -> SimulationResult:
     """The samples ``part`` of a run."""
-    from ..simulate import SimulationResult
-
     noiseless = None if run.noiseless_residuals is None else run.noiseless_residuals[part]
     return SimulationResult(run.name, run.residuals[part], run.commands[part], noiseless)
 
 
 def _training_comparison(
-    plant: Any, controllers: dict[str, Any], runs: dict[str, SimulationResult]
-) -> dict[str, dict[str, list[float]]]:
+    plant: StateSpace, controllers: dict[str, Controller], runs: dict[str, SimulationResult]
+) -> TrainingComparison:
     """RMS of the integrator and the LQG on the training part: predicted by the model and replayed."""
-    from ..analysis import predicted_variance
-    from ..errors import UnstableClosedLoopError
-
     predicted = {}
-    for name in ("integrator", "lqg"):
+    for name in COMPARED:
         try:
-            predicted[name] = np.sqrt(predicted_variance(plant, controllers[name])).tolist()
+            predicted[name] = np.sqrt(predicted_variance(plant, controllers[name]))
         except UnstableClosedLoopError:
-            predicted[name] = [float("inf")] * plant.n_outputs
-    return {"predicted": predicted, "replayed": {name: runs[name].rms.tolist() for name in ("integrator", "lqg")}}
+            predicted[name] = np.full(plant.n_outputs, np.inf)
+    return TrainingComparison(predicted, {name: runs[name].rms.copy() for name in COMPARED})
 
 
 @dataclass(frozen=True)
@@ -304,62 +458,73 @@ class TuneResult(Document):
     ----------
     winner : str
         The controller with the lowest residual variance on the held-back part, summed
-        over the axes (one of :data:`TUNED`).
+        over the axes (one of the ``TUNED`` kinds).
     controller : Controller
-        The winner, ready to run: trained on the training part as in the comparison.
+        The winner, ready to run: as replayed, a trained kind trained again on the
+        training part as the loop will see it (its mean included).
     model : DisturbanceModel
         The model identified on the training part (the LQG's).
-    result : dict
-        :func:`replay_experiment`'s result, whose scores the choice was made on.
+    replay : ReplayResult
+        The comparison the choice was made on (without its runs).
+
+    See Also
+    --------
+    tune_controllers : what makes it.
+    ttlqg.save_controller : the controller file ``ttlqg tune`` writes.
     """
 
     SCHEMA = "ttlqg.tune"
     WHAT = "tune result"
 
     winner: str
-    controller: Any
-    model: Any
-    result: dict[str, Any]
+    controller: Controller
+    model: DisturbanceModel
+    replay: ReplayResult
+
+    @property
+    def result(self) -> dict[str, Any]:
+        """The comparison's numbers, JSON-ready (:attr:`ReplayResult.scores`)."""
+        return self.replay.scores
 
     def to_dict(self) -> dict[str, Any]:
         """Header, the winner, its controller document (as ``ttlqg tune`` writes it), the model and the scores."""
-        from ..controller_file import controller_document
-
-        config = self.result["config"]
-        controller = controller_document(self.controller, delay=config["delay"], fs=config["fs"], model=self.model)
+        config = self.replay.config
+        controller = controller_document(self.controller, delay=config.delay, fs=config.fs, model=self.model)
         return {**self.header(), "winner": self.winner, "controller": controller, "model": self.model.to_dict(),
-                "result": self.result}  # fmt: skip
+                "result": self.replay.scores}  # fmt: skip
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> TuneResult:
         """Build from :meth:`to_dict` output (or a file's); the controller is rebuilt from its document."""
-        from ..controller_file import controller_from_document
-        from ..disturbance import DisturbanceModel
-
         cls.check(data)
-        if data["winner"] not in TUNED:
-            raise ParameterError(f"winner must be one of {list(TUNED)}, got {data['winner']!r}")
+        tuned = controller_kinds(tuned=True)
+        if data["winner"] not in tuned:
+            raise ParameterError(f"winner must be one of {list(tuned)}, got {data['winner']!r}")
         controller = controller_from_document(data["controller"])
-        return cls(data["winner"], controller, DisturbanceModel.from_dict(data["model"]), data["result"])
+        replayed = ReplayResult.from_dict({**ReplayResult.header(), "scores": data["result"], "runs": {}})
+        return cls(data["winner"], controller, DisturbanceModel.from_dict(data["model"]), replayed)
 
     def scores(self) -> dict[str, Any]:
         """Held-back RMS, their ratio to the floor per controller, and the floor: JSON-ready."""
+        replayed, tuned = self.replay, controller_kinds(tuned=True)
         return {
-            "rms": {name: self.result["rms"][name] for name in TUNED},
-            "ratio_to_floor": {name: self.result["ratio_to_floor"][name] for name in TUNED},
-            "floor": self.result["floor"],
-            "axis_names": self.result["config"]["axis_names"],
-            "n_train": self.result["config"]["n_train"],
-            "n_test": self.result["config"]["n_test"],
+            "rms": {name: replayed.rms[name].tolist() for name in tuned},
+            "ratio_to_floor": {name: replayed.ratio_to_floor[name].tolist() for name in tuned},
+            "floor": replayed.floor.tolist(),
+            "axis_names": replayed.axis_names,
+            "n_train": replayed.config.n_train,
+            "n_test": replayed.config.n_test,
         }
 
 
 def tune_controllers(data: np.ndarray, fs: float, delay: int, **options: Any) -> TuneResult:
-    """Train integrator, LQG and predictive on the first part, score them on the rest, keep the best.
+    """Train every ``TUNED`` kind (integrator, LQG, predictive) on the first part, keep the best on the rest.
 
     The comparison is :func:`replay_experiment`'s (the same training part, the same
     held-back part and floor); the winner has the lowest summed residual variance on
-    the held-back part.
+    the held-back part. Its controller is the replay's own (no second Riccati solve); a
+    kind that learns from data is trained again on the raw training part, so that its
+    mean carries the offset the loop will see.
 
     Parameters
     ----------
@@ -370,25 +535,28 @@ def tune_controllers(data: np.ndarray, fs: float, delay: int, **options: Any) ->
     delay : int
         Loop delay in whole frames.
     **options
-        Passed to :func:`replay_experiment` (``train_fraction``, identification options).
+        Passed to :func:`replay_experiment` (``train_fraction``, ``options``, the
+        identification shorthands).
 
     Returns
     -------
     TuneResult
-    """
-    from ..controllers import LQG, Integrator
-    from ..predictive import Predictive
 
+    See Also
+    --------
+    replay_experiment : the comparison.
+    ttlqg.save_controller : write the winner as ``ttlqg tune`` does.
+    """
     replayed = replay_experiment(data, fs, delay, **options)
-    result, model = replayed.scores, replayed.model
-    totals = {name: float(np.sum(np.square(result["rms"][name]))) for name in TUNED}
+    tuned = controller_kinds(tuned=True)
+    totals = {name: float(np.sum(np.square(replayed.rms[name]))) for name in tuned}
     winner = min(totals, key=totals.__getitem__)
-    split = result["config"]["n_train"]
-    train = np.asarray(data, dtype=float)[:split]
-    if winner == "integrator":
-        controller: Any = Integrator(result["integrator_gain"])
-    elif winner == "lqg":
-        controller = LQG(model.to_statespace(delay=delay))
-    else:  # trained on the raw series, so that its mean carries the offset the loop will see
-        controller = Predictive.from_training(train, delay)
-    return TuneResult(winner, controller, model, result)
+    controller = replayed.controllers[winner]
+    cls = controller_class(winner)
+    if cls.TRAINED:
+        train = np.asarray(data, dtype=float)[: replayed.config.n_train]
+        inputs = DesignInputs(train.shape[1], replayed.delay, replayed.fs, model=replayed.model,
+                              gain=replayed.integrator_gain, training=train)  # fmt: skip
+        controller = cls.design(inputs)
+    without_runs = replace(replayed, runs={}, controllers={})
+    return TuneResult(winner, controller, replayed.model, without_runs)

@@ -39,7 +39,7 @@ import logging
 import numbers
 import time
 from collections.abc import Mapping
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -47,7 +47,11 @@ from numpy.typing import NDArray
 from .. import _validation as check
 from ..controllers import LQG, Controller, ControllerStateSpace, Integrator
 from ..errors import ParameterError
+from ..telemetry.checks import MIN_SAMPLES, check_sampling_frequency
 from .closed_loop_design import DEFAULT_IMPROVEMENT, TuningDesign, TuningEvent, design_from_closed_loop
+
+if TYPE_CHECKING:
+    from ..identification import IdentifyOptions
 
 __all__ = ["SelfTuning", "DEFAULT_INTERVAL"]
 
@@ -89,7 +93,6 @@ def _low_priority(niceness: int) -> None:
     from threadpoolctl import threadpool_limits
 
     threadpool_limits(1)
-    from .. import analysis  # noqa: F401  (imported now, not when the first design is due)
     from ..identification import identify  # noqa: F401  (imported now, not when the first design is due)
 
 
@@ -133,8 +136,8 @@ class SelfTuning:
         60 s when ``interval`` is infinite).
     improvement : float, optional
         Predicted improvement a design needs to be switched in (:data:`DEFAULT_IMPROVEMENT`).
-    identify_options : mapping, optional
-        Passed to :func:`ttlqg.identify`.
+    identify_options : IdentifyOptions or mapping, optional
+        How each re-tune identifies (:func:`ttlqg.identify`'s defaults when not given).
     asynchronous : bool, optional
         Design in a worker process while the loop runs (real time); default False (offline:
         the design is computed at the frame it is due).
@@ -158,15 +161,12 @@ class SelfTuning:
         interval: float = DEFAULT_INTERVAL,
         window: float | None = None,
         improvement: float = DEFAULT_IMPROVEMENT,
-        identify_options: Mapping[str, Any] | None = None,
+        identify_options: IdentifyOptions | Mapping[str, Any] | None = None,
         asynchronous: bool = False,
         worker_nice: int = DEFAULT_WORKER_NICE,
         promote_after: float = DEFAULT_PROMOTE_AFTER,
         name: str = "self-tuning",
     ):
-        from ..identification import MIN_SAMPLES  # the designs need identify anyway
-        from ..telemetry.checks import check_sampling_frequency
-
         self.fs = check_sampling_frequency(fs)
         self.delay = check.real_scalar(delay, "delay")
         if not 1.0 <= self.delay <= 1000.0:
@@ -189,7 +189,10 @@ class SelfTuning:
         self.improvement = check.real_scalar(improvement, "improvement")
         if not 0.0 <= self.improvement < 1.0:
             raise ParameterError(f"improvement must be in [0, 1), got {improvement!r}")
-        self.identify_options = dict(identify_options or {})
+        from ..identification import IdentifyOptions  # deferred: see design_from_closed_loop
+
+        given = identify_options if identify_options is not None else IdentifyOptions()
+        self.identify_options = given if isinstance(given, IdentifyOptions) else IdentifyOptions(**given)
         self.asynchronous = bool(asynchronous)
         self.worker_nice = check.count(worker_nice, "worker_nice")
         if self.worker_nice > 19:

@@ -34,14 +34,18 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
+from .. import _validation as check
+from .._version import __version__
+from ..controller_file import controller_kinds
 from ..errors import ParameterError
-from ..outputs import remove_orphaned_temporaries, write_text
+from ..identification import IdentifyOptions
+from ..outputs import atomic_path, remove_orphaned_temporaries, write_text
 from ..persistence import Document
+from ..telemetry.readers import read_telemetry_and_rate, resolve_rate
+from .evaluation import replay_experiment
+from .sweep_report import write_sweep_report
 
-__all__ = ["SweepCell", "SweepResult", "plan_sweep", "run_cell", "run_sweep", "expand_paths", "CONTROLLERS"]
-
-CONTROLLERS = ("openloop", "integrator", "lqg", "predictive")
-"""Controllers every cell replays (the rows of each file, axis and delay)."""
+__all__ = ["SweepCell", "SweepResult", "plan_sweep", "run_cell", "run_sweep", "expand_paths"]
 
 TABLE_COLUMNS = (
     "file",
@@ -83,7 +87,9 @@ class SweepCell:
     delay : int
         Loop delay in frames.
     options : dict
-        Identification options: ``n_vibrations``, ``ar_order``, ``refine``.
+        Identification options (:class:`~ttlqg.identification.IdentifyOptions` fields):
+        ``n_vibrations``, ``ar_order``, ``refine`` always, any other where it differs
+        from its default.
     fs : float or None
         Sampling frequency in Hz; None for files that carry their own (AOT).
     key : str
@@ -186,7 +192,7 @@ def expand_paths(patterns: Iterable[str]) -> list[tuple[str, float | None]]:
 def plan_sweep(
     paths: Sequence[str | tuple[str, float | None]],
     delays: Sequence[int],
-    options: Sequence[dict[str, Any]] = ({},),
+    options: Sequence[dict[str, Any] | IdentifyOptions] = ({},),
     *,
     fs: float | None = None,
 ) -> list[SweepCell]:
@@ -199,9 +205,10 @@ def plan_sweep(
         :func:`expand_paths` for globs and ``@HZ``).
     delays : sequence of int
         Loop delays in frames.
-    options : sequence of dict, optional
-        Identification option sets (``n_vibrations``, ``ar_order``, ``refine``); the
-        defaults of :func:`ttlqg.identify` when empty.
+    options : sequence of dict or IdentifyOptions, optional
+        Identification option sets (any fields of
+        :class:`~ttlqg.identification.IdentifyOptions`, checked here); the defaults of
+        :func:`ttlqg.identify` when empty.
     fs : float, optional
         Sampling frequency for files given none and carrying none.
 
@@ -209,13 +216,11 @@ def plan_sweep(
     -------
     list of SweepCell
     """
-    from .. import _validation as check
-
     if not paths:
         raise ParameterError("paths must name at least one telemetry file")
     if not delays:
         raise ParameterError("delays must hold at least one delay")
-    known = {"n_vibrations", "ar_order", "refine"}
+    known = set(IdentifyOptions().kwargs())
     cells = []
     for entry in paths:
         path, rate = (entry, None) if isinstance(entry, str | os.PathLike) else entry
@@ -228,10 +233,13 @@ def plan_sweep(
         for delay in delays:
             d = check.frame_count(delay, "delays", minimum=1)
             for given in options:
+                if isinstance(given, IdentifyOptions):
+                    given = given.kwargs()
                 unknown = sorted(set(given) - known)
                 if unknown:
                     raise ParameterError(f"options has unknown key(s) {unknown}; known: {sorted(known)}")
                 option = _canonical(given)
+                IdentifyOptions(**option)  # a bad option is refused now, not in every cell
                 identity = {
                     "path": str(resolved),
                     "size": stat.st_size,
@@ -254,11 +262,16 @@ def _canonical(options: dict[str, Any]) -> dict[str, Any]:
     def count(value: Any) -> Any:
         return int(value) if isinstance(value, str) and value.isdigit() else value
 
-    return {
-        "n_vibrations": count(options.get("n_vibrations", 10)),
-        "ar_order": count(options.get("ar_order", 2)),
-        "refine": bool(options.get("refine", True)),
+    defaults = IdentifyOptions().kwargs()
+    canonical = {
+        "n_vibrations": count(options.get("n_vibrations", defaults["n_vibrations"])),
+        "ar_order": count(options.get("ar_order", defaults["ar_order"])),
+        "refine": bool(options.get("refine", defaults["refine"])),
     }
+    # Any other option only where it differs from the default, so a cell's key (and a
+    # resumed sweep's) does not change with options nobody set.
+    others = {name: value for name, value in options.items() if name not in canonical}
+    return canonical | {name: value for name, value in others.items() if value != defaults[name]}
 
 
 def run_cell(cell: SweepCell) -> list[dict[str, Any]]:
@@ -268,8 +281,6 @@ def run_cell(cell: SweepCell) -> list[dict[str, Any]]:
     compete with the other workers).
     """
     from threadpoolctl import threadpool_limits
-
-    from .._version import __version__
 
     start = time.perf_counter()
     base = {
@@ -292,23 +303,18 @@ def run_cell(cell: SweepCell) -> list[dict[str, Any]]:
 
 
 def _replay_rows(cell: SweepCell, base: dict[str, Any]) -> list[dict[str, Any]]:
-    from ..telemetry.readers import read_telemetry_and_rate, resolve_rate
-    from .evaluation import replay_experiment
-
     data, own = read_telemetry_and_rate(cell.path)
     fs = resolve_rate(base["file"], cell.fs, own)
-    replayed = replay_experiment(data, fs, cell.delay, **cell.options)
-    result = replayed.scores
+    replayed = replay_experiment(data, fs, cell.delay, options=IdentifyOptions(**cell.options))
     model = replayed.model
-    names = result["config"]["axis_names"]
-    integrator = result["rms"]["integrator"]
-    worse = set(result["lqg_worse_than_integrator"])
+    integrator = replayed.rms["integrator"]
+    worse = set(replayed.lqg_worse_than_integrator)
     rows = []
-    for index, name in enumerate(names):
+    for index, name in enumerate(replayed.axis_names):
         axis = model.axes[index]
         adequacy = axis.fit.adequacy if axis.fit is not None else {}
-        for controller in CONTROLLERS:
-            rms = result["rms"][controller][index]
+        for controller in controller_kinds(replayed=True):
+            rms = float(replayed.rms[controller][index])
             rows.append(
                 {
                     **base,
@@ -316,17 +322,17 @@ def _replay_rows(cell: SweepCell, base: dict[str, Any]) -> list[dict[str, Any]]:
                     "controller": controller,
                     "rms": rms,
                     "ratio_to_integrator": rms / integrator[index] if integrator[index] > 0 else float("nan"),
-                    "ratio_to_floor": result["ratio_to_floor"][controller][index],
-                    "floor": result["floor"][index],
+                    "ratio_to_floor": float(replayed.ratio_to_floor[controller][index]),
+                    "floor": float(replayed.floor[index]),
                     "lqg_worse_than_integrator": name in worse,
                     "model_vibrations": len(axis.vibrations),
                     "model_ar_order": 0 if axis.atmosphere is None else len(axis.atmosphere.coefficients),
                     "model_adequacy": max(adequacy.values()) if adequacy else float("nan"),
                     "decoupling_angle_degrees": model.config.get("decoupling_angle_degrees", 0.0),
                     "fs": fs,
-                    "n_train": result["config"]["n_train"],
-                    "n_test": result["config"]["n_test"],
-                    "warnings": " | ".join(result["warnings"]),
+                    "n_train": replayed.config.n_train,
+                    "n_test": replayed.config.n_test,
+                    "warnings": " | ".join(replayed.warnings),
                     "error": None,
                 }
             )
@@ -416,15 +422,11 @@ def run_sweep(
     _write_table(table, folder)
     result = SweepResult(table, folder, len(pending), skipped, failed, time.perf_counter() - start, workers)
     if report:
-        from .sweep_report import write_sweep_report
-
         write_sweep_report(result, folder / "summary.html")
     return result
 
 
 def _write_table(table: Any, folder: Path) -> None:
-    from ..outputs import atomic_path
-
     with atomic_path(folder / "sweep.parquet") as temporary:
         table.to_parquet(temporary, index=False)
     with atomic_path(folder / "sweep.csv") as temporary:
