@@ -5,15 +5,15 @@ the header, then publish each camera frame and read the mirror's channels. ttlqg
 real-time loop attaches to the block by name (``ttlqg.optics.SharedMemoryOptics``) and
 never sees this process's objects. Here the "camera" renders images with ttlqg's
 Fourier optics (standing in for light on a detector); the communication goes through
-nothing but the layout documented in ``ttlqg/optics/shared.py`` (version 2), written
-below with numpy alone.
+nothing but the layout named in ``ttlqg/optics/shared_layout.py`` (its words, states and
+version, which this driver imports), written below with numpy alone.
 
-The camera runs freely at ``--fs`` (header word 15 is 0): frame ``k`` is exposed from
+The camera runs freely at ``--fs`` (``Word.WAITS_FOR_START`` is 0): frame ``k`` is exposed from
 ``t0 + k / fs`` for the configured exposure and published after the read-out; the mirror
 shape it sees is the clipped sum of the four channels read at the exposure start.
 
 Run: python examples/shared_memory_driver.py --name ttlqg_lab --config bench.json
-(prints ``ready <name>`` once frames flow; stops when header word 10 is set, or on SIGTERM).
+(prints ``ready <name>`` once frames flow; stops when ``Word.STOP`` is set, or on SIGTERM).
 """
 
 from __future__ import annotations
@@ -27,18 +27,17 @@ from multiprocessing import shared_memory
 import numpy as np
 
 from ttlqg.optics import BenchConfig, SimulatedBench  # the image source only: no ttlqg I/O
+from ttlqg.optics.shared_layout import (  # the protocol's names: words, states, version, offsets
+    CHANNEL_SEQUENCE_OFFSET,
+    HEADER_WORDS,
+    LAYOUT_VERSION,
+    MAGIC,
+    DriverState,
+    Word,
+    layout,
+)
 
-MAGIC = 0x7474_6C71_6766_6173
-VERSION = 2
-HEADER = 32
 CHANNELS = 4  # flat, calibration, disturbance, correction
-
-
-def layout(ny: int, nx: int, n_modes: int) -> tuple[int, int, int]:
-    """Offsets of the channel values and of the frame, and the block size (shared.py, version 2)."""
-    channels = 8 * HEADER + 8 * CHANNELS
-    frame = (channels + 8 * CHANNELS * n_modes + 63) // 64 * 64
-    return channels, frame, frame + 4 * ny * nx
 
 
 def read_channel(sequence: np.ndarray, values: np.ndarray, index: int) -> np.ndarray:
@@ -56,20 +55,20 @@ def main(name: str, config: BenchConfig) -> None:
     bench = SimulatedBench(config)
     ny, nx = bench.frame_shape
     n_modes = len(config.modes)
-    channels_at, frame_at, size = layout(ny, nx, n_modes)
+    channels_at, frame_at, size = layout(ny, nx, n_modes, CHANNELS)
     block = shared_memory.SharedMemory(name=name, create=True, size=size)
-    header = np.ndarray((HEADER,), dtype="<i8", buffer=block.buf)
-    sequence = np.ndarray((CHANNELS,), dtype="<i8", buffer=block.buf, offset=8 * HEADER)
+    header = np.ndarray((HEADER_WORDS,), dtype="<i8", buffer=block.buf)
+    sequence = np.ndarray((CHANNELS,), dtype="<i8", buffer=block.buf, offset=CHANNEL_SEQUENCE_OFFSET)
     channels = np.ndarray((CHANNELS, n_modes), dtype="<f8", buffer=block.buf, offset=channels_at)
     image = np.ndarray((ny, nx), dtype="<f4", buffer=block.buf, offset=frame_at)
     header[:] = 0
     sequence[:] = 0
     channels[:] = 0.0
-    header[2:6] = [ny, nx, n_modes, CHANNELS]
-    header[7] = -1
-    header[15] = 0  # free-running camera: no start request
-    header[1] = VERSION
-    header[0] = MAGIC  # last: a client attaching now sees a complete description
+    header[Word.NY], header[Word.NX], header[Word.N_MODES], header[Word.N_CHANNELS] = ny, nx, n_modes, CHANNELS
+    header[Word.FRAME_COUNTER] = -1
+    header[Word.WAITS_FOR_START] = 0  # free-running camera: no start request
+    header[Word.VERSION] = LAYOUT_VERSION
+    header[Word.MAGIC] = MAGIC  # last: a client attaching now sees a complete description
     stopping = []
     signal.signal(signal.SIGTERM, lambda *_: stopping.append(True))
     period = round(1e9 / config.frame_rate)
@@ -78,11 +77,11 @@ def main(name: str, config: BenchConfig) -> None:
         bench.get_frame()
     bench.restart()
     t0 = time.monotonic_ns() + period
-    header[13] = 1  # ready: frames flow from t0 on
+    header[Word.STATE] = DriverState.READY  # frames flow from t0 on
     print(f"ready {name}", flush=True)
     k = 0
     try:
-        while not header[10] and not stopping:
+        while not header[Word.STOP] and not stopping:
             start = t0 + k * period
             while time.monotonic_ns() < start:
                 time.sleep(0.0002)
@@ -91,13 +90,14 @@ def main(name: str, config: BenchConfig) -> None:
             frame = bench.get_frame()
             while time.monotonic_ns() < start + readout:
                 time.sleep(0.0002)
-            header[6] += 1  # odd: frame being written
+            header[Word.FRAME_SEQUENCE] += 1  # odd: frame being written
             image[:] = frame.image
-            header[7], header[8], header[9] = k, start, time.monotonic_ns()
-            header[20], header[21] = 0, 0
-            header[6] += 1
-            header[11] = time.monotonic_ns()
-            header[13] = 2
+            header[Word.FRAME_COUNTER], header[Word.EXPOSURE_START] = k, start
+            header[Word.FRAME_READY] = time.monotonic_ns()
+            header[Word.SKIPPED], header[Word.NOTE] = 0, 0
+            header[Word.FRAME_SEQUENCE] += 1
+            header[Word.HEARTBEAT] = time.monotonic_ns()
+            header[Word.STATE] = DriverState.RUNNING
             late = time.monotonic_ns() - (t0 + (k + 1) * period)
             k = k + 1 if late <= 0 else (time.monotonic_ns() - t0) // period + 1  # a late camera skips
     finally:

@@ -77,3 +77,32 @@ def test_bench_folds_the_disturbance_into_its_frames():
 def test_shared_bench_rejects_a_bad_disturbance_shape():
     with pytest.raises(tt.ShapeError, match=r"disturbance must have shape \(n, 2\)"):
         SharedBench(op.BenchConfig(), disturbance=np.zeros((10, 3)))
+
+
+def test_the_layout_names_every_header_word_once_and_the_block_is_what_a_client_reads():
+    from ttlqg.optics import shared_layout as layout
+
+    words = [int(word) for word in layout.Word]
+    assert words == list(range(len(words))) and len(words) <= layout.HEADER_WORDS  # one name per word, no gap
+    assert layout.CHANNEL_SEQUENCE_OFFSET == 8 * layout.HEADER_WORDS
+    channels, frame, size = layout.layout(160, 160, 5, 4)
+    assert channels == layout.CHANNEL_SEQUENCE_OFFSET + 8 * 4 and frame % 64 == 0 and frame >= channels + 8 * 4 * 5
+    assert size == frame + 4 * 160 * 160
+    # A block described through the names alone is one the client attaches to.
+    from multiprocessing import shared_memory
+
+    block = shared_memory.SharedMemory(create=True, size=layout.layout(8, 8, 5, 4)[2])
+    try:
+        header = np.ndarray((layout.HEADER_WORDS,), dtype="<i8", buffer=block.buf)
+        header[:] = 0
+        header[layout.DESCRIPTION_WORDS] = [layout.MAGIC, layout.LAYOUT_VERSION, 8, 8, 5, 4]
+        client = SharedMemoryOptics(block.name, ("tip", "tilt", "focus", "a1", "a2"), 1.0)
+        assert client.frame_shape == (8, 8) and int(client.header[layout.Word.STATE]) == layout.DriverState.STARTING
+        header[layout.Word.VERSION] = layout.LAYOUT_VERSION + 1
+        with pytest.raises(tt.ShapeError, match="magic/version"):
+            SharedMemoryOptics(block.name, ("tip", "tilt", "focus", "a1", "a2"), 1.0)
+        client.close()
+        del header
+    finally:
+        block.close()
+        block.unlink()

@@ -9,34 +9,8 @@ process that knows its name attaches with :class:`SharedMemoryOptics` (an
 driver and reads the mirror channels from it (``examples/shared_memory_driver.py`` is
 such a driver, in its own process, reaching ttlqg through nothing but this layout).
 
-Memory layout, version 2 (little-endian, offsets in bytes; ``H = 32`` int64 header words)::
-
-    0            int64[32] header:
-                   0 magic (0x7474_6C71_6766_6173)   1 layout version (2)
-                   2 ny   3 nx   4 n_modes   5 n_channels
-                   6 frame sequence (seqlock: odd while a frame is being written)
-                   7 frame counter   8 exposure start (ns)   9 frame ready (ns)
-                  10 stop request (non-zero: the driver exits)
-                  11 driver heartbeat (ns)   12 last frame's computation (ns)
-                  13 driver state: 0 starting, 1 ready, 2 running, 3 failed
-                  14 start request: exposure start (ns) of frame 0, 0 until a client sets it
-                  15 1 if the driver waits for a start request before frame 0,
-                     0 if its camera runs freely (clients then start on a frame they choose)
-                  16-19 frame cost measured warm by the driver (ns): p50, p99, max, noise p99
-                     (0 where unknown)
-                  20 frames skipped just before the latest one   21 their note and the
-                     latest frame's (Frame.note: 1 bench slow, 2 host stall; 0 on time)
-                  22 frames timed for words 16-19   23-31 reserved (0)
-    256          int64[n_channels] channel sequences (seqlock per channel)
-    256+8c       float64[n_channels, n_modes] mirror channels, in DM_CHANNELS order
-    aligned 64   float32[ny, nx] the latest frame
-
-A driver fills words 0-5, sets 7 to -1, then 13 to 1 once it can deliver frames on
-time (after its warm-up); it publishes each frame under the sequence (6 odd, image,
-7-9 and 20-21, 6 even). Writers never share a channel: the flat, disturbance and
-correction writers each own theirs, and the driver sums them, so no read-modify-write
-can race. Readers copy under the sequence number and retry when it changed (a seqlock).
-Timestamps are ``time.monotonic_ns()``, one clock for every process on the machine.
+The layout, its header words and the driver's states are named in
+:mod:`ttlqg.optics.shared_layout`, with its version.
 """
 
 from __future__ import annotations
@@ -51,39 +25,28 @@ from numpy.typing import ArrayLike, NDArray
 from .. import _validation as check
 from ..errors import ParameterError, ShapeError, TtlqgError
 from .protocol import DM_CHANNELS, Frame
+from .shared_layout import CHANNEL_SEQUENCE_OFFSET, HEADER_WORDS, LAYOUT_VERSION, MAGIC, Word, layout
 
 __all__ = ["SharedMemoryOptics", "BenchProcessError", "MAGIC", "LAYOUT_VERSION"]
 
 logger = logging.getLogger(__name__)
 
-MAGIC = 0x7474_6C71_6766_6173
-LAYOUT_VERSION = 2
-_HEADER_WORDS = 32
-_CHANNEL_SEQ_OFFSET = 8 * _HEADER_WORDS
 
 
 class BenchProcessError(TtlqgError, RuntimeError):
     """The bench process died, or no frame arrived in time."""
 
 
-def _layout(ny: int, nx: int, n_modes: int, n_channels: int) -> tuple[int, int, int]:
-    """Offsets of the channel values and of the frame, and the total size."""
-    channels = _CHANNEL_SEQ_OFFSET + 8 * n_channels
-    frame = channels + 8 * n_channels * n_modes
-    frame = (frame + 63) // 64 * 64
-    return channels, frame, frame + 4 * ny * nx
-
-
 class _Views:
     """numpy views on a shared block (header, channel sequences, channels, frame)."""
 
     def __init__(self, block: shared_memory.SharedMemory, ny: int, nx: int, n_modes: int, n_channels: int):
-        channels, frame, size = _layout(ny, nx, n_modes, n_channels)
+        channels, frame, size = layout(ny, nx, n_modes, n_channels)
         if block.size < size:
             raise ShapeError(f"shared block {block.name!r} holds {block.size} bytes, the layout needs {size}")
         buffer = block.buf
-        self.header = np.ndarray((_HEADER_WORDS,), dtype="<i8", buffer=buffer, offset=0)
-        self.channel_seq = np.ndarray((n_channels,), dtype="<i8", buffer=buffer, offset=_CHANNEL_SEQ_OFFSET)
+        self.header = np.ndarray((HEADER_WORDS,), dtype="<i8", buffer=buffer, offset=0)
+        self.channel_seq = np.ndarray((n_channels,), dtype="<i8", buffer=buffer, offset=CHANNEL_SEQUENCE_OFFSET)
         self.channels = np.ndarray((n_channels, n_modes), dtype="<f8", buffer=buffer, offset=channels)
         self.frame = np.ndarray((ny, nx), dtype="<f4", buffer=buffer, offset=frame)
 
@@ -121,17 +84,17 @@ class SharedMemoryOptics:
         self, name: str, modes: tuple[str, ...], max_command: float, *, timeout: float = 2.0, spin: bool = False
     ):
         self._block = shared_memory.SharedMemory(name=name)
-        header = np.ndarray((_HEADER_WORDS,), dtype="<i8", buffer=self._block.buf)
-        if int(header[0]) != MAGIC or int(header[1]) != LAYOUT_VERSION:
+        header = np.ndarray((HEADER_WORDS,), dtype="<i8", buffer=self._block.buf)
+        if int(header[Word.MAGIC]) != MAGIC or int(header[Word.VERSION]) != LAYOUT_VERSION:
             raise ShapeError(f"shared block {name!r} is not a ttlqg bench (magic/version mismatch)")
-        ny, nx, n_modes, n_channels = (int(v) for v in header[2:6])
+        ny, nx, n_modes, n_channels = (int(header[w]) for w in (Word.NY, Word.NX, Word.N_MODES, Word.N_CHANNELS))
         if n_modes != len(modes):
             raise ShapeError(f"modes must have {n_modes} entries to match the block, got {len(modes)}")
         self._views = _Views(self._block, ny, nx, n_modes, n_channels)
         self._modes = tuple(modes)
         self._max_command = float(max_command)
         self._timeout = check.positive(timeout, "timeout")
-        self._last_counter = int(self._views.header[7])
+        self._last_counter = int(self._views.header[Word.FRAME_COUNTER])
         self._exposure = float("nan")
         self._spin = bool(spin)
         self.poll_interval = 0.0002
@@ -191,14 +154,18 @@ class SharedMemoryOptics:
         deadline = now + self._timeout
         spin_until = now + self.spin_window
         header = self._views.header
+        # The words as plain ints, looked up once: this loop polls at the frame rate.
+        counter_word, sequence_word = int(Word.FRAME_COUNTER), int(Word.FRAME_SEQUENCE)
+        start_word, ready_word = int(Word.EXPOSURE_START), int(Word.FRAME_READY)
+        skipped_word, note_word = int(Word.SKIPPED), int(Word.NOTE)
         while True:
-            if int(header[7]) > self._last_counter:
-                before = int(header[6])
+            if int(header[counter_word]) > self._last_counter:
+                before = int(header[sequence_word])
                 if before % 2 == 0:
                     image = self._views.frame.copy()
-                    counter, start, ready = int(header[7]), int(header[8]), int(header[9])
-                    skipped, note = int(header[20]), int(header[21])
-                    if int(header[6]) == before:
+                    counter, start, ready = int(header[counter_word]), int(header[start_word]), int(header[ready_word])
+                    skipped, note = int(header[skipped_word]), int(header[note_word])
+                    if int(header[sequence_word]) == before:
                         self._last_counter = counter
                         return Frame(image, counter, start, ready, skipped, note)
             now = time.monotonic()
@@ -214,7 +181,7 @@ class SharedMemoryOptics:
 
     @property
     def header(self) -> NDArray:
-        """The block's int64 header words (module docstring), a live view."""
+        """The block's int64 header words (:class:`~ttlqg.optics.shared_layout.Word`), a live view."""
         return self._views.header
 
     def close(self) -> None:

@@ -1,4 +1,4 @@
-"""The simulated bench in its own process, behind the shared-memory layout of :mod:`ttlqg.optics.shared`.
+"""The simulated bench in its own process, behind the shared-memory layout of :mod:`ttlqg.optics.shared_layout`.
 
 :class:`SharedBench` starts the process (spawned: it imports ttlqg afresh), which warms
 up, measures its frame cost, reports ready and then publishes one frame per period on
@@ -22,18 +22,16 @@ from .._deadline import sleep_then_spin
 from ..errors import ShapeError
 from .config import BenchConfig
 from .protocol import DM_CHANNELS, NOTE_BENCH_SLOW, NOTE_HOST_STALL
-
-__all__ = ["SharedBench", "SharedMemoryOptics", "BenchProcessError", "MAGIC", "LAYOUT_VERSION"]
-
-from .shared import (
-    _HEADER_WORDS,
+from .shared import BenchProcessError, SharedMemoryOptics, _read_channel, _Views
+from .shared_layout import (
+    COST_WORDS,
+    DESCRIPTION_WORDS,
+    HEADER_WORDS,
     LAYOUT_VERSION,
     MAGIC,
-    BenchProcessError,
-    SharedMemoryOptics,
-    _layout,
-    _read_channel,
-    _Views,
+    DriverState,
+    Word,
+    layout,
 )
 
 __all__ = ["SharedBench"]
@@ -63,18 +61,18 @@ def _bench_main(name: str, config_dict: dict, cpu: int | None, disturbance: NDAr
         # known before anyone waits for a frame (the first frame computed cold came
         # 2-5 ms late and was dropped).
         cost = measure_frame_cost(bench)
-        header[16:20] = [round(1e9 * v) for v in (cost.frame_p50, cost.frame_p99, cost.frame_max, cost.noise_p99)]
-        header[22] = cost.n_frames
-        header[13] = 1  # ready
-        while not header[10] and not header[14]:
+        header[COST_WORDS] = [round(1e9 * v) for v in (cost.frame_p50, cost.frame_p99, cost.frame_max, cost.noise_p99)]
+        header[Word.COST_FRAMES] = cost.n_frames
+        header[Word.STATE] = DriverState.READY
+        while not header[Word.STOP] and not header[Word.START_REQUEST]:
             time.sleep(0.001)
-        if header[10]:
+        if header[Word.STOP]:
             return
-        header[13] = 2
-        _run_frames(bench, views, int(header[14]), disturbance, cost)
+        header[Word.STATE] = DriverState.RUNNING
+        _run_frames(bench, views, int(header[Word.START_REQUEST]), disturbance, cost)
     except BaseException:
         if views is not None:
-            views.header[13] = 3
+            views.header[Word.STATE] = DriverState.FAILED
         raise
     finally:
         del views
@@ -118,8 +116,12 @@ def _run_frames(bench: Any, views: _Views, start_ns: int, disturbance: NDArray |
     noise_ns = 0  # measured at each draw
     skipped, note = 0, 0  # frames skipped before the next one published, and why
     header = views.header
+    # The words as plain ints, looked up once: the loop below runs at the frame rate.
+    stop, compute, heartbeat = int(Word.STOP), int(Word.COMPUTE), int(Word.HEARTBEAT)
+    sequence, counter, start_word = int(Word.FRAME_SEQUENCE), int(Word.FRAME_COUNTER), int(Word.EXPOSURE_START)
+    ready, skipped_word, note_word = int(Word.FRAME_READY), int(Word.SKIPPED), int(Word.NOTE)
     k = 0
-    while not header[10]:
+    while not header[stop]:
         exposure_start = start_ns + k * period
         woke_late = sleep_then_spin(exposure_start, margin)
         for index, channel in enumerate(DM_CHANNELS):
@@ -132,7 +134,7 @@ def _run_frames(bench: Any, views: _Views, start_ns: int, disturbance: NDArray |
         frame = bench.get_frame()  # its own clock runs in step: frame k at k / frame_rate
         done = time.monotonic_ns()
         compute_ns = done - computing
-        header[12] = compute_ns
+        header[compute] = compute_ns
         # The next frame's image-independent noise, while this one waits for its
         # read-out time, if it fits twice over; after publishing otherwise (there it
         # eats into the gap before the next exposure, which it can overrun).
@@ -141,12 +143,12 @@ def _run_frames(bench: Any, views: _Views, start_ns: int, disturbance: NDArray |
             noise_ns = draw_noise()
         sleep_then_spin(exposure_start + readout, margin)
         stall = woke_late > slack // 2 or compute_ns > stalled_ns
-        header[6] += 1
+        header[sequence] += 1
         views.frame[:] = frame.image
-        header[7], header[8], header[9] = k, exposure_start, time.monotonic_ns()
-        header[20], header[21] = skipped, note | (NOTE_HOST_STALL if stall else 0)
-        header[6] += 1
-        header[11] = time.monotonic_ns()
+        header[counter], header[start_word], header[ready] = k, exposure_start, time.monotonic_ns()
+        header[skipped_word], header[note_word] = skipped, note | (NOTE_HOST_STALL if stall else 0)
+        header[sequence] += 1
+        header[heartbeat] = time.monotonic_ns()
         skipped, note = 0, 0
         if not drawn:
             noise_ns = draw_noise()
@@ -225,13 +227,13 @@ class SharedBench:
     def __enter__(self) -> SharedBench:
         c = self.config
         ny = nx = c.detector_pixels
-        _, _, size = _layout(ny, nx, len(c.modes), len(DM_CHANNELS))
+        _, _, size = layout(ny, nx, len(c.modes), len(DM_CHANNELS))
         self._block = shared_memory.SharedMemory(create=True, size=size)
         views = _Views(self._block, ny, nx, len(c.modes), len(DM_CHANNELS))
         views.header[:] = 0
-        views.header[:6] = [MAGIC, LAYOUT_VERSION, ny, nx, len(c.modes), len(DM_CHANNELS)]
-        views.header[7] = -1
-        views.header[15] = 1  # this driver waits for a start request
+        views.header[DESCRIPTION_WORDS] = [MAGIC, LAYOUT_VERSION, ny, nx, len(c.modes), len(DM_CHANNELS)]
+        views.header[Word.FRAME_COUNTER] = -1
+        views.header[Word.WAITS_FOR_START] = 1  # this driver waits for a start request
         views.channel_seq[:] = 0
         views.channels[:] = 0.0
         del views
@@ -250,7 +252,7 @@ class SharedBench:
         return self
 
     def _header(self) -> NDArray:
-        return np.ndarray((_HEADER_WORDS,), dtype="<i8", buffer=self._block.buf) if self._block else np.zeros(0)
+        return np.ndarray((HEADER_WORDS,), dtype="<i8", buffer=self._block.buf) if self._block else np.zeros(0)
 
     def wait_ready(self, timeout: float = 60.0) -> Any:
         """Wait until the bench process is warm; return its measured :class:`~ttlqg.optics.budget.FrameCost`.
@@ -264,19 +266,19 @@ class SharedBench:
 
         deadline = time.monotonic() + check.positive(timeout, "timeout")
         header = self._header()
-        while int(header[13]) != 1:
-            if int(header[13]) == 3 or not self.alive():
+        while int(header[Word.STATE]) != DriverState.READY:
+            if int(header[Word.STATE]) == DriverState.FAILED or not self.alive():
                 raise BenchProcessError(f"the bench process failed while starting (exit code {self.exitcode})")
             if time.monotonic() > deadline:
                 raise BenchProcessError(f"the bench process was not ready within {timeout:g} s")
             time.sleep(0.002)
-        p50, p99, worst, noise = (int(v) / 1e9 for v in header[16:20])
-        return FrameCost(p50, p99, worst, noise, int(header[22]))
+        p50, p99, worst, noise = (int(v) / 1e9 for v in header[COST_WORDS])
+        return FrameCost(p50, p99, worst, noise, int(header[Word.COST_FRAMES]))
 
     def start(self, start_ns: int | None = None) -> int:
         """Ask for frame 0's exposure to start at ``start_ns`` (default: 50 ms from now); return it."""
         when = time.monotonic_ns() + 50_000_000 if start_ns is None else int(start_ns)
-        self._header()[14] = when
+        self._header()[Word.START_REQUEST] = when
         self.start_ns = when
         return when
 
@@ -303,8 +305,8 @@ class SharedBench:
         """Stop the bench process, detach every client and remove the shared block."""
         if self._block is None:
             return
-        header = np.ndarray((_HEADER_WORDS,), dtype="<i8", buffer=self._block.buf)
-        header[10] = 1
+        header = np.ndarray((HEADER_WORDS,), dtype="<i8", buffer=self._block.buf)
+        header[Word.STOP] = 1
         del header
         if self._process is not None and self._process.pid is not None:
             self._process.join(timeout=5.0)

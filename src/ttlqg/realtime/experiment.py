@@ -61,10 +61,11 @@ from ..optics.budget import (
 )
 from ..optics.protocol import Optics
 from ..optics.shared import BenchProcessError
+from ..optics.shared_layout import DriverState, Word
 from ..tuning.self_tuning import SelfTuning
 from .clock import SCHEDULING_MODES
 from .loop import LoopTiming, _warm_loop, control_loop
-from .processes import _death, _disturbance_main, _signals_to_flag, _stop_process
+from .processes import WriterWord, _death, _disturbance_main, _signals_to_flag, _stop_process
 from .schedules import Schedule
 from .telemetry import ExperimentResult, Telemetry
 
@@ -279,10 +280,11 @@ class Experiment:
             writer, arrival, control = None, None, None
             if not fold:
                 # The writer's block: frame times, then its ready flag and the start time.
-                times = shared_memory.SharedMemory(create=True, size=8 * (self.n_frames + 2))
+                size = self.n_frames + len(WriterWord)
+                times = shared_memory.SharedMemory(create=True, size=8 * size)
                 stack.callback(times.unlink)
                 stack.callback(times.close)
-                words = np.ndarray((self.n_frames + 2,), dtype=np.int64, buffer=times.buf)
+                words = np.ndarray((size,), dtype=np.int64, buffer=times.buf)
                 words[:] = 0
                 arrival, control = words[: self.n_frames], words[self.n_frames :]
                 stack.callback(lambda: _stop_process(writer) if writer is not None else None)
@@ -323,7 +325,7 @@ class Experiment:
             stack.callback(gc.enable)
             start_ns, first, ready_after = self._start(shared, optics, period_ns)
             if control is not None:
-                control[1] = start_ns
+                control[WriterWord.START] = start_ns
             self._realtime_metadata = {
                 "frame_cost": None if cost is None else cost.to_dict(),
                 "loop_cost_s": loop_cost,
@@ -373,15 +375,17 @@ class Experiment:
                     f"cannot keep up at {self.fs:g} Hz on this machine: {shortfall}; {advice}"
                 )
         else:
-            while int(optics.header[13]) not in (1, 2):
+            while int(optics.header[Word.STATE]) not in (DriverState.READY, DriverState.RUNNING):
                 if time.monotonic() > deadline:
+                    state = int(optics.header[Word.STATE])
                     raise BenchProcessError(
                         f"the camera driver of shared block {optics.name!r} was not ready within "
-                        f"{self.ready_timeout:g} s (header word 13 stayed {int(optics.header[13])})"
+                        f"{self.ready_timeout:g} s (its state word stayed {state}, "
+                        f"{DriverState(state).name if state in {s.value for s in DriverState} else 'unknown'})"
                     )
                 time.sleep(0.002)
         if writer is not None:
-            while not control[0]:
+            while not control[WriterWord.READY]:
                 if not writer.is_alive():
                     raise BenchProcessError(_death("disturbance", writer.exitcode, 0))
                 if time.monotonic() > deadline:
@@ -396,12 +400,12 @@ class Experiment:
         on a free-running camera the run starts on a frame a few periods after the latest.
         """
         lead_in = max(3 * period_ns, 30_000_000)
-        if int(optics.header[15]) == 1:
+        if int(optics.header[Word.WAITS_FOR_START]) == 1:
             start_ns = time.monotonic_ns() + lead_in
             if shared is not None:
                 shared.start(start_ns)
             else:
-                optics.header[14] = start_ns
+                optics.header[Word.START_REQUEST] = start_ns
             ready_after = round(1e9 * (self.config.exposure + self.config.readout_time))
             return start_ns, 0, ready_after
         frame = optics.get_frame()  # a free-running camera: its own grid

@@ -7,13 +7,23 @@ import multiprocessing
 import signal
 import time
 from collections.abc import Iterator
+from enum import IntEnum
 
 import numpy as np
 from numpy.typing import NDArray
 
 from .clock import wait_until
 
-__all__: list[str] = []  # helpers of ttlqg.realtime.experiment
+__all__ = ["WriterWord"]  # and helpers of ttlqg.realtime.experiment
+
+
+class WriterWord(IntEnum):
+    """The disturbance writer's two control words, after its block's per-frame write times."""
+
+    READY = 0
+    """Set by the writer once attached."""
+    START = 1
+    """Exposure start (ns) of frame 0, set by the control loop when the run starts."""
 
 
 def _death(name: str, exitcode: int | None, frames_done: int) -> str:
@@ -84,10 +94,10 @@ def _disturbance_main(
     period = round(1e9 / fs)
     command = np.zeros(len(modes))
     try:
-        control[0] = 1  # ready
-        while not control[1]:
+        control[WriterWord.READY] = 1
+        while not control[WriterWord.START]:
             time.sleep(0.001)
-        start_ns = int(control[1])
+        start_ns = int(control[WriterWord.START])
         for k in range(n):
             # A helper never spins for long: on two cores only the control loop may;
             # it sleeps only, early enough (lead) to absorb its overshoot.
