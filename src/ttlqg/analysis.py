@@ -32,7 +32,7 @@ from . import _validation as check
 from .controllers import Controller, Integrator
 from .errors import NotCausalError, ParameterError, ShapeError, UnstableClosedLoopError
 from .models import StateSpace, spectral_radius
-from .prediction import lagged_regression
+from .prediction import fit_ar_predictor
 from .spectra import _sampling_frequency, noise_driven_psd, statespace_psd
 
 __all__ = [
@@ -316,7 +316,9 @@ def prediction_floor(open_loop: ArrayLike, delay: int, *, order: int = 20) -> ND
     best cancel the prediction of ``ol_{k+d}`` from ``ol_k, ol_{k-1}, ...``; the error
     variance of that prediction is the floor no linear controller with delay ``d`` can
     beat. It is estimated by least squares of ``ol_{k+d}`` on the last ``order``
-    samples of every axis (in-sample, so slightly optimistic for short series).
+    samples of every axis (in-sample, so slightly optimistic for short series): the
+    training error of :func:`ttlqg.fit_ar_predictor` at that order.
+    :func:`ttlqg.heldout_prediction_floor` scores it on data it was not fitted to.
 
     Parameters
     ----------
@@ -332,20 +334,13 @@ def prediction_floor(open_loop: ArrayLike, delay: int, *, order: int = 20) -> ND
     ndarray, shape (n_axes,)
         Prediction error variance in units squared.
     """
-    d = check.frame_count(delay, "delay", minimum=1)
+    # The in-sample error of the least-squares AR predictor: one implementation, prediction's.
     order = check.count(order, "order", minimum=1)
     data = check.as_series(open_loop, "open_loop", min_length=1)
-    n_samples, n_axes = data.shape
-    n_rows = n_samples - order - d + 1
-    if n_rows < 10 * order * n_axes:
-        raise ShapeError(
-            f"open_loop must have at least {10 * order * n_axes + order + d - 1} samples for "
-            f"order={order}, delay={d}, got {n_samples}"
-        )
-    lagged, target = lagged_regression(data - data.mean(axis=0), order, d)
-    coefficients, *_ = np.linalg.lstsq(lagged, target, rcond=None)
-    error = target - lagged @ coefficients
-    return np.mean(error**2, axis=0)
+    try:
+        return fit_ar_predictor(data, delay, order=order).training_variance
+    except ShapeError as error:  # the same check, said of this function's argument
+        raise ShapeError(str(error).replace("train must", "open_loop must", 1)) from error
 
 
 def best_integrator(

@@ -13,6 +13,7 @@ __all__ = [
     "ParameterError",
     "RiccatiError",
     "ShapeError",
+    "TelemetryFormatError",
     "TtlqgError",
     "UnstableClosedLoopError",
 ]

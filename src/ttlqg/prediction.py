@@ -14,6 +14,10 @@ scored on its own training data is optimistic by about ``p m / N``). The order `
 is chosen by Akaike's criterion on the training residuals,
 :math:`N \ln\det\hat\Sigma_p + 2 p m^2`, over ``1 .. max_order``; all orders come
 from one Gram matrix, lags ordered so that order ``p`` uses its leading block.
+
+This module fits and scores predictors; it holds no controller. The controller that
+commands the opposite of a prediction, :class:`ttlqg.Predictive`, is in
+:mod:`ttlqg.predictive` (the adjective: what a controller is).
 """
 
 from __future__ import annotations

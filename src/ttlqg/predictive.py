@@ -27,6 +27,9 @@ residual is again exactly its error.
 As a linear system (:meth:`Predictive.state_space`, the mean left out) its state is
 the last ``p - 1`` pseudo-open-loop samples and the last ``d`` commands (``d + 1`` when
 the delay is fractional).
+
+The predictors are fitted in :mod:`ttlqg.prediction` (the noun: what is fitted); this
+module only runs one in a loop.
 """
 
 from __future__ import annotations
