@@ -47,4 +47,4 @@ lint: $(VENV)/.installed-test
 	$(BIN)/ruff check src tests examples benchmarks
 
 clean:
-	rm -rf $(VENV) $(DEMO_OUT) paper_output build src/*.egg-info .pytest_cache .ruff_cache docs/_build docs/_generated
+	rm -rf $(VENV) $(DEMO_OUT) paper_output build src/*.egg-info .pytest_cache .ruff_cache docs/_build docs/_generated docs/auto_examples

@@ -1,14 +1,20 @@
-"""Sphinx configuration of the ttlqg documentation (``make docs``; CI builds it with warnings as errors)."""
+"""Sphinx configuration of the ttlqg documentation (``make docs``; CI builds it with warnings as errors).
+
+The site follows the scientific-Python conventions: the PyData theme (numpy, scipy,
+xarray), numpydoc, a copy button on code, the examples as a gallery (sphinx-gallery runs
+them and shows their figures) and, where the build can reach the web (Read the Docs),
+intersphinx links to numpy, scipy and python-control.
+"""
 
 from __future__ import annotations
 
-import runpy
+import os
 import sys
 from importlib.metadata import version as installed_version
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
-FIGURES = Path(__file__).resolve().parent / "_generated"
+sys.path.insert(0, str(Path(__file__).resolve().parent))  # gallery_hooks, named by string below
 
 project = "ttlqg"
 author = "the ttlqg developers"
@@ -22,11 +28,32 @@ extensions = [
     "sphinx.ext.viewcode",
     "numpydoc",
     "myst_parser",
+    "sphinx_copybutton",
+    "sphinx_gallery.gen_gallery",
 ]
+# Inventories are fetched over the network: Read the Docs (READTHEDOCS is set there) has
+# it; a build machine that reaches only the package registries (CI here) does not try.
+if os.environ.get("READTHEDOCS") or os.environ.get("TTLQG_DOCS_INTERSPHINX"):
+    extensions.append("sphinx.ext.intersphinx")
+intersphinx_mapping = {
+    "python": ("https://docs.python.org/3", None),
+    "numpy": ("https://numpy.org/doc/stable/", None),
+    "scipy": ("https://docs.scipy.org/doc/scipy/", None),
+    "control": ("https://python-control.readthedocs.io/en/latest/", None),
+    "matplotlib": ("https://matplotlib.org/stable/", None),
+}
+
 source_suffix = {".rst": "restructuredtext", ".md": "markdown"}
-exclude_patterns = ["_build", "_generated/*.h5"]
-html_theme = "alabaster"
+exclude_patterns = ["_build", "_generated", "auto_examples/*.ipynb", "auto_examples/*.py", "auto_examples/*.zip"]
+
+html_theme = "pydata_sphinx_theme"
+html_title = "ttlqg"
 html_static_path: list[str] = []
+html_theme_options = {
+    "navigation_with_keys": False,
+    "show_toc_level": 2,
+    "header_links_before_dropdown": 5,
+}
 
 autodoc_member_order = "bysource"
 autodoc_typehints = "none"  # the numpydoc sections say the types, in words
@@ -35,27 +62,27 @@ numpydoc_show_class_members = False  # dataclass fields are in each class's Attr
 numpydoc_class_members_toctree = False
 numpydoc_xref_param_type = False
 
+copybutton_prompt_text = r">>> |\.\.\. |\$ "
+copybutton_prompt_is_regexp = True
+
 # The README's pages link to files of the repository (examples/, benchmarks/), which are
 # not pages: they stay plain text here.
 suppress_warnings = ["myst.xref_missing", "myst.header"]
 myst_heading_anchors = 3
 
+EXECUTED = ("identify_your_telemetry", "close_a_loop_on_the_bench")
+"""The examples the gallery runs (the others are shown, not run: a driver, a long paper run, a data writer)."""
 
-def _run_examples(app: object) -> None:
-    """Run the two examples once per build: their figures are what the example pages show."""
-    FIGURES.mkdir(exist_ok=True)
-    for name in ("identify_your_telemetry", "close_a_loop_on_the_bench"):
-        out = FIGURES / name
-        if (out / ".done").exists():
-            continue
-        argv = sys.argv
-        sys.argv = [name, "--out", str(out)]
-        try:
-            runpy.run_path(str(ROOT / "examples" / f"{name}.py"), run_name="__main__")
-        finally:
-            sys.argv = argv
-        (out / ".done").touch()
-
-
-def setup(app: object) -> None:
-    app.connect("builder-inited", _run_examples)  # type: ignore[attr-defined]
+sphinx_gallery_conf = {
+    "examples_dirs": str(ROOT / "examples"),
+    "gallery_dirs": "auto_examples",
+    "filename_pattern": r"/(" + "|".join(EXECUTED) + r")\.py$",
+    "ignore_pattern": r"__init__\.py",
+    "reset_argv": "gallery_hooks.arguments",
+    "image_scrapers": ("gallery_hooks.written_figures",),
+    "abort_on_example_error": True,
+    "download_all_examples": False,
+    "remove_config_comments": True,
+    "show_memory": False,
+    "plot_gallery": "True",
+}

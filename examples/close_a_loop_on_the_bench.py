@@ -1,4 +1,7 @@
-"""Close a loop on the simulated FAST bench: bring it up, identify, then integrator against LQG.
+"""Close a loop on the simulated bench
+===================================
+
+Close a loop on the simulated FAST bench: bring it up, identify, then integrator against LQG.
 
 Run::
 
@@ -61,6 +64,6 @@ def main(out: Path) -> None:
 
 
 if __name__ == "__main__":
-    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--out", type=Path, default=Path("bench_example_output"))
     main(parser.parse_args().out)

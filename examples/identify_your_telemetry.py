@@ -1,4 +1,7 @@
-"""Identify a disturbance model from your own telemetry, and see what LQG would gain on it.
+"""Identify your own telemetry
+===========================
+
+Identify a disturbance model from your own telemetry, and see what LQG would gain on it.
 
 Run::
 
@@ -20,7 +23,8 @@ from pathlib import Path
 import ttlqg as tt
 from ttlqg.tuning.evaluation import replay_experiment
 
-EXAMPLE = Path(__file__).parent / "data" / "synthetic_openloop_100hz.npy"
+EXAMPLE_NAME = "synthetic_openloop_100hz.npy"
+"""The example series, in ``examples/data`` beside this script."""
 
 
 def main(file: Path, fs: float, out: Path, delay: int = 1) -> None:
@@ -33,16 +37,15 @@ def main(file: Path, fs: float, out: Path, delay: int = 1) -> None:
 
     replay = replay_experiment(data, fs, delay)  # identify and tune on the first half, score on the second
     replay.plot(title=f"{file.name}: rejection, delay {delay}").savefig(out / "rejection.png", dpi=100)
-    scores = replay.scores
     print(f"\nheld-back half, delay {delay}: residual RMS / prediction floor per axis {replay.axis_names}")
-    for name in ("openloop", "integrator", "lqg", "predictive"):
-        print(f"  {name:10s} " + "  ".join(f"{ratio:7.3f}" for ratio in scores["ratio_to_floor"][name]))
+    for name, ratios in replay.ratio_to_floor.items():
+        print(f"  {name:10s} " + "  ".join(f"{ratio:7.3f}" for ratio in ratios))
 
 
 if __name__ == "__main__":
-    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("file", nargs="?", type=Path, default=EXAMPLE)
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("file", nargs="?", type=Path, default=None, help="default: the example series")
     parser.add_argument("--fs", type=float, default=100.0, help="sampling frequency, Hz")
     parser.add_argument("--out", type=Path, default=Path("identify_output"))
     arguments = parser.parse_args()
-    main(arguments.file, arguments.fs, arguments.out)
+    main(arguments.file or Path(__file__).parent / "data" / EXAMPLE_NAME, arguments.fs, arguments.out)

@@ -1,4 +1,7 @@
-"""Write the small example telemetry files of ``examples/data`` (run from the repository root).
+"""Write the example telemetry
+===========================
+
+Write the small example telemetry files of ``examples/data`` (run from the repository root).
 
 ``synthetic_openloop_100hz.npy``: 60 s of open-loop tip/tilt at 100 Hz, shape (6000, 2),
 radians RMS: the demo's injected disturbance (AR(2) atmosphere; 9 Hz in tip, 14 and

@@ -1,4 +1,7 @@
-"""Reproduce the simulation section (2.4) of the SEAL LQG paper and print its table.
+"""The paper's simulations
+=======================
+
+Reproduce the simulation section (2.4) of the SEAL LQG paper and print its table.
 
 Usage: python examples/paper_simulations.py --out DIR [--steps N] [--seed S]
 

@@ -1,4 +1,7 @@
-"""An example camera-and-mirror driver that speaks ttlqg's shared-memory layout, in its own process.
+"""A camera driver through shared memory
+=====================================
+
+An example camera-and-mirror driver that speaks ttlqg's shared-memory layout, in its own process.
 
 A lab's driver does what this one does: create the shared block, describe itself in
 the header, then publish each camera frame and read the mirror's channels. ttlqg's

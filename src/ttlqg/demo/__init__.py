@@ -18,7 +18,7 @@ folder: figures, the model and its identification, the calibration, ``summary.js
 and ``report.html``.
 
 The modules: :mod:`.settings` (what runs), :mod:`.run` (:func:`run_demo`), :mod:`.result`
-(what it measured, and the report's numbers), :mod:`.figures`, :mod:`.report` (the HTML)
+(what it measured, and the report's numbers), :mod:`ttlqg.demo.figures`, :mod:`.report` (the HTML)
 and :mod:`.files` (:func:`write_demo`). Each depends only on those before it.
 """
 
