@@ -148,6 +148,11 @@ def load_controller(path: str | Path) -> tuple[Any, dict[str, Any]]:
 def controller_from_document(document: Any) -> Any:
     """The controller a :func:`controller_document` describes, ready to step.
 
+    Parameters
+    ----------
+    document : dict
+        A controller file's content.
+
     Raises
     ------
     ParameterError

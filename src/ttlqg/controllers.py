@@ -183,6 +183,15 @@ def controller_kinds(
 
     The kinds of :mod:`ttlqg.predictive` join when that module is imported (as
     :mod:`ttlqg.controller_file` does): ask there for the complete list.
+
+    Parameters
+    ----------
+    replayed : bool, optional
+        Only the kinds replayed (or, False, not replayed) by every replay and sweep.
+    tuned : bool, optional
+        Only the candidates (or not) of :func:`ttlqg.tune_controllers`.
+    trained : bool, optional
+        Only the kinds whose design needs (or does not need) a training series.
     """
     wanted = {"REPLAYED": replayed, "TUNED": tuned, "TRAINED": trained}
     return tuple(
@@ -194,6 +203,11 @@ def controller_kinds(
 
 def controller_class(kind: str) -> type:
     """The class registered as ``kind``.
+
+    Parameters
+    ----------
+    kind : str
+        A registered kind.
 
     Raises
     ------
@@ -207,6 +221,11 @@ def controller_class(kind: str) -> type:
 
 def kind_of(controller: object) -> str:
     """The registered kind of ``controller`` (its exact class: a subclass is a kind of its own).
+
+    Parameters
+    ----------
+    controller : object
+        A controller.
 
     Raises
     ------
@@ -223,7 +242,19 @@ def kind_of(controller: object) -> str:
 
 
 def check_parameters(parameters: Any, kind: str, required: tuple[str, ...], optional: tuple[str, ...] = ()) -> None:
-    """Refuse a kind's ``parameters`` that is not an object, lacks a field or has an unknown one."""
+    """Refuse a kind's ``parameters`` that is not an object, lacks a field or has an unknown one.
+
+    Parameters
+    ----------
+    parameters : object
+        A controller file's ``parameters``.
+    kind : str
+        The kind, for the messages.
+    required : tuple of str
+        Fields it must have.
+    optional : tuple of str, optional
+        Fields it may have.
+    """
     if not isinstance(parameters, Mapping):
         raise ParameterError("parameters must be an object")
     missing = [name for name in required if name not in parameters]

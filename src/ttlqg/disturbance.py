@@ -71,7 +71,13 @@ AXIS_NAMES = ("tip", "tilt")
 
 
 def default_axis_names(n_axes: int) -> tuple[str, ...]:
-    """The names ttlqg gives ``n_axes`` axes that were not named: ``tip, tilt`` for two, else ``axis0, axis1, ...``."""
+    """The names ttlqg gives ``n_axes`` axes that were not named: ``tip, tilt`` for two, else ``axis0, axis1, ...``.
+
+    Parameters
+    ----------
+    n_axes : int
+        Number of axes.
+    """
     return AXIS_NAMES if n_axes == len(AXIS_NAMES) else tuple(f"axis{i}" for i in range(n_axes))
 
 

@@ -93,6 +93,11 @@ def split_delay(delay: float) -> tuple[int, float]:
 
     Within 1e-9 of a whole number the delay counts as whole (``alpha = 0``), so a delay
     computed as ``1.0000000000002`` does not add a command state for nothing.
+
+    Parameters
+    ----------
+    delay : float
+        A loop delay in frames, whole or fractional, >= 0.
     """
     d = int(np.floor(delay + 1e-9))
     alpha = delay - d

@@ -126,13 +126,30 @@ def remove_orphaned_temporaries(folder: str | os.PathLike[str], *, older_than_s:
 
 
 def write_text(path: str | os.PathLike[str], text: str) -> None:
-    """Write ``text`` (UTF-8) to ``path`` atomically (:func:`atomic_path`)."""
+    """Write ``text`` (UTF-8) to ``path`` atomically (:func:`atomic_path`).
+
+    Parameters
+    ----------
+    path : str or PathLike
+        The file.
+    text : str
+        Its content.
+    """
     with atomic_path(path) as temporary:
         temporary.write_text(text, encoding="utf-8")
 
 
 def write_series(path: str | os.PathLike[str], series: Any, *, header: str = "") -> None:
     """Write a series atomically: ``.npy`` (binary), ``.csv`` or ``.txt`` (comma-separated, full precision).
+
+    Parameters
+    ----------
+    path : str or PathLike
+        The file: ``.npy``, ``.csv`` or ``.txt``.
+    series : array_like
+        The series, ``(n_samples, n_axes)``.
+    header : str, optional
+        A first comment line of a text file.
 
     Raises
     ------
@@ -154,7 +171,17 @@ def write_series(path: str | os.PathLike[str], series: Any, *, header: str = "")
 
 
 def save_figure(figure: Any, path: str | os.PathLike[str], **options: Any) -> None:
-    """``figure.savefig(path, **options)`` atomically (the format from ``path``'s suffix, PNG if none)."""
+    """``figure.savefig(path, **options)`` atomically (the format from ``path``'s suffix, PNG if none).
+
+    Parameters
+    ----------
+    figure : matplotlib.figure.Figure
+        The figure.
+    path : str or PathLike
+        The file.
+    **options
+        Passed to ``figure.savefig`` (``dpi``).
+    """
     destination = Path(path)
     options.setdefault("format", destination.suffix[1:].lower() or "png")
     with atomic_path(destination) as temporary:
@@ -162,7 +189,15 @@ def save_figure(figure: Any, path: str | os.PathLike[str], **options: Any) -> No
 
 
 def check_figure_path(option: str, path: str | os.PathLike[str] | None) -> None:
-    """Refuse, before any work, a figure path whose suffix matplotlib cannot write (PNG when it has none)."""
+    """Refuse, before any work, a figure path whose suffix matplotlib cannot write (PNG when it has none).
+
+    Parameters
+    ----------
+    option : str
+        The option's name, for the message (``--plot``).
+    path : str or PathLike or None
+        The figure's path (None: nothing to check).
+    """
     if path is None:
         return
     suffix = Path(path).suffix[1:].lower()
@@ -176,7 +211,13 @@ def check_figure_path(option: str, path: str | os.PathLike[str] | None) -> None:
 
 
 def same_file(a: str | os.PathLike[str], b: str | os.PathLike[str]) -> bool:
-    """Whether two paths name one file: the same resolved path, or the same device and inode."""
+    """Whether two paths name one file: the same resolved path, or the same device and inode.
+
+    Parameters
+    ----------
+    a, b : str or PathLike
+        The two paths.
+    """
     first, second = Path(a), Path(b)
     try:
         if first.resolve() == second.resolve():

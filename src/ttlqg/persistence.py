@@ -96,12 +96,30 @@ def to_jsonable(value: Any, *, lenient: bool = False) -> Any:
 
 
 def dumps(document: Any, *, indent: int | None = 2, lenient: bool = False) -> str:
-    """JSON text of ``document`` through :func:`to_jsonable` (non-finite floats as ``NaN``/``Infinity``)."""
+    """JSON text of ``document`` through :func:`to_jsonable` (non-finite floats as ``NaN``/``Infinity``).
+
+    Parameters
+    ----------
+    document : object
+        What to write (anything :func:`to_jsonable` converts).
+    indent : int or None, optional
+        JSON indentation. Default 2.
+    lenient : bool, optional
+        As for :func:`to_jsonable`.
+    """
     return json.dumps(to_jsonable(document, lenient=lenient), indent=indent)
 
 
 def header(schema: str, version: int) -> dict[str, Any]:
-    """The first keys of a saved document: schema, version and the software that wrote it."""
+    """The first keys of a saved document: schema, version and the software that wrote it.
+
+    Parameters
+    ----------
+    schema : str
+        ``ttlqg.<name>``.
+    version : int
+        The layout's version.
+    """
     from ._version import __version__
 
     return {"schema": schema, "version": version, "software_version": __version__}
@@ -109,6 +127,17 @@ def header(schema: str, version: int) -> dict[str, Any]:
 
 def check_header(data: Any, schema: str, reads: tuple[int, ...], what: str) -> int:
     """The version of a document after checking its schema and that it is one of ``reads``.
+
+    Parameters
+    ----------
+    data : object
+        A document read from a file.
+    schema : str
+        The schema it must have.
+    reads : tuple of int
+        The versions this code reads.
+    what : str
+        What the document is, for the message.
 
     Raises
     ------
@@ -125,12 +154,25 @@ def check_header(data: Any, schema: str, reads: tuple[int, ...], what: str) -> i
 
 
 def is_hdf5_path(path: str | os.PathLike[str]) -> bool:
-    """Whether :func:`write_document` writes ``path`` as HDF5 (a ``.h5`` or ``.hdf5`` suffix)."""
+    """Whether :func:`write_document` writes ``path`` as HDF5 (a ``.h5`` or ``.hdf5`` suffix).
+
+    Parameters
+    ----------
+    path : str or PathLike
+        A file name.
+    """
     return Path(path).suffix.lower() in _HDF5_SUFFIXES
 
 
 def write_document(path: str | os.PathLike[str], document: dict[str, Any]) -> Path:
     """Write a document atomically: HDF5 for a ``.h5``/``.hdf5`` path, JSON for any other.
+
+    Parameters
+    ----------
+    path : str or PathLike
+        The file; its suffix picks the format.
+    document : dict
+        What to write.
 
     Returns
     -------
@@ -158,6 +200,13 @@ def write_document(path: str | os.PathLike[str], document: dict[str, Any]) -> Pa
 
 def read_document(path: str | os.PathLike[str], what: str = "document") -> dict[str, Any]:
     """The dictionary of a file written by :func:`write_document` (arrays as ndarrays from HDF5).
+
+    Parameters
+    ----------
+    path : str or PathLike
+        The file.
+    what : str, optional
+        What the document is, for the messages.
 
     Raises
     ------
@@ -274,7 +323,19 @@ class Document:
 
 
 def as_array(value: Any, name: str, *, dtype: Any = float, ndim: int | None = None) -> np.ndarray:
-    """A document's field as an array (lists from JSON, arrays from HDF5), with a clear error."""
+    """A document's field as an array (lists from JSON, arrays from HDF5), with a clear error.
+
+    Parameters
+    ----------
+    value : object
+        The field's value.
+    name : str
+        The field's name, for the message.
+    dtype : dtype, optional
+        Default float.
+    ndim : int, optional
+        Dimensions it must have.
+    """
     try:
         array = np.asarray(value, dtype=dtype)
     except (TypeError, ValueError) as error:

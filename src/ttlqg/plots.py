@@ -38,6 +38,15 @@ def subplots(*grid: int, figsize: tuple[float, float] | None = None, **options: 
     """A new figure and its axes, without pyplot: the user's backend (a notebook's) is left alone.
 
     The figure is drawn by whatever writes it (``figure.savefig`` picks a canvas by file type).
+
+    Parameters
+    ----------
+    *grid : int
+        Rows and columns, as ``Figure.subplots``.
+    figsize : (float, float), optional
+        Inches.
+    **options
+        Passed to ``Figure.subplots`` (``squeeze``, ``sharex``).
     """
     figure = Figure(figsize=figsize)
     return figure, figure.subplots(*grid, **options)
@@ -158,7 +167,15 @@ def plot_rejection(
 
 
 def axis_label(index: int, n_axes: int) -> str:
-    """The name of axis ``index`` of ``n_axes`` (:func:`~ttlqg.disturbance.default_axis_names`)."""
+    """The name of axis ``index`` of ``n_axes`` (:func:`~ttlqg.disturbance.default_axis_names`).
+
+    Parameters
+    ----------
+    index : int
+        The axis.
+    n_axes : int
+        How many axes there are.
+    """
     return default_axis_names(n_axes)[index]
 
 

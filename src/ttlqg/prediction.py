@@ -306,7 +306,13 @@ def heldout_prediction_floor(
 
 
 def rotation_matrix(angle: float) -> NDArray:
-    """The 2 x 2 rotation ``[[cos, -sin], [sin, cos]]`` by ``angle`` radians."""
+    """The 2 x 2 rotation ``[[cos, -sin], [sin, cos]]`` by ``angle`` radians.
+
+    Parameters
+    ----------
+    angle : float
+        Radians.
+    """
     c, s = np.cos(angle), np.sin(angle)
     return np.array([[c, -s], [s, c]])
 

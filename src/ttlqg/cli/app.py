@@ -50,6 +50,11 @@ def reports_errors(command: Callable[..., Any]) -> Callable[..., Any]:
 
     Click's own errors (usage, bad parameters) pass through to :class:`_OneLineErrors`,
     which prints them the same way. ``--debug`` re-raises instead, for the traceback.
+
+    Parameters
+    ----------
+    command : callable
+        A click command's function.
     """
 
     @wraps(command)
@@ -109,7 +114,13 @@ def main() -> None:
 
 
 def apply(options: list[Callable[..., Any]]) -> Callable[..., Any]:
-    """Decorate a command with a list of options, in order."""
+    """Decorate a command with a list of options, in order.
+
+    Parameters
+    ----------
+    options : list of callable
+        Click option decorators, applied first to last.
+    """
 
     def decorate(function: Callable[..., Any]) -> Callable[..., Any]:
         for option in reversed(options):

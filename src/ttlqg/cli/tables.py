@@ -16,6 +16,17 @@ def floor_table(
 
     ``rows`` holds each controller's label and, per axis, its RMS with a mark to print
     after it (``""``, or ``" (!)"`` for an LQG worse than the integrator).
+
+    Parameters
+    ----------
+    title : str
+        The table's title.
+    axis_names : list of str
+        One pair of columns per axis.
+    rows : list of (str, list of (float, str))
+        Per controller: its label, and per axis its RMS and the mark after it.
+    floor : list of float
+        The prediction floor's RMS per axis.
     """
     table = Table(title=title)
     table.add_column("controller")
@@ -32,7 +43,13 @@ def floor_table(
 
 
 def linearity_table(linearity: Any) -> Table:
-    """Per mode: linear range, slope and worst cross-talk over that range."""
+    """Per mode: linear range, slope and worst cross-talk over that range.
+
+    Parameters
+    ----------
+    linearity : LinearityResult
+        From :func:`ttlqg.optics.measure_linearity`.
+    """
     ranges = linearity.linear_range()
     table = Table(title="linearity (slopes fitted over the linear range)")
     for column in ("mode", "linear range (rad rms)", "slope", "worst cross-talk"):
@@ -44,7 +61,15 @@ def linearity_table(linearity: Any) -> Table:
 
 
 def sweep_table(result: Any, n_cells: int) -> Table:
-    """The LQG's rows of a sweep: per file, axis and delay, its ratios to the integrator and the floor."""
+    """The LQG's rows of a sweep: per file, axis and delay, its ratios to the integrator and the floor.
+
+    Parameters
+    ----------
+    result : SweepResult
+        What :func:`ttlqg.tuning.sweep.run_sweep` returned.
+    n_cells : int
+        Cells in the grid, for the title.
+    """
     lqg = result.table[(result.table["controller"] == "lqg") & result.table["error"].isna()]
     table = Table(title=f"LQG in {n_cells} cell(s): {result.computed} run, {result.skipped} already done")
     for column in ("file", "axis", "delay", "LQG / integrator", "LQG / floor"):
@@ -56,7 +81,15 @@ def sweep_table(result: Any, n_cells: int) -> Table:
 
 
 def demo_table(summary: dict[str, Any], fs: float) -> Table:
-    """The demo's closed-loop runs: RMS, achieved over predicted, drops and latency per controller."""
+    """The demo's closed-loop runs: RMS, achieved over predicted, drops and latency per controller.
+
+    Parameters
+    ----------
+    summary : dict
+        ``DemoResult.summary()``.
+    fs : float
+        The runs' frame rate in Hz.
+    """
     table = Table(title=f"closed loop on the simulated bench ({fs:g} Hz, delay {summary['delay_used_frames']:g})")
     for column in ("controller", "rms tip", "rms tilt", "achieved/predicted", "dropped", "p50/p99 latency"):
         table.add_column(column, justify="right")
@@ -74,7 +107,15 @@ def demo_table(summary: dict[str, Any], fs: float) -> Table:
 
 
 def run_summary(name: str, result: Any) -> list[str]:
-    """A bench run in lines: RMS, drops by cause, latency, then each re-tune of a self-tuning loop."""
+    """A bench run in lines: RMS, drops by cause, latency, then each re-tune of a self-tuning loop.
+
+    Parameters
+    ----------
+    name : str
+        The run's label.
+    result : ExperimentResult
+        The run's telemetry.
+    """
     latency = result.latency_percentiles()
     lines = [
         f"{name}: rms tip {result.rms[0]:.4g}, tilt {result.rms[1]:.4g} rad; dropped "

@@ -96,7 +96,15 @@ class _Series:
 
 
 def write_figures(demo: DemoResult, folder: Path) -> dict[str, Path]:
-    """Draw every figure of :data:`FIGURES` into ``folder`` as PNG; return their paths."""
+    """Draw every figure of :data:`FIGURES` into ``folder`` as PNG; return their paths.
+
+    Parameters
+    ----------
+    demo : DemoResult
+        What :func:`ttlqg.demo.run_demo` returned.
+    folder : Path
+        Where the PNG files go (it exists).
+    """
     # matplotlib loads when figures are drawn, not when a saved demo is read back.
     from .. import plots
     from ..identification.figures import plot_identification

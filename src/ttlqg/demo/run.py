@@ -54,6 +54,20 @@ def run_demo(
     ------
     DemoError
         If a stage fails (alignment, calibration, linearity, a run ending early).
+
+    See Also
+    --------
+    DemoSettings : what runs (``DemoSettings.quick_settings()``: about a minute).
+    write_demo : the report, the figures and the telemetry, from the result.
+
+    Examples
+    --------
+    >>> from ttlqg.demo import DemoSettings, run_demo, write_demo
+    >>> settings = DemoSettings.quick_settings(realtime=False, self_tune=False)
+    >>> settings.identify.n_vibrations
+    'auto'
+    >>> demo = run_demo(settings)  # doctest: +SKIP
+    >>> write_demo(demo, "demo_output")  # doctest: +SKIP
     """
     settings = settings or DemoSettings()
     say = progress or (lambda line: None)

@@ -18,6 +18,8 @@ from .spectrum import WelchSpectrum, expected_welch_vibration
 
 logger = logging.getLogger(__name__)
 
+__all__: list[str] = []  # the pipeline's steps (private names): used by .psd_fit and .pipeline
+
 _BROAD_PEAK_BINS = 12.0  # wider than this, the window's broadening is negligible
 
 

@@ -11,6 +11,7 @@ from numpy.typing import NDArray
 
 from .spectrum import WelchSpectrum
 
+__all__: list[str] = []  # the fits' helpers (private names): used by .components and .quality
 
 def _whittle(spectrum: WelchSpectrum, psd: NDArray, model: NDArray, bins: NDArray) -> float:
     """Whittle deviance ``2 K sum(ln S + P / S)`` of a model at ``bins``."""

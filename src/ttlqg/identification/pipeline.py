@@ -122,6 +122,24 @@ def identify(
         errors, flags, adequacy and goodness of fit); ``.spectrum``: the Welch estimate
         it was fitted to; ``.fits``: each axis's time-domain fit with its covariance;
         ``.report()``, ``.plot()``, ``.save(path)``.
+
+    See Also
+    --------
+    IdentifyOptions : these options as one value, for the workflows that identify.
+    ttlqg.replay_experiment : identify on one part of a series, replay controllers on the rest.
+    ttlqg.LQG.from_model : the LQG designed from the model.
+
+    Examples
+    --------
+    >>> import numpy as np, ttlqg as tt
+    >>> rng = np.random.default_rng(0)
+    >>> t = np.arange(6000) / 100.0
+    >>> data = np.column_stack([np.sin(2 * np.pi * 9 * t), np.cos(2 * np.pi * 14 * t)])
+    >>> data = data + 0.1 * rng.standard_normal(data.shape)
+    >>> result = tt.identify(data, 100.0, n_vibrations=1, refine=False)
+    >>> [round(axis.vibrations[0].frequency, 1) for axis in result.model.axes]
+    [9.0, 14.0]
+    >>> lqg = tt.LQG.from_model(result.model, delay=1)
     """
     fs = check_sampling_frequency(fs)
     series = check.as_series(data, "data", min_length=MIN_SAMPLES)

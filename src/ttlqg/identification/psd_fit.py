@@ -27,6 +27,8 @@ from .spectrum import HANN_BANDWIDTH_BINS, WelchSpectrum
 
 logger = logging.getLogger(__name__)
 
+__all__ = ["BACKFIT_ROUNDS"]  # and the one-axis PSD fit the pipeline calls (_identify_axis)
+
 BACKFIT_ROUNDS = 2
 """Most rounds of backfitting after the first pass (stops when the model moves < 1%)."""
 

@@ -13,6 +13,8 @@ from .fitting import _whittle
 from .refine import MAX_DAMPING, MIN_DAMPING
 from .spectrum import WelchSpectrum, _axis_psd, expected_welch_vibration
 
+__all__ = ["ADEQUACY_LIMIT", "LINE_DAMPING_FLOOR", "LINE_POWER_TOLERANCE"]
+
 ADEQUACY_LIMIT = 1.05
 """Adequacy ratio above which a model is said to leave performance on the table."""
 

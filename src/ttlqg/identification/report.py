@@ -16,7 +16,17 @@ __all__ = ["identification_report", "plus_minus"]
 
 
 def plus_minus(value: float, error: float | None, digits: int = 4) -> str:
-    """``value ± error`` to ``digits`` and 2 significant digits (the value alone without a finite error)."""
+    """``value ± error`` to ``digits`` and 2 significant digits (the value alone without a finite error).
+
+    Parameters
+    ----------
+    value : float
+        The estimate.
+    error : float or None
+        Its standard error.
+    digits : int, optional
+        Significant digits of the value. Default 4.
+    """
     if error is None or not np.isfinite(error):
         return f"{value:.{digits}g}"
     return f"{value:.{digits}g} ± {error:.2g}"

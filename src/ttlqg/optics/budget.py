@@ -143,7 +143,17 @@ def measure_frame_cost(bench: Any, n_frames: int | None = None, warm_frames: int
 
 
 def budget_shortfall(config: BenchConfig, cost: FrameCost, headroom: float = DEFAULT_HEADROOM) -> str | None:
-    """Why ``cost`` does not fit ``config``'s frame timing (module docstring), or None when it fits."""
+    """Why ``cost`` does not fit ``config``'s frame timing (module docstring), or None when it fits.
+
+    Parameters
+    ----------
+    config : BenchConfig
+        The bench and its frame timing.
+    cost : FrameCost
+        Its measured frame cost.
+    headroom : float, optional
+        Share of the frame period the bench may use (:data:`DEFAULT_HEADROOM`).
+    """
     period = 1.0 / config.frame_rate
     critical = config.exposure + config.readout_time
     if cost.frame_p99 > headroom * critical:
@@ -165,6 +175,11 @@ def bench_ladder(config: BenchConfig) -> list[BenchConfig]:
     ``config`` itself, then every smaller size of :data:`LADDER_SIZES` (same optics,
     timing, flux and seed), first with the Fourier image, then the same sizes with the
     quadratic one.
+
+    Parameters
+    ----------
+    config : BenchConfig
+        The bench asked for.
     """
     smaller = [
         replace(config, pupil_pixels=pupil, detector_pixels=detector)
@@ -291,6 +306,15 @@ def suggest(config: BenchConfig, cost: FrameCost, headroom: float = DEFAULT_HEAD
     A Fourier frame's cost scales as its detector's pixel count: the noise is drawn per
     pixel, and the last matrix transform (:mod:`ttlqg.optics.propagation`), the largest,
     computes each pixel from the Lyot plane's rows, whose number grows with the pupil.
+
+    Parameters
+    ----------
+    config : BenchConfig
+        The bench that did not fit.
+    cost : FrameCost
+        Its measured frame cost.
+    headroom : float, optional
+        As for :func:`budget_shortfall`.
     """
     fits = []
     for pupil, detector in LADDER_SIZES:

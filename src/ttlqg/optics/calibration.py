@@ -187,7 +187,17 @@ class Calibration(Document):
 
 
 def average_frames(optics: Optics, n_frames: int, *, settle: int = 1) -> NDArray:
-    """Mean of ``n_frames`` frames after dropping ``settle`` frames (mirror still moving)."""
+    """Mean of ``n_frames`` frames after dropping ``settle`` frames (mirror still moving).
+
+    Parameters
+    ----------
+    optics : Optics
+        The bench.
+    n_frames : int
+        Frames averaged.
+    settle : int, optional
+        Frames read and dropped first. Default 1.
+    """
     n_frames = check.frame_count(n_frames, "n_frames", minimum=1)
     for _ in range(settle):
         optics.get_frame()

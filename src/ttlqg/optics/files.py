@@ -49,7 +49,13 @@ VERSION_1_ARRAYS = (
 
 
 def is_version_1(path: str | Path) -> bool:
-    """Whether ``path`` is an HDF5 calibration file of version 1 (no JSON document)."""
+    """Whether ``path`` is an HDF5 calibration file of version 1 (no JSON document).
+
+    Parameters
+    ----------
+    path : str or Path
+        A calibration file.
+    """
     import h5py
 
     try:
@@ -61,6 +67,11 @@ def is_version_1(path: str | Path) -> bool:
 
 def read_calibration_fields(path: str | Path) -> dict[str, Any]:
     """Read a version-1 calibration file (module docstring) as the fields of :class:`~ttlqg.optics.Calibration`.
+
+    Parameters
+    ----------
+    path : str or Path
+        A calibration file of version 1.
 
     Returns
     -------

@@ -113,7 +113,17 @@ DESCRIPTION_WORDS = slice(Word.MAGIC, Word.N_CHANNELS + 1)
 
 
 def layout(ny: int, nx: int, n_modes: int, n_channels: int) -> tuple[int, int, int]:
-    """Byte offsets of the channel values and of the frame, and the block's total size."""
+    """Byte offsets of the channel values and of the frame, and the block's total size.
+
+    Parameters
+    ----------
+    ny, nx : int
+        Frame rows and columns.
+    n_modes : int
+        Mirror modes per channel.
+    n_channels : int
+        Mirror channels.
+    """
     channels = CHANNEL_SEQUENCE_OFFSET + 8 * n_channels
     frame = channels + 8 * n_channels * n_modes
     frame = (frame + 63) // 64 * 64

@@ -123,6 +123,27 @@ class Experiment:
         Frame rate of your own ``optics`` in Hz (default ``config.frame_rate``).
     ready_timeout : float, optional
         Seconds each real-time process may take to become ready before the run is refused.
+
+    See Also
+    --------
+    ttlqg.optics.bring_up : align and calibrate the bench first.
+    ttlqg.realtime.run_on_bench : a run from the choices ``ttlqg run`` offers.
+    ttlqg.SelfTuning : a controller that re-designs itself during the run.
+
+    Examples
+    --------
+    Offline on the simulated bench's own clock (the same result on any machine):
+
+    >>> import ttlqg as tt
+    >>> from ttlqg import optics
+    >>> from ttlqg.realtime import Experiment, parse_schedule
+    >>> config = optics.BenchConfig(pupil_pixels=24, detector_pixels=64, seed=1)
+    >>> setup = optics.bring_up(optics.SimulatedBench(config), config, through="calibrate")
+    >>> schedule = parse_schedule("sine:amplitude=0.02,frequency=2")
+    >>> experiment = Experiment(schedule, 1.0, config=config, calibration=setup.calibration, verify_alignment=False)
+    >>> result = experiment.run(tt.Integrator(0.3))
+    >>> result.reason, result.arrays["frame"].size
+    ('completed', 100)
     """
 
     def __init__(

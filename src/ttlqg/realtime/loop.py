@@ -68,6 +68,36 @@ def control_loop(
     stop: dict,
     realtime: LoopTiming | None,
 ) -> str:
+    """Run an experiment's frames through ``controller``: measure, control, clip, command, timestamp.
+
+    Offline (``realtime=None``) each frame is computed on the bench's simulated clock; in
+    real time the loop keeps to ``realtime``'s schedule and attributes every dropped frame
+    (the bench late, the host stalled, the loop late, the start-up). The mirror goes flat
+    however the loop ends, and the telemetry holds every frame done.
+
+    Parameters
+    ----------
+    experiment : Experiment
+        The run: its schedule, duration and frame rate.
+    optics : Optics
+        The bench (simulated, shared memory, or a lab's).
+    controller : Controller
+        What closes the loop; reset first.
+    calibration : Calibration
+        The bench's linear measurement of the modes.
+    telemetry : Telemetry
+        Where every frame is recorded (preallocated).
+    stop : dict
+        Set by the signal handlers (``stop["signal"]``): the loop ends at the next frame.
+    realtime : LoopTiming or None
+        The real-time clock and partner processes; None runs offline.
+
+    Returns
+    -------
+    str
+        Why the loop ended: ``"completed"``, or the reason it stopped early (a signal, a
+        process's death, a non-finite measurement or command, the controller's error).
+    """
     n_modes = len(calibration.modes)
     measure = calibration.linear_measurement(np.float32)
     coefficients = np.empty(n_modes, dtype=np.float32)

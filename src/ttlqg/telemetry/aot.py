@@ -78,7 +78,13 @@ class AOTTelemetry:
 
 
 def is_aot_file(path: str | Path) -> bool:
-    """Whether a FITS file declares itself AOT (``AOT-VERS`` in its primary header)."""
+    """Whether a FITS file declares itself AOT (``AOT-VERS`` in its primary header).
+
+    Parameters
+    ----------
+    path : str or Path
+        A FITS file.
+    """
     from astropy.io import fits
     from astropy.utils.exceptions import AstropyWarning
 

@@ -42,7 +42,13 @@ MIN_SCALE, MAX_SCALE = 1e-150, 1e150
 
 
 def check_sampling_frequency(fs: float) -> float:
-    """``fs`` as a float in Hz, refused (naming ``fs``) outside [:data:`MIN_FS`, :data:`MAX_FS`]."""
+    """``fs`` as a float in Hz, refused (naming ``fs``) outside [:data:`MIN_FS`, :data:`MAX_FS`].
+
+    Parameters
+    ----------
+    fs : float
+        Sampling frequency in Hz.
+    """
     fs = check.positive(fs, "fs")
     if not MIN_FS <= fs <= MAX_FS:
         raise ParameterError(f"fs must be a sampling frequency between {MIN_FS:g} and {MAX_FS:g} Hz, got {fs:g}")
@@ -51,6 +57,13 @@ def check_sampling_frequency(fs: float) -> float:
 
 def check_resolvable(series: NDArray, names: tuple[str, ...]) -> None:
     """Refuse axes no model can be fitted to: constant (dead), or varying below float64's resolution.
+
+    Parameters
+    ----------
+    series : ndarray, shape (n_samples, n_axes)
+        The series.
+    names : tuple of str
+        Its axes' names, for the messages.
 
     Raises
     ------

@@ -546,6 +546,20 @@ def tune_controllers(data: np.ndarray, fs: float, delay: int, **options: Any) ->
     --------
     replay_experiment : the comparison.
     ttlqg.save_controller : write the winner as ``ttlqg tune`` does.
+
+    Examples
+    --------
+    >>> import numpy as np, ttlqg as tt
+    >>> rng = np.random.default_rng(0)
+    >>> t = np.arange(6000) / 100.0
+    >>> data = np.column_stack([np.sin(2 * np.pi * 9 * t), np.cos(2 * np.pi * 14 * t)])
+    >>> data = data + 0.1 * rng.standard_normal(data.shape)
+    >>> import pathlib, tempfile
+    >>> tmp = pathlib.Path(tempfile.mkdtemp())
+    >>> tuned = tt.tune_controllers(data, 100.0, 1, n_vibrations=1, refine=False)
+    >>> tuned.winner
+    'lqg'
+    >>> path = tt.save_controller(tmp / "controller.json", tuned.controller, delay=1, fs=100.0)
     """
     replayed = replay_experiment(data, fs, delay, **options)
     tuned = controller_kinds(tuned=True)

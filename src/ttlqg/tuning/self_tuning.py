@@ -149,6 +149,26 @@ class SelfTuning:
         class would never run it.
     name : str, optional
         Label used in results.
+
+    See Also
+    --------
+    ttlqg.design_from_closed_loop : one re-tune: the pseudo-open loop, identification, the switch rule.
+    ttlqg.realtime.Experiment : where it runs in real time (``asynchronous=True``).
+
+    Examples
+    --------
+    Replayed offline on a series with a vibration, starting from an integrator:
+
+    >>> import numpy as np, ttlqg as tt
+    >>> rng = np.random.default_rng(0)
+    >>> t = np.arange(4000) / 100.0
+    >>> data = np.column_stack([np.sin(2 * np.pi * 9 * t), np.cos(2 * np.pi * 14 * t)])
+    >>> data = data + 0.1 * rng.standard_normal(data.shape)
+    >>> options = tt.IdentifyOptions(n_vibrations=1)
+    >>> tuning = tt.SelfTuning(100.0, 1, initial=tt.Integrator(0.3), interval=15.0, identify_options=options)
+    >>> run = tt.replay(data, {"self-tuning": tuning}, 1)["self-tuning"]
+    >>> [event.accepted for event in tuning.events]
+    [True, False]
     """
 
     def __init__(

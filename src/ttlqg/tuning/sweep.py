@@ -166,6 +166,11 @@ def expand_paths(patterns: Iterable[str]) -> list[tuple[str, float | None]]:
     ``PATTERN@HZ`` gives the files it matches their sampling frequency (files of
     different rates in one sweep: ``keck*.npy@1000 seal*.npy@100``); a pattern matching
     nothing is an error.
+
+    Parameters
+    ----------
+    patterns : iterable of str
+        File names or glob patterns, each optionally ``@HZ``.
     """
     found: list[tuple[str, float | None]] = []
     seen: set[str] = set()
@@ -279,6 +284,11 @@ def run_cell(cell: SweepCell) -> list[dict[str, Any]]:
 
     Runs with one BLAS thread (a Dask worker has one core; more threads would only
     compete with the other workers).
+
+    Parameters
+    ----------
+    cell : SweepCell
+        The cell.
     """
     from threadpoolctl import threadpool_limits
 
@@ -373,6 +383,25 @@ def run_sweep(
     Returns
     -------
     SweepResult
+
+    See Also
+    --------
+    plan_sweep : the grid of cells.
+    ttlqg.replay_experiment : what each cell runs.
+
+    Examples
+    --------
+    >>> import pathlib, tempfile
+    >>> import numpy as np
+    >>> from ttlqg.tuning.sweep import plan_sweep, run_sweep
+    >>> tmp = pathlib.Path(tempfile.mkdtemp())
+    >>> rng = np.random.default_rng(0)
+    >>> night = np.cumsum(rng.standard_normal((4096, 2)), axis=0) * 0.01 + rng.standard_normal((4096, 2))
+    >>> np.save(tmp / "night.npy", night)
+    >>> cells = plan_sweep([str(tmp / "night.npy")], [1, 2], [{"n_vibrations": 0, "refine": False}], fs=100.0)
+    >>> result = run_sweep(cells, tmp / "sweep", n_workers=1, report=False)
+    >>> result.computed, sorted(set(result.table["controller"]))
+    (2, ['integrator', 'lqg', 'openloop', 'predictive'])
     """
     try:
         import pandas as pd
