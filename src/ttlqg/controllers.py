@@ -106,8 +106,9 @@ class DesignInputs:
     ----------
     n_axes : int
         Number of measured (and corrected) axes.
-    delay : int
-        Loop delay in whole frames.
+    delay : float
+        Loop delay in frames (whole for the file-able kinds; an LQG on a given plant uses
+        the plant's own).
     fs : float, optional
         Sampling frequency in Hz.
     model : DisturbanceModel, optional
@@ -125,7 +126,7 @@ class DesignInputs:
     """
 
     n_axes: int
-    delay: int
+    delay: float
     fs: float | None = None
     model: DisturbanceModel | None = None
     plant: StateSpace | None = None
@@ -571,10 +572,10 @@ class LQG(_Sized):
 
     @classmethod
     def design(cls, inputs: DesignInputs) -> LQG:
-        """The LQG on ``inputs.plant`` (or the model at ``inputs.delay``), keeping the model."""
-        model = inputs.require("model", cls.KIND)
-        plant = inputs.plant if inputs.plant is not None else model.to_statespace(delay=inputs.delay)
-        return cls(plant, model=model)
+        """The LQG on ``inputs.plant``, or on the model at ``inputs.delay``; the model is kept where given."""
+        if inputs.plant is not None:
+            return cls(inputs.plant, model=inputs.model)
+        return cls.from_model(inputs.require("model", cls.KIND), inputs.delay)
 
     def parameters(self) -> dict[str, Any]:
         """The controller file's parameters: the model (the gains follow from it and the delay).

@@ -30,7 +30,9 @@ from typing import Any, ClassVar, TypeVar
 
 import numpy as np
 
+from ._version import __version__
 from .errors import ParameterError
+from .outputs import atomic_path, write_text
 
 __all__ = [
     "Document",
@@ -120,8 +122,6 @@ def header(schema: str, version: int) -> dict[str, Any]:
     version : int
         The layout's version.
     """
-    from ._version import __version__
-
     return {"schema": schema, "version": version, "software_version": __version__}
 
 
@@ -179,8 +179,6 @@ def write_document(path: str | os.PathLike[str], document: dict[str, Any]) -> Pa
     pathlib.Path
         The file written.
     """
-    from .outputs import atomic_path, write_text
-
     destination = Path(path)
     if not is_hdf5_path(destination):
         write_text(destination, dumps(document) + "\n")

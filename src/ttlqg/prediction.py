@@ -29,6 +29,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from . import _validation as check
 from .errors import ParameterError, ShapeError
+from .models import split_delay
 
 __all__ = [
     "ARPredictor",
@@ -419,8 +420,6 @@ def fit_ridge_predictor(
     ARPredictor
         ``training_variance`` is the chosen pair's error on the held-back share.
     """
-    from .models import split_delay
-
     horizon = check.real_scalar(delay, "delay")
     if horizon < 1:
         raise ParameterError(f"delay must be >= 1 frame, got {delay!r}")

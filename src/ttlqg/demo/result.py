@@ -11,9 +11,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from .._version import __version__
-from ..controllers import Controller
+from ..controllers import Controller, DesignInputs, controller_class
 from ..disturbance import AXIS_NAMES, DisturbanceModel
-from ..errors import ParameterError
 from ..identification import IdentificationResult
 from ..models import StateSpace
 from ..optics import BenchConfig, Calibration
@@ -79,17 +78,10 @@ class ControllerRun:
     @classmethod
     def from_dict(cls, data: dict[str, Any], plant: StateSpace) -> ControllerRun:
         """Build from :meth:`to_dict` output; the LQG is designed again on ``plant`` (the same gains)."""
-        from ..controllers import LQG, Integrator, OpenLoop
-
-        kind = data["controller"]["kind"]
-        if kind == "openloop":
-            controller: Controller = OpenLoop(plant.n_inputs)
-        elif kind == "integrator":
-            controller = Integrator(data["controller"]["gain"], data["controller"]["leak"])
-        elif kind == "lqg":
-            controller = LQG(plant)
-        else:
-            raise ParameterError(f"a demo run's controller is openloop, integrator or lqg, got {kind!r}")
+        spec = data["controller"]
+        inputs = DesignInputs(plant.n_inputs, plant.delay, plant.fs, plant=plant, gain=spec.get("gain"),
+                              leak=spec.get("leak", 1.0))  # fmt: skip
+        controller = controller_class(spec["kind"]).design(inputs)
 
         def optional(name: str) -> NDArray | None:
             return None if data.get(name) is None else as_array(data[name], name)

@@ -279,7 +279,7 @@ def fit_bench(config: BenchConfig, *, headroom: float = DEFAULT_HEADROOM, n_fram
     BenchTooSlowError
         When not even the smallest quadratic bench fits (the message lists every measurement).
     """
-    from .simulated import SimulatedBench
+    from .simulated import SimulatedBench  # deferred: only fit_bench builds benches (the client never does)
 
     tried: list[dict[str, Any]] = []
     for candidate in bench_ladder(config):

@@ -43,6 +43,7 @@ def _bench_main(name: str, config_dict: dict, cpu: int | None, disturbance: NDAr
     """Body of the bench process: warm up, report ready, wait for the start, one frame per period."""
     from threadpoolctl import threadpool_limits
 
+    # The bench process alone builds the bench: the client that starts it need not import it.
     from .budget import measure_frame_cost
     from .simulated import SimulatedBench
 

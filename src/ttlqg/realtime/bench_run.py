@@ -19,6 +19,7 @@ from ..disturbance import DisturbanceModel
 from ..errors import NotCausalError, ParameterError
 from ..models import MAX_DESIGN_DELAY
 from ..optics import BenchConfig
+from ..tuning.self_tuning import SelfTuning
 from .experiment import Experiment
 from .schedules import parse_schedule
 from .telemetry import ExperimentResult
@@ -104,8 +105,6 @@ class ControllerChoice:
             inputs = DesignInputs(N_CORRECTED, self.delay, fs, model=model, gain=self.gain, leak=self.leak)
             controller = controller_class(self.kind).design(inputs)
         if self.self_tune:
-            from ..tuning.self_tuning import SelfTuning
-
             self._check_delay("a self-tuning loop")
             controller = SelfTuning(fs, self.delay, initial=controller, interval=self.tune_interval,
                                     asynchronous=realtime)  # fmt: skip

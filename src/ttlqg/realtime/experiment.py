@@ -47,6 +47,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from .. import _validation as check
+from .._memory import available_memory
+from .._version import __version__
 from ..controllers import Controller
 from ..errors import ParameterError, ShapeError
 from ..optics import BenchConfig, Calibration, SimulatedBench, bring_up, check_alignment
@@ -60,7 +62,8 @@ from ..optics.budget import (
     suggest,
 )
 from ..optics.protocol import Optics
-from ..optics.shared import BenchProcessError
+from ..optics.shared import BenchProcessError, SharedMemoryOptics
+from ..optics.shared_bench import SharedBench
 from ..optics.shared_layout import DriverState, Word
 from ..tuning.self_tuning import SelfTuning
 from .clock import SCHEDULING_MODES
@@ -179,8 +182,6 @@ class Experiment:
         # Cheap checks before the costly ones (timing the bench): the run must fit in memory.
         rate = check.positive(frame_rate if frame_rate is not None else self.config.frame_rate, "frame_rate")
         frames = check.positive(duration, "duration") * rate
-        from .._memory import available_memory
-
         if frames * TELEMETRY_BYTES_PER_FRAME > available_memory():
             raise ParameterError(
                 f"duration {duration:g} s at {rate:g} Hz is {frames:.3g} frames, whose telemetry needs "
@@ -268,8 +269,6 @@ class Experiment:
     def _run_realtime(self, controller: Controller, calibration: Calibration, telemetry: Telemetry, stop: dict) -> str:
         from multiprocessing import shared_memory
 
-        from ..optics.shared import SharedMemoryOptics
-        from ..optics.shared_bench import SharedBench
 
         if self._external is not None and not isinstance(self._external, SharedMemoryOptics):
             raise ParameterError(
@@ -450,8 +449,6 @@ class Experiment:
         return (period - exposure) - readout // 2 if readout else (period - exposure) // 2
 
     def _metadata(self, controller: Controller, started: str) -> dict:
-        from .._version import __version__
-
         parameters: dict[str, Any] = {"name": controller.name, "type": type(controller).__name__}
         for attribute in ("gain", "leak", "K", "L"):
             if hasattr(controller, attribute):

@@ -12,6 +12,7 @@ from enum import IntEnum
 import numpy as np
 from numpy.typing import NDArray
 
+from ..optics.shared import SharedMemoryOptics
 from .clock import wait_until
 
 __all__ = ["WriterWord"]  # and helpers of ttlqg.realtime.experiment
@@ -83,7 +84,6 @@ def _disturbance_main(
     """
     from multiprocessing import shared_memory
 
-    from ..optics.shared import SharedMemoryOptics
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the control process decides when to stop
     optics = SharedMemoryOptics(name, modes, max_command)

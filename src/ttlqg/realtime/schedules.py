@@ -18,6 +18,7 @@ from ..controllers import OpenLoop
 from ..errors import ParameterError, ShapeError
 from ..models import StateSpace
 from ..simulate import simulate
+from ..telemetry.readers import read_telemetry
 
 __all__ = [
     "Schedule",
@@ -267,8 +268,6 @@ def _parse_one(text: str) -> Schedule:
     elif kind == "noise":
         schedule = WhiteNoise((number("tip", 0.01), number("tilt", 0.01)), int(number("seed", 0)))
     elif kind == "file":
-        from ..telemetry.readers import read_telemetry
-
         path = options.pop("path", "")
         schedule = Replay(read_telemetry(path, min_samples=1), name=path)
     else:

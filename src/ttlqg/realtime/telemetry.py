@@ -47,6 +47,7 @@ from numpy.typing import NDArray
 from ..disturbance import AXIS_NAMES
 from ..errors import TelemetryFormatError
 from ..outputs import atomic_path
+from ..persistence import check_header, header, to_jsonable
 
 __all__ = [
     "Telemetry",
@@ -125,16 +126,12 @@ class ExperimentResult:
 
     def to_dict(self) -> dict[str, Any]:
         """The run as a document to nest in another (:mod:`ttlqg.persistence`; :meth:`save` is its own file)."""
-        from ..persistence import header, to_jsonable
-
         return {**header(SCHEMA, 1), "arrays": dict(self.arrays), "reason": self.reason,
                 "metadata": to_jsonable(self.metadata, lenient=True), "fs": self.fs}  # fmt: skip
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> ExperimentResult:
         """Build from :meth:`to_dict` output (arrays from lists or datasets)."""
-        from ..persistence import check_header
-
         check_header(data, SCHEMA, (1,), "experiment")
         arrays = {name: np.asarray(values) for name, values in data["arrays"].items()}
         return cls(arrays, str(data["reason"]), dict(data["metadata"]), float(data["fs"]))

@@ -36,6 +36,7 @@ from numpy.typing import NDArray
 
 from ..errors import TelemetryFormatError
 from ..outputs import atomic_path
+from .pol import pseudo_open_loop
 
 if TYPE_CHECKING:
     from ..realtime.telemetry import ExperimentResult
@@ -150,8 +151,6 @@ def read_aot(path: str | Path, *, loop: str | None = None, delay: int | None = N
             f"{name}: loop {chosen.uid!r}: {commands.shape[0]} commands for {measurements.shape[0]} measurements"
         )
     frames = _loop_delay(chosen, name, delay)
-    from .pol import pseudo_open_loop
-
     open_loop = pseudo_open_loop(measurements, commands, frames, commands_add=commands_add)
     return AOTTelemetry(open_loop, fs, chosen.uid, True, frames, commands_add)
 

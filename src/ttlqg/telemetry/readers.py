@@ -26,6 +26,7 @@ from numpy.typing import NDArray
 from .. import _validation as check
 from .._memory import available_memory
 from ..errors import NonFiniteError, ParameterError, ShapeError, TelemetryFormatError
+from .aot import is_aot_file, read_aot
 from .checks import MIN_SAMPLES
 from .pol import pseudo_open_loop
 
@@ -141,8 +142,6 @@ def read_telemetry_and_rate(
     elif name.endswith(TEXT_SUFFIXES):
         raw = _read_text(path)
     elif name.endswith(FITS_SUFFIXES):
-        from .aot import is_aot_file, read_aot
-
         if is_aot_file(path):
             aot = read_aot(path, loop=dataset, delay=loop_delay)
             logger.info("%s: AOT loop %r at %g Hz%s", path.name, aot.loop, aot.fs,
@@ -185,8 +184,6 @@ def pseudo_open_loop_from_files(
     ParameterError
         Commands or their sign given with an AOT file, or missing without one.
     """
-    from .aot import is_aot_file
-
     if delay is not None:
         check.frame_count(delay, "delay", minimum=1)
     residuals = Path(residuals)
