@@ -11,6 +11,7 @@ import hashlib
 import importlib
 import json
 import os
+import re
 import subprocess
 import sys
 import textwrap
@@ -510,3 +511,40 @@ def test_files_that_are_not_runs_and_runs_too_long_for_memory_are_named_errors(t
     assert code == 2 and "GiB are available" in _one_error_line(stderr)
     code, stderr = _run("run", "--controller", "integrator", "--duration", "1", "--gain", "nan", "--offline")
     assert code == 2 and _one_error_line(stderr) == "error: gain must be finite, got nan"
+
+
+EXAMPLE_SERIES = Path(__file__).resolve().parent.parent / "examples" / "data" / "synthetic_openloop_100hz.npy"
+
+
+def test_every_identification_option_reaches_replay_from_the_command_line(tmp_path):
+    output = tmp_path / "replay.json"
+    arguments = ["replay", str(EXAMPLE_SERIES), "--fs", "100", "--delay", "1", "--no-refine", "--n-vibrations", "2",
+                 "--identify-option", "holdout=0.3", "--identify-option", "units=mas",
+                 "--identify-option", "adequacy_delays=[1, 3]", "-o", str(output)]  # fmt: skip
+    result = CliRunner().invoke(cli, arguments)
+    assert result.exit_code == 0, result.output
+    scores = json.loads(output.read_text())["scores"]
+    options = scores["config"]["identify"]
+    assert options["holdout"] == 0.3 and options["adequacy_delays"] == [1, 3] and options["n_vibrations"] == 2
+    assert scores["model"]["units"] == "mas" and options["refine"] is False
+
+
+@pytest.mark.parametrize(
+    ("option", "message"),
+    [
+        ("refine=false", "use --refine/--no-refine for it"),
+        ("holdot=0.3", "unknown option 'holdot'"),
+        ("holdout", "must be NAME=VALUE"),
+        ("holdout=0.9", r"holdout must be in \[0, 0.5\]"),
+    ],
+)
+def test_a_bad_identification_option_is_refused_before_the_file_is_read(tmp_path, option, message):
+    missing = tmp_path / "missing.npy"  # never opened: the options are checked first
+    for command in ("identify", "replay", "tune"):
+        arguments = [command, str(missing), "--fs", "100", "--identify-option", option]
+        if command != "identify":
+            arguments += ["--delay", "1", "-o", str(tmp_path / "out.json")]
+        result = CliRunner().invoke(cli, arguments)
+        assert result.exit_code == 2, (command, result.output)
+        last = result.output.strip().splitlines()[-1]
+        assert last.startswith("error: --identify-option") and re.search(message, last), last

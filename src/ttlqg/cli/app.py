@@ -18,7 +18,7 @@ import numpy as np
 from rich.console import Console
 
 from .._version import __version__
-from ..errors import TtlqgError
+from ..errors import ParameterError, TtlqgError
 
 if TYPE_CHECKING:
     from ..identification import IdentifyOptions
@@ -198,18 +198,73 @@ def model_options(n_vibrations: str = "10") -> list[Callable[..., Any]]:
             show_default=True,
             help="Refine the PSD fit by the series' time-domain likelihood.",
         ),
+        IDENTIFY_OPTION,
     ]
 
 
-def identification(n_vibrations: str, ar_order: str, refine: bool) -> IdentifyOptions:
-    """The identification options of :func:`model_options`, parsed."""
+IDENTIFY_OPTION = click.option(
+    "--identify-option",
+    "identify_options",
+    multiple=True,
+    metavar="NAME=VALUE",
+    help="Any other option of identify (an IdentifyOptions field), VALUE as JSON: holdout=0.3, band=[1,40], "
+    "decouple=false, adequacy_delays=[1,3]; repeatable.",
+)
+"""``--identify-option``: every identification option reaches every command that identifies."""
+
+
+def identification(
+    n_vibrations: str, ar_order: str, refine: bool, identify_options: tuple[str, ...] = ()
+) -> IdentifyOptions:
+    """The identification options of :func:`model_options`, parsed.
+
+    Parameters
+    ----------
+    n_vibrations, ar_order : str
+        ``--n-vibrations`` and ``--ar-order``: a count or ``auto``.
+    refine : bool
+        ``--refine/--no-refine``.
+    identify_options : tuple of str, optional
+        Each ``--identify-option NAME=VALUE``; VALUE is JSON, or text where it is not.
+
+    Returns
+    -------
+    IdentifyOptions
+
+    Raises
+    ------
+    ParameterError
+        A malformed or unknown option, or one that has a flag of its own (named).
+    """
+    import json
+
     from ..identification import IdentifyOptions
 
-    return IdentifyOptions(
-        n_vibrations=count_or_auto(n_vibrations, "--n-vibrations"),
-        ar_order=count_or_auto(ar_order, "--ar-order"),
-        refine=refine,
-    )
+    fields = set(IdentifyOptions().kwargs())
+    own = {"n_vibrations": "--n-vibrations", "ar_order": "--ar-order", "refine": "--refine/--no-refine"}
+    values: dict[str, Any] = {}
+    for given in identify_options:
+        name, equals, text = given.partition("=")
+        name = name.strip().replace("-", "_")
+        if not equals or not name:
+            raise ParameterError(f"--identify-option must be NAME=VALUE, got {given!r}")
+        if name in own:
+            raise ParameterError(f"--identify-option {name}: use {own[name]} for it")
+        if name not in fields:
+            raise ParameterError(f"--identify-option: unknown option {name!r}; known: {sorted(fields - set(own))}")
+        try:
+            values[name] = json.loads(text)
+        except json.JSONDecodeError:
+            values[name] = text  # a word (units=mas) needs no quotes
+    try:
+        return IdentifyOptions(
+            n_vibrations=count_or_auto(n_vibrations, "--n-vibrations"),
+            ar_order=count_or_auto(ar_order, "--ar-order"),
+            refine=refine,
+            **{name: tuple(value) if isinstance(value, list) else value for name, value in values.items()},
+        )
+    except ParameterError as error:
+        raise ParameterError(f"--identify-option: {error}") from error
 
 
 def read_with_rate(

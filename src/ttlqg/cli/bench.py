@@ -168,12 +168,13 @@ def run_command(controller_name: str | None, controller_file: Path | None, gain:
 @click.option("--closed-loop-seconds", type=float, default=None, help="Seconds per closed-loop run.")
 @apply(_loop_options)
 @reports_errors
-def demo_command(out: Path, quick: bool, n_vibrations: str, ar_order: str, refine: bool, seed: int,
+def demo_command(out: Path, quick: bool, n_vibrations: str, ar_order: str, refine: bool,
+                 identify_options: tuple[str, ...], seed: int,
                  closed_loop_seconds: float | None, scheduling: str, pin_cpus: bool, fit_to_machine: bool) -> None:
     """The paper's experiment on the simulated FAST bench, end to end, with an HTML report."""
     from ..demo import DemoSettings, run_demo, write_demo
 
-    identify = identification(n_vibrations, ar_order, refine).replace(units="rad rms")
+    identify = identification(n_vibrations, ar_order, refine, ("units=rad rms", *identify_options))
     options: dict[str, Any] = dict(identify=identify, seed=seed, scheduling=scheduling, pin_cpus=pin_cpus,
                                    fit_to_machine=fit_to_machine)  # fmt: skip
     if closed_loop_seconds is not None:

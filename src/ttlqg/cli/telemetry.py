@@ -10,7 +10,17 @@ import click
 
 from ..errors import ParameterError
 from ..outputs import check_figure_path, check_outputs, save_figure, write_series
-from .app import apply, cli, identification, model_options, read_with_rate, reports_errors, stderr, stdout
+from .app import (
+    IDENTIFY_OPTION,
+    apply,
+    cli,
+    identification,
+    model_options,
+    read_with_rate,
+    reports_errors,
+    stderr,
+    stdout,
+)
 from .app import telemetry_options as telemetry
 from .tables import floor_table, sweep_table
 
@@ -27,16 +37,16 @@ __all__ = ["identify_command", "replay_command", "tune_command", "sweep_command"
 @click.option("--units", default="units", help="Measurement units, recorded in the model.")
 @reports_errors
 def identify_command(file: Path, fs: float | None, dataset: str | None, loop_delay: int | None, drop_nonfinite: bool,
-                     n_vibrations: str, ar_order: str, refine: bool, output: Path | None, result: Path | None,
-                     plot: Path | None, units: str) -> None:  # fmt: skip
+                     n_vibrations: str, ar_order: str, refine: bool, identify_options: tuple[str, ...],
+                     output: Path | None, result: Path | None, plot: Path | None, units: str) -> None:  # fmt: skip
     """Identify a disturbance model from open-loop telemetry FILE."""
     from .. import identification as workflow
 
     check_outputs({"--output": output, "--result": result, "--plot": plot}, {"FILE": file})
     check_figure_path("--plot", plot)
+    options = identification(n_vibrations, ar_order, refine, (f"units={units}", *identify_options))
     data, fs = read_with_rate(file, fs, dataset, drop_nonfinite, loop_delay)
     with stderr.status(f"identifying {data.shape[0]} samples x {data.shape[1]} axes"):
-        options = identification(n_vibrations, ar_order, refine).replace(units=units)
         found = workflow.identify(data, fs, **options.kwargs())
     click.echo(found.report())  # plain text: no markup, no wrapping inside a table row
     for path, document, what in ((output, found.model, "model"), (result, found, "identification result")):
@@ -60,8 +70,9 @@ def identify_command(file: Path, fs: float | None, dataset: str | None, loop_del
               help="Also replay a controller from `ttlqg tune` (its row is 'file').")  # fmt: skip
 @reports_errors
 def replay_command(file: Path, fs: float | None, dataset: str | None, loop_delay: int | None, drop_nonfinite: bool,
-                   n_vibrations: str, ar_order: str, refine: bool, delay: int, train_fraction: float,
-                   output: Path | None, plot: Path | None, controller_file: Path | None) -> None:  # fmt: skip
+                   n_vibrations: str, ar_order: str, refine: bool, identify_options: tuple[str, ...], delay: int,
+                   train_fraction: float, output: Path | None, plot: Path | None,
+                   controller_file: Path | None) -> None:  # fmt: skip
     """Identify on the first part of FILE, then replay open loop, integrator, LQG and predictive on the rest."""
     from ..tuning.evaluation import replay_experiment
 
@@ -74,10 +85,10 @@ def replay_command(file: Path, fs: float | None, dataset: str | None, loop_delay
         extra["file"], document = load_controller(controller_file)
         if document["delay"] != delay:
             raise ParameterError(f"{controller_file.name} is for a delay of {document['delay']} frames, not {delay}")
+    options = identification(n_vibrations, ar_order, refine, identify_options)
     data, fs = read_with_rate(file, fs, dataset, drop_nonfinite, loop_delay)
     with stderr.status("identifying on the training part, replaying on the test part"):
-        replay = replay_experiment(data, fs, delay, train_fraction=train_fraction, extra=extra,
-                                   options=identification(n_vibrations, ar_order, refine))  # fmt: skip
+        replay = replay_experiment(data, fs, delay, train_fraction=train_fraction, extra=extra, options=options)
     worse = set(replay.lqg_worse_than_integrator)
     rows = [
         (key, [(rms, " (!)" if key == "lqg" and name in worse else "") for rms, name in
@@ -107,17 +118,17 @@ def replay_command(file: Path, fs: float | None, dataset: str | None, loop_delay
 @click.option("-o", "--output", type=click.Path(path_type=Path), required=True, help="Controller file (JSON).")
 @reports_errors
 def tune_command(file: Path, fs: float | None, dataset: str | None, loop_delay: int | None, drop_nonfinite: bool,
-                 n_vibrations: str, ar_order: str, refine: bool, delay: int, train_fraction: float,
-                 output: Path) -> None:  # fmt: skip
+                 n_vibrations: str, ar_order: str, refine: bool, identify_options: tuple[str, ...], delay: int,
+                 train_fraction: float, output: Path) -> None:  # fmt: skip
     """Train integrator, LQG and predictive on the first part of FILE, score them on the rest, write the best."""
     from ..controller_file import controller_kinds, save_controller
     from ..tuning.evaluation import tune_controllers
 
     check_outputs({"--output": output}, {"FILE": file})
+    options = identification(n_vibrations, ar_order, refine, identify_options)
     data, fs = read_with_rate(file, fs, dataset, drop_nonfinite, loop_delay)
     with stderr.status("training on the first part, scoring on the rest"):
-        tuned = tune_controllers(data, fs, delay, train_fraction=train_fraction,
-                                 options=identification(n_vibrations, ar_order, refine))  # fmt: skip
+        tuned = tune_controllers(data, fs, delay, train_fraction=train_fraction, options=options)
     scores = tuned.scores()
     rows = [(key + (" (chosen)" if key == tuned.winner else ""), [(rms, "") for rms in scores["rms"][key]])
             for key in controller_kinds(tuned=True)]  # fmt: skip
@@ -136,14 +147,15 @@ def tune_command(file: Path, fs: float | None, dataset: str | None, loop_delay: 
 @click.option("--ar-order", "ar_orders", multiple=True, default=("2",), show_default=True,
               help="Atmosphere AR order, or 'auto'; repeat for a grid.")  # fmt: skip
 @click.option("--refine/--no-refine", default=True, show_default=True, help="Time-domain refinement.")
+@IDENTIFY_OPTION
 @click.option("--out", type=click.Path(path_type=Path), default=Path("sweep_output"), show_default=True,
               help="Output folder; a sweep run again with it skips finished cells.")  # fmt: skip
 @click.option("--workers", type=int, default=None, help="Local Dask workers (default: one per CPU).")
 @click.option("--scheduler", default=None, help="Address of a running Dask scheduler, e.g. tcp://host:8786.")
 @reports_errors
 def sweep_command(files: tuple[str, ...], delays: tuple[int, ...], fs: float | None, n_vibrations: tuple[str, ...],
-                  ar_orders: tuple[str, ...], refine: bool, out: Path, workers: int | None,
-                  scheduler: str | None) -> None:  # fmt: skip
+                  ar_orders: tuple[str, ...], refine: bool, identify_options: tuple[str, ...], out: Path,
+                  workers: int | None, scheduler: str | None) -> None:  # fmt: skip
     """Replay every FILE (paths or globs; PATTERN@HZ gives a rate) at every delay and option set, on Dask.
 
     One table (Parquet and CSV) and an HTML summary in --out; run again with the same
@@ -155,7 +167,7 @@ def sweep_command(files: tuple[str, ...], delays: tuple[int, ...], fs: float | N
 
     if workers is not None and workers < 1:
         raise ParameterError(f"--workers must be >= 1, got {workers}")
-    options = [identification(n, a, refine) for n in n_vibrations for a in ar_orders]
+    options = [identification(n, a, refine, identify_options) for n in n_vibrations for a in ar_orders]
     # The scheduler runs in this process: its routine notes are for -v, not for the terminal.
     verbose = logging.getLogger().level <= logging.INFO
     logging.getLogger("distributed").setLevel(logging.INFO if verbose else logging.ERROR)
