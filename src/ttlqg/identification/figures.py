@@ -11,6 +11,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 from matplotlib.figure import Figure
 
+from ..disturbance import default_axis_names
 from ..plots import subplots
 
 if TYPE_CHECKING:
@@ -54,7 +55,7 @@ def plot_identification(result: IdentificationResult, *, title: str = "") -> Fig
         floor = max(spectrum.psd[:, index].min() / 10, np.finfo(float).tiny)
         panel.set_ylim(floor, spectrum.psd[:, index].max() * 10)
         panel.set_title(
-            f"{axis_model.name or f'axis {index}'} (log-PSD rms {axis_model.fit.log_psd_rms:.3f})"
+            f"{axis_model.name or default_axis_names(n_axes)[index]} (log-PSD rms {axis_model.fit.log_psd_rms:.3f})"
             if axis_model.fit
             else axis_model.name
         )
