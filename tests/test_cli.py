@@ -164,7 +164,7 @@ def test_cli_run_exits_non_zero_with_the_reason_and_keeps_the_telemetry(tmp_path
     result = CliRunner().invoke(
         ttlqg.cli.cli, [*arguments, "--duration", "1", "--config", small_bench_json, "--offline", "-o", str(output)]
     )
-    assert result.exit_code == 1
+    assert result.exit_code == 2  # failed, with its telemetry saved
     last_line = result.output.strip().splitlines()[-1]
     assert last_line == "error: the run ended early: controller raised RuntimeError at frame 9: actuator driver lost"
     loaded = rt.ExperimentResult.load(output)

@@ -125,7 +125,9 @@ def test_bad_input_through_the_cli(tmp_path, series):
         assert "Traceback" not in result.output
         assert result.exception is None or isinstance(result.exception, SystemExit)
     debug = runner.invoke(cli, ["--debug", "identify", str(tmp_path / "short.npy"), "--fs", "1000"])
-    assert debug.exit_code != 0 and isinstance(debug.exception, tt.ShapeError)
+    # --debug shows the traceback and still exits 2, with the error line last.
+    assert debug.exit_code == 2 and "Traceback" in debug.output and "ShapeError" in debug.output
+    assert debug.output.strip().splitlines()[-1].startswith("error: ")
 
 
 def test_drop_nonfinite(tmp_path, series, caplog):

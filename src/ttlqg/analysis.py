@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import warnings
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import scipy.integrate
@@ -31,7 +32,7 @@ from numpy.typing import ArrayLike, NDArray
 from . import _validation as check
 from .controllers import Controller, Integrator
 from .errors import NotCausalError, ParameterError, ShapeError, UnstableClosedLoopError
-from .models import StateSpace, spectral_radius
+from .models import StateSpace, spectral_radius, split_delay
 from .prediction import fit_ar_predictor
 from .spectra import _sampling_frequency, noise_driven_psd, statespace_psd
 
@@ -45,6 +46,8 @@ __all__ = [
     "prediction_floor",
     "rejection_transfer",
     "INTEGRATOR_GAINS",
+    "check_controller",
+    "delay_loop_radius",
 ]
 
 INTEGRATOR_GAINS = np.round(np.arange(0.01, 2.0, 0.01), 2)
@@ -184,6 +187,117 @@ def check_loop(plant: StateSpace, controller: Controller) -> None:
             f"controller {controller.name!r} must take {plant.n_outputs} measurement(s) and return "
             f"{plant.n_inputs} command(s) to match the plant, got {controller.n_measurements} and "
             f"{controller.n_inputs}"
+        )
+
+
+def delay_loop_radius(controller: Controller, delay: float) -> float:
+    r"""Spectral radius of a controller's loop around the delay alone: :math:`y_k = ol_k + u_{k-d}`.
+
+    On recorded telemetry (:func:`ttlqg.replay`) and on a real loop the disturbance does
+    not depend on the commands, so the loop's stability is the controller's and the
+    delay's alone: with the controller :math:`(A_c, B_c, C_c, D_c)` and the history of
+    the last ``h`` commands :math:`H_k = [u_{k-1}, \dots, u_{k-h}]`, the correction
+    :math:`E H_k = (1 - \alpha) u_{k-d} + \alpha u_{k-d-1}` and
+
+    .. math::
+
+        \begin{bmatrix} \xi_{k+1} \\ H_{k+1} \end{bmatrix} =
+        \begin{bmatrix} A_c & B_c E \\ S (C_c) & S (D_c E) + Z \end{bmatrix}
+        \begin{bmatrix} \xi_k \\ H_k \end{bmatrix},
+
+    with :math:`S` placing a command in the history's first block and :math:`Z` shifting
+    it by one. Below 1 the loop is asymptotically stable.
+
+    Parameters
+    ----------
+    controller : Controller
+        A controller with :meth:`~ttlqg.Controller.state_space`.
+    delay : float
+        Loop delay in frames, ``>= 1``, whole or fractional.
+
+    Returns
+    -------
+    float
+        The largest eigenvalue modulus of the loop matrix above.
+    """
+    realisation = controller.state_space()
+    Ac, Bc, Cc, Dc = (np.atleast_2d(np.asarray(M, dtype=float)) for M in (realisation.Ac, realisation.Bc,
+                                                                          realisation.Cc, realisation.Dc))  # fmt: skip
+    d, alpha = split_delay(delay)
+    m = controller.n_inputs
+    h = d + (1 if alpha else 0)
+    n = Ac.shape[0] if Ac.size else 0
+    E = np.zeros((m, h * m))
+    E[:, (d - 1) * m : d * m] = (1.0 - alpha) * np.eye(m)
+    if alpha:
+        E[:, d * m : (d + 1) * m] = alpha * np.eye(m)
+    size = n + h * m
+    loop = np.zeros((size, size))
+    if n:
+        loop[:n, :n] = Ac
+        loop[:n, n:] = Bc.reshape(n, m) @ E
+        loop[n : n + m, :n] = Cc.reshape(m, n)
+    loop[n : n + m, n:] = Dc.reshape(m, m) @ E
+    loop[n + m :, n : size - m] = np.eye((h - 1) * m)
+    return float(np.max(np.abs(np.linalg.eigvals(loop)))) if size else 0.0
+
+
+def check_controller(
+    controller: Any, *, n_axes: int, delay: float, name: str = "controller", against: str = "the loop"
+) -> None:
+    """Refuse a controller that cannot close this loop: not a controller, the wrong axes, another design
+    delay, or an unstable loop around the delay.
+
+    The one compatibility check before a controller is replayed (:func:`ttlqg.replay`) or
+    run: a file's frame rate and delay are checked against the data by
+    :func:`ttlqg.controller_file.check_controller_file`.
+
+    Parameters
+    ----------
+    controller : Controller
+        The controller.
+    n_axes : int
+        Axes the loop measures and corrects.
+    delay : float
+        The loop's delay in frames.
+    name : str, optional
+        How to call it in the messages.
+    against : str, optional
+        What its axes must match, in the messages (``"open_loop"``).
+
+    Raises
+    ------
+    ParameterError
+        Not a controller, or designed for another delay.
+    ShapeError
+        Another number of axes.
+    UnstableClosedLoopError
+        The loop around the delay is unstable (:func:`delay_loop_radius` above 1): every
+        sample of the replay would be a number that means nothing.
+    """
+    if not isinstance(controller, Controller):
+        raise ParameterError(
+            f"{name} must be a controller (step, reset, n_inputs, n_measurements, state_space), "
+            f"got {type(controller).__name__}"
+        )
+    label = f"{name} {getattr(controller, 'name', '?')!r}"
+    if controller.n_inputs != n_axes or controller.n_measurements != n_axes:
+        raise ShapeError(
+            f"{label} must take and return {n_axes} value(s) to match {against}, got "
+            f"{controller.n_measurements} and {controller.n_inputs}"
+        )
+    plant = getattr(controller, "plant", None)  # a model-based controller knows its design delay
+    designed = getattr(plant, "delay", None)
+    if isinstance(designed, int | float) and not np.isclose(float(designed), float(delay)):
+        raise ParameterError(
+            f"{label} was designed for a delay of {designed:g} frames and cannot close a loop with "
+            f"delay={delay:g}: design it on model.to_statespace(delay={delay:g})"
+        )
+    radius = delay_loop_radius(controller, delay)
+    if radius > 1.0 + 1e-9:
+        raise UnstableClosedLoopError(
+            f"{label} makes the loop unstable at a delay of {delay:g} frames (spectral radius {radius:.6g} > 1): "
+            "its commands would grow without bound; lower its gain"
         )
 
 

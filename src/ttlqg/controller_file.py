@@ -32,6 +32,8 @@ import json
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from . import _validation as check
 from . import predictive  # noqa: F401  (its kinds register on import: the registry is complete here)
 from .controllers import LQG, controller_class, controller_kinds, kind_of
@@ -45,6 +47,7 @@ __all__ = [
     "controller_document",
     "controller_from_document",
     "controller_kinds",
+    "check_controller_file",
     "CONTROLLER_SCHEMA",
 ]
 
@@ -171,3 +174,38 @@ def controller_from_document(document: Any) -> Any:
         raise
     except TtlqgError as error:
         raise ParameterError(str(error)) from error
+
+
+def check_controller_file(document: dict[str, Any], *, fs: float | None, delay: float | None, source: str) -> None:
+    """Refuse a controller file made for another frame rate or (when one is asked for) another delay.
+
+    With :func:`ttlqg.analysis.check_controller` (axes, stability), the check every command
+    that closes a loop with a file's controller makes (``ttlqg replay --controller-file``,
+    ``ttlqg run --controller-file``), before any work.
+
+    Parameters
+    ----------
+    document : dict
+        The file's content (:func:`load_controller`'s second value).
+    fs : float or None
+        The data's or the bench's frame rate in Hz; None when not known yet (checked later).
+    delay : float or None
+        The loop delay asked for (frames); None when none was asked for (the file's is used).
+    source : str
+        The file's name, for the message.
+
+    Raises
+    ------
+    ParameterError
+        Naming the file, what it is for and what it was asked to do.
+    """
+    if fs is not None and not np.isclose(float(document["fs"]), float(fs)):
+        raise ParameterError(
+            f"{source} is for {float(document['fs']):g} Hz, the loop runs at {float(fs):g} Hz: a controller's "
+            "gains are per frame; tune one at this rate"
+        )
+    if delay is not None and not np.isclose(float(document["delay"]), float(delay)):
+        raise ParameterError(
+            f"{source} is for a delay of {document['delay']} frames, not {delay:g}: tune one for this delay "
+            "(or leave the delay out to use the file's)"
+        )

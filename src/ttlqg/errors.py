@@ -10,6 +10,7 @@ from __future__ import annotations
 __all__ = [
     "NonFiniteError",
     "NotCausalError",
+    "OutputError",
     "ParameterError",
     "RiccatiError",
     "ShapeError",
@@ -64,3 +65,10 @@ class RiccatiError(TtlqgError, RuntimeError):
 
 class TelemetryFormatError(TtlqgError, ValueError):
     """A telemetry file cannot be read as a numeric time series (format, content, dataset)."""
+
+
+class OutputError(TtlqgError, OSError):
+    """A file could not be written (a full disk, a file-size limit, permissions); the message names it.
+
+    The destination is left as it was (:func:`ttlqg.outputs.atomic_path`).
+    """

@@ -551,7 +551,16 @@ def disturbance_model(
     if np.any(sigma < 0):
         raise ParameterError(f"noise_sigma must be >= 0, got {sigma.tolist()}")
     stacked = block_diagonal(*joined)
-    fs = stacked.fs if fs is None else check.positive(fs, "fs")
+    if fs is not None:
+        fs = check.positive(fs, "fs")
+        if stacked.fs is not None and not np.isclose(stacked.fs, fs):
+            # A component's coefficients are per sample of its own rate: at another rate its
+            # lines move (a 30 Hz line made at 100 Hz sits at 300 Hz at 1 kHz).
+            raise ParameterError(
+                f"the components were made for fs={stacked.fs:g} Hz, the model is asked for fs={fs:g} Hz: "
+                "make them at the model's rate (their fs= argument)"
+            )
+    fs = stacked.fs if fs is None else fs
     return StateSpace(
         stacked.A,
         np.zeros_like(stacked.B),

@@ -32,7 +32,7 @@ import numpy as np
 
 from ._version import __version__
 from .errors import ParameterError
-from .outputs import atomic_path, write_text
+from .outputs import hdf5_output, write_text
 
 __all__ = [
     "Document",
@@ -183,11 +183,9 @@ def write_document(path: str | os.PathLike[str], document: dict[str, Any]) -> Pa
     if not is_hdf5_path(destination):
         write_text(destination, dumps(document) + "\n")
         return destination
-    import h5py
-
     arrays: dict[str, np.ndarray] = {}
     tree = _arrays_out(document, arrays)
-    with atomic_path(destination) as temporary, h5py.File(temporary, "w") as handle:
+    with hdf5_output(destination) as handle:
         handle.attrs["schema"] = document.get("schema", "")
         handle.attrs["version"] = document.get("version", 0)
         handle.attrs["document"] = dumps(tree, indent=None)

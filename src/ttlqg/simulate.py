@@ -16,13 +16,16 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from . import _validation as check
-from .analysis import check_loop
+from .analysis import check_controller, check_loop
 from .controllers import Controller
 from .errors import ParameterError, ShapeError
 from .models import StateSpace, covariance_factor, split_delay
 from .persistence import Document, as_array
 
-__all__ = ["SimulationResult", "replay", "simulate"]
+__all__ = ["SimulationResult", "replay", "simulate", "MIN_ACTING_SAMPLES"]
+
+MIN_ACTING_SAMPLES = 16
+"""Fewest samples a replay's commands must act on (after the delay): fewer hold no statistics worth a number."""
 
 
 @dataclass(frozen=True)
@@ -187,19 +190,14 @@ def replay(
     n_samples, n_axes = data.shape
     if not isinstance(controllers, Mapping) or not controllers:
         raise ParameterError("controllers must be a non-empty mapping from name to controller")
-    for controller in controllers.values():
-        if controller.n_inputs != n_axes or controller.n_measurements != n_axes:
-            raise ShapeError(
-                f"controller {controller.name!r} must take and return {n_axes} value(s) to match "
-                f"open_loop, got {controller.n_measurements} and {controller.n_inputs}"
-            )
-        plant = getattr(controller, "plant", None)  # a model-based controller knows its design delay
-        designed = getattr(plant, "delay", None)
-        if isinstance(designed, int | float) and not np.isclose(float(designed), total):
-            raise ParameterError(
-                f"controller {getattr(controller, 'name', '?')!r} was designed for a delay of {designed:g} frames "
-                f"and cannot be replayed with delay={total:g}: design it on model.to_statespace(delay={total:g})"
-            )
+    if n_samples - d < MIN_ACTING_SAMPLES:
+        raise ShapeError(
+            f"open_loop has {n_samples} samples for delay={total:g}: a replay needs at least "
+            f"{MIN_ACTING_SAMPLES} samples that a command acts on ({d + MIN_ACTING_SAMPLES} in all)"
+        )
+    for name, controller in controllers.items():
+        # The one compatibility check (axes, design delay, a stable loop around the delay).
+        check_controller(controller, n_axes=n_axes, delay=total, name=f"controller {name!r}", against="open_loop")
     added = None
     if noise_sigma is not None:
         sigma = check.as_finite(noise_sigma, "noise_sigma").reshape(-1)

@@ -6,8 +6,10 @@ stderr and exits 2 (``--debug`` shows the traceback instead).
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import sys
+import traceback
 from collections.abc import Callable
 from functools import wraps
 from pathlib import Path
@@ -49,7 +51,8 @@ def reports_errors(command: Callable[..., Any]) -> Callable[..., Any]:
     """The CLI's error boundary: any exception becomes one ``error:`` line on stderr and exit status 2.
 
     Click's own errors (usage, bad parameters) pass through to :class:`_OneLineErrors`,
-    which prints them the same way. ``--debug`` re-raises instead, for the traceback.
+    which prints them the same way. ``--debug`` prints the traceback first; the status is
+    2 either way (an interrupt included: a command that did not finish failed).
 
     Parameters
     ----------
@@ -66,7 +69,7 @@ def reports_errors(command: Callable[..., Any]) -> Callable[..., Any]:
             raise
         except Exception as error:
             if debug:
-                raise
+                traceback.print_exc()
             click.echo(f"error: {_describe(error)}", err=True)
             sys.exit(2)
 
@@ -110,7 +113,24 @@ def cli(debug: bool, verbose: bool) -> None:
 
 def main() -> None:
     """Entry point of the ``ttlqg`` command."""
+    _exit_on_terminate()
     cli(prog_name="ttlqg")
+
+
+def _exit_on_terminate() -> None:
+    """SIGTERM ends the command as an interrupt does: the files being written are removed, not left half-made.
+
+    The handler raises :class:`SystemExit` in the main thread, so every :func:`ttlqg.outputs.atomic_path`
+    block on the way out removes its temporary; the status is 2 (the command did not finish).
+    """
+    import signal
+
+    def terminate(signum: int, frame: Any) -> None:
+        click.echo("error: terminated (SIGTERM); nothing half-written is left", err=True)
+        sys.exit(2)
+
+    with contextlib.suppress(ValueError, OSError):  # not the main thread: leave the signal as it is
+        signal.signal(signal.SIGTERM, terminate)
 
 
 def apply(options: list[Callable[..., Any]]) -> Callable[..., Any]:

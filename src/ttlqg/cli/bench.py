@@ -46,10 +46,23 @@ def bench_group() -> None:
     """Align, calibrate and check the linearity of the FAST bench (simulated by default)."""
 
 
+STAGE_FILES = {
+    "align": ("alignment.png", "alignment.h5", "setup.h5"),
+    "calibrate": ("alignment.png", "alignment.h5", "calibration.h5", "setup.h5"),
+    "linearity": ("alignment.png", "alignment.h5", "calibration.h5", "linearity.png", "linearity.json", "setup.h5"),
+}
+"""What ``ttlqg bench STAGE --out DIR`` writes in DIR (each checked against --config before any work)."""
+
+TIMING_FIGURES = ("schedule.png", "delays.png")
+"""What ``ttlqg run --plot-timing DIR`` writes in DIR."""
+
+
 def _bring_up(config_path: Path | None, out: Path, through: str, amplitude: float = 0.5) -> Any:
     """The bench brought up to ``through``, each stage's files and figure written to ``out``."""
     from ..optics import BenchConfig, SimulatedBench, bring_up
     from ..optics.figures import plot_alignment, plot_linearity
+
+    check_outputs({}, {"--config": config_path}, folders={"--out": (out, STAGE_FILES[through])})
 
     config = BenchConfig() if config_path is None else BenchConfig.load(config_path)
     out.mkdir(parents=True, exist_ok=True)
@@ -109,7 +122,8 @@ def bench_linearity(config_path: Path | None, out: Path, amplitude: float) -> No
 @click.option("--gain", type=float, default=0.3, show_default=True, help="Integrator gain.")
 @click.option("--leak", type=float, default=1.0, show_default=True, help="Integrator leak.")
 @click.option("--model", "model_path", type=click.Path(path_type=Path), default=None, help="Model JSON for LQG.")
-@click.option("--delay", type=int, default=1, show_default=True, help="Loop delay (frames) for the LQG design.")
+@click.option("--delay", type=int, default=None,
+              help="Loop delay (frames) for the LQG design [default: 1; with --controller-file, the file's].")
 @click.option("--schedule", "schedule_spec", default="none", show_default=True,
               help="Disturbance, e.g. 'sine:amplitude=0.05,frequency=2+noise:tip=0.005'.")
 @click.option("--duration", type=float, required=True, help="Seconds of closed loop.")
@@ -125,7 +139,7 @@ def bench_linearity(config_path: Path | None, out: Path, amplitude: float) -> No
 @click.option("--tune-interval", type=float, default=20.0, show_default=True, help="Seconds between re-tunes.")
 @reports_errors
 def run_command(controller_name: str | None, controller_file: Path | None, gain: float, leak: float,
-                model_path: Path | None, delay: int, schedule_spec: str, duration: float, fs: float | None,
+                model_path: Path | None, delay: int | None, schedule_spec: str, duration: float, fs: float | None,
                 config_path: Path | None, output: Path | None, offline: bool, scheduling: str, pin_cpus: bool,
                 fit_to_machine: bool, plot_timing: Path | None, self_tune: bool, tune_interval: float) -> None:
     """Run one closed-loop experiment on the FAST bench (simulated by default)."""
@@ -133,7 +147,8 @@ def run_command(controller_name: str | None, controller_file: Path | None, gain:
     from ..realtime.bench_run import ControllerChoice, run_on_bench
 
     check_outputs({"--output": output},
-                  {"--config": config_path, "--model": model_path, "--controller-file": controller_file})
+                  {"--config": config_path, "--model": model_path, "--controller-file": controller_file},
+                  folders={"--plot-timing": (plot_timing, TIMING_FIGURES)})  # fmt: skip
     if controller_name is not None and controller_file is not None:
         raise ParameterError("give one of --controller or --controller-file, not both")
     if controller_name is None and controller_file is None and not self_tune:
@@ -155,9 +170,9 @@ def run_command(controller_name: str | None, controller_file: Path | None, gain:
         plot_timing.mkdir(parents=True, exist_ok=True)
         save_figure(plot_schedule(result), plot_timing / "schedule.png", dpi=110)
         save_figure(plot_delays(result), plot_timing / "delays.png", dpi=110)
-    if not result.completed:
+    if not result.completed:  # the telemetry up to the failure is saved; the command failed
         click.echo(f"error: the run ended early: {result.reason}", err=True)
-        sys.exit(1)
+        sys.exit(2)
 
 
 @cli.command("demo")

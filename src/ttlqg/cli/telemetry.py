@@ -74,19 +74,22 @@ def replay_command(file: Path, fs: float | None, dataset: str | None, loop_delay
                    train_fraction: float, output: Path | None, plot: Path | None,
                    controller_file: Path | None) -> None:  # fmt: skip
     """Identify on the first part of FILE, then replay open loop, integrator, LQG and predictive on the rest."""
+    from ..analysis import check_controller
+    from ..controller_file import check_controller_file, load_controller
     from ..tuning.evaluation import replay_experiment
 
     check_outputs({"--output": output, "--plot": plot}, {"FILE": file, "--controller-file": controller_file})
     check_figure_path("--plot", plot)
     extra = {}
     if controller_file is not None:
-        from ..controller_file import load_controller
-
         extra["file"], document = load_controller(controller_file)
-        if document["delay"] != delay:
-            raise ParameterError(f"{controller_file.name} is for a delay of {document['delay']} frames, not {delay}")
+        check_controller_file(document, fs=fs, delay=delay, source=controller_file.name)
     options = identification(n_vibrations, ar_order, refine, identify_options)
     data, fs = read_with_rate(file, fs, dataset, drop_nonfinite, loop_delay)
+    if controller_file is not None:  # the rate the file carries (AOT), and the loop's axes and stability
+        check_controller_file(document, fs=fs, delay=delay, source=controller_file.name)
+        label = f"--controller-file {controller_file.name}"
+        check_controller(extra["file"], n_axes=data.shape[1], delay=delay, name=label)
     with stderr.status("identifying on the training part, replaying on the test part"):
         replay = replay_experiment(data, fs, delay, train_fraction=train_fraction, extra=extra, options=options)
     worse = set(replay.lqg_worse_than_integrator)
@@ -163,15 +166,18 @@ def sweep_command(files: tuple[str, ...], delays: tuple[int, ...], fs: float | N
     """
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
-    from ..tuning.sweep import expand_paths, plan_sweep, run_sweep
+    from ..tuning.sweep import SWEEP_FILES, expand_paths, plan_sweep, run_sweep
 
     if workers is not None and workers < 1:
         raise ParameterError(f"--workers must be >= 1, got {workers}")
     options = [identification(n, a, refine, identify_options) for n in n_vibrations for a in ar_orders]
+    paths = expand_paths(files)
+    # Every file the sweep writes, fixed names in --out included, against every input, before any work.
+    check_outputs({}, {"FILES": [path for path, _ in paths]}, folders={"--out": (out, SWEEP_FILES)})
     # The scheduler runs in this process: its routine notes are for -v, not for the terminal.
     verbose = logging.getLogger().level <= logging.INFO
     logging.getLogger("distributed").setLevel(logging.INFO if verbose else logging.ERROR)
-    cells = plan_sweep(expand_paths(files), delays, options, fs=fs)
+    cells = plan_sweep(paths, delays, options, fs=fs)
     columns = (TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn())
     with Progress(*columns, console=stderr, transient=False) as bar:
         task = bar.add_task("sweep", total=len(cells))
@@ -185,6 +191,8 @@ def sweep_command(files: tuple[str, ...], delays: tuple[int, ...], fs: float | N
     for _, row in result.table[result.table["error"].notna()].iterrows():
         stderr.print(f"warning: cell {row['file']} delay {row['delay']} failed: {row['error']}")
     stderr.print(f"table, summary and cells written to {out} ({result.seconds:.1f} s, {result.workers} workers)")
+    if cells and result.failed == len(cells):  # a table of errors is no result: the command failed
+        raise ParameterError(f"every cell of the sweep failed ({result.failed} of {len(cells)}; the errors above)")
 
 
 @cli.command("pol")

@@ -13,7 +13,8 @@ from pathlib import Path
 
 import numpy as np
 
-from ..controller_file import controller_kinds, load_controller
+from ..analysis import check_controller
+from ..controller_file import check_controller_file, controller_kinds, load_controller
 from ..controllers import Controller, DesignInputs, controller_class
 from ..disturbance import DisturbanceModel
 from ..errors import NotCausalError, ParameterError
@@ -50,8 +51,9 @@ class ControllerChoice:
         The integrator's gain and leak.
     model : Path, optional
         Model JSON (from ``ttlqg identify``) the LQG is designed from.
-    delay : int
-        Loop delay in frames the LQG (and a self-tuning loop) is designed for.
+    delay : int or None
+        Loop delay in frames the LQG (and a self-tuning loop) is designed for; None: 1,
+        or the controller file's (a delay given with a file must be the file's).
     self_tune : bool
         Start with the controller above and re-tune an LQG from the loop's own telemetry
         (:class:`ttlqg.SelfTuning`).
@@ -64,9 +66,14 @@ class ControllerChoice:
     gain: float = 0.3
     leak: float = 1.0
     model: Path | None = None
-    delay: int = 1
+    delay: int | None = None
     self_tune: bool = False
     tune_interval: float = 20.0
+
+    @property
+    def design_delay(self) -> int:
+        """The delay designs are made for: the one given, else 1 frame."""
+        return 1 if self.delay is None else int(self.delay)
 
     def build(self, fs: float, *, realtime: bool) -> Controller:
         """The controller, checked against the bench's frame rate ``fs`` (Hz).
@@ -88,11 +95,9 @@ class ControllerChoice:
         controller: Controller
         if self.file is not None:
             controller, document = load_controller(self.file)
-            if not np.isclose(document["fs"], fs):
-                raise ParameterError(
-                    f"{self.file.name} is for {document['fs']:g} Hz, the bench runs at {fs:g} Hz "
-                    "(set the bench's frame rate to the file's)"
-                )
+            # A delay given beside a file must be the file's: never ignored silently.
+            check_controller_file(document, fs=fs, delay=self.delay, source=self.file.name)
+            check_controller(controller, n_axes=N_CORRECTED, delay=document["delay"], name=self.file.name)
         else:
             if self.kind not in bench_kinds():
                 raise ParameterError(f"kind must be one of {list(bench_kinds())}, got {self.kind!r}")
@@ -102,20 +107,21 @@ class ControllerChoice:
                 model = DisturbanceModel.load(self.model)
                 if not np.isclose(model.fs, fs):
                     raise ParameterError(f"the model's fs={model.fs:g} Hz differs from the frame rate {fs:g} Hz")
-            inputs = DesignInputs(N_CORRECTED, self.delay, fs, model=model, gain=self.gain, leak=self.leak)
+            inputs = DesignInputs(N_CORRECTED, self.design_delay, fs, model=model, gain=self.gain, leak=self.leak)
             controller = controller_class(self.kind).design(inputs)
+            check_controller(controller, n_axes=N_CORRECTED, delay=self.design_delay, name=f"the {self.kind}")
         if self.self_tune:
             self._check_delay("a self-tuning loop")
-            controller = SelfTuning(fs, self.delay, initial=controller, interval=self.tune_interval,
+            controller = SelfTuning(fs, self.design_delay, initial=controller, interval=self.tune_interval,
                                     asynchronous=realtime)  # fmt: skip
         return controller
 
     def _check_delay(self, what: str) -> None:
-        if self.delay > MAX_DESIGN_DELAY:
-            raise ParameterError(f"delay must be at most {MAX_DESIGN_DELAY} frames, got {self.delay}")
-        if self.delay < 1:
+        if self.design_delay > MAX_DESIGN_DELAY:
+            raise ParameterError(f"delay must be at most {MAX_DESIGN_DELAY} frames, got {self.design_delay}")
+        if self.design_delay < 1:
             raise NotCausalError(
-                f"delay must be >= 1 frame for {what}, got {self.delay}: a command computed from frame k "
+                f"delay must be >= 1 frame for {what}, got {self.design_delay}: a command computed from frame k "
                 "cannot act on frame k"
             )
 

@@ -46,7 +46,7 @@ from numpy.typing import NDArray
 
 from ..disturbance import AXIS_NAMES
 from ..errors import TelemetryFormatError
-from ..outputs import atomic_path
+from ..outputs import hdf5_output
 from ..persistence import check_header, header, to_jsonable
 
 __all__ = [
@@ -217,9 +217,7 @@ class ExperimentResult:
 
     def save(self, path: str | Path) -> None:
         """Write one HDF5 file: every array plus metadata (JSON attributes)."""
-        import h5py
-
-        with atomic_path(path) as temporary, h5py.File(temporary, "w") as handle:
+        with hdf5_output(path) as handle:
             handle.attrs["schema"] = SCHEMA
             handle.attrs["version"] = 1
             handle.attrs["reason"] = self.reason

@@ -4,6 +4,17 @@ A constant (dead) axis, an axis varying below float64's resolution of its own me
 whose power is not a normal float64 number, or a sampling frequency no telemetry has:
 no model can be fitted to them, so they are refused here, naming the axis, before an
 identification or a replay spends any time on them.
+
+**Glitches** (:func:`check_outliers`, run by :func:`check_resolvable`): one sample far off
+its neighbours (a read-out error, a dropped packet written as 1e4) takes the whole of a
+least-squares fit's attention: one such sample in a minute of a unit sine wiped the
+vibration out of the model (noise 43, no line) while the verdict still read "adequate".
+They are found by the spike statistic :math:`r_k = x_k - (x_{k-1} + x_{k+1})/2`
+against its robust scale (1.4826 times its median absolute deviation), and refused
+where :math:`|r_k|` exceeds :data:`OUTLIER_SIGMAS` of that scale, with their sample
+indices. The policy is refusal, never silent absorption: replace the samples by NaN and
+read with ``drop_nonfinite=True`` (``--drop-nonfinite``) for sparse glitches, or repair
+them at the source.
 """
 
 from __future__ import annotations
@@ -16,6 +27,8 @@ from ..errors import ParameterError
 
 __all__ = [
     "check_resolvable",
+    "check_outliers",
+    "OUTLIER_SIGMAS",
     "check_sampling_frequency",
     "MIN_SAMPLES",
     "MIN_FS",
@@ -39,6 +52,14 @@ DETERMINISTIC = 1e-12
 
 MIN_SCALE, MAX_SCALE = 1e-150, 1e150
 """Standard deviations (units) whose squares and PSDs stay normal float64 numbers."""
+
+OUTLIER_SIGMAS = 30.0
+"""Spike size, in robust standard deviations of the spike statistic, above which a sample is a glitch.
+
+On the shared telemetry (Keck at 1 kHz, three SEAL runs) and on Gaussian, AR(2) and
+vibration series of 60 000 samples the largest spike is 4-5 of them (Gaussian extremes of
+10^7 samples stay under 6); a heavy-tailed Student-t(3) series reaches about 50. 30 is
+far from both real data and chance, and far below a glitch (thousands)."""
 
 
 def check_sampling_frequency(fs: float) -> float:
@@ -98,6 +119,50 @@ def check_resolvable(series: NDArray, names: tuple[str, ...]) -> None:
                 f"{where} is predictable to float64 rounding (a linear predictor's one-step error is "
                 f"{error:.1e} of its variance): a noiseless synthetic signal has no noise or disturbance "
                 "statistics to identify; add the measurement noise a sensor would have"
+            )
+    check_outliers(series, names)
+
+
+def check_outliers(series: NDArray, names: tuple[str, ...], *, sigmas: float = OUTLIER_SIGMAS) -> None:
+    """Refuse isolated glitches, naming the axis and the samples (module docstring).
+
+    Parameters
+    ----------
+    series : ndarray, shape (n_samples, n_axes)
+        The series.
+    names : tuple of str
+        Its axes' names, for the messages.
+    sigmas : float, optional
+        The threshold, in robust standard deviations of the spike statistic
+        (:data:`OUTLIER_SIGMAS`).
+
+    Raises
+    ------
+    ParameterError
+        An axis with samples beyond the threshold: the first indices, their count, the
+        largest spike, and what to do.
+    """
+    if series.shape[0] < 3:
+        return
+    for index, name in enumerate(names):
+        column = series[:, index]
+        spikes = column[1:-1] - 0.5 * (column[:-2] + column[2:])
+        centre = np.median(spikes)
+        scale = 1.4826 * np.median(np.abs(spikes - centre))
+        if not scale > 0:
+            continue  # a series whose spikes mostly vanish (steps, a quantised signal): no robust scale
+        size = np.abs(spikes - centre) / scale
+        # A glitch's neighbours see half of it: the glitch is where the spike peaks.
+        padded = np.concatenate(([0.0], size, [0.0]))
+        peaks = (size > sigmas) & (size >= padded[:-2]) & (size >= padded[2:])
+        flagged = np.flatnonzero(peaks) + 1  # sample indices (the statistic starts at sample 1)
+        if flagged.size:
+            shown = ", ".join(str(k) for k in flagged[:5]) + (", ..." if flagged.size > 5 else "")
+            raise ParameterError(
+                f"data axis {name!r} (column {index}) has {flagged.size} glitch sample(s) far off their "
+                f"neighbours (at {shown}; the largest {float(size.max()):.3g} robust sigmas, over {sigmas:g}): "
+                "a fit would model them instead of the disturbance; replace them by NaN and read with "
+                "drop_nonfinite=True (--drop-nonfinite), or repair them at the source"
             )
 
 

@@ -310,10 +310,11 @@ def _read_npy(path: Path) -> np.ndarray:
 
 def _read_text(path: Path) -> np.ndarray:
     check_declared_size(path.name, (path.stat().st_size,), 8)  # at most one number per byte
-    lines = path.read_text(encoding="utf-8", errors="replace").splitlines()
+    # utf-8-sig: a byte-order mark (spreadsheets write one) is not part of the first sample.
+    lines = path.read_text(encoding="utf-8-sig", errors="replace").splitlines()
     decimal_comma = _uses_decimal_comma(lines)
     if decimal_comma:
-        logger.info("%s: ';'-separated with decimal commas: read as such", path.name)
+        logger.info("%s: decimal commas, fields between ';' or white space: read as such", path.name)
     rows: list[list[float]] = []
     header = 0
     for number, line in enumerate(lines, start=1):
@@ -347,25 +348,43 @@ def _read_text(path: Path) -> np.ndarray:
 _DECIMAL_COMMA = re.compile(r"^[\s;]*[-+]?\d+,\d+([eE][-+]?\d+)?([\s;]+[-+]?\d+(,\d+)?([eE][-+]?\d+)?)*[\s;]*$")
 
 
+_FIELD_SEPARATOR = re.compile(r"\d[\s;]+[-+]?\d")
+"""Two fields separated by ';' or white space."""
+
+_INTEGER_PAIRS = re.compile(r"^[-+]?\d+,\d+(,[-+]?\d+,\d+)*$")
+"""An even number of integers, comma-separated, nothing else: ambiguous with decimal commas."""
+
+
 def _uses_decimal_comma(lines: list[str]) -> bool:
     """Whether a text file writes decimals with a comma (``-0,0135;0,0009``), as many locales do.
 
-    Only a file whose data lines separate fields with ``;`` (the convention where the
-    comma is the decimal mark) and hold commas only between digits qualifies; a file
-    mixing such lines with ``.`` decimals is refused as ambiguous.
+    Only a file whose data lines separate fields with ``;`` or white space (a tab) and
+    hold commas only between digits qualifies; a file mixing such lines with ``.``
+    decimals, or one whose every line is an even number of comma-separated integers
+    (``-64,7923,-9,5137``: two decimal-comma numbers or four integers), is refused as
+    ambiguous.
     """
     data = [line.split("#", 1)[0].strip() for line in lines]
     data = [line for line in data if line and (line[0].isdigit() or line[0] in "+-.;")]
-    if not data or not any(";" in line for line in data[:50]):
+    if not data:
         return False
-    comma = [bool(_DECIMAL_COMMA.match(line)) for line in data[:200]]
-    if not any(comma):
-        return False
-    if any("." in line for line in data):
+    head = data[:200]
+    # Fields between ';' or white space (a tab, spaces) holding commas between digits: decimal commas.
+    separated = [line for line in head if _FIELD_SEPARATOR.search(line)]
+    comma = [line for line in separated if "," in line and _DECIMAL_COMMA.match(line)]
+    if comma:
+        if any("." in line for line in data):
+            raise TelemetryFormatError(
+                "fields with both decimal commas and points: cannot tell which is the decimal mark"
+            )
+        return True
+    if all(_INTEGER_PAIRS.match(line) for line in head):
         raise TelemetryFormatError(
-            "';'-separated file with both decimal commas and points: cannot tell which is the decimal mark"
+            f"every line is an even number of integers between commas ({head[0][:40]!r}): decimal commas with "
+            "',' between fields cannot be told from integer columns; write ';' (or a tab) between fields, or "
+            "decimal points (12.0)"
         )
-    return True
+    return False
 
 
 def _read_fits(path: Path, hdu: str | None) -> np.ndarray:

@@ -45,7 +45,10 @@ from ..telemetry.readers import read_telemetry_and_rate, resolve_rate
 from .evaluation import replay_experiment
 from .sweep_report import write_sweep_report
 
-__all__ = ["SweepCell", "SweepResult", "plan_sweep", "run_cell", "run_sweep", "expand_paths"]
+__all__ = ["SweepCell", "SweepResult", "plan_sweep", "run_cell", "run_sweep", "expand_paths", "SWEEP_FILES"]
+
+SWEEP_FILES = ("sweep.parquet", "sweep.csv", "summary.html", "cells/")
+"""What a sweep writes in its output folder: the table twice, the summary, and one file per cell in ``cells/``."""
 
 TABLE_COLUMNS = (
     "file",
@@ -153,7 +156,7 @@ class SweepResult(Document):
     @property
     def files(self) -> dict[str, Path]:
         """The files written: table (Parquet, CSV) and summary (HTML)."""
-        return {name: self.folder / name for name in ("sweep.parquet", "sweep.csv", "summary.html")}
+        return {name: self.folder / name for name in SWEEP_FILES if not name.endswith("/")}
 
 
 def _missing(value: Any) -> bool:
