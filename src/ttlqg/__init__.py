@@ -32,6 +32,7 @@ if TYPE_CHECKING:  # the same names, eagerly, for type checkers and IDEs
     from .errors import (
         NonFiniteError,
         NotCausalError,
+        OutputError,
         ParameterError,
         RiccatiError,
         ShapeError,
@@ -106,6 +107,7 @@ _LAZY: dict[str, str] = {
     "Vibration": "disturbance",
     "NonFiniteError": "errors",
     "NotCausalError": "errors",
+    "OutputError": "errors",
     "ParameterError": "errors",
     "RiccatiError": "errors",
     "ShapeError": "errors",
@@ -277,6 +279,7 @@ __all__ = [
     "NonFiniteError",
     "ParameterError",
     "NotCausalError",
+    "OutputError",
     "UnstableClosedLoopError",
     "RiccatiError",
     "TelemetryFormatError",

@@ -383,12 +383,14 @@ def check_outputs(
             check_folder(name, path.parent if str(path.parent) else Path("."), create=False)
     for name, subfolder in owned:
         for source, input_path in sources:
-            with contextlib.suppress(OSError, RuntimeError, ValueError):
-                if input_path.resolve().is_relative_to(subfolder.resolve()):
-                    raise ParameterError(
-                        f"{name}: the input {source} ({input_path}) lies in {subfolder}, which the command "
-                        "writes; move it or choose another output folder"
-                    )
+            inside = False
+            with contextlib.suppress(OSError, RuntimeError, ValueError):  # a path that resolves to nothing
+                inside = input_path.resolve().is_relative_to(subfolder.resolve())
+            if inside:
+                raise ParameterError(
+                    f"{name}: the input {source} ({input_path}) lies in {subfolder}, which the command "
+                    "writes; move it or choose another output folder"
+                )
     for index, (name, path, _) in enumerate(files):
         for other, other_path, _ in files[index + 1 :]:
             if same_file(path, other_path):  # resolved paths first, so outputs yet to be written count too

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import contextlib
 import logging
+import os
 import sys
 import traceback
 from collections.abc import Callable
@@ -148,6 +149,24 @@ def apply(options: list[Callable[..., Any]]) -> Callable[..., Any]:
         return function
 
     return decorate
+
+
+class OutputFile(click.Path):
+    """A file the command writes: a path ending in ``/`` names a folder and is refused before click drops the slash."""
+
+    name = "file"
+
+    def __init__(self) -> None:
+        super().__init__(path_type=Path)
+
+    def convert(self, value: Any, param: click.Parameter | None, ctx: click.Context | None) -> Any:
+        if isinstance(value, str) and value.endswith(("/", os.sep)):
+            self.fail(f"{value} ends in '/', which names a folder; give a file path", param, ctx)
+        return super().convert(value, param, ctx)
+
+
+OUTPUT_FILE = OutputFile()
+"""The type of every file output option (``-o``, ``--result``, ``--plot``)."""
 
 
 class RegistryChoice(click.Choice):

@@ -13,6 +13,7 @@ import numpy as np
 from ..errors import ParameterError
 from ..outputs import check_outputs, save_figure
 from .app import (
+    OUTPUT_FILE,
     RegistryChoice,
     apply,
     bench_controller_kinds,
@@ -129,7 +130,7 @@ def bench_linearity(config_path: Path | None, out: Path, amplitude: float) -> No
 @click.option("--duration", type=float, required=True, help="Seconds of closed loop.")
 @click.option("--fs", type=float, default=None, help="Frame rate in Hz (default: the bench's).")
 @click.option("--config", "config_path", type=click.Path(path_type=Path), default=None, help="Bench configuration.")
-@click.option("-o", "--output", type=click.Path(path_type=Path), default=None, help="Telemetry HDF5 file.")
+@click.option("-o", "--output", type=OUTPUT_FILE, default=None, help="Telemetry HDF5 file.")
 @click.option("--offline", is_flag=True, help="Run offline (one process, simulated clock) instead of real time.")
 @apply(_loop_options)
 @click.option("--plot-timing", type=click.Path(path_type=Path), default=None, help="Folder for schedule/delay figures.")

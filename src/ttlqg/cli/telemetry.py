@@ -12,6 +12,7 @@ from ..errors import ParameterError
 from ..outputs import check_figure_path, check_outputs, save_figure, write_series
 from .app import (
     IDENTIFY_OPTION,
+    OUTPUT_FILE,
     apply,
     cli,
     identification,
@@ -30,10 +31,10 @@ __all__ = ["identify_command", "replay_command", "tune_command", "sweep_command"
 @cli.command("identify")
 @click.argument("file", type=click.Path(path_type=Path))
 @apply(telemetry + model_options())
-@click.option("-o", "--output", type=click.Path(path_type=Path), default=None, help="Write the model as JSON.")
-@click.option("--result", type=click.Path(path_type=Path), default=None,
+@click.option("-o", "--output", type=OUTPUT_FILE, default=None, help="Write the model as JSON.")
+@click.option("--result", type=OUTPUT_FILE, default=None,
               help="Write the whole result (model, spectrum, fits): .h5 or .json.")  # fmt: skip
-@click.option("--plot", type=click.Path(path_type=Path), default=None, help="Write the PSD fit figure (PNG).")
+@click.option("--plot", type=OUTPUT_FILE, default=None, help="Write the PSD fit figure (PNG).")
 @click.option("--units", default="units", help="Measurement units, recorded in the model.")
 @reports_errors
 def identify_command(file: Path, fs: float | None, dataset: str | None, loop_delay: int | None, drop_nonfinite: bool,
@@ -63,9 +64,9 @@ def identify_command(file: Path, fs: float | None, dataset: str | None, loop_del
 @apply(telemetry + model_options())
 @click.option("--delay", type=int, required=True, help="Loop delay in frames (>= 1).")
 @click.option("--train-fraction", type=float, default=0.5, show_default=True, help="Share used to identify and tune.")
-@click.option("-o", "--output", type=click.Path(path_type=Path), default=None,
+@click.option("-o", "--output", type=OUTPUT_FILE, default=None,
               help="Write the result: .json the scores, .h5 the scores and every run.")  # fmt: skip
-@click.option("--plot", type=click.Path(path_type=Path), default=None, help="Write rejection transfer functions (PNG).")
+@click.option("--plot", type=OUTPUT_FILE, default=None, help="Write rejection transfer functions (PNG).")
 @click.option("--controller-file", type=click.Path(path_type=Path), default=None,
               help="Also replay a controller from `ttlqg tune` (its row is 'file').")  # fmt: skip
 @reports_errors
@@ -118,7 +119,7 @@ def replay_command(file: Path, fs: float | None, dataset: str | None, loop_delay
 @apply(telemetry + model_options())
 @click.option("--delay", type=int, required=True, help="Loop delay in frames (>= 1).")
 @click.option("--train-fraction", type=float, default=0.5, show_default=True, help="Share used to train.")
-@click.option("-o", "--output", type=click.Path(path_type=Path), required=True, help="Controller file (JSON).")
+@click.option("-o", "--output", type=OUTPUT_FILE, required=True, help="Controller file (JSON).")
 @reports_errors
 def tune_command(file: Path, fs: float | None, dataset: str | None, loop_delay: int | None, drop_nonfinite: bool,
                  n_vibrations: str, ar_order: str, refine: bool, identify_options: tuple[str, ...], delay: int,
@@ -200,7 +201,7 @@ def sweep_command(files: tuple[str, ...], delays: tuple[int, ...], fs: float | N
               help="Closed-loop residuals file, or an AOT file.")  # fmt: skip
 @click.option("--commands", type=click.Path(path_type=Path), default=None, help="Applied commands file (not for AOT).")
 @click.option("--delay", type=int, default=None, help="Loop delay in frames (AOT: default the file's).")
-@click.option("-o", "--output", type=click.Path(path_type=Path), required=True, help="Output file: .npy, .csv or .txt.")
+@click.option("-o", "--output", type=OUTPUT_FILE, required=True, help="Output file: .npy, .csv or .txt.")
 @click.option("--commands-add", is_flag=True, help="Commands are corrector positions that add to the residual "
               "(ttlqg runs); default: they subtract (AO telemetry).")  # fmt: skip
 @reports_errors
@@ -223,7 +224,7 @@ def pol_command(residuals: Path, commands: Path | None, delay: int | None, outpu
 
 @cli.command("export-aot")
 @click.argument("run", type=click.Path(path_type=Path))
-@click.option("-o", "--output", type=click.Path(path_type=Path), required=True, help="AOT FITS file to write.")
+@click.option("-o", "--output", type=OUTPUT_FILE, required=True, help="AOT FITS file to write.")
 @reports_errors
 def export_aot_command(run: Path, output: Path) -> None:
     """Write a run's telemetry (HDF5) in the AO Telemetry standard (FITS, needs aotpy)."""
