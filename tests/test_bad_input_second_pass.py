@@ -8,6 +8,7 @@ error (in the CLI one ``error:`` line and exit 2) before any work, and nothing l
 
 from __future__ import annotations
 
+import json
 import os
 import resource
 import signal
@@ -349,3 +350,169 @@ def test_sigint_ends_a_command_with_status_2(tmp_path):
     _, stderr = process.communicate(timeout=60)
     assert process.returncode == 2, stderr[-1000:]
     assert stderr.strip().splitlines()[-1] == "error: interrupted"
+
+
+# --------------------------------------------------------------------------- what a kill leaves behind
+
+
+def _alive(pid: int) -> bool:
+    try:
+        with open(f"/proc/{pid}/stat", encoding="ascii") as handle:
+            return handle.read().split(") ", 1)[1][0] != "Z"  # a zombie has ended
+    except (FileNotFoundError, IndexError):
+        return False
+
+
+@pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="needs Linux /proc")
+def test_the_bench_process_never_outlives_a_parent_killed_outright(tmp_path):
+    script = tmp_path / "parent.py"
+    script.write_text(textwrap.dedent(
+        """
+        import time
+        from ttlqg import optics
+        from ttlqg.optics.shared_bench import SharedBench
+        if __name__ == "__main__":
+            shared = SharedBench(optics.BenchConfig(pupil_pixels=24, detector_pixels=64, seed=1)).__enter__()
+            shared.wait_ready()
+            shared.start()
+            print(shared._process.pid, flush=True)
+            time.sleep(120)
+        """
+    ))  # fmt: skip
+    parent = subprocess.Popen([sys.executable, str(script)], stdout=subprocess.PIPE, text=True)
+    try:
+        bench = int(parent.stdout.readline())
+        assert _alive(bench)
+        parent.kill()  # SIGKILL: no handler, no cleanup of its own
+        parent.wait(timeout=30)
+        deadline = time.monotonic() + 15
+        while _alive(bench) and time.monotonic() < deadline:
+            time.sleep(0.1)
+        assert not _alive(bench), "the bench process outlived its parent"
+    finally:
+        parent.kill()
+
+
+# --------------------------------------------------------------------------- API misuse: typed errors
+
+
+def test_a_step_with_the_wrong_measurement_is_a_shape_error_naming_y():
+    data = np.random.default_rng(0).standard_normal((3000, 2))
+    model = tt.identify(data, FS, n_vibrations=0, refine=False).model
+    for controller in (tt.Integrator(0.3), tt.LQG.from_model(model, 1), tt.Predictive.from_training(data, 1),
+                       tt.AdaptivePredictive(tt.fit_ridge_predictor(data, 1))):  # fmt: skip
+        with pytest.raises(tt.ShapeError, match=r"y must be a measurement of shape \(2,\)"):
+            controller.step(np.zeros(3))
+
+
+def test_missing_files_and_unreadable_documents_are_typed(tmp_path):
+    with pytest.raises(tt.MissingFileError, match="not found"):
+        tt.IdentificationResult.load(tmp_path / "missing.h5")
+    with pytest.raises(FileNotFoundError):  # still the built-in kind, for callers that catch it
+        tt.read_telemetry(tmp_path / "missing.npy")
+    deep = tmp_path / "deep.json"
+    deep.write_text("[" * 100_000 + "]" * 100_000)
+    with pytest.raises(tt.ParameterError, match="nested too deep"):
+        tt.DisturbanceModel.load(deep)
+    digits = tmp_path / "digits.json"
+    digits.write_text('{"schema": "ttlqg.disturbance_model", "version": ' + "7" * 5001 + "}")
+    with pytest.raises(tt.ParameterError, match="not valid JSON"):
+        tt.DisturbanceModel.load(digits)
+
+
+def test_a_document_is_written_only_under_a_suffix_that_says_what_it_is(tmp_path, series):
+    model = tt.identify(np.load(series), FS, n_vibrations=1, refine=False).model
+    with pytest.raises(tt.ParameterError, match=r"\.json, \.h5 or \.hdf5"):
+        model.save(tmp_path / "model.npy")
+    result = CliRunner().invoke(cli, ["identify", str(series), "--fs", "100", "--result", str(tmp_path / "r.npy")])
+    assert "written as .json, .h5 or .hdf5, got .npy" in _error_line(result)
+    assert not (tmp_path / "r.npy").exists()
+
+
+# --------------------------------------------------------------------------- strict models at load
+
+
+@pytest.mark.parametrize(
+    ("change", "match"),
+    [
+        (lambda d: d["axes"][0].__setitem__("noise_sigma", -1.0), r"axes\[0\]\.noise_sigma = -1\.0 must be in \[0"),
+        (lambda d: d["axes"][0]["vibrations"][0].__setitem__("frequency", 70.0), r"vibrations\[0\]\.frequency"),
+        (lambda d: d["axes"][0]["atmosphere"].__setitem__("coefficients", [2.5, -0.5]), "not stationary"),
+        (lambda d: d["axes"][0]["atmosphere"].__setitem__("sigma", 1e300), r"atmosphere\.sigma = 1e\+300"),
+        (lambda d: d["axes"][0]["vibrations"][0].__setitem__("damping", -0.1), r"damping = -0\.1 must be in \(0"),
+    ],
+)
+def test_a_model_file_no_disturbance_can_have_is_refused_by_file_and_field(tmp_path, series, change, match):
+    model = tt.identify(np.load(series), FS, n_vibrations=1, refine=False).model
+    assert model.axes[0].vibrations and model.axes[0].atmosphere is not None
+    document = json.loads(model.save(tmp_path / "good.json").read_text())
+    change(document)
+    path = tmp_path / "bad.json"
+    path.write_text(json.dumps(document))
+    with pytest.raises(tt.ParameterError, match="bad.json: model field .*" + match):
+        tt.DisturbanceModel.load(path)
+
+
+# --------------------------------------------------------------------------- refused before the costly work
+
+
+def test_an_ar_order_no_series_supports_is_refused_at_once():
+    data = np.random.default_rng(0).standard_normal((6000, 2))
+    started = time.perf_counter()
+    with pytest.raises(tt.ParameterError, match="ar_order=100000 needs more than the 512 PSD bins"):
+        tt.identify(data, FS, ar_order=100000)
+    assert time.perf_counter() - started < 2
+
+
+@pytest.mark.parametrize(
+    ("values", "match"),
+    [
+        (dict(closed_loop_seconds=-1.0), "closed_loop_seconds must be > 0"),
+        (dict(closed_loop_seconds=float("nan")), "closed_loop_seconds"),
+        (dict(closed_loop_seconds=1e9), "GiB of telemetry"),
+        (dict(seed=-1), "seed must be a non-negative integer"),
+        (dict(settle_seconds=9.0), "settle_seconds=9 must be shorter"),
+    ],
+)
+def test_demo_settings_no_run_can_have_are_refused_when_made(values, match):
+    from ttlqg.demo import DemoSettings
+
+    with pytest.raises(tt.TtlqgError, match=match):  # a ParameterError, or a NonFiniteError for nan
+        DemoSettings.quick_settings(**values)
+
+
+def test_an_unreachable_scheduler_is_refused_in_seconds(tmp_path, series):
+    started = time.perf_counter()
+    result = CliRunner().invoke(cli, ["sweep", f"{series}@100", "--scheduler", "tcp://127.0.0.1:1",
+                                      "--out", str(tmp_path / "out")])  # fmt: skip
+    assert "no Dask scheduler answers at tcp://127.0.0.1:1" in _error_line(result)
+    assert time.perf_counter() - started < 10
+
+
+# --------------------------------------------------------------------------- options that would be ignored
+
+
+def test_options_a_file_has_no_use_for_are_refused_not_ignored(tmp_path, series):
+    with pytest.raises(tt.ParameterError, match="dataset='x' names an HDF5 dataset"):
+        tt.read_telemetry(series, dataset="x")
+    with pytest.raises(tt.ParameterError, match="loop_delay is an AOT file's option"):
+        tt.telemetry.read_telemetry_and_rate(series, loop_delay=2)
+    result = CliRunner().invoke(cli, ["sweep", f"{series}@100", "--fs", "1000", "--out", str(tmp_path / "o")])
+    assert "@100 contradicts fs=1000 Hz" in _error_line(result)
+
+
+def test_a_fits_file_with_two_data_hdus_needs_the_one_named(tmp_path):
+    from astropy.io import fits
+
+    data = np.random.default_rng(0).standard_normal((2, 400))
+    path = tmp_path / "two.fits"
+    fits.HDUList([fits.PrimaryHDU(data), fits.ImageHDU(data * 2, name="OTHER")]).writeto(path)
+    with pytest.raises(tt.TelemetryFormatError, match=r"2 HDUs hold data \(\['PRIMARY', 'OTHER'\]\); name one"):
+        tt.read_telemetry(path)
+    np.testing.assert_allclose(tt.read_telemetry(path, dataset="OTHER"), 2 * data.T)
+
+
+def test_bare_ttlqg_prints_its_usage_in_full():
+    run = subprocess.run([sys.executable, "-m", "ttlqg.cli"], capture_output=True, text=True, timeout=60)
+    assert run.returncode == 2
+    assert run.stderr.startswith("Usage: ttlqg") and "Commands:" in run.stderr and len(run.stderr.splitlines()) > 10

@@ -30,6 +30,7 @@ if TYPE_CHECKING:  # the same names, eagerly, for type checkers and IDEs
     from .controllers import LQG, Controller, ControllerStateSpace, Integrator, OpenLoop
     from .disturbance import Atmosphere, AxisModel, DisturbanceModel, FitQuality, Vibration
     from .errors import (
+        MissingFileError,
         NonFiniteError,
         NotCausalError,
         OutputError,
@@ -106,6 +107,7 @@ _LAZY: dict[str, str] = {
     "FitQuality": "disturbance",
     "Vibration": "disturbance",
     "NonFiniteError": "errors",
+    "MissingFileError": "errors",
     "NotCausalError": "errors",
     "OutputError": "errors",
     "ParameterError": "errors",
@@ -279,6 +281,7 @@ __all__ = [
     "NonFiniteError",
     "ParameterError",
     "NotCausalError",
+    "MissingFileError",
     "OutputError",
     "UnstableClosedLoopError",
     "RiccatiError",

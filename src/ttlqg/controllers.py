@@ -272,6 +272,13 @@ class _Sized:
     _m: int
     _p: int
 
+    def _wrong_measurement(self, y: object, error: ValueError) -> ShapeError:
+        """The error for a measurement ``step`` could not take (raised from numpy's own, which names no argument)."""
+        return ShapeError(
+            f"y must be a measurement of shape ({self._p},) for {getattr(self, 'name', type(self).__name__)!r}, "
+            f"got shape {np.shape(y)} ({error})"
+        )
+
     @property
     def n_inputs(self) -> int:
         """Number of commands."""
@@ -415,7 +422,10 @@ class Integrator(_Sized):
 
     def step(self, y: NDArray) -> NDArray:
         """Return ``leak * u_{k-1} - gain * y_k`` (no allocation)."""
-        np.multiply(self.gain, y, out=self._scaled)
+        try:  # free unless it raises: the check costs nothing on the hot path
+            np.multiply(self.gain, y, out=self._scaled)
+        except ValueError as error:
+            raise self._wrong_measurement(y, error) from error
         self._u *= self.leak
         self._u -= self._scaled
         return self._command
@@ -632,7 +642,10 @@ class LQG(_Sized):
         The result is a read-only view into an internal buffer, valid until the next call.
         """
         measurement_slot, source, target, command = self._phases[self._phase]
-        measurement_slot[...] = y
+        try:  # free unless it raises: the check costs nothing on the hot path
+            measurement_slot[...] = y
+        except ValueError as error:
+            raise self._wrong_measurement(y, error) from error
         np.dot(self._fused, source, out=target)
         self._phase ^= 1
         return command

@@ -69,6 +69,9 @@ SCHEMA_VERSION = 1
 AXIS_NAMES = ("tip", "tilt")
 """The names of two axes, the tip/tilt case ttlqg is for."""
 
+MAX_SIGMA = 1e150
+"""Largest standard deviation (units) a model may hold: its square and PSDs stay normal float64 numbers."""
+
 
 def default_axis_names(n_axes: int) -> tuple[str, ...]:
     """The names ttlqg gives ``n_axes`` axes that were not named: ``tip, tilt`` for two, else ``axis0, axis1, ...``.
@@ -413,7 +416,56 @@ class DisturbanceModel(Document):
         units = data.get("units", "units")
         if not isinstance(units, str):
             raise ParameterError(f"model field 'units' must be a string, got {units!r:.40}")
-        return cls(axes=axes, fs=_number(data["fs"], "fs"), units=units, config=config, mixing=data.get("mixing"))
+        model = cls(axes=axes, fs=_number(data["fs"], "fs"), units=units, config=config, mixing=data.get("mixing"))
+        model.check_physics()
+        return model
+
+    def check_physics(self) -> None:
+        """Refuse a model no disturbance can have: what :meth:`load` checks, naming the field.
+
+        Every variance non-negative and representable (a standard deviation within
+        ``[0, 1e150]``), every vibration's frequency inside ``(0, fs/2)`` and its damping in
+        ``(0, 1]``, every atmosphere stationary (the roots of its AR polynomial inside the
+        unit circle), and everything finite. A model file edited by hand, or made by another
+        tool, fails here by field instead of later in a Riccati solver.
+
+        Raises
+        ------
+        ParameterError
+            Naming the field (``axes[0].vibrations[1].frequency``), its value and the range.
+        """
+        nyquist = self.fs / 2
+
+        def within(value: float, field: str, low: float, high: float, *, open_low: bool = False) -> None:
+            ok = np.isfinite(value) and (value > low if open_low else value >= low) and value <= high
+            if not ok:
+                bracket = "(" if open_low else "["
+                raise ParameterError(f"model field {field} = {value!r:.40} must be in {bracket}{low:g}, {high:g}]")
+
+        for i, axis in enumerate(self.axes):
+            within(axis.noise_sigma, f"axes[{i}].noise_sigma", 0.0, MAX_SIGMA)
+            for j, vibration in enumerate(axis.vibrations):
+                where = f"axes[{i}].vibrations[{j}]"
+                within(vibration.frequency, f"{where}.frequency", 0.0, nyquist, open_low=True)
+                if vibration.frequency >= nyquist:
+                    raise ParameterError(
+                        f"model field {where}.frequency = {vibration.frequency:g} Hz "
+                        f"must be below fs/2 = {nyquist:g} Hz"
+                    )
+                within(vibration.damping, f"{where}.damping", 0.0, 1.0, open_low=True)
+                within(vibration.sigma, f"{where}.sigma", 0.0, MAX_SIGMA)
+            if axis.atmosphere is not None:
+                where = f"axes[{i}].atmosphere"
+                within(axis.atmosphere.sigma, f"{where}.sigma", 0.0, MAX_SIGMA)
+                coefficients = np.asarray(axis.atmosphere.coefficients, dtype=float)
+                if not np.all(np.isfinite(coefficients)):
+                    raise ParameterError(f"model field {where}.coefficients must be finite, got {coefficients}")
+                roots = np.roots(np.concatenate(([1.0], -coefficients))) if coefficients.size else np.zeros(0)
+                if roots.size and np.max(np.abs(roots)) >= 1.0:
+                    raise ParameterError(
+                        f"model field {where}.coefficients = {coefficients.tolist()} are not stationary (a root of "
+                        f"modulus {np.max(np.abs(roots)):.6g} >= 1): the atmosphere's variance would be infinite"
+                    )
 
     @classmethod
     def from_json(cls, text: str) -> DisturbanceModel:

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 __all__ = [
     "NonFiniteError",
+    "MissingFileError",
     "NotCausalError",
     "OutputError",
     "ParameterError",
@@ -72,3 +73,7 @@ class OutputError(TtlqgError, OSError):
 
     The destination is left as it was (:func:`ttlqg.outputs.atomic_path`).
     """
+
+
+class MissingFileError(TtlqgError, FileNotFoundError):
+    """An input file does not exist; the message names it (and what it should have been)."""

@@ -31,8 +31,8 @@ from typing import Any, ClassVar, TypeVar
 import numpy as np
 
 from ._version import __version__
-from .errors import ParameterError
-from .outputs import hdf5_output, write_text
+from .errors import MissingFileError, ParameterError
+from .outputs import check_destination, hdf5_output, write_text
 
 __all__ = [
     "Document",
@@ -44,6 +44,7 @@ __all__ = [
     "write_document",
     "as_array",
     "is_hdf5_path",
+    "check_document_path",
 ]
 
 _ARRAY_KEY = "__hdf5_dataset__"  # in an HDF5 file's document: where an array went
@@ -164,8 +165,33 @@ def is_hdf5_path(path: str | os.PathLike[str]) -> bool:
     return Path(path).suffix.lower() in _HDF5_SUFFIXES
 
 
+def check_document_path(option: str, path: str | os.PathLike[str] | None) -> None:
+    """Refuse, before any work, a document path whose suffix is not ``.json``, ``.h5`` or ``.hdf5``.
+
+    Parameters
+    ----------
+    option : str
+        The option that gave it, for the message (``--result``).
+    path : str or PathLike or None
+        The path (None: nothing to check).
+
+    Raises
+    ------
+    ParameterError
+        Another suffix (``r.npy`` would get JSON under a name that promises an array).
+    """
+    if path is None:
+        return
+    suffix = Path(path).suffix.lower()
+    if suffix not in (".json", *_HDF5_SUFFIXES):
+        raise ParameterError(
+            f"{option} {Path(path).name}: a ttlqg result or model is written as .json, .h5 or .hdf5, "
+            f"got {suffix or 'no suffix'}"
+        )
+
+
 def write_document(path: str | os.PathLike[str], document: dict[str, Any]) -> Path:
-    """Write a document atomically: HDF5 for a ``.h5``/``.hdf5`` path, JSON for any other.
+    """Write a document atomically: HDF5 for a ``.h5``/``.hdf5`` path, JSON for ``.json`` (any other suffix is refused).
 
     Parameters
     ----------
@@ -180,6 +206,8 @@ def write_document(path: str | os.PathLike[str], document: dict[str, Any]) -> Pa
         The file written.
     """
     destination = Path(path)
+    check_destination("path", destination)
+    check_document_path("path", destination)
     if not is_hdf5_path(destination):
         write_text(destination, dumps(document) + "\n")
         return destination
@@ -206,14 +234,14 @@ def read_document(path: str | os.PathLike[str], what: str = "document") -> dict[
 
     Raises
     ------
-    FileNotFoundError
+    MissingFileError
         No such file.
     ParameterError
         Not a JSON object, not an HDF5 file with a document, or unreadable.
     """
     source = Path(path)
     if not source.exists():
-        raise FileNotFoundError(f"{what} file not found: {source}")
+        raise MissingFileError(f"{what} file not found: {source}")
     with open(source, "rb") as handle:
         signature = handle.read(len(_HDF5_SIGNATURE))
     if signature == _HDF5_SIGNATURE:
@@ -227,14 +255,16 @@ def read_document(path: str | os.PathLike[str], what: str = "document") -> dict[
                 return _arrays_in(tree, handle)
         except ParameterError:
             raise
-        except (OSError, KeyError, ValueError, TypeError) as error:
+        except (OSError, KeyError, ValueError, TypeError, RecursionError) as error:
             raise ParameterError(f"{source.name}: not a readable ttlqg {what} file (HDF5): {error}") from error
     try:
         data = json.loads(source.read_text(encoding="utf-8"))
     except UnicodeDecodeError as error:
         raise ParameterError(f"{source.name}: not a text (JSON) file ({error.reason})") from error
-    except json.JSONDecodeError as error:
-        raise ParameterError(f"{source.name}: not valid JSON ({error})") from error
+    except RecursionError as error:  # nested thousands deep: no document of ours is
+        raise ParameterError(f"{source.name}: not a ttlqg {what} (its JSON is nested too deep to read)") from error
+    except ValueError as error:  # invalid JSON, or an integer of thousands of digits
+        raise ParameterError(f"{source.name}: not valid JSON ({str(error)[:120]})") from error
     if not isinstance(data, dict):
         raise ParameterError(f"{source.name}: a ttlqg {what} is a JSON object, got {type(data).__name__}")
     return data

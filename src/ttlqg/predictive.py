@@ -187,7 +187,10 @@ class Predictive(_Sized):
 
     def step(self, y: NDArray) -> NDArray:
         """Return ``u_k = -(predicted ol_{k+d})`` for the measurement ``y_k`` (no allocation)."""
-        self._push(y)
+        try:  # free unless it raises
+            self._push(y)
+        except ValueError as error:
+            raise self._wrong_measurement(y, error) from error
         return self._emit()
 
     def _push(self, y: NDArray) -> NDArray:
@@ -381,7 +384,10 @@ class AdaptivePredictive(Predictive):
     __call__ = step
 
     def _advance(self, y: NDArray, *, learn: bool) -> NDArray:
-        sample = self._push(y)
+        try:  # free unless it raises
+            sample = self._push(y)
+        except ValueError as error:
+            raise self._wrong_measurement(y, error) from error
         if learn:
             self._learn(sample)
         return self._emit()

@@ -89,6 +89,9 @@ class _OneLineErrors(click.Group):
             return super().main(args, prog_name, complete_var, standalone_mode=False, **extra)
         try:
             result = super().main(args, prog_name, complete_var, standalone_mode=False, **extra)
+        except click.exceptions.NoArgsIsHelpError as error:  # bare `ttlqg`: the usage in full, then status 2
+            click.echo(error.ctx.get_help() if error.ctx is not None else error.format_message(), err=True)
+            sys.exit(2)
         except click.ClickException as error:
             click.echo(f"error: {_one_line(error.format_message())}", err=True)
             sys.exit(2)

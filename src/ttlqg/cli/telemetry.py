@@ -10,6 +10,7 @@ import click
 
 from ..errors import ParameterError
 from ..outputs import check_figure_path, check_outputs, save_figure, write_series
+from ..persistence import check_document_path
 from .app import (
     IDENTIFY_OPTION,
     OUTPUT_FILE,
@@ -41,12 +42,14 @@ def identify_command(file: Path, fs: float | None, dataset: str | None, loop_del
                      n_vibrations: str, ar_order: str, refine: bool, identify_options: tuple[str, ...],
                      output: Path | None, result: Path | None, plot: Path | None, units: str) -> None:  # fmt: skip
     """Identify a disturbance model from open-loop telemetry FILE."""
-    from .. import identification as workflow
-
     check_outputs({"--output": output, "--result": result, "--plot": plot}, {"FILE": file})
+    check_document_path("--output", output)
+    check_document_path("--result", result)
     check_figure_path("--plot", plot)
     options = identification(n_vibrations, ar_order, refine, (f"units={units}", *identify_options))
     data, fs = read_with_rate(file, fs, dataset, drop_nonfinite, loop_delay)
+    from .. import identification as workflow  # the fitting libraries load once the file has been read
+
     with stderr.status(f"identifying {data.shape[0]} samples x {data.shape[1]} axes"):
         found = workflow.identify(data, fs, **options.kwargs())
     click.echo(found.report())  # plain text: no markup, no wrapping inside a table row
@@ -80,6 +83,7 @@ def replay_command(file: Path, fs: float | None, dataset: str | None, loop_delay
     from ..tuning.evaluation import replay_experiment
 
     check_outputs({"--output": output, "--plot": plot}, {"FILE": file, "--controller-file": controller_file})
+    check_document_path("--output", output)
     check_figure_path("--plot", plot)
     extra = {}
     if controller_file is not None:

@@ -5,10 +5,14 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Any
 
+from .. import _validation as check
+from .._memory import available_memory
 from ..disturbance import Atmosphere, AxisModel, DisturbanceModel, Vibration
-from ..errors import TtlqgError
+from ..errors import ParameterError, TtlqgError
 from ..identification import IdentifyOptions
 from ..optics import BenchConfig
+from ..realtime.clock import SCHEDULING_MODES
+from ..realtime.experiment import TELEMETRY_BYTES_PER_FRAME
 
 __all__ = ["DemoSettings", "DemoError", "injected_disturbance", "ACQUISITION_FILE", "DELAY_FILE", "DEMO_FILE"]
 
@@ -85,6 +89,30 @@ class DemoSettings:
     quick: bool = False
     self_tune: bool = True
     tune_interval_seconds: float = 10.0
+
+    def __post_init__(self) -> None:
+        # Refused here, in microseconds, not after the bench's bring-up and a minute of acquisition.
+        longest = 0.0
+        for name in ("open_loop_seconds", "closed_loop_seconds", "delay_seconds", "tune_interval_seconds"):
+            value = check.positive(getattr(self, name), name)
+            longest = max(longest, value)
+        settle = check.positive(self.settle_seconds, "settle_seconds", allow_zero=True)
+        if settle >= self.closed_loop_seconds:
+            raise ParameterError(
+                f"settle_seconds={settle:g} must be shorter than closed_loop_seconds={self.closed_loop_seconds:g}"
+            )
+        if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
+            raise ParameterError(f"seed must be a non-negative integer, got {self.seed!r}")
+        if self.scheduling not in SCHEDULING_MODES:
+            raise ParameterError(f"scheduling must be one of {list(SCHEDULING_MODES)}, got {self.scheduling!r}")
+        if not isinstance(self.identify, IdentifyOptions):
+            raise ParameterError(f"identify must be an IdentifyOptions, got {type(self.identify).__name__}")
+        needed = longest * self.bench.frame_rate * TELEMETRY_BYTES_PER_FRAME
+        if needed > available_memory():
+            raise ParameterError(
+                f"a run of {longest:g} s at {self.bench.frame_rate:g} Hz needs {needed / 2**30:.3g} GiB of telemetry, "
+                f"more than the {available_memory() / 2**30:.3g} GiB available: shorten the runs"
+            )
 
     @classmethod
     def quick_settings(cls, **overrides: Any) -> DemoSettings:

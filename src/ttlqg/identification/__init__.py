@@ -51,13 +51,54 @@ squares and its errors), :mod:`.innovations` and :mod:`.refine` (the time-domain
 
 from __future__ import annotations
 
-from .innovations import InnovationFilter, axis_innovation_filter, innovation_filter, prediction_errors
-from .options import IdentifyOptions
-from .pipeline import DECOUPLING_GAIN, MAX_AUTO_AR_ORDER, identify
-from .quality import ADEQUACY_LIMIT
-from .refine import RefinedAxis, refine_atmosphere, refine_axis
-from .result import AxisFit, IdentificationResult
-from .spectrum import MIN_SAMPLES, WelchSpectrum, expected_welch_psd, expected_welch_vibration, welch_spectrum
+from importlib import import_module
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:  # the same names, eagerly, for type checkers and IDEs
+    from .innovations import InnovationFilter, axis_innovation_filter, innovation_filter, prediction_errors
+    from .options import IdentifyOptions
+    from .pipeline import DECOUPLING_GAIN, MAX_AUTO_AR_ORDER, identify
+    from .quality import ADEQUACY_LIMIT
+    from .refine import RefinedAxis, refine_atmosphere, refine_axis
+    from .result import AxisFit, IdentificationResult
+    from .spectrum import MIN_SAMPLES, WelchSpectrum, expected_welch_psd, expected_welch_vibration, welch_spectrum
+
+# Names resolve on first use (PEP 562): IdentifyOptions, which the command line builds
+# before it reads a file, must not load the fitting libraries (lmfit, scipy.signal).
+_LAZY = {
+    "InnovationFilter": "innovations",
+    "axis_innovation_filter": "innovations",
+    "innovation_filter": "innovations",
+    "prediction_errors": "innovations",
+    "IdentifyOptions": "options",
+    "DECOUPLING_GAIN": "pipeline",
+    "MAX_AUTO_AR_ORDER": "pipeline",
+    "identify": "pipeline",
+    "ADEQUACY_LIMIT": "quality",
+    "RefinedAxis": "refine",
+    "refine_atmosphere": "refine",
+    "refine_axis": "refine",
+    "AxisFit": "result",
+    "IdentificationResult": "result",
+    "MIN_SAMPLES": "spectrum",
+    "WelchSpectrum": "spectrum",
+    "expected_welch_psd": "spectrum",
+    "expected_welch_vibration": "spectrum",
+    "welch_spectrum": "spectrum",
+}
+
+
+def __getattr__(name: str) -> Any:
+    if name not in _LAZY:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    value = getattr(import_module(f".{_LAZY[name]}", __name__), name)
+    globals()[name] = value
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(_LAZY))
+
 
 __all__ = [
     "identify",

@@ -15,6 +15,7 @@ from ..disturbance import Atmosphere, AxisModel, DisturbanceModel, default_axis_
 from ..errors import ParameterError, ShapeError
 from ..models import _reflection_to_ar
 from ..prediction import decoupling_rotation, fit_ar_predictors, rotation_matrix
+from ..spectra import welch_window_length
 from ..telemetry.checks import check_resolvable, check_sampling_frequency
 from .components import _levinson_reflection
 from .innovations import axis_innovation_filter
@@ -156,6 +157,14 @@ def identify(
         order = 2
     else:
         order = check.count(ar_order, "ar_order")
+    # Each coefficient is fitted to the PSD's bins: more coefficients than bins is no model (and minutes of work).
+    bins = welch_window_length(series.shape[0]) // 2
+    for name, value in (("ar_order", order), ("max_ar_order", max_ar_order if automatic_order else 0)):
+        if value >= bins:
+            raise ParameterError(
+                f"{name}={value} needs more than the {bins} PSD bins a series of {series.shape[0]} samples gives; "
+                f"give at most {bins - 1} (the atmosphere is AR(2) in the paper)"
+            )
     max_vibrations = check.count(max_vibrations, "max_vibrations")
     if isinstance(n_vibrations, str):
         if n_vibrations != "auto":

@@ -19,6 +19,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from .. import _validation as check
 from .._deadline import sleep_then_spin
+from .._lifetime import die_with_parent
 from ..errors import ShapeError
 from .config import BenchConfig
 from .protocol import DM_CHANNELS, NOTE_BENCH_SLOW, NOTE_HOST_STALL
@@ -47,6 +48,7 @@ def _bench_main(name: str, config_dict: dict, cpu: int | None, disturbance: NDAr
     from .budget import measure_frame_cost
     from .simulated import SimulatedBench
 
+    die_with_parent()  # a bench that spins must not outlive its client
     block = shared_memory.SharedMemory(name=name)
     views: _Views | None = None
     try:

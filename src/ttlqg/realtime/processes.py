@@ -12,6 +12,7 @@ from enum import IntEnum
 import numpy as np
 from numpy.typing import NDArray
 
+from .._lifetime import die_with_parent
 from ..optics.shared import SharedMemoryOptics
 from .clock import wait_until
 
@@ -85,6 +86,7 @@ def _disturbance_main(
     from multiprocessing import shared_memory
 
 
+    die_with_parent()  # never left writing to a loop that is gone
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the control process decides when to stop
     optics = SharedMemoryOptics(name, modes, max_command)
     block = shared_memory.SharedMemory(name=times_name)

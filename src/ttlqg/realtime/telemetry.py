@@ -45,7 +45,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from ..disturbance import AXIS_NAMES
-from ..errors import TelemetryFormatError
+from ..errors import MissingFileError, TelemetryFormatError
 from ..outputs import hdf5_output
 from ..persistence import check_header, header, to_jsonable
 
@@ -245,7 +245,7 @@ class ExperimentResult:
         except TelemetryFormatError:
             raise
         except FileNotFoundError:
-            raise FileNotFoundError(f"experiment file not found: {path}") from None
+            raise MissingFileError(f"experiment file not found: {path}") from None
         except (OSError, KeyError, ValueError, TypeError) as error:
             raise TelemetryFormatError(f"{name}: not a readable ttlqg experiment file (HDF5): {error}") from error
 

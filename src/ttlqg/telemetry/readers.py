@@ -25,7 +25,7 @@ from numpy.typing import NDArray
 
 from .. import _validation as check
 from .._memory import available_memory
-from ..errors import NonFiniteError, ParameterError, ShapeError, TelemetryFormatError
+from ..errors import MissingFileError, NonFiniteError, ParameterError, ShapeError, TelemetryFormatError
 from .aot import is_aot_file, read_aot
 from .checks import MIN_SAMPLES
 from .pol import pseudo_open_loop
@@ -80,7 +80,7 @@ def read_telemetry(
 
     Raises
     ------
-    FileNotFoundError
+    MissingFileError
         If ``path`` does not exist.
     TelemetryFormatError
         Unknown suffix, no numeric data, missing or ambiguous dataset.
@@ -131,12 +131,19 @@ def read_telemetry_and_rate(
     try:
         path.stat()
     except FileNotFoundError:
-        raise FileNotFoundError(f"telemetry file not found: {path}") from None
+        raise MissingFileError(f"telemetry file not found: {path}") from None
     except OSError as error:  # a symlink loop, a permission: say which, not "not found"
         raise TelemetryFormatError(f"{path}: cannot be opened ({error.strerror or error})") from error
     if path.is_dir():
         raise TelemetryFormatError(f"{path} is a folder, not a telemetry file")
     name = path.name.lower()
+    # An option that the file's format has no use for is refused, never ignored.
+    if dataset is not None and not name.endswith((*FITS_SUFFIXES, *HDF5_SUFFIXES)):
+        raise ParameterError(
+            f"dataset={dataset!r} names an HDF5 dataset, a FITS HDU or an AOT loop; {path.name} has none"
+        )
+    if loop_delay is not None and not (name.endswith(FITS_SUFFIXES) and is_aot_file(path)):
+        raise ParameterError(f"loop_delay is an AOT file's option; {path.name} is not an AOT file")
     if name.endswith(".npy"):
         raw = _read_npy(path)
     elif name.endswith(TEXT_SUFFIXES):
@@ -406,9 +413,15 @@ def _read_fits(path: Path, hdu: str | None) -> np.ndarray:
                     names = [h.name or str(i) for i, h in enumerate(hdus)]
                     raise TelemetryFormatError(f"{path.name}: no HDU {hdu!r}; HDUs are {names}") from error
             else:
-                chosen = next((h for h in hdus if _fits_declared(h)[0]), None)
-                if chosen is None:
+                holding = [(i, h) for i, h in enumerate(hdus) if _fits_declared(h)[0]]
+                if not holding:
                     raise TelemetryFormatError(f"{path.name}: no HDU holds data")
+                if len(holding) > 1:  # which one is the telemetry is the user's to say, not the first's
+                    names = [h.name or str(i) for i, h in holding]
+                    raise TelemetryFormatError(
+                        f"{path.name}: {len(holding)} HDUs hold data ({names}); name one with dataset= (--dataset)"
+                    )
+                chosen = holding[0][1]
             shape, itemsize = _fits_declared(chosen)
             # From the header alone, before astropy allocates the data.
             check_declared_size(path.name, shape, itemsize, stored=path.stat().st_size)

@@ -45,6 +45,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from .. import _validation as check
+from .._lifetime import die_with_parent
 from ..controllers import LQG, Controller, ControllerStateSpace, Integrator
 from ..errors import ParameterError
 from ..telemetry.checks import MIN_SAMPLES, check_sampling_frequency
@@ -84,6 +85,7 @@ def _low_priority(niceness: int) -> None:
     import logging
     import os
 
+    die_with_parent()  # a design worker of a loop that is gone has nothing to design for
     logging.getLogger("ttlqg").setLevel(logging.ERROR)
     try:
         os.nice(niceness)  # what applies after a promotion to SCHED_OTHER

@@ -34,6 +34,8 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from .. import _validation as check
 from .._version import __version__
 from ..controller_file import controller_kinds
@@ -232,6 +234,8 @@ def plan_sweep(
     cells = []
     for entry in paths:
         path, rate = (entry, None) if isinstance(entry, str | os.PathLike) else entry
+        if rate is not None and fs is not None and not np.isclose(float(rate), float(fs)):
+            raise ParameterError(f"{path}: its @{float(rate):g} contradicts fs={float(fs):g} Hz; give the rate once")
         rate = fs if rate is None else check.positive(rate, "fs")
         resolved = Path(path).resolve()
         try:
@@ -406,6 +410,8 @@ def run_sweep(
     >>> result.computed, sorted(set(result.table["controller"]))
     (2, ['integrator', 'lqg', 'openloop', 'predictive'])
     """
+    if scheduler is not None:
+        _check_scheduler_answers(scheduler)  # a wrong address is refused now, not after 30 s of retries
     try:
         import pandas as pd
         from distributed import Client, LocalCluster, as_completed
@@ -456,6 +462,23 @@ def run_sweep(
     if report:
         write_sweep_report(result, folder / "summary.html")
     return result
+
+
+def _check_scheduler_answers(address: str, *, timeout: float = 3.0) -> None:
+    """Refuse a scheduler address that nothing answers at (a TCP connect, ``timeout`` seconds at most)."""
+    import socket
+    from urllib.parse import urlsplit
+
+    parts = urlsplit(address if "://" in address else f"tcp://{address}")
+    if parts.scheme not in ("tcp", "tls") or not parts.hostname or parts.port is None:
+        raise ParameterError(f"--scheduler must be tcp://HOST:PORT (or tls://), got {address!r}")
+    try:
+        socket.create_connection((parts.hostname, parts.port), timeout=timeout).close()
+    except OSError as error:
+        raise ParameterError(
+            f"no Dask scheduler answers at {address} ({error.strerror or error}): start one "
+            "(dask scheduler) or leave --scheduler out for a local cluster"
+        ) from error
 
 
 def _write_table(table: Any, folder: Path) -> None:
