@@ -516,3 +516,54 @@ def test_bare_ttlqg_prints_its_usage_in_full():
     run = subprocess.run([sys.executable, "-m", "ttlqg.cli"], capture_output=True, text=True, timeout=60)
     assert run.returncode == 2
     assert run.stderr.startswith("Usage: ttlqg") and "Commands:" in run.stderr and len(run.stderr.splitlines()) > 10
+
+
+def test_a_controller_for_other_axes_is_refused_before_the_identification(tmp_path, series, monkeypatch):
+    three = save_controller(tmp_path / "three.json", tt.Integrator([0.3, 0.3, 0.3]), delay=1, fs=100.0)
+
+    def never(*args, **kwargs):
+        raise AssertionError("identify ran before the controller was checked")
+
+    import ttlqg.tuning.evaluation as evaluation  # where replay looks identify up
+
+    monkeypatch.setattr(evaluation, "identify", never)
+    result = CliRunner().invoke(cli, ["replay", str(series), "--fs", "100", "--delay", "1",
+                                      "--controller-file", str(three)])  # fmt: skip
+    assert "must take and return 2 value(s)" in _error_line(result)
+
+
+def test_run_refuses_a_timing_folder_that_is_a_file_before_the_run(tmp_path, small_bench_json):
+    existing = tmp_path / "timing"
+    existing.write_text("not a folder")
+    output = tmp_path / "run.h5"
+    result = CliRunner().invoke(cli, ["run", "--controller", "integrator", "--duration", "1", "--offline",
+                                      "--config", small_bench_json, "--plot-timing", str(existing),
+                                      "-o", str(output)])  # fmt: skip
+    assert "is a file, not a folder" in _error_line(result)
+    assert not output.exists() and existing.read_text() == "not a folder"  # refused before the run, not after it
+
+
+def test_a_missing_file_is_reported_before_the_fitting_libraries_load(tmp_path):
+    code = textwrap.dedent(
+        f"""
+        import sys
+        from click.testing import CliRunner
+        from ttlqg.cli import cli
+        result = CliRunner().invoke(cli, ["identify", {str(tmp_path / "missing.npy")!r}, "--fs", "100"])
+        print(result.exit_code, "lmfit" in sys.modules, result.output.strip().splitlines()[-1])
+        """
+    )
+    run = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert run.stdout.split(" ", 2)[:2] == ["2", "False"], run.stdout + run.stderr
+    assert "telemetry file not found" in run.stdout
+
+
+def test_a_result_file_with_a_field_of_another_kind_is_refused(tmp_path, series):
+    replay = tt.replay_experiment(np.load(series), FS, 1, n_vibrations=1, refine=False)
+    document = json.loads(replay.save(tmp_path / "r.json").read_text())
+    document["scroes"] = {}
+    (tmp_path / "bad.json").write_text(json.dumps(document))
+    from ttlqg.tuning.evaluation import ReplayResult
+
+    with pytest.raises(tt.ParameterError, match=r"bad.json: unknown field\(s\) \['scroes'\] in this replay result"):
+        ReplayResult.load(tmp_path / "bad.json")

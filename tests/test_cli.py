@@ -25,6 +25,7 @@ from hypothesis import strategies as st
 from tests.data_paths import KECK_CENTROIDS, KECK_COMMANDS, KECK_POL, SEAL_OPEN_LOOP, requires_shared_data
 
 import ttlqg as tt
+import ttlqg.tuning.evaluation  # replay binds identify at import: before, not under, a test's patch of it
 from ttlqg import optics as op
 from ttlqg import realtime as rt
 from ttlqg.cli import cli
@@ -363,8 +364,8 @@ def test_an_unexpected_exception_is_one_error_line_and_debug_shows_the_traceback
     monkeypatch.setattr(importlib.import_module("ttlqg.identification"), "identify", broken)
     code, stderr = _run("identify", str(telemetry), "--fs", "100")
     assert code == 2 and "KeyError" in _one_error_line(stderr)
-    with pytest.raises(KeyError):
-        CliRunner().invoke(cli, ["--debug", "identify", str(telemetry), "--fs", "100"], catch_exceptions=False)
+    debug = CliRunner().invoke(cli, ["--debug", "identify", str(telemetry), "--fs", "100"])
+    assert debug.exit_code == 2 and "Traceback" in debug.output and "KeyError: 'surprise'" in debug.output
 
 
 @pytest.mark.parametrize(

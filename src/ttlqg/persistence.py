@@ -311,10 +311,19 @@ class Document:
         """Schema, version and software version: the first keys of :meth:`to_dict`."""
         return header(cls.SCHEMA, cls.VERSION)
 
+    FIELDS: ClassVar[frozenset[str] | None] = None
+    """The top-level fields a document may have besides its header; None: not checked by :meth:`check`."""
+
     @classmethod
     def check(cls, data: Any) -> int:
-        """The version of ``data`` after checking its header (:func:`check_header`)."""
-        return check_header(data, cls.SCHEMA, cls.READS, cls.WHAT)
+        """The version of ``data`` after checking its header (:func:`check_header`) and, where the type
+        lists its :attr:`FIELDS`, that it has no field of another kind (refused by name)."""
+        version = check_header(data, cls.SCHEMA, cls.READS, cls.WHAT)
+        if cls.FIELDS is not None:
+            unknown = sorted(set(data) - cls.FIELDS - {"schema", "version", "software_version"})
+            if unknown:
+                raise ParameterError(f"unknown field(s) {unknown} in this {cls.WHAT}")
+        return version
 
     def to_dict(self) -> dict[str, Any]:  # pragma: no cover - every subclass defines it
         raise NotImplementedError

@@ -187,6 +187,7 @@ class ReplayResult(Document):
 
     SCHEMA = "ttlqg.replay"
     WHAT = "replay result"
+    FIELDS = frozenset({"scores", "runs"})
 
     rms: dict[str, NDArray]
     floor: NDArray
@@ -475,6 +476,7 @@ class TuneResult(Document):
 
     SCHEMA = "ttlqg.tune"
     WHAT = "tune result"
+    FIELDS = frozenset({"winner", "controller", "model", "result"})
 
     winner: str
     controller: Controller
