@@ -253,6 +253,11 @@ def test_the_replay_api_refuses_what_the_cli_refuses(controllers, delay, length,
         tt.replay(data, controllers, delay)
 
 
+def test_simulate_refuses_what_is_not_a_controller(disturbance):
+    with pytest.raises(tt.ParameterError, match="controller 'x' must be a controller"):
+        tt.simulate(disturbance.with_delay(1), {"x": "integrator"}, 100)
+
+
 def test_components_made_at_another_rate_are_refused():
     line = tt.vibration_component(30.0, 0.01, 0.1, fs=100.0)
     with pytest.raises(tt.ParameterError, match="made for fs=100 Hz, the model is asked for fs=1000 Hz"):

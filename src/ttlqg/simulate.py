@@ -115,7 +115,10 @@ def simulate(
     n_steps = check.frame_count(n_steps, "n_steps", minimum=1)
     if not isinstance(controllers, Mapping) or not controllers:
         raise ParameterError("controllers must be a non-empty mapping from name to controller")
-    for controller in controllers.values():
+    for name, controller in controllers.items():
+        if not isinstance(controller, Controller):
+            raise ParameterError(f"controller {name!r} must be a controller (step, reset, n_inputs, state_space), "
+                                 f"got {type(controller).__name__}")  # fmt: skip
         check_loop(plant, controller)
     rng = np.random.default_rng(seed)
     x0 = _initial_state(plant, initial_state, rng)
