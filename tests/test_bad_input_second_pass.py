@@ -572,3 +572,24 @@ def test_a_result_file_with_a_field_of_another_kind_is_refused(tmp_path, series)
 
     with pytest.raises(tt.ParameterError, match=r"bad.json: unknown field\(s\) \['scroes'\] in this replay result"):
         ReplayResult.load(tmp_path / "bad.json")
+
+
+def test_a_models_config_holds_only_what_identify_records(tmp_path, series):
+    from ttlqg.disturbance import CONFIG_KEYS
+
+    model = tt.identify(np.load(series), FS, n_vibrations=1, refine=False).model
+    assert set(model.config) <= CONFIG_KEYS  # every key identify writes is one a model file may hold
+    document = json.loads(model.save(tmp_path / "m.json").read_text())
+    document["config"]["bogus"] = 1
+    (tmp_path / "bad.json").write_text(json.dumps(document))
+    with pytest.raises(tt.ParameterError, match=r"unknown field\(s\) \['bogus'\] in the model's config"):
+        tt.DisturbanceModel.load(tmp_path / "bad.json")
+
+
+def test_run_refuses_a_controller_for_other_axes_before_the_bench_comes_up(tmp_path, small_bench_json):
+    rate = tt.optics.BenchConfig.load(small_bench_json).frame_rate
+    three = save_controller(tmp_path / "three.json", tt.Integrator([0.3, 0.3, 0.3]), delay=1, fs=rate)
+    started = time.perf_counter()
+    result = CliRunner().invoke(cli, ["run", "--controller-file", str(three), "--duration", "1",
+                                      "--config", small_bench_json, "--offline"])  # fmt: skip
+    assert "must take and return 2 value(s)" in _error_line(result) and time.perf_counter() - started < 10

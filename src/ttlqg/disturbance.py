@@ -69,6 +69,15 @@ SCHEMA_VERSION = 1
 AXIS_NAMES = ("tip", "tilt")
 """The names of two axes, the tip/tilt case ttlqg is for."""
 
+CONFIG_KEYS = frozenset({
+    "n_vibrations", "max_vibrations", "ar_order", "ar_orders", "band", "noise_edge", "n_samples", "nperseg",
+    "welch_averages", "refine", "escalate", "escalated_axes", "refine_delay", "adequacy_delays", "holdout",
+    "decouple", "decoupling_angle_degrees", "decoupling_gain", "measured_axis_names",
+    "injected",  # the demo's injected model
+})  # fmt: skip
+"""What a model's ``config`` may hold: the identification's record of how it was made (a file with
+another key is refused at load, by name; ``tests`` keep :func:`ttlqg.identify`'s keys among these)."""
+
 MAX_SIGMA = 1e150
 """Largest standard deviation (units) a model may hold: its square and PSDs stay normal float64 numbers."""
 
@@ -413,6 +422,9 @@ class DisturbanceModel(Document):
         config = data.get("config", {})
         if not isinstance(config, dict):
             raise ParameterError(f"model field 'config' must be an object, got {type(config).__name__}")
+        unknown = sorted(set(config) - CONFIG_KEYS)
+        if unknown:
+            raise ParameterError(f"unknown field(s) {unknown} in the model's config")
         units = data.get("units", "units")
         if not isinstance(units, str):
             raise ParameterError(f"model field 'units' must be a string, got {units!r:.40}")
