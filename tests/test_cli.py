@@ -268,7 +268,7 @@ def test_the_tune_file_runs_in_replay_and_on_the_bench(broad_humps, tmp_path):
     assert tt.realtime.ExperimentResult.load(tmp_path / "run.h5").arrays["frame"].size == 50
     wrong = CliRunner().invoke(cli, ["run", "--controller-file", str(tmp_path / "c.json"), "--duration", "1",
                                      "--config", str(bench), "--offline"])  # fmt: skip
-    assert wrong.exit_code == 2 and "the bench runs at 50 Hz" in wrong.stderr
+    assert wrong.exit_code == 2 and "the loop runs at 50 Hz" in wrong.stderr
 
 
 def _digest(path: Path) -> str:

@@ -401,41 +401,49 @@ def _read_fits(path: Path, hdu: str | None) -> np.ndarray:
     with _unreadable_as(path, "FITS"):
         with warnings.catch_warnings():
             # astropy's notes on odd headers (a truncated file, non-standard keywords) would be
-            # printed; what matters is checked below and raised with the file's name.
+            # printed, at opening or when the HDUs are listed (astropy reads them lazily); what
+            # matters is checked below and raised with the file's name.
             warnings.simplefilter("ignore", AstropyWarning)
             hdus = fits.open(path, memmap=False)
-        with hdus:
-            if hdu is not None:
-                key: str | int = int(hdu) if hdu.isdigit() else hdu
-                try:
-                    chosen = hdus[key]
-                except (KeyError, IndexError) as error:
-                    names = [h.name or str(i) for i, h in enumerate(hdus)]
-                    raise TelemetryFormatError(f"{path.name}: no HDU {hdu!r}; HDUs are {names}") from error
-            else:
-                holding = [(i, h) for i, h in enumerate(hdus) if _fits_declared(h)[0]]
-                if not holding:
-                    raise TelemetryFormatError(f"{path.name}: no HDU holds data")
-                if len(holding) > 1:  # which one is the telemetry is the user's to say, not the first's
-                    names = [h.name or str(i) for i, h in holding]
-                    raise TelemetryFormatError(
-                        f"{path.name}: {len(holding)} HDUs hold data ({names}); name one with dataset= (--dataset)"
-                    )
-                chosen = holding[0][1]
-            shape, itemsize = _fits_declared(chosen)
-            # From the header alone, before astropy allocates the data.
-            check_declared_size(path.name, shape, itemsize, stored=path.stat().st_size)
-            if isinstance(chosen, fits.BinTableHDU | fits.TableHDU):
-                table = chosen.data
-                numeric = [
-                    n
-                    for n in table.columns.names
-                    if np.asarray(table[n]).dtype.kind in "biuf" and np.ndim(table[n]) == 1
-                ]
-                if not numeric:
-                    raise TelemetryFormatError(f"{path.name}: table HDU {chosen.name!r} has no numeric column")
-                return np.column_stack([np.asarray(table[n], dtype=float) for n in numeric])
-            return np.array(chosen.data)
+            with hdus:
+                return _fits_data(path, hdus, hdu)
+
+
+def _fits_data(path: Path, hdus: Any, hdu: str | None) -> np.ndarray:
+    """The telemetry array of an open FITS file: the HDU named, or the one HDU that holds data."""
+    from astropy.io import fits
+
+    if hdu is not None:
+        key: str | int = int(hdu) if hdu.isdigit() else hdu
+        try:
+            chosen = hdus[key]
+        except (KeyError, IndexError) as error:
+            names = [h.name or str(i) for i, h in enumerate(hdus)]
+            raise TelemetryFormatError(f"{path.name}: no HDU {hdu!r}; HDUs are {names}") from error
+    else:
+        holding = [(i, h) for i, h in enumerate(hdus) if _fits_declared(h)[0]]
+        if not holding:
+            raise TelemetryFormatError(f"{path.name}: no HDU holds data")
+        if len(holding) > 1:  # which one is the telemetry is the user's to say, not the first's
+            names = [h.name or str(i) for i, h in holding]
+            raise TelemetryFormatError(
+                f"{path.name}: {len(holding)} HDUs hold data ({names}); name one with dataset= (--dataset)"
+            )
+        chosen = holding[0][1]
+    shape, itemsize = _fits_declared(chosen)
+    # From the header alone, before astropy allocates the data.
+    check_declared_size(path.name, shape, itemsize, stored=path.stat().st_size)
+    if isinstance(chosen, fits.BinTableHDU | fits.TableHDU):
+        table = chosen.data
+        numeric = [
+            n
+            for n in table.columns.names
+            if np.asarray(table[n]).dtype.kind in "biuf" and np.ndim(table[n]) == 1
+        ]
+        if not numeric:
+            raise TelemetryFormatError(f"{path.name}: table HDU {chosen.name!r} has no numeric column")
+        return np.column_stack([np.asarray(table[n], dtype=float) for n in numeric])
+    return np.array(chosen.data)
 
 
 @contextlib.contextmanager
