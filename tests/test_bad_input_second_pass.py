@@ -593,3 +593,79 @@ def test_run_refuses_a_controller_for_other_axes_before_the_bench_comes_up(tmp_p
     result = CliRunner().invoke(cli, ["run", "--controller-file", str(three), "--duration", "1",
                                       "--config", small_bench_json, "--offline"])  # fmt: skip
     assert "must take and return 2 value(s)" in _error_line(result) and time.perf_counter() - started < 10
+
+
+# --------------------------------------------------------------------------- generators, one per root cause
+
+
+@settings(max_examples=40, deadline=None)
+@given(gain=st.floats(0.01, 3.0), delay=st.sampled_from([1, 2, 3, 1.5]))
+def test_any_integrator_is_replayed_finite_or_refused_as_unstable(gain, delay):
+    """Generator: integrators of any gain at any delay; never a NaN row, never a refusal of a stable loop."""
+    from ttlqg.analysis import delay_loop_radius
+
+    data = np.random.default_rng(1).standard_normal((400, 2))
+    controller = tt.Integrator(gain)
+    if delay_loop_radius(controller, delay) > 1.0 + 1e-9:
+        with pytest.raises(tt.UnstableClosedLoopError):
+            tt.replay(data, {"i": controller}, delay)
+    else:
+        assert np.all(np.isfinite(tt.replay(data, {"i": controller}, delay)["i"].residuals))
+
+
+@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(
+    separator=st.sampled_from([",", ";", "\t", " ", "; "]),
+    decimal=st.sampled_from([".", ","]),
+    bom=st.booleans(),
+    header=st.booleans(),
+    seed=st.integers(0, 1000),
+)
+def test_any_text_telemetry_reads_back_as_written_or_is_refused(tmp_path_factory, separator, decimal, bom, header,
+                                                                 seed):  # fmt: skip
+    """Generator: the separators, decimal marks, byte-order marks and header lines spreadsheets write."""
+    data = np.round(np.random.default_rng(seed).standard_normal((300, 2)), 6)
+    lines = [separator.join(f"{value:.6f}".replace(".", decimal) for value in row) for row in data]
+    text = ("tip" + separator + "tilt\n" if header else "") + "\n".join(lines) + "\n"
+    path = tmp_path_factory.mktemp("text") / "t.csv"
+    path.write_bytes((b"\xef\xbb\xbf" if bom else b"") + text.encode())
+    try:
+        read = tt.read_telemetry(path)
+    except tt.TelemetryFormatError:
+        assert decimal == "," and separator == ","  # only the ambiguous pair may be refused
+        return
+    np.testing.assert_allclose(read, data, atol=1e-9)  # never another shape or other numbers
+
+
+@settings(max_examples=30, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(
+    field=st.sampled_from(["noise_sigma", "frequency", "damping", "sigma", "coefficients"]),
+    value=st.sampled_from([-1.0, 0.0, 1e300, 1e9]),
+)
+def test_any_physically_impossible_model_field_is_refused_by_name(tmp_path_factory, field, value):
+    """Generator: a model field set to a value no disturbance can have (or a harmless one, then loaded)."""
+    axis = tt.AxisModel(tt.Atmosphere((1.5, -0.6), 0.01), (tt.Vibration(10.0, 0.01, 0.1),), 0.01, name="tip")
+    document = json.loads(json.dumps(tt.persistence.to_jsonable(tt.DisturbanceModel((axis, axis), FS).to_dict())))
+    target = document["axes"][0]
+    if field == "noise_sigma":
+        target["noise_sigma"] = value
+    elif field == "coefficients":
+        target["atmosphere"]["coefficients"] = [value, 0.0]
+    elif field == "sigma":
+        target["atmosphere"]["sigma"] = value
+    else:
+        target["vibrations"][0][field] = value
+    path = tmp_path_factory.mktemp("model") / "m.json"
+    path.write_text(json.dumps(document))
+    valid = {
+        "noise_sigma": 0 <= value <= 1e150,
+        "sigma": 0 <= value <= 1e150,
+        "frequency": 0 < value < FS / 2,
+        "damping": 0 < value <= 1,
+        "coefficients": abs(value) < 1,
+    }[field]
+    if valid:
+        tt.DisturbanceModel.load(path)
+    else:
+        with pytest.raises(tt.ParameterError, match=rf"m\.json: model field axes\[0\]\..*{field}"):
+            tt.DisturbanceModel.load(path)
