@@ -180,7 +180,7 @@ def test_demo_fitted_to_the_machine_records_its_choice(monkeypatch, tmp_path):
         return BenchChoice(chosen, config, FrameCost(1e-3, 2e-3, 2e-3, 1e-4, 40), [*tried, {"shortfall": None}])
 
     monkeypatch.setattr(demo_module, "fit_bench", fake_fit)
-    settings = DemoSettings.quick_settings(open_loop_seconds=0.0)
+    settings = DemoSettings.quick_settings()  # stopped before the acquisition, below
     captured = {}
 
     def stop_after_choice(*args, **kwargs):
