@@ -20,7 +20,7 @@ import ttlqg
 
 PACKAGE = Path(ttlqg.__file__).parent
 
-BASE = ("errors", "_validation", "_version", "_memory", "_lifetime", "_deadline", "outputs", "persistence")
+BASE = ("errors", "_validation", "_version", "_memory", "_lifetime", "_lazy", "_deadline", "outputs", "persistence")
 CORE = (
     "models",
     "riccati",
