@@ -61,7 +61,7 @@ class DemoSettings:
         Pin the bench and control processes to separate CPUs.
     fit_to_machine : bool
         Measure the bench's frame cost here first and run the largest bench that keeps
-        up in real time (:func:`ttlqg.optics.fit_bench`; the choice is in the report).
+        up in real time (:func:`ttlqg.optics.budget.fit_bench`; the choice is in the report).
     realtime : bool
         Run the delay measurement and the closed loops in real time (the demo's point);
         False runs them offline on the bench's simulated clock (deterministic: for tests

@@ -102,7 +102,7 @@ def read_telemetry_and_rate(
 ) -> tuple[NDArray, float | None]:
     """:func:`read_telemetry`, with the sampling frequency where the file states it.
 
-    Only AO Telemetry (AOT) files carry their frame rate (:mod:`ttlqg.aot_input`):
+    Only AO Telemetry (AOT) files carry their frame rate (:mod:`ttlqg.telemetry.aot`):
     for them ``dataset`` names the loop, ``loop_delay`` overrides the loop's delay
     (whole frames) and a closed loop comes back as its pseudo-open-loop series. For
     every other format the rate is None.

@@ -1,7 +1,7 @@
 """Many nights at once: a grid of replays over telemetry files, delays and identification options, on Dask.
 
 Each **cell** of the grid is one file x one loop delay x one set of identification
-options; it runs :func:`ttlqg.evaluation.replay_experiment` (identify and tune on the
+options; it runs :func:`ttlqg.tuning.evaluation.replay_experiment` (identify and tune on the
 first half, replay open loop, integrator and LQG on the second, against the held-out
 prediction floor) and gives one row per axis and controller. A cell that fails is a
 row with its error, and the sweep goes on.
@@ -15,7 +15,7 @@ already there, so a killed sweep loses at most the cells that were running (and 
 the temporary a kill mid-write left in ``cells/``). At the end
 the rows of every cell of the grid, in the grid's order, make one tidy table,
 ``sweep.parquet`` and ``sweep.csv``, and a self-contained HTML summary
-(:mod:`ttlqg.sweep_report`).
+(:mod:`ttlqg.tuning.sweep_report`).
 
 A cell's key hashes what determines its result: the file's resolved path, size and
 modification time, the delay, the options and the sampling frequency. Dask and pandas

@@ -21,7 +21,7 @@ __all__ = ["write_sweep_report"]
 
 
 def write_sweep_report(result: Any, path: str | Path) -> Path:
-    """Write the summary of a :class:`~ttlqg.sweep.SweepResult` to ``path`` (atomically).
+    """Write the summary of a :class:`~ttlqg.tuning.sweep.SweepResult` to ``path`` (atomically).
 
     Parameters
     ----------
