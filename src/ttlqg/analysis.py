@@ -51,7 +51,7 @@ __all__ = [
 ]
 
 INTEGRATOR_GAINS = np.round(np.arange(0.01, 2.0, 0.01), 2)
-"""The integrator gains every scan tries (:func:`best_integrator`, :func:`ttlqg.tuning.evaluation.replay_experiment`)."""
+"""The integrator gains every scan tries (:func:`best_integrator`, :func:`ttlqg.replay_experiment`)."""
 
 
 @dataclass(frozen=True)
