@@ -158,7 +158,16 @@ def closed_loop(plant: StateSpace, controller: Controller) -> ClosedLoop:
     )
 
 
-def check_loop(plant: StateSpace, controller: Controller) -> None:
+def _require_controller(controller: Any, name: str) -> None:
+    """Refuse what is not a :class:`~ttlqg.Controller` (a string, a class), naming it."""
+    if not isinstance(controller, Controller):
+        raise ParameterError(
+            f"{name} must be a controller (step, reset, n_inputs, n_measurements, state_space), "
+            f"got {type(controller).__name__}"
+        )
+
+
+def check_loop(plant: StateSpace, controller: Controller, *, name: str = "controller") -> None:
     """Raise unless ``controller`` can be closed around ``plant``.
 
     Parameters
@@ -167,9 +176,13 @@ def check_loop(plant: StateSpace, controller: Controller) -> None:
         The plant.
     controller : Controller
         The controller.
+    name : str, optional
+        How to call it in the messages.
 
     Raises
     ------
+    ParameterError
+        Not a plant, or not a controller.
     NotCausalError
         If ``plant.D != 0``.
     ShapeError
@@ -177,6 +190,7 @@ def check_loop(plant: StateSpace, controller: Controller) -> None:
     """
     if not isinstance(plant, StateSpace):
         raise ParameterError(f"plant must be a ttlqg.StateSpace, got {type(plant).__name__}")
+    _require_controller(controller, name)
     if not plant.is_strictly_proper:
         raise NotCausalError(
             "plant has direct feedthrough D != 0 (an undelayed model): a command computed from y_k "
@@ -275,11 +289,7 @@ def check_controller(
         The loop around the delay is unstable (:func:`delay_loop_radius` above 1): every
         sample of the replay would be a number that means nothing.
     """
-    if not isinstance(controller, Controller):
-        raise ParameterError(
-            f"{name} must be a controller (step, reset, n_inputs, n_measurements, state_space), "
-            f"got {type(controller).__name__}"
-        )
+    _require_controller(controller, name)
     label = f"{name} {getattr(controller, 'name', '?')!r}"
     if controller.n_inputs != n_axes or controller.n_measurements != n_axes:
         raise ShapeError(

@@ -116,10 +116,7 @@ def simulate(
     if not isinstance(controllers, Mapping) or not controllers:
         raise ParameterError("controllers must be a non-empty mapping from name to controller")
     for name, controller in controllers.items():
-        if not isinstance(controller, Controller):
-            raise ParameterError(f"controller {name!r} must be a controller (step, reset, n_inputs, state_space), "
-                                 f"got {type(controller).__name__}")  # fmt: skip
-        check_loop(plant, controller)
+        check_loop(plant, controller, name=f"controller {name!r}")
     rng = np.random.default_rng(seed)
     x0 = _initial_state(plant, initial_state, rng)
     process = _gaussian(plant.W, n_steps, rng)
