@@ -448,22 +448,19 @@ class DisturbanceModel(Document):
         """
         nyquist = self.fs / 2
 
-        def within(value: float, field: str, low: float, high: float, *, open_low: bool = False) -> None:
-            ok = np.isfinite(value) and (value > low if open_low else value >= low) and value <= high
-            if not ok:
-                bracket = "(" if open_low else "["
-                raise ParameterError(f"model field {field} = {value!r:.40} must be in {bracket}{low:g}, {high:g}]")
+        def within(value: float, field: str, low: float, high: float, *, open_low: bool = False,
+                   open_high: bool = False) -> None:  # fmt: skip
+            above = value > low if open_low else value >= low
+            below = value < high if open_high else value <= high
+            if not (np.isfinite(value) and above and below):
+                interval = f"{'(' if open_low else '['}{low:g}, {high:g}{')' if open_high else ']'}"
+                raise ParameterError(f"model field {field} = {value!r:.40} must be in {interval}")
 
         for i, axis in enumerate(self.axes):
             within(axis.noise_sigma, f"axes[{i}].noise_sigma", 0.0, MAX_SIGMA)
             for j, vibration in enumerate(axis.vibrations):
                 where = f"axes[{i}].vibrations[{j}]"
-                within(vibration.frequency, f"{where}.frequency", 0.0, nyquist, open_low=True)
-                if vibration.frequency >= nyquist:
-                    raise ParameterError(
-                        f"model field {where}.frequency = {vibration.frequency:g} Hz "
-                        f"must be below fs/2 = {nyquist:g} Hz"
-                    )
+                within(vibration.frequency, f"{where}.frequency", 0.0, nyquist, open_low=True, open_high=True)
                 within(vibration.damping, f"{where}.damping", 0.0, 1.0, open_low=True)
                 within(vibration.sigma, f"{where}.sigma", 0.0, MAX_SIGMA)
             if axis.atmosphere is not None:
