@@ -303,10 +303,7 @@ class AdaptivePredictive(Predictive):
     TUNED: ClassVar[bool] = False
     TRAINED: ClassVar[bool] = True
 
-    @classmethod
-    def design(cls, inputs: DesignInputs) -> AdaptivePredictive:
-        """Started from the batch predictor trained on ``inputs.training`` for ``inputs.delay``."""
-        return cls(fit_ridge_predictor(inputs.require("training", cls.KIND), inputs.delay))
+    # design is Predictive's: from_training, on this class, starts from the batch predictor.
 
     def parameters(self) -> dict[str, Any]:
         """The starting predictor (as :class:`Predictive`'s, with its ``training_variance``, which scales
@@ -318,9 +315,9 @@ class AdaptivePredictive(Predictive):
     @classmethod
     def from_parameters(cls, parameters: Mapping[str, Any], *, delay: int, fs: float) -> AdaptivePredictive:
         """Read back :meth:`parameters` for the file's ``delay``."""
-        predictor = cls._predictor_from(parameters, delay, ("forgetting", "initial_gain"))
-        return cls(predictor, forgetting=parameters.get("forgetting", 0.9995),
-                   initial_gain=parameters.get("initial_gain", 1e-3))  # fmt: skip
+        options = ("forgetting", "initial_gain")
+        predictor = cls._predictor_from(parameters, delay, options)
+        return cls(predictor, **{name: parameters[name] for name in options if name in parameters})
 
     def __init__(
         self,
