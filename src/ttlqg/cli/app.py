@@ -303,7 +303,7 @@ def identification(
             n_vibrations=count_or_auto(n_vibrations, "--n-vibrations"),
             ar_order=count_or_auto(ar_order, "--ar-order"),
             refine=refine,
-            **{name: tuple(value) if isinstance(value, list) else value for name, value in values.items()},
+            **values,  # JSON lists become the tuples the options hold when they are made
         )
     except ParameterError as error:
         raise ParameterError(f"--identify-option: {error}") from error

@@ -139,5 +139,4 @@ class IdentifyOptions:
         unknown = sorted(set(data) - known)
         if unknown:
             raise ParameterError(f"unknown identification option(s) {unknown}")
-        values = {name: tuple(value) if isinstance(value, list) else value for name, value in data.items()}
-        return cls(**values)
+        return cls(**data)  # the constructor makes JSON's lists the tuples the options hold
