@@ -347,10 +347,11 @@ def test_a_sweep_whose_every_cell_failed_exits_2(tmp_path, series):
 
 def test_sigint_ends_a_command_with_status_2(tmp_path):
     big = tmp_path / "big.npy"
-    np.save(big, _unit_sine(200_000))
+    np.save(big, _unit_sine(2_000_000))  # half an hour of telemetry: tens of seconds to identify on any machine
     process = subprocess.Popen([sys.executable, "-m", "ttlqg.cli", "identify", str(big), "--fs", "1000"],
                                stderr=subprocess.PIPE, text=True)  # fmt: skip
     time.sleep(4.0)  # inside the identification
+    assert process.poll() is None, "the identification ended before the signal: the test needs a longer one"
     process.send_signal(signal.SIGINT)
     _, stderr = process.communicate(timeout=60)
     assert process.returncode == 2, stderr[-1000:]

@@ -115,6 +115,9 @@ def ar_psd(coefficients: ArrayLike, sigma: float, freqs: ArrayLike, fs: float) -
     denominator = np.full(f.shape, autocorrelation[0])
     for lag in range(1, a.size + 1):
         denominator += 2.0 * autocorrelation[lag] * np.cos(lag * omega)
+    # The cosine sum of a root on (or a rounding away from) the unit circle can reach zero or just
+    # below it; |.|^2 is never below the sum's rounding, so the PSD there is large but finite.
+    np.maximum(denominator, 4.0 * np.finfo(float).eps * float(np.sum(np.abs(autocorrelation))), out=denominator)
     return 2.0 * sigma**2 / fs / denominator
 
 
