@@ -16,6 +16,11 @@ noise in the Fourier domain; the rest are simulated from state-space components.
 - ``coupled_axes``: vibrations along directions between tip and tilt (35 degrees), so
   one process shows on both axes, as on a SEAL run (the only generator whose axes are
   not independent).
+
+And apart from the family, ``crowded_spectrum`` (issue 26): a short on-sky record (5-8 s
+at 900 Hz-1 kHz) whose spectrum is crowded with lines no Welch bin resolves, the kind on
+which the model class falls short of the best linear predictor; the honest floor and the
+long-memory predictor are checked on it.
 """
 
 from __future__ import annotations
@@ -132,6 +137,49 @@ def coupled_axes(seed: int = 0, seconds: float = 60.0, fs: float = 1000.0) -> tu
     ]
     independent = _simulated(axes, [0.01, 0.01], fs, int(seconds * fs), seed)
     return independent @ mixing.T, fs  # y = M z per sample
+
+
+def crowded_spectrum(
+    seed: int = 0, seconds: float | None = None, fs: float | None = None
+) -> tuple[np.ndarray, float]:
+    """A short record with a crowded spectrum, its traits drawn from ``seed``.
+
+    Each axis: a von Karman-like atmosphere (corner 0.5-3 Hz); the mains fundamental (50
+    or 60 Hz, the same on both axes) and its next 2-4 harmonics; a pair of lines 3-5 Hz
+    apart between 100 and 250 Hz; more lines up to 8-15 in all; a broad hump in the upper
+    band; white noise of 1e-4 to 1e-1 of the signal's RMS. The lines are sinusoids whose
+    phase wanders as a random walk (a Lorentzian line 0.02-0.3 Hz wide, narrower than a
+    Welch bin of the record), not damped oscillators: the shape the model's components
+    only approximate.
+    """
+    rng = np.random.default_rng(seed)
+    fs = float(rng.uniform(900.0, 1000.0)) if fs is None else fs
+    seconds = float(rng.uniform(5.0, 8.0)) if seconds is None else seconds
+    n = int(seconds * fs)
+    t = np.arange(n) / fs
+    mains = float(rng.choice([50.0, 60.0]))
+    harmonics = int(rng.integers(3, 6))
+    columns = []
+    for _ in range(2):
+        corner = rng.uniform(0.5, 3.0)
+        signal = _shaped(lambda f, c=corner: 1.0 / (1 + (f / c) ** (11 / 3)), n, fs, rng)
+        signal /= signal.std()
+        centre, gap = rng.uniform(100.0, 250.0), rng.uniform(3.0, 5.0)
+        lines = [mains * k for k in range(1, harmonics + 1) if mains * k < 0.45 * fs] + [centre, centre + gap]
+        total = int(rng.integers(8, 16))
+        while len(lines) < total:
+            lines.append(float(rng.uniform(10.0, 0.45 * fs)))
+        for frequency in lines:
+            width = rng.uniform(0.02, 0.3)  # Hz, full width at half maximum
+            wander = np.cumsum(rng.standard_normal(n)) * np.sqrt(2 * np.pi * width / fs)
+            amplitude = 10 ** rng.uniform(np.log10(0.03), np.log10(0.3))
+            signal += amplitude * np.cos(2 * np.pi * frequency * t + rng.uniform(0, 2 * np.pi) + wander)
+        hump_centre, hump_width = rng.uniform(0.3, 0.42) * fs, rng.uniform(20.0, 50.0)
+        hump = _shaped(lambda f, c=hump_centre, w=hump_width: np.exp(-0.5 * ((f - c) / w) ** 2), n, fs, rng)
+        signal += 0.1 * hump / hump.std()
+        signal += 10 ** rng.uniform(-4.0, -1.0) * signal.std() * rng.standard_normal(n)
+        columns.append(signal)
+    return np.column_stack(columns), fs
 
 
 FAMILY: dict[str, Callable[..., tuple[np.ndarray, float]]] = {

@@ -9,11 +9,45 @@ by a direct ``d``-step vector autoregression, coupled across the axes,
 
     \hat{ol}_{k+d} = \sum_{j=0}^{p-1} \Theta_j^T\, ol_{k-j},
 
-fitted by least squares on a **training** series and scored on another (a predictor
-scored on its own training data is optimistic by about ``p m / N``). The order ``p``
-is chosen by Akaike's criterion on the training residuals,
-:math:`N \ln\det\hat\Sigma_p + 2 p m^2`, over ``1 .. max_order``; all orders come
-from one Gram matrix, lags ordered so that order ``p`` uses its leading block.
+fitted by (ridge) least squares on a **training** series and scored on another (a
+predictor scored on its own training data is optimistic by about ``p m / N``).
+
+**How the floor is computed** (the one place this is said; replay, tune, sweep, the
+report and identification's adequacy verdict all use it, through
+:func:`fit_ar_predictor`'s default ``order="validated"``, the same fit as
+:func:`fit_ridge_predictor` and so as :class:`ttlqg.Predictive`):
+
+1. The training series is cut in time into four consecutive blocks (blocked
+   cross-validation: ``1 / validation`` blocks). Each block in turn is held back; the
+   candidate is fitted on the other three (leaving out the few rows whose target lies
+   inside the held block, so no target is both fitted and scored) and its ``d``-step
+   error measured on the held block. A candidate's score is its error over all four:
+   every sample is predicted once, by a predictor that never saw it, so a short record
+   is not judged on its last quarter alone.
+2. The candidates are every order of :data:`RIDGE_ORDERS` (1 to 512 lags, about 1.5x
+   apart) with at least :data:`ROWS_PER_COEFFICIENT` fitted rows per coefficient,
+   every ridge strength of :data:`RIDGE_STRENGTHS`, and two couplings: each axis
+   predicted from every axis's lags, or from its own only (a long univariate history
+   is often better than a short coupled one, with half the coefficients). Each
+   coupling climbs the orders until :data:`PATIENCE` orders in a row improve none of
+   its axes.
+3. Each axis (and delay) keeps the candidate with the lowest held-back error; that
+   predictor is refitted on the whole training series.
+
+A long, crowded spectrum (mains harmonics, close pairs of lines) needs hundreds of
+lags: on the shipped telemetry and on the crowded generator of the tests the chosen
+orders reach 128-512. What makes that cheap is that every candidate's normal
+equations are blocks of one Gram matrix of the lagged series per block, built without
+the lagged matrix (:func:`_lag_gram`: one FFT cross-correlation per axis pair, then
+the Toeplitz-like recursion down the diagonals), and the held-back errors come from
+the held block's Gram matrix as quadratic forms (recomputed in the time domain
+where they cancel to rounding). Fitting and scoring the whole grid on 100 s at 1 kHz
+takes well under a second (``make bench``).
+
+``order="aic"`` (Akaike's criterion on the training residuals,
+:math:`N \ln\det\hat\Sigma_p + 2 p m^2`, over the same grid with ten rows per
+coefficient) and a fixed integer order remain for comparison: both are weaker
+yardsticks on short records with crowded spectra.
 
 This module fits and scores predictors; it holds no controller. The controller that
 commands the opposite of a prediction, :class:`ttlqg.Predictive`, is in
@@ -22,9 +56,11 @@ commands the opposite of a prediction, :class:`ttlqg.Predictive`, is in
 
 from __future__ import annotations
 
+import itertools
 from dataclasses import dataclass
 
 import numpy as np
+import scipy.linalg
 from numpy.typing import ArrayLike, NDArray
 
 from . import _validation as check
@@ -44,8 +80,26 @@ __all__ = [
     "MAX_AR_ORDER",
 ]
 
-MAX_AR_ORDER = 64
+MAX_AR_ORDER = 512
 """Default cap on the predictor's order (lags per axis)."""
+
+RIDGE_ORDERS = (1, 2, 3, 4, 6, 8, 12, 16, 24, 32, 48, 64, 96, 128, 192, 256, 384, 512)
+"""History lengths (lags per axis) a validated predictor chooses among: about 1.5x apart, so
+that the chosen order is within 25% of the best while the cost stays that of a few fits."""
+
+RIDGE_STRENGTHS = (0.0, 1e-6, 1e-4, 1e-2)
+"""Ridge strengths, relative to the normal matrix's mean diagonal, it chooses among."""
+
+ROWS_PER_COEFFICIENT = 3
+"""Fewest fitted rows per coefficient a validated candidate may have (fewer: it is not scored).
+The validation, not this bound, decides how long a history the data supports."""
+
+MIN_HELD_ROWS = 20
+"""Fewest held-back rows a validated fit is scored on."""
+
+PATIENCE = 3
+"""Orders of the grid in a row (a factor of about 3.4 in length) that must bring no
+improvement before a validated fit stops trying longer histories of one structure."""
 
 
 @dataclass(frozen=True)
@@ -151,13 +205,20 @@ def _prediction_errors(centred: NDArray, coefficients: NDArray, order: int, dela
 
     The lagged matrix of a long series is ``order * n_axes`` columns wide; filling it
     costs far more than the products (it is mostly fresh memory), so each axis pair's
-    prediction is one ``valid`` convolution instead.
+    prediction is one ``valid`` convolution instead: direct for short predictors, by FFT
+    for long ones (hundreds of lags), where the direct sum would cost ``n * order``.
     """
     n_samples, n_axes = centred.shape
     n_rows = n_samples - order - delay + 1
     target = centred[order - 1 + delay : order - 1 + delay + n_rows]
     errors = np.array(target, dtype=float, copy=True)
     taps = coefficients.reshape(order, n_axes, n_axes)  # [lag, from axis, to axis]
+    if order > 64:
+        size = 1 << int(np.ceil(np.log2(n_samples + order)))
+        signal = np.fft.rfft(centred, size, axis=0)  # [frequency, from axis]
+        filters = np.fft.rfft(taps, size, axis=0)  # [frequency, from axis, to axis]
+        predicted = np.fft.irfft(np.einsum("fa,fab->fb", signal, filters), size, axis=0)
+        return errors - predicted[order - 1 : order - 1 + n_rows]
     for source in range(n_axes):
         for axis in range(n_axes):
             errors[:, axis] -= np.convolve(centred[:, source], taps[:, source, axis], mode="valid")[:n_rows]
@@ -165,35 +226,266 @@ def _prediction_errors(centred: NDArray, coefficients: NDArray, order: int, dela
 
 
 def _lagged_products(
-    centred: NDArray, order: int, delays: list[int], chunk_rows: int = 8192
+    centred: NDArray, order: int, delays: list[int]
 ) -> tuple[NDArray, list[NDArray], list[NDArray], int]:
     """Gram matrix ``X^T X``, and ``X^T T_d``, ``T_d^T T_d`` per delay, of :func:`lagged_regression`.
 
-    Accumulated over blocks of ``chunk_rows`` rows so that the lagged matrix is never
-    built whole (at 1 kHz and order 64 it would be ~100 MB of fresh memory, which
-    costs more to fill than the products do). The rows are those the longest delay
-    allows, shared by every delay. Returns the products and the row count.
+    All blocks of one :func:`_lag_gram` (the lagged matrix is never built). The rows are
+    those the longest delay allows, shared by every delay. Returns the products and the
+    row count.
     """
-    longest = max(delays)
+    n_axes, longest = centred.shape[1], max(delays)
     n_rows = centred.shape[0] - order - longest + 1
-    n_columns = order * centred.shape[1]
-    gram = np.zeros((n_columns, n_columns))
-    cross = [np.zeros((n_columns, centred.shape[1])) for _ in delays]
-    energy = [np.zeros((centred.shape[1], centred.shape[1])) for _ in delays]
-    for first in range(0, n_rows, chunk_rows):
-        rows = min(chunk_rows, n_rows - first)
-        block = centred[first:]
-        lagged, _ = lagged_regression(block, order, longest, rows)
-        gram += lagged.T @ lagged
-        for index, d in enumerate(delays):
-            target = block[order - 1 + d : order - 1 + d + rows]
-            cross[index] += lagged.T @ target
-            energy[index] += target.T @ target
-    return gram, cross, energy, n_rows
+    gram = _lag_gram(centred, longest + order, longest, order - 1, order - 1 + n_rows)
+    regressors = slice(longest * n_axes, None)
+    blocks = [slice((longest - d) * n_axes, (longest - d + 1) * n_axes) for d in delays]
+    crosses = [gram[regressors, target] for target in blocks]
+    energies = [gram[target, target] for target in blocks]
+    return gram[regressors, regressors], crosses, energies, n_rows
+
+
+def _fft_correlations(long: NDArray, short: NDArray) -> NDArray:
+    """``r[k, a, b] = sum_n long[n + k, b] * short[n, a]`` for ``k = 0 .. len(long) - len(short)``.
+
+    Every axis pair's ``valid`` cross-correlation from one FFT per column (numpy's: the
+    controllers that import this module run in real-time processes, which need not load
+    scipy.signal).
+    """
+    n_long, n_short = long.shape[0], short.shape[0]
+    size = 1 << int(np.ceil(np.log2(n_long + n_short)))
+    spectrum_long = np.fft.rfft(long, size, axis=0)
+    spectrum_short = np.conj(np.fft.rfft(short, size, axis=0))
+    products = spectrum_long[:, None, :] * spectrum_short[:, :, None]  # [frequency, a, b]
+    return np.fft.irfft(products, size, axis=0)[: n_long - n_short + 1]
+
+
+def _lag_gram(centred: NDArray, n_columns: int, lead: int, first: int, stop: int) -> NDArray:
+    """Gram matrix of the lagged columns of a series over a range of rows, without building them.
+
+    Column ``c = 0 .. n_columns - 1`` of axis ``a`` holds ``centred[t + lead - c, a]`` for
+    the rows ``t = first .. stop - 1``; the matrix is indexed ``c * n_axes + a`` (lag-major,
+    as :func:`lagged_regression`). Its first block row is one cross-correlation per axis
+    pair; every other entry follows down its diagonal, since moving both columns one lag
+    on moves the sum one row back: ``G[c, c'] = G[c - 1, c' - 1] + u u'^T - w w'^T`` with
+    the sample entering (``t = first - 1``) and the one leaving (``t = stop - 1``). The
+    cost is ``O(n log n + n_columns^2)`` per axis pair instead of ``O(n n_columns^2)``.
+    """
+    n_axes = centred.shape[1]
+    if first + lead - (n_columns - 1) < 0 or stop - 1 + lead > centred.shape[0] - 1 or stop <= first:
+        raise ShapeError(f"rows {first}..{stop - 1} with {n_columns} columns need samples outside the series")
+    k = n_columns * n_axes
+    gram = np.empty((k, k))
+    newest = centred[first + lead : stop + lead]
+    window = centred[first + lead - (n_columns - 1) : stop + lead]
+    correlations = _fft_correlations(window, newest)[::-1]  # [c', a, b]: sum_t x_a[t + lead] x_b[t + lead - c']
+    gram[:n_axes] = correlations.transpose(1, 0, 2).reshape(n_axes, k)
+    gram[:, :n_axes] = gram[:n_axes].T
+    entering = centred[first - 1 + lead - np.arange(n_columns - 1)].reshape(-1)  # u[c] for c = 0 .. K - 2
+    leaving = centred[stop - 1 + lead - np.arange(n_columns - 1)].reshape(-1)
+    for c in range(1, n_columns):
+        rows = slice(c * n_axes, (c + 1) * n_axes)
+        above = slice((c - 1) * n_axes, c * n_axes)
+        gram[rows, n_axes:] = (
+            gram[above, :-n_axes]
+            + np.outer(entering[above], entering)
+            - np.outer(leaving[above], leaving)
+        )
+    return gram
+
+
+@dataclass(frozen=True)
+class _Candidate:
+    """One predictor structure the validation scores: coupled across the axes or one axis alone."""
+
+    order: int
+    ridge: float
+    axis: int | None  # None: every axis's lags predict each axis
+
+
+def _validated_fit(
+    data: NDArray,
+    delays: list[int],
+    fraction: float,
+    orders: list[int],
+    ridges: list[float],
+    validation: float,
+) -> list[ARPredictor]:
+    """Per axis and delay, the order, ridge and coupling that predict held-back blocks best (module docstring)."""
+    n_samples, n_axes = data.shape
+    lead = max(delays)
+    extra = 1 if fraction else 0
+    n_folds = max(2, round(1.0 / validation))
+
+    def fitted_rows(p: int) -> int:  # rows left to fit when one block (and the rows aimed into it) is held back
+        return int((n_samples - lead - (p + extra - 1)) * (1.0 - 1.0 / n_folds)) - lead
+
+    usable = [p for p in orders if fitted_rows(p) >= ROWS_PER_COEFFICIENT * p]
+    held_rows = (n_samples - lead - (orders[0] + extra - 1)) // n_folds
+    if not usable or held_rows < MIN_HELD_ROWS:
+        p = orders[0]
+        needed = (ROWS_PER_COEFFICIENT * p + lead) / (1.0 - 1.0 / n_folds) + lead + p + extra
+        needed = max(needed, n_folds * MIN_HELD_ROWS + lead + p + extra)
+        raise ShapeError(
+            f"train must have at least {int(np.ceil(needed))} samples for order {p}, delay {lead} "
+            f"(a validated predictor), got {n_samples}"
+        )
+    mean = data.mean(axis=0)
+    centred = data - mean
+    targets = [(lead - d) * n_axes + a for d in delays for a in range(n_axes)]  # [delay-major, axis]
+
+
+    # Blocks of rows, the same for every order; the first starts where the shortest order can,
+    # so that each order fits on every row it can use (order p's first row is p + extra - 1).
+    stop = n_samples - lead
+    bounds = np.linspace(usable[0] + extra - 1, stop, n_folds + 1).round().astype(int)
+    usable = [p for p in usable if bounds[1] - (p + extra - 1) >= MIN_HELD_ROWS]
+    widest = lead + usable[-1] + extra
+    later = [_lag_gram(centred, widest, lead, a, b) for a, b in itertools.pairwise(bounds[1:])]
+    aimed = [_lag_gram(centred, widest, lead, b - lead, b) for b in bounds[2:-1]]
+
+    def folds(p: int) -> tuple[NDArray, list[NDArray], list[NDArray], list[int], list[int]]:
+        """Order ``p``'s Gram matrices: of all its rows, of each block, of the rest of each block; the bounds.
+
+        The later blocks' are the leading blocks of the widest order's; only the first block
+        (which starts at order ``p``'s first row) is order ``p``'s own. A row just before a
+        held block aims at a target inside it: it is left out of that fold's fit.
+        """
+        k = (lead + p + extra) * n_axes
+        first = p + extra - 1
+        own = [first] + [int(b) for b in bounds[1:]]
+        held = [_lag_gram(centred, lead + p + extra, lead, first, own[1])] + [g[:k, :k] for g in later]
+        whole = sum(held[1:], held[0].copy())
+        edge = _lag_gram(centred, lead + p + extra, lead, max(first, own[1] - lead), own[1])
+        fits = [whole - held[0], whole - held[1] - edge] + [
+            whole - h - g[:k, :k] for h, g in zip(held[2:], aimed, strict=True)
+        ]
+        return whole, held, fits, [b - a for a, b in itertools.pairwise(own)], own
+
+    def system(gram: NDArray, candidate: _Candidate, columns: list[int]) -> tuple[NDArray, NDArray, NDArray]:
+        """Normal matrix, right-hand sides and target energies of one structure (blended when fractional)."""
+        lags = np.arange(lead, lead + candidate.order + extra)
+        axes = range(n_axes) if candidate.axis is None else (candidate.axis,)
+        index = (lags[:, None] * n_axes + np.array(axes)[None, :]).reshape(-1)
+        block, right = gram[np.ix_(index, index)], gram[np.ix_(index, columns)]
+        if extra:
+            blend = _blend_matrix(candidate.order, fraction, len(axes))
+            block, right = blend.T @ block @ blend, blend.T @ right
+        return block, right, gram[columns, columns]
+
+    def solve(block: NDArray, right: NDArray, ridge: float) -> NDArray | None:
+        scale = float(np.trace(block)) / block.shape[0]
+        system_matrix = block + ridge * scale * np.eye(block.shape[0]) if ridge > 0 else block
+        try:
+            theta = scipy.linalg.cho_solve(scipy.linalg.cho_factor(system_matrix, check_finite=False), right)
+        except np.linalg.LinAlgError:
+            return None
+        return theta if np.all(np.isfinite(theta)) else None
+
+    structures: list[tuple[int | None, list[int]]] = [(None, list(range(len(targets))))]
+    if n_axes > 1:
+        structures += [(a, [i for i, t in enumerate(targets) if t % n_axes == a]) for a in range(n_axes)]
+    best_error = np.full(len(targets), np.inf)
+    best: list[_Candidate | None] = [None] * len(targets)
+    # Each structure climbs the grid until PATIENCE orders in a row improve none of its targets.
+    own_best = {axis: np.full(len(which), np.inf) for axis, which in structures}
+    stale = dict.fromkeys(own_best, 0)
+    for p in usable:
+        active = [(axis, which) for axis, which in structures if stale[axis] < PATIENCE]
+        if not active:
+            break
+        whole, held, fits, n_held, bounds = folds(p)
+        for axis, which in active:
+            if axis is None and fitted_rows(p) < ROWS_PER_COEFFICIENT * p * n_axes:
+                stale[axis] = PATIENCE
+                continue
+            columns = [targets[i] for i in which]
+            improved = False
+            systems = [system(fit, _Candidate(p, 0.0, axis), columns)[:2] for fit in fits]
+            scored = [system(h, _Candidate(p, 0.0, axis), columns) for h in held]
+            for ridge in ridges:
+                candidate = _Candidate(p, ridge, axis)
+                error = np.zeros(len(which))
+                for fold, ((block, right), (held_block, held_right, held_energy)) in enumerate(
+                    zip(systems, scored, strict=True)
+                ):
+                    theta = solve(block, right, ridge)
+                    if theta is None:
+                        error[:] = np.inf
+                        break
+                    quadratic = np.einsum("ij,ij->j", theta, held_block @ theta)
+                    part = held_energy - 2.0 * np.einsum("ij,ij->j", theta, held_right) + quadratic
+                    # The quadratic form cancels to rounding where the error is far below the signal (a
+                    # noiseless line, a huge ill-conditioned fit): there the errors are computed as they are.
+                    rounding = 1e-12 * (held_energy + np.abs(theta).sum(axis=0) ** 2 * np.abs(held_block).max())
+                    for j in np.flatnonzero(part < 10.0 * rounding):
+                        part[j] = _held_error(centred, (bounds[fold], bounds[fold + 1]), lead,
+                                              delays[which[j] // n_axes], theta[:, j], candidate, fraction,
+                                              which[j] % n_axes)  # fmt: skip
+                    error += np.maximum(part, 0.0)
+                error /= sum(n_held)
+                improved |= bool(np.any(error < own_best[axis]))
+                own_best[axis] = np.minimum(own_best[axis], error)
+                for j, i in enumerate(which):
+                    if error[j] < best_error[i]:
+                        best_error[i], best[i] = float(error[j]), candidate
+            stale[axis] = 0 if improved else stale[axis] + 1
+    for i, candidate in enumerate(best):  # every candidate singular: least squares on the smallest
+        best[i] = candidate or _Candidate(usable[0], max(ridges), None)
+    # Refit each chosen structure on the whole of train, then lay the columns out as one coupled predictor.
+    refitted: dict[int, NDArray] = {}
+    for candidate in set(best):
+        assert candidate is not None
+        which = [i for i, chosen in enumerate(best) if chosen == candidate]
+        whole = folds(candidate.order)[0]
+        block, right, _ = system(whole, candidate, [targets[i] for i in which])
+        theta = solve(block, right, candidate.ridge)
+        if theta is None:
+            theta = np.linalg.lstsq(block, right, rcond=None)[0]
+        refitted.update({i: theta[:, j] for j, i in enumerate(which)})
+    predictors = []
+    for di, d in enumerate(delays):
+        indices = range(di * n_axes, (di + 1) * n_axes)
+        order = max(best[i].order for i in indices)  # type: ignore[union-attr]
+        coefficients = np.zeros((order * n_axes, n_axes))
+        for a, i in enumerate(indices):
+            candidate = best[i]
+            assert candidate is not None
+            if candidate.axis is None:
+                coefficients[: candidate.order * n_axes, a] = refitted[i]
+            else:
+                coefficients[a : candidate.order * n_axes : n_axes, a] = refitted[i]
+        predictors.append(ARPredictor(coefficients, mean, int(order), d, best_error[list(indices)].copy(), fraction))
+    return predictors
+
+
+def _held_error(
+    centred: NDArray,
+    rows: tuple[int, int],
+    lead: int,
+    delay: int,
+    theta: NDArray,
+    candidate: _Candidate,
+    fraction: float,
+    axis: int,
+) -> float:
+    """Sum of squared errors over the rows ``rows`` of one axis's predictor, computed in the time domain."""
+    n_axes = centred.shape[1]
+    sources = range(n_axes) if candidate.axis is None else (candidate.axis,)
+    columns = theta.reshape(candidate.order, len(sources))  # [lag, source axis]
+    coefficients = np.zeros((candidate.order * n_axes, n_axes))
+    for k, source in enumerate(sources):
+        coefficients[source::n_axes, axis] = columns[:, k]
+    order = candidate.order
+    if fraction:
+        coefficients, order = _blend(coefficients, fraction, n_axes), order + 1
+    first, stop = rows
+    segment = centred[first - (order - 1) : stop + delay]
+    errors = _prediction_errors(segment, coefficients, order, delay)[:, axis]
+    return float(np.sum(errors**2))
 
 
 def fit_ar_predictor(
-    train: ArrayLike, delay: int, *, order: int | str = "aic", max_order: int = MAX_AR_ORDER
+    train: ArrayLike, delay: int, *, order: int | str = "validated", max_order: int = MAX_AR_ORDER
 ) -> ARPredictor:
     """Fit a ``delay``-step AR predictor (module docstring).
 
@@ -203,21 +495,27 @@ def fit_ar_predictor(
         Training series, in units.
     delay : int
         Prediction horizon ``d >= 1`` in frames.
-    order : int or "aic", optional
-        Lags per axis, or ``"aic"`` (default) to choose by Akaike's criterion.
+    order : int, "validated" or "aic", optional
+        ``"validated"`` (default): per axis, the order (of :data:`RIDGE_ORDERS`), the
+        ridge and the coupling that predict held-back blocks of ``train`` best, refitted
+        on all of it (:func:`fit_ridge_predictor`); ``"aic"``: the coupled least-squares
+        order of the same grid that minimises Akaike's criterion on the training
+        residuals, with ten training rows per coefficient; an integer: that order, by
+        least squares.
     max_order : int, optional
-        Largest order ``"aic"`` considers (also capped so that every order has ten
-        training rows per coefficient). Default :data:`MAX_AR_ORDER`.
+        Largest order ``"validated"`` and ``"aic"`` consider. Default :data:`MAX_AR_ORDER`.
 
     Returns
     -------
     ARPredictor
+        ``training_variance`` is the held-back error when validated, the training
+        residuals' otherwise.
     """
     return fit_ar_predictors(train, (delay,), order=order, max_order=max_order)[0]
 
 
 def fit_ar_predictors(
-    train: ArrayLike, delays: tuple[int, ...], *, order: int | str = "aic", max_order: int = MAX_AR_ORDER
+    train: ArrayLike, delays: tuple[int, ...], *, order: int | str = "validated", max_order: int = MAX_AR_ORDER
 ) -> list[ARPredictor]:
     """:func:`fit_ar_predictor` for several delays, sharing one Gram matrix.
 
@@ -245,13 +543,15 @@ def fit_ar_predictors(
     data = check.as_series(train, "train", min_length=2)
     n_samples, n_axes = data.shape
     if isinstance(order, str):
-        if order != "aic":
-            raise ParameterError(f"order must be a positive integer or 'aic', got {order!r}")
+        if order not in ("validated", "aic"):
+            raise ParameterError(f"order must be a positive integer, 'validated' or 'aic', got {order!r}")
         cap = check.count(max_order, "max_order", minimum=1)
-        orders = range(1, max(1, min(cap, (n_samples - longest) // (10 * n_axes + 1))) + 1)
+        grid = [p for p in RIDGE_ORDERS if p <= cap] + ([cap] if cap not in RIDGE_ORDERS else [])
+        if order == "validated":
+            return _validated_fit(data, horizons, 0.0, *_grid(tuple(grid), RIDGE_STRENGTHS, 0.25))
+        orders = [p for p in grid if n_samples - p - longest + 1 >= 10 * p * n_axes] or [1]
     else:
-        fixed = check.count(order, "order", minimum=1)
-        orders = range(fixed, fixed + 1)
+        orders = [check.count(order, "order", minimum=1)]
     largest = orders[-1]
     n_rows = n_samples - largest - longest + 1
     if n_rows < 10 * largest * n_axes:
@@ -284,7 +584,7 @@ def fit_ar_predictors(
 
 
 def heldout_prediction_floor(
-    train: ArrayLike, test: ArrayLike, delay: int, *, order: int | str = "aic", max_order: int = MAX_AR_ORDER
+    train: ArrayLike, test: ArrayLike, delay: int, *, order: int | str = "validated", max_order: int = MAX_AR_ORDER
 ) -> NDArray:
     """Mean square error of the AR predictor trained on ``train`` and scored on ``test``.
 
@@ -377,13 +677,6 @@ def decoupling_rotation(train: ArrayLike, *, order: int = 32, step_degrees: floa
     return float(angles[best]), max(gain, 0.0)
 
 
-RIDGE_ORDERS = (4, 8, 16, 32)
-"""History lengths (lags per axis) :func:`fit_ridge_predictor` chooses among."""
-
-RIDGE_STRENGTHS = (0.0, 1e-6, 1e-4, 1e-2)
-"""Ridge strengths, relative to the Gram matrix's mean diagonal, it chooses among."""
-
-
 def fit_ridge_predictor(
     train: ArrayLike,
     delay: float,
@@ -392,12 +685,13 @@ def fit_ridge_predictor(
     strengths: tuple[float, ...] = RIDGE_STRENGTHS,
     validation: float = 0.25,
 ) -> ARPredictor:
-    """A ``delay``-step predictor coupled across the axes, by ridge regression chosen on held-back data.
+    """The validated ``delay``-step predictor (module docstring): the best linear predictor ``train`` supports.
 
-    The history length and the ridge strength are the pair whose predictor, fitted on
-    the first ``1 - validation`` of ``train``, predicts its last ``validation`` best
-    (summed over the axes): cross-validation forward in time, as a controller meets
-    its data. The chosen pair is then fitted on all of ``train``.
+    For each axis, the history length, the ridge strength and the coupling (every
+    axis's lags, or the axis's own) are those whose predictors, each fitted with one
+    block of ``train`` held back, predict the held-back blocks best (blocked
+    cross-validation in time: ``1 / validation`` blocks). The chosen predictors are
+    then fitted on all of ``train``.
 
     Parameters
     ----------
@@ -413,19 +707,32 @@ def fit_ridge_predictor(
         Candidate ridge strengths, relative to the mean diagonal of the Gram matrix.
         Default :data:`RIDGE_STRENGTHS`.
     validation : float, optional
-        Share of ``train``, at its end, held back to choose. Default 0.25.
+        Share of ``train`` held back at a time (one block of ``round(1 / validation)``).
+        Default 0.25.
 
     Returns
     -------
     ARPredictor
-        ``training_variance`` is the chosen pair's error on the held-back share.
+        ``order`` is the longest chosen history (the other axes' coefficients padded
+        with zeros); ``training_variance`` is the chosen predictors' error on the
+        held-back blocks (mean square, units squared).
+
+    Raises
+    ------
+    ShapeError
+        When ``train`` is too short for the shortest candidate (three fitted rows per
+        coefficient and :data:`MIN_HELD_ROWS` held back).
     """
     horizon = check.real_scalar(delay, "delay")
     if horizon < 1:
         raise ParameterError(f"delay must be >= 1 frame, got {delay!r}")
     d, fraction = split_delay(horizon)
-    extra = 1 if fraction else 0  # the blended window reaches one lag further back
     data = check.as_series(train, "train", min_length=2)
+    return _validated_fit(data, [d], fraction, *_grid(orders, strengths, validation))[0]
+
+
+def _grid(orders: tuple[int, ...], strengths: tuple[float, ...], validation: float) -> tuple[list, list, float]:
+    """The candidate orders and ridges, sorted, and the validation share, checked."""
     validation = check.real_scalar(validation, "validation")
     if not 0.05 <= validation <= 0.5:
         raise ParameterError(f"validation must be in [0.05, 0.5], got {validation:g}")
@@ -433,53 +740,4 @@ def fit_ridge_predictor(
     ridges = sorted({check.positive(r, "strengths", allow_zero=True) for r in strengths})
     if not candidates or not ridges:
         raise ParameterError("orders and strengths must each hold at least one value")
-    n_samples, n_axes = data.shape
-    split = n_samples - round(validation * n_samples)
-    usable = [
-        p for p in candidates if split - p - extra - d + 1 >= 10 * p * n_axes and n_samples - split > p + extra + d
-    ]
-    if not usable:
-        raise ShapeError(
-            f"train must have at least {round((10 * candidates[0] * n_axes + candidates[0] + d) / (1 - validation))} "
-            f"samples for order {candidates[0]}, delay {d}, got {n_samples}"
-        )
-    head = data[:split]
-    mean = head.mean(axis=0)
-    largest = usable[-1]
-    gram, (cross,), _, _ = _lagged_products(head - mean, largest + extra, [d])
-
-    def products(gram: NDArray, cross: NDArray, p: int) -> tuple[NDArray, NDArray]:
-        """The normal equations of order ``p`` (on the blended window when fractional)."""
-        k = (p + extra) * n_axes
-        if not extra:
-            return gram[:k, :k], cross[:k]
-        T = _blend_matrix(p, fraction, n_axes)
-        return T.T @ gram[:k, :k] @ T, T.T @ cross[:k]
-
-    best: tuple[float, int, float, NDArray] | None = None
-    for p in usable:
-        block, right = products(gram, cross, p)
-        scale = float(np.trace(block)) / block.shape[0]
-        for ridge in ridges:
-            coefficients = _ridge_solve(block, right, ridge * scale)
-            effective = _blend(coefficients, fraction, n_axes) if extra else coefficients
-            context = data[split - p - extra - d + 1 :]  # the lags reach back into the fitted part
-            held = np.mean(_prediction_errors(context - mean, effective, p + extra, d) ** 2, axis=0)
-            if best is None or float(held.sum()) < best[0]:
-                best = (float(held.sum()), p, ridge, held)
-    assert best is not None
-    _, order, ridge, held = best
-    mean = data.mean(axis=0)
-    gram, (cross,), _, _ = _lagged_products(data - mean, order + extra, [d])
-    block, right = products(gram, cross, order)
-    scale = float(np.trace(block)) / block.shape[0]
-    coefficients = _ridge_solve(block, right, ridge * scale)
-    return ARPredictor(coefficients, mean, int(order), d, held, fraction)
-
-
-def _ridge_solve(gram: NDArray, cross: NDArray, ridge: float) -> NDArray:
-    system = gram + ridge * np.eye(gram.shape[0]) if ridge > 0 else gram
-    try:
-        return np.linalg.solve(system, cross)
-    except np.linalg.LinAlgError:
-        return np.linalg.lstsq(system, cross, rcond=None)[0]
+    return candidates, ridges, validation
