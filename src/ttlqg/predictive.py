@@ -2,7 +2,8 @@ r"""A data-driven predictive controller: predict the disturbance ``d`` frames ah
 
 Where the LQG needs a model of the disturbance, this controller needs only a linear
 predictor of it, fitted on (pseudo-)open-loop data (:func:`ttlqg.fit_ridge_predictor`:
-coupled across the axes, history length and ridge chosen on held-back data), in the
+history length up to 512 lags, ridge and coupling across the axes chosen on held-back
+data, the same fit that sets the prediction floor), in the
 manner of the empirical-orthogonal-function and coupled-AR predictors of Guyon & Males
 (2017) and MagAO-X. With the timing convention of :mod:`ttlqg.models`,
 :math:`y_k = ol_k + u_{k-d}`, the controller
@@ -43,7 +44,7 @@ from numpy.typing import ArrayLike, NDArray
 from . import _validation as check
 from .controllers import ControllerStateSpace, DesignInputs, _Sized, check_parameters, register_controller
 from .errors import ParameterError, ShapeError
-from .prediction import ARPredictor, fit_ridge_predictor
+from .prediction import RIDGE_ORDERS, ARPredictor, fit_ridge_predictor
 
 __all__ = ["Predictive", "AdaptivePredictive"]
 
@@ -66,6 +67,9 @@ class Predictive(_Sized):
     REPLAYED: ClassVar[bool] = True
     TUNED: ClassVar[bool] = True
     TRAINED: ClassVar[bool] = True
+    ORDERS: ClassVar[tuple[int, ...]] = RIDGE_ORDERS
+    """History lengths :meth:`from_training` chooses among: the whole validated grid (1 to 512
+    lags), since a step costs ``order * n_axes**2`` multiply-adds whatever the order."""
 
     @classmethod
     def design(cls, inputs: DesignInputs) -> Predictive:
@@ -165,12 +169,13 @@ class Predictive(_Sized):
             The loop's delay in frames, whole or fractional.
         **options
             Passed to :func:`ttlqg.fit_ridge_predictor` (``orders``, ``strengths``,
-            ``validation``).
+            ``validation``); ``orders`` defaults to :attr:`ORDERS`.
 
         Returns
         -------
         Predictive
         """
+        options.setdefault("orders", cls.ORDERS)
         return cls(fit_ridge_predictor(open_loop, delay, **options))  # type: ignore[arg-type]
 
     @property
@@ -302,6 +307,9 @@ class AdaptivePredictive(Predictive):
     REPLAYED: ClassVar[bool] = False
     TUNED: ClassVar[bool] = False
     TRAINED: ClassVar[bool] = True
+    ORDERS: ClassVar[tuple[int, ...]] = tuple(p for p in RIDGE_ORDERS if p <= 32)
+    """Up to 32 lags: a step updates the ``(order * n_axes)``-square gain matrix of the
+    recursive least squares, which at hundreds of lags no longer fits a frame."""
 
     # design is Predictive's: from_training, on this class, starts from the batch predictor.
 

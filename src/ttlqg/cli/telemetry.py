@@ -80,7 +80,7 @@ def replay_command(file: Path, fs: float | None, dataset: str | None, loop_delay
     """Identify on the first part of FILE, then replay open loop, integrator, LQG and predictive on the rest."""
     from ..analysis import check_controller
     from ..controller_file import check_controller_file, load_controller
-    from ..tuning.evaluation import replay_experiment
+    from ..tuning.evaluation import FLOOR_DESCRIPTION, replay_experiment
 
     check_outputs({"--output": output, "--plot": plot}, {"FILE": file, "--controller-file": controller_file})
     check_document_path("--output", output)
@@ -106,8 +106,7 @@ def replay_command(file: Path, fs: float | None, dataset: str | None, loop_delay
     title = f"{file.name}: replay on the test part, delay {delay}"
     stdout.print(floor_table(title, replay.axis_names, rows, replay.floor.tolist()))
     stdout.print(f"integrator gain per axis (tuned on the training part): {replay.integrator_gain.tolist()}")
-    stdout.print("prediction floor: an AR predictor (order by AIC) trained on the training part, scored on the test "
-                 "part")  # fmt: skip
+    stdout.print(f"prediction floor: the {FLOOR_DESCRIPTION} (longest history {replay.config.floor_order} lags)")
     if output is not None:
         replay.save(output)
         stderr.print(f"result written to {output}")

@@ -222,10 +222,11 @@ def identify(
     adequacy: list[dict[int, float]] = [{} for _ in range(n_axes)]
     tried_auto = [automatic_order] * n_axes
     if delays:
-        adequacy = _adequacy(axes, series, split, fs, delays)
+        reference = _reference_errors(series, split, delays)
+        adequacy = _adequacy(axes, series, split, fs, reference)
         if refine and escalate and not automatic_order:
             axes, adequacy, tried_auto = _escalate(
-                axes, adequacy, series, split, fs, refine_delay, delays, max_ar_order
+                axes, adequacy, series, split, fs, refine_delay, reference, max_ar_order
             )
         if refine:  # the same model, now refined on everything (a few steps from the head's optimum)
             refined = _refine_axes(axes, series, fs, refine_delay, multi_start=False, max_iterations=2)
@@ -375,7 +376,7 @@ def _escalate(
     split: int,
     fs: float,
     delay: int,
-    delays: tuple[int, ...],
+    reference: dict[int, NDArray],
     max_order: int,
 ) -> tuple[list[AxisModel], list[dict[int, float]], list[bool]]:
     """Axes the verdict finds wanting, identified again with the BIC-chosen atmosphere order.
@@ -402,7 +403,7 @@ def _escalate(
     for i, result in zip(changed, refined, strict=True):
         candidates[i] = result.axis
     # The verdict's predictor is coupled across all axes: score every axis, keep per axis.
-    verdicts = _adequacy(candidates, series, split, fs, delays)
+    verdicts = _adequacy(candidates, series, split, fs, reference)
     kept, kept_verdicts = list(axes), list(adequacy)
     for i in changed:
         if max(verdicts[i].values()) < max(adequacy[i].values()):
@@ -418,19 +419,27 @@ def _escalate(
     return kept, kept_verdicts, tried
 
 
-def _adequacy(
-    axes: list[AxisModel], series: NDArray, split: int, fs: float, delays: tuple[int, ...]
-) -> list[dict[int, float]]:
-    """Per axis and delay: the model's d-step error on the tail over the AR predictor's (trained on the head)."""
-    head = series[:split]
-    centred = series - head.mean(axis=0)
-    verdict: list[dict[int, float]] = [{} for _ in axes]
-    horizon = max(delays)
-    filters = [axis_innovation_filter(axis, fs, max_delay=horizon) for axis in axes]
-    for d, predictor in zip(delays, fit_ar_predictors(head, delays), strict=True):
+def _reference_errors(series: NDArray, split: int, delays: tuple[int, ...]) -> dict[int, NDArray]:
+    """Per delay, the tail's mean square error of the best linear predictor of the head (:mod:`ttlqg.prediction`).
+
+    The verdict's yardstick: fitted once per identification, whatever models are scored against it.
+    """
+    reference = {}
+    for d, predictor in zip(delays, fit_ar_predictors(series[:split], delays), strict=True):
         context = split - predictor.order - d + 1
-        reference = predictor.error_variance(series[context:])
+        reference[d] = predictor.error_variance(series[context:])
+    return reference
+
+
+def _adequacy(
+    axes: list[AxisModel], series: NDArray, split: int, fs: float, reference: dict[int, NDArray]
+) -> list[dict[int, float]]:
+    """Per axis and delay: the model's d-step error on the tail over the reference predictor's."""
+    centred = series - series[:split].mean(axis=0)
+    verdict: list[dict[int, float]] = [{} for _ in axes]
+    filters = [axis_innovation_filter(axis, fs, max_delay=max(reference)) for axis in axes]
+    for d, errors in reference.items():
         for i, innovation in enumerate(filters):
             model_error = np.mean(innovation.errors(centred[:, i], d)[split:] ** 2)
-            verdict[i][d] = float(model_error / reference[i]) if reference[i] > 0 else float("inf")
+            verdict[i][d] = float(model_error / errors[i]) if errors[i] > 0 else float("inf")
     return verdict

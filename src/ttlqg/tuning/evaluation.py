@@ -49,7 +49,10 @@ __all__ = [
 MAX_REPLAY_DELAY = MAX_DESIGN_DELAY
 """Largest loop delay (frames) ``replay`` designs for (:data:`ttlqg.models.MAX_DESIGN_DELAY`)."""
 
-FLOOR_DESCRIPTION = "AR predictor (order by AIC unless given) trained on the training part, scored on the test part"
+FLOOR_DESCRIPTION = (
+    "best linear predictor of the training part (order up to 512 lags, ridge and coupling of the axes "
+    "chosen by blocked cross-validation unless given; ttlqg.prediction), scored on the test part"
+)
 """How the replay's floor is computed, as its results say it."""
 
 COMPARED = ("integrator", "lqg")
@@ -103,7 +106,7 @@ class ReplayConfig:
     options : IdentifyOptions
         What the model was identified with.
     floor_order : int
-        Order of the floor's AR predictor.
+        Longest history (lags per axis) of the floor's predictor.
     axis_names : tuple of str
         The measured axes.
     software_version : str
@@ -289,7 +292,7 @@ def replay_experiment(
     n_vibrations: int | str | None = None,
     ar_order: int | str | None = None,
     refine: bool | None = None,
-    floor_order: int | str = "aic",
+    floor_order: int | str = "validated",
     extra: dict[str, Controller] | None = None,
 ) -> ReplayResult:
     """Identify and tune on a training part, then replay every controller on the rest.
@@ -312,9 +315,11 @@ def replay_experiment(
         How to identify (default :class:`IdentifyOptions()`, :func:`ttlqg.identify`'s defaults).
     n_vibrations, ar_order, refine : optional
         Shorthands: each given one replaces that option of ``options``.
-    floor_order : int or "aic", optional
+    floor_order : int, "validated" or "aic", optional
         Order of the d-step AR predictor that sets the floor (trained on the training
-        part, scored on the test part); ``"aic"`` (default) chooses it.
+        part, scored on the test part): ``"validated"`` (default) is the best linear
+        predictor the training part supports, as :mod:`ttlqg.prediction` says how;
+        ``"aic"`` or an integer, weaker yardsticks, for comparison.
     extra : dict of str to Controller, optional
         More controllers to replay beside the registered ones (e.g. one read from a
         controller file), by name; their rows join ``rms`` and ``ratio_to_floor``.
