@@ -4,11 +4,12 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from tests.adversarial import crowded_spectrum
 from tests.switching import Increments, forced_switch_residuals
 
 import ttlqg as tt
 from ttlqg.paper import identity_model, three_vibration_case
-from ttlqg.tuning.closed_loop_design import design_from_closed_loop
+from ttlqg.tuning.closed_loop_design import DEFAULT_IMPROVEMENT, design_from_closed_loop
 
 
 @pytest.fixture(scope="module")
@@ -89,6 +90,24 @@ def test_refuses_a_design_predicted_worse_than_the_running_controller(case):
     assert sum(design.predicted_new) > 0.8 * sum(design.predicted_running)
 
 
+def test_a_model_the_verdict_finds_wanting_is_switched_in_when_the_held_back_tail_shows_it_pays():
+    """Issue 26: adequacy is reported, not a veto; the choice is made on the window's held-back tail.
+
+    A crowded short record (mains harmonics, a close pair, lines narrower than a bin)
+    under an integrator: the model class misses part of the spectrum (its verdict is
+    well above the limit), yet its LQG leaves far less residual on the tail it did not
+    see than the integrator does, so it is switched in, with the verdict in the reason.
+    """
+    data, fs = crowded_spectrum(0)
+    run = tt.replay(data, {"int": tt.Integrator(0.3)}, 1)["int"]
+    design = design_from_closed_loop(run.residuals, run.commands, fs, 1, tt.Integrator(0.3))
+    assert max(design.adequacy) > tt.ADEQUACY_LIMIT
+    assert design.accepted and "held-back last" in design.reason and "best linear predictor" in design.reason
+    assert sum(design.held_back_new) < (1 - DEFAULT_IMPROVEMENT) * sum(design.held_back_running)
+    # The tail is identify's holdout: the last 20% of the pseudo-open loop (one frame fewer at delay 1).
+    assert f"last {round(0.2 * (data.shape[0] - 1))} frames" in design.reason
+
+
 def test_refuses_when_no_model_can_be_identified():
     run = np.zeros((500, 2))  # a loop that measured nothing: degenerate, refused with the reason
     design = design_from_closed_loop(run, np.zeros((500, 2)), 1000.0, 1, tt.Integrator(0.3))
@@ -100,7 +119,8 @@ def test_self_tuning_reaches_the_true_lqg_after_its_first_switch(case):
 
     Judged by analytic variance on the true plant (no sampling noise): the switched-in
     design against the LQG designed from the true model. The first switch is logged with
-    its model and both predictions, and the residual after it matches its prediction.
+    its model, both predictions and both held-back scores, and the residual after it
+    matches its prediction.
     """
     plant = case.plant()
     tuning = tt.SelfTuning(case.fs, case.delay, interval=20.0)
@@ -108,7 +128,9 @@ def test_self_tuning_reaches_the_true_lqg_after_its_first_switch(case):
     switches = [e for e in tuning.events if e.accepted]
     assert switches and switches[0].frame == 20_000
     first = switches[0]
-    assert first.model["schema"] == "ttlqg.disturbance_model" and "predicted" in first.reason
+    assert first.model["schema"] == "ttlqg.disturbance_model" and "held-back last 4000 frames" in first.reason
+    # Chosen on the tail the model did not see: the replayed design beat the integrator there by the margin.
+    assert sum(first.held_back_new) < (1 - DEFAULT_IMPROVEMENT) * sum(first.held_back_running)
     tuned = tuning.controller
     achieved = tt.predicted_variance(plant, tuned).sum()
     optimal = tt.predicted_variance(plant, tt.LQG(plant)).sum()

@@ -2,12 +2,21 @@ r"""One re-tune of a closed loop: identify from its telemetry, design an LQG, de
 
 :func:`design_from_closed_loop` is the pure function :class:`ttlqg.SelfTuning` runs at
 each re-tune (in its worker, in real time): from the measurements and the commands the
-loop applied it rebuilds the pseudo-open loop, identifies a model, designs the LQG and
-says whether it is worth switching to (a :class:`TuningDesign`), with the reason.
+loop applied it rebuilds the pseudo-open loop, identifies a model on the window's head,
+designs the LQG and says whether it is worth switching to (a :class:`TuningDesign`),
+with the reason.
+
+The choice is made as ``ttlqg tune`` makes it, on data the design did not see: the
+design and the running controller are both replayed on the window's pseudo-open loop
+and scored on its held-back tail. The model's adequacy verdict is reported beside the
+decision, never a veto: a model the verdict finds wanting can still be far better than
+the running controller (an integrator at twice the floor), and a veto would keep the
+loop there; the held-back comparison is what says whether the switch pays.
 """
 
 from __future__ import annotations
 
+import copy
 import logging
 import time
 from collections.abc import Mapping
@@ -20,12 +29,21 @@ from numpy.typing import NDArray
 from ..analysis import predicted_variance
 from ..controllers import LQG, Controller
 from ..errors import ParameterError, TtlqgError, UnstableClosedLoopError
+from ..simulate import replay
+from ..telemetry.checks import MIN_SAMPLES
 from ..telemetry.pol import pseudo_open_loop
 
 if TYPE_CHECKING:
     from ..identification import IdentifyOptions
 
-__all__ = ["TuningDesign", "TuningEvent", "design_from_closed_loop", "MAX_FILLED_GAP", "DEFAULT_IMPROVEMENT"]
+__all__ = [
+    "TuningDesign",
+    "TuningEvent",
+    "design_from_closed_loop",
+    "MAX_FILLED_GAP",
+    "DEFAULT_IMPROVEMENT",
+    "MIN_HELD_BACK_FRAMES",
+]
 
 logger = logging.getLogger(__name__)
 
@@ -33,11 +51,19 @@ MAX_FILLED_GAP = 2
 """Longest run of dropped frames a re-tune fills by linear interpolation (longer gaps split the window)."""
 
 DEFAULT_IMPROVEMENT = 0.02
-"""A design must be predicted better than the running controller by this fraction to be switched in.
+"""A design must beat the running controller by this fraction of residual variance to be switched in.
 
-Both are scored on the plant just identified, for which the new design is optimal by
-construction: on it a new design always looks a little better (by 0.5-1% on a stationary
-disturbance, measured on the paper's models), so a switch needs a real change."""
+Scored on the window's held-back tail, which neither saw: the margin is hysteresis
+against the tail's sampling error (a few hundred frames of a coloured residual), so
+that two controllers alike do not take turns. Where the window is too short for a
+tail, both are scored on the plant just identified, for which the new design is
+optimal by construction (it looks 0.5-1% better on a stationary disturbance, measured
+on the paper's models): the margin then also covers that bias."""
+
+MIN_HELD_BACK_FRAMES = 64
+"""Fewest frames in the held-back tail the choice is made on, with at least
+:data:`ttlqg.telemetry.checks.MIN_SAMPLES` before it to identify from (identify's own
+rule for its verdict); a shorter window is judged by the predicted variances."""
 
 
 @dataclass(frozen=True)
@@ -56,7 +82,13 @@ class TuningDesign:
         Predicted residual variance per axis of the design and of the running controller, on
         the identified plant (units squared; ``inf`` for an unstable loop).
     adequacy : tuple of float or None
-        Each axis's adequacy verdict at the loop's delay (1: as good as any linear predictor).
+        Each axis's adequacy verdict at the loop's delay (1: as good as any linear predictor),
+        reported: it is not what decides.
+    held_back_new, held_back_running : tuple of float or None
+        Mean square residual per axis of the design and of the running controller, both
+        replayed on the window's pseudo-open loop and scored on its held-back tail (units
+        squared; ``inf`` where the running controller cannot close this loop; None where
+        the window has no tail). What the decision compares.
     model : dict or None
         The identified model (:meth:`ttlqg.DisturbanceModel.to_dict`).
     frames_used : int
@@ -78,6 +110,8 @@ class TuningDesign:
     frames_used: int = 0
     frames_filled: int = 0
     seconds: float = 0.0
+    held_back_new: tuple[float, ...] | None = None
+    held_back_running: tuple[float, ...] | None = None
 
 
 @dataclass(frozen=True)
@@ -97,6 +131,8 @@ class TuningEvent:
         The controller running after the decision.
     predicted_new, predicted_running, adequacy, model, frames_used, frames_filled, seconds
         As in :class:`TuningDesign`.
+    held_back_new, held_back_running
+        As in :class:`TuningDesign`.
     """
 
     requested: int
@@ -111,6 +147,8 @@ class TuningEvent:
     frames_used: int = 0
     frames_filled: int = 0
     seconds: float = 0.0
+    held_back_new: tuple[float, ...] | None = None
+    held_back_running: tuple[float, ...] | None = None
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> TuningEvent:
@@ -123,7 +161,8 @@ class TuningEvent:
                    str(data["controller"]), numbers(data.get("predicted_new")),
                    numbers(data.get("predicted_running")), numbers(data.get("adequacy")), data.get("model"),
                    int(data.get("frames_used", 0)), int(data.get("frames_filled", 0)),
-                   float(data.get("seconds", 0.0)))  # fmt: skip
+                   float(data.get("seconds", 0.0)), numbers(data.get("held_back_new")),
+                   numbers(data.get("held_back_running")))  # fmt: skip
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready (infinite variances and verdicts not computed as None)."""
@@ -144,6 +183,8 @@ class TuningEvent:
             "frames_used": int(self.frames_used),
             "frames_filled": int(self.frames_filled),
             "seconds": float(self.seconds),
+            "held_back_new": numbers(self.held_back_new),
+            "held_back_running": numbers(self.held_back_running),
         }
 
 
@@ -192,6 +233,13 @@ def design_from_closed_loop(
 ) -> TuningDesign:
     """Identify from closed-loop telemetry, design an LQG, and decide whether it should take over.
 
+    The window's pseudo-open loop is cut as :func:`ttlqg.identify` cuts it for its verdict
+    (the last ``holdout`` of it held back): the model is identified and the LQG designed
+    on the head; the design and the running controller are then both replayed on the
+    whole window and the design is switched in when its residual variance on the tail
+    (summed over axes) beats the running controller's by ``improvement``. The model's
+    adequacy verdict is reported in the reason, not used to refuse.
+
     Parameters
     ----------
     residuals : ndarray, shape (n_frames, n_axes)
@@ -204,12 +252,15 @@ def design_from_closed_loop(
         Loop delay in frames, ``>= 1``, whole or fractional (a command issued at frame ``k``
         first shows in ``y_{k+delay}``; :func:`ttlqg.pseudo_open_loop`).
     running : Controller
-        The controller in the loop now, scored on the identified plant.
+        The controller in the loop now, replayed (a copy: the loop's own is not touched) and
+        scored on the identified plant.
     improvement : float, optional
-        Fraction by which the design's predicted variance (summed over axes) must beat the
-        running controller's.
+        Fraction by which the design's residual variance on the held-back tail (summed over
+        axes) must beat the running controller's; where the window is too short for a tail
+        (:data:`MIN_HELD_BACK_FRAMES`), their predicted variances on the identified plant.
     identify_options : IdentifyOptions or mapping, optional
-        How to identify (:func:`ttlqg.identify`; its adequacy is always scored at ``delay``).
+        How to identify (:func:`ttlqg.identify`; its adequacy is always scored at ``delay``,
+        and its ``holdout`` is the tail held back for the choice).
 
     Returns
     -------
@@ -237,50 +288,84 @@ def design_from_closed_loop(
     if stretch.stop - stretch.start <= delay:
         return refuse("no stretch of measured frames longer than the delay in the window")
     pol = pseudo_open_loop(residuals[stretch], commands[stretch], delay, commands_add=True)
+    n_frames = pol.shape[0]
+    split = n_frames - round(options.holdout * n_frames)
+    if split < MIN_SAMPLES or n_frames - split < MIN_HELD_BACK_FRAMES:
+        split = n_frames  # too short to hold a tail back: identified on all of it, judged by prediction
     try:
-        model = identify(pol, fs, **options.kwargs()).model
+        model = identify(pol[:split], fs, **options.kwargs()).model
         plant = model.to_statespace(delay)
         controller = LQG(plant, name="LQG (self-tuned)", model=model)
     except TtlqgError as error:
-        return refuse(f"no design from {pol.shape[0]} frames: {error}", frames_used=pol.shape[0], frames_filled=filled)
+        return refuse(f"no design from {split} frames: {error}", frames_used=n_frames, frames_filled=filled)
     new = tuple(float(v) for v in predicted_variance(plant, controller))
     try:
         old = tuple(float(v) for v in predicted_variance(plant, running))
     except (UnstableClosedLoopError, ParameterError):
         old = tuple(float("inf") for _ in new)
     adequacy = tuple(float(axis.fit.adequacy.get(whole, np.nan)) if axis.fit else np.nan for axis in model.axes)
+    held_new: tuple[float, ...] | None = None
+    held_running: tuple[float, ...] | None = None
+    if split < n_frames:
+        try:
+            held_new, held_running = _held_back_variances(pol, split, delay, controller, running)
+        except TtlqgError as error:
+            return refuse(f"the design could not be replayed on the window: {error}", controller=controller,
+                          frames_used=n_frames, frames_filled=filled)  # fmt: skip
     known = dict(
         frames_filled=filled,
         predicted_new=new,
         predicted_running=old,
         adequacy=adequacy,
         model=model.to_dict(),
-        frames_used=pol.shape[0],
+        frames_used=n_frames,
+        held_back_new=held_new,
+        held_back_running=held_running,
     )
-    worst = max((a for a in adequacy if np.isfinite(a)), default=np.nan)
-    if np.isfinite(worst) and worst > ADEQUACY_LIMIT:
-        return refuse(
-            f"the model fails its adequacy verdict at delay {whole}: it predicts the held-back tail "
-            f"{worst:.3f}x as badly as an AR predictor (limit {ADEQUACY_LIMIT:g})",
-            controller=controller,
-            **known,
-        )
-    total_new, total_old = sum(new), sum(old)
+    if held_new is not None and held_running is not None:  # both or neither
+        total_new, total_old = sum(held_new), sum(held_running)
+        judged = f"on the held-back last {n_frames - split} frames"
+    else:
+        total_new, total_old, judged = sum(new), sum(old), f"as predicted ({n_frames} frames hold no held-back tail)"
     if not total_new < total_old * (1.0 - improvement):
         return refuse(
-            f"the design is predicted no better than the running {running.name}: variance {total_new:.4g} "
+            f"the design is no better than the running {running.name} {judged}: variance {total_new:.4g} "
             f"against {total_old:.4g} (needs {improvement:.1%} less)",
             controller=controller,
             **known,
         )
-    gain = "unstable" if not np.isfinite(total_old) else f"{1 - total_new / total_old:.1%} less variance"
-    unjudged = "" if np.isfinite(worst) else f" (no adequacy verdict: {pol.shape[0]} frames hold no held-back tail)"
+    gain = "the running one cannot close this loop" if not np.isfinite(total_old) else (
+        f"{1 - total_new / total_old:.1%} less variance than the running {running.name}")  # fmt: skip
+    notes = ""
+    worst = max((a for a in adequacy if np.isfinite(a)), default=np.nan)
+    if np.isfinite(worst) and worst > ADEQUACY_LIMIT:
+        # Reported, not a veto: the held-back tail has just shown the switch pays.
+        notes += (f" (the model predicts {worst:.3f}x as badly as the best linear predictor, above "
+                  f"{ADEQUACY_LIMIT:g}: its class misses part of this spectrum)")  # fmt: skip
     if filled:
-        unjudged += f" ({filled} dropped frames bridged)"
+        notes += f" ({filled} dropped frames bridged)"
     return TuningDesign(
         True,
-        f"predicted {gain} than the running {running.name}{unjudged}",
+        f"{gain} {judged}{notes}",
         controller,
         seconds=time.perf_counter() - started,
         **known,
     )
+
+
+def _held_back_variances(
+    pol: NDArray, split: int, delay: float, design: LQG, running: Controller
+) -> tuple[tuple[float, ...], tuple[float, ...]]:
+    """Mean square residual per axis on ``pol[split:]`` of the design and the running controller, replayed on ``pol``.
+
+    Both run from the window's first frame (the head is their warm-up) on copies, so
+    neither the loop's controller nor the design's state is touched. A running controller
+    that cannot close this loop (refused by :func:`ttlqg.replay`'s check) scores ``inf``.
+    """
+    runs = replay(pol, {"design": copy.deepcopy(design)}, delay)
+    held_new = tuple(float(v) for v in np.mean(runs["design"].residuals[split:] ** 2, axis=0))
+    try:
+        runs = replay(pol, {"running": copy.deepcopy(running)}, delay)
+    except (UnstableClosedLoopError, ParameterError):
+        return held_new, tuple(float("inf") for _ in held_new)
+    return held_new, tuple(float(v) for v in np.mean(runs["running"].residuals[split:] ** 2, axis=0))

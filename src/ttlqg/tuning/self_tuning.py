@@ -11,21 +11,25 @@ controller that does the same on any loop ttlqg runs (:func:`ttlqg.simulate`,
 2. Every ``interval`` seconds (or on :meth:`SelfTuning.retune`) it reconstructs the
    pseudo-open loop, :math:`\mathrm{pol}_k = y_k - u_{k-d}` (ttlqg's convention, the
    corrector's position adds; :func:`ttlqg.pseudo_open_loop`), identifies a disturbance
-   model from it (:func:`ttlqg.identify`, adequacy scored at the loop's delay) and
-   designs an LQG (:func:`design_from_closed_loop`).
-3. It switches only when the design is better: its predicted residual variance on the
-   identified plant (:func:`ttlqg.predicted_variance`) must be below the running
-   controller's on the same plant by ``improvement``, and the model must pass its adequacy
-   verdict (:data:`ttlqg.ADEQUACY_LIMIT`). Otherwise the running controller stays, and the
-   refusal is logged with its reason.
+   model from the window's head (:func:`ttlqg.identify`, adequacy scored at the loop's
+   delay) and designs an LQG (:func:`design_from_closed_loop`).
+3. It switches only when the design is better where it can be checked, as ``ttlqg tune``
+   chooses: the design and the running controller are replayed on the window's
+   pseudo-open loop, and the design's residual variance on the held-back tail (the last
+   ``holdout`` of the window, which the model did not see) must be below the running
+   controller's by ``improvement`` (a window too short for a tail: the predicted
+   variances on the identified plant, :func:`ttlqg.predicted_variance`). The model's
+   adequacy verdict (:data:`ttlqg.ADEQUACY_LIMIT`) is reported, not a veto: a model
+   the verdict finds wanting can still be far better than the loop's integrator.
+   Otherwise the running controller stays, and the refusal is logged with its reason.
 4. The switch is bumpless: the new LQG takes over with the state estimate it would hold had
    it run all along, computed from the recent frames with the commands the loop really
    applied (:meth:`ttlqg.LQG.start_from`, over the estimator's settling time), so its first
    command continues the loop instead of restarting it from zero.
 
 Every attempt is a :class:`TuningEvent` in :attr:`SelfTuning.events`: frame, decision,
-reason, both predicted variances, adequacy and the model (JSON-ready), which a real-time
-run saves in its telemetry metadata.
+reason, both predicted and both held-back variances, adequacy and the model (JSON-ready),
+which a real-time run saves in its telemetry metadata.
 
 The design takes seconds. ``asynchronous=False`` (offline loops) computes it at the frame it
 is due, so a seed gives the same run every time; ``asynchronous=True`` (real time) hands it
@@ -442,6 +446,8 @@ class SelfTuning:
                 frames_used=design.frames_used,
                 frames_filled=design.frames_filled,
                 seconds=design.seconds,
+                held_back_new=design.held_back_new,
+                held_back_running=design.held_back_running,
             )
         )
 
