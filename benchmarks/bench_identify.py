@@ -6,7 +6,10 @@ All are timed in the same run on the same series; the ratios are what to read. A
 a 2-core machine: the PSD fit alone (``refine=False``, no verdict) under 2 s, the
 default identification (time-domain refinement, verdict, and the escalation of an
 axis the verdict finds wanting; here the tip axis, one of whose ten vibrations the
-PSD fit misses) under 5 s.
+PSD fit misses) under 5 s. The verdict's yardstick, the validated floor predictor
+(:mod:`ttlqg.prediction`: up to 512 lags, ridge and coupling by blocked
+cross-validation), is timed on its own on the same 80 s head the verdict fits it on,
+beside the AIC-chosen predictor of at most 64 lags it replaced.
 """
 
 from __future__ import annotations
@@ -60,6 +63,10 @@ def main() -> None:
     plain = best_of(lambda: tt.identify(data, FS, n_vibrations=10, escalate=False).model, 1)
     escalated = tt.identify(data, FS, n_vibrations=10).model.config["escalated_axes"]
     refined_auto = best_of(lambda: tt.identify(data, FS, n_vibrations=10, ar_order="auto").model, 1)
+    head = data[: int(0.8 * N_SAMPLES)]
+    floor = best_of(lambda: tt.prediction.fit_ar_predictors(head, (1, 2)), 3)
+    old_floor = best_of(lambda: tt.prediction.fit_ar_predictors(head, (1, 2), order="aic", max_order=64), 3)
+    chosen = [p.order for p in tt.prediction.fit_ar_predictors(head, (1, 2))]
     found = [len(axis.vibrations) for axis in tt.identify(data, FS, n_vibrations=10, refine=False).model.axes]
     print(f"scipy.signal.welch (2 axes, {N_SAMPLES} samples): {welch * 1e3:8.2f} ms")
     print(f"identify, PSD fit only, n_vibrations=10:   {fixed:8.3f} s  ({fixed / welch:7.0f} x welch), found {found}")
@@ -72,6 +79,10 @@ def main() -> None:
     )
     print(
         f"identify, refined, ar_order=auto:          {refined_auto:8.3f} s  ({refined_auto / fixed:5.2f} x the PSD fit)"
+    )
+    print(
+        f"floor predictor, validated (d = 1, 2; 80 s): {floor:6.3f} s  (orders {chosen}; "
+        f"AIC up to 64 lags: {old_floor:.3f} s)"
     )
     verdict = "meets" if max(fixed, auto) < TARGET_SECONDS else "MISSES"
     print(f"PSD fit: {verdict} the aim of {TARGET_SECONDS:.0f} s")

@@ -9,6 +9,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from benchmarks import (
     bench_cli_start,
+    bench_crowded,
     bench_dare,
     bench_fast,
     bench_identify,
@@ -24,12 +25,14 @@ if __name__ == "__main__":
     bench_cli_start.main()
     print("\n== LQG.step: fused product vs naive numpy ==")
     bench_lqg_step.main()
-    print("\n== Predictive.step: 2 axes x 32 taps ==")
+    print("\n== Predictive.step: 2 axes x 32 and 256 taps ==")
     bench_predictive_step.main()
     print("\n== solve_dare per method ==")
     bench_dare.main()
     print("\n== identification ==")
     bench_identify.main()
+    print("\n== crowded short records: every controller against the honest floor (issue 26) ==")
+    bench_crowded.main([])
     print("\n== ttlqg sweep on Dask ==")
     bench_sweep.main()
     print("\n== self-tuning from closed loop ==")
