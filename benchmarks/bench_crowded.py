@@ -77,7 +77,8 @@ def main(argv: list[str] | None = None) -> int:
     print("median | " + "  ".join(f"{key} {np.median(values):.3f}" for key, values in table.items()))
     print("worst  | " + "  ".join(f"{key} {np.max(values):.3f}" for key, values in table.items()))
     for target, count in misses.items():
-        print(f"{target}: {'met' if count == 0 else 'MISSED'} on {cases - count} of {cases} axis-cases")
+        verdict = "met" if count == 0 else f"MISSED on {count}"
+        print(f"{target}: {verdict} (holds on {cases - count} of {cases} axis-cases)")
     return 0
 
 
