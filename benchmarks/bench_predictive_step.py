@@ -68,8 +68,10 @@ def main() -> None:
         print(f"{AXES} axes x {taps} taps:")
         print(f"  naive numpy step:  p50 {np.median(slow) * 1e6:6.2f} us, p99 {np.percentile(slow, 99) * 1e6:6.2f} us")
         print(f"  Predictive.step:   p50 {np.median(fast) * 1e6:6.2f} us, p99 {p99 * 1e6:6.2f} us")
-        print(f"  ratio (p50): {np.median(slow) / np.median(fast):.1f}x; "
-              f"{'meets' if p99 < TARGET_P99 else 'MISSES'} the aim of {TARGET_P99 * 1e6:.0f} us at p99")
+        print(
+            f"  ratio (p50): {np.median(slow) / np.median(fast):.1f}x; "
+            f"{'meets' if p99 < TARGET_P99 else 'MISSES'} the aim of {TARGET_P99 * 1e6:.0f} us at p99"
+        )
 
 
 if __name__ == "__main__":

@@ -12,6 +12,7 @@ from benchmarks import (
     bench_crowded,
     bench_dare,
     bench_fast,
+    bench_floor_shipped,
     bench_identify,
     bench_lqg_step,
     bench_predictive_step,
@@ -33,6 +34,8 @@ if __name__ == "__main__":
     bench_identify.main()
     print("\n== crowded short records: every controller against the honest floor (issue 26) ==")
     bench_crowded.main([])
+    print("\n== the shared telemetry against the honest floor and the old one (issue 26) ==")
+    bench_floor_shipped.main()
     print("\n== ttlqg sweep on Dask ==")
     bench_sweep.main()
     print("\n== self-tuning from closed loop ==")
