@@ -92,7 +92,8 @@ class TuningDesign:
     model : dict or None
         The identified model (:meth:`ttlqg.DisturbanceModel.to_dict`).
     frames_used : int
-        Pseudo-open-loop frames identified from.
+        Pseudo-open-loop frames of the window: the head the model is identified from and
+        the held-back tail the choice is made on.
     frames_filled : int
         Dropped frames among them, bridged by linear interpolation (runs of at most
         :data:`MAX_FILLED_GAP`).
