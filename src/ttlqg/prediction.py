@@ -452,12 +452,18 @@ def _validated_fit(
         for a, i in enumerate(indices):
             candidate = best[i]
             assert candidate is not None
-            if candidate.axis is None:
-                coefficients[: candidate.order * n_axes, a] = refitted[i]
-            else:
-                coefficients[a : candidate.order * n_axes : n_axes, a] = refitted[i]
+            _place(coefficients, refitted[i], candidate, a)
         predictors.append(ARPredictor(coefficients, mean, int(order), d, best_error[list(indices)].copy(), fraction))
     return predictors
+
+
+def _place(coefficients: NDArray, theta: NDArray, candidate: _Candidate, axis: int) -> None:
+    """Write one structure's coefficients for target ``axis`` into a coupled, lag-major matrix (zeros stay)."""
+    n_axes = coefficients.shape[1]
+    if candidate.axis is None:  # every axis's lags, lag-major as theta is
+        coefficients[: candidate.order * n_axes, axis] = theta
+    else:  # one source axis: its rows of each lag
+        coefficients[candidate.axis : candidate.order * n_axes : n_axes, axis] = theta
 
 
 def _held_error(
@@ -472,11 +478,8 @@ def _held_error(
 ) -> float:
     """Sum of squared errors over the rows ``rows`` of one axis's predictor, computed in the time domain."""
     n_axes = centred.shape[1]
-    sources = range(n_axes) if candidate.axis is None else (candidate.axis,)
-    columns = theta.reshape(candidate.order, len(sources))  # [lag, source axis]
     coefficients = np.zeros((candidate.order * n_axes, n_axes))
-    for k, source in enumerate(sources):
-        coefficients[source::n_axes, axis] = columns[:, k]
+    _place(coefficients, theta, candidate, axis)
     order = candidate.order
     if fraction:
         coefficients, order = _blend(coefficients, fraction, n_axes), order + 1
