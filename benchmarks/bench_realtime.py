@@ -3,6 +3,16 @@
 Run: python benchmarks/bench_realtime.py [--frames-100hz 10000] [--frames-1khz 20000]
 (or `make bench`, which runs shorter defaults).
 
+First, latency as the RTC field publishes it (issue 29): at 100 Hz on the demo's 160 x 160
+bench and at 1 kHz on a 64 x 64 quadratic one, pinned (the loop on the first CPU, the bench
+on the last), each with and without real-time priority (``Experiment(realtime_priority=)``),
+idle and with one busy process pinned to the loop's CPU: dropped frames, image-ready to
+command written and exposure start to command landed (p50, p99, p99.9, max, us), and the
+missed deadlines (commands that landed after the next exposure had begun). Targets: with a
+busy process on the loop's CPU and real-time priority, drops <= 0.5% at 100 Hz and <= 1% at
+1 kHz; idle at 1 kHz <= 0.5%; ready to command at 1 kHz p99 <= 150 us, p99.9 <= 400 us.
+(pyRTC's published 1 kHz figures, sensor to corrector: 154-287 us mean, 281-560 us p99.)
+
 0. The host's own stalls, the baseline of this run: a process spinning on one CPU (the
    other idle) records every gap of its clock, then sleeps 8.7 ms at a time and records
    how late it wakes (a guest whose idle vCPU halts waits for the host to run it again);
@@ -33,8 +43,12 @@ read them as what this machine did in this run.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
+import subprocess
+import sys
 import time
+from collections.abc import Iterator
 from dataclasses import replace
 
 import numpy as np
@@ -59,7 +73,12 @@ DEMO_BENCH = BenchConfig(pupil_pixels=30, detector_pixels=160)  # what `ttlqg de
 
 
 def run(
-    config: BenchConfig, n_frames: int, scheduling: str, pin: bool = False, fold: bool = True
+    config: BenchConfig,
+    n_frames: int,
+    scheduling: str,
+    pin: bool = False,
+    fold: bool = True,
+    priority: int | None = rt.DEFAULT_PRIORITY,
 ) -> rt.ExperimentResult:
     experiment = rt.Experiment(rt.Sine(0.02, 3.0), n_frames / config.frame_rate, config=config)
     calibration = experiment.prepare()
@@ -73,6 +92,7 @@ def run(
         verify_alignment=False,
         pin_cpus=pin,
         disturbance_in_bench=fold,
+        realtime_priority=priority,
     )
     try:
         return realtime.run(tt.Integrator(0.3))
@@ -84,6 +104,58 @@ def _empty() -> dict:
     arrays = {name: np.zeros(0, dtype=np.int64) for name in ("frame", "exposure_start_ns", "command_ns")}
     arrays["flags"] = np.zeros(0, dtype=np.uint8)
     return arrays
+
+
+@contextlib.contextmanager
+def busy_process(cpu: int | None) -> Iterator[None]:
+    """One process spinning at normal priority, pinned to ``cpu`` (None: no process)."""
+    if cpu is None:
+        yield
+        return
+    process = subprocess.Popen([sys.executable, "-c", "while True: pass"])
+    try:
+        os.sched_setaffinity(process.pid, {cpu})
+        yield
+    finally:
+        process.kill()
+        process.wait()
+
+
+def latency_row(label: str, result: rt.ExperimentResult) -> str:
+    """Drops, the two latencies (p50, p99, p99.9, max in us) and missed deadlines of one run."""
+    if result.reason.startswith("refused") or result.reason != "completed":
+        return f"{label:<40} {result.reason[:150]}"
+    a = result.arrays
+    kept = result.kept & (a["command_ns"] > 0)
+    n = a["frame"].size
+    period = 1e9 / result.fs
+    ready = (a["command_ns"] - a["image_ready_ns"])[kept] / 1e3
+    exposure = (a["command_ns"] - a["exposure_start_ns"])[kept] / 1e3
+    missed = int(np.count_nonzero((a["command_ns"] - a["exposure_start_ns"])[kept] > period))
+    levels = (50, 99, 99.9, 100)
+    cells = [" ".join(f"{v:6.0f}" for v in np.percentile(x, levels)) for x in (ready, exposure)]
+    granted = result.metadata.get("realtime", {}).get("priority", {}).get("loop", {}).get("policy", "?")
+    return (
+        f"{label:<40} {granted:<11} dropped {100 * result.n_dropped / max(n, 1):5.2f}% ({result.n_dropped:4d}/{n})"
+        f"  ready->command {cells[0]}  exposure->command {cells[1]}  missed {missed}"
+    )
+
+
+def priority_table(frames_100hz: int, frames_1khz: int) -> None:
+    """The issue-29 table: priority on and off, idle and with a busy process on the loop's CPU."""
+    cpus = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else [0]
+    benches = (
+        ("100 Hz 160x160", DEMO_BENCH, frames_100hz),
+        ("1 kHz 64x64 quadratic", replace(BenchConfig(**LIGHT_1KHZ), fidelity="quadratic"), frames_1khz),
+    )
+    print(f"{'':<40} {'loop ran':<11} {'':<23}  {'p50 p99 p99.9 max (us)':<30}  {'p50 p99 p99.9 max (us)'}")
+    for name, config, n_frames in benches:
+        for busy in (None, cpus[0]):
+            for priority in (rt.DEFAULT_PRIORITY, None):
+                label = f"{name}, {'busy loop CPU' if busy is not None else 'idle'}, {'FIFO' if priority else 'normal'}"
+                with busy_process(busy):
+                    result = run(config, n_frames, "sleep-spin", pin=len(cpus) >= 2, priority=priority)
+                print(latency_row(label, result), flush=True)
 
 
 def host_stalls(seconds: float) -> str:
@@ -148,6 +220,8 @@ def report(label: str, result: rt.ExperimentResult, config: BenchConfig) -> None
 
 def main(frames_100hz: int = 2000, frames_1khz: int = 5000, probe_seconds: float = 10.0) -> None:
     print(f"host stalls before:{host_stalls(probe_seconds)}")
+    priority_table(frames_100hz, frames_1khz)
+    print("the ladder below runs at real-time priority where permitted (the default)")
     light = BenchConfig(**LIGHT_1KHZ)
     runs = [
         ("100 Hz, 320x320, sleep-spin", BenchConfig(), frames_100hz, "sleep-spin", False, True),

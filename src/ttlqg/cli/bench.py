@@ -10,6 +10,7 @@ from typing import Any
 import click
 import numpy as np
 
+from .._priority import DEFAULT_PRIORITY
 from ..errors import ParameterError
 from ..outputs import check_outputs, save_figure
 from .app import (
@@ -39,7 +40,11 @@ _loop_options = [
     click.option("--scheduling", type=click.Choice(["sleep-spin", "spin"]), default="sleep-spin", show_default=True),
     click.option("--pin-cpus", is_flag=True, help="Pin the bench and the control loop to separate CPUs (Linux)."),
     click.option("--fit-to-machine/--no-fit-to-machine", default=True, show_default=True, help=_FIT_HELP),
-]
+    click.option("--realtime-priority", type=click.IntRange(1, 99), default=DEFAULT_PRIORITY, show_default=True,
+                 help="Real time: the SCHED_FIFO priority of the loop, bench and writer processes, with memory "
+                      "locked, where permitted (root, CAP_SYS_NICE or RLIMIT_RTPRIO); otherwise the run says why."),
+    click.option("--no-realtime-priority", is_flag=True, help="Run the real-time processes at normal priority."),
+]  # fmt: skip
 
 
 @cli.group("bench")
@@ -142,7 +147,8 @@ def bench_linearity(config_path: Path | None, out: Path, amplitude: float) -> No
 def run_command(controller_name: str | None, controller_file: Path | None, gain: float, leak: float,
                 model_path: Path | None, delay: int | None, schedule_spec: str, duration: float, fs: float | None,
                 config_path: Path | None, output: Path | None, offline: bool, scheduling: str, pin_cpus: bool,
-                fit_to_machine: bool, plot_timing: Path | None, self_tune: bool, tune_interval: float) -> None:
+                fit_to_machine: bool, realtime_priority: int, no_realtime_priority: bool, plot_timing: Path | None,
+                self_tune: bool, tune_interval: float) -> None:
     """Run one closed-loop experiment on the FAST bench (simulated by default)."""
     from ..optics import BenchConfig
     from ..realtime.bench_run import ControllerChoice, run_on_bench
@@ -159,7 +165,8 @@ def run_command(controller_name: str | None, controller_file: Path | None, gain:
     config = BenchConfig() if config_path is None else BenchConfig.load(config_path)
     # Plain lines, no spinner: its refresh thread would take the GIL from the real-time loop.
     result = run_on_bench(choice, duration, schedule=schedule_spec, config=config, frame_rate=fs, offline=offline,
-                          scheduling=scheduling, pin_cpus=pin_cpus, fit_to_machine=fit_to_machine, output=output,
+                          scheduling=scheduling, pin_cpus=pin_cpus, fit_to_machine=fit_to_machine,
+                          realtime_priority=None if no_realtime_priority else realtime_priority, output=output,
                           progress=stderr.print)
     for line in run_summary(result.metadata["controller"]["name"], result):
         stdout.print(line)
@@ -186,13 +193,15 @@ def run_command(controller_name: str | None, controller_file: Path | None, gain:
 @reports_errors
 def demo_command(out: Path, quick: bool, n_vibrations: str, ar_order: str, refine: bool,
                  identify_options: tuple[str, ...], seed: int,
-                 closed_loop_seconds: float | None, scheduling: str, pin_cpus: bool, fit_to_machine: bool) -> None:
+                 closed_loop_seconds: float | None, scheduling: str, pin_cpus: bool, fit_to_machine: bool,
+                 realtime_priority: int, no_realtime_priority: bool) -> None:
     """The paper's experiment on the simulated FAST bench, end to end, with an HTML report."""
     from ..demo import DemoSettings, run_demo, write_demo
 
     identify = identification(n_vibrations, ar_order, refine, ("units=rad rms", *identify_options))
     options: dict[str, Any] = dict(identify=identify, seed=seed, scheduling=scheduling, pin_cpus=pin_cpus,
-                                   fit_to_machine=fit_to_machine)  # fmt: skip
+                                   fit_to_machine=fit_to_machine,
+                                   realtime_priority=None if no_realtime_priority else realtime_priority)  # fmt: skip
     if closed_loop_seconds is not None:
         options["closed_loop_seconds"] = closed_loop_seconds
     settings = DemoSettings.quick_settings(**options) if quick else DemoSettings(**options)

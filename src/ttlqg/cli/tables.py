@@ -106,6 +106,12 @@ def demo_table(summary: dict[str, Any], fs: float) -> Table:
     return table
 
 
+def _bench_scheduling(bench: dict) -> str:
+    if not bench["priority"]:
+        return "normal scheduling"
+    return f"SCHED_FIFO priority {bench['priority']}" + (", memory locked" if bench["memory_locked"] else "")
+
+
 def run_summary(name: str, result: Any) -> list[str]:
     """A bench run in lines: RMS, drops by cause, latency, then each re-tune of a self-tuning loop.
 
@@ -125,6 +131,17 @@ def run_summary(name: str, result: Any) -> list[str]:
         + "/".join(f"{v:.2f}" for v in latency["exposure_to_command"])
         + " frames"
     ]
+    said = result.metadata.get("realtime", {}).get("priority")
+    if said:  # what the real-time processes ran with, and why not more
+        from ..realtime import PriorityGrant
+
+        bench = said.get("bench")
+        lines.append(
+            f"scheduling: loop {PriorityGrant.from_dict(said['loop']).describe()}"
+            + ("" if bench is None else f"; bench process {_bench_scheduling(bench)}")
+            + ("; the runaway guard demoted the loop" if said.get("loop_demoted") else "")
+            + ("; the runaway guard demoted the bench" if said.get("bench_demoted") else "")
+        )
     for event in result.metadata["controller"].get("self_tuning", []):
         verdict = "switched to" if event["accepted"] else "kept"
         lines.append(f"re-tune at frame {event['frame']}: {verdict} {event['controller']}: {event['reason']}")

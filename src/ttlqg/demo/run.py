@@ -217,6 +217,7 @@ def _realtime(
         scheduling=settings.scheduling,
         verify_alignment=False,
         pin_cpus=settings.pin_cpus,
+        realtime_priority=settings.realtime_priority,
     )
 
 

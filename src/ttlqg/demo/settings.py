@@ -7,6 +7,7 @@ from typing import Any
 
 from .. import _validation as check
 from .._memory import available_memory
+from .._priority import DEFAULT_PRIORITY
 from ..disturbance import Atmosphere, AxisModel, DisturbanceModel, Vibration
 from ..errors import ParameterError, TtlqgError
 from ..identification import IdentifyOptions
@@ -59,6 +60,9 @@ class DemoSettings:
         How the real-time loop waits for its deadlines.
     pin_cpus : bool
         Pin the bench and control processes to separate CPUs.
+    realtime_priority : int or None
+        The ``SCHED_FIFO`` priority the real-time processes ask for (as
+        :class:`~ttlqg.realtime.Experiment`); None: normal priority.
     fit_to_machine : bool
         Measure the bench's frame cost here first and run the largest bench that keeps
         up in real time (:func:`ttlqg.optics.budget.fit_bench`; the choice is in the report).
@@ -84,6 +88,7 @@ class DemoSettings:
     seed: int = 1
     scheduling: str = "sleep-spin"
     pin_cpus: bool = False
+    realtime_priority: int | None = DEFAULT_PRIORITY
     fit_to_machine: bool = True
     realtime: bool = True
     quick: bool = False
@@ -105,6 +110,10 @@ class DemoSettings:
             raise ParameterError(f"seed must be a non-negative integer, got {self.seed!r}")
         if self.scheduling not in SCHEDULING_MODES:
             raise ParameterError(f"scheduling must be one of {list(SCHEDULING_MODES)}, got {self.scheduling!r}")
+        priority = self.realtime_priority
+        if priority is not None and (isinstance(priority, bool) or not isinstance(priority, int)
+                                     or not 1 <= priority <= 99):  # fmt: skip
+            raise ParameterError(f"realtime_priority must be a SCHED_FIFO priority in 1..99 or None, got {priority!r}")
         if not isinstance(self.identify, IdentifyOptions):
             raise ParameterError(f"identify must be an IdentifyOptions, got {type(self.identify).__name__}")
         needed = longest * self.bench.frame_rate * TELEMETRY_BYTES_PER_FRAME
@@ -154,6 +163,7 @@ class DemoSettings:
             "seed": self.seed,
             "scheduling": self.scheduling,
             "pin_cpus": self.pin_cpus,
+            "realtime_priority": self.realtime_priority,
             "fit_to_machine": self.fit_to_machine,
             "realtime": self.realtime,
             "quick": self.quick,

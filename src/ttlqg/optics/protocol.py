@@ -40,6 +40,10 @@ class Frame(NamedTuple):
     note : int, optional
         What the camera says of this frame and of the ones it skipped: a sum of
         :data:`NOTE_BENCH_SLOW` and :data:`NOTE_HOST_STALL` (0: on time, or unknown).
+    compute_ns, noise_ns : int, optional
+        What the camera spent computing this frame and on its latest noise draw, ns (the
+        simulated bench says; 0: not said). The real-time telemetry keeps them, so that a
+        drop blamed on the bench can be checked against its own costs.
     """
 
     image: NDArray
@@ -48,6 +52,8 @@ class Frame(NamedTuple):
     ready_ns: int
     skipped: int = 0
     note: int = 0
+    compute_ns: int = 0
+    noise_ns: int = 0
 
 
 NOTE_BENCH_SLOW = 1

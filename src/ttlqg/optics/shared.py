@@ -158,6 +158,7 @@ class SharedMemoryOptics:
         counter_word, sequence_word = int(Word.FRAME_COUNTER), int(Word.FRAME_SEQUENCE)
         start_word, ready_word = int(Word.EXPOSURE_START), int(Word.FRAME_READY)
         skipped_word, note_word = int(Word.SKIPPED), int(Word.NOTE)
+        compute_word, noise_word = int(Word.COMPUTE), int(Word.NOISE)
         while True:
             if int(header[counter_word]) > self._last_counter:
                 before = int(header[sequence_word])
@@ -165,9 +166,10 @@ class SharedMemoryOptics:
                     image = self._views.frame.copy()
                     counter, start, ready = int(header[counter_word]), int(header[start_word]), int(header[ready_word])
                     skipped, note = int(header[skipped_word]), int(header[note_word])
+                    compute, noise = int(header[compute_word]), int(header[noise_word])
                     if int(header[sequence_word]) == before:
                         self._last_counter = counter
-                        return Frame(image, counter, start, ready, skipped, note)
+                        return Frame(image, counter, start, ready, skipped, note, compute, noise)
             now = time.monotonic()
             if now > deadline:
                 raise BenchProcessError(f"no new frame within {self._timeout:g} s: is the bench process running?")

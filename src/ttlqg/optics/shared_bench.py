@@ -20,6 +20,7 @@ from numpy.typing import ArrayLike, NDArray
 from .. import _validation as check
 from .._deadline import sleep_then_spin
 from .._lifetime import die_with_parent
+from .._priority import demoted, request_realtime
 from ..errors import ShapeError
 from .config import BenchConfig
 from .protocol import DM_CHANNELS, NOTE_BENCH_SLOW, NOTE_HOST_STALL
@@ -40,8 +41,15 @@ __all__ = ["SharedBench"]
 logger = logging.getLogger(__name__)
 
 
-def _bench_main(name: str, config_dict: dict, cpu: int | None, disturbance: NDArray | None) -> None:
-    """Body of the bench process: warm up, report ready, wait for the start, one frame per period."""
+def _bench_main(
+    name: str, config_dict: dict, cpu: int | None, disturbance: NDArray | None, priority: int | None = None
+) -> None:
+    """Body of the bench process: warm up, report ready, wait for the start, one frame per period.
+
+    ``priority``: the ``SCHED_FIFO`` priority to run the frames at where permitted
+    (:func:`ttlqg._priority.request_realtime`; None: normal scheduling), asked for after
+    the warm-up (which runs for seconds without sleeping) and said in :attr:`Word.PRIORITY`.
+    """
     from threadpoolctl import threadpool_limits
 
     # The bench process alone builds the bench: the client that starts it need not import it.
@@ -66,13 +74,16 @@ def _bench_main(name: str, config_dict: dict, cpu: int | None, disturbance: NDAr
         cost = measure_frame_cost(bench)
         header[COST_WORDS] = [round(1e9 * v) for v in (cost.frame_p50, cost.frame_p99, cost.frame_max, cost.noise_p99)]
         header[Word.COST_FRAMES] = cost.n_frames
+        grant, _ = request_realtime(priority)  # the process ends with its frames: nothing to restore
+        header[Word.PRIORITY] = grant.priority if grant.granted else 0
+        header[Word.MEMORY_LOCKED] = int(grant.memory_locked)
         header[Word.STATE] = DriverState.READY
         while not header[Word.STOP] and not header[Word.START_REQUEST]:
             time.sleep(0.001)
         if header[Word.STOP]:
             return
         header[Word.STATE] = DriverState.RUNNING
-        _run_frames(bench, views, int(header[Word.START_REQUEST]), disturbance, cost)
+        _run_frames(bench, views, int(header[Word.START_REQUEST]), disturbance, cost, grant.granted)
     except BaseException:
         if views is not None:
             views.header[Word.STATE] = DriverState.FAILED
@@ -82,7 +93,9 @@ def _bench_main(name: str, config_dict: dict, cpu: int | None, disturbance: NDAr
         block.close()
 
 
-def _run_frames(bench: Any, views: _Views, start_ns: int, disturbance: NDArray | None, cost: Any) -> None:
+def _run_frames(
+    bench: Any, views: _Views, start_ns: int, disturbance: NDArray | None, cost: Any, realtime: bool = False
+) -> None:
     """Frame ``k`` exposed at ``start_ns + k period``, published at its read-out time, until a stop request.
 
     ``disturbance`` (``(n, 2)`` tip/tilt), when given, goes on the bench's disturbance
@@ -90,6 +103,7 @@ def _run_frames(bench: Any, views: _Views, start_ns: int, disturbance: NDArray |
     shared disturbance channel is read like the others. ``cost`` is the bench's warm
     :class:`~ttlqg.optics.budget.FrameCost`: a frame or a noise draw that took much
     longer lost its CPU on the way (a host stall, not the bench's computation).
+    ``realtime``: the process runs at a real-time priority, so it sleeps most of each period.
     """
     config = bench.config
     period = round(1e9 / config.frame_rate)
@@ -101,10 +115,12 @@ def _run_frames(bench: Any, views: _Views, start_ns: int, disturbance: NDArray |
     # p99, lost its CPU on the way.
     stalled_ns = round(1.5e9 * cost.frame_max) + 100_000
     noise_stalled_ns = round(2e9 * cost.noise_p99) + 100_000
-    # The simulated bench is the heavy process: it spins between frames to keep its core.
-    # (On this kind of VM a frame computed right after a sleep takes 20-80% longer than
-    # one computed on a busy core; the light control loop sleeps instead.)
-    margin = period
+    # At normal priority the simulated bench is the heavy process: it spins between frames
+    # to keep its core (on this kind of VM a frame computed right after a sleep takes
+    # 20-80% longer than one computed on a busy core). At a real-time priority its core is
+    # its own whenever it wants it, and a process that spun its whole period would reach
+    # the kernel's real-time throttling: it sleeps, and spins only the period's last tenth.
+    margin = min(period // 10, 1_000_000) if realtime else period
     n_modes = len(config.modes)
     injected = np.zeros(n_modes)
     own = DM_CHANNELS.index("disturbance") if disturbance is not None else -1
@@ -120,7 +136,8 @@ def _run_frames(bench: Any, views: _Views, start_ns: int, disturbance: NDArray |
     skipped, note = 0, 0  # frames skipped before the next one published, and why
     header = views.header
     # The words as plain ints, looked up once: the loop below runs at the frame rate.
-    stop, compute, heartbeat = int(Word.STOP), int(Word.COMPUTE), int(Word.HEARTBEAT)
+    stop, compute, heartbeat, noise_word = int(Word.STOP), int(Word.COMPUTE), int(Word.HEARTBEAT), int(Word.NOISE)
+    priority_word = int(Word.PRIORITY)
     sequence, counter, start_word = int(Word.FRAME_SEQUENCE), int(Word.FRAME_COUNTER), int(Word.EXPOSURE_START)
     ready, skipped_word, note_word = int(Word.FRAME_READY), int(Word.SKIPPED), int(Word.NOTE)
     k = 0
@@ -137,7 +154,6 @@ def _run_frames(bench: Any, views: _Views, start_ns: int, disturbance: NDArray |
         frame = bench.get_frame()  # its own clock runs in step: frame k at k / frame_rate
         done = time.monotonic_ns()
         compute_ns = done - computing
-        header[compute] = compute_ns
         # The next frame's image-independent noise, while this one waits for its
         # read-out time, if it fits twice over; after publishing otherwise (there it
         # eats into the gap before the next exposure, which it can overrun).
@@ -150,11 +166,14 @@ def _run_frames(bench: Any, views: _Views, start_ns: int, disturbance: NDArray |
         views.frame[:] = frame.image
         header[counter], header[start_word], header[ready] = k, exposure_start, time.monotonic_ns()
         header[skipped_word], header[note_word] = skipped, note | (NOTE_HOST_STALL if stall else 0)
+        header[compute], header[noise_word] = compute_ns, noise_ns  # the latest noise draw's time
         header[sequence] += 1
         header[heartbeat] = time.monotonic_ns()
         skipped, note = 0, 0
         if not drawn:
             noise_ns = draw_noise()
+        if realtime and demoted():  # the runaway guard put it back to normal scheduling: say so
+            header[priority_word], realtime = 0, False
         k += 1
         # Late for the next exposure start: still read the mirror and deliver that frame
         # if, computed as long as the last one, it is ready within half the loop's slack
@@ -198,6 +217,9 @@ class SharedBench:
         Tip/tilt the bench process itself puts on its disturbance channel at the exposure
         start of frames ``0 .. n - 1`` (exactly on time, no writer process); without it
         the shared disturbance channel is read like the others.
+    priority : int, optional
+        Run the frames at this ``SCHED_FIFO`` priority where permitted (1-99; default None,
+        normal scheduling); what the process got is in :meth:`scheduling`.
 
     Examples
     --------
@@ -208,10 +230,16 @@ class SharedBench:
     """
 
     def __init__(
-        self, config: BenchConfig | None = None, *, cpu: int | None = None, disturbance: ArrayLike | None = None
+        self,
+        config: BenchConfig | None = None,
+        *,
+        cpu: int | None = None,
+        disturbance: ArrayLike | None = None,
+        priority: int | None = None,
     ):
         self.config = config or BenchConfig()
         self.cpu = cpu
+        self.priority = priority
         self.disturbance = None if disturbance is None else check.as_finite(disturbance, "disturbance")
         if self.disturbance is not None and (self.disturbance.ndim != 2 or self.disturbance.shape[1] != 2):
             raise ShapeError(f"disturbance must have shape (n, 2), got {self.disturbance.shape}")
@@ -243,7 +271,7 @@ class SharedBench:
         context = multiprocessing.get_context("spawn")
         self._process = context.Process(
             target=_bench_main,
-            args=(self._block.name, c.to_dict(), self.cpu, self.disturbance),
+            args=(self._block.name, c.to_dict(), self.cpu, self.disturbance, self.priority),
             name="ttlqg-bench",
             daemon=True,
         )
@@ -277,6 +305,11 @@ class SharedBench:
             time.sleep(0.002)
         p50, p99, worst, noise = (int(v) / 1e9 for v in header[COST_WORDS])
         return FrameCost(p50, p99, worst, noise, int(header[Word.COST_FRAMES]))
+
+    def scheduling(self) -> dict[str, int]:
+        """What the bench process runs its frames with, once ready: ``priority`` (0: normal) and ``memory_locked``."""
+        header = self._header()
+        return {"priority": int(header[Word.PRIORITY]), "memory_locked": int(header[Word.MEMORY_LOCKED])}
 
     def start(self, start_ns: int | None = None) -> int:
         """Ask for frame 0's exposure to start at ``start_ns`` (default: 50 ms from now); return it."""

@@ -5,7 +5,8 @@ ImageStreamIO's ``ImageStruct.h`` does for a CACAO stream). The bench process
 (:mod:`ttlqg.optics.shared_bench`), the client (:class:`~ttlqg.optics.SharedMemoryOptics`),
 the real-time experiment and a lab's own driver (``examples/shared_memory_driver.py``)
 read and write the block only through these names. Any change to the words' meaning is
-a new :data:`LAYOUT_VERSION`.
+a new :data:`LAYOUT_VERSION`; a word given a meaning out of the reserved ones, where 0
+says "not said" (as :attr:`Word.PRIORITY` to :attr:`Word.NOISE`), is not.
 
 Layout, version 2 (little-endian, offsets in bytes)::
 
@@ -72,7 +73,7 @@ class Word(IntEnum):
     HEARTBEAT = 11
     """The driver's last sign of life (ns)."""
     COMPUTE = 12
-    """The last frame's computation time (ns)."""
+    """The latest frame's computation time (ns), under the frame's sequence."""
     STATE = 13
     """The driver's :class:`DriverState`."""
     START_REQUEST = 14
@@ -94,6 +95,14 @@ class Word(IntEnum):
     """Their note and the latest frame's (``Frame.note``: 1 bench slow, 2 host stall; 0 on time)."""
     COST_FRAMES = 22
     """Frames timed for the cost words."""
+    PRIORITY = 23
+    """The driver's ``SCHED_FIFO`` priority while it runs frames; 0: normal scheduling, or
+    not said (a word that was reserved, so a driver that does not write it reads as 0)."""
+    MEMORY_LOCKED = 24
+    """1 when the driver's memory is locked (``mlockall``); 0 otherwise or not said."""
+    NOISE = 25
+    """The driver's latest noise draw's time when the latest frame was published (ns; 0 not
+    said), beside :attr:`COMPUTE`, under the frame's sequence: the bench's own costs, per frame."""
 
 
 class DriverState(IntEnum):

@@ -5,6 +5,7 @@ Depends on the core and on :mod:`ttlqg.optics`; nothing below depends on it.
 
 from __future__ import annotations
 
+from .._priority import DEFAULT_PRIORITY, PriorityGrant
 from .bench_run import ControllerChoice, run_on_bench
 from .clock import SCHEDULING_MODES, wait_until
 from .delay import DelayEstimate, StepSequence, estimate_delay
@@ -21,7 +22,7 @@ from .schedules import (
     WhiteNoise,
     parse_schedule,
 )
-from .telemetry import CLIPPED, DROPPED, NONFINITE, ExperimentResult, Telemetry
+from .telemetry import CLIPPED, DROP_CRITERIA, DROPPED, NONFINITE, ExperimentResult, Telemetry
 
 __all__ = [
     "Experiment",
@@ -47,4 +48,7 @@ __all__ = [
     "DROPPED",
     "CLIPPED",
     "NONFINITE",
+    "DROP_CRITERIA",
+    "PriorityGrant",
+    "DEFAULT_PRIORITY",
 ]

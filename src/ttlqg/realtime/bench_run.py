@@ -13,6 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .._priority import DEFAULT_PRIORITY
 from ..analysis import check_controller
 from ..controller_file import check_controller_file, controller_kinds, load_controller
 from ..controllers import Controller, DesignInputs, controller_class
@@ -137,6 +138,7 @@ def run_on_bench(
     scheduling: str = "sleep-spin",
     pin_cpus: bool = False,
     fit_to_machine: bool = True,
+    realtime_priority: int | None = DEFAULT_PRIORITY,
     output: str | Path | None = None,
     progress: Callable[[str], None] | None = None,
 ) -> ExperimentResult:
@@ -154,7 +156,7 @@ def run_on_bench(
         The bench (default: the simulated SEAL-like bench).
     frame_rate : float, optional
         Frame rate in Hz, replacing the configuration's.
-    offline, scheduling, pin_cpus, fit_to_machine
+    offline, scheduling, pin_cpus, fit_to_machine, realtime_priority
         As :class:`~ttlqg.realtime.Experiment`.
     output : path, optional
         Telemetry HDF5 file (written even when the run ends early).
@@ -171,7 +173,8 @@ def run_on_bench(
         config = replace(config, frame_rate=frame_rate)
     controller = choice.build(float(config.frame_rate), realtime=not offline)
     experiment = Experiment(parse_schedule(schedule), duration, config=config, offline=offline,
-                            scheduling=scheduling, pin_cpus=pin_cpus, fit_to_machine=fit_to_machine)  # fmt: skip
+                            scheduling=scheduling, pin_cpus=pin_cpus, fit_to_machine=fit_to_machine,
+                            realtime_priority=realtime_priority)  # fmt: skip
     if experiment.bench_choice is not None:
         say(f"bench: {experiment.bench_choice.describe()}")
     say("aligning and calibrating the bench")

@@ -48,6 +48,7 @@ from numpy.typing import NDArray
 
 from .. import _validation as check
 from .._memory import available_memory
+from .._priority import DEFAULT_PRIORITY, PriorityGrant, demoted, request_realtime
 from .._version import __version__
 from ..controllers import Controller
 from ..errors import ParameterError, ShapeError
@@ -126,6 +127,15 @@ class Experiment:
         Frame rate of your own ``optics`` in Hz (default ``config.frame_rate``).
     ready_timeout : float, optional
         Seconds each real-time process may take to become ready before the run is refused.
+    realtime_priority : int or None, optional
+        Real time: the ``SCHED_FIFO`` priority (1-99) the control loop, the bench process
+        and a disturbance writer run their frames at, with memory locked, where the
+        process may (root, ``CAP_SYS_NICE``, ``RLIMIT_RTPRIO``; :mod:`ttlqg._priority`
+        says what guards the machine from a loop that overruns). Default
+        :data:`~ttlqg._priority.DEFAULT_PRIORITY`; None runs them at normal priority.
+        What each process got, and why not, is in the run's metadata
+        (``metadata["realtime"]["priority"]``). The ``"spin"`` wait never sleeps, so it
+        runs at normal priority.
 
     See Also
     --------
@@ -166,6 +176,7 @@ class Experiment:
         disturbance_in_bench: bool = True,
         frame_rate: float | None = None,
         ready_timeout: float = 60.0,
+        realtime_priority: int | None = DEFAULT_PRIORITY,
     ):
         if not isinstance(schedule, Schedule):
             raise ParameterError(f"schedule must be a ttlqg.realtime Schedule, got {type(schedule).__name__}")
@@ -175,6 +186,14 @@ class Experiment:
         if self.headroom > 1:
             raise ParameterError(f"headroom must be in (0, 1], got {headroom!r}")
         self.ready_timeout = check.positive(ready_timeout, "ready_timeout")
+        if realtime_priority is not None and (
+            isinstance(realtime_priority, bool) or not isinstance(realtime_priority, int)
+            or not 1 <= realtime_priority <= 99
+        ):  # fmt: skip
+            raise ParameterError(
+                f"realtime_priority must be a SCHED_FIFO priority in 1..99 or None, got {realtime_priority!r}"
+            )
+        self.realtime_priority = realtime_priority
         self.schedule = schedule
         self.config = config or BenchConfig()
         self.offline = bool(offline) and optics is None
@@ -282,12 +301,18 @@ class Experiment:
         cpus = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else []
         pin = self.pin_cpus and len(cpus) >= 2
         fold = self._external is None and self.disturbance_in_bench
+        # The "spin" wait never sleeps: at a real-time priority it would hold its CPU
+        # against everything else until the runaway guard demoted it.
+        priority = self.realtime_priority if self.scheduling == "sleep-spin" else None
         with contextlib.ExitStack() as stack:
             shared = None
             if self._external is None:
                 shared = stack.enter_context(
                     SharedBench(
-                        self.config, cpu=cpus[-1] if pin else None, disturbance=self.disturbance if fold else None
+                        self.config,
+                        cpu=cpus[-1] if pin else None,
+                        disturbance=self.disturbance if fold else None,
+                        priority=priority,
                     )
                 )
                 optics = shared.optics(spin=self.scheduling == "spin")
@@ -318,6 +343,7 @@ class Experiment:
                         self.fs,
                         times.name,
                         self._disturbance_lead_ns(),
+                        priority,
                     ),
                     name="ttlqg-disturbance",
                     daemon=True,
@@ -343,6 +369,14 @@ class Experiment:
             gc.collect()
             gc.disable()
             stack.callback(gc.enable)
+            # Last before frame 0: every helper process is already started (none inherits it).
+            grant, restore = request_realtime(priority)
+            stack.callback(restore)
+            if self.realtime_priority is not None and priority is None:
+                grant = PriorityGrant(self.realtime_priority, "SCHED_OTHER", 0, False,
+                                      "the 'spin' wait never sleeps: it runs at normal priority", "")  # fmt: skip
+            if grant.requested is not None and not grant.granted:
+                logger.warning("real-time priority not had: %s", grant.reason)
             start_ns, first, ready_after = self._start(shared, optics, period_ns)
             if control is not None:
                 control[WriterWord.START] = start_ns
@@ -352,6 +386,11 @@ class Experiment:
                 "start_ns": start_ns,
                 "first_counter": first,
                 "disturbance_writer": "bench process" if fold else "writer process",
+                "priority": {
+                    "loop": grant.to_dict(),
+                    "bench": None if shared is None else shared.scheduling(),
+                    "writer": None if control is None else {"priority": int(control[WriterWord.PRIORITY])},
+                },
             }
             realtime = LoopTiming(
                 disturbance_process=writer,
@@ -368,6 +407,16 @@ class Experiment:
             # through that lead and as long again, so a frame on time is caught at once.
             optics.spin_window = 2 * realtime.lead_ns / 1e9
             reason = control_loop(self, optics, controller, calibration, telemetry, stop, realtime)
+            # The runaway guard's word, if it had to act (module docstring of ttlqg._priority).
+            said = self._realtime_metadata["priority"]
+            said["loop_demoted"] = grant.granted and demoted()
+            if shared is not None:  # the bench says 0 once its guard demoted it
+                said["bench_demoted"] = said["bench"]["priority"] > 0 and shared.scheduling()["priority"] == 0
+            self._realtime_metadata["thresholds_ns"] = {
+                "image_late": ready_after + (period_ns - ready_after) // 2,
+                "stalled": (period_ns - ready_after) // 2,
+                "computed_long": realtime.loop_stall_ns,
+            }
             if shared is not None and not shared.alive():
                 if reason == "completed" or reason.startswith("BenchProcessError"):
                     reason = _death("bench", shared.exitcode, telemetry.n_done)  # the cause, not the symptom

@@ -20,7 +20,24 @@ from ..optics import Calibration
 from ..optics.protocol import NOTE_HOST_STALL, Optics
 from .clock import wait_until
 from .processes import _death, _stop_process
-from .telemetry import CLIPPED, DROP_BENCH, DROP_HOST, DROP_LOOP, DROP_STARTUP, DROPPED, NONFINITE, Telemetry
+from .telemetry import (
+    CLIPPED,
+    CRITERION_BEFORE_FIRST,
+    CRITERION_COMMAND_LATE,
+    CRITERION_COMPUTED_LONG,
+    CRITERION_IMAGE_LATE,
+    CRITERION_MISSED,
+    CRITERION_PICKED_UP_LATE,
+    CRITERION_SKIPPED,
+    CRITERION_WOKE_LATE,
+    DROP_BENCH,
+    DROP_HOST,
+    DROP_LOOP,
+    DROP_STARTUP,
+    DROPPED,
+    NONFINITE,
+    Telemetry,
+)
 
 if TYPE_CHECKING:
     from .experiment import Experiment
@@ -161,8 +178,9 @@ def control_loop(
                 continue
             k = frame.counter - base
             if k > telemetry.n_done:  # published frames the loop missed: a host stall if it woke late
-                missed_by_loop = DROP_HOST if realtime is not None and woke_late > stalled else DROP_LOOP
-                _missed(experiment, telemetry, k, frame, missed_by_loop)
+                host = realtime is not None and woke_late > stalled
+                threshold = stalled if realtime is not None else 0
+                _missed(experiment, telemetry, k, frame, DROP_HOST if host else DROP_LOOP, woke_late, threshold)
             if k >= experiment.n_frames:
                 telemetry.n_done = experiment.n_frames
                 break
@@ -176,6 +194,7 @@ def control_loop(
                 if failure:
                     return failure
                 next_frame += 1
+            telemetry.wake_late_ns[k] = woke_late
             image = frame.image if frame.image.dtype == np.float32 else frame.image.astype(np.float32)
             measure(image, out=coefficients)
             measured = time.monotonic_ns()
@@ -205,17 +224,25 @@ def control_loop(
                 # the mirror the controller's prediction for it now, so frame k + 2
                 # sees the command it would have had.
                 if k + 1 < experiment.n_frames:
-                    image_late = frame.ready_ns - frame.exposure_start_ns > realtime.ready_after_ns + slack // 2
-                    if image_late:
+                    readout = frame.ready_ns - frame.exposure_start_ns
+                    if readout > realtime.ready_after_ns + slack // 2:  # the image itself came late
                         cause = DROP_HOST if frame.note & NOTE_HOST_STALL else DROP_BENCH
+                        test = (CRITERION_IMAGE_LATE, readout, realtime.ready_after_ns + slack // 2)
                     else:
-                        lost_cpu = (
-                            woke_late > stalled
-                            or wall - frame.ready_ns > stalled
-                            or commanded - wall > computed_stall
+                        # The host's when the loop lost its CPU somewhere; the test that
+                        # fired by the widest margin is the one recorded.
+                        tests = (
+                            (CRITERION_WOKE_LATE, woke_late, stalled),
+                            (CRITERION_PICKED_UP_LATE, wall - frame.ready_ns, stalled),
+                            (CRITERION_COMPUTED_LONG, commanded - wall, computed_stall),
                         )
-                        cause = DROP_HOST if lost_cpu else DROP_LOOP
-                    telemetry.drop_cause[k + 1] = cause
+                        fired = [t for t in tests if t[1] > t[2]]
+                        if fired:
+                            cause, test = DROP_HOST, max(fired, key=lambda t: t[1] - t[2])
+                        else:
+                            late_by = commanded - frame.exposure_start_ns
+                            cause, test = DROP_LOOP, (CRITERION_COMMAND_LATE, late_by, period)
+                    telemetry.attribute(k + 1, cause, *test)
                 failure = advance(k + 1)
                 if failure:
                     return failure
@@ -230,13 +257,16 @@ def control_loop(
         _flat(optics, calibration)
     return reason
 
-def _missed(experiment: Experiment, telemetry: Telemetry, k: int, frame: Any, loop: int) -> None:
+def _missed(
+    experiment: Experiment, telemetry: Telemetry, k: int, frame: Any, loop: int, woke_late: int, stalled: int
+) -> None:
     """Rows ``n_done .. k - 1`` never reached the loop: flag them dropped, each with its cause.
 
     The camera says how many frames it skipped just before ``frame`` and why
     (``Frame.skipped``, ``Frame.note``); the rows before those it published, and the
-    loop missed them: ``loop`` is their cause (``DROP_HOST`` when the loop woke late,
-    ``DROP_LOOP`` otherwise, counted as start-up before the loop's first frame).
+    loop missed them: ``loop`` is their cause (``DROP_HOST`` when the loop woke late, by
+    ``woke_late`` ns against ``stalled``, ``DROP_LOOP`` otherwise, counted as start-up
+    before the loop's first frame).
     """
     first = telemetry.n_done
     skipped_from = max(first, k - frame.skipped)
@@ -247,9 +277,13 @@ def _missed(experiment: Experiment, telemetry: Telemetry, k: int, frame: Any, lo
         if telemetry.drop_cause[missed]:
             continue  # a late command's drop, already attributed
         if missed >= skipped_from:
-            telemetry.drop_cause[missed] = camera
-        else:  # published, and the loop missed it: before its first frame, the start-up's fault
-            telemetry.drop_cause[missed] = DROP_STARTUP if first == 0 and loop == DROP_LOOP else loop
+            telemetry.attribute(missed, camera, CRITERION_SKIPPED, frame.skipped, 0)
+        elif first == 0 and loop == DROP_LOOP:  # published before the loop's first frame: the start-up's
+            telemetry.attribute(missed, DROP_STARTUP, CRITERION_BEFORE_FIRST, woke_late, stalled)
+        elif loop == DROP_HOST:
+            telemetry.attribute(missed, DROP_HOST, CRITERION_WOKE_LATE, woke_late, stalled)
+        else:
+            telemetry.attribute(missed, DROP_LOOP, CRITERION_MISSED, woke_late, stalled)
 
 def _record(
     experiment: Experiment,
@@ -277,6 +311,8 @@ def _record(
         telemetry.command_ns[k] = commanded
         times = realtime.disturbance_times
         telemetry.disturbance_ns[k] = frame.exposure_start_ns if times is None else times[k]
+    telemetry.bench_compute_ns[k] = frame.compute_ns
+    telemetry.bench_noise_ns[k] = frame.noise_ns
     telemetry.measurement[k] = coefficients
     telemetry.command[k] = correction[:2]
     telemetry.disturbance[k] = experiment.disturbance[k]

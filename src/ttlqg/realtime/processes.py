@@ -13,6 +13,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from .._lifetime import die_with_parent
+from .._priority import request_realtime
 from ..optics.shared import SharedMemoryOptics
 from .clock import wait_until
 
@@ -26,6 +27,8 @@ class WriterWord(IntEnum):
     """Set by the writer once attached."""
     START = 1
     """Exposure start (ns) of frame 0, set by the control loop when the run starts."""
+    PRIORITY = 2
+    """The writer's ``SCHED_FIFO`` priority once ready (0: normal scheduling)."""
 
 
 def _death(name: str, exitcode: int | None, frames_done: int) -> str:
@@ -76,12 +79,14 @@ def _disturbance_main(
     fs: float,
     times_name: str,
     lead: int,
+    priority: int | None = None,
 ) -> None:
     """The disturbance writer: frame k's value just before its exposure start on the common clock.
 
     Its block holds the write time of every frame, then two control words: its ready flag
     (set here once attached) and the exposure start of frame 0 (set by the control loop
-    after the ready barrier).
+    after the ready barrier). ``priority``: its ``SCHED_FIFO`` priority where permitted
+    (:func:`ttlqg._priority.request_realtime`), said in its :attr:`WriterWord.PRIORITY`.
     """
     from multiprocessing import shared_memory
 
@@ -96,6 +101,8 @@ def _disturbance_main(
     period = round(1e9 / fs)
     command = np.zeros(len(modes))
     try:
+        grant, _ = request_realtime(priority)  # the process ends with its frames: nothing to restore
+        control[WriterWord.PRIORITY] = grant.priority if grant.granted else 0
         control[WriterWord.READY] = 1
         while not control[WriterWord.START]:
             time.sleep(0.001)

@@ -17,6 +17,12 @@ command                (n, 2) float64   tip/tilt correction applied (after clipp
 disturbance            (n, 2) float64   tip/tilt disturbance applied
 flags                  (n,) uint8       bit 0 dropped, 1 clipped, 2 non-finite
 drop_cause             (n,) uint8       why a dropped frame was dropped (below)
+drop_criterion         (n,) uint8       which test attributed it (below)
+drop_value_ns          (n,) int64       what that test measured
+drop_threshold_ns      (n,) int64       the threshold it exceeded
+wake_late_ns           (n,) int64       how late the loop's wait before this frame returned
+bench_compute_ns       (n,) int64       the camera's computation of this frame (0: not said)
+bench_noise_ns         (n,) int64       the camera's latest noise draw then (0: not said)
 =====================  ===============  ==========================================
 
 Every dropped frame has one cause (:data:`DROP_CAUSES`, by code):
@@ -29,6 +35,23 @@ Every dropped frame has one cause (:data:`DROP_CAUSES`, by code):
 * ``host`` (4): a process lost its CPU for longer than the loop's slack: the bench's frame
   or noise draw took far longer than measured warm, or the loop woke late from its sleep,
   picked its image up late while polling, or computed far longer than its warm cost.
+
+Each drop also records the test that attributed it (:data:`DROP_CRITERIA`, by code), the
+quantity it measured and the threshold that quantity exceeded, so that an attribution can
+be audited frame by frame:
+
+* ``camera skipped`` (1): the camera said it skipped the frame (``Frame.skipped``; its note
+  says bench or host); value: the frames it skipped;
+* ``image late`` (2): the image came later after its exposure start than the read-out plus
+  half the loop's slack; bench or host by the camera's note;
+* ``woke late`` (3), ``picked up late`` (4), ``computed long`` (5): the host's, when the
+  loop's wait returned, its image pick-up or its computation took longer than allowed;
+* ``command late`` (6): the loop's own: none of the above, the command simply landed after
+  the next exposure had begun; value: command time after the frame's exposure start,
+  threshold: the period;
+* ``missed`` (7): a published frame the loop never picked up while its wait was on time
+  (the loop's; value: its wake lateness);
+* ``before first`` (8): start-up.
 
 Offline runs use the bench's simulated clock for exposure and read-out and add the
 measured compute durations to it.
@@ -61,14 +84,38 @@ __all__ = [
     "DROP_BENCH",
     "DROP_LOOP",
     "DROP_HOST",
+    "DROP_CRITERIA",
 ]
 
 DROPPED, CLIPPED, NONFINITE = 1, 2, 4
 DROP_STARTUP, DROP_BENCH, DROP_LOOP, DROP_HOST = 1, 2, 3, 4
 DROP_CAUSES = {DROP_STARTUP: "startup", DROP_BENCH: "bench", DROP_LOOP: "loop", DROP_HOST: "host"}
 """Drop cause codes of the ``drop_cause`` column and their names (module docstring)."""
+(
+    CRITERION_SKIPPED,
+    CRITERION_IMAGE_LATE,
+    CRITERION_WOKE_LATE,
+    CRITERION_PICKED_UP_LATE,
+    CRITERION_COMPUTED_LONG,
+    CRITERION_COMMAND_LATE,
+    CRITERION_MISSED,
+    CRITERION_BEFORE_FIRST,
+) = range(1, 9)
+DROP_CRITERIA = {
+    CRITERION_SKIPPED: "camera skipped",
+    CRITERION_IMAGE_LATE: "image late",
+    CRITERION_WOKE_LATE: "woke late",
+    CRITERION_PICKED_UP_LATE: "picked up late",
+    CRITERION_COMPUTED_LONG: "computed long",
+    CRITERION_COMMAND_LATE: "command late",
+    CRITERION_MISSED: "missed",
+    CRITERION_BEFORE_FIRST: "before first",
+}
+"""Codes of the ``drop_criterion`` column and their names (module docstring)."""
 SCHEMA = "ttlqg.experiment"
 _TIMES = ("exposure_start_ns", "image_ready_ns", "received_ns", "measured_ns", "command_ns", "disturbance_ns")
+_AUDIT = ("drop_value_ns", "drop_threshold_ns", "wake_late_ns", "bench_compute_ns", "bench_noise_ns")
+_COLUMNS = ("frame", *_TIMES, "measurement", "command", "disturbance", "flags", "drop_cause", "drop_criterion", *_AUDIT)
 
 
 class Telemetry:
@@ -76,26 +123,33 @@ class Telemetry:
 
     def __init__(self, n_frames: int, n_modes: int):
         self.frame = np.full(n_frames, -1, dtype=np.int64)
-        for name in _TIMES:
+        for name in (*_TIMES, *_AUDIT):
             setattr(self, name, np.zeros(n_frames, dtype=np.int64))
         self.measurement = np.zeros((n_frames, n_modes))
         self.command = np.zeros((n_frames, 2))
         self.disturbance = np.zeros((n_frames, 2))
         self.flags = np.zeros(n_frames, dtype=np.uint8)
         self.drop_cause = np.zeros(n_frames, dtype=np.uint8)
+        self.drop_criterion = np.zeros(n_frames, dtype=np.uint8)
         self.n_done = 0
 
     def touch(self) -> None:
         """Write every array once, so the loop's first frames do not pay for fresh pages."""
-        for name in ("frame", *_TIMES, "measurement", "command", "disturbance", "flags", "drop_cause"):
+        for name in _COLUMNS:
             array = getattr(self, name)
             array[...] = array
+
+    def attribute(self, row: int, cause: int, criterion: int, value: int, threshold: int) -> None:
+        """Record why frame ``row`` was dropped: its cause, the test that said so, its measure and threshold."""
+        self.drop_cause[row] = cause
+        self.drop_criterion[row] = criterion
+        self.drop_value_ns[row] = value
+        self.drop_threshold_ns[row] = threshold
 
     def arrays(self) -> dict[str, NDArray]:
         """Every array, cut to the completed frames."""
         n = self.n_done
-        names = ("frame", *_TIMES, "measurement", "command", "disturbance", "flags", "drop_cause")
-        return {name: getattr(self, name)[:n].copy() for name in names}
+        return {name: getattr(self, name)[:n].copy() for name in _COLUMNS}
 
 
 @dataclass
@@ -186,6 +240,20 @@ class ExperimentResult:
         for code, name in DROP_CAUSES.items():
             counts[name] = int(np.count_nonzero(dropped & (causes == code)))
         unknown = int(np.count_nonzero(dropped & (causes == 0)))
+        if unknown:
+            counts["unknown"] = unknown
+        return counts
+
+    def drops_by_criterion(self) -> dict[str, int]:
+        """Dropped frames per attributing test (:data:`DROP_CRITERIA`); ``"unknown"`` for files without it."""
+        dropped = ~self.kept
+        criteria = self.arrays.get("drop_criterion")
+        counts = {name: 0 for name in DROP_CRITERIA.values()}
+        if criteria is None:
+            criteria = np.zeros(dropped.shape, dtype=np.uint8)
+        for code, name in DROP_CRITERIA.items():
+            counts[name] = int(np.count_nonzero(dropped & (criteria == code)))
+        unknown = int(np.count_nonzero(dropped & (criteria == 0)))
         if unknown:
             counts["unknown"] = unknown
         return counts

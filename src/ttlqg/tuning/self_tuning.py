@@ -109,6 +109,16 @@ def _ready() -> int:
     return os.getpid()
 
 
+def _runs_realtime() -> bool:
+    """True when the calling thread (the control loop's) runs at a real-time scheduling policy."""
+    import os
+
+    try:
+        return os.sched_getscheduler(0) in (os.SCHED_FIFO, os.SCHED_RR)
+    except (AttributeError, OSError):
+        return False
+
+
 def _promote(pid: int) -> bool:
     """Move a worker from the idle class to the normal one (its nice value stays); False if not allowed."""
     import os
@@ -150,7 +160,8 @@ class SelfTuning:
     worker_nice : int, optional
         The worker's niceness, 0-19, once promoted (:data:`DEFAULT_WORKER_NICE`).
     promote_after : float, optional
-        Seconds a design may wait in the idle class before the worker is promoted
+        Seconds a design may wait in the idle class before the worker is promoted (at once
+        when the loop runs at a real-time priority, which no normal process can delay)
         (:data:`DEFAULT_PROMOTE_AFTER`): on a machine whose CPUs are all busy the idle
         class would never run it.
     name : str, optional
@@ -391,7 +402,11 @@ class SelfTuning:
         if not self._future[1].done():
             waited = time.monotonic() - self._submitted
             ready = self._worker is not None and self._worker.done()
-            if not self.promotions and waited > self.promote_after and ready:  # once: it stays promoted
+            # A loop at a real-time priority preempts any normal process whenever it wants its
+            # CPU: the worker cannot delay a frame from the normal class, so it goes there at
+            # once instead of waiting in the idle class behind whatever else keeps a CPU busy.
+            patience = 0.0 if _runs_realtime() else self.promote_after
+            if not self.promotions and waited > patience and ready:  # once: it stays promoted
                 if _promote(self._worker.result()):
                     self.promotions += 1
                     logger.info("self-tuning worker promoted from the idle class after %.1f s", waited)
