@@ -143,7 +143,7 @@ def test_cli_run_prints_the_summary_of_its_telemetry_file(tmp_path, small_bench_
     # mean residual is within 4 standard errors of the sensor noise (~0.002 rad) of zero.
     assert loaded.residuals[5, 0] == pytest.approx(0.05, abs=0.01)
     assert abs(loaded.residuals[-20:, 0].mean()) < 0.002
-    assert (figures / "schedule.png").stat().st_size > 0 and (figures / "delays.png").stat().st_size > 0
+    assert all((figures / name).stat().st_size > 0 for name in ("schedule.png", "delays.png", "drops.png"))
 
 
 def test_cli_run_exits_non_zero_with_the_reason_and_keeps_the_telemetry(tmp_path, small_bench_json, monkeypatch):

@@ -20,7 +20,10 @@ import ttlqg
 
 PACKAGE = Path(ttlqg.__file__).parent
 
-BASE = ("errors", "_validation", "_version", "_memory", "_lifetime", "_lazy", "_deadline", "outputs", "persistence")
+BASE = (
+    "errors", "_validation", "_version", "_memory", "_lifetime", "_lazy", "_deadline", "_priority",
+    "outputs", "persistence",
+)  # fmt: skip
 CORE = (
     "models",
     "riccati",

@@ -59,7 +59,7 @@ STAGE_FILES = {
 }
 """What ``ttlqg bench STAGE --out DIR`` writes in DIR (each checked against --config before any work)."""
 
-TIMING_FIGURES = ("schedule.png", "delays.png")
+TIMING_FIGURES = ("schedule.png", "delays.png", "drops.png")
 """What ``ttlqg run --plot-timing DIR`` writes in DIR."""
 
 
@@ -173,11 +173,12 @@ def run_command(controller_name: str | None, controller_file: Path | None, gain:
     if output is not None:
         stderr.print(f"telemetry written to {output}")
     if plot_timing is not None:
-        from ..realtime.figures import plot_delays, plot_schedule
+        from ..realtime.figures import plot_delays, plot_drops, plot_schedule
 
         plot_timing.mkdir(parents=True, exist_ok=True)
         save_figure(plot_schedule(result), plot_timing / "schedule.png", dpi=110)
         save_figure(plot_delays(result), plot_timing / "delays.png", dpi=110)
+        save_figure(plot_drops(result), plot_timing / "drops.png", dpi=110)
     if not result.completed:  # the telemetry up to the failure is saved; the command failed
         click.echo(f"error: the run ended early: {result.reason}", err=True)
         sys.exit(2)

@@ -58,6 +58,13 @@ FIGURES: dict[str, tuple[str, str, str]] = {
         "The paper's three delay histograms, in frames. Look for exposure-to-command below 1 frame; the tail "
         "above it is the frames that had to be dropped.",
     ),
+    "drops": (
+        "drops.png",
+        "Dropped frames, audited (LQG run)",
+        "Per frame, how late the loop woke, picked its image up and computed, and what the bench spent on the "
+        "frame and its noise, beside the thresholds the loop applied; below, each dropped frame on the row of "
+        "the test that attributed it. Look for every host drop sitting above its threshold, and for few drops.",
+    ),
     "delay_response": (
         "delay_response.png",
         "Measured loop delay",
@@ -109,7 +116,7 @@ def write_figures(demo: DemoResult, folder: Path) -> dict[str, Path]:
     from .. import plots
     from ..identification.figures import plot_identification
     from ..optics.figures import plot_alignment, plot_linearity
-    from ..realtime.figures import plot_delay_response, plot_delays, plot_schedule
+    from ..realtime.figures import plot_delay_response, plot_delays, plot_drops, plot_schedule
     from ..tuning.figures import plot_self_tuning
 
     fs = demo.fs
@@ -135,6 +142,7 @@ def write_figures(demo: DemoResult, folder: Path) -> dict[str, Path]:
         ),
         "schedule": plot_schedule(lqg, first=_schedule_start(lqg)),
         "delays": plot_delays(lqg),
+        "drops": plot_drops(lqg),
         "delay_response": plot_delay_response(demo.delay),
         "linearity": plot_linearity(demo.linearity),
         "alignment": plot_alignment(demo.alignment),

@@ -11,9 +11,9 @@ from matplotlib.figure import Figure
 from ..disturbance import AXIS_NAMES
 from ..plots import subplots
 from .delay import DelayEstimate
-from .telemetry import ExperimentResult
+from .telemetry import DROP_CAUSES, DROP_CRITERIA, ExperimentResult
 
-__all__ = ["plot_schedule", "plot_delays", "plot_delay_response"]
+__all__ = ["plot_schedule", "plot_delays", "plot_delay_response", "plot_drops"]
 
 
 def plot_schedule(result: ExperimentResult, *, first: int = 0, n_frames: int = 20) -> Figure:
@@ -82,6 +82,68 @@ def plot_delays(result: ExperimentResult) -> Figure:
         axis.set_title(title)
         axis.set_xlabel("delay (frames)")
     axes[0].set_ylabel("count")
+    figure.tight_layout()
+    return figure
+
+
+def plot_drops(result: ExperimentResult) -> Figure:
+    """Every frame's timing audit and every drop with the test that attributed it.
+
+    Top: per frame, the loop's wake lateness, image pick-up lateness and compute time, and
+    the bench's frame computation and noise draw (ms), with the host-stall thresholds the
+    loop applied (dashed, from the run's metadata). Bottom: each dropped frame at its frame
+    number, on the row of the test that attributed it (``drop_criterion``), coloured by
+    cause, with the count per test.
+
+    Parameters
+    ----------
+    result : ExperimentResult
+        A real-time run's telemetry (an offline run has no host timing: its top panel
+        shows the bench's simulated clock only).
+
+    Returns
+    -------
+    matplotlib.figure.Figure
+    """
+    arrays = result.arrays
+    kept = result.kept & (arrays["command_ns"] > 0)
+    frames = np.flatnonzero(kept)
+    figure, (top, bottom) = subplots(2, 1, figsize=(10, 5.6), sharex=True)
+    series = (
+        ("wake lateness", arrays.get("wake_late_ns")),
+        ("image pick-up", arrays["received_ns"] - arrays["image_ready_ns"]),
+        ("loop compute", arrays["command_ns"] - arrays["received_ns"]),
+        ("bench frame", arrays.get("bench_compute_ns")),
+        ("bench noise draw", arrays.get("bench_noise_ns")),
+    )
+    for label, values in series:
+        if values is not None and np.any(values[kept]):
+            top.plot(frames, values[kept] / 1e6, ".", ms=2, label=label)
+    thresholds = result.metadata.get("realtime", {}).get("thresholds_ns", {})
+    for name, style in (("stalled", "--"), ("computed_long", ":")):
+        if name in thresholds:
+            label = f"threshold: {name.replace('_', ' ')}"
+            top.axhline(thresholds[name] / 1e6, color="0.3", ls=style, lw=0.8, label=label)
+    top.set_yscale("symlog", linthresh=0.01)
+    top.set_ylim(bottom=0)  # every timing is a duration
+    top.set_ylabel("ms")
+    top.legend(fontsize=7, loc="upper right", ncol=2)
+    top.set_title(f"timing per frame; {result.n_dropped} of {arrays['frame'].size} frames dropped")
+    dropped = np.flatnonzero(~result.kept)
+    criteria = arrays.get("drop_criterion", np.zeros(arrays["frame"].size, dtype=np.uint8))
+    causes = arrays.get("drop_cause", np.zeros(arrays["frame"].size, dtype=np.uint8))
+    counts = result.drops_by_criterion()
+    names = ["unknown", *DROP_CRITERIA.values()]
+    for code, cause in ((0, "unknown"), *DROP_CAUSES.items()):
+        rows = dropped[causes[dropped] == code]
+        if rows.size:
+            bottom.plot(rows, criteria[rows], "o", ms=4, label=f"{cause} ({rows.size})")
+    bottom.set_yticks(range(len(names)), [f"{name} ({counts.get(name, 0)})" for name in names], fontsize=7)
+    bottom.set_ylim(-0.5, len(names) - 0.5)
+    bottom.set_xlabel("frame")
+    bottom.set_title("dropped frames by the test that attributed them, coloured by cause")
+    if dropped.size:
+        bottom.legend(fontsize=7, loc="upper right")
     figure.tight_layout()
     return figure
 

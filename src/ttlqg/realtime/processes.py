@@ -83,9 +83,10 @@ def _disturbance_main(
 ) -> None:
     """The disturbance writer: frame k's value just before its exposure start on the common clock.
 
-    Its block holds the write time of every frame, then two control words: its ready flag
-    (set here once attached) and the exposure start of frame 0 (set by the control loop
-    after the ready barrier). ``priority``: its ``SCHED_FIFO`` priority where permitted
+    Its block holds the write time of every frame, then the control words of
+    :class:`WriterWord`: its ready flag (set here once attached), the exposure start of
+    frame 0 (set by the control loop after the ready barrier) and the priority it got.
+    ``priority``: its ``SCHED_FIFO`` priority where permitted
     (:func:`ttlqg._priority.request_realtime`), said in its :attr:`WriterWord.PRIORITY`.
     """
     from multiprocessing import shared_memory
@@ -96,7 +97,7 @@ def _disturbance_main(
     optics = SharedMemoryOptics(name, modes, max_command)
     block = shared_memory.SharedMemory(name=times_name)
     n = values.shape[0]
-    words = np.ndarray((n + 2,), dtype=np.int64, buffer=block.buf)
+    words = np.ndarray((n + len(WriterWord),), dtype=np.int64, buffer=block.buf)
     arrival, control = words[:n], words[n:]
     period = round(1e9 / fs)
     command = np.zeros(len(modes))
