@@ -15,6 +15,8 @@ import pytest
 
 import ttlqg as tt
 from ttlqg.demo import FIGURES, DemoSettings, injected_disturbance, measured_mean_square, run_demo, write_demo
+from ttlqg.demo.result import CHECK_ALPHA, prediction_p_value
+from ttlqg.demo.settings import ACQUISITION_FILE
 from ttlqg.realtime import ExperimentResult
 
 CONTROLLERS = ("openloop", "integrator", "lqg")
@@ -115,6 +117,7 @@ def test_summary_table_holds_the_numbers_of_the_result_files(demo):
     settle = summary["settle_frames"]
     model = tt.DisturbanceModel.load(demo.telemetry_folder / "model.json")
     plant = model.to_statespace(delay=summary["delay_used_frames"])
+    n_acquisition = ExperimentResult.load(demo.telemetry_folder / ACQUISITION_FILE).arrays["frame"].size
     for key in CONTROLLERS:
         result = ExperimentResult.load(demo.telemetry_folder / f"closed_loop_{key}.h5")
         assert result.completed
@@ -134,6 +137,10 @@ def test_summary_table_holds_the_numbers_of_the_result_files(demo):
             value, shown = cells[f"{key}.achieved_over_predicted.{axis}"]
             assert value == pytest.approx(achieved[a] / predicted[a], rel=1e-9)
             assert shown.split()[0] == f"{achieved[a] / predicted[a]:.3f}"
+            # +-: the run's sampling error and the model's (the acquisition's, for this controller), combined.
+            n_kept = int(np.count_nonzero(result.kept[settle:]))
+            errors = [tt.variance_standard_error(plant, controller, n)[a] for n in (n_kept, n_acquisition)]
+            assert shown.split()[-1] == f"{np.hypot(*errors) / predicted[a]:.2f}"
             value, _ = cells[f"{key}.predicted_rms.{axis}"]
             assert value == pytest.approx(np.sqrt(predicted[a]), rel=1e-9)
             if key != "openloop":  # replayed on the paired open-loop run's measurements
@@ -217,6 +224,27 @@ def test_quick_demo_physics(demo):
     assert np.all(np.abs(ratio - 1) < 0.6), ratio
     replayed = np.array(runs["lqg"]["achieved_over_replayed"])
     assert np.all(np.abs(replayed - 1) < 0.6), replayed
+    # The checks are the stated rule (the rule itself, not its outcome).
+    p_values = np.array([runs[key]["prediction_p_value"] for key in ("integrator", "lqg")])
+    assert np.all((0 < p_values) & (p_values <= 1))
+    assert summary["checks"]["achieved_consistent_with_predicted"] == bool(np.all(p_values >= CHECK_ALPHA))
+
+
+def test_the_prediction_p_value_is_the_ratio_of_two_mean_squares():
+    """Simulated mean squares of a chi-square shape: the p-value is uniform, and ~0.27% fall below CHECK_ALPHA."""
+    rng = np.random.default_rng(4)
+    nu_run, nu_model, n = 60.0, 200.0, 40_000
+    achieved = rng.chisquare(nu_run, n) / nu_run
+    model = rng.chisquare(nu_model, n) / nu_model
+    stderr = np.sqrt(2.0 / np.array([nu_run, nu_model]))
+    p = prediction_p_value(achieved, model, np.full(n, stderr[0]) * model, np.full(n, stderr[1]) * model)
+    # Uniform on (0, 1]: its deciles (each 10% +- 0.5% at n = 40000, 3 sigma's).
+    counts = np.histogram(p, bins=10, range=(0, 1))[0] / n
+    np.testing.assert_allclose(counts, 0.1, atol=0.005)
+    assert abs(np.mean(p < CHECK_ALPHA) - CHECK_ALPHA) < 0.0015
+    # A ratio at the median is the most probable; a doubled variance is not (nu = 60 and 200).
+    assert prediction_p_value(np.array([1.0]), np.array([1.0]), np.array([0.18]), np.array([0.1]))[0] > 0.9
+    assert prediction_p_value(np.array([2.0]), np.array([1.0]), np.array([0.18]), np.array([0.1]))[0] < 1e-3
 
 
 def _browser() -> str | None:

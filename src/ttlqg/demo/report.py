@@ -27,6 +27,7 @@ from ..disturbance import AXIS_NAMES
 from ..identification.report import plus_minus
 from ..outputs import write_text
 from .figures import FIGURES
+from .result import CHECK_ALPHA, CHECK_SIGMAS
 
 if TYPE_CHECKING:
     from .result import DemoResult
@@ -139,7 +140,7 @@ def _summary_section(summary: dict[str, Any]) -> str:
             cells.append(_cell(f"{key}.predicted_rms.{axis}", float(np.sqrt(run["predicted_variance"][a]))))
         for a, axis in enumerate(AXIS_NAMES):
             ratio = run["achieved_over_predicted"][a]
-            spread = run["predicted_variance_stderr"][a] / run["predicted_variance"][a]
+            spread = _total_stderr(run, a) / run["predicted_variance"][a]
             cells.append(_cell(f"{key}.achieved_over_predicted.{axis}", ratio, f"{ratio:.3f} &plusmn; {spread:.2f}"))
         for a, axis in enumerate(AXIS_NAMES):
             if run["achieved_over_replayed"] is None:
@@ -176,9 +177,12 @@ def _summary_section(summary: dict[str, Any]) -> str:
         + "<th>p50</th><th>p99</th><th>max</th></tr></thead><tbody>"
         + "".join(rows)
         + "</tbody></table>"
-        "<p class='small'>&plusmn;: the standard error of one run's variance about the prediction, from the "
-        "predicted closed-loop PSD (lightly damped vibrations hold few independent samples, so a "
-        "controller that lets them through varies from run to run far more than one that removes them). "
+        "<p class='small'>&plusmn;: the prediction's standard error, relative: one run's sampling error, from "
+        "the predicted closed-loop PSD (lightly damped vibrations hold few independent samples, so a "
+        "controller that lets them through varies from run to run far more than one that removes them), "
+        "combined with the model's own, which was identified from one open-loop realisation and is taken as "
+        "that realisation's sampling error for the same controller (a lower bound: no fit is more precise "
+        "than the data it is fitted to). "
         "RMS over the frames not dropped, after the first "
         f"{summary['settle_frames']} frames of each run (the loop settling), of the measured residual "
         "(measurement noise included, as the prediction). Predicted: Lyapunov solution of the closed loop on the "
@@ -194,24 +198,29 @@ def _summary_section(summary: dict[str, Any]) -> str:
     )
 
 
+def _total_stderr(run: dict[str, Any], axis: int) -> float:
+    """The prediction's standard error on ``axis``: the run's and the model's combined (either may be missing)."""
+    parts = [run.get(name) for name in ("predicted_variance_stderr", "model_variance_stderr")]
+    return float(np.hypot(*(0.0 if part is None else part[axis] for part in parts)))
+
+
 def _integrator_scatter(summary: dict[str, Any]) -> str:
     """The integrator's relative standard error of the predicted variance, in words, for this run's length."""
     run = summary["controllers"]["integrator"]
     seconds = summary["settings"]["closed_loop_seconds"]
     if run["predicted_variance_stderr"] is None:
         return f"for the integrator in {seconds:g} s"
-    share = max(e / v for e, v in zip(run["predicted_variance_stderr"], run["predicted_variance"], strict=True))
+    share = max(_total_stderr(run, a) / v for a, v in enumerate(run["predicted_variance"]))
     return f"up to {100 * share:.0f}% for the integrator in these {seconds:g} s runs"
 
 
 def _checks_section(summary: dict[str, Any]) -> str:
     labels = {
         "lqg_below_integrator": "LQG residual RMS below the integrator's on both axes",
-        "achieved_within_10_percent": "achieved variance within 10% of predicted, integrator and LQG, both axes",
-        "achieved_within_2_standard_errors": "achieved variance within 2 standard errors of predicted, integrator "
-        "and LQG, both axes",
-        "achieved_within_10_percent_of_replay": "achieved variance within 10% of the paired replay, integrator and "
-        "LQG, both axes",
+        "achieved_consistent_with_predicted": "achieved variance consistent with predicted (two-sided probability "
+        f"at least {CHECK_ALPHA:g}, the run's sampling and the model's), integrator and LQG, both axes",
+        "achieved_consistent_with_replay": f"achieved variance within {CHECK_SIGMAS:g} of the run's standard errors "
+        "of the paired replay, integrator and LQG, both axes",
         "vibrations_notched_by_lqg": "every injected vibration rejected by at least 10 dB by the LQG",
     }
     rows = "".join(
@@ -235,8 +244,15 @@ def _checks_section(summary: dict[str, Any]) -> str:
         "within two bins of the vibration's frequency. The analytic prediction is an average over "
         "realisations of the disturbance: an integrator lets the lightly damped vibrations through, and "
         "their slowly wandering amplitudes make one run's variance scatter by the standard error shown "
-        f"beside each ratio in the summary ({_integrator_scatter(summary)}); the paired replay, on "
-        "this run's own open-loop measurements, is the comparison that isolates the real-time loop.</p>"
+        f"beside each ratio in the summary ({_integrator_scatter(summary)}), and the model identified "
+        "from one realisation of them carries the same kind of error. The rule: achieved and predicted "
+        "are two independent mean squares of one process, each close to a chi-square with "
+        "2 (variance / standard error)<sup>2</sup> degrees of freedom, so their ratio follows Fisher's F; "
+        f"the check passes when every ratio's two-sided probability is at least {CHECK_ALPHA:g} (3 sigma's: "
+        "a correct system fails one of the four comparisons by chance about once in 90 demos); "
+        "the paired replay, on this run's own open-loop measurements, shares the run's realisation, "
+        "isolates the real-time loop, and is held to the same number of the run's own standard errors, "
+        "an upper bound on its scatter.</p>"
     )
 
 

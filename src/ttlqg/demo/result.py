@@ -26,7 +26,66 @@ from ..spectra import empirical_rejection_transfer
 from ..tuning.closed_loop_design import TuningEvent
 from .settings import DemoSettings
 
-__all__ = ["DemoResult", "ControllerRun", "SelfTuningRun", "measured_mean_square"]
+__all__ = [
+    "DemoResult",
+    "ControllerRun",
+    "SelfTuningRun",
+    "measured_mean_square",
+    "prediction_p_value",
+    "CHECK_SIGMAS",
+    "CHECK_ALPHA",
+]
+
+CHECK_SIGMAS = 3.0
+"""How improbable a deviation a check tolerates, in Gaussian standard errors: two-sided
+probability :data:`CHECK_ALPHA` for achieved against predicted, and at most this many of the
+run's standard errors between achieved and the paired replay."""
+
+CHECK_ALPHA = 0.0027
+"""Two-sided probability below which achieved against predicted fails (3 sigma's): four
+comparisons (two controllers, two axes), so a correct system fails one by chance about once in
+90 demos."""
+
+
+def prediction_p_value(
+    achieved: NDArray, predicted: NDArray, run_stderr: NDArray, model_stderr: NDArray | None
+) -> NDArray:
+    """Two-sided probability of an achieved/predicted ratio at least this far from 1 on a correct system.
+
+    The achieved variance is the mean square of one run, the predicted one in effect that of
+    the open-loop realisation the model was identified from (filtered by the same
+    controller): two independent mean squares of one process. Each is close to
+    ``variance * chi2(nu) / nu`` with ``nu = 2 (variance / stderr)^2`` effective degrees of
+    freedom (Satterthwaite: the mean and the variance matched), so their ratio follows
+    Fisher's F(nu_run, nu_model); without a model error, chi2(nu_run) / nu_run. Unlike
+    a symmetric allowance it keeps the right skew of a mean square that few independent
+    samples make (a controller that lets lightly damped vibrations through).
+
+    Parameters
+    ----------
+    achieved, predicted : ndarray, shape (n_axes,)
+        Mean squares, units squared.
+    run_stderr : ndarray, shape (n_axes,)
+        The run's sampling standard error (:func:`ttlqg.variance_standard_error`).
+    model_stderr : ndarray or None
+        The prediction's own sampling error (the acquisition's), or None when unknown.
+
+    Returns
+    -------
+    ndarray, shape (n_axes,)
+    """
+    import scipy.stats
+
+    ratio = np.asarray(achieved, dtype=float) / np.asarray(predicted, dtype=float)
+    nu_run = 2.0 * (np.asarray(predicted, dtype=float) / np.asarray(run_stderr, dtype=float)) ** 2
+    if model_stderr is None:
+        below = scipy.stats.chi2.cdf(ratio * nu_run, nu_run)
+        above = scipy.stats.chi2.sf(ratio * nu_run, nu_run)
+    else:
+        nu_model = 2.0 * (np.asarray(predicted, dtype=float) / np.asarray(model_stderr, dtype=float)) ** 2
+        below = scipy.stats.f.cdf(ratio, nu_run, nu_model)
+        above = scipy.stats.f.sf(ratio, nu_run, nu_model)
+    return np.minimum(1.0, 2.0 * np.minimum(below, above))
 
 
 @dataclass
@@ -51,6 +110,11 @@ class ControllerRun:
         Standard error of the achieved mean square about ``predicted`` for a run of this
         length (:func:`ttlqg.variance_standard_error`): how far one realisation may
         fall from the prediction by chance.
+    model_stderr : ndarray, shape (2,) or None
+        The prediction's own sampling error: the model was identified from one open-loop
+        realisation of the acquisition's length, and estimates this controller's variance
+        at best as well as that realisation's own mean square would
+        (:func:`ttlqg.variance_standard_error` for the acquisition's frames).
     replayed : ndarray, shape (2,) or None
         The variance the same controller reaches when replayed (:func:`ttlqg.replay`,
         measured delay) on the paired open-loop run's measurements: the prediction
@@ -65,6 +129,7 @@ class ControllerRun:
     settle: int = 0
     predicted_stderr: NDArray | None = None
     replayed: NDArray | None = None
+    model_stderr: NDArray | None = None
 
     def to_dict(self) -> dict[str, Any]:
         """Every field; the controller as its kind and gains (it is rebuilt on the plant by :meth:`from_dict`)."""
@@ -73,7 +138,7 @@ class ControllerRun:
             controller |= {"gain": np.asarray(self.controller.gain).tolist(), "leak": float(self.controller.leak)}
         return {"key": self.key, "controller": controller, "result": self.result.to_dict(), "predicted": self.predicted,
                 "file": self.file, "settle": self.settle, "predicted_stderr": self.predicted_stderr,
-                "replayed": self.replayed}  # fmt: skip
+                "replayed": self.replayed, "model_stderr": self.model_stderr}  # fmt: skip
 
     @classmethod
     def from_dict(cls, data: dict[str, Any], plant: StateSpace) -> ControllerRun:
@@ -88,7 +153,7 @@ class ControllerRun:
 
         return cls(str(data["key"]), controller, ExperimentResult.from_dict(data["result"]),
                    as_array(data["predicted"], "predicted"), str(data["file"]), int(data["settle"]),
-                   optional("predicted_stderr"), optional("replayed"))  # fmt: skip
+                   optional("predicted_stderr"), optional("replayed"), optional("model_stderr"))  # fmt: skip
 
     @property
     def residuals(self) -> NDArray:
@@ -326,6 +391,9 @@ class DemoResult(Document):
                 "predicted_variance": run.predicted.tolist(),
                 "achieved_over_predicted": (run.achieved / run.predicted).tolist(),
                 "predicted_variance_stderr": None if run.predicted_stderr is None else run.predicted_stderr.tolist(),
+                "model_variance_stderr": None if run.model_stderr is None else run.model_stderr.tolist(),
+                "prediction_p_value": None if run.predicted_stderr is None
+                else prediction_p_value(run.achieved, run.predicted, run.predicted_stderr, run.model_stderr).tolist(),
                 "replayed_variance": None if run.replayed is None else run.replayed.tolist(),
                 "achieved_over_replayed": None if run.replayed is None else (run.achieved / run.replayed).tolist(),
                 "dropped": run.result.n_dropped,
@@ -347,11 +415,17 @@ class DemoResult(Document):
 
         checks = {
             "lqg_below_integrator": bool(np.all(rms["lqg"] < rms["integrator"])),
-            "achieved_within_10_percent": every(lambda run: np.abs(run.achieved / run.predicted - 1) <= 0.10),
-            "achieved_within_2_standard_errors": every(
-                lambda run: np.abs(run.achieved - run.predicted) <= 2 * run.predicted_stderr
+            # The rules (the report says them): achieved/predicted no less probable than
+            # CHECK_ALPHA as the ratio of two independent mean squares (prediction_p_value);
+            # the paired replay, which shares the run's disturbance realisation, within
+            # CHECK_SIGMAS of the run's own standard errors (an upper bound on its scatter).
+            "achieved_consistent_with_predicted": every(
+                lambda run: prediction_p_value(run.achieved, run.predicted, run.predicted_stderr, run.model_stderr)
+                >= CHECK_ALPHA
             ),
-            "achieved_within_10_percent_of_replay": every(lambda run: np.abs(run.achieved / run.replayed - 1) <= 0.10),
+            "achieved_consistent_with_replay": every(
+                lambda run: np.abs(run.achieved - run.replayed) <= CHECK_SIGMAS * run.predicted_stderr
+            ),
         }
         notches = self.notch_depths()
         checks["vibrations_notched_by_lqg"] = bool(all(row["lqg"] <= -10.0 for row in notches))

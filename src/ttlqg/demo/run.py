@@ -158,6 +158,9 @@ def run_demo(
         run = ControllerRun(key, controller, result, predicted_variance(plant, controller), file, settle)
         n_kept = int(np.count_nonzero(result.kept[settle:]))
         run.predicted_stderr = variance_standard_error(plant, controller, max(n_kept, 1))
+        # The model is itself an estimate from one realisation (the acquisition): its error on
+        # this controller's variance is at least that realisation's own sampling error.
+        run.model_stderr = variance_standard_error(plant, controller, open_loop.residuals.shape[0])
         runs[key] = run
         say(
             f"  rms tip {run.rms[0]:.4f}, tilt {run.rms[1]:.4f} rad "

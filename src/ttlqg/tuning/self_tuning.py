@@ -39,6 +39,7 @@ the switch happens at the first frame after the design arrives.
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import numbers
 import time
@@ -79,7 +80,7 @@ due, and at nice 0 in 0.25 s."""
 
 
 def _low_priority(niceness: int) -> None:
-    """Worker initialiser: the idle scheduling class, its nice value for later, one BLAS thread, imports done.
+    """Worker initialiser: its nice value, one BLAS thread, its imports done, then the idle scheduling class.
 
     In the idle class the worker runs only on a CPU the loop's processes leave idle, so it
     cannot delay a frame; the loop promotes it to ``niceness`` if a design waits too long
@@ -91,15 +92,18 @@ def _low_priority(niceness: int) -> None:
 
     die_with_parent()  # a design worker of a loop that is gone has nothing to design for
     logging.getLogger("ttlqg").setLevel(logging.ERROR)
-    try:
-        os.nice(niceness)  # what applies after a promotion to SCHED_OTHER
-        os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
-    except (AttributeError, OSError):
-        pass
+    with contextlib.suppress(AttributeError, OSError):
+        os.nice(niceness)  # what applies now, and after a promotion back to SCHED_OTHER
     from threadpoolctl import threadpool_limits
 
     threadpool_limits(1)
+    # The imports (seconds of CPU) before the idle class, not in it: they run before the
+    # loop's frame 0, and in the idle class on a machine whose CPUs are both busy they got no
+    # CPU at all (the worker's start timed out after 60 s).
     from ..identification import identify  # noqa: F401  (imported now, not when the first design is due)
+
+    with contextlib.suppress(AttributeError, OSError):
+        os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
 
 
 def _ready() -> int:
