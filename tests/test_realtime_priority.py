@@ -163,3 +163,19 @@ def test_every_drop_says_which_test_attributed_it_and_by_how_much(slow_calibrati
     assert os.sched_getscheduler(0) != os.SCHED_FIFO  # the calling process is back as it was
     thresholds = result.metadata["realtime"]["thresholds_ns"]
     assert thresholds["stalled"] > 0 and thresholds["computed_long"] > 0
+
+
+def test_ttlqg_run_says_what_its_processes_ran_with(tmp_path, small_bench_json):
+    """A real-time `ttlqg run` prints its scheduling line, and --no-realtime-priority is honoured and recorded."""
+    from click.testing import CliRunner
+
+    from ttlqg.cli import cli
+
+    output = tmp_path / "run.h5"
+    arguments = ["run", "--controller", "integrator", "--duration", "1", "--config", small_bench_json]
+    result = CliRunner().invoke(cli, [*arguments, "--no-fit-to-machine", "--no-realtime-priority", "-o", str(output)])
+    assert result.exit_code == 0, result.output
+    line = "scheduling: loop normal scheduling (real-time priority not requested); bench process normal scheduling"
+    assert line in result.output
+    said = rt.ExperimentResult.load(output).metadata["realtime"]["priority"]
+    assert said["loop"]["requested"] is None and said["bench"]["priority"] == 0

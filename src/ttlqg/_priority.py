@@ -40,7 +40,7 @@ from typing import Any
 
 from .errors import ParameterError
 
-__all__ = ["PriorityGrant", "request_realtime", "demoted", "DEFAULT_PRIORITY", "RUNAWAY_S"]
+__all__ = ["PriorityGrant", "request_realtime", "demoted", "check_priority", "DEFAULT_PRIORITY", "RUNAWAY_S"]
 
 DEFAULT_PRIORITY = 50
 """The ``SCHED_FIFO`` priority (1-99) real-time runs ask for: above the kernel's own
@@ -107,6 +107,15 @@ class PriorityGrant:
     def from_dict(cls, data: dict[str, Any]) -> PriorityGrant:
         """Rebuild from :meth:`to_dict`."""
         return cls(**{name: data[name] for name in cls.__dataclass_fields__})
+
+
+def check_priority(value: Any, name: str) -> int | None:
+    """``value`` as a ``SCHED_FIFO`` priority (an integer 1-99) or None; ParameterError naming ``name`` if not."""
+    if value is None:
+        return None
+    if isinstance(value, bool) or not isinstance(value, int) or not 1 <= value <= 99:
+        raise ParameterError(f"{name} must be a SCHED_FIFO priority, an integer in 1..99, or None; got {value!r}")
+    return value
 
 
 def _throttle_us() -> int | None:
@@ -200,10 +209,8 @@ def request_realtime(
         f"waits sleep all but the end of each period; {runaway_s:g} s without a sleep puts a process back to "
         "normal scheduling (RLIMIT_RTTIME, SIGXCPU)"
     )
-    if priority is None:
+    if check_priority(priority, "priority") is None:
         return PriorityGrant(None, "SCHED_OTHER", 0, False, "", ""), lambda: None
-    if isinstance(priority, bool) or not isinstance(priority, int) or not 1 <= priority <= 99:
-        raise ParameterError(f"priority must be an integer SCHED_FIFO priority in 1..99, got {priority!r}")
     if not runaway_s > 0:
         raise ParameterError(f"runaway_s must be > 0 seconds, got {runaway_s!r}")
     if not sys.platform.startswith("linux"):

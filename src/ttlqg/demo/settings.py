@@ -7,7 +7,7 @@ from typing import Any
 
 from .. import _validation as check
 from .._memory import available_memory
-from .._priority import DEFAULT_PRIORITY
+from .._priority import DEFAULT_PRIORITY, check_priority
 from ..disturbance import Atmosphere, AxisModel, DisturbanceModel, Vibration
 from ..errors import ParameterError, TtlqgError
 from ..identification import IdentifyOptions
@@ -110,10 +110,7 @@ class DemoSettings:
             raise ParameterError(f"seed must be a non-negative integer, got {self.seed!r}")
         if self.scheduling not in SCHEDULING_MODES:
             raise ParameterError(f"scheduling must be one of {list(SCHEDULING_MODES)}, got {self.scheduling!r}")
-        priority = self.realtime_priority
-        if priority is not None and (isinstance(priority, bool) or not isinstance(priority, int)
-                                     or not 1 <= priority <= 99):  # fmt: skip
-            raise ParameterError(f"realtime_priority must be a SCHED_FIFO priority in 1..99 or None, got {priority!r}")
+        check_priority(self.realtime_priority, "realtime_priority")
         if not isinstance(self.identify, IdentifyOptions):
             raise ParameterError(f"identify must be an IdentifyOptions, got {type(self.identify).__name__}")
         needed = longest * self.bench.frame_rate * TELEMETRY_BYTES_PER_FRAME

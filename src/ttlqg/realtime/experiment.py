@@ -48,7 +48,7 @@ from numpy.typing import NDArray
 
 from .. import _validation as check
 from .._memory import available_memory
-from .._priority import DEFAULT_PRIORITY, PriorityGrant, demoted, request_realtime
+from .._priority import DEFAULT_PRIORITY, PriorityGrant, check_priority, demoted, request_realtime
 from .._version import __version__
 from ..controllers import Controller
 from ..errors import ParameterError, ShapeError
@@ -186,14 +186,7 @@ class Experiment:
         if self.headroom > 1:
             raise ParameterError(f"headroom must be in (0, 1], got {headroom!r}")
         self.ready_timeout = check.positive(ready_timeout, "ready_timeout")
-        if realtime_priority is not None and (
-            isinstance(realtime_priority, bool) or not isinstance(realtime_priority, int)
-            or not 1 <= realtime_priority <= 99
-        ):  # fmt: skip
-            raise ParameterError(
-                f"realtime_priority must be a SCHED_FIFO priority in 1..99 or None, got {realtime_priority!r}"
-            )
-        self.realtime_priority = realtime_priority
+        self.realtime_priority = check_priority(realtime_priority, "realtime_priority")
         self.schedule = schedule
         self.config = config or BenchConfig()
         self.offline = bool(offline) and optics is None
