@@ -43,8 +43,9 @@ from .errors import ParameterError
 __all__ = ["PriorityGrant", "request_realtime", "demoted", "check_priority", "DEFAULT_PRIORITY", "RUNAWAY_S"]
 
 DEFAULT_PRIORITY = 50
-"""The ``SCHED_FIFO`` priority (1-99) real-time runs ask for: above the kernel's own
-threaded interrupt handlers' default of 50 is for the lab to choose, not a default."""
+"""The ``SCHED_FIFO`` priority (1-99) real-time runs ask for: the middle of the range, where the
+kernel's threaded interrupt handlers also run by default; a lab that wants its loop above them
+(or below a camera driver's thread) chooses another."""
 
 RUNAWAY_S = 0.2
 """Seconds a real-time process may run without sleeping before it is put back to normal
