@@ -100,6 +100,22 @@ def run(
         return rt.ExperimentResult(_empty(), f"refused: {error}", {}, config.frame_rate)
 
 
+def run_fitted(
+    config: BenchConfig, n_frames: int, *, pin: bool, priority: int | None
+) -> tuple[rt.ExperimentResult, str]:
+    """The largest bench of the ladder that keeps up here (``fit_to_machine``), and its size in words."""
+    try:
+        experiment = rt.Experiment(
+            rt.Sine(0.02, 3.0), n_frames / config.frame_rate, config=config, offline=False, pin_cpus=pin,
+            fit_to_machine=True, realtime_priority=priority,
+        )  # fmt: skip
+    except BenchTooSlowError as error:
+        return rt.ExperimentResult(_empty(), f"refused: {error}", {}, config.frame_rate), "none"
+    chosen = experiment.config
+    experiment.prepare()
+    return experiment.run(tt.Integrator(0.3)), f"{chosen.detector_pixels}x{chosen.detector_pixels} {chosen.fidelity}"
+
+
 def _empty() -> dict:
     arrays = {name: np.zeros(0, dtype=np.int64) for name in ("frame", "exposure_start_ns", "command_ns")}
     arrays["flags"] = np.zeros(0, dtype=np.uint8)
@@ -155,6 +171,9 @@ def priority_table(frames_100hz: int, frames_1khz: int) -> None:
                 label = f"{name}, {'busy loop CPU' if busy is not None else 'idle'}, {'FIFO' if priority else 'normal'}"
                 with busy_process(busy):
                     result = run(config, n_frames, "sleep-spin", pin=len(cpus) >= 2, priority=priority)
+                    if result.reason.startswith("refused"):  # too slow here: the largest bench that fits
+                        result, fitted = run_fitted(config, n_frames, pin=len(cpus) >= 2, priority=priority)
+                        label = f"{label} (fits: {fitted})"
                 print(latency_row(label, result), flush=True)
 
 
