@@ -176,6 +176,6 @@ def test_ttlqg_run_says_what_its_processes_ran_with(tmp_path, small_bench_json):
     result = CliRunner().invoke(cli, [*arguments, "--no-fit-to-machine", "--no-realtime-priority", "-o", str(output)])
     assert result.exit_code == 0, result.output
     line = "scheduling: loop normal scheduling (real-time priority not requested); bench process normal scheduling"
-    assert line in result.output
+    assert line in " ".join(result.output.split())  # the console wraps long lines at its width
     said = rt.ExperimentResult.load(output).metadata["realtime"]["priority"]
     assert said["loop"]["requested"] is None and said["bench"]["priority"] == 0
