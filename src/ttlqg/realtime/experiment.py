@@ -405,11 +405,7 @@ class Experiment:
             said["loop_demoted"] = grant.granted and demoted()
             if shared is not None:  # the bench says 0 once its guard demoted it
                 said["bench_demoted"] = said["bench"]["priority"] > 0 and shared.scheduling()["priority"] == 0
-            self._realtime_metadata["thresholds_ns"] = {
-                "image_late": ready_after + (period_ns - ready_after) // 2,
-                "stalled": (period_ns - ready_after) // 2,
-                "computed_long": realtime.loop_stall_ns,
-            }
+            self._realtime_metadata["thresholds_ns"] = realtime.thresholds(period_ns)
             if shared is not None and not shared.alive():
                 if reason == "completed" or reason.startswith("BenchProcessError"):
                     reason = _death("bench", shared.exitcode, telemetry.n_done)  # the cause, not the symptom

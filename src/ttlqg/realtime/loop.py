@@ -75,6 +75,17 @@ class LoopTiming:
     margin_ns: int
     loop_stall_ns: int
 
+    def thresholds(self, period_ns: int) -> dict[str, int]:
+        """The attribution tests' thresholds (ns) at this period: the loop's and the run's metadata's one source.
+
+        ``image_late``: an image later than this after its exposure start came late;
+        ``stalled``: a wait, or a pick-up, later than this lost its CPU (half the slack
+        after the read-out: longer, and the deadline cannot be made); ``computed_long``:
+        :attr:`loop_stall_ns`.
+        """
+        stalled = (period_ns - self.ready_after_ns) // 2
+        return {"image_late": self.ready_after_ns + stalled, "stalled": stalled, "computed_long": self.loop_stall_ns}
+
 
 def control_loop(
     experiment: Experiment,
@@ -132,9 +143,9 @@ def control_loop(
     base = realtime.first_counter if realtime is not None else None  # offline: this run's first frame
     woke_late = 0  # how late the loop's last wait returned (ns): a host stall when long
     if realtime is not None:
-        slack = period - realtime.ready_after_ns
-        stalled = slack // 2  # a process that lost its CPU this long cannot make its deadline
-        computed_stall = realtime.loop_stall_ns
+        limits = realtime.thresholds(period)
+        stalled = limits["stalled"]  # a process that lost its CPU this long cannot make its deadline
+        image_late, computed_stall = limits["image_late"], limits["computed_long"]
         writer = realtime.disturbance_process
 
     def advance(row: int) -> str | None:
@@ -225,9 +236,9 @@ def control_loop(
                 # sees the command it would have had.
                 if k + 1 < experiment.n_frames:
                     readout = frame.ready_ns - frame.exposure_start_ns
-                    if readout > realtime.ready_after_ns + slack // 2:  # the image itself came late
+                    if readout > image_late:  # the image itself came late
                         cause = DROP_HOST if frame.note & NOTE_HOST_STALL else DROP_BENCH
-                        test = (CRITERION_IMAGE_LATE, readout, realtime.ready_after_ns + slack // 2)
+                        test = (CRITERION_IMAGE_LATE, readout, image_late)
                     else:
                         # The host's when the loop lost its CPU somewhere; the test that
                         # fired by the widest margin is the one recorded.

@@ -231,29 +231,23 @@ class ExperimentResult:
 
         Files written before causes were recorded count all their drops as ``"unknown"``.
         """
-        dropped = ~self.kept
-        causes = self.arrays.get("drop_cause")
-        counts = {name: 0 for name in DROP_CAUSES.values()}
-        if causes is None:
-            counts["unknown"] = int(np.count_nonzero(dropped))
-            return counts
-        for code, name in DROP_CAUSES.items():
-            counts[name] = int(np.count_nonzero(dropped & (causes == code)))
-        unknown = int(np.count_nonzero(dropped & (causes == 0)))
-        if unknown:
-            counts["unknown"] = unknown
-        return counts
+        return self._drops_by("drop_cause", DROP_CAUSES)
 
     def drops_by_criterion(self) -> dict[str, int]:
-        """Dropped frames per attributing test (:data:`DROP_CRITERIA`); ``"unknown"`` for files without it."""
+        """Dropped frames per attributing test (:data:`DROP_CRITERIA`), as :meth:`drops_by_cause` counts causes."""
+        return self._drops_by("drop_criterion", DROP_CRITERIA)
+
+    def _drops_by(self, column: str, names: dict[int, str]) -> dict[str, int]:
+        """Dropped frames per code of ``column``; code 0, or a file without the column, counted as ``"unknown"``."""
         dropped = ~self.kept
-        criteria = self.arrays.get("drop_criterion")
-        counts = {name: 0 for name in DROP_CRITERIA.values()}
-        if criteria is None:
-            criteria = np.zeros(dropped.shape, dtype=np.uint8)
-        for code, name in DROP_CRITERIA.items():
-            counts[name] = int(np.count_nonzero(dropped & (criteria == code)))
-        unknown = int(np.count_nonzero(dropped & (criteria == 0)))
+        codes = self.arrays.get(column)
+        counts = {name: 0 for name in names.values()}
+        if codes is None:
+            counts["unknown"] = int(np.count_nonzero(dropped))
+            return counts
+        for code, name in names.items():
+            counts[name] = int(np.count_nonzero(dropped & (codes == code)))
+        unknown = int(np.count_nonzero(dropped & (codes == 0)))
         if unknown:
             counts["unknown"] = unknown
         return counts
