@@ -1,0 +1,206 @@
+r"""The steady-state Kalman predictor of disturbance models, ``h`` frames ahead, allocation-free.
+
+A host RTC that runs a *pseudo-open-loop predictive* law (pyRTC's
+``predictive_integrator``, MagAO-X's and CACAO's predictive modes) rebuilds the open-loop
+disturbance of each mode every frame, :math:`z_k = \text{residual}_k - \text{applied}_k`,
+asks a predictor for :math:`\hat z_{k+h}` and commands its opposite. For a ttlqg
+:class:`~ttlqg.DisturbanceModel` (:math:`z_k = C x_k + v_k`, :math:`x_{k+1} = A x_k + w_k`)
+the minimum-variance predictor is the steady-state Kalman filter
+
+.. math::
+
+    \hat x_k = (I - K C) A \hat x_{k-1} + K (z_k - \mu), \qquad
+    \hat z_{k+h} = \mu + C A^h \hat x_k,
+
+with :math:`K = P C^T (C P C^T + V)^{-1}` from the verified filter Riccati solution
+:math:`P = \mathrm{dare}(A^T, C^T, W, V)` (:func:`ttlqg.solve_dare`) and :math:`\mu` the
+training series' mean. This is what :class:`ttlqg.LQG` does on the same model with delay
+``h`` (:mod:`ttlqg.models`: a command computed from frame ``k`` first acts on frame
+``k + h``): with no command weight its law is :math:`u_k = -C A^h \hat x_k`, and where the
+loop applies its commands the two agree to rounding (``tests/test_pyrtc_plugin.py``). The
+difference is what the filter is fed: the LQG rebuilds the pseudo-open loop from its own
+commands, this predictor takes it from the host, so it stays right whatever the host does
+with its predictions (a blend gain, a clip, another law before the fit).
+
+Several models, each over its own modes (tip and tilt jointly, other modes one by one),
+are stacked block-diagonally into one filter, so a frame costs two matrix-vector products
+into preallocated buffers, whatever the number of blocks.
+
+The residual the host is left with, :math:`C x_{k+h} - \hat z_{k+h}` (the disturbance's
+part, without the measurement noise of frame ``k + h``), has the variance
+:meth:`DisturbancePredictor.error_variance` predicts:
+
+.. math::
+
+    P_h = A^h P_f A^{hT} + \sum_{j<h} A^j W A^{jT}, \qquad
+    P_f = P - P C^T (C P C^T + V)^{-1} C P.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.linalg
+from numpy.typing import ArrayLike, NDArray
+
+from .. import _validation as check
+from ..disturbance import DisturbanceModel
+from ..errors import ParameterError, ShapeError
+from ..riccati import solve_dare
+
+__all__ = ["PredictorBlock", "DisturbancePredictor"]
+
+
+@dataclass(frozen=True)
+class PredictorBlock:
+    """One model and the modes it predicts.
+
+    Attributes
+    ----------
+    model : DisturbanceModel
+        Its measured axes are the modes, in order.
+    modes : tuple of int
+        Indices of those modes in the host's mode vector (``len == model.n_axes``).
+    mean : tuple of float
+        The training series' mean of each mode (units): the filter runs on the deviation.
+    """
+
+    model: DisturbanceModel
+    modes: tuple[int, ...]
+    mean: tuple[float, ...]
+
+
+class DisturbancePredictor:
+    """The Kalman predictor of the module docstring over ``n_modes`` modes, ``horizon`` frames ahead.
+
+    Parameters
+    ----------
+    blocks : sequence of PredictorBlock
+        Models and their modes; no mode in two blocks.
+    n_modes : int
+        Length of the host's mode vector. Modes in no block are predicted as zero (leave
+        them to another predictor).
+    horizon : int
+        Frames ahead, ``h >= 1``: the loop delay in ttlqg's convention.
+
+    Examples
+    --------
+    >>> import numpy as np, ttlqg as tt
+    >>> from ttlqg.integrations.model_predictor import DisturbancePredictor, PredictorBlock
+    >>> axis = tt.AxisModel(atmosphere=None, vibrations=(tt.Vibration(50.0, 0.01, 1.0),), noise_sigma=0.1)
+    >>> model = tt.DisturbanceModel(axes=(axis,), fs=1000.0)
+    >>> predictor = DisturbancePredictor([PredictorBlock(model, (0,), (0.0,))], n_modes=1, horizon=2)
+    >>> predictor.update(np.array([0.3]))
+    >>> predictor.predict().shape
+    (1,)
+    """
+
+    def __init__(self, blocks: Sequence[PredictorBlock], n_modes: int, horizon: int):
+        self.n_modes = check.count(n_modes, "n_modes", minimum=1)
+        self.horizon = check.count(horizon, "horizon", minimum=1)
+        if not blocks:
+            raise ParameterError("blocks must hold at least one model")
+        seen: set[int] = set()
+        for block in blocks:
+            if len(block.modes) != block.model.n_axes or len(block.mean) != block.model.n_axes:
+                raise ShapeError(
+                    f"a block's modes {block.modes} and mean must have one entry per model axis ({block.model.n_axes})"
+                )
+            for mode in block.modes:
+                if not 0 <= mode < self.n_modes or mode in seen:
+                    raise ParameterError(f"mode {mode} must be in [0, {self.n_modes}) and in one block only")
+                seen.add(mode)
+        self.blocks = tuple(blocks)
+        transitions, observers, gains, outputs, horizons, errors = [], [], [], [], [], []
+        for block in self.blocks:
+            plant = block.model.to_statespace(delay=0)
+            A, C, W, V = plant.A, plant.C, plant.W, plant.V
+            P = solve_dare(A.T, C.T, W, V).P
+            innovation = C @ P @ C.T + V
+            K = np.linalg.lstsq(innovation, C @ P, rcond=None)[0].T
+            step = np.linalg.matrix_power(A, self.horizon)
+            filtered = P - K @ C @ P
+            spread = sum((np.linalg.matrix_power(A, j) @ W @ np.linalg.matrix_power(A, j).T
+                          for j in range(self.horizon)), np.zeros_like(W))  # fmt: skip
+            transitions.append((np.eye(A.shape[0]) - K @ C) @ A)
+            gains.append(K)
+            outputs.append(C @ step)
+            observers.append(P)
+            errors.append(np.diag(C @ (step @ filtered @ step.T + spread) @ C.T))
+            horizons.append(step)
+        F = scipy.linalg.block_diag(*transitions)
+        K = scipy.linalg.block_diag(*gains)
+        self._n = F.shape[0]
+        self._p = K.shape[1]
+        # [x_hat_{k-1}, z_k - mu] -> x_hat_k in one product; the two buffers take turns.
+        self._step = check.freeze(np.hstack([F, K]))
+        self._output = check.freeze(scipy.linalg.block_diag(*outputs))
+        self._modes = np.array([mode for block in self.blocks for mode in block.modes], dtype=np.intp)
+        self._mean = check.freeze(np.array([value for block in self.blocks for value in block.mean], dtype=float))
+        self._error = check.freeze(np.concatenate(errors))
+        self._buffers = (np.zeros(self._n + self._p), np.zeros(self._n + self._p))
+        self._phase = 0
+        self._measurement = np.zeros(self.n_modes)
+        self._stacked = np.zeros(self._p)
+        self._prediction = np.zeros(self.n_modes)
+        self._readonly = self._prediction.view()
+        self._readonly.setflags(write=False)
+
+    @property
+    def modes(self) -> NDArray:
+        """Indices of the modes the blocks predict, in their stacked order (a copy)."""
+        return self._modes.copy()
+
+    @property
+    def n_states(self) -> int:
+        """Total state dimension of the stacked filter."""
+        return self._n
+
+    def error_variance(self) -> NDArray:
+        """Predicted variance of :math:`C x_{k+h} - \\hat z_{k+h}` per mode (units squared; 0 outside the blocks)."""
+        variance = np.zeros(self.n_modes)
+        variance[self._modes] = self._error
+        return variance
+
+    def reset(self) -> None:
+        """Zero the state estimate (the model is kept)."""
+        for buffer in self._buffers:
+            buffer[:] = 0.0
+        self._phase = 0
+        self._prediction[:] = 0.0
+
+    def update(self, pol: ArrayLike) -> None:
+        """Take the newest pseudo-open-loop vector :math:`z_k`, shape ``(n_modes,)``: one product, no allocation.
+
+        Raises
+        ------
+        ShapeError
+            ``pol`` does not hold ``n_modes`` values.
+        """
+        try:
+            np.copyto(self._measurement, pol, casting="same_kind")
+        except (ValueError, TypeError) as error:
+            raise ShapeError(f"pol must have shape ({self.n_modes},), got {np.shape(pol)}") from error
+        source, target = self._buffers[self._phase], self._buffers[1 - self._phase]
+        np.take(self._measurement, self._modes, out=self._stacked)
+        np.subtract(self._stacked, self._mean, out=source[self._n :])
+        np.dot(self._step, source, out=target[: self._n])
+        self._phase ^= 1
+
+    def predict(self) -> NDArray:
+        """:math:`\\hat z_{k+h}` for every mode (zero outside the blocks).
+
+        Returns a read-only view of an internal buffer, valid until the next call: copy it
+        to keep it.
+        """
+        estimate = self._buffers[self._phase][: self._n]
+        np.dot(self._output, estimate, out=self._stacked)
+        np.add(self._stacked, self._mean, out=self._stacked)
+        self._prediction.put(self._modes, self._stacked)
+        return self._readonly
+
+    def state_estimate(self) -> NDArray:
+        """:math:`\\hat x_k` of the stacked filter (a copy)."""
+        return self._buffers[self._phase][: self._n].copy()
