@@ -501,7 +501,7 @@ def test_an_unreachable_scheduler_is_refused_in_seconds(tmp_path, series):
 def test_options_a_file_has_no_use_for_are_refused_not_ignored(tmp_path, series):
     with pytest.raises(tt.ParameterError, match="dataset='x' names an HDF5 dataset"):
         tt.read_telemetry(series, dataset="x")
-    with pytest.raises(tt.ParameterError, match="loop_delay is an AOT file's option"):
+    with pytest.raises(tt.ParameterError, match="loop_delay is an AOT file's or a pyRTC session's option"):
         tt.telemetry.read_telemetry_and_rate(series, loop_delay=2)
     result = CliRunner().invoke(cli, ["sweep", f"{series}@100", "--fs", "1000", "--out", str(tmp_path / "o")])
     assert "@100 contradicts fs=1000 Hz" in _error_line(result)

@@ -46,6 +46,7 @@ LAYERS: tuple[tuple[str, ...], ...] = (
     ("ttlqg.optics",),
     ("ttlqg.tuning",),
     ("ttlqg.realtime",),
+    ("ttlqg.integrations",),  # bridges to other RTCs (pyRTC): nothing below imports them
     ("ttlqg.demo",),
     ("ttlqg.cli",),
     ("ttlqg",),  # the package's lazy namespace (tt.*), above everything it re-exports
@@ -207,3 +208,22 @@ def test_the_core_draws_no_bench_and_imports_no_process_machinery():
         source = (PACKAGE / Path(*module.split(".")[1:])).with_suffix(".py").read_text(encoding="utf-8")
         for forbidden in ("multiprocessing", "shared_memory"):
             assert forbidden not in source, (module, forbidden)
+
+
+def _third_party_imports(path: Path) -> set[str]:
+    """Top-level names of the modules ``path`` imports outside ttlqg (inside functions too)."""
+    names = set()
+    for node in _imports(ast.parse(path.read_text(encoding="utf-8")), import_time=False):
+        if isinstance(node, ast.Import):
+            names |= {alias.name.split(".")[0] for alias in node.names}
+        elif not node.level and node.module:
+            names.add(node.module.split(".")[0])
+    return names
+
+
+def test_only_the_integrations_import_pyrtc():
+    # pyRTC is an optional extra: ttlqg installs, runs and reads pyRTC sessions without it.
+    importing = {_module_name(path) for path in PACKAGE.rglob("*.py") if "pyrtc" in _third_party_imports(path)}
+    assert "ttlqg.integrations.pyrtc" in importing
+    assert all(module.startswith("ttlqg.integrations.") for module in importing), importing
+    assert "ttlqg.telemetry.pyrtc_session" not in importing

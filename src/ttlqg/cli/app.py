@@ -216,12 +216,24 @@ def count_or_auto(value: str, option: str) -> int | str:
 
 
 telemetry_options = [
-    click.option("--fs", type=float, default=None, help="Sampling frequency in Hz (AOT files carry their own)."),
-    click.option("--dataset", default=None, help="HDF5 dataset, FITS HDU, or AOT loop to read."),
     click.option(
-        "--loop-delay", type=int, default=None, help="AOT closed loop: its delay in whole frames (default: the file's)."
+        "--fs", type=float, default=None, help="Sampling frequency in Hz (AOT files, pyRTC sessions carry their own)."
+    ),
+    click.option("--dataset", default=None, help="HDF5 dataset, FITS HDU, AOT loop, or pyRTC residual stream to read."),
+    click.option(
+        "--loop-delay",
+        type=int,
+        default=None,
+        help="AOT or pyRTC closed loop: its delay in whole frames (default: the file's).",
     ),
     click.option("--drop-nonfinite", is_flag=True, help="Drop samples holding NaN/inf instead of failing."),
+    click.option("--modes", default=None, help="pyRTC session: the modes to read, e.g. 0,1 (the default: tip, tilt)."),
+    click.option(
+        "--reconstructor",
+        type=click.Path(path_type=Path),
+        default=None,
+        help="pyRTC session: its interaction-matrix file (default: the session config's loop.im_file).",
+    ),
 ]
 
 
@@ -309,11 +321,31 @@ def identification(
         raise ParameterError(f"--identify-option: {error}") from error
 
 
+def parse_modes(text: str | None) -> tuple[int, ...] | None:
+    """``--modes 0,1`` as a tuple of mode indices (None when not given)."""
+    if text is None:
+        return None
+    try:
+        modes = tuple(int(part) for part in text.split(","))
+    except ValueError:
+        raise ParameterError(f"--modes must be comma-separated mode indices, e.g. 0,1; got {text!r}") from None
+    if any(mode < 0 for mode in modes):
+        raise ParameterError(f"--modes must be indices >= 0, got {text!r}")
+    return modes
+
+
 def read_with_rate(
-    file: Path, fs: float | None, dataset: str | None, drop_nonfinite: bool, loop_delay: int | None
+    file: Path,
+    fs: float | None,
+    dataset: str | None,
+    drop_nonfinite: bool,
+    loop_delay: int | None,
+    modes: str | None = None,
+    reconstructor: Path | None = None,
 ) -> tuple[np.ndarray, float]:
-    """The series of FILE and its sampling frequency: ``--fs``, or the file's own (AOT), never two that disagree."""
+    """The series of FILE and its rate: ``--fs``, or the file's own (AOT, pyRTC), never two that disagree."""
     from ..telemetry.readers import read_telemetry_and_rate, resolve_rate
 
-    data, own = read_telemetry_and_rate(file, dataset=dataset, drop_nonfinite=drop_nonfinite, loop_delay=loop_delay)
+    data, own = read_telemetry_and_rate(file, dataset=dataset, drop_nonfinite=drop_nonfinite, loop_delay=loop_delay,
+                                        modes=parse_modes(modes), reconstructor=reconstructor)  # fmt: skip
     return data, resolve_rate(file.name, fs, own, option="--fs")

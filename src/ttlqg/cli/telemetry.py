@@ -39,15 +39,17 @@ __all__ = ["identify_command", "replay_command", "tune_command", "sweep_command"
 @click.option("--units", default="units", help="Measurement units, recorded in the model.")
 @reports_errors
 def identify_command(file: Path, fs: float | None, dataset: str | None, loop_delay: int | None, drop_nonfinite: bool,
+                     modes: str | None, reconstructor: Path | None,
                      n_vibrations: str, ar_order: str, refine: bool, identify_options: tuple[str, ...],
                      output: Path | None, result: Path | None, plot: Path | None, units: str) -> None:  # fmt: skip
-    """Identify a disturbance model from open-loop telemetry FILE."""
-    check_outputs({"--output": output, "--result": result, "--plot": plot}, {"FILE": file})
+    """Identify a disturbance model from open-loop telemetry FILE (or a pyRTC session: its folder)."""
+    check_outputs({"--output": output, "--result": result, "--plot": plot},
+                  {"FILE": file, "--reconstructor": reconstructor})  # fmt: skip
     check_document_path("--output", output)
     check_document_path("--result", result)
     check_figure_path("--plot", plot)
     options = identification(n_vibrations, ar_order, refine, (f"units={units}", *identify_options))
-    data, fs = read_with_rate(file, fs, dataset, drop_nonfinite, loop_delay)
+    data, fs = read_with_rate(file, fs, dataset, drop_nonfinite, loop_delay, modes, reconstructor)
     from .. import identification as workflow  # the fitting libraries load once the file has been read
 
     with stderr.status(f"identifying {data.shape[0]} samples x {data.shape[1]} axes"):
@@ -74,7 +76,8 @@ def identify_command(file: Path, fs: float | None, dataset: str | None, loop_del
               help="Also replay a controller from `ttlqg tune` (its row is 'file').")  # fmt: skip
 @reports_errors
 def replay_command(file: Path, fs: float | None, dataset: str | None, loop_delay: int | None, drop_nonfinite: bool,
-                   n_vibrations: str, ar_order: str, refine: bool, identify_options: tuple[str, ...], delay: int,
+                   modes: str | None, reconstructor: Path | None, n_vibrations: str, ar_order: str, refine: bool,
+                   identify_options: tuple[str, ...], delay: int,
                    train_fraction: float, output: Path | None, plot: Path | None,
                    controller_file: Path | None) -> None:  # fmt: skip
     """Identify on the first part of FILE, then replay open loop, integrator, LQG and predictive on the rest."""
@@ -82,7 +85,8 @@ def replay_command(file: Path, fs: float | None, dataset: str | None, loop_delay
     from ..controller_file import check_controller_file, load_controller
     from ..tuning.evaluation import FLOOR_DESCRIPTION, replay_experiment
 
-    check_outputs({"--output": output, "--plot": plot}, {"FILE": file, "--controller-file": controller_file})
+    check_outputs({"--output": output, "--plot": plot},
+                  {"FILE": file, "--controller-file": controller_file, "--reconstructor": reconstructor})  # fmt: skip
     check_document_path("--output", output)
     check_figure_path("--plot", plot)
     extra = {}
@@ -90,7 +94,7 @@ def replay_command(file: Path, fs: float | None, dataset: str | None, loop_delay
         extra["file"], document = load_controller(controller_file)
         check_controller_file(document, fs=fs, delay=delay, source=controller_file.name)
     options = identification(n_vibrations, ar_order, refine, identify_options)
-    data, fs = read_with_rate(file, fs, dataset, drop_nonfinite, loop_delay)
+    data, fs = read_with_rate(file, fs, dataset, drop_nonfinite, loop_delay, modes, reconstructor)
     if controller_file is not None:  # the rate the file carries (AOT), and the loop's axes and stability
         check_controller_file(document, fs=fs, delay=delay, source=controller_file.name)
         label = f"--controller-file {controller_file.name}"
@@ -125,15 +129,16 @@ def replay_command(file: Path, fs: float | None, dataset: str | None, loop_delay
 @click.option("-o", "--output", type=OUTPUT_FILE, required=True, help="Controller file (JSON).")
 @reports_errors
 def tune_command(file: Path, fs: float | None, dataset: str | None, loop_delay: int | None, drop_nonfinite: bool,
-                 n_vibrations: str, ar_order: str, refine: bool, identify_options: tuple[str, ...], delay: int,
+                 modes: str | None, reconstructor: Path | None, n_vibrations: str, ar_order: str, refine: bool,
+                 identify_options: tuple[str, ...], delay: int,
                  train_fraction: float, output: Path) -> None:  # fmt: skip
     """Train integrator, LQG and predictive on the first part of FILE, score them on the rest, write the best."""
     from ..controller_file import controller_kinds, save_controller
     from ..tuning.evaluation import tune_controllers
 
-    check_outputs({"--output": output}, {"FILE": file})
+    check_outputs({"--output": output}, {"FILE": file, "--reconstructor": reconstructor})
     options = identification(n_vibrations, ar_order, refine, identify_options)
-    data, fs = read_with_rate(file, fs, dataset, drop_nonfinite, loop_delay)
+    data, fs = read_with_rate(file, fs, dataset, drop_nonfinite, loop_delay, modes, reconstructor)
     with stderr.status("training on the first part, scoring on the rest"):
         tuned = tune_controllers(data, fs, delay, train_fraction=train_fraction, options=options)
     scores = tuned.scores()

@@ -11,3 +11,4 @@ itself, so the core installs and runs without it:
 * :mod:`ttlqg.integrations.pyrtc_synthetic`: pyRTC's own synthetic Shack-Hartmann loop,
   stepped in one process, to compare pyRTC's controllers and ttlqg's on one disturbance.
 """
+__all__: list[str] = []

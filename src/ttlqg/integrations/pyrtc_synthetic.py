@@ -43,6 +43,7 @@ from numpy.typing import NDArray
 from pyrtc.hardware.synthetic_systems import SyntheticSHWFS, SyntheticWFC
 from pyrtc.loop import Loop
 from pyrtc.slopes_process import SlopesProcess
+from pyrtc.streams import clear_shms
 
 from .. import _validation as check
 from ..controllers import OpenLoop
@@ -200,17 +201,18 @@ class SyntheticLoop:
     read_noise : float, optional
         Read noise per pixel (counts), pyRTC's ``read_noise``. Default 4.
     regions : int, optional
-        Sub-apertures across. Default 6.
+        Sub-apertures across. Default 4.
     """
 
     def __init__(self, n_modes: int, fs: float, delay: int, *, added: NDArray | None = None,
                  native_amplitude: float = 0.0, loop_conf: Mapping[str, Any] | None = None, seed: int = 7,
-                 read_noise: float = 4.0, regions: int = 6) -> None:  # fmt: skip
+                 read_noise: float = 4.0, regions: int = 4) -> None:  # fmt: skip
         check.count(n_modes, "n_modes", minimum=2)
         check.count(delay, "delay", minimum=1)
         self.delay = delay
         tag = f"ttlqg{os.getpid()}x{next(_RUN_IDS)}"
         streams = {name: f"{tag}_{name}" for name in ("wfs", "wfs_raw", "signal", "signal_2d", "wfc", "wfc_2d")}
+        self._streams = tuple(streams.values())
         size = regions * _SUBAPERTURE_PIXELS
         self._components: list[Any] = []
         try:
@@ -276,13 +278,14 @@ class SyntheticLoop:
         return disturbance - np.asarray(self.wfs.last_correction, dtype=float)
 
     def close(self) -> None:
-        """Close every component (and its shared-memory streams)."""
+        """Close every component and remove its shared-memory streams (nothing is left in /dev/shm)."""
         for component in reversed(self._components):
             try:
                 component.close()
             except Exception:  # a failed close must not hide the error that led here
                 logger.warning("closing %s failed", type(component).__name__, exc_info=True)
         self._components.clear()
+        clear_shms(self._streams)
 
     def __enter__(self) -> SyntheticLoop:
         return self

@@ -7,7 +7,8 @@ least ``min_samples`` samples raises a typed error that says what was found; non
 samples are never interpolated: ``drop_nonfinite=True`` removes those rows, with a
 warning (this joins the samples around each gap, so use it only for sparse glitches).
 :func:`pseudo_open_loop_from_files` rebuilds the open loop from residual and command files
-(or one AOT file).
+(or one AOT file). A pyRTC telemetry session (its folder or its ``session.json``) is read by
+:mod:`ttlqg.telemetry.pyrtc_session`: its modes' pseudo-open loop, at its own rate.
 """
 
 from __future__ import annotations
@@ -29,6 +30,7 @@ from ..errors import MissingFileError, NonFiniteError, ParameterError, ShapeErro
 from .aot import is_aot_file, read_aot
 from .checks import MIN_SAMPLES
 from .pol import pseudo_open_loop
+from .pyrtc_session import is_pyrtc_session, read_pyrtc_session
 
 __all__ = [
     "read_telemetry",
@@ -99,13 +101,18 @@ def read_telemetry_and_rate(
     drop_nonfinite: bool = False,
     min_samples: int = DEFAULT_MIN_SAMPLES,
     loop_delay: int | None = None,
+    modes: tuple[int, ...] | None = None,
+    reconstructor: str | Path | None = None,
 ) -> tuple[NDArray, float | None]:
     """:func:`read_telemetry`, with the sampling frequency where the file states it.
 
-    Only AO Telemetry (AOT) files carry their frame rate (:mod:`ttlqg.telemetry.aot`):
-    for them ``dataset`` names the loop, ``loop_delay`` overrides the loop's delay
-    (whole frames) and a closed loop comes back as its pseudo-open-loop series. For
-    every other format the rate is None.
+    AO Telemetry (AOT) files carry their frame rate (:mod:`ttlqg.telemetry.aot`): for
+    them ``dataset`` names the loop, ``loop_delay`` overrides the loop's delay (whole
+    frames) and a closed loop comes back as its pseudo-open-loop series. So do pyRTC
+    telemetry sessions (:func:`ttlqg.telemetry.pyrtc_session.read_pyrtc_session`): for them
+    ``dataset`` names the residual stream, ``loop_delay`` the loop's delay, ``modes`` the
+    modes (default tip and tilt, 0 and 1) and ``reconstructor`` the interaction matrix
+    that turns slopes into modes. For every other format the rate is None.
 
     Parameters
     ----------
@@ -118,7 +125,12 @@ def read_telemetry_and_rate(
     min_samples : int, optional
         Fewest samples accepted. Default 256.
     loop_delay : int, optional
-        AOT closed loop: its delay in whole frames, instead of the file's.
+        AOT or pyRTC closed loop: its delay in whole frames, instead of the file's.
+    modes : tuple of int, optional
+        pyRTC session: the modes to read. Default ``(0, 1)``.
+    reconstructor : str or Path, optional
+        pyRTC session: interaction (or control) matrix file. Default: the session
+        config's ``loop.im_file``.
 
     Returns
     -------
@@ -134,8 +146,16 @@ def read_telemetry_and_rate(
         raise MissingFileError(f"telemetry file not found: {path}") from None
     except OSError as error:  # a symlink loop, a permission: say which, not "not found"
         raise TelemetryFormatError(f"{path}: cannot be opened ({error.strerror or error})") from error
+    if is_pyrtc_session(path):
+        session = read_pyrtc_session(path, modes=modes, delay=loop_delay, reconstructor=reconstructor,
+                                     residual_stream=dataset)  # fmt: skip
+        label = path.name if path.is_dir() else path.parent.name
+        return _as_series(session.open_loop, label, drop_nonfinite=drop_nonfinite, min_samples=min_samples), session.fs
+    for option, value in (("modes", modes), ("reconstructor", reconstructor)):
+        if value is not None:  # refused, never ignored
+            raise ParameterError(f"{option} is a pyRTC session's option; {path.name} is not a pyRTC session")
     if path.is_dir():
-        raise TelemetryFormatError(f"{path} is a folder, not a telemetry file")
+        raise TelemetryFormatError(f"{path} is a folder, not a telemetry file (nor a pyRTC session: no session.json)")
     name = path.name.lower()
     # An option that the file's format has no use for is refused, never ignored.
     if dataset is not None and not name.endswith((*FITS_SUFFIXES, *HDF5_SUFFIXES)):
@@ -143,7 +163,7 @@ def read_telemetry_and_rate(
             f"dataset={dataset!r} names an HDF5 dataset, a FITS HDU or an AOT loop; {path.name} has none"
         )
     if loop_delay is not None and not (name.endswith(FITS_SUFFIXES) and is_aot_file(path)):
-        raise ParameterError(f"loop_delay is an AOT file's option; {path.name} is not an AOT file")
+        raise ParameterError(f"loop_delay is an AOT file's or a pyRTC session's option; {path.name} is neither")
     if name.endswith(".npy"):
         raw = _read_npy(path)
     elif name.endswith(TEXT_SUFFIXES):
