@@ -59,8 +59,9 @@ def closed_loop(tmp_path):
     times = 1.7e9 + np.arange(n) / FS + rng.uniform(0, 2e-5, n)
     ids = 100 + np.arange(n)
     np.save(tmp_path / "im.npy", im)
-    folder = _write_session(tmp_path / "session_a", {"signal": (slopes, times, ids), "wfc": (commands, times, ids)},
-                            config={"loop": {"im_file": "../im.npy", "predictor": {"delay_frames": delay}}})  # fmt: skip
+    config = {"loop": {"im_file": "../im.npy", "predictor": {"delay_frames": delay}}}
+    streams = {"signal": (slopes, times, ids), "wfc": (commands, times, ids)}
+    folder = _write_session(tmp_path / "session_a", streams, config=config)
     return folder, truth, delay
 
 
