@@ -40,7 +40,12 @@ $(VENV)/.installed-docs: pyproject.toml $(BIN)/activate
 docs: $(VENV)/.installed-docs
 	$(BIN)/python -m sphinx -W --keep-going -b html docs docs/_build/html
 
-bench: $(VENV)/.installed
+# The benchmarks compare against Dask and pyRTC too: their extras.
+$(VENV)/.installed-bench: pyproject.toml $(BIN)/activate
+	$(BIN)/python -m pip install --quiet -e '.[fast,sweep,pyrtc]'
+	touch $@ $(VENV)/.installed
+
+bench: $(VENV)/.installed-bench
 	$(BIN)/python benchmarks/run_all.py
 
 lint: $(VENV)/.installed-test

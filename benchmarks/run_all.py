@@ -16,6 +16,7 @@ from benchmarks import (
     bench_identify,
     bench_lqg_step,
     bench_predictive_step,
+    bench_pyrtc,
     bench_realtime,
     bench_self_tuning,
     bench_sweep,
@@ -42,5 +43,7 @@ if __name__ == "__main__":
     bench_self_tuning.main()
     print("\n== FAST measurement and bench ==")
     bench_fast.main()
+    print("\n== ttlqg inside pyRTC: its synthetic loop, per-frame and loop-step costs (issue 30) ==")
+    bench_pyrtc.main([])
     print("\n== real time on the shared simulated bench (short runs; see bench_realtime.py --help) ==")
     bench_realtime.main()

@@ -113,7 +113,7 @@ class DisturbancePredictor:
                     raise ParameterError(f"mode {mode} must be in [0, {self.n_modes}) and in one block only")
                 seen.add(mode)
         self.blocks = tuple(blocks)
-        transitions, observers, gains, outputs, horizons, errors = [], [], [], [], [], []
+        transitions, gains, outputs, errors = [], [], [], []
         for block in self.blocks:
             plant = block.model.to_statespace(delay=0)
             A, C, W, V = plant.A, plant.C, plant.W, plant.V
@@ -127,26 +127,32 @@ class DisturbancePredictor:
             transitions.append((np.eye(A.shape[0]) - K @ C) @ A)
             gains.append(K)
             outputs.append(C @ step)
-            observers.append(P)
             errors.append(np.diag(C @ (step @ filtered @ step.T + spread) @ C.T))
-            horizons.append(step)
         F = scipy.linalg.block_diag(*transitions)
         K = scipy.linalg.block_diag(*gains)
-        self._n = F.shape[0]
-        self._p = K.shape[1]
-        # [x_hat_{k-1}, z_k - mu] -> x_hat_k in one product; the two buffers take turns.
-        self._step = check.freeze(np.hstack([F, K]))
-        self._output = check.freeze(scipy.linalg.block_diag(*outputs))
+        n, p = F.shape[0], K.shape[1]
+        self._n, self._p = n, p
         self._modes = np.array([mode for block in self.blocks for mode in block.modes], dtype=np.intp)
-        self._mean = check.freeze(np.array([value for block in self.blocks for value in block.mean], dtype=float))
+        mean = np.array([value for block in self.blocks for value in block.mean], dtype=float)
+        self._mean = check.freeze(mean)
         self._error = check.freeze(np.concatenate(errors))
-        self._buffers = (np.zeros(self._n + self._p), np.zeros(self._n + self._p))
-        self._phase = 0
+        # Each buffer is [x_hat, 1, z]: the mean folds into the products, so that a frame is
+        # x_hat_k = [F, -K mu, K] [x_hat_{k-1}, 1, z_k] and z_hat_{k+h} = [C A^h, mu] [x_hat_k, 1].
+        # The two buffers take turns as source and target; the 1 is never overwritten.
+        self._step = check.freeze(np.hstack([F, -(K @ mean)[:, None], K]))
+        self._output = check.freeze(np.hstack([scipy.linalg.block_diag(*outputs), mean[:, None]]))
+        self._buffers = (np.zeros(n + 1 + p), np.zeros(n + 1 + p))
+        first = int(self._modes[0])
+        # Modes that are one ascending run (tip and tilt: 0, 1) are read and written as a slice.
+        self._run = (
+            slice(first, first + p) if np.array_equal(self._modes, np.arange(first, first + p)) else None
+        )
         self._measurement = np.zeros(self.n_modes)
-        self._stacked = np.zeros(self._p)
+        self._stacked = np.zeros(p)
         self._prediction = np.zeros(self.n_modes)
         self._readonly = self._prediction.view()
         self._readonly.setflags(write=False)
+        self.reset()
 
     @property
     def modes(self) -> NDArray:
@@ -168,6 +174,7 @@ class DisturbancePredictor:
         """Zero the state estimate (the model is kept)."""
         for buffer in self._buffers:
             buffer[:] = 0.0
+            buffer[self._n] = 1.0
         self._phase = 0
         self._prediction[:] = 0.0
 
@@ -179,28 +186,40 @@ class DisturbancePredictor:
         ShapeError
             ``pol`` does not hold ``n_modes`` values.
         """
+        source, target = self._buffers[self._phase], self._buffers[1 - self._phase]
+        slot = source[self._n + 1 :]
         try:
-            np.copyto(self._measurement, pol, casting="same_kind")
+            if np.shape(pol) != (self.n_modes,):
+                raise ValueError("wrong shape")
+            if self._run is not None:
+                np.copyto(slot, pol[self._run], casting="same_kind")
+            else:
+                np.copyto(self._measurement, pol, casting="same_kind")
+                np.take(self._measurement, self._modes, out=slot)
         except (ValueError, TypeError) as error:
             raise ShapeError(f"pol must have shape ({self.n_modes},), got {np.shape(pol)}") from error
-        source, target = self._buffers[self._phase], self._buffers[1 - self._phase]
-        np.take(self._measurement, self._modes, out=self._stacked)
-        np.subtract(self._stacked, self._mean, out=source[self._n :])
         np.dot(self._step, source, out=target[: self._n])
         self._phase ^= 1
 
-    def predict(self) -> NDArray:
-        """:math:`\\hat z_{k+h}` for every mode (zero outside the blocks).
+    def predict(self, out: NDArray | None = None) -> NDArray:
+        r""":math:`\hat z_{k+h}` for every mode (zero outside the blocks, or ``out``'s values there).
 
-        Returns a read-only view of an internal buffer, valid until the next call: copy it
-        to keep it.
+        Parameters
+        ----------
+        out : ndarray, shape (n_modes,), float64, optional
+            Where to write the blocks' predictions (the other modes are left as they are);
+            returned. Default: an internal buffer, returned as a read-only view valid until
+            the next call (copy it to keep it).
         """
-        estimate = self._buffers[self._phase][: self._n]
-        np.dot(self._output, estimate, out=self._stacked)
-        np.add(self._stacked, self._mean, out=self._stacked)
-        self._prediction.put(self._modes, self._stacked)
-        return self._readonly
+        estimate = self._buffers[self._phase][: self._n + 1]
+        target = self._prediction if out is None else out
+        if self._run is not None:
+            np.dot(self._output, estimate, out=target[self._run])
+        else:
+            np.dot(self._output, estimate, out=self._stacked)
+            target.put(self._modes, self._stacked)
+        return self._readonly if out is None else out
 
     def state_estimate(self) -> NDArray:
-        """:math:`\\hat x_k` of the stacked filter (a copy)."""
+        r""":math:`\hat x_k` of the stacked filter (a copy)."""
         return self._buffers[self._phase][: self._n].copy()

@@ -10,9 +10,11 @@ registers :class:`TtlqgPredictor` under the name ``ttlqg``. What it does:
     identifies a ttlqg :class:`~ttlqg.DisturbanceModel` of tip and tilt (two modes, by
     default the first two) from the recorded modes with :func:`ttlqg.identify` (PSD fit,
     time-domain refinement and the adequacy verdict against a data-driven predictor), and
-    either a one-axis ttlqg model of every other mode (``others: ttlqg``) or a pyRTC
-    predictor of them (``others: ar_kalman``, the default, or any registered name, or a
-    mapping with its options). The identification report goes to pyRTC's logger at INFO;
+    either a one-axis ttlqg model of every other mode (``others: ttlqg``, the default:
+    about 0.4 s of fitting a mode on a 2-core machine, and all modes then share one
+    filter, cheaper a frame than pyRTC's ``ar_kalman``) or a pyRTC predictor of them
+    (``others: ar_kalman``, any registered name, or a mapping with its options: for
+    hundreds of modes, where a fit per mode takes minutes). The identification report goes to pyRTC's logger at INFO;
     an inadequate verdict or a fit flag at WARNING.
 ``update(pol)`` / ``predict()``
     the steady-state Kalman predictor of those models,
@@ -37,7 +39,7 @@ module, which imports it, in every process that builds the loop)::
         fs: 1000.0          # the loop's frame rate, Hz (required)
         delay_frames: 2     # pyRTC's; the horizon and ttlqg's delay
         fit_frames: 8192
-        others: ar_kalman   # or: ttlqg, or {type: least_squares, order: 16}
+        others: ttlqg       # or a pyRTC predictor: ar_kalman, {type: least_squares, order: 16}
 
 then ``loop.fit_predictor()`` once the record is full, as for any pyRTC predictor.
 """
@@ -86,7 +88,7 @@ class TtlqgPredictor(ModalPredictor):
     others : str or mapping, optional
         The other modes: ``"ttlqg"`` (a one-axis ttlqg model each), or a registered pyRTC
         predictor's name, or a mapping with ``type`` and that predictor's options.
-        Default ``"ar_kalman"``.
+        Default ``"ttlqg"``.
     n_vibrations : int or "auto", optional
         :func:`ttlqg.identify`'s vibrations per axis. Default ``"auto"``.
     ar_order : int or "auto", optional
@@ -109,7 +111,7 @@ class TtlqgPredictor(ModalPredictor):
         *,
         fs: float | None = None,
         tip_tilt_modes: Sequence[int] | None = None,
-        others: str | Mapping[str, Any] = "ar_kalman",
+        others: str | Mapping[str, Any] = _OTHERS_TTLQG,
         n_vibrations: int | str = "auto",
         ar_order: int | str = 2,
         identify_options: Mapping[str, Any] | None = None,
@@ -134,8 +136,9 @@ class TtlqgPredictor(ModalPredictor):
         self.filter: DisturbancePredictor | None = None
         self._delegate: ModalPredictor | None = None
         self._other_index = np.array(self.other_modes, dtype=np.intp)
-        self._other_pol = np.zeros(len(self.other_modes))
-        self._pol = np.zeros(self.num_modes)
+        others = self._other_index
+        is_run = others.size > 0 and np.array_equal(others, np.arange(others[0], others[0] + others.size))
+        self._other_run = slice(int(others[0]), int(others[0]) + others.size) if is_run else None
         self._last = np.zeros(self.num_modes)
         self._out = np.zeros(self.num_modes)
         self.reset()
@@ -201,17 +204,18 @@ class TtlqgPredictor(ModalPredictor):
 
     def update(self, pol: Any) -> None:
         """Take the newest ``(num_modes,)`` POL vector (before a fit: kept, for persistence)."""
-        try:  # pyRTC's modes are float32: one cast into a float64 buffer, no allocation
-            np.copyto(self._pol, pol, casting="same_kind")
-        except (ValueError, TypeError) as error:
-            raise ShapeError(f"pol must have shape ({self.num_modes},), got {np.shape(pol)}") from error
         if self.filter is None:
-            np.copyto(self._last, self._pol)
+            try:
+                np.copyto(self._last, pol, casting="same_kind")
+            except (ValueError, TypeError) as error:
+                raise ShapeError(f"pol must have shape ({self.num_modes},), got {np.shape(pol)}") from error
             return
-        self.filter.update(self._pol)
+        self.filter.update(pol)  # pyRTC's float32 modes, cast into the filter's buffer
         if self._delegate is not None:
-            np.take(self._pol, self._other_index, out=self._other_pol)
-            self._delegate.update(self._other_pol)
+            if self._other_run is not None:
+                self._delegate.update(pol[self._other_run])
+            else:  # scattered modes: one gather (pyRTC's predictors allocate in any case)
+                self._delegate.update(np.asarray(pol)[self._other_index])
 
     def predict(self) -> NDArray:
         """The POL ``horizon`` frames ahead, every mode (before a fit: the last POL, as pyRTC's persistence).
@@ -221,9 +225,12 @@ class TtlqgPredictor(ModalPredictor):
         if self.filter is None:
             np.copyto(self._out, self._last)
             return self._readonly
-        np.copyto(self._out, self.filter.predict())
+        self.filter.predict(out=self._out)
         if self._delegate is not None:
-            self._out.put(self._other_index, self._delegate.predict())
+            if self._other_run is not None:
+                self._out[self._other_run] = self._delegate.predict()
+            else:
+                self._out.put(self._other_index, self._delegate.predict())
         return self._readonly
 
     def reset(self) -> None:

@@ -337,7 +337,7 @@ def compare_controllers(cases: Sequence[SyntheticCase], *, n_modes: int = 6, del
         The disturbances; their ``tip_tilt`` models share one ``fs`` (the loop's rate).
     n_modes : int, optional
         Corrector modes (tip and tilt are 0 and 1; the rest carry pyRTC's own disturbance,
-        and ttlqg leaves them to pyRTC's ``ar_kalman``). Default 6.
+        and ttlqg gives each a one-axis model). Default 6.
     delay : int, optional
         Loop delay in frames (pyRTC's ``delay_frames``). Default 1.
     train_frames, score_frames : int, optional
