@@ -179,7 +179,7 @@ def main(argv: list[str] | None = None) -> int:
     if options.quick:
         residual_table((1,), 2048, 1024, (0.4, 0.7))
     else:
-        residual_table((1, 2), 4096, 2048, (0.3, 0.5, 0.7))
+        residual_table((1, 2), 4096, 2048, (0.3, 0.5, 0.7, 0.9))
     cost_table()
     loop_table()
     return 0

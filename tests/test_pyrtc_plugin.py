@@ -216,3 +216,28 @@ def test_too_short_a_record_is_refused(training):
         predictor.fit(training[:100, :2])
     with pytest.raises(ValueError, match=r"shape \(num_frames, 2\)"):
         predictor.fit(training[:, :3])
+
+
+def test_scattered_modes_are_gathered_and_scattered_back(training):
+    # Tip and tilt as modes 1 and 3, the others (0 and 2) left to ar_kalman: neither run is a slice.
+    data = training[:, [2, 0, 3, 1]]
+    conf = {"type": "ttlqg", "fs": FS, "horizon": 1, "tip_tilt_modes": [1, 3], "others": "ar_kalman"}
+    predictor = _fitted(conf, data)
+    tip_tilt = _fitted({"type": "ttlqg", "fs": FS, "horizon": 1, "tip_tilt_modes": [0, 1]}, data[:, [1, 3]])
+    kalman = pyrtc_predictive.make_predictor({"type": "ar_kalman", "horizon": 1}, 2).fit(data[:, [0, 2]])
+    for row in data[-50:]:
+        predictor.update(row.astype(np.float32))
+        tip_tilt.update(row[[1, 3]].astype(np.float32))
+        kalman.update(row[[0, 2]].astype(np.float32))
+    prediction = predictor.predict()
+    np.testing.assert_allclose(prediction[[1, 3]], tip_tilt.predict(), rtol=1e-9)
+    np.testing.assert_allclose(prediction[[0, 2]], kalman.predict(), rtol=1e-6)
+
+
+def test_a_pyrtc_config_names_the_loop_through_ttlqg():
+    # `class_name: ttlqg.integrations.pyrtc.Loop` resolves, in any process, to pyRTC's own Loop,
+    # importing this module on the way: which registers the predictor before the loop builds it.
+    from pyrtc.component_loading import resolve_class_symbol
+    from pyrtc.loop import Loop
+
+    assert resolve_class_symbol("ttlqg.integrations.pyrtc.Loop") is Loop
