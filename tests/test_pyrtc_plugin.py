@@ -177,8 +177,8 @@ def test_other_modes_go_to_the_named_pyrtc_predictor(training):
 
 
 def test_other_modes_may_have_a_ttlqg_model_each(training):
-    predictor = _fitted({"type": "ttlqg", "fs": FS, "horizon": 1, "others": "ttlqg", "n_vibrations": 0},
-                        training[:, :4])  # fmt: skip
+    conf = {"type": "ttlqg", "fs": FS, "horizon": 1, "others": "ttlqg", "n_vibrations": 0, "choose": False}
+    predictor = _fitted(conf, training[:, :4])
     assert [block.modes for block in predictor.filter.blocks] == [(0, 1), (2,), (3,)]
     # An AR(1) mode at 0.9 with noise: the model's one-step error is below the mode's variance.
     variance = predictor.filter.error_variance()
@@ -241,3 +241,45 @@ def test_a_pyrtc_config_names_the_loop_through_ttlqg():
     from pyrtc.loop import Loop
 
     assert resolve_class_symbol("ttlqg.integrations.pyrtc.Loop") is Loop
+
+
+def _drift(n: int, fs: float = 200.0, seed: int = 0) -> np.ndarray:
+    """pyRTC's kind of drift: two slow sinusoids per mode, nearly noiseless (a model class ttlqg's lines miss)."""
+    t = np.arange(n) / fs
+    rng = np.random.default_rng(seed)
+    columns = [a * (np.sin(2 * np.pi * f * t + p) + 0.35 * np.cos(2 * np.pi * (0.37 * f + 0.11) * t))
+               for a, f, p in ((0.3, 1.2, 0.3), (0.2, 1.5, 1.3))]  # fmt: skip
+    return np.column_stack(columns) + 1e-3 * rng.standard_normal((n, 2))
+
+
+def test_the_window_predictor_is_the_ar_predictors_own_errors():
+    data = _drift(3000)
+    fitted = tt.fit_ridge_predictor(data[:2000], 2)
+    from ttlqg.integrations.model_predictor import WindowPredictor
+
+    window = WindowPredictor(fitted, (0, 1), n_modes=2)
+    predictions = np.empty_like(data)
+    for k, row in enumerate(data):
+        window.update(row)
+        predictions[k] = window.predict()
+    expected = fitted.errors(data)  # row i: sample order - 1 + 2 + i
+    start = fitted.order - 1
+    errors = data[start + 2 :] - predictions[start:-2]
+    np.testing.assert_allclose(errors, expected, rtol=0, atol=1e-10 * np.abs(data).max())
+
+
+def test_an_inadequate_model_gives_way_to_the_data_driven_predictor():
+    data = _drift(4096)
+    conf = {"type": "ttlqg", "fs": 200.0, "horizon": 2}
+    chosen = _fitted(conf, data[:2048])
+    kept = _fitted({**conf, "choose": False}, data[:2048])
+    assert chosen.choice == "data-driven" and kept.choice == "model"
+    assert chosen.filter is None and kept.filter is not None
+    errors = {}
+    for name, predictor in (("chosen", chosen), ("kept", kept)):
+        predictions = np.empty_like(data)
+        for k, row in enumerate(data):
+            predictor.update(row)
+            predictions[k] = predictor.predict()
+        errors[name] = np.mean((data[2048 + 2 :] - predictions[2048:-2]) ** 2)  # after the fit: held back
+    assert errors["chosen"] < 0.8 * errors["kept"], errors

@@ -22,6 +22,12 @@ difference is what the filter is fed: the LQG rebuilds the pseudo-open loop from
 commands, this predictor takes it from the host, so it stays right whatever the host does
 with its predictions (a blend gain, a clip, another law before the fit).
 
+Where a model predicts worse than the data support (its adequacy verdict), the host may
+run ttlqg's data-driven predictor instead: :class:`WindowPredictor` runs a
+:class:`~ttlqg.ARPredictor` (:func:`ttlqg.fit_ridge_predictor`, the fit behind the
+prediction floor) over its modes with the same interface, :math:`\hat z_{k+h} = \mu +
+\Theta^T [z_k - \mu, \dots, z_{k-p+1} - \mu]`.
+
 Several models, each over its own modes (tip and tilt jointly, other modes one by one),
 are stacked block-diagonally into one filter, so a frame costs two matrix-vector products
 into preallocated buffers, whatever the number of blocks.
@@ -48,9 +54,10 @@ from numpy.typing import ArrayLike, NDArray
 from .. import _validation as check
 from ..disturbance import DisturbanceModel
 from ..errors import ParameterError, ShapeError
+from ..prediction import ARPredictor
 from ..riccati import solve_dare
 
-__all__ = ["PredictorBlock", "DisturbancePredictor"]
+__all__ = ["PredictorBlock", "DisturbancePredictor", "WindowPredictor"]
 
 
 @dataclass(frozen=True)
@@ -142,11 +149,8 @@ class DisturbancePredictor:
         self._step = check.freeze(np.hstack([F, -(K @ mean)[:, None], K]))
         self._output = check.freeze(np.hstack([scipy.linalg.block_diag(*outputs), mean[:, None]]))
         self._buffers = (np.zeros(n + 1 + p), np.zeros(n + 1 + p))
-        first = int(self._modes[0])
         # Modes that are one ascending run (tip and tilt: 0, 1) are read and written as a slice.
-        self._run = (
-            slice(first, first + p) if np.array_equal(self._modes, np.arange(first, first + p)) else None
-        )
+        self._run = _run_of(self._modes)
         self._measurement = np.zeros(self.n_modes)
         self._stacked = np.zeros(p)
         self._prediction = np.zeros(self.n_modes)
@@ -223,3 +227,109 @@ class DisturbancePredictor:
     def state_estimate(self) -> NDArray:
         r""":math:`\hat x_k` of the stacked filter (a copy)."""
         return self._buffers[self._phase][: self._n].copy()
+
+
+def _run_of(modes: NDArray) -> slice | None:
+    """The slice of ``modes`` when they are one ascending run (read and written without a gather)."""
+    first = int(modes[0])
+    return slice(first, first + modes.size) if np.array_equal(modes, np.arange(first, first + modes.size)) else None
+
+
+class WindowPredictor:
+    """ttlqg's data-driven predictor (:class:`~ttlqg.ARPredictor`) over some of ``n_modes`` modes, allocation-free.
+
+    Parameters
+    ----------
+    predictor : ARPredictor
+        A whole-frame horizon (``fraction == 0``); its axes are ``modes``, in order; its
+        ``delay`` is the horizon.
+    modes : sequence of int
+        Indices of those modes in the host's mode vector.
+    n_modes : int
+        Length of the host's mode vector.
+    """
+
+    def __init__(self, predictor: ARPredictor, modes: Sequence[int], n_modes: int):
+        if not isinstance(predictor, ARPredictor) or predictor.fraction:
+            raise ParameterError("predictor must be a ttlqg.ARPredictor with a whole-frame horizon")
+        self.n_modes = check.count(n_modes, "n_modes", minimum=1)
+        self.predictor = predictor
+        self.horizon = predictor.delay
+        self._modes = np.array(modes, dtype=np.intp)
+        m, p = predictor.n_axes, predictor.order
+        if self._modes.size != m or len(set(self._modes.tolist())) != m or not all(0 <= i < n_modes for i in modes):
+            raise ParameterError(f"modes {tuple(modes)} must be {m} distinct indices in [0, {n_modes})")
+        self._order = p
+        self._coefficients = check.freeze(np.asarray(predictor.coefficients, dtype=float).copy())
+        self._mean = check.freeze(np.asarray(predictor.mean, dtype=float).copy())
+        self._run = _run_of(self._modes)
+        # A doubled ring: each sample is written at i and i + p, so the p newest, newest
+        # first, are the contiguous rows i .. i + p - 1 (one precomputed view each).
+        self._lags = np.zeros((2 * p, m))
+        self._windows = tuple(self._lags[i : i + p].reshape(-1) for i in range(p))
+        self._rows = tuple((self._lags[i], self._lags[i + p]) for i in range(p))
+        self._sample = np.zeros(m)
+        self._measurement = np.zeros(self.n_modes)
+        self._stacked = np.zeros(m)
+        self._prediction = np.zeros(self.n_modes)
+        self._readonly = self._prediction.view()
+        self._readonly.setflags(write=False)
+        self.reset()
+
+    @property
+    def modes(self) -> NDArray:
+        """Indices of its modes (a copy)."""
+        return self._modes.copy()
+
+    def error_variance(self) -> NDArray:
+        """Its training mean square error per mode (units squared; 0 outside its modes)."""
+        variance = np.zeros(self.n_modes)
+        variance[self._modes] = self.predictor.training_variance
+        return variance
+
+    def reset(self) -> None:
+        """Forget the history (it restarts at the training mean)."""
+        self._lags[:] = 0.0
+        self._position = 0
+        self._prediction[:] = 0.0
+
+    def update(self, pol: ArrayLike) -> None:
+        """Take the newest ``(n_modes,)`` pseudo-open-loop vector (no allocation).
+
+        Raises
+        ------
+        ShapeError
+            ``pol`` does not hold ``n_modes`` values.
+        """
+        try:
+            if np.shape(pol) != (self.n_modes,):
+                raise ValueError("wrong shape")
+            if self._run is not None:
+                np.copyto(self._sample, pol[self._run], casting="same_kind")
+            else:
+                np.copyto(self._measurement, pol, casting="same_kind")
+                np.take(self._measurement, self._modes, out=self._sample)
+        except (ValueError, TypeError) as error:
+            raise ShapeError(f"pol must have shape ({self.n_modes},), got {np.shape(pol)}") from error
+        self._sample -= self._mean
+        self._position = (self._position - 1) % self._order
+        first, second = self._rows[self._position]
+        first[:] = self._sample
+        second[:] = self._sample
+
+    def predict(self, out: NDArray | None = None) -> NDArray:
+        """The prediction ``horizon`` frames ahead of its modes (zero elsewhere, or ``out``'s values there).
+
+        Parameters
+        ----------
+        out : ndarray, shape (n_modes,), float64, optional
+            Where to write (returned); default an internal buffer, returned read-only.
+        """
+        target = self._prediction if out is None else out
+        np.dot(self._windows[self._position], self._coefficients, out=self._stacked)
+        self._stacked += self._mean
+        if self._run is not None:
+            target[self._run] = self._stacked
+        else:
+            target.put(self._modes, self._stacked)
+        return self._readonly if out is None else out

@@ -16,11 +16,17 @@ registers :class:`TtlqgPredictor` under the name ``ttlqg``. What it does:
     (``others: ar_kalman``, any registered name, or a mapping with its options: for
     hundreds of modes, where a fit per mode takes minutes). The identification report goes to pyRTC's logger at INFO;
     an inadequate verdict or a fit flag at WARNING.
+    Where the tip/tilt model's verdict says it predicts worse on held-back data than a
+    data-driven predictor (by more than :data:`ttlqg.ADEQUACY_LIMIT`, at the horizon), it
+    *chooses* rather than warns: tip and tilt then run ttlqg's data-driven predictor
+    (:func:`ttlqg.fit_ridge_predictor`, the fit behind the prediction floor; ``choose:
+    false`` keeps the model), and the log says so.
 ``update(pol)`` / ``predict()``
     the steady-state Kalman predictor of those models,
-    :class:`~ttlqg.integrations.model_predictor.DisturbancePredictor`: two matrix-vector
-    products into preallocated buffers a frame (the delegated modes cost what their pyRTC
-    predictor costs).
+    :class:`~ttlqg.integrations.model_predictor.DisturbancePredictor` (or
+    :class:`~ttlqg.integrations.model_predictor.WindowPredictor` where the data-driven one
+    was chosen): a few products into preallocated buffers a frame (the delegated modes
+    cost what their pyRTC predictor costs).
 
 **The delay convention.** pyRTC's ``horizon`` (default ``delay_frames``) is the number
 of frames between the measurement a command is computed from and the first measurement
@@ -55,10 +61,11 @@ from pyrtc.logging_utils import get_logger
 from pyrtc.loop import Loop
 from pyrtc.predictive import ModalPredictor, make_predictor, register_predictor
 
-from ..errors import ParameterError, ShapeError
+from ..errors import ParameterError, ShapeError, TtlqgError
 from ..identification import ADEQUACY_LIMIT, IdentificationResult, identify
+from ..prediction import fit_ridge_predictor
 from ..telemetry.checks import MIN_SAMPLES
-from .model_predictor import DisturbancePredictor, PredictorBlock
+from .model_predictor import DisturbancePredictor, PredictorBlock, WindowPredictor
 
 __all__ = ["TtlqgPredictor", "Loop", "PREDICTOR_NAME"]
 
@@ -95,13 +102,21 @@ class TtlqgPredictor(ModalPredictor):
         :func:`ttlqg.identify`'s atmosphere AR order. Default 2.
     identify_options : mapping, optional
         Further keyword arguments of :func:`ttlqg.identify` (``band``, ``refine``...).
+    choose : bool, optional
+        Where the tip/tilt model's adequacy verdict at the horizon says it predicts worse
+        than a data-driven predictor by more than :data:`ttlqg.ADEQUACY_LIMIT` (on
+        held-back data), run ttlqg's data-driven predictor
+        (:func:`ttlqg.fit_ridge_predictor`, up to 512 lags) for tip and tilt instead.
+        Default True.
 
     Attributes
     ----------
     identification : IdentificationResult or None
         The tip/tilt identification of the last :meth:`fit` (report, verdict, flags).
     filter : DisturbancePredictor or None
-        The predictor the last fit designed.
+        The model-based predictor the last fit designed (None when no mode has a model).
+    choice : str
+        What predicts tip and tilt since the last fit: ``"model"`` or ``"data-driven"``.
     """
 
     def __init__(
@@ -115,6 +130,7 @@ class TtlqgPredictor(ModalPredictor):
         n_vibrations: int | str = "auto",
         ar_order: int | str = 2,
         identify_options: Mapping[str, Any] | None = None,
+        choose: bool = True,
     ) -> None:
         super().__init__(num_modes, horizon)
         if fs is None or not np.isfinite(float(fs)) or float(fs) <= 0:
@@ -132,8 +148,11 @@ class TtlqgPredictor(ModalPredictor):
         self.n_vibrations = n_vibrations
         self.ar_order = ar_order
         self.identify_options = dict(identify_options or {})
+        self.choose = bool(choose)
         self.identification: IdentificationResult | None = None
         self.filter: DisturbancePredictor | None = None
+        self.choice = ""
+        self._parts: tuple[DisturbancePredictor | WindowPredictor, ...] = ()
         self._delegate: ModalPredictor | None = None
         self._other_index = np.array(self.other_modes, dtype=np.intp)
         others = self._other_index
@@ -159,7 +178,14 @@ class TtlqgPredictor(ModalPredictor):
     def _identify(self, series: NDArray, names: tuple[str, ...]) -> IdentificationResult:
         options = {"n_vibrations": self.n_vibrations, "ar_order": self.ar_order, **self.identify_options}
         options.setdefault("adequacy_delays", tuple(sorted({1, self.horizon})))
-        return identify(series, self.fs, axis_names=names, **options)
+        try:
+            return identify(series, self.fs, axis_names=names, **options)
+        except TtlqgError as error:  # said in pyRTC's terms: what to do is in the loop, not in a file
+            raise ParameterError(
+                f"ttlqg could not identify {', '.join(names)} from the recorded pseudo-open loop: {error}. In pyRTC, "
+                "record again (loop.configure_predictor(loop._predictor_conf) clears the record, e.g. after a "
+                "calibration) or fit a clean stretch: loop.fit_predictor(loop.recorded_pol()[start:])"
+            ) from error
 
     def fit(self, pol_history: Any) -> TtlqgPredictor:
         """Identify the models from ``(num_frames, num_modes)`` POL data and design the predictor; returns ``self``.
@@ -183,7 +209,20 @@ class TtlqgPredictor(ModalPredictor):
                                name, ratios)  # fmt: skip
             if flags:
                 logger.warning("ttlqg: the %s fit is flagged: %s", name, ", ".join(flags))
-        blocks = [PredictorBlock(found.model, self.tip_tilt_modes, tuple(history[:, self.tip_tilt_modes].mean(axis=0)))]
+        tip_tilt = history[:, self.tip_tilt_modes]
+        verdict = max((axis.get(self.horizon, 0.0) for axis in found.adequacy), default=0.0)
+        blocks, parts = [], []
+        if self.choose and verdict > ADEQUACY_LIMIT:
+            # The model leaves performance on the table on held-back data: choose, do not veto.
+            window = WindowPredictor(fit_ridge_predictor(tip_tilt, self.horizon), self.tip_tilt_modes, self.num_modes)
+            parts.append(window)
+            self.choice = "data-driven"
+            logger.warning("ttlqg: modes %s use ttlqg's data-driven predictor (%d lags): the model predicted %.3g x "
+                           "worse on held-back data at delay %d (choose: false keeps the model)",
+                           self.tip_tilt_modes, window.predictor.order, verdict, self.horizon)  # fmt: skip
+        else:
+            blocks.append(PredictorBlock(found.model, self.tip_tilt_modes, tuple(tip_tilt.mean(axis=0))))
+            self.choice = "model"
         delegate = None
         if self.other_modes and self.others == _OTHERS_TTLQG:
             for mode in self.other_modes:
@@ -193,24 +232,27 @@ class TtlqgPredictor(ModalPredictor):
         elif self.other_modes:
             delegate = make_predictor(self.others, len(self.other_modes)).fit(history[:, self.other_modes])
             logger.info("ttlqg: modes %s left to pyRTC's %s predictor", list(self.other_modes), delegate.name)
-        self.filter = DisturbancePredictor(blocks, self.num_modes, self.horizon)
+        self.filter = DisturbancePredictor(blocks, self.num_modes, self.horizon) if blocks else None
+        self._parts = tuple(part for part in (self.filter, *parts) if part is not None)
         self._delegate = delegate
         self.identification = found
-        variance = self.filter.error_variance()[list(self.tip_tilt_modes)]
-        logger.info("ttlqg: predicted residual RMS of %s: %s", names, ", ".join(f"{v**0.5:.4g}" for v in variance))
+        variance = sum(part.error_variance() for part in self._parts)[list(self.tip_tilt_modes)]
+        logger.info("ttlqg: predicted residual RMS of %s: %s (%s)", names,
+                    ", ".join(f"{v**0.5:.4g}" for v in variance), self.choice)  # fmt: skip
         self.fitted = True
         self.reset()
         return self
 
     def update(self, pol: Any) -> None:
         """Take the newest ``(num_modes,)`` POL vector (before a fit: kept, for persistence)."""
-        if self.filter is None:
+        if not self._parts:
             try:
                 np.copyto(self._last, pol, casting="same_kind")
             except (ValueError, TypeError) as error:
                 raise ShapeError(f"pol must have shape ({self.num_modes},), got {np.shape(pol)}") from error
             return
-        self.filter.update(pol)  # pyRTC's float32 modes, cast into the filter's buffer
+        for part in self._parts:  # pyRTC's float32 modes, cast into each part's buffer
+            part.update(pol)
         if self._delegate is not None:
             if self._other_run is not None:
                 self._delegate.update(pol[self._other_run])
@@ -222,10 +264,11 @@ class TtlqgPredictor(ModalPredictor):
 
         A read-only view of an internal buffer, valid until the next call.
         """
-        if self.filter is None:
+        if not self._parts:
             np.copyto(self._out, self._last)
             return self._readonly
-        self.filter.predict(out=self._out)
+        for part in self._parts:
+            part.predict(out=self._out)
         if self._delegate is not None:
             if self._other_run is not None:
                 self._out[self._other_run] = self._delegate.predict()
@@ -239,7 +282,7 @@ class TtlqgPredictor(ModalPredictor):
         self._out[:] = 0.0
         self._readonly = self._out.view()
         self._readonly.setflags(write=False)
-        if self.filter is not None:
-            self.filter.reset()
+        for part in self._parts:
+            part.reset()
         if self._delegate is not None:
             self._delegate.reset()
