@@ -87,3 +87,46 @@ def test_the_comparison_serialises(comparison):
     assert document["case"] == "lines" and len(document["scores"]) == len(synthetic.CONTROLLERS)
     with pytest.raises(tt.ParameterError, match="no controller"):
         comparison[0].score("nothing")
+
+
+def test_pyrtcs_manager_builds_the_loop_with_ttlqgs_predictor_from_a_config():
+    # As a lab enables it: a config naming the loop through ttlqg, run by pyRTC's soft-RTC
+    # manager (its threads, its streams). Only the wiring is asserted: timing here is real.
+    import os
+    import time
+
+    from pyrtc.manager import RTCManager
+    from pyrtc.streams import clear_shms
+
+    tag = f"ttlqgmgr{os.getpid()}"
+    names = {name: f"{tag}_{name}" for name in ("wfs", "wfs_raw", "signal", "signal_2d", "wfc", "wfc_2d")}
+    config = {
+        "wfs": {"class_name": "SyntheticSHWFS", "name": f"{tag}-wfs", "width": 32, "height": 32,
+                "frame_rate_hz": 200.0, "sub_ap_spacing": 8, "num_modes": 4, "functions": ["expose"],
+                "input_streams": {"wfc": names["wfc"]},
+                "output_streams": {"wfs": names["wfs"], "wfs_raw": names["wfs_raw"]}},
+        "slopes": {"class_name": "SlopesProcess", "type": "SHWFS", "signal_type": "slopes", "sub_ap_spacing": 8,
+                   "sub_ap_offset_x": 0, "sub_ap_offset_y": 0, "functions": ["compute_signal"],
+                   "input_streams": {"wfs": names["wfs"]},
+                   "output_streams": {"signal": names["signal"], "signal_2d": names["signal_2d"]}},
+        "wfc": {"class_name": "SyntheticWFC", "name": f"{tag}-wfc", "num_actuators": 4, "num_modes": 4,
+                "functions": ["send_to_hardware"], "input_streams": {"wfc": names["wfc"]},
+                "output_streams": {"wfc": names["wfc"], "wfc_2d": names["wfc_2d"]}},
+        "loop": {"class_name": "ttlqg.integrations.pyrtc.Loop", "gain": 0.3, "functions": ["predictive_integrator"],
+                 "input_streams": {"signal": names["signal"]}, "output_streams": {"wfc": names["wfc"]},
+                 "predictor": {"type": "ttlqg", "fs": 200.0, "delay_frames": 1, "fit_frames": 512}},
+        "manager": {"mode": "soft-rtc"},
+    }  # fmt: skip
+    manager = RTCManager.from_config(config, mode="soft")
+    try:
+        manager.validate()
+        manager.start()
+        loop = manager.get_component("loop")
+        assert type(loop.predictor).__name__ == "TtlqgPredictor" and loop.predictor.horizon == 1
+        deadline = time.monotonic() + 60.0
+        while loop._pol_count < 20 and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert loop._pol_count >= 20  # the predictor is called every frame (before a fit: persistence)
+    finally:
+        manager.stop()
+        clear_shms(list(names.values()))

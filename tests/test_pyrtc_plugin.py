@@ -8,6 +8,7 @@ plugin and the synthetic loop need pyRTC (the ``pyrtc`` extra) and skip without 
 
 from __future__ import annotations
 
+import copy
 import logging
 
 import numpy as np
@@ -148,6 +149,7 @@ def test_the_plugin_is_registered_and_maps_pyrtcs_horizon_onto_ttlqgs_delay(trai
     conf = {"type": "ttlqg", "delay_frames": 2, "horizon": 2, "fs": FS, "gain": 1.0, "fit_frames": 8000}
     predictor = _fitted(conf, training[:, :2])
     assert isinstance(predictor, plugin.TtlqgPredictor) and predictor.horizon == 2
+    predictor.reset()  # from a zero state, as the LQG below
     model = predictor.identification.model
     lqg = tt.LQG.from_model(model, delay=2)
     _, z = _open_loop(MODEL, 500, seed=5)
@@ -170,6 +172,7 @@ def test_other_modes_go_to_the_named_pyrtc_predictor(training):
     predictor = _fitted({"type": "ttlqg", "fs": FS, "horizon": 1, "others": "ar_kalman"}, training)
     reference = pyrtc_predictive.make_predictor({"type": "ar_kalman", "horizon": 1}, 4).fit(training[:, 2:])
     assert predictor.filter.blocks[0].modes == (0, 1) and len(predictor.filter.blocks) == 1
+    predictor.reset()  # both from a zero state
     for row in training[-50:]:
         predictor.update(row)
         reference.update(row[2:])
@@ -225,6 +228,8 @@ def test_scattered_modes_are_gathered_and_scattered_back(training):
     predictor = _fitted(conf, data)
     tip_tilt = _fitted({"type": "ttlqg", "fs": FS, "horizon": 1, "tip_tilt_modes": [0, 1]}, data[:, [1, 3]])
     kalman = pyrtc_predictive.make_predictor({"type": "ar_kalman", "horizon": 1}, 2).fit(data[:, [0, 2]])
+    predictor.reset()
+    tip_tilt.reset()
     for row in data[-50:]:
         predictor.update(row.astype(np.float32))
         tip_tilt.update(row[[1, 3]].astype(np.float32))
@@ -283,3 +288,22 @@ def test_an_inadequate_model_gives_way_to_the_data_driven_predictor():
             predictions[k] = predictor.predict()
         errors[name] = np.mean((data[2048 + 2 :] - predictions[2048:-2]) ** 2)  # after the fit: held back
     assert errors["chosen"] < 0.8 * errors["kept"], errors
+
+
+def test_a_fit_leaves_the_state_that_pyrtcs_replay_continues():
+    # pyRTC's fit_predictor replays the record's last 64 frames into the fitted predictor; after
+    # that its state must be the one of a predictor that saw the whole record, frame by frame.
+    data = _drift(6000)
+    record = data[:4000]
+    fitted = _fitted({"type": "ttlqg", "fs": 200.0, "horizon": 2}, record)
+    assert fitted.choice == "data-driven"  # a window of many lags: the case a cold start would break
+    for row in record[-plugin.PYRTC_REPLAY :]:
+        fitted.update(row)
+    streamed = copy.deepcopy(fitted)  # a copy keeps its buffers and views together
+    streamed.reset()
+    for row in record:
+        streamed.update(row)
+    for row in data[4000:4100]:
+        np.testing.assert_allclose(fitted.predict(), streamed.predict(), rtol=0, atol=1e-12)
+        fitted.update(row)
+        streamed.update(row)

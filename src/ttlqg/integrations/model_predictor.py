@@ -154,9 +154,20 @@ class DisturbancePredictor:
         self._measurement = np.zeros(self.n_modes)
         self._stacked = np.zeros(p)
         self._prediction = np.zeros(self.n_modes)
+        self._views()
+        self.reset()
+
+    def _views(self) -> None:
+        """The read-only view of the prediction (rebuilt after pickling or copying, which separate views)."""
         self._readonly = self._prediction.view()
         self._readonly.setflags(write=False)
-        self.reset()
+
+    def __getstate__(self) -> dict:
+        return {key: value for key, value in self.__dict__.items() if key != "_readonly"}
+
+    def __setstate__(self, state: dict) -> None:
+        self.__dict__.update(state)
+        self._views()
 
     @property
     def modes(self) -> NDArray:
@@ -266,15 +277,27 @@ class WindowPredictor:
         # A doubled ring: each sample is written at i and i + p, so the p newest, newest
         # first, are the contiguous rows i .. i + p - 1 (one precomputed view each).
         self._lags = np.zeros((2 * p, m))
-        self._windows = tuple(self._lags[i : i + p].reshape(-1) for i in range(p))
-        self._rows = tuple((self._lags[i], self._lags[i + p]) for i in range(p))
         self._sample = np.zeros(m)
         self._measurement = np.zeros(self.n_modes)
         self._stacked = np.zeros(m)
         self._prediction = np.zeros(self.n_modes)
+        self._views()
+        self.reset()
+
+    def _views(self) -> None:
+        """Each window, each ring row and the read-only prediction as views (rebuilt after pickling or copying)."""
+        p = self._order
+        self._windows = tuple(self._lags[i : i + p].reshape(-1) for i in range(p))
+        self._rows = tuple((self._lags[i], self._lags[i + p]) for i in range(p))
         self._readonly = self._prediction.view()
         self._readonly.setflags(write=False)
-        self.reset()
+
+    def __getstate__(self) -> dict:
+        return {key: value for key, value in self.__dict__.items() if key not in ("_windows", "_rows", "_readonly")}
+
+    def __setstate__(self, state: dict) -> None:
+        self.__dict__.update(state)
+        self._views()
 
     @property
     def modes(self) -> NDArray:

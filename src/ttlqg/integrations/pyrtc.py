@@ -67,10 +67,18 @@ from ..prediction import fit_ridge_predictor
 from ..telemetry.checks import MIN_SAMPLES
 from .model_predictor import DisturbancePredictor, PredictorBlock, WindowPredictor
 
-__all__ = ["TtlqgPredictor", "Loop", "PREDICTOR_NAME"]
+__all__ = ["TtlqgPredictor", "Loop", "PREDICTOR_NAME", "PYRTC_REPLAY", "WARM_UP"]
 
 PREDICTOR_NAME = "ttlqg"
 """The name pyRTC's config gives as ``predictor.type``."""
+
+PYRTC_REPLAY = 64
+"""Frames pyRTC 2.1's ``Loop.fit_predictor`` feeds a freshly fitted predictor (the record's
+last 64) before swapping it in: :meth:`TtlqgPredictor.fit` warms up on the frames before them."""
+
+WARM_UP = 2048
+"""Frames of the record a fit runs its predictor over before the replay (longer than the
+data-driven predictor's longest window, 512 lags, and the Kalman filter's settling)."""
 
 logger = get_logger("pyrtc.predictive.ttlqg")
 
@@ -190,6 +198,10 @@ class TtlqgPredictor(ModalPredictor):
     def fit(self, pol_history: Any) -> TtlqgPredictor:
         """Identify the models from ``(num_frames, num_modes)`` POL data and design the predictor; returns ``self``.
 
+        The predictor's state is then the one the record leaves up to its last
+        :data:`PYRTC_REPLAY` frames, which pyRTC's ``fit_predictor`` replays next (called
+        directly, replay them, or :meth:`reset` and start afresh).
+
         Raises
         ------
         ValueError
@@ -241,6 +253,12 @@ class TtlqgPredictor(ModalPredictor):
                     ", ".join(f"{v**0.5:.4g}" for v in variance), self.choice)  # fmt: skip
         self.fitted = True
         self.reset()
+        # Start from the state the record leaves, not from zero: a window of hundreds of
+        # lags would otherwise predict from zeros for hundreds of frames. pyRTC's
+        # fit_predictor then replays the record's last PYRTC_REPLAY frames, so the warm-up
+        # stops that many frames short of the end and the replay continues it seamlessly.
+        for pol in history[max(0, history.shape[0] - PYRTC_REPLAY - WARM_UP) : history.shape[0] - PYRTC_REPLAY]:
+            self.update(pol)
         return self
 
     def update(self, pol: Any) -> None:
@@ -275,6 +293,14 @@ class TtlqgPredictor(ModalPredictor):
             else:
                 self._out.put(self._other_index, self._delegate.predict())
         return self._readonly
+
+    def __getstate__(self) -> dict:
+        return {key: value for key, value in self.__dict__.items() if key != "_readonly"}
+
+    def __setstate__(self, state: dict) -> None:  # copies and pickles keep the view on their own buffer
+        self.__dict__.update(state)
+        self._readonly = self._out.view()
+        self._readonly.setflags(write=False)
 
     def reset(self) -> None:
         """Zero the online state; the fitted models are kept."""
