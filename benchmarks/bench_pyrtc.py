@@ -36,7 +36,13 @@ import ttlqg as tt
 try:
     from pyrtc.predictive import make_predictor
 
-    from ttlqg.integrations.pyrtc_synthetic import CONTROLLERS, SyntheticCase, SyntheticLoop, compare_controllers
+    from ttlqg.integrations.pyrtc_synthetic import (
+        CONTROLLERS,
+        SyntheticCase,
+        SyntheticLoop,
+        compare_controllers,
+        loop_config,
+    )
 except ImportError as error:  # the extra is optional: say so and stop
     make_predictor = None
     MISSING = str(error)
@@ -136,13 +142,8 @@ def loop_table(rounds: int = 7, frames: int = 300, train: int = 2048) -> None:
     systems = {}
     try:
         for name in ("integrator", "ar_kalman", "ttlqg"):
-            if name == "integrator":
-                conf, method = {"gain": 0.5}, "standard_integrator"
-            else:
-                predictor = {"type": name, "delay_frames": 1, "fit_frames": train}
-                if name == "ttlqg":
-                    predictor["fs"] = FS
-                conf, method = {"gain": 0.3, "predictor": predictor}, "predictive_integrator"
+            options = {"gain": 0.5} if name == "integrator" else {}
+            conf, method = loop_config(name, options, fs=FS, delay=1, train_frames=train)
             system = SyntheticLoop(6, FS, 1, added=added, native_amplitude=case.native_amplitude, loop_conf=conf)
             systems[name] = (system, method)
             for _ in range(train):

@@ -138,7 +138,7 @@ class DisturbancePredictor:
         F = scipy.linalg.block_diag(*transitions)
         K = scipy.linalg.block_diag(*gains)
         n, p = F.shape[0], K.shape[1]
-        self._n, self._p = n, p
+        self._n = n
         self._modes = np.array([mode for block in self.blocks for mode in block.modes], dtype=np.intp)
         mean = np.array([value for block in self.blocks for value in block.mean], dtype=float)
         self._mean = check.freeze(mean)
@@ -202,17 +202,7 @@ class DisturbancePredictor:
             ``pol`` does not hold ``n_modes`` values.
         """
         source, target = self._buffers[self._phase], self._buffers[1 - self._phase]
-        slot = source[self._n + 1 :]
-        try:
-            if np.shape(pol) != (self.n_modes,):
-                raise ValueError("wrong shape")
-            if self._run is not None:
-                np.copyto(slot, pol[self._run], casting="same_kind")
-            else:
-                np.copyto(self._measurement, pol, casting="same_kind")
-                np.take(self._measurement, self._modes, out=slot)
-        except (ValueError, TypeError) as error:
-            raise ShapeError(f"pol must have shape ({self.n_modes},), got {np.shape(pol)}") from error
+        _gather(pol, self._run, self._modes, self._measurement, source[self._n + 1 :])
         np.dot(self._step, source, out=target[: self._n])
         self._phase ^= 1
 
@@ -238,6 +228,24 @@ class DisturbancePredictor:
     def state_estimate(self) -> NDArray:
         r""":math:`\hat x_k` of the stacked filter (a copy)."""
         return self._buffers[self._phase][: self._n].copy()
+
+
+def _gather(pol: ArrayLike, run: slice | None, modes: NDArray, scratch: NDArray, out: NDArray) -> None:
+    """``pol[modes]`` into ``out``, cast, without allocating: a slice for a run, else through ``scratch``.
+
+    ``scratch`` is float64 of the host's ``(n_modes,)``; a ``pol`` of another shape raises
+    :class:`~ttlqg.errors.ShapeError`.
+    """
+    try:
+        if np.shape(pol) != scratch.shape:
+            raise ValueError("wrong shape")
+        if run is not None:
+            np.copyto(out, pol[run], casting="same_kind")
+        else:
+            np.copyto(scratch, pol, casting="same_kind")
+            np.take(scratch, modes, out=out)
+    except (ValueError, TypeError) as error:
+        raise ShapeError(f"pol must have shape {scratch.shape}, got {np.shape(pol)}") from error
 
 
 def _run_of(modes: NDArray) -> slice | None:
@@ -324,16 +332,7 @@ class WindowPredictor:
         ShapeError
             ``pol`` does not hold ``n_modes`` values.
         """
-        try:
-            if np.shape(pol) != (self.n_modes,):
-                raise ValueError("wrong shape")
-            if self._run is not None:
-                np.copyto(self._sample, pol[self._run], casting="same_kind")
-            else:
-                np.copyto(self._measurement, pol, casting="same_kind")
-                np.take(self._measurement, self._modes, out=self._sample)
-        except (ValueError, TypeError) as error:
-            raise ShapeError(f"pol must have shape ({self.n_modes},), got {np.shape(pol)}") from error
+        _gather(pol, self._run, self._modes, self._measurement, self._sample)
         self._sample -= self._mean
         self._position = (self._position - 1) % self._order
         first, second = self._rows[self._position]

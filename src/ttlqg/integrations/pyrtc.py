@@ -65,7 +65,7 @@ from ..errors import ParameterError, ShapeError, TtlqgError
 from ..identification import ADEQUACY_LIMIT, IdentificationResult, identify
 from ..prediction import fit_ridge_predictor
 from ..telemetry.checks import MIN_SAMPLES
-from .model_predictor import DisturbancePredictor, PredictorBlock, WindowPredictor
+from .model_predictor import DisturbancePredictor, PredictorBlock, WindowPredictor, _run_of
 
 __all__ = ["TtlqgPredictor", "Loop", "PREDICTOR_NAME", "PYRTC_REPLAY", "WARM_UP"]
 
@@ -163,9 +163,7 @@ class TtlqgPredictor(ModalPredictor):
         self._parts: tuple[DisturbancePredictor | WindowPredictor, ...] = ()
         self._delegate: ModalPredictor | None = None
         self._other_index = np.array(self.other_modes, dtype=np.intp)
-        others = self._other_index
-        is_run = others.size > 0 and np.array_equal(others, np.arange(others[0], others[0] + others.size))
-        self._other_run = slice(int(others[0]), int(others[0]) + others.size) if is_run else None
+        self._other_run = _run_of(self._other_index) if self.other_modes else None
         self._last = np.zeros(self.num_modes)
         self._out = np.zeros(self.num_modes)
         self.reset()

@@ -58,6 +58,7 @@ __all__ = [
     "CaseComparison",
     "SyntheticLoop",
     "compare_controllers",
+    "loop_config",
     "CONTROLLERS",
 ]
 
@@ -294,17 +295,41 @@ class SyntheticLoop:
         self.close()
 
 
+def loop_config(controller: str, options: Mapping[str, Any], *, fs: float, delay: int,
+                train_frames: int) -> tuple[dict[str, Any], str]:  # fmt: skip
+    """pyRTC's loop config for one of :data:`CONTROLLERS`, and the ``Loop`` method that runs it.
+
+    Parameters
+    ----------
+    controller : str
+        One of :data:`CONTROLLERS`.
+    options : mapping
+        The integrator's ``gain``, or the predictor's own options.
+    fs : float
+        Frame rate in Hz (ttlqg's predictor needs it).
+    delay : int
+        Loop delay in frames (pyRTC's ``delay_frames``).
+    train_frames : int
+        Frames recorded for the fit (pyRTC's ``fit_frames``).
+
+    Returns
+    -------
+    config : dict
+        The ``loop`` section (a predictor blends at gain 0.3 before its fit).
+    method : str
+        ``"standard_integrator"`` or ``"predictive_integrator"``.
+    """
+    if controller == "integrator":
+        return {"gain": float(options["gain"])}, "standard_integrator"
+    predictor = {"type": controller, "delay_frames": delay, "fit_frames": train_frames, **options}
+    if controller == plugin.PREDICTOR_NAME:
+        predictor.setdefault("fs", fs)
+    return {"gain": 0.3, "predictor": predictor}, "predictive_integrator"
+
+
 def _run(case: SyntheticCase, added: NDArray, controller: str, options: Mapping[str, Any], *, n_modes: int, fs: float,
          delay: int, train_frames: int, score_frames: int, seed: int) -> ControllerScore:  # fmt: skip
-    if controller == "integrator":
-        loop_conf: dict[str, Any] = {"gain": float(options["gain"])}
-        method = "standard_integrator"
-    else:
-        predictor = {"type": controller, "delay_frames": delay, "fit_frames": train_frames, **options}
-        if controller == plugin.PREDICTOR_NAME:
-            predictor.setdefault("fs", fs)
-        loop_conf = {"gain": 0.3, "predictor": predictor}
-        method = "predictive_integrator"
+    loop_conf, method = loop_config(controller, options, fs=fs, delay=delay, train_frames=train_frames)
     with SyntheticLoop(n_modes, fs, delay, added=added, native_amplitude=case.native_amplitude,
                        loop_conf=loop_conf, seed=seed) as system:  # fmt: skip
         for _ in range(train_frames):

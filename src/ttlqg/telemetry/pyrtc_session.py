@@ -296,12 +296,9 @@ def read_pyrtc_session(
     residual = _stream(folder, records, residual_name)
     _check_consecutive(residual["frame_ids_file"], residual_name)
     signal = residual["frames_file"]
-    if command_stream is None:
-        command_name = None
-    elif command_stream == _COMMAND_STREAM:
-        command_name = _resolve(records, None, _COMMAND_STREAM, folder, "command")
-    else:
-        command_name = _resolve(records, command_stream, _COMMAND_STREAM, folder, "command")
+    # The default command stream may be absent (an open-loop session); one named must be there.
+    named = None if command_stream == _COMMAND_STREAM else command_stream
+    command_name = None if command_stream is None else _resolve(records, named, _COMMAND_STREAM, folder, "command")
     commands = _stream(folder, records, command_name) if command_name else None
     n_command = None if commands is None else commands["frames_file"].shape[1]
 
