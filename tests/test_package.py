@@ -26,6 +26,7 @@ BASE = (
 )  # fmt: skip
 CORE = (
     "models",
+    "innovations_model",
     "riccati",
     "spectra",
     "disturbance",

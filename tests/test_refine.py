@@ -8,7 +8,7 @@ import pytest
 import ttlqg as tt
 from ttlqg.disturbance import Atmosphere, AxisModel, Vibration
 from ttlqg.identification import axis_innovation_filter, refine_axis
-from ttlqg.identification.innovations import _filter_riccati
+from ttlqg.innovations_model import filter_riccati as _filter_riccati
 
 FS = 1000.0
 

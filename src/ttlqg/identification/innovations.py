@@ -26,7 +26,7 @@ from __future__ import annotations
 import cmath
 import logging
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 import scipy.signal
@@ -35,14 +35,11 @@ from numpy.typing import ArrayLike, NDArray
 from .. import _validation as check
 from ..disturbance import AxisModel, DisturbanceModel
 from ..errors import ParameterError, ShapeError
-from ..models import vibration_coefficients
+from ..innovations_model import innovations_form
 
 __all__ = ["InnovationFilter", "innovation_filter", "axis_innovation_filter", "prediction_errors"]
 
 logger = logging.getLogger(__name__)
-
-
-_RELATIVE_NOISE_FLOOR = 1e-12  # a noiseless axis gets this share of its variance as noise (keeps s > 0)
 
 
 @dataclass(frozen=True)
@@ -59,12 +56,16 @@ class InnovationFilter:
         :math:`\\psi_0 = 1, \\psi_1, \\dots`: the d-step error is :math:`\\sum_{j<d} \\psi_j e_{k-j}`.
     radius : float
         Largest pole modulus of the predictor (how slowly it forgets its start).
+    whitening : ndarray, shape (p + 1,)
+        ``[1, -b_1, ..., -b_p]``, the residual's whitening filter applied after the
+        sections (:class:`ttlqg.Residual`); ``[1]`` for an axis without one.
     """
 
     sos: NDArray
     variance: float
     impulse: NDArray
     radius: float
+    whitening: NDArray = field(default_factory=lambda: np.ones(1))
 
     def errors(self, series: NDArray, delay: int = 1) -> NDArray:
         """``delay``-step prediction errors of a centred 1-D series, from a zero state.
@@ -82,6 +83,8 @@ class InnovationFilter:
             In units; the first samples carry the filter's start-up transient.
         """
         innovations = scipy.signal.sosfilt(self.sos, series)
+        if self.whitening.size > 1:
+            innovations = scipy.signal.lfilter(self.whitening, [1.0], innovations)
         if delay == 1:
             return innovations
         if delay > self.impulse.size:
@@ -90,34 +93,8 @@ class InnovationFilter:
 
     def burn_in(self, n_samples: int) -> int:
         """Samples to leave out of a criterion while the zero-state filter settles (at most a tenth)."""
-        settle = 3.0 / max(1.0 - self.radius, 1e-12)
+        settle = 3.0 / max(1.0 - self.radius, 1e-12) + self.whitening.size - 1
         return int(min(n_samples // 10, np.ceil(settle)))
-
-
-def _filter_riccati(A: NDArray, C: NDArray, W: NDArray, v: float) -> NDArray:
-    """Stabilising solution of the filter DARE :math:`P = A P A^T - A P C^T (C P C^T + v)^{-1} C P A^T + W`.
-
-    Structure-preserving doubling (Chu, Fan and Lin 2005) on the dual control
-    equation: quadratic convergence, a few dozen small products, no Schur
-    decomposition; checked against :func:`ttlqg.solve_dare` in the tests.
-    """
-    n = A.shape[0]
-    identity = np.eye(n)
-    Ak = A.T.copy()
-    G = np.outer(C, C) / v
-    H = W.copy()
-    for _ in range(64):
-        M = identity + G @ H
-        solved = np.linalg.solve(M, np.hstack([Ak, G]))
-        MA, MG = solved[:, :n], solved[:, n:]
-        H_next = H + Ak.T @ H @ MA
-        G = G + Ak @ MG @ Ak.T
-        Ak = Ak @ MA
-        change = np.abs(H_next - H).max()
-        H = 0.5 * (H_next + H_next.T)
-        if change <= 1e-13 * max(np.abs(H).max(), 1e-300):
-            break
-    return H
 
 
 def _ar_sections(coefficients: NDArray) -> list[NDArray]:
@@ -167,54 +144,21 @@ def innovation_filter(
     -------
     InnovationFilter
     """
-    if not components:
-        components = [(np.zeros(1), 0.0)]
-    orders = [np.asarray(a, dtype=float).size for a, _ in components]
-    n = int(sum(orders))
-    A = np.zeros((n, n))
-    W = np.zeros((n, n))
-    C = np.zeros(n)
-    start = 0
-    for (a, sigma), p in zip(components, orders, strict=True):
-        A[start, start : start + p] = a
-        A[start + 1 : start + p, start : start + p - 1] += np.eye(p - 1)
-        W[start, start] = sigma**2
-        C[start] = 1.0
-        start += p
-    v = noise_sigma**2
-    scale = max(float(np.trace(W)), v, np.finfo(float).tiny)
-    v = max(v, _RELATIVE_NOISE_FLOOR * scale)
-    P = _filter_riccati(A, C, W, v)
-    PC = P @ C
-    variance = float(C @ PC + v)
-    gain = A @ PC / variance
-    poles = np.linalg.eigvals(A - np.outer(gain, C))
+    form = innovations_form(components, noise_sigma)
+    poles = np.linalg.eigvals(form.A - np.outer(form.K, form.C))
+    components = components or [(np.zeros(1), 0.0)]
     numerators = [section for a, _ in components for section in _ar_sections(np.asarray(a, dtype=float))]
     denominators = _root_sections(poles)
     # Each zero section with its nearest pole section: the cascade's intermediate signals stay small.
     cost = np.abs(np.subtract.outer([_section_root(s) for s in numerators], [_section_root(s) for s in denominators]))
     rows, columns = scipy.optimize.linear_sum_assignment(cost)
     sos = np.array([np.concatenate([numerators[i], denominators[j]]) for i, j in zip(rows, columns, strict=True)])
-    impulse = np.empty(max_delay)
-    impulse[0] = 1.0
-    propagated = gain
-    for j in range(1, max_delay):
-        impulse[j] = C @ propagated
-        propagated = A @ propagated
-    return InnovationFilter(sos, variance, impulse, float(np.max(np.abs(poles), initial=0.0)))
-
-
-def _axis_components(axis: AxisModel, fs: float) -> list[tuple[NDArray, float]]:
-    components = []
-    if axis.atmosphere is not None:
-        components.append((np.asarray(axis.atmosphere.coefficients, dtype=float), axis.atmosphere.sigma))
-    for v in axis.vibrations:
-        components.append((np.array(vibration_coefficients(v.frequency, v.damping, fs)), v.sigma))
-    return components
+    radius = float(np.max(np.abs(poles), initial=0.0))
+    return InnovationFilter(sos, form.variance, form.impulse(max_delay), radius)
 
 
 def axis_innovation_filter(axis: AxisModel, fs: float, *, max_delay: int = 1) -> InnovationFilter:
-    """:func:`innovation_filter` of one axis of a model.
+    """:func:`innovation_filter` of one axis of a model, its residual's whitening after it where it has one.
 
     Parameters
     ----------
@@ -229,7 +173,16 @@ def axis_innovation_filter(axis: AxisModel, fs: float, *, max_delay: int = 1) ->
     -------
     InnovationFilter
     """
-    return innovation_filter(_axis_components(axis, fs), axis.noise_sigma, max_delay=max_delay)
+    physical = innovation_filter(axis.ar_components(fs), axis.noise_sigma, max_delay=max_delay)
+    if axis.residual is None:
+        return physical
+    residual = axis.residual
+    return replace(
+        physical,
+        variance=residual.sigma**2,
+        impulse=axis.innovations(fs).impulse(max_delay),
+        whitening=np.concatenate([[1.0], -np.asarray(residual.coefficients, dtype=float)]),
+    )
 
 
 def prediction_errors(model: DisturbanceModel, data: ArrayLike, delay: int = 1) -> NDArray:
