@@ -42,7 +42,7 @@ from . import _validation as check
 from .disturbance import DisturbanceModel
 from .errors import ParameterError, ShapeError
 from .models import StateSpace
-from .riccati import DareSolution, solve_dare
+from .riccati import DareSolution, solve_dare, solve_filter_dare
 
 __all__ = [
     "LQG",
@@ -516,12 +516,17 @@ class LQG(_Sized):
     ):
         if not isinstance(plant, StateSpace):
             raise ParameterError(f"plant must be a ttlqg.StateSpace, got {type(plant).__name__}")
-        A, B, C, D, W, V = plant.A, plant.B, plant.C, plant.D, plant.W, plant.V
+        A, B, C, D, V = plant.A, plant.B, plant.C, plant.D, plant.V
         self.plant = plant
         self.model = model
         self.name = name
-        self.observer: DareSolution = solve_dare(A.T, C.T, W, V, **dare_options)
-        self.regulator: DareSolution = solve_dare(A, B, C.T @ C, D.T @ D, C.T @ D, **dare_options)
+        # Closed-form candidates, verified before any solver runs: an innovations-form model
+        # (no measurement noise, ttlqg.innovations_model) has its filter solution in W, and a
+        # delayed plant's regulator is deadbeat (_deadbeat_cost). Both fall back to the solvers.
+        self.observer: DareSolution = solve_filter_dare(plant, **dare_options)
+        self.regulator: DareSolution = solve_dare(
+            A, B, C.T @ C, D.T @ D, C.T @ D, candidate=_deadbeat_cost(A, B, C, D), **dare_options
+        )
         P = self.observer.P
         innovation = C @ P @ C.T + V
         self.K = check.freeze(np.linalg.lstsq(innovation, C @ P, rcond=None)[0].T)
@@ -735,3 +740,30 @@ class LQG(_Sized):
 
     def __repr__(self) -> str:
         return f"LQG(name={self.name!r}, plant={self.plant!r})"
+
+
+def _deadbeat_cost(A: NDArray, B: NDArray, C: NDArray, D: NDArray) -> NDArray | None:
+    r"""The regulator's cost matrix when the output can be cancelled from the first frame a command reaches.
+
+    For a strictly proper plant whose commands first reach the output after ``d`` frames
+    (:math:`C A^j B = 0` for :math:`j < d - 1`, :math:`C A^{d-1} B` invertible), the outputs
+    :math:`y_0 .. y_{d-1}` are set by the state alone and every later one can be made zero,
+    so the cost of the state is :math:`P = \sum_{j<d} (C A^j)^T C A^j`. That is the
+    regulator DARE's solution when the cancelling law is stable (a whole-frame delay
+    always: it commands the disturbance's prediction); :func:`ttlqg.solve_dare` verifies it.
+    None when the structure does not hold (feedthrough, a non-square or singular first
+    Markov parameter, no command reaching the output within ``n`` frames).
+    """
+    n, m = B.shape
+    if np.any(D) or C.shape[0] != m:
+        return None
+    row, cost = C.copy(), np.zeros((n, n))
+    for _ in range(n):
+        cost += row.T @ row
+        markov = row @ B
+        if np.any(markov):
+            if np.linalg.cond(markov) > 1e12:
+                return None
+            return cost
+        row = row @ A
+    return None

@@ -4,7 +4,10 @@ r"""Verified solution of the discrete algebraic Riccati equation (DARE).
 
     P = A^T P A - (A^T P B + S)(R + B^T P B)^{-1}(B^T P A + S^T) + Q
 
-(paper, appendix B). Three methods are tried in turn, as in the paper: Slycot's
+(paper, appendix B). A caller that knows the solution in closed form passes it as a
+``candidate``: it is verified like any method's answer, and the methods run only if it
+fails (:class:`ttlqg.LQG` does this for its innovations-form models and its regulator).
+Three methods are tried in turn, as in the paper: Slycot's
 ``sg02ad`` (generalised Schur method on the extended pencil, which copes with a
 singular ``R`` and with ``B = 0``), :func:`scipy.linalg.solve_discrete_are`, and a
 fixed-point (value) iteration. Every candidate is verified before it is returned:
@@ -33,9 +36,9 @@ from numpy.typing import ArrayLike, NDArray
 
 from . import _validation as check
 from .errors import ParameterError, RiccatiError, ShapeError
-from .models import spectral_radius
+from .models import StateSpace, spectral_radius
 
-__all__ = ["DARE_METHODS", "DareSolution", "dare_residual", "solve_dare"]
+__all__ = ["DARE_METHODS", "DareSolution", "dare_residual", "solve_dare", "solve_filter_dare"]
 
 logger = logging.getLogger(__name__)
 
@@ -57,7 +60,8 @@ class DareSolution:
     gain : ndarray, shape (m, n)
         :math:`G = (R + B^T P B)^{-1}(B^T P A + S^T)`; the optimal command is ``-G x``.
     method : str
-        The method that produced ``P`` (one of :data:`DARE_METHODS`).
+        The method that produced ``P`` (one of :data:`DARE_METHODS`, or ``"candidate"``
+        for a verified closed-form candidate).
     residual : float
         Relative residual of the equation at ``P``.
     closed_loop_radius : float
@@ -81,6 +85,7 @@ def solve_dare(
     R: ArrayLike,
     S: ArrayLike | None = None,
     *,
+    candidate: ArrayLike | None = None,
     methods: Sequence[str] = DARE_METHODS,
     rtol: float = 1e-8,
     max_iterations: int = 200_000,
@@ -99,6 +104,9 @@ def solve_dare(
         Input weight, symmetric positive semi-definite (may be singular, even zero).
     S : array_like, shape (n, m), optional
         Cross weight (scipy's ``s``; the cost is ``x'Qx + 2 x'Su + u'Ru``). Zero if omitted.
+    candidate : array_like, shape (n, n), optional
+        A solution known in closed form, verified first (``method="candidate"``); when
+        it fails the verification the methods are tried as usual.
     methods : sequence of str, optional
         Methods to try, in order, from :data:`DARE_METHODS`.
     rtol : float, optional
@@ -139,6 +147,12 @@ def solve_dare(
         "iteration": lambda: _solve_iteration(A, B, Q, R, S, rtol / 10, max_iterations),
     }
     attempts: list[tuple[str, str]] = []
+    if candidate is not None:
+        try:
+            return _verify(A, B, Q, R, S, check.as_matrix(candidate, "candidate", (n, n)), "candidate", rtol, attempts)
+        except (np.linalg.LinAlgError, ValueError, ArithmeticError) as error:
+            attempts.append(("candidate", f"{type(error).__name__}: {error}"))
+            logger.info("DARE candidate refused: %s", error)
     for name in methods:
         try:
             P = np.asarray(solvers[name](), dtype=float)
@@ -151,6 +165,24 @@ def solve_dare(
         logger.debug("DARE solved by %s, relative residual %.3g", name, solution.residual)
         return solution
     raise RiccatiError("no method solved the discrete algebraic Riccati equation", attempts)
+
+
+def solve_filter_dare(plant: StateSpace, **options: Any) -> DareSolution:
+    """The filter (Kalman) DARE of a plant: :func:`solve_dare` of ``(A^T, C^T, W, V)``.
+
+    A plant with no measurement noise is an innovations-form model
+    (:mod:`ttlqg.innovations_model`) when it is one at all, and then ``P = W`` solves the
+    equation exactly: that candidate is verified first, the methods run if it fails.
+
+    Parameters
+    ----------
+    plant : StateSpace
+        The model.
+    **options
+        Passed to :func:`solve_dare` (``methods``, ``rtol``, ``max_iterations``).
+    """
+    candidate = None if np.any(plant.V) else plant.W
+    return solve_dare(plant.A.T, plant.C.T, plant.W, plant.V, candidate=candidate, **options)
 
 
 def dare_residual(A: NDArray, B: NDArray, Q: NDArray, R: NDArray, S: NDArray | None, P: NDArray) -> float:

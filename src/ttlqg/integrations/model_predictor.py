@@ -13,7 +13,7 @@ the minimum-variance predictor is the steady-state Kalman filter
     \hat z_{k+h} = \mu + C A^h \hat x_k,
 
 with :math:`K = P C^T (C P C^T + V)^{-1}` from the verified filter Riccati solution
-:math:`P = \mathrm{dare}(A^T, C^T, W, V)` (:func:`ttlqg.solve_dare`) and :math:`\mu` the
+:math:`P = \mathrm{dare}(A^T, C^T, W, V)` (:func:`ttlqg.solve_filter_dare`) and :math:`\mu` the
 training series' mean. This is what :class:`ttlqg.LQG` does on the same model with delay
 ``h`` (:mod:`ttlqg.models`: a command computed from frame ``k`` first acts on frame
 ``k + h``): with no command weight its law is :math:`u_k = -C A^h \hat x_k`, and where the
@@ -55,7 +55,7 @@ from .. import _validation as check
 from ..disturbance import DisturbanceModel
 from ..errors import ParameterError, ShapeError
 from ..prediction import ARPredictor
-from ..riccati import solve_dare
+from ..riccati import solve_filter_dare
 
 __all__ = ["PredictorBlock", "DisturbancePredictor", "WindowPredictor"]
 
@@ -124,7 +124,7 @@ class DisturbancePredictor:
         for block in self.blocks:
             plant = block.model.to_statespace(delay=0)
             A, C, W, V = plant.A, plant.C, plant.W, plant.V
-            P = solve_dare(A.T, C.T, W, V).P
+            P = solve_filter_dare(plant).P
             innovation = C @ P @ C.T + V
             K = np.linalg.lstsq(innovation, C @ P, rcond=None)[0].T
             step = np.linalg.matrix_power(A, self.horizon)
