@@ -96,9 +96,14 @@ def test_midband_minimum_does_not_collapse_the_atmosphere_and_says_what_it_misse
 
 
 def test_replay_flags_an_lqg_worse_than_the_integrator():
-    """A model with no atmosphere and no vibrations predicts nothing: its LQG commands nothing, and says so."""
+    """A model with no atmosphere and no vibrations predicts nothing: its LQG commands nothing, and says so.
+
+    Without escalation: with it, the verdict would give each axis a residual, a model
+    of the data's own (``test_residual.py``), and the LQG would no longer be worse.
+    """
     data, fs = FAMILY["broad_humps"](seed=2, seconds=20.0)
-    result = replay_experiment(data, fs, 1, n_vibrations=0, ar_order=0, refine=False).scores
+    options = tt.IdentifyOptions(escalate=False)
+    result = replay_experiment(data, fs, 1, options=options, n_vibrations=0, ar_order=0, refine=False).scores
     assert result["lqg_worse_than_integrator"] == ["tip", "tilt"]
     training = result["training"]
     replayed = training["replayed"]

@@ -28,7 +28,7 @@ if TYPE_CHECKING:  # the same names, eagerly, for type checkers and IDEs
     )
     from .controller_file import load_controller, save_controller
     from .controllers import LQG, Controller, ControllerStateSpace, Integrator, OpenLoop
-    from .disturbance import Atmosphere, AxisModel, DisturbanceModel, FitQuality, Vibration
+    from .disturbance import Atmosphere, AxisModel, DisturbanceModel, FitQuality, Residual, Vibration
     from .errors import (
         MissingFileError,
         NonFiniteError,
@@ -51,6 +51,7 @@ if TYPE_CHECKING:  # the same names, eagerly, for type checkers and IDEs
         prediction_errors,
         refine_axis,
     )
+    from .innovations_model import InnovationsForm, innovations_form
     from .models import (
         StateSpace,
         ar_component,
@@ -68,7 +69,7 @@ if TYPE_CHECKING:  # the same names, eagerly, for type checkers and IDEs
         heldout_prediction_floor,
     )
     from .predictive import AdaptivePredictive, Predictive
-    from .riccati import DARE_METHODS, DareSolution, dare_residual, solve_dare
+    from .riccati import DARE_METHODS, DareSolution, dare_residual, solve_dare, solve_filter_dare
     from .simulate import SimulationResult, integrator_replay_variance, replay, simulate
     from .spectra import (
         ar_psd,
@@ -106,6 +107,9 @@ _LAZY: dict[str, str] = {
     "DisturbanceModel": "disturbance",
     "FitQuality": "disturbance",
     "Vibration": "disturbance",
+    "Residual": "disturbance",
+    "InnovationsForm": "innovations_model",
+    "innovations_form": "innovations_model",
     "NonFiniteError": "errors",
     "MissingFileError": "errors",
     "NotCausalError": "errors",
@@ -152,6 +156,7 @@ _LAZY: dict[str, str] = {
     "DareSolution": "riccati",
     "dare_residual": "riccati",
     "solve_dare": "riccati",
+    "solve_filter_dare": "riccati",
     "SimulationResult": "simulate",
     "integrator_replay_variance": "simulate",
     "replay": "simulate",
@@ -201,7 +206,6 @@ def __dir__() -> list[str]:
     return sorted(set(globals()) | set(_LAZY))
 
 
-
 __all__ = [
     "__version__",
     # models
@@ -214,6 +218,7 @@ __all__ = [
     "disturbance_model",
     # Riccati
     "solve_dare",
+    "solve_filter_dare",
     "dare_residual",
     "DareSolution",
     "DARE_METHODS",
@@ -271,6 +276,9 @@ __all__ = [
     "AxisModel",
     "Atmosphere",
     "Vibration",
+    "Residual",
+    "InnovationsForm",
+    "innovations_form",
     "FitQuality",
     "read_telemetry",
     "read_telemetry_and_rate",

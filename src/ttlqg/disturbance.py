@@ -18,6 +18,7 @@ JSON schema (``schema = "ttlqg.disturbance_model"``, ``version = 1``)::
                          "frequency_stderr": Hz | null, "damping_stderr": .. | null,
                          "sigma_stderr": .. | null, "damping_determined": true}],
          "noise_sigma": s, "noise_sigma_stderr": .. | null,
+         "residual": {"coefficients": [b1, ...], "sigma": s},   # optional
          "fit": {"log_psd_rms": .., "whittle_deviance": .., "n_bins": ..} | null}
       ],
       "mixing": [[c, -s], [s, c]] | null,  # optional: measured = mixing @ model axes
@@ -27,6 +28,11 @@ JSON schema (``schema = "ttlqg.disturbance_model"``, ``version = 1``)::
 
 Sigmas are in measurement units, frequencies in Hz, damping and AR coefficients are
 dimensionless. The AR recursion is ``x_k = a1 x_{k-1} + a2 x_{k-2} + e_k``.
+
+An axis may carry a **residual** (:class:`Residual`): an AR model of the innovations its
+components leave, ``eps_k = b1 eps_{k-1} + ... + e_k``, for a spectrum the lines and the
+atmosphere cannot describe alone (:mod:`ttlqg.innovations_model`). The key is written
+only when an axis has one, so a model without is the file earlier versions wrote.
 
 The axes of the model are independent processes. When the disturbance is coupled
 across the measured axes (a vibration along a direction between tip and tilt shows on
@@ -48,13 +54,15 @@ from numpy.typing import ArrayLike, NDArray
 
 from . import _validation as check
 from .errors import ParameterError
-from .models import StateSpace, ar_component, disturbance_model, vibration_component
+from .innovations_model import InnovationsForm, innovations_form
+from .models import StateSpace, ar_component, disturbance_model, vibration_coefficients, vibration_component
 from .persistence import Document, dumps
 from .spectra import ar_psd, vibration_psd
 
 __all__ = [
     "Vibration",
     "Atmosphere",
+    "Residual",
     "FitQuality",
     "AxisModel",
     "DisturbanceModel",
@@ -71,7 +79,8 @@ AXIS_NAMES = ("tip", "tilt")
 
 CONFIG_KEYS = frozenset({
     "n_vibrations", "max_vibrations", "ar_order", "ar_orders", "band", "noise_edge", "n_samples", "nperseg",
-    "welch_averages", "refine", "escalate", "escalated_axes", "refine_delay", "adequacy_delays", "holdout",
+    "residual_orders", "welch_averages", "refine", "escalate", "escalated_axes", "refine_delay", "adequacy_delays",
+    "holdout",
     "decouple", "decoupling_angle_degrees", "decoupling_gain", "measured_axis_names",
     "injected",  # the demo's injected model
 })  # fmt: skip
@@ -150,6 +159,36 @@ class Atmosphere:
 
 
 @dataclass(frozen=True)
+class Residual:
+    r"""An AR model of what an axis's components leave in their Kalman innovations.
+
+    .. math::
+
+        \varepsilon_k = \sum_{j=1}^{p} b_j \varepsilon_{k-j} + e_k, \qquad e_k \sim \mathcal N(0, \sigma^2),
+
+    where :math:`\varepsilon` are the innovations of the axis's atmosphere, vibrations and
+    noise (:meth:`AxisModel.innovations`). Identification adds one only where it predicts a
+    held-back part of the series better (:func:`ttlqg.identify`); the axis is then the
+    cascade of :meth:`ttlqg.innovations_model.InnovationsForm.with_residual`.
+
+    Attributes
+    ----------
+    coefficients : tuple of float
+        ``b_1 ... b_p`` (dimensionless).
+    sigma : float
+        Standard deviation of ``e``, in measurement units.
+    """
+
+    coefficients: tuple[float, ...]
+    sigma: float
+
+    @property
+    def order(self) -> int:
+        """Number of lags ``p``."""
+        return len(self.coefficients)
+
+
+@dataclass(frozen=True)
 class FitQuality:
     """Goodness of fit of one axis.
 
@@ -209,6 +248,8 @@ class AxisModel:
         Axis name.
     fit : FitQuality or None
         Goodness of fit, when identified.
+    residual : Residual or None
+        An AR model of what the components leave in their innovations (None: they are white).
     """
 
     atmosphere: Atmosphere | None
@@ -217,6 +258,51 @@ class AxisModel:
     noise_sigma_stderr: float | None = None
     name: str = ""
     fit: FitQuality | None = None
+    residual: Residual | None = None
+
+    def ar_components(self, fs: float) -> list[tuple[NDArray, float]]:
+        """``(coefficients, sigma)`` of the atmosphere and each vibration, as AR components at ``fs`` Hz."""
+        components = []
+        if self.atmosphere is not None:
+            components.append((np.asarray(self.atmosphere.coefficients, dtype=float), self.atmosphere.sigma))
+        for v in self.vibrations:
+            components.append((np.array(vibration_coefficients(v.frequency, v.damping, fs)), v.sigma))
+        return components
+
+    def innovations(self, fs: float, *, residual: bool = True) -> InnovationsForm:
+        """The axis in innovations form (:mod:`ttlqg.innovations_model`), with its residual unless ``residual=False``.
+
+        Parameters
+        ----------
+        fs : float
+            Sampling frequency in Hz.
+        residual : bool, optional
+            Cascade the residual, where the axis has one. Default True.
+        """
+        form = innovations_form(self.ar_components(fs), self.noise_sigma)
+        if residual and self.residual is not None:
+            form = form.with_residual(self.residual.coefficients, self.residual.sigma)
+        return form
+
+    def residual_colouring(self, freqs: NDArray, fs: float) -> NDArray:
+        r"""What the residual multiplies the components' PSD by: :math:`\sigma^2 / (s |1 - \sum b_j z^{-j}|^2)`.
+
+        ``s`` is the components' innovation variance; ones where the axis has no residual.
+
+        Parameters
+        ----------
+        freqs : ndarray, shape (n_freqs,)
+            Frequencies in Hz.
+        fs : float
+            Sampling frequency in Hz.
+        """
+        if self.residual is None:
+            return np.ones_like(freqs, dtype=float)
+        b = np.asarray(self.residual.coefficients, dtype=float)
+        z = np.exp(-2j * np.pi * np.outer(freqs, np.arange(1, b.size + 1)) / fs)
+        whitening = np.abs(1.0 - z @ b) ** 2
+        s = self.innovations(fs, residual=False).variance
+        return self.residual.sigma**2 / (s * whitening)
 
 
 @dataclass(frozen=True)
@@ -315,14 +401,20 @@ class DisturbanceModel(Document):
         StateSpace
         """
         axes = []
-        for axis in self.axes:
+        noise = [a.noise_sigma for a in self.axes]
+        if any(axis.residual is not None for axis in self.axes):
+            # Every axis in innovations form (its noise in its innovation state): the model's
+            # filter Riccati solution is then its W, which the LQG verifies instead of solving.
+            axes = [[axis.innovations(self.fs).component()] for axis in self.axes]
+            noise = [0.0] * self.n_axes
+        for axis in self.axes if not axes else ():
             components = [vibration_component(v.frequency, v.damping, v.sigma, self.fs) for v in axis.vibrations]
             if axis.atmosphere is not None:
                 components.insert(0, ar_component(axis.atmosphere.coefficients, axis.atmosphere.sigma))
             if not components:  # pure noise: a zero-variance placeholder state keeps shapes valid
                 components = [ar_component([0.0], 0.0)]
             axes.append(components)
-        model = disturbance_model(axes, [a.noise_sigma for a in self.axes], fs=self.fs)
+        model = disturbance_model(axes, noise, fs=self.fs)
         if self.mixing is not None:
             M = self.mixing_matrix
             model = StateSpace(model.A, model.B, M @ model.C, model.D, model.W, M @ model.V @ M.T, fs=model.fs)
@@ -343,11 +435,21 @@ class DisturbanceModel(Document):
         -------
         ndarray, shape (n_freqs, n_axes)
         """
-        own = np.stack([self.component_psds(freqs, index).sum(axis=1) for index in range(self.n_axes)], axis=1)
+        f = check.as_finite(freqs, "freqs").reshape(-1)
+        own = np.stack(
+            [
+                self.component_psds(f, index).sum(axis=1) * axis.residual_colouring(f, self.fs)
+                for index, axis in enumerate(self.axes)
+            ],
+            axis=1,
+        )
         return own if self.mixing is None else own @ (self.mixing_matrix**2).T
 
     def component_psds(self, freqs: ArrayLike, axis: int) -> NDArray:
         """PSD of every component of one of the model's axes: columns atmosphere, vibrations..., noise.
+
+        An axis with a residual has the sum of these times its residual's colouring
+        (:meth:`AxisModel.residual_colouring`) as its PSD (:meth:`psd`).
 
         With a mixing, compare it with the data seen in the model's axes
         (:meth:`to_model_axes`).
@@ -463,17 +565,19 @@ class DisturbanceModel(Document):
                 within(vibration.frequency, f"{where}.frequency", 0.0, nyquist, open_low=True, open_high=True)
                 within(vibration.damping, f"{where}.damping", 0.0, 1.0, open_low=True)
                 within(vibration.sigma, f"{where}.sigma", 0.0, MAX_SIGMA)
-            if axis.atmosphere is not None:
-                where = f"axes[{i}].atmosphere"
-                within(axis.atmosphere.sigma, f"{where}.sigma", 0.0, MAX_SIGMA)
-                coefficients = np.asarray(axis.atmosphere.coefficients, dtype=float)
+            for where, part in ((f"axes[{i}].atmosphere", axis.atmosphere), (f"axes[{i}].residual", axis.residual)):
+                if part is None:
+                    continue
+                within(part.sigma, f"{where}.sigma", 0.0, MAX_SIGMA)
+                coefficients = np.asarray(part.coefficients, dtype=float)
                 if not np.all(np.isfinite(coefficients)):
                     raise ParameterError(f"model field {where}.coefficients must be finite, got {coefficients}")
                 roots = np.roots(np.concatenate(([1.0], -coefficients))) if coefficients.size else np.zeros(0)
                 if roots.size and np.max(np.abs(roots)) >= 1.0:
                     raise ParameterError(
-                        f"model field {where}.coefficients = {coefficients.tolist()} are not stationary (a root of "
-                        f"modulus {np.max(np.abs(roots)):.6g} >= 1): the atmosphere's variance would be infinite"
+                        f"model field {where}.coefficients = {coefficients.tolist()[:8]} are not stationary (a root "
+                        f"of modulus {np.max(np.abs(roots)):.6g} >= 1): the {where.split('.')[-1]}'s variance would "
+                        "be infinite"
                     )
 
     @classmethod
@@ -507,7 +611,7 @@ def _axis_to_dict(axis: AxisModel) -> dict[str, Any]:
             else list(axis.atmosphere.coefficients_stderr),
             "sigma_stderr": axis.atmosphere.sigma_stderr,
         }
-    return {
+    written = {
         "name": axis.name,
         "atmosphere": atmosphere,
         "vibrations": [vars(v).copy() for v in axis.vibrations],
@@ -515,6 +619,9 @@ def _axis_to_dict(axis: AxisModel) -> dict[str, Any]:
         "noise_sigma_stderr": axis.noise_sigma_stderr,
         "fit": None if axis.fit is None else {**vars(axis.fit), "flags": list(axis.fit.flags)},
     }
+    if axis.residual is not None:  # only then: a model without one is the file earlier versions wrote
+        written["residual"] = {"coefficients": list(axis.residual.coefficients), "sigma": axis.residual.sigma}
+    return written
 
 
 def _fields(data: Any, where: str, required: tuple[str, ...], optional: tuple[str, ...] = ()) -> dict[str, Any]:
@@ -553,7 +660,17 @@ def _numbers(value: Any, where: str, *, optional: bool = False) -> tuple[float, 
 
 
 def _axis_from_dict(data: Any, where: str = "axes[0]") -> AxisModel:
-    _fields(data, where, ("noise_sigma",), ("name", "atmosphere", "vibrations", "noise_sigma_stderr", "fit"))
+    _fields(
+        data, where, ("noise_sigma",), ("name", "atmosphere", "vibrations", "noise_sigma_stderr", "fit", "residual")
+    )
+    residual = None
+    if data.get("residual") is not None:
+        here = f"{where}.residual"
+        r = _fields(data["residual"], here, ("coefficients", "sigma"))
+        coefficients = _numbers(r["coefficients"], f"{here}.coefficients")
+        if not coefficients:
+            raise ParameterError(f"model field '{here}.coefficients' must hold at least one number")
+        residual = Residual(coefficients, _number(r["sigma"], f"{here}.sigma"))  # type: ignore[arg-type]
     atmosphere = None
     if data.get("atmosphere") is not None:
         here = f"{where}.atmosphere"
@@ -609,4 +726,5 @@ def _axis_from_dict(data: Any, where: str = "axes[0]") -> AxisModel:
         _number(data.get("noise_sigma_stderr"), f"{where}.noise_sigma_stderr", optional=True),
         name,
         fit,
+        residual,
     )

@@ -11,10 +11,10 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from .. import _validation as check
-from ..disturbance import Atmosphere, AxisModel, DisturbanceModel, default_axis_names
+from ..disturbance import Atmosphere, AxisModel, DisturbanceModel, Residual, default_axis_names
 from ..errors import ParameterError, ShapeError
 from ..models import _reflection_to_ar
-from ..prediction import decoupling_rotation, fit_ar_predictors, rotation_matrix
+from ..prediction import RIDGE_ORDERS, decoupling_rotation, fit_ar_predictors, fit_ridge_predictor, rotation_matrix
 from ..spectra import welch_window_length
 from ..telemetry.checks import check_resolvable, check_sampling_frequency
 from .components import _levinson_reflection
@@ -25,13 +25,17 @@ from .refine import RefinedAxis, refine_atmosphere, refine_axis
 from .result import AxisFit, IdentificationResult
 from .spectrum import MIN_SAMPLES, WelchSpectrum, _axis_psd, welch_spectrum
 
-__all__ = ["identify", "MAX_AUTO_AR_ORDER", "DECOUPLING_GAIN"]
+__all__ = ["identify", "MAX_AUTO_AR_ORDER", "DECOUPLING_GAIN", "MAX_RESIDUAL_ORDER"]
 
 logger = logging.getLogger(__name__)
 
 
 MAX_AUTO_AR_ORDER = 6
 """Largest atmosphere order ``ar_order="auto"`` tries."""
+MAX_RESIDUAL_ORDER = 256
+"""Most lags a residual (:class:`~ttlqg.Residual`) may have: each is a state of the LQG (two axes
+of 256 cost a 2 x 256-state step, tens of microseconds); the crowded generator of the tests
+chooses 24-192."""
 
 DECOUPLING_GAIN = 0.01
 """Least relative decrease of the one-step error for which the axes are rotated.
@@ -114,7 +118,12 @@ def identify(
         With a fixed ``ar_order`` and refinement: an axis whose verdict exceeds
         :data:`ADEQUACY_LIMIT` is identified again with ``ar_order="auto"``, and the
         model that predicts the held-back tail better is kept (:func:`_escalate`).
-        Default True; it costs time only where the verdict finds the model wanting.
+        Then (with or without refinement) an axis still above the limit is given a
+        residual (:class:`~ttlqg.Residual`, an AR model of its innovations chosen by
+        validation up to :data:`MAX_RESIDUAL_ORDER` lags), kept only where it predicts the
+        held-back tail better (:func:`_add_residuals`): the model class that reaches the
+        floor on crowded spectra. Default True; it costs time only where the verdict finds
+        the model wanting.
 
     Returns
     -------
@@ -221,6 +230,7 @@ def identify(
         axes = [r.axis for r in refined]
     adequacy: list[dict[int, float]] = [{} for _ in range(n_axes)]
     tried_auto = [automatic_order] * n_axes
+    with_residual = [False] * n_axes
     if delays:
         reference = _reference_errors(series, split, delays)
         adequacy = _adequacy(axes, series, split, fs, reference)
@@ -228,6 +238,9 @@ def identify(
             axes, adequacy, tried_auto = _escalate(
                 axes, adequacy, series, split, fs, refine_delay, reference, max_ar_order
             )
+        if escalate:
+            axes, adequacy, with_residual = _add_residuals(axes, adequacy, series, split, fs, reference)
+        axes = [replace(axis, residual=None) for axis in axes]  # refitted below, on the final components
         if refine:  # the same model, now refined on everything (a few steps from the head's optimum)
             refined = _refine_axes(axes, series, fs, refine_delay, multi_start=False, max_iterations=2)
             axes = [r.axis for r in refined]
@@ -238,9 +251,12 @@ def identify(
         likelihoods = [r.log_likelihood for r in refined]
     spectrum = welch_spectrum(series, fs)
     final = []
+    centred = series - series.mean(axis=0)
     for i, axis in enumerate(axes):
         axis, line_flags = _line_powers(axis, spectrum, spectrum.psd[:, i])
-        total = _axis_psd(axis, spectrum)
+        if with_residual[i]:  # the innovations of the final components, over the whole series
+            axis = replace(axis, residual=_fit_residual(axis, centred[:, i], fs))
+        total = _axis_psd(axis, spectrum) * axis.residual_colouring(spectrum.freqs, fs)
         flags = line_flags + _flags(axis, spectrum, spectrum.psd[:, i], total, at_bounds[i], adequacy[i], tried_auto[i])
         for flag in flags:
             logger.warning("axis %s: %s", axis.name, flag)
@@ -251,6 +267,7 @@ def identify(
         "max_vibrations": max_vibrations,
         "ar_order": ar_order,
         "ar_orders": [0 if a.atmosphere is None else len(a.atmosphere.coefficients) for a in final],
+        "residual_orders": [0 if a.residual is None else a.residual.order for a in final],
         "band": [low, high],
         "noise_edge": edge,
         "n_samples": int(n_samples),
@@ -417,6 +434,64 @@ def _escalate(
                 max(adequacy[i].values()),
             )
     return kept, kept_verdicts, tried
+
+
+def _fit_residual(axis: AxisModel, series: NDArray, fs: float) -> Residual | None:
+    """An AR model of the axis's one-step innovations on a centred series, or None where none is stationary.
+
+    The validated predictor of :mod:`ttlqg.prediction` (history and ridge by blocked
+    cross-validation) fitted to the innovations of the axis's components: its one-step
+    coefficients are the residual's, its held-back error the residual's variance.
+    """
+    innovation = axis_innovation_filter(replace(axis, residual=None), fs)
+    errors = innovation.errors(series, 1)[innovation.burn_in(series.size) :]
+    try:
+        orders = tuple(p for p in RIDGE_ORDERS if p <= MAX_RESIDUAL_ORDER)
+        predictor = fit_ridge_predictor(errors[:, None], 1, orders=orders)
+    except ShapeError:  # too short for even the shortest history
+        return None
+    b = predictor.coefficients[:, 0]
+    # The residual is the innovations' own model: it must be stationary (a root inside the unit circle).
+    if np.max(np.abs(np.roots(np.concatenate([[1.0], -b]))), initial=0.0) >= 1.0 - 1e-9:
+        logger.info("axis %s: the residual AR(%d) is not stationary; none kept", axis.name, b.size)
+        return None
+    return Residual(tuple(float(v) for v in b), float(np.sqrt(predictor.training_variance[0])))
+
+
+def _add_residuals(
+    axes: list[AxisModel],
+    adequacy: list[dict[int, float]],
+    series: NDArray,
+    split: int,
+    fs: float,
+    reference: dict[int, NDArray],
+) -> tuple[list[AxisModel], list[dict[int, float]], list[bool]]:
+    """Axes the verdict still finds wanting, with a residual fitted on the head; kept where the tail says so.
+
+    Returns the axes, their verdicts and which axes kept a residual.
+    """
+    poor = [i for i, verdict in enumerate(adequacy) if max(verdict.values(), default=0.0) > ADEQUACY_LIMIT]
+    kept, kept_verdicts, with_residual = list(axes), list(adequacy), [False] * len(axes)
+    if not poor:
+        return kept, kept_verdicts, with_residual
+    head = series[:split] - series[:split].mean(axis=0)
+    candidates = list(axes)
+    for i in poor:
+        residual = _fit_residual(axes[i], head[:, i], fs)
+        if residual is not None:
+            candidates[i] = replace(axes[i], residual=residual)
+    verdicts = _adequacy(candidates, series, split, fs, reference)
+    for i in poor:
+        if candidates[i] is not axes[i] and max(verdicts[i].values()) < max(adequacy[i].values()):
+            kept[i], kept_verdicts[i], with_residual[i] = candidates[i], verdicts[i], True
+            logger.info(
+                "axis %s: a residual AR(%d) predicts the held-back tail better (%.3g against %.3g)",
+                axes[i].name,
+                candidates[i].residual.order,  # type: ignore[union-attr]
+                max(verdicts[i].values()),
+                max(adequacy[i].values()),
+            )
+    return kept, kept_verdicts, with_residual
 
 
 def _reference_errors(series: NDArray, split: int, delays: tuple[int, ...]) -> dict[int, NDArray]:

@@ -66,6 +66,12 @@ def identification_report(result: IdentificationResult) -> str:
                 f"  atmosphere AR({len(a.coefficients)}): a = [{coefficients}], "
                 f"sigma {plus_minus(a.sigma, a.sigma_stderr)}"
             )
+        if axis.residual is not None:
+            lines.append(
+                f"  residual AR({axis.residual.order}) of the components' innovations: sigma "
+                f"{axis.residual.sigma:.4g} {model.units} (what the lines and the atmosphere leave; it predicts "
+                "the held-back tail better)"
+            )
         if axis.fit is not None:
             how = "refined by the time-domain likelihood" if axis.fit.refined else "PSD fit only"
             lines.append(f"  fit: log-PSD rms {axis.fit.log_psd_rms:.3f} over {axis.fit.n_bins} bins ({how})")
