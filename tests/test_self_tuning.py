@@ -94,18 +94,24 @@ def test_a_model_the_verdict_finds_wanting_is_switched_in_when_the_held_back_tai
     """Issue 26: adequacy is reported, not a veto; the choice is made on the window's held-back tail.
 
     A crowded short record (mains harmonics, a close pair, lines narrower than a bin)
-    under an integrator: the model class misses part of the spectrum (its verdict is
-    well above the limit), yet its LQG leaves far less residual on the tail it did not
-    see than the integrator does, so it is switched in, with the verdict in the reason.
+    under an integrator. Without escalation the model class misses part of the spectrum
+    (its verdict is well above the limit), yet its LQG leaves far less residual on the
+    tail it did not see than the integrator does, so it is switched in, with the verdict
+    in the reason. With escalation (the default) the residual brings the verdict to the
+    limit and the design is switched in all the same.
     """
     data, fs = crowded_spectrum(0)
     run = tt.replay(data, {"int": tt.Integrator(0.3)}, 1)["int"]
-    design = design_from_closed_loop(run.residuals, run.commands, fs, 1, tt.Integrator(0.3))
+    options = {"escalate": False}
+    design = design_from_closed_loop(run.residuals, run.commands, fs, 1, tt.Integrator(0.3), identify_options=options)
     assert max(design.adequacy) > tt.ADEQUACY_LIMIT
     assert design.accepted and "held-back last" in design.reason and "best linear predictor" in design.reason
     assert sum(design.held_back_new) < (1 - DEFAULT_IMPROVEMENT) * sum(design.held_back_running)
     # The tail is identify's holdout: the last 20% of the pseudo-open loop (one frame fewer at delay 1).
     assert f"last {round(0.2 * (data.shape[0] - 1))} frames" in design.reason
+    escalated = design_from_closed_loop(run.residuals, run.commands, fs, 1, tt.Integrator(0.3))
+    assert escalated.accepted and max(escalated.adequacy) <= tt.ADEQUACY_LIMIT
+    assert sum(escalated.held_back_new) < sum(design.held_back_new)
 
 
 def test_refuses_when_no_model_can_be_identified():

@@ -39,6 +39,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
+import scipy.linalg
 from numpy.typing import ArrayLike, NDArray
 
 from . import _validation as check
@@ -63,7 +64,12 @@ def filter_riccati(A: NDArray, C: NDArray, W: NDArray, v: float) -> NDArray:
 
     Structure-preserving doubling (Chu, Fan and Lin 2005) on the dual control
     equation: quadratic convergence, a few dozen small products, no Schur
-    decomposition; checked against :func:`ttlqg.solve_dare` in the tests.
+    decomposition; checked against :func:`ttlqg.solve_dare` in the tests. On a nearly
+    noiseless axis (``v`` at :data:`RELATIVE_NOISE_FLOOR`, where ``C C^T / v`` is huge) the
+    doubling loses digits (relative residuals of 1e-5 to 3e-4 on the crowded generator),
+    so its answer is polished by Newton's method (Hewer's iteration: one Lyapunov
+    equation a step, 1e-15 within three) until the residual is at most
+    :data:`FILTER_RTOL`, and handed to :func:`ttlqg.solve_dare` if it is not.
 
     Parameters
     ----------
@@ -92,7 +98,23 @@ def filter_riccati(A: NDArray, C: NDArray, W: NDArray, v: float) -> NDArray:
         H = 0.5 * (H_next + H_next.T)
         if change <= 1e-13 * max(np.abs(H).max(), 1e-300):
             break
-    return H
+    R = np.array([[v]])
+    for _ in range(4):
+        if dare_residual(A.T, C[:, None], W, R, None, H) <= FILTER_RTOL:
+            return H
+        with np.errstate(all="ignore"):
+            H = _newton_step(A, C, W, v, H)
+        if not np.all(np.isfinite(H)):
+            break
+    return solve_dare(A.T, C[:, None], W, R, rtol=FILTER_RTOL).P
+
+
+def _newton_step(A: NDArray, C: NDArray, W: NDArray, v: float, P: NDArray) -> NDArray:
+    """One step of Hewer's iteration: the covariance of the predictor with the gain ``P`` implies."""
+    gain = A @ P @ C / (C @ P @ C + v)
+    closed = A - np.outer(gain, C)
+    updated = scipy.linalg.solve_discrete_lyapunov(closed, W + v * np.outer(gain, gain))
+    return 0.5 * (updated + updated.T)
 
 
 @dataclass(frozen=True, eq=False)
@@ -236,10 +258,6 @@ def innovations_form(components: Sequence[tuple[ArrayLike, float]], noise_sigma:
     scale = max(float(np.trace(W)), v, np.finfo(float).tiny)
     v = max(v, RELATIVE_NOISE_FLOOR * scale)
     P = filter_riccati(A, C, W, v)
-    # The doubling loses digits on a nearly noiseless axis (C C^T / v is huge there): its
-    # answer is checked, and the verified solvers take over where the check fails.
-    if not dare_residual(A.T, C[:, None], W, np.array([[v]]), None, P) <= FILTER_RTOL:
-        P = solve_dare(A.T, C[:, None], W, np.array([[v]]), rtol=FILTER_RTOL).P
     PC = P @ C
     variance = float(C @ PC + v)
     return InnovationsForm(A, A @ PC / variance, C, variance)
