@@ -59,7 +59,7 @@ doubling before it asks :func:`ttlqg.solve_dare` (the model's spectrum and its i
 then agree to about this)."""
 
 
-def filter_riccati(A: NDArray, C: NDArray, W: NDArray, v: float) -> NDArray:
+def filter_riccati(A: NDArray, C: NDArray, W: NDArray, v: float, *, polish: bool = True) -> NDArray:
     """Stabilising solution of the filter DARE :math:`P = A P A^T - A P C^T (C P C^T + v)^{-1} C P A^T + W`.
 
     Structure-preserving doubling (Chu, Fan and Lin 2005) on the dual control
@@ -81,12 +81,15 @@ def filter_riccati(A: NDArray, C: NDArray, W: NDArray, v: float) -> NDArray:
         Process noise covariance.
     v : float
         Measurement noise variance, ``> 0``.
+    polish : bool, optional
+        Newton polish and the verified fallback (default); False returns the doubling's answer.
     """
     n = A.shape[0]
     identity = np.eye(n)
     Ak = A.T.copy()
     G = np.outer(C, C) / v
     H = W.copy()
+    previous = np.inf
     for _ in range(64):
         M = identity + G @ H
         solved = np.linalg.solve(M, np.hstack([Ak, G]))
@@ -96,8 +99,14 @@ def filter_riccati(A: NDArray, C: NDArray, W: NDArray, v: float) -> NDArray:
         Ak = Ak @ MA
         change = np.abs(H_next - H).max()
         H = 0.5 * (H_next + H_next.T)
-        if change <= 1e-13 * max(np.abs(H).max(), 1e-300):
+        # Converged, or stalled on rounding: small, and no longer falling (a slow mode makes the
+        # change grow for a while before it falls, so growth alone is no stall).
+        size = max(np.abs(H).max(), 1e-300)
+        if change <= 1e-13 * size or (change <= 1e-6 * size and change >= previous):
             break
+        previous = change
+    if not polish:
+        return H
     R = np.array([[v]])
     for _ in range(4):
         if dare_residual(A.T, C[:, None], W, R, None, H) <= FILTER_RTOL:
@@ -223,7 +232,9 @@ class InnovationsForm:
         return StateSpace(A, np.zeros((n + 1, 1)), C, np.zeros((1, 1)), W, np.zeros((1, 1)))
 
 
-def innovations_form(components: Sequence[tuple[ArrayLike, float]], noise_sigma: float) -> InnovationsForm:
+def innovations_form(
+    components: Sequence[tuple[ArrayLike, float]], noise_sigma: float, *, polish: bool = True
+) -> InnovationsForm:
     """The innovations form of a sum of AR components plus white noise (module docstring).
 
     Parameters
@@ -234,6 +245,8 @@ def innovations_form(components: Sequence[tuple[ArrayLike, float]], noise_sigma:
     noise_sigma : float
         Measurement noise standard deviation, units (a noiseless axis gets
         :data:`RELATIVE_NOISE_FLOOR` of its process variance).
+    polish : bool, optional
+        Passed to :func:`filter_riccati`. Default True.
 
     Returns
     -------
@@ -257,7 +270,7 @@ def innovations_form(components: Sequence[tuple[ArrayLike, float]], noise_sigma:
     v = float(noise_sigma) ** 2
     scale = max(float(np.trace(W)), v, np.finfo(float).tiny)
     v = max(v, RELATIVE_NOISE_FLOOR * scale)
-    P = filter_riccati(A, C, W, v)
+    P = filter_riccati(A, C, W, v, polish=polish)
     PC = P @ C
     variance = float(C @ PC + v)
     return InnovationsForm(A, A @ PC / variance, C, variance)

@@ -127,7 +127,7 @@ def _section_root(section: NDArray) -> complex:
 
 
 def innovation_filter(
-    components: Sequence[tuple[NDArray, float]], noise_sigma: float, *, max_delay: int = 1
+    components: Sequence[tuple[NDArray, float]], noise_sigma: float, *, max_delay: int = 1, polish: bool = True
 ) -> InnovationFilter:
     """Innovation filter of a sum of AR components plus white noise (module docstring).
 
@@ -139,12 +139,15 @@ def innovation_filter(
         Measurement noise standard deviation, units.
     max_delay : int, optional
         Longest prediction horizon the filter will be asked for. Default 1.
+    polish : bool, optional
+        Polish the filter Riccati solution to :data:`ttlqg.innovations_model.FILTER_RTOL`
+        (default); False: the doubling alone, for a criterion evaluated thousands of times.
 
     Returns
     -------
     InnovationFilter
     """
-    form = innovations_form(components, noise_sigma)
+    form = innovations_form(components, noise_sigma, polish=polish)
     poles = np.linalg.eigvals(form.A - np.outer(form.K, form.C))
     components = components or [(np.zeros(1), 0.0)]
     numerators = [section for a, _ in components for section in _ar_sections(np.asarray(a, dtype=float))]

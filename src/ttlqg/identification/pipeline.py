@@ -468,27 +468,45 @@ def _add_residuals(
 ) -> tuple[list[AxisModel], list[dict[int, float]], list[bool]]:
     """Axes the verdict still finds wanting, with a residual fitted on the head; kept where the tail says so.
 
-    Returns the axes, their verdicts and which axes kept a residual.
+    Two candidates per such axis: its components with a residual on their innovations
+    (the physics kept), and the residual alone on the series itself (no components: white
+    noise of the series' variance, coloured by the residual), for the records where the
+    components' notches sit so close to the lines that what they leave is too narrow for a
+    residual to follow. Escalation goes as far as the data needs: the components with a
+    residual first, kept where they predict the held-back tail better than the axis as it
+    was; the residual alone only where that still leaves the axis above
+    :data:`ADEQUACY_LIMIT`, kept where it predicts the tail better still. Returns the axes,
+    their verdicts and which axes kept a residual.
     """
     poor = [i for i, verdict in enumerate(adequacy) if max(verdict.values(), default=0.0) > ADEQUACY_LIMIT]
     kept, kept_verdicts, with_residual = list(axes), list(adequacy), [False] * len(axes)
     if not poor:
         return kept, kept_verdicts, with_residual
     head = series[:split] - series[:split].mean(axis=0)
-    candidates = list(axes)
+    options: list[list[AxisModel]] = [[] for _ in axes]
     for i in poor:
-        residual = _fit_residual(axes[i], head[:, i], fs)
-        if residual is not None:
-            candidates[i] = replace(axes[i], residual=residual)
-    verdicts = _adequacy(candidates, series, split, fs, reference)
+        alone = AxisModel(None, (), float(np.std(head[:, i])), name=axes[i].name)
+        for base in (axes[i], alone):
+            residual = _fit_residual(base, head[:, i], fs)
+            if residual is not None:
+                options[i].append(replace(base, residual=residual))
+    for choice in range(2):  # as far as the data needs: the second only where the first left an axis wanting
+        wanting = [i for i in poor if max(kept_verdicts[i].values()) > ADEQUACY_LIMIT and len(options[i]) > choice]
+        if not wanting:
+            break
+        candidates = [options[i][choice] if i in wanting else kept[i] for i in range(len(axes))]
+        verdicts = _adequacy(candidates, series, split, fs, reference)  # coupled across axes: all scored
+        for i in wanting:
+            if max(verdicts[i].values()) < max(kept_verdicts[i].values()):
+                kept[i], kept_verdicts[i], with_residual[i] = candidates[i], verdicts[i], True
     for i in poor:
-        if candidates[i] is not axes[i] and max(verdicts[i].values()) < max(adequacy[i].values()):
-            kept[i], kept_verdicts[i], with_residual[i] = candidates[i], verdicts[i], True
+        if with_residual[i]:
             logger.info(
-                "axis %s: a residual AR(%d) predicts the held-back tail better (%.3g against %.3g)",
+                "axis %s: a residual AR(%d)%s predicts the held-back tail better (%.3g against %.3g)",
                 axes[i].name,
-                candidates[i].residual.order,  # type: ignore[union-attr]
-                max(verdicts[i].values()),
+                kept[i].residual.order,  # type: ignore[union-attr]
+                " on its components' innovations" if kept[i].vibrations or kept[i].atmosphere else " alone",
+                max(kept_verdicts[i].values()),
                 max(adequacy[i].values()),
             )
     return kept, kept_verdicts, with_residual

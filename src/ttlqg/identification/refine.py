@@ -276,7 +276,10 @@ def refine_axis(
     y = y - y.mean()
     reach = 0.2 if frequency_reach is None else check.positive(frequency_reach, "frequency_reach")
     layout = _layout(axis, fs, reach, float(np.std(y)) or 1.0)
-    start_filter = innovation_filter(*_unpack(layout.start, layout, fs), max_delay=d)
+    # The criterion's filters skip the Newton polish of the filter Riccati solution
+    # (ttlqg.innovations_model.filter_riccati): on a nearly noiseless axis the doubling alone
+    # is off by ~1e-4 relative, which moves the criterion by as little and halves its cost.
+    start_filter = innovation_filter(*_unpack(layout.start, layout, fs), max_delay=d, polish=False)
     burn_in = start_filter.burn_in(y.size)
     scored = y.size - burn_in
     if scored < 10 * layout.start.size:
@@ -288,7 +291,8 @@ def refine_axis(
         nonlocal evaluations
         evaluations += 1
         with np.errstate(all="ignore"):
-            errors = innovation_filter(*_unpack(theta, layout, fs), max_delay=d).errors(y, d)[burn_in:] * norm
+            trial = innovation_filter(*_unpack(theta, layout, fs), max_delay=d, polish=False)
+            errors = trial.errors(y, d)[burn_in:] * norm
         # A trial step into a numerically hopeless model is a bad step, not a crash.
         return errors if np.all(np.isfinite(errors)) else np.full(scored, 1e3 * (np.std(y) + 1.0) * norm)
 
@@ -304,7 +308,7 @@ def refine_axis(
     jacobian = sub_jacobian if moving.size == layout.start.size else None
     if not np.isfinite(cost) or cost > start_cost:
         theta, cost, jacobian = layout.start, start_cost, None  # never hand back a worse model than the start
-    fitted_filter = innovation_filter(*_unpack(theta, layout, fs), max_delay=d)
+    fitted_filter = innovation_filter(*_unpack(theta, layout, fs), max_delay=d, polish=False)
     one_step = fitted_filter.errors(y, 1)[burn_in:]
     mean_square = float(np.mean(one_step**2))
     # The common scale the criterion cannot see: it makes the predicted innovation variance the measured one.
