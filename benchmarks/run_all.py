@@ -19,6 +19,7 @@ from benchmarks import (
     bench_pyrtc,
     bench_realtime,
     bench_self_tuning,
+    bench_self_tuning_floor,
     bench_sweep,
 )
 
@@ -41,6 +42,8 @@ if __name__ == "__main__":
     bench_sweep.main()
     print("\n== self-tuning from closed loop ==")
     bench_self_tuning.main()
+    print()
+    bench_self_tuning_floor.main([])
     print("\n== FAST measurement and bench ==")
     bench_fast.main()
     print("\n== ttlqg inside pyRTC: its synthetic loop, per-frame and loop-step costs (issue 30) ==")

@@ -67,10 +67,14 @@ def identification_report(result: IdentificationResult) -> str:
                 f"sigma {plus_minus(a.sigma, a.sigma_stderr)}"
             )
         if axis.residual is not None:
+            of = (
+                "the components' innovations (what the lines and the atmosphere leave)"
+                if axis.vibrations or axis.atmosphere is not None
+                else "the series itself (the components could not describe it; the residual alone predicts better)"
+            )
             lines.append(
-                f"  residual AR({axis.residual.order}) of the components' innovations: sigma "
-                f"{axis.residual.sigma:.4g} {model.units} (what the lines and the atmosphere leave; it predicts "
-                "the held-back tail better)"
+                f"  residual AR({axis.residual.order}) of {of}: sigma {axis.residual.sigma:.4g} {model.units}, "
+                "kept because it predicts the held-back tail better"
             )
         if axis.fit is not None:
             how = "refined by the time-domain likelihood" if axis.fit.refined else "PSD fit only"

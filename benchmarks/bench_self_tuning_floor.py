@@ -1,0 +1,98 @@
+"""Self-tuning on recorded telemetry against the honest floor (issue 26, item 4).
+
+Run: python benchmarks/bench_self_tuning_floor.py [--seeds 0 1 2 3]   (or `make bench`)
+
+Each series is replayed from ``Integrator(0.3)`` through ``tt.SelfTuning`` re-tuning
+every quarter of the record (the crowded generator's 5-8 s records: windows of 1.2-2 s at
+900 Hz-1 kHz; the shared Keck night, 1 kHz: its quarter; the SEAL runs at 100 Hz: theirs),
+at delays 1 and 2. After the first accepted re-tune, the loop's RMS residual (from the
+switch on, the first 50 frames left to the transient) is divided by the honest floor on
+the same frames: the validated predictor of :mod:`ttlqg.prediction` trained on everything
+before the switch (what the loop had seen), scored on what follows. Issue 26's target:
+within 5% of the floor (printed as met or missed). The integrator's ratio on the same
+frames is beside it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+from tests.adversarial import crowded_spectrum
+
+import ttlqg as tt
+from ttlqg.prediction import fit_ar_predictor
+
+DATA = Path(__file__).resolve().parent.parent.parent / "shared" / "data"
+SHARED = (
+    ("keck_n0088_pseudo_open_loop", 1000.0),
+    ("seal_lab_openloop_tt_13_07_2021_12", 100.0),
+    ("seal_lab_openloop_tt_13_07_2021_14", 100.0),
+    ("seal_lab_openloop_tt_14_07_2021_16", 100.0),
+)
+TRANSIENT = 50
+TARGET = 1.05
+
+
+def after_first_retune(data: np.ndarray, fs: float, delay: int) -> tuple[float, np.ndarray, np.ndarray] | None:
+    """Seconds of the first accepted re-tune, the loop's and the integrator's RMS over the floor after it."""
+    data = data - data.mean(axis=0)
+    interval = data.shape[0] / fs / 4
+    tuning = tt.SelfTuning(fs, delay, initial=tt.Integrator(0.3), interval=interval)
+    runs = tt.replay(data, {"self": tuning, "integrator": tt.Integrator(0.3)}, delay)
+    accepted = [event for event in tuning.events if event.accepted]
+    if not accepted:
+        return None
+    switch = accepted[0].frame
+    start = switch + TRANSIENT
+    predictor = fit_ar_predictor(data[:switch], delay)
+    context = start - predictor.order - delay + 1
+    floor = np.sqrt(predictor.error_variance(data[context:]))
+    rms = {name: np.sqrt(np.mean(run.residuals[start:] ** 2, axis=0)) for name, run in runs.items()}
+    return switch / fs, rms["self"] / floor, rms["integrator"] / floor
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2, 3])
+    options = parser.parse_args(argv)
+    logging.disable(logging.WARNING)
+    cases = [(f"crowded seed {seed}", *crowded_spectrum(seed)) for seed in options.seeds]
+    if DATA.is_dir():
+        cases += [(name, np.load(DATA / f"{name}.npy"), fs) for name, fs in SHARED]
+    print("series                              d | window (s) switch (s) | self-tuned / floor  integrator / floor")
+    worst, misses, total = 0.0, 0, 0
+    for name, data, fs in cases:
+        for delay in (1, 2):
+            outcome = after_first_retune(data, fs, delay)
+            window = data.shape[0] / fs / 4
+            if outcome is None:
+                print(f"{name:35s} {delay} | {window:9.2f}  no re-tune accepted")
+                misses += 1
+                total += 1
+                continue
+            seconds, tuned, integrator = outcome
+            total += 1
+            misses += bool(np.any(tuned > TARGET))
+            worst = max(worst, float(tuned.max()))
+            print(
+                f"{name:35s} {delay} | {window:9.2f}  {seconds:9.2f} | "
+                + " ".join(f"{v:.3f}" for v in tuned)
+                + "        "
+                + " ".join(f"{v:.3f}" for v in integrator),
+                flush=True,
+            )
+    verdict = "met" if misses == 0 else f"MISSED on {misses}"
+    held = f"{total - misses} of {total}; worst {worst:.3f}"
+    print(f"within {TARGET} of the floor after the first re-tune: {verdict} ({held})")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
