@@ -155,3 +155,17 @@ def test_on_crowded_spectra_the_lqg_reaches_the_honest_floor(seed, caplog):
         assert any(order > 0 for order in result.model.config["residual_orders"])
         controller = result.controllers["lqg"]
         assert controller.observer.method == "candidate" and controller.regulator.method == "candidate"
+
+
+def test_where_the_components_leave_nothing_to_fit_the_residual_alone_is_kept():
+    """Crowded seed 4: the components' innovations look white to the validation, yet the model is far from the floor.
+
+    The residual on them finds nothing; escalation goes on to the residual alone (no
+    components), which the tail prefers, and the final model keeps it even when the
+    final fit is a PSD fit (which would otherwise bring the components back).
+    """
+    data, fs = crowded_spectrum(4)
+    model = tt.identify(data[: data.shape[0] // 2], fs, refine=False).model
+    alone = [a for a in model.axes if a.residual is not None and not a.vibrations and a.atmosphere is None]
+    assert alone and all(max(a.fit.adequacy.values()) <= tt.ADEQUACY_LIMIT for a in alone)
+    assert all(a.noise_sigma > 0 for a in alone)

@@ -230,7 +230,7 @@ def identify(
         axes = [r.axis for r in refined]
     adequacy: list[dict[int, float]] = [{} for _ in range(n_axes)]
     tried_auto = [automatic_order] * n_axes
-    with_residual = [False] * n_axes
+    with_residual = alone = [False] * n_axes
     if delays:
         reference = _reference_errors(series, split, delays)
         adequacy = _adequacy(axes, series, split, fs, reference)
@@ -240,6 +240,7 @@ def identify(
             )
         if escalate:
             axes, adequacy, with_residual = _add_residuals(axes, adequacy, series, split, fs, reference)
+        alone = [with_residual[i] and not a.vibrations and a.atmosphere is None for i, a in enumerate(axes)]
         axes = [replace(axis, residual=None) for axis in axes]  # refitted below, on the final components
         if refine:  # the same model, now refined on everything (a few steps from the head's optimum)
             refined = _refine_axes(axes, series, fs, refine_delay, multi_start=False, max_iterations=2)
@@ -255,6 +256,8 @@ def identify(
     for i, axis in enumerate(axes):
         axis, line_flags = _line_powers(axis, spectrum, spectrum.psd[:, i])
         if with_residual[i]:  # the innovations of the final components, over the whole series
+            if alone[i]:  # the residual alone (a PSD fit without refinement would bring components back)
+                axis = AxisModel(None, (), float(np.std(centred[:, i])), name=axis.name)
             axis = replace(axis, residual=_fit_residual(axis, centred[:, i], fs))
         total = _axis_psd(axis, spectrum) * axis.residual_colouring(spectrum.freqs, fs)
         flags = line_flags + _flags(axis, spectrum, spectrum.psd[:, i], total, at_bounds[i], adequacy[i], tried_auto[i])
