@@ -59,7 +59,9 @@ class IdentifyOptions:
     decouple : bool
         Rotate two coupled axes. Default True.
     escalate : bool
-        Re-identify an inadequate axis with ``ar_order="auto"``. Default True.
+        Re-identify an inadequate axis with ``ar_order="auto"``, then give an axis still
+        inadequate a residual (:class:`~ttlqg.Residual`) where the held-back tail prefers
+        it. Default True.
 
     Examples
     --------
