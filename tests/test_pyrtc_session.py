@@ -170,8 +170,8 @@ def test_the_cli_identifies_a_session_and_names_a_bad_option(closed_loop, tmp_pa
     assert result.exit_code == 2 and "error: --modes must be comma-separated" in result.output
 
 
-def test_a_session_written_by_pyrtc_gives_the_pseudo_open_loop_pyrtcs_loop_computed(tmp_path):
-    pytest.importorskip("pyrtc", reason="pyRTC (the pyrtc extra) is not installed")
+def _capture_pyrtc_session(folder: Path, pause: float):
+    """Step pyRTC's loop while its own Telemetry records 300 frames; the session's path, the loop's POL by frame."""
     from pyrtc.calibration import save_calibration
     from pyrtc.telemetry import Telemetry
 
@@ -180,7 +180,7 @@ def test_a_session_written_by_pyrtc_gives_the_pseudo_open_loop_pyrtcs_loop_compu
     added = np.random.default_rng(1).standard_normal((4000, 2)).astype(np.float32) * 0.05
     conf = {"gain": 0.3, "predictor": {"type": "persistence", "delay_frames": 2, "fit_frames": 4000}}
     with SyntheticLoop(4, 200.0, delay=2, added=added, loop_conf=conf) as system:
-        telemetry = Telemetry({"data_dir": str(tmp_path / "data")})
+        telemetry = Telemetry({"data_dir": str(folder / "data")})
         streams = [system.loop.input_stream_name("signal"), system.loop.output_stream_name("wfc")]
         saved: dict = {}
         capture = threading.Thread(target=lambda: saved.setdefault("path", telemetry.save(streams, 300)))
@@ -191,12 +191,32 @@ def test_a_session_written_by_pyrtc_gives_the_pseudo_open_loop_pyrtcs_loop_compu
             system.step("predictive_integrator")
             count = system.loop._pol_count
             pol_by_frame[int(system.loop.frame_id)] = system.loop._pol_record[(count - 1) % 4000, :2].copy()
-            time.sleep(0.002)  # let the capture keep up: a missed publication would be refused
+            time.sleep(pause)  # let the capture keep up: a missed publication would be refused
         capture.join()
         telemetry.close()
-        save_calibration(tmp_path / "im.npz", system.loop.im, "interaction_matrix")
-    session = read_pyrtc_session(saved["path"], delay=2, reconstructor=tmp_path / "im.npz")
-    ids = np.load(next(Path(saved["path"]).glob("*signal/frame_ids.npy")))
+        save_calibration(folder / "im.npz", system.loop.im, "interaction_matrix")
+    return saved["path"], pol_by_frame
+
+
+def test_a_session_written_by_pyrtc_gives_the_pseudo_open_loop_pyrtcs_loop_computed(tmp_path):
+    """pyRTC's own Telemetry writes the session; its pseudo-open loop is the one pyRTC's loop computed.
+
+    pyRTC's capture is a Python thread polling shared memory: on a loaded machine it can miss
+    a publication, and the reader then refuses the session (its hole is named; tested above).
+    That is pyRTC's timing, not the property tested here, so a session with a hole is
+    recorded again, each time with a slower loop (at most four tries).
+    """
+    pytest.importorskip("pyrtc", reason="pyRTC (the pyrtc extra) is not installed")
+    for attempt in range(4):
+        folder = tmp_path / f"try{attempt}"
+        path, pol_by_frame = _capture_pyrtc_session(folder, 0.002 * 4**attempt)
+        try:
+            session = read_pyrtc_session(path, delay=2, reconstructor=folder / "im.npz")
+            break
+        except TelemetryFormatError as error:
+            if "missed frames" not in str(error) or attempt == 3:
+                raise
+    ids = np.load(next(Path(path).glob("*signal/frame_ids.npy")))
     expected = np.array([pol_by_frame[int(i)] for i in ids[2:]])
     # pyRTC computes in float32, this reader in float64 from float32 frames.
     np.testing.assert_allclose(session.open_loop, expected, atol=1e-4 * np.abs(expected).max())
