@@ -24,18 +24,12 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
+from bench_floor_shipped import DATA, SERIES
 from tests.adversarial import crowded_spectrum
 
 import ttlqg as tt
 from ttlqg.prediction import fit_ar_predictor
 
-DATA = Path(__file__).resolve().parent.parent.parent / "shared" / "data"
-SHARED = (
-    ("keck_n0088_pseudo_open_loop", 1000.0),
-    ("seal_lab_openloop_tt_13_07_2021_12", 100.0),
-    ("seal_lab_openloop_tt_13_07_2021_14", 100.0),
-    ("seal_lab_openloop_tt_14_07_2021_16", 100.0),
-)
 TRANSIENT = 50
 TARGET = 1.05
 
@@ -65,7 +59,7 @@ def main(argv: list[str] | None = None) -> int:
     logging.disable(logging.WARNING)
     cases = [(f"crowded seed {seed}", *crowded_spectrum(seed)) for seed in options.seeds]
     if DATA.is_dir():
-        cases += [(name, np.load(DATA / f"{name}.npy"), fs) for name, fs in SHARED]
+        cases += [(name, np.load(DATA / f"{name}.npy"), fs) for name, fs in SERIES]
     print("series                              d | window (s) switch (s) | self-tuned / floor  integrator / floor")
     worst, misses, total = 0.0, 0, 0
     for name, data, fs in cases:

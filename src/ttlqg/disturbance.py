@@ -400,25 +400,30 @@ class DisturbanceModel(Document):
         -------
         StateSpace
         """
-        axes = []
-        noise = [a.noise_sigma for a in self.axes]
         if any(axis.residual is not None for axis in self.axes):
             # Every axis in innovations form (its noise in its innovation state): the model's
             # filter Riccati solution is then its W, which the LQG verifies instead of solving.
             axes = [[axis.innovations(self.fs).component()] for axis in self.axes]
             noise = [0.0] * self.n_axes
-        for axis in self.axes if not axes else ():
+        else:
+            axes, noise = self._component_axes(), [a.noise_sigma for a in self.axes]
+        model = disturbance_model(axes, noise, fs=self.fs)
+        if self.mixing is not None:
+            M = self.mixing_matrix
+            model = StateSpace(model.A, model.B, M @ model.C, model.D, model.W, M @ model.V @ M.T, fs=model.fs)
+        return model.with_delay(delay)
+
+    def _component_axes(self) -> list[list[StateSpace]]:
+        """Each axis's AR components (atmosphere first), a zero-variance placeholder for a pure-noise axis."""
+        axes = []
+        for axis in self.axes:
             components = [vibration_component(v.frequency, v.damping, v.sigma, self.fs) for v in axis.vibrations]
             if axis.atmosphere is not None:
                 components.insert(0, ar_component(axis.atmosphere.coefficients, axis.atmosphere.sigma))
             if not components:  # pure noise: a zero-variance placeholder state keeps shapes valid
                 components = [ar_component([0.0], 0.0)]
             axes.append(components)
-        model = disturbance_model(axes, noise, fs=self.fs)
-        if self.mixing is not None:
-            M = self.mixing_matrix
-            model = StateSpace(model.A, model.B, M @ model.C, model.D, model.W, M @ model.V @ M.T, fs=model.fs)
-        return model.with_delay(delay)
+        return axes
 
     def psd(self, freqs: ArrayLike) -> NDArray:
         """One-sided model PSD of each measured axis, noise included, in units squared per Hz.
