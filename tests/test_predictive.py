@@ -84,6 +84,88 @@ def test_a_dropped_frame_is_a_measured_residual_of_zero_and_the_step_allocates_n
     assert isinstance(first, tt.Controller)
 
 
+def _loop(pol, delay, first, second=None, switch_at=-1, frames=None):
+    """Close a loop on ``pol`` by hand (``y_k = pol_k + c_k``, the correction blended for a fractional delay).
+
+    ``first`` runs until ``switch_at``, where ``second`` takes over with ``start_from`` from
+    the last ``frames`` frames (all of them if None) and then steps.
+    """
+    whole, fraction = int(delay), delay - int(delay)
+    n, m = pol.shape
+    y, u = np.zeros((n, m)), np.zeros((n, m))
+
+    def command(k):
+        return u[k] if k >= 0 else np.zeros(m)
+
+    for k in range(n):
+        y[k] = pol[k] + (1 - fraction) * command(k - whole) + fraction * command(k - whole - 1)
+        if k == switch_at:
+            previous = np.vstack([np.zeros((1, m)), u[:k]])  # row j: u_{j-1}
+            start = 0 if frames is None else k + 1 - frames
+            u[k] = second.start_from(y[start : k + 1], previous[start : k + 1])
+        else:
+            u[k] = (second if 0 <= switch_at < k else first).step(y[k])
+    return y, u
+
+
+@pytest.mark.parametrize("delay", [1, 2, 1.4])
+def test_start_from_takes_over_with_the_state_of_one_that_ran_all_along(rng, delay):
+    """After a switch from an integrator, the predictive controller commands what one that ran from frame 0 does.
+
+    Its state is a finite history, so the commands agree to rounding from the switch on,
+    with exactly :meth:`settling_frames` frames given; with fewer, they do not.
+    """
+    data = _open_loop(rng, 5000)
+    pol = data[2000:]
+    reference = tt.Predictive.from_training(data[:2000], delay, orders=(8, 16))
+    _, expected = _loop(pol, delay, reference)
+    trained = tt.Predictive.from_training(data[:2000], delay, orders=(8, 16))
+    frames = trained.settling_frames()
+    assert frames == trained.order + int(np.ceil(delay))
+    switch_at = 1500
+    _, commands = _loop(pol, delay, tt.Integrator(0.3, n_inputs=2), trained, switch_at, frames)
+    scale = np.abs(expected).max()
+    np.testing.assert_allclose(commands[switch_at:], expected[switch_at:], rtol=0, atol=1e-12 * scale)
+    assert np.abs(commands[switch_at - 1] - expected[switch_at - 1]).max() > 1e-3 * scale  # it was another's loop
+    short = tt.Predictive.from_training(data[:2000], delay, orders=(8, 16))
+    _, cut = _loop(pol, delay, tt.Integrator(0.3, n_inputs=2), short, switch_at, frames - 2)
+    assert np.abs(cut[switch_at] - expected[switch_at]).max() > 1e-6 * scale
+
+
+def test_start_from_bridges_a_dropped_frame_and_refuses_what_it_cannot_use(rng):
+    data = _open_loop(rng, 3000)
+    controller = tt.Predictive.from_training(data[:2000], 2, orders=(8,))
+    y, u = data[2000:2100], np.zeros((100, 2))
+    gap = y.copy()
+    gap[95] = np.nan
+    held = y.copy()
+    held[95] = y[94]  # the sample before it again (the commands are zero: the samples are the measurements)
+    np.testing.assert_array_equal(controller.start_from(gap, u).copy(), controller.start_from(held, u).copy())
+    with pytest.raises(tt.ParameterError, match="measured frame"):
+        controller.start_from(np.vstack([y, np.full((1, 2), np.nan)]), np.zeros((101, 2)))
+    with pytest.raises(tt.ShapeError, match="previous_commands"):
+        controller.start_from(y, np.zeros((99, 2)))
+    with pytest.raises(tt.ParameterError, match="more than 1 frames"):
+        controller.start_from(y[:1], u[:1])
+
+
+def test_self_tuning_hands_the_loop_to_a_predictive_controller_bumplessly(rng):
+    """SelfTuning.switch takes a Predictive: from the switch on, the loop is the one it would have run all along."""
+    from tests.switching import Forcing
+
+    data = _open_loop(rng, 5000)
+    pol = data[2000:]
+    delay = 2
+    expected = tt.replay(pol, {"p": tt.Predictive.from_training(data[:2000], delay, orders=(16,))}, delay)["p"]
+    tuning = tt.SelfTuning(1000.0, delay, initial=tt.Integrator(0.3), interval=np.inf)
+    new = tt.Predictive.from_training(data[:2000], delay, orders=(16,))
+    run = tt.replay(pol, {"f": Forcing(tuning, new, 1500, warm=True)}, delay)["f"]
+    assert tuning.events[-1].accepted and tuning.controller is new
+    scale = np.abs(expected.commands).max()
+    np.testing.assert_allclose(run.commands[1500:], expected.commands[1500:], rtol=0, atol=1e-12 * scale)
+    np.testing.assert_allclose(run.residuals[1500 + delay :], expected.residuals[1500 + delay :], atol=1e-12 * scale)
+
+
 def test_the_predictor_is_chosen_on_held_back_data_and_misuse_is_refused(rng):
     data = _open_loop(rng, 20_000)
     predictor = tt.fit_ridge_predictor(data, 1)

@@ -85,20 +85,21 @@ def test_refuses_a_design_predicted_worse_than_the_running_controller(case):
     best = tt.LQG(plant)
     run = tt.simulate(plant, {"lqg": best}, 20_000, seed=2)["lqg"]
     design = design_from_closed_loop(run.residuals, run.commands, case.fs, case.delay, best, improvement=0.2)
-    assert not design.accepted and "no better" in design.reason
+    assert not design.accepted and "no design is better" in design.reason
     assert design.controller is not None and len(design.predicted_new) == 2
     assert sum(design.predicted_new) > 0.8 * sum(design.predicted_running)
 
 
-def test_a_model_the_verdict_finds_wanting_is_switched_in_when_the_held_back_tail_shows_it_pays():
-    """Issue 26: adequacy is reported, not a veto; the choice is made on the window's held-back tail.
+def test_a_model_the_verdict_finds_wanting_leaves_the_choice_to_the_held_back_tail():
+    """Issue 26: adequacy is reported, not a veto; the choice among the candidates is made on the held-back tail.
 
     A crowded short record (mains harmonics, a close pair, lines narrower than a bin)
     under an integrator. Without escalation the model class misses part of the spectrum
-    (its verdict is well above the limit), yet its LQG leaves far less residual on the
-    tail it did not see than the integrator does, so it is switched in, with the verdict
-    in the reason. With escalation (the default) the residual brings the verdict to the
-    limit and the design is switched in all the same.
+    (its verdict is well above the limit): its LQG still beats the integrator on the
+    tail it did not see, but the long predictive controller beats the LQG by more than
+    the margin, so the predictive one is switched in, with the verdict in the reason.
+    With escalation (the default) the residual brings the verdict to the limit, the
+    LQG comes within the margin of the predictive controller and is the one kept.
     """
     data, fs = crowded_spectrum(0)
     run = tt.replay(data, {"int": tt.Integrator(0.3)}, 1)["int"]
@@ -106,12 +107,18 @@ def test_a_model_the_verdict_finds_wanting_is_switched_in_when_the_held_back_tai
     design = design_from_closed_loop(run.residuals, run.commands, fs, 1, tt.Integrator(0.3), identify_options=options)
     assert max(design.adequacy) > tt.ADEQUACY_LIMIT
     assert design.accepted and "held-back last" in design.reason and "best linear predictor" in design.reason
-    assert sum(design.held_back_new) < (1 - DEFAULT_IMPROVEMENT) * sum(design.held_back_running)
+    held = design.held_back_designs
+    assert sum(held["LQG"]) < (1 - DEFAULT_IMPROVEMENT) * sum(design.held_back_running)
+    assert sum(held["predictive"]) < (1 - DEFAULT_IMPROVEMENT) * sum(held["LQG"])
+    assert isinstance(design.controller, tt.Predictive) and design.held_back_new == held["predictive"]
+    assert design.reason.startswith("the predictive:")
     # The tail is identify's holdout: the last 20% of the pseudo-open loop (one frame fewer at delay 1).
     assert f"last {round(0.2 * (data.shape[0] - 1))} frames" in design.reason
     escalated = design_from_closed_loop(run.residuals, run.commands, fs, 1, tt.Integrator(0.3))
     assert escalated.accepted and max(escalated.adequacy) <= tt.ADEQUACY_LIMIT
-    assert sum(escalated.held_back_new) < sum(design.held_back_new)
+    assert isinstance(escalated.controller, tt.LQG) and escalated.held_back_new == escalated.held_back_designs["LQG"]
+    assert sum(escalated.held_back_new) < sum(held["LQG"])
+    assert sum(escalated.held_back_new) * (1 - DEFAULT_IMPROVEMENT) <= sum(escalated.held_back_designs["predictive"])
 
 
 def test_refuses_when_no_model_can_be_identified():
@@ -192,7 +199,7 @@ def test_parameters_are_checked():
         tt.SelfTuning(100.0, 0)
     with pytest.raises(tt.ParameterError, match="improvement"):
         tt.SelfTuning(100.0, 1, improvement=1.5)
-    with pytest.raises(tt.ParameterError, match=r"controller must be a ttlqg\.LQG"):
+    with pytest.raises(tt.ParameterError, match=r"controller must be a ttlqg\.LQG or a ttlqg\.Predictive"):
         tt.SelfTuning(100.0, 1).switch(tt.Integrator(0.2))
 
 

@@ -231,6 +231,80 @@ class Predictive(_Sized):
 
     __call__ = step
 
+    def settling_frames(self, tolerance: float = 1e-6) -> int:
+        """Frames :meth:`start_from` needs to hold exactly the state it would have had running all along.
+
+        The state is a finite history (the last :attr:`order` pseudo-open-loop samples,
+        the ring's length for :class:`AdaptivePredictive`, and the commands still in
+        flight), so the count is exact and ``tolerance`` (kept for the signature
+        :meth:`ttlqg.LQG.settling_frames` has) does not change it.
+        """
+        return self._length + self._held
+
+    def start_from(self, measurements: ArrayLike, previous_commands: ArrayLike) -> NDArray:
+        r"""Take over a running loop from its recent frames: rebuild the history, return this frame's command.
+
+        With the commands the loop really applied (another controller's, for a bumpless
+        switch), each frame's pseudo-open-loop sample is :math:`z_j = y_j - c_j`, with the
+        correction :math:`c_j = u_{j-d}` (blended with :math:`u_{j-d-1}` for a fractional
+        delay); the ring takes the newest of them and the command ring the commands still
+        in flight, so that the next :meth:`step` continues as if this controller had run
+        all along (from :meth:`settling_frames` frames on, exactly). Frames too early for
+        their correction to be known are skipped; a row with a NaN (a frame without a
+        measurement) repeats the sample before it. :class:`AdaptivePredictive` does not
+        learn from these frames.
+
+        Parameters
+        ----------
+        measurements : array_like, shape (n_frames, n_axes)
+            ``y_0 .. y_{M-1}``, the last being this frame's (measured).
+        previous_commands : array_like, shape (n_frames, n_axes)
+            ``u_{-1} .. u_{M-2}``: row ``j`` is the command issued at the frame before ``y_j``.
+
+        Returns
+        -------
+        ndarray, shape (n_axes,)
+            The command for this frame (a read-only view, valid until the next call, as
+            from :meth:`step`).
+        """
+        y = np.asarray(measurements, dtype=float)
+        y = y[:, None] if y.ndim == 1 else y
+        u = check.as_series(previous_commands, "previous_commands", min_length=1)
+        m, d, held = self._m, self.delay, self._held
+        if y.ndim != 2 or y.shape[1] != m or u.shape != y.shape or np.isinf(y).any():
+            raise ShapeError(
+                f"measurements and previous_commands must both have shape (n, {m}) without infinities, "
+                f"got {y.shape} and {u.shape}"
+            )
+        if np.isnan(y[-1]).any():
+            raise ParameterError("measurements must end with a measured frame (this frame's), got NaN in the last row")
+        frames = y.shape[0]
+        # u_i is row i + 1; c_j = (1 - a) u_{j-d} + a u_{j-d-1}: known from frame held - 1 on.
+        first = held - 1
+        if frames <= first:
+            raise ParameterError(
+                f"measurements must hold more than {first} frames (the commands still in flight), got {frames}"
+            )
+        j = np.arange(first, frames)
+        correction = (1.0 - self.fraction) * u[j - d + 1]
+        if self.fraction:
+            correction += self.fraction * u[j - d]
+        samples = y[first:] - correction - self._mean
+        for row in range(1, samples.shape[0]):  # a dropped frame: the sample before it again
+            if np.isnan(samples[row]).any():
+                samples[row] = samples[row - 1]
+        samples = np.nan_to_num(samples[-self._length :])  # a history starting on drops: the mean
+        self.reset()
+        newest_first = samples[::-1]
+        self._lags[: newest_first.shape[0]] = newest_first
+        self._lags[self._length : self._length + newest_first.shape[0]] = newest_first
+        self._position = 0
+        # The command ring from its oldest slot: u_{k-h} (which this frame's command replaces) .. u_{k-1}.
+        index = np.arange(frames - held, frames)
+        self._commands[:] = np.where((index >= 0)[:, None], u[np.clip(index, 0, None)], 0.0)
+        self._oldest = 0
+        return self._emit()
+
     def state_space(self) -> ControllerStateSpace:
         r"""State :math:`[z_{k-1} \dots z_{k-p+1}, u_{k-1} \dots u_{k-h}]` (centred, the mean left out).
 

@@ -178,7 +178,8 @@ def run_demo(
     self_tuning = None
     if settings.self_tune:
         interval = settings.tune_interval_seconds
-        say(f"self-tuning: from the integrator, an LQG re-tuned every {interval:g} s from the loop's own telemetry")
+        say(f"self-tuning: from the integrator, re-tuned (LQG or predictive) every {interval:g} s "
+            "from the loop's own telemetry")
         start = Integrator(integrator.gain)
         tuning = SelfTuning(fs, used, initial=start, interval=interval, asynchronous=settings.realtime)
         file = "closed_loop_self_tuning.h5"

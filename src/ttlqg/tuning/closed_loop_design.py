@@ -1,17 +1,21 @@
-r"""One re-tune of a closed loop: identify from its telemetry, design an LQG, decide (:class:`TuningEvent`).
+r"""One re-tune of a closed loop: identify from its telemetry, design the candidates, decide (:class:`TuningEvent`).
 
 :func:`design_from_closed_loop` is the pure function :class:`ttlqg.SelfTuning` runs at
 each re-tune (in its worker, in real time): from the measurements and the commands the
 loop applied it rebuilds the pseudo-open loop, identifies a model on the window's head,
-designs the LQG and says whether it is worth switching to (a :class:`TuningDesign`),
-with the reason.
+designs the LQG, trains the predictive controller and says whether the better of them is
+worth switching to (a :class:`TuningDesign`), with the reason.
 
 The choice is made as ``ttlqg tune`` makes it, on data the design did not see: the
-design and the running controller are both replayed on the window's pseudo-open loop
-and scored on its held-back tail. The model's adequacy verdict is reported beside the
-decision, never a veto: a model the verdict finds wanting can still be far better than
-the running controller (an integrator at twice the floor), and a veto would keep the
-loop there; the held-back comparison is what says whether the switch pays.
+candidates (the LQG on the identified model, and the long-memory predictive controller
+trained on the same head, :class:`ttlqg.Predictive`) and the running controller are all
+replayed on the window's pseudo-open loop and scored on its held-back tail; the best
+candidate is switched in when it beats the running controller by the margin. The
+model's adequacy verdict is reported beside the decision, never a veto: a model the
+verdict finds wanting can still be far better than the running controller (an
+integrator at twice the floor), and where its class misses part of a crowded spectrum
+the predictive candidate wins the comparison; a veto would keep the loop at the
+integrator. The held-back comparison is what says whether the switch pays.
 """
 
 from __future__ import annotations
@@ -28,9 +32,11 @@ from numpy.typing import NDArray
 
 from ..analysis import predicted_variance
 from ..controllers import LQG, Controller
+from ..disturbance import default_axis_names
 from ..errors import ParameterError, TtlqgError, UnstableClosedLoopError
+from ..predictive import Predictive
 from ..simulate import replay
-from ..telemetry.checks import MIN_SAMPLES
+from ..telemetry.checks import MIN_SAMPLES, check_resolvable
 from ..telemetry.pol import pseudo_open_loop
 
 if TYPE_CHECKING:
@@ -76,8 +82,9 @@ class TuningDesign:
         True when the design should replace the running controller.
     reason : str
         Why, in words.
-    controller : LQG or None
-        The new design (None when none could be made).
+    controller : LQG or Predictive or None
+        The best design (None when none could be made): the LQG, or the predictive
+        controller where it did better on the held-back tail.
     predicted_new, predicted_running : tuple of float or None
         Predicted residual variance per axis of the design and of the running controller, on
         the identified plant (units squared; ``inf`` for an unstable loop).
@@ -89,6 +96,9 @@ class TuningDesign:
         replayed on the window's pseudo-open loop and scored on its held-back tail (units
         squared; ``inf`` where the running controller cannot close this loop; None where
         the window has no tail). What the decision compares.
+    held_back_designs : dict of str to tuple of float, or None
+        The same for every candidate design, by its name (the LQG's and the predictive
+        controller's); ``held_back_new`` is the best one's. None where the window has no tail.
     model : dict or None
         The identified model (:meth:`ttlqg.DisturbanceModel.to_dict`).
     frames_used : int
@@ -103,7 +113,7 @@ class TuningDesign:
 
     accepted: bool
     reason: str
-    controller: LQG | None = None
+    controller: LQG | Predictive | None = None
     predicted_new: tuple[float, ...] | None = None
     predicted_running: tuple[float, ...] | None = None
     adequacy: tuple[float, ...] | None = None
@@ -113,6 +123,7 @@ class TuningDesign:
     seconds: float = 0.0
     held_back_new: tuple[float, ...] | None = None
     held_back_running: tuple[float, ...] | None = None
+    held_back_designs: dict[str, tuple[float, ...]] | None = None
 
 
 @dataclass(frozen=True)
@@ -132,7 +143,7 @@ class TuningEvent:
         The controller running after the decision.
     predicted_new, predicted_running, adequacy, model, frames_used, frames_filled, seconds
         As in :class:`TuningDesign`.
-    held_back_new, held_back_running
+    held_back_new, held_back_running, held_back_designs
         As in :class:`TuningDesign`.
     """
 
@@ -150,6 +161,7 @@ class TuningEvent:
     seconds: float = 0.0
     held_back_new: tuple[float, ...] | None = None
     held_back_running: tuple[float, ...] | None = None
+    held_back_designs: dict[str, tuple[float, ...]] | None = None
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> TuningEvent:
@@ -163,7 +175,9 @@ class TuningEvent:
                    numbers(data.get("predicted_running")), numbers(data.get("adequacy")), data.get("model"),
                    int(data.get("frames_used", 0)), int(data.get("frames_filled", 0)),
                    float(data.get("seconds", 0.0)), numbers(data.get("held_back_new")),
-                   numbers(data.get("held_back_running")))  # fmt: skip
+                   numbers(data.get("held_back_running")),
+                   None if data.get("held_back_designs") is None else
+                   {str(name): numbers(values) for name, values in data["held_back_designs"].items()})  # fmt: skip
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready (infinite variances and verdicts not computed as None)."""
@@ -186,6 +200,8 @@ class TuningEvent:
             "seconds": float(self.seconds),
             "held_back_new": numbers(self.held_back_new),
             "held_back_running": numbers(self.held_back_running),
+            "held_back_designs": None if self.held_back_designs is None else
+            {name: numbers(values) for name, values in self.held_back_designs.items()},
         }
 
 
@@ -232,14 +248,19 @@ def design_from_closed_loop(
     improvement: float = DEFAULT_IMPROVEMENT,
     identify_options: IdentifyOptions | Mapping[str, Any] | None = None,
 ) -> TuningDesign:
-    """Identify from closed-loop telemetry, design an LQG, and decide whether it should take over.
+    """Identify from closed-loop telemetry, design the candidates, and decide whether the best should take over.
 
     The window's pseudo-open loop is cut as :func:`ttlqg.identify` cuts it for its verdict
-    (the last ``holdout`` of it held back): the model is identified and the LQG designed
-    on the head; the design and the running controller are then both replayed on the
-    whole window and the design is switched in when its residual variance on the tail
-    (summed over axes) beats the running controller's by ``improvement``. The model's
-    adequacy verdict is reported in the reason, not used to refuse.
+    (the last ``holdout`` of it held back). On the head, the model is identified and the
+    LQG designed, and the predictive controller is trained
+    (:meth:`ttlqg.Predictive.from_training`: history and ridge validated up to 512 lags).
+    The candidates and the running controller are then all replayed on the whole window;
+    the candidate with the lowest residual variance on the tail (summed over axes) is
+    switched in when it beats the running controller's by ``improvement`` (the LQG is
+    kept over the predictive controller unless that beats it by ``improvement`` too). Either
+    candidate may be missing (a failed identification leaves the predictive one; a window
+    without a tail, the LQG alone, judged by prediction). The model's adequacy verdict
+    is reported in the reason, not used to refuse.
 
     Parameters
     ----------
@@ -293,44 +314,70 @@ def design_from_closed_loop(
     split = n_frames - round(options.holdout * n_frames)
     if split < MIN_SAMPLES or n_frames - split < MIN_HELD_BACK_FRAMES:
         split = n_frames  # too short to hold a tail back: identified on all of it, judged by prediction
+    designs: dict[str, LQG | Predictive] = {}
+    model = plant = None
+    failure = ""
     try:
         model = identify(pol[:split], fs, **options.kwargs()).model
         plant = model.to_statespace(delay)
-        controller = LQG(plant, name="LQG (self-tuned)", model=model)
+        designs["LQG"] = LQG(plant, name="LQG (self-tuned)", model=model)
     except TtlqgError as error:
-        return refuse(f"no design from {split} frames: {error}", frames_used=n_frames, frames_filled=filled)
-    new = tuple(float(v) for v in predicted_variance(plant, controller))
-    try:
-        old = tuple(float(v) for v in predicted_variance(plant, running))
-    except (UnstableClosedLoopError, ParameterError):
-        old = tuple(float("inf") for _ in new)
-    adequacy = tuple(float(axis.fit.adequacy.get(whole, np.nan)) if axis.fit else np.nan for axis in model.axes)
-    held_new: tuple[float, ...] | None = None
-    held_running: tuple[float, ...] | None = None
+        failure = f"no LQG: {error}"
     if split < n_frames:
+        # The model-free candidate, on the same head: where the model's class misses part of
+        # the spectrum (a crowded one), the validated long predictor can still reach the floor.
         try:
-            held_new, held_running = _held_back_variances(pol, split, delay, controller, running)
+            # identify's refusals of data no fit can describe (a dead axis, one below float64's
+            # resolution, outliers) hold for the model-free fit too: it is not fitted silently.
+            check_resolvable(pol[:split], default_axis_names(pol.shape[1]))
+            designs["predictive"] = Predictive.from_training(pol[:split], delay)
+            designs["predictive"].name = "predictive (self-tuned)"
         except TtlqgError as error:
-            return refuse(f"the design could not be replayed on the window: {error}", controller=controller,
-                          frames_used=n_frames, frames_filled=filled)  # fmt: skip
-    known = dict(
+            failure += f"{'; ' if failure else ''}no predictive controller: {error}"
+    if not designs:
+        return refuse(f"no design from {split} frames: {failure}", frames_used=n_frames, frames_filled=filled)
+    lqg = designs.get("LQG")
+    new: tuple[float, ...] | None = None
+    old: tuple[float, ...] | None = None
+    adequacy: tuple[float, ...] | None = None
+    if lqg is not None and plant is not None and model is not None:
+        new = tuple(float(v) for v in predicted_variance(plant, lqg))
+        try:
+            old = tuple(float(v) for v in predicted_variance(plant, running))
+        except (UnstableClosedLoopError, ParameterError):
+            old = tuple(float("inf") for _ in new)
+        adequacy = tuple(float(axis.fit.adequacy.get(whole, np.nan)) if axis.fit else np.nan for axis in model.axes)
+    known: dict[str, Any] = dict(
         frames_filled=filled,
         predicted_new=new,
         predicted_running=old,
         adequacy=adequacy,
-        model=model.to_dict(),
+        model=None if model is None else model.to_dict(),
         frames_used=n_frames,
-        held_back_new=held_new,
-        held_back_running=held_running,
     )
-    if held_new is not None and held_running is not None:  # both or neither
-        total_new, total_old = sum(held_new), sum(held_running)
+    if split < n_frames:
+        held = {name: _held_back_variance(pol, split, delay, design) for name, design in designs.items()}
+        held_running = _held_back_variance(pol, split, delay, running)
+        # The model's design unless the model-free one beats it by the same margin: the
+        # margin is the tail's sampling error, and on a tie the LQG keeps the physics (its
+        # model, its report) and a step that does not grow with the history.
+        best = min(held, key=lambda name: sum(held[name]))
+        if "LQG" in held and sum(held[best]) >= sum(held["LQG"]) * (1.0 - improvement):
+            best = "LQG"
+        known.update(held_back_new=held[best], held_back_running=held_running, held_back_designs=held)
+        if not np.isfinite(sum(held[best])):
+            return refuse(f"no design could close the loop on the window's last {n_frames - split} frames",
+                          controller=designs[best], **known)  # fmt: skip
+        total_new, total_old = sum(held[best]), sum(held_running)
         judged = f"on the held-back last {n_frames - split} frames"
     else:
-        total_new, total_old, judged = sum(new), sum(old), f"as predicted ({n_frames} frames hold no held-back tail)"
+        best = "LQG"
+        total_new, total_old = sum(new), sum(old)
+        judged = f"as predicted ({n_frames} frames hold no held-back tail)"
+    controller = designs[best]
     if not total_new < total_old * (1.0 - improvement):
         return refuse(
-            f"the design is no better than the running {running.name} {judged}: variance {total_new:.4g} "
+            f"no design is better than the running {running.name} {judged}: the {best}'s variance {total_new:.4g} "
             f"against {total_old:.4g} (needs {improvement:.1%} less)",
             controller=controller,
             **known,
@@ -338,35 +385,38 @@ def design_from_closed_loop(
     gain = "the running one cannot close this loop" if not np.isfinite(total_old) else (
         f"{1 - total_new / total_old:.1%} less variance than the running {running.name}")  # fmt: skip
     notes = ""
-    worst = max((a for a in adequacy if np.isfinite(a)), default=np.nan)
+    others = [name for name in designs if name != best and np.isfinite(sum(held[name]))] if split < n_frames else []
+    for name in others:
+        notes += f" (the {name}'s: {sum(held[name]):.4g} against {total_new:.4g})"
+    worst = max((a for a in adequacy or () if np.isfinite(a)), default=np.nan)
     if np.isfinite(worst) and worst > ADEQUACY_LIMIT:
         # Reported, not a veto: the held-back tail has just shown the switch pays.
         notes += (f" (the model predicts {worst:.3f}x as badly as the best linear predictor, above "
                   f"{ADEQUACY_LIMIT:g}: its class misses part of this spectrum)")  # fmt: skip
+    if failure:
+        notes += f" ({failure})"
     if filled:
         notes += f" ({filled} dropped frames bridged)"
     return TuningDesign(
         True,
-        f"{gain} {judged}{notes}",
+        f"the {best}: {gain} {judged}{notes}",
         controller,
         seconds=time.perf_counter() - started,
         **known,
     )
 
 
-def _held_back_variances(
-    pol: NDArray, split: int, delay: float, design: LQG, running: Controller
-) -> tuple[tuple[float, ...], tuple[float, ...]]:
-    """Mean square residual per axis on ``pol[split:]`` of the design and the running controller, replayed on ``pol``.
+def _held_back_variance(pol: NDArray, split: int, delay: float, controller: Controller) -> tuple[float, ...]:
+    """Mean square residual per axis on ``pol[split:]`` of ``controller`` replayed on the whole of ``pol``.
 
-    Both run from the window's first frame (the head is their warm-up) on copies, so
-    neither the loop's controller nor the design's state is touched. A running controller
-    that cannot close this loop (refused by :func:`ttlqg.replay`'s check) scores ``inf``.
+    It runs from the window's first frame (the head is its warm-up) on a copy, so neither
+    the loop's controller nor a design's state is touched. A controller that cannot close
+    this loop (refused by :func:`ttlqg.replay`'s check, or diverging on it) scores ``inf``.
     """
-    runs = replay(pol, {"design": copy.deepcopy(design)}, delay)
-    held_new = tuple(float(v) for v in np.mean(runs["design"].residuals[split:] ** 2, axis=0))
     try:
-        runs = replay(pol, {"running": copy.deepcopy(running)}, delay)
+        runs = replay(pol, {"scored": copy.deepcopy(controller)}, delay)
     except (UnstableClosedLoopError, ParameterError):
-        return held_new, tuple(float("inf") for _ in held_new)
-    return held_new, tuple(float(v) for v in np.mean(runs["running"].residuals[split:] ** 2, axis=0))
+        return tuple(float("inf") for _ in range(pol.shape[1]))
+    with np.errstate(over="ignore", invalid="ignore"):
+        variance = np.mean(runs["scored"].residuals[split:] ** 2, axis=0)
+    return tuple(float(v) if np.isfinite(v) else float("inf") for v in variance)

@@ -12,23 +12,29 @@ controller that does the same on any loop ttlqg runs (:func:`ttlqg.simulate`,
    pseudo-open loop, :math:`\mathrm{pol}_k = y_k - u_{k-d}` (ttlqg's convention, the
    corrector's position adds; :func:`ttlqg.pseudo_open_loop`), identifies a disturbance
    model from the window's head (:func:`ttlqg.identify`, adequacy scored at the loop's
-   delay) and designs an LQG (:func:`design_from_closed_loop`).
-3. It switches only when the design is better where it can be checked, as ``ttlqg tune``
-   chooses: the design and the running controller are replayed on the window's
-   pseudo-open loop, and the design's residual variance on the held-back tail (the last
-   ``holdout`` of the window, which the model did not see) must be below the running
-   controller's by ``improvement`` (a window too short for a tail: the predicted
-   variances on the identified plant, :func:`ttlqg.predicted_variance`). The model's
-   adequacy verdict (:data:`ttlqg.ADEQUACY_LIMIT`) is reported, not a veto: a model
-   the verdict finds wanting can still be far better than the loop's integrator.
+   delay) and designs an LQG; on the same head it trains the long-memory predictive
+   controller (:class:`ttlqg.Predictive`, history validated up to 512 lags)
+   (:func:`design_from_closed_loop`).
+3. It chooses as ``ttlqg tune`` chooses, where it can be checked: the candidates and the
+   running controller are replayed on the window's pseudo-open loop and scored on its
+   held-back tail (the last ``holdout`` of the window, which neither design saw). The
+   best candidate (the LQG unless the predictive one beats it by ``improvement``) is
+   switched in when its residual variance there is below the running controller's by
+   ``improvement``; a window too short for a tail has the LQG alone, judged by the
+   predicted variances on the identified plant (:func:`ttlqg.predicted_variance`). The
+   model's adequacy verdict (:data:`ttlqg.ADEQUACY_LIMIT`) is reported, not a veto: a
+   crowded spectrum the model's class misses still gets the predictive controller, and a
+   model the verdict finds wanting can still be far better than the loop's integrator.
    Otherwise the running controller stays, and the refusal is logged with its reason.
-4. The switch is bumpless: the new LQG takes over with the state estimate it would hold had
+4. The switch is bumpless: the new controller takes over with the state it would hold had
    it run all along, computed from the recent frames with the commands the loop really
-   applied (:meth:`ttlqg.LQG.start_from`, over the estimator's settling time), so its first
-   command continues the loop instead of restarting it from zero.
+   applied (:meth:`ttlqg.LQG.start_from` over the estimator's settling time; the
+   predictive controller's finite history exactly, :meth:`ttlqg.Predictive.start_from`),
+   so its first command continues the loop instead of restarting it from zero.
 
 Every attempt is a :class:`TuningEvent` in :attr:`SelfTuning.events`: frame, decision,
-reason, both predicted and both held-back variances, adequacy and the model (JSON-ready),
+reason, both predicted and the held-back variances (each candidate's and the running
+controller's), adequacy and the model (JSON-ready),
 which a real-time run saves in its telemetry metadata.
 
 The design takes seconds. ``asynchronous=False`` (offline loops) computes it at the frame it
@@ -53,6 +59,7 @@ from .. import _validation as check
 from .._lifetime import die_with_parent
 from ..controllers import LQG, Controller, ControllerStateSpace, Integrator
 from ..errors import ParameterError
+from ..predictive import Predictive
 from ..telemetry.checks import MIN_SAMPLES, check_sampling_frequency
 from .closed_loop_design import DEFAULT_IMPROVEMENT, TuningDesign, TuningEvent, design_from_closed_loop
 
@@ -336,11 +343,17 @@ class SelfTuning:
         """Re-tune after the next frame, whatever the interval (on demand)."""
         self._requested = True
 
-    def switch(self, controller: LQG, reason: str = "switched on request") -> None:
-        """Hand the loop to ``controller`` bumplessly at the next measured frame (:meth:`LQG.start_from`)."""
-        if not isinstance(controller, LQG):
+    def switch(self, controller: LQG | Predictive, reason: str = "switched on request") -> None:
+        """Hand the loop to ``controller`` bumplessly at the next measured frame.
+
+        ``controller`` takes over from the loop's recent frames and the commands really
+        applied (:meth:`ttlqg.LQG.start_from`, :meth:`ttlqg.Predictive.start_from`), so its
+        first command continues the loop.
+        """
+        if not isinstance(controller, LQG | Predictive):
             raise ParameterError(
-                f"controller must be a ttlqg.LQG (its state is estimated), got {type(controller).__name__}"
+                f"controller must be a ttlqg.LQG or a ttlqg.Predictive (it takes over from the loop's recent "
+                f"frames), got {type(controller).__name__}"
             )
         if (controller.n_inputs, controller.n_measurements) != (self.n_inputs, self.n_measurements):
             raise ParameterError(
