@@ -111,7 +111,7 @@ def test_a_model_the_verdict_finds_wanting_leaves_the_choice_to_the_held_back_ta
     assert sum(held["LQG"]) < (1 - DEFAULT_IMPROVEMENT) * sum(design.held_back_running)
     assert sum(held["predictive"]) < (1 - DEFAULT_IMPROVEMENT) * sum(held["LQG"])
     assert isinstance(design.controller, tt.Predictive) and design.held_back_new == held["predictive"]
-    assert design.reason.startswith("the predictive:")
+    assert design.reason.startswith("the predictive:") and "trained again on all" in design.reason
     # The tail is identify's holdout: the last 20% of the pseudo-open loop (one frame fewer at delay 1).
     assert f"last {round(0.2 * (data.shape[0] - 1))} frames" in design.reason
     escalated = design_from_closed_loop(run.residuals, run.commands, fs, 1, tt.Integrator(0.3))
@@ -144,6 +144,7 @@ def test_self_tuning_reaches_the_true_lqg_after_its_first_switch(case):
     assert first.model["schema"] == "ttlqg.disturbance_model" and "held-back last 4000 frames" in first.reason
     # Chosen on the tail the model did not see: the replayed design beat the integrator there by the margin.
     assert sum(first.held_back_new) < (1 - DEFAULT_IMPROVEMENT) * sum(first.held_back_running)
+    assert set(first.held_back_designs) == {"LQG", "predictive"} and first.held_back_new == first.held_back_designs["LQG"]
     tuned = tuning.controller
     achieved = tt.predicted_variance(plant, tuned).sum()
     optimal = tt.predicted_variance(plant, tt.LQG(plant)).sum()
@@ -183,7 +184,9 @@ def test_events_are_json_ready_and_reset_clears_them(case):
     tt.simulate(plant, {"self": tuning}, 5_500, seed=1)
     assert tuning.events
     text = json.dumps([event.to_dict() for event in tuning.events])
-    assert "reason" in text
+    assert "reason" in text and "held_back_designs" in text
+    back = [tt.TuningEvent.from_dict(data) for data in json.loads(text)]
+    assert json.dumps([e.to_dict() for e in back]) == text
     tuning.reset()
     assert tuning.events == [] and tuning.controller is tuning.initial
 

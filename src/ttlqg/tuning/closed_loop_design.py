@@ -385,6 +385,17 @@ def design_from_closed_loop(
     gain = "the running one cannot close this loop" if not np.isfinite(total_old) else (
         f"{1 - total_new / total_old:.1%} less variance than the running {running.name}")  # fmt: skip
     notes = ""
+    if isinstance(controller, Predictive):
+        # Chosen on the tail; what runs is trained on the whole window, as ``ttlqg tune``
+        # retrains its winner: on a crowded spectrum a fifth more record is worth having
+        # (lines narrower than a bin are resolved by the record's length).
+        try:
+            retrained = Predictive.from_training(pol, delay)
+            retrained.name = controller.name
+            controller = retrained
+            notes += f" (trained again on all {n_frames} frames)"
+        except TtlqgError as error:
+            notes += f" (kept as trained on the head: {error})"
     others = [name for name in designs if name != best and np.isfinite(sum(held[name]))] if split < n_frames else []
     for name in others:
         notes += f" (the {name}'s: {sum(held[name]):.4g} against {total_new:.4g})"

@@ -480,6 +480,7 @@ class SelfTuning:
                 seconds=design.seconds,
                 held_back_new=design.held_back_new,
                 held_back_running=design.held_back_running,
+                held_back_designs=design.held_back_designs,
             )
         )
 
