@@ -121,6 +121,23 @@ def test_a_model_the_verdict_finds_wanting_leaves_the_choice_to_the_held_back_ta
     assert sum(escalated.held_back_new) * (1 - DEFAULT_IMPROVEMENT) <= sum(escalated.held_back_designs["predictive"])
 
 
+def test_a_failed_identification_leaves_the_predictive_candidate(case, monkeypatch):
+    """Where no model can be made from the window, the model-free candidate is still chosen on the tail."""
+    import ttlqg.identification
+
+    def refuse(*args, **kwargs):
+        raise tt.ParameterError("no model today")
+
+    plant = case.plant()
+    run = tt.simulate(plant, {"int": tt.Integrator(0.3)}, 6000, seed=4)["int"]
+    monkeypatch.setattr(ttlqg.identification, "identify", refuse)
+    design = design_from_closed_loop(run.residuals, run.commands, case.fs, case.delay, tt.Integrator(0.3))
+    assert design.accepted and isinstance(design.controller, tt.Predictive)
+    assert "no LQG: no model today" in design.reason and design.model is None and design.predicted_new is None
+    assert set(design.held_back_designs) == {"predictive"}
+    assert sum(design.held_back_new) < (1 - DEFAULT_IMPROVEMENT) * sum(design.held_back_running)
+
+
 def test_refuses_when_no_model_can_be_identified():
     run = np.zeros((500, 2))  # a loop that measured nothing: degenerate, refused with the reason
     design = design_from_closed_loop(run, np.zeros((500, 2)), 1000.0, 1, tt.Integrator(0.3))
@@ -144,7 +161,8 @@ def test_self_tuning_reaches_the_true_lqg_after_its_first_switch(case):
     assert first.model["schema"] == "ttlqg.disturbance_model" and "held-back last 4000 frames" in first.reason
     # Chosen on the tail the model did not see: the replayed design beat the integrator there by the margin.
     assert sum(first.held_back_new) < (1 - DEFAULT_IMPROVEMENT) * sum(first.held_back_running)
-    assert set(first.held_back_designs) == {"LQG", "predictive"} and first.held_back_new == first.held_back_designs["LQG"]
+    assert set(first.held_back_designs) == {"LQG", "predictive"}
+    assert first.held_back_new == first.held_back_designs["LQG"]
     tuned = tuning.controller
     achieved = tt.predicted_variance(plant, tuned).sum()
     optimal = tt.predicted_variance(plant, tt.LQG(plant)).sum()

@@ -398,7 +398,7 @@ def design_from_closed_loop(
             notes += f" (kept as trained on the head: {error})"
     others = [name for name in designs if name != best and np.isfinite(sum(held[name]))] if split < n_frames else []
     for name in others:
-        notes += f" (the {name}'s: {sum(held[name]):.4g} against {total_new:.4g})"
+        notes += f" (the {name}'s variance there: {sum(held[name]):.4g} against {total_new:.4g})"
     worst = max((a for a in adequacy or () if np.isfinite(a)), default=np.nan)
     if np.isfinite(worst) and worst > ADEQUACY_LIMIT:
         # Reported, not a veto: the held-back tail has just shown the switch pays.
