@@ -138,6 +138,21 @@ def test_a_failed_identification_leaves_the_predictive_candidate(case, monkeypat
     assert sum(design.held_back_new) < (1 - DEFAULT_IMPROVEMENT) * sum(design.held_back_running)
 
 
+def test_a_replay_that_fails_is_a_refusal_not_a_crash(case, monkeypatch):
+    """design_from_closed_loop never raises for what the data do: a candidate the replay refuses is a refusal."""
+    import ttlqg.tuning.closed_loop_design as design_module
+
+    def refuse(*args, **kwargs):
+        raise tt.ShapeError("no replay today")
+
+    plant = case.plant()
+    run = tt.simulate(plant, {"int": tt.Integrator(0.3)}, 6000, seed=4)["int"]
+    monkeypatch.setattr(design_module, "replay", refuse)
+    design = design_from_closed_loop(run.residuals, run.commands, case.fs, case.delay, tt.Integrator(0.3))
+    assert not design.accepted and "could not be replayed on the window: no replay today" in design.reason
+    assert isinstance(design.controller, tt.LQG) and design.model is not None
+
+
 def test_refuses_when_no_model_can_be_identified():
     run = np.zeros((500, 2))  # a loop that measured nothing: degenerate, refused with the reason
     design = design_from_closed_loop(run, np.zeros((500, 2)), 1000.0, 1, tt.Integrator(0.3))

@@ -355,20 +355,26 @@ def design_from_closed_loop(
         model=None if model is None else model.to_dict(),
         frames_used=n_frames,
     )
+    totals: dict[str, float] = {}  # each candidate's held-back variance, summed over the axes
     if split < n_frames:
-        held = {name: _held_back_variance(pol, split, delay, design) for name, design in designs.items()}
-        held_running = _held_back_variance(pol, split, delay, running)
+        try:
+            held = {name: _held_back_variance(pol, split, delay, design) for name, design in designs.items()}
+            held_running = _held_back_variance(pol, split, delay, running)
+        except TtlqgError as error:
+            return refuse(f"the designs could not be replayed on the window: {error}", controller=designs.get("LQG"),
+                          **known)  # fmt: skip
+        totals = {name: sum(variances) for name, variances in held.items()}
         # The model's design unless the model-free one beats it by the same margin: the
         # margin is the tail's sampling error, and on a tie the LQG keeps the physics (its
         # model, its report) and a step that does not grow with the history.
-        best = min(held, key=lambda name: sum(held[name]))
-        if "LQG" in held and sum(held[best]) >= sum(held["LQG"]) * (1.0 - improvement):
+        best = min(totals, key=totals.__getitem__)
+        if "LQG" in totals and totals[best] >= totals["LQG"] * (1.0 - improvement):
             best = "LQG"
         known.update(held_back_new=held[best], held_back_running=held_running, held_back_designs=held)
-        if not np.isfinite(sum(held[best])):
+        if not np.isfinite(totals[best]):
             return refuse(f"no design could close the loop on the window's last {n_frames - split} frames",
                           controller=designs[best], **known)  # fmt: skip
-        total_new, total_old = sum(held[best]), sum(held_running)
+        total_new, total_old = totals[best], sum(held_running)
         judged = f"on the held-back last {n_frames - split} frames"
     else:
         best = "LQG"
@@ -396,9 +402,9 @@ def design_from_closed_loop(
             notes += f" (trained again on all {n_frames} frames)"
         except TtlqgError as error:
             notes += f" (kept as trained on the head: {error})"
-    others = [name for name in designs if name != best and np.isfinite(sum(held[name]))] if split < n_frames else []
-    for name in others:
-        notes += f" (the {name}'s variance there: {sum(held[name]):.4g} against {total_new:.4g})"
+    for name, total in totals.items():
+        if name != best and np.isfinite(total):
+            notes += f" (the {name}'s variance there: {total:.4g} against {total_new:.4g})"
     worst = max((a for a in adequacy or () if np.isfinite(a)), default=np.nan)
     if np.isfinite(worst) and worst > ADEQUACY_LIMIT:
         # Reported, not a veto: the held-back tail has just shown the switch pays.
