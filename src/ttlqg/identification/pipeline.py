@@ -257,7 +257,7 @@ def identify(
         axis, line_flags = _line_powers(axis, spectrum, spectrum.psd[:, i])
         if with_residual[i]:  # the innovations of the final components, over the whole series
             if alone[i]:  # the residual alone (a PSD fit without refinement would bring components back)
-                axis = AxisModel(None, (), float(np.std(centred[:, i])), name=axis.name)
+                axis = _residual_alone(axis.name, centred[:, i])
             axis = replace(axis, residual=_fit_residual(axis, centred[:, i], fs))
         total = _axis_psd(axis, spectrum) * axis.residual_colouring(spectrum.freqs, fs)
         flags = line_flags + _flags(axis, spectrum, spectrum.psd[:, i], total, at_bounds[i], adequacy[i], tried_auto[i])
@@ -461,6 +461,11 @@ def _fit_residual(axis: AxisModel, series: NDArray, fs: float) -> Residual | Non
     return Residual(tuple(float(v) for v in b), float(np.sqrt(predictor.training_variance[0])))
 
 
+def _residual_alone(name: str, column: NDArray) -> AxisModel:
+    """The residual-alone candidate's base: no components, white noise of the column's variance."""
+    return AxisModel(None, (), float(np.std(column)), name=name)
+
+
 def _add_residuals(
     axes: list[AxisModel],
     adequacy: list[dict[int, float]],
@@ -488,8 +493,7 @@ def _add_residuals(
     head = series[:split] - series[:split].mean(axis=0)
     options: list[list[AxisModel]] = [[] for _ in axes]
     for i in poor:
-        alone = AxisModel(None, (), float(np.std(head[:, i])), name=axes[i].name)
-        for base in (axes[i], alone):
+        for base in (axes[i], _residual_alone(axes[i].name, head[:, i])):
             residual = _fit_residual(base, head[:, i], fs)
             if residual is not None:
                 options[i].append(replace(base, residual=residual))
