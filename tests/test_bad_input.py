@@ -215,12 +215,12 @@ def test_a_schedule_option_that_is_not_a_number_is_named_with_its_value():
         parse_schedule("sine:amplitude=abc")
 
 
-@pytest.mark.parametrize("version", [True, 1.0, "1", 2, None])
+@pytest.mark.parametrize("version", [True, 1.0, "1", 3, None])
 def test_a_model_file_of_another_version_is_refused(version):
     model = tt.identify(np.random.default_rng(1).standard_normal((3000, 2)), FS, refine=False).model
     data = json.loads(model.to_json())
     data["version"] = version
-    with pytest.raises(tt.ParameterError, match=r"version must be one of \[1\]"):
+    with pytest.raises(tt.ParameterError, match=r"version must be one of \[1, 2\]"):
         tt.DisturbanceModel.from_dict(data)
 
 

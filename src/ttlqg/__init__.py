@@ -26,6 +26,7 @@ if TYPE_CHECKING:  # the same names, eagerly, for type checkers and IDEs
         rejection_transfer,
         variance_standard_error,
     )
+    from .continuous import ContinuousModel, van_loan
     from .controller_file import load_controller, save_controller
     from .controllers import LQG, Controller, ControllerStateSpace, Integrator, OpenLoop
     from .disturbance import Atmosphere, AxisModel, DisturbanceModel, FitQuality, Residual, Vibration
@@ -102,6 +103,8 @@ _LAZY: dict[str, str] = {
     "Integrator": "controllers",
     "LQG": "controllers",
     "OpenLoop": "controllers",
+    "ContinuousModel": "continuous",
+    "van_loan": "continuous",
     "Atmosphere": "disturbance",
     "AxisModel": "disturbance",
     "DisturbanceModel": "disturbance",
@@ -273,6 +276,8 @@ __all__ = [
     "save_controller",
     "load_controller",
     "DisturbanceModel",
+    "ContinuousModel",
+    "van_loan",
     "AxisModel",
     "Atmosphere",
     "Vibration",

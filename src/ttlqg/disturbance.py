@@ -4,11 +4,12 @@ A :class:`DisturbanceModel` is what :func:`ttlqg.identify` finds (``.model`` of 
 also write by hand. It turns into the state-space model of the paper
 (:meth:`DisturbanceModel.to_statespace`) and round-trips through JSON.
 
-JSON schema (``schema = "ttlqg.disturbance_model"``, ``version = 1``)::
+JSON schema (``schema = "ttlqg.disturbance_model"``, ``version = 2``)::
 
     {
-      "schema": "ttlqg.disturbance_model", "version": 1,
-      "fs": 1000.0,                        # Hz
+      "schema": "ttlqg.disturbance_model", "version": 2,
+      "fs": 1000.0,                        # Hz: the rate the model is for (identified at, or resampled to)
+      "sampling": "exposure",              # what a frame measured: "exposure" (its average) or "point"
       "units": "arcsec",                   # measurement units (free text)
       "axes": [
         {"name": "tip",
@@ -25,6 +26,11 @@ JSON schema (``schema = "ttlqg.disturbance_model"``, ``version = 1``)::
       "config": {...},                     # options of the identification
       "software_version": "0.1.0"
     }
+
+Version 1 files (no ``sampling``) still load, as ``"exposure"``: a camera integrating over
+the frame, which is what every sensor ttlqg reads does. ``sampling`` is what the
+continuous-time form (:meth:`DisturbanceModel.continuous`, :mod:`ttlqg.continuous`) needs
+to take the model to another rate (:meth:`DisturbanceModel.at_rate`).
 
 Sigmas are in measurement units, frequencies in Hz, damping and AR coefficients are
 dimensionless. The AR recursion is ``x_k = a1 x_{k-1} + a2 x_{k-2} + e_k``.
@@ -47,7 +53,7 @@ from __future__ import annotations
 
 import json
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -55,6 +61,9 @@ from numpy.typing import ArrayLike, NDArray
 from . import _validation as check
 from .errors import ParameterError
 from .innovations_model import InnovationsForm, innovations_form
+
+if TYPE_CHECKING:
+    from .continuous import ContinuousModel
 from .models import StateSpace, ar_component, disturbance_model, vibration_coefficients, vibration_component
 from .persistence import Document, dumps
 from .spectra import ar_psd, vibration_psd
@@ -73,7 +82,7 @@ __all__ = [
 ]
 
 SCHEMA = "ttlqg.disturbance_model"
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
 AXIS_NAMES = ("tip", "tilt")
 """The names of two axes, the tip/tilt case ttlqg is for."""
 
@@ -83,6 +92,7 @@ CONFIG_KEYS = frozenset({
     "holdout",
     "decouple", "decoupling_angle_degrees", "decoupling_gain", "measured_axis_names",
     "injected",  # the demo's injected model
+    "resampled_from",  # DisturbanceModel.at_rate: the rate, sampling and noise law of the source
 })  # fmt: skip
 """What a model's ``config`` may hold: the identification's record of how it was made (a file with
 another key is refused at load, by name; ``tests`` keep :func:`ttlqg.identify`'s keys among these)."""
@@ -322,11 +332,15 @@ class DisturbanceModel(Document):
     mixing : tuple of tuple of float, optional
         Orthogonal ``(n_axes, n_axes)`` matrix from the model's axes to the measured
         ones (module docstring); None (default) when they are the same.
+    sampling : {"exposure", "point"}, optional
+        What a frame measured of the continuous disturbance: its average over the frame
+        (default) or its value at one instant. Used only to take the model to another
+        rate (:meth:`at_rate`).
     """
 
     SCHEMA = SCHEMA
     VERSION = SCHEMA_VERSION
-    READS = (SCHEMA_VERSION,)
+    READS = (1, SCHEMA_VERSION)
     WHAT = "disturbance model"
 
     axes: tuple[AxisModel, ...]
@@ -334,9 +348,12 @@ class DisturbanceModel(Document):
     units: str = "units"
     config: dict[str, Any] = field(default_factory=dict)
     mixing: tuple[tuple[float, ...], ...] | None = None
+    sampling: str = "exposure"
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "fs", check.positive(self.fs, "fs"))
+        if self.sampling not in ("exposure", "point"):
+            raise ParameterError(f"sampling must be 'exposure' or 'point', got {self.sampling!r:.40}")
         object.__setattr__(self, "axes", tuple(self.axes))
         if not self.axes:
             raise ParameterError("axes must hold at least one AxisModel, got none")
@@ -412,6 +429,62 @@ class DisturbanceModel(Document):
             M = self.mixing_matrix
             model = StateSpace(model.A, model.B, M @ model.C, model.D, model.W, M @ model.V @ M.T, fs=model.fs)
         return model.with_delay(delay)
+
+    def continuous(self, sampling: str | None = None) -> ContinuousModel:
+        """The model's continuous-time form (:func:`ttlqg.continuous.continuous_form`).
+
+        Parameters
+        ----------
+        sampling : {"exposure", "point"}, optional
+            What a frame measured; default :attr:`sampling`.
+
+        Returns
+        -------
+        ContinuousModel
+            Its ``discretise(dt)`` is the exact discrete model over any interval; at
+            ``dt = 1 / fs`` it reproduces this model (``.exact``; else ``.mismatch`` says by
+            how much it misses).
+        """
+        from .continuous import continuous_form
+
+        return continuous_form(self, sampling)
+
+    def at_rate(self, fs: float, *, noise: str = "constant") -> DisturbanceModel:
+        """The model at another frame rate, through its continuous-time form (:mod:`ttlqg.continuous`).
+
+        Vibrations keep their frequency and damping (aliased where they lie above the new
+        Nyquist frequency), the atmosphere its continuous poles; each sigma is matched to
+        what a sensor of the new frame (``sampling``) sees of the continuous process.
+
+        Parameters
+        ----------
+        fs : float
+            The new frame rate in Hz.
+        noise : {"constant", "photon"}, optional
+            The measurement noise's variance per frame: kept (default), or in proportion to
+            the frame rate (a photon-limited sensor).
+
+        Returns
+        -------
+        DisturbanceModel
+            This model when ``fs`` is its own rate (and the noise kept).
+
+        Raises
+        ------
+        ParameterError
+            An axis with a residual (no continuous-time form), a rate that is not positive,
+            an unknown noise law.
+
+        Examples
+        --------
+        >>> import ttlqg as tt
+        >>> axis = tt.AxisModel(tt.Atmosphere((1.6, -0.64), 0.01), (tt.Vibration(40.0, 0.01, 0.005),), 0.02)
+        >>> model = tt.DisturbanceModel((axis,), fs=1000.0)
+        >>> half = model.at_rate(500.0)
+        >>> round(half.axes[0].vibrations[0].frequency, 6), half.fs
+        (40.0, 500.0)
+        """
+        return self.continuous().at_rate(fs, noise=noise)
 
     def _component_axes(self) -> list[list[StateSpace]]:
         """Each axis's AR components (atmosphere first), a zero-variance placeholder for a pure-noise axis."""
@@ -490,6 +563,7 @@ class DisturbanceModel(Document):
             "units": self.units,
             "axes": [_axis_to_dict(axis) for axis in self.axes],
             "mixing": None if self.mixing is None else [list(row) for row in self.mixing],
+            "sampling": self.sampling,
             "config": self.config,
         }
 
@@ -520,8 +594,9 @@ class DisturbanceModel(Document):
         -------
         DisturbanceModel
         """
-        cls.check(data)
-        _fields(data, "model", ("schema", "version", "fs", "axes"), ("units", "config", "mixing", "software_version"))
+        version = cls.check(data)
+        optional = ("units", "config", "mixing", "software_version") + (("sampling",) if version >= 2 else ())
+        _fields(data, "model", ("schema", "version", "fs", "axes"), optional)
         axes_data = data["axes"]
         if not isinstance(axes_data, list) or not axes_data:
             raise ParameterError(f"model field 'axes' must be a non-empty list of axis objects, got {axes_data!r:.80}")
@@ -535,7 +610,11 @@ class DisturbanceModel(Document):
         units = data.get("units", "units")
         if not isinstance(units, str):
             raise ParameterError(f"model field 'units' must be a string, got {units!r:.40}")
-        model = cls(axes=axes, fs=_number(data["fs"], "fs"), units=units, config=config, mixing=data.get("mixing"))
+        sampling = data.get("sampling", "exposure")  # version 1 has none: the sensors it was written for average
+        if sampling not in ("exposure", "point"):
+            raise ParameterError(f"model field 'sampling' must be 'exposure' or 'point', got {sampling!r:.40}")
+        model = cls(axes=axes, fs=_number(data["fs"], "fs"), units=units, config=config, mixing=data.get("mixing"),
+                    sampling=sampling)  # fmt: skip
         model.check_physics()
         return model
 
