@@ -633,6 +633,20 @@ def _spectrum_numerator(u: NDArray, c: NDArray) -> NDArray:
     return numerator
 
 
+def _real_numerator(u: NDArray, c: NDArray) -> NDArray | None:
+    """``N`` of :func:`_spectrum_numerator`, real, its terms that cancelled to rounding set to zero.
+
+    None when it is not real to rounding (coefficients that are not a conjugate-closed set).
+    """
+    numerator = _spectrum_numerator(u, c)
+    scale = float(np.max(np.abs(numerator)))
+    if scale == 0.0 or np.max(np.abs(numerator.imag)) > 1e-8 * scale:
+        return None
+    real = numerator.real / scale
+    real[np.abs(real) <= 1e-12] = 0.0  # cancelled to rounding: a zero at x = 0 stays exactly there
+    return real[np.argmax(real != 0.0) :] * scale
+
+
 def _valid(u: NDArray, c: NDArray) -> bool:
     """Whether ``sum c_i exp(u_i |t|)`` is an autocovariance: its spectrum positive at every frequency (frame units).
 
@@ -641,12 +655,9 @@ def _valid(u: NDArray, c: NDArray) -> bool:
     positive real axis. A root there is a sign change or a spectral null: both are left
     to the fallback of separate modes.
     """
-    numerator = _spectrum_numerator(u, c)
-    scale = float(np.max(np.abs(numerator)))
-    if scale == 0.0 or np.max(np.abs(numerator.imag)) > 1e-8 * scale:
+    real = _real_numerator(u, c)
+    if real is None:
         return False
-    real = numerator.real / scale
-    real = real[np.argmax(np.abs(real) > 1e-12) :]  # leading terms that cancelled to rounding
     if real[0] <= 0:
         return False
     roots = np.roots(real) if real.size > 1 else np.zeros(0)
@@ -682,8 +693,9 @@ def _realise(block: _Block, period: float) -> tuple[NDArray, NDArray, NDArray]:
     """The CARMA realisation of one valid block: minimum-phase spectral factor, real modal form (module docstring)."""
     u = np.array(block.poles) * period  # frame units: well-scaled polynomials
     c = np.array(block.coefficients)
-    numerator = _spectrum_numerator(u, c).real
-    numerator = np.trim_zeros(numerator, "f") if np.any(numerator) else np.zeros(1)
+    numerator = _real_numerator(u, c)
+    if numerator is None:  # pragma: no cover - blocks are made valid (real) before they are realised
+        raise ParameterError("an autocovariance block is not real: no realisation")
     lead = numerator[0]
     zeros = -np.sqrt(-np.roots(numerator).astype(complex)) if numerator.size > 1 else np.zeros(0)
     residues = []
