@@ -209,3 +209,38 @@ def test_identified_at_one_rate_designed_at_another_is_as_good_as_identified_the
     own = tt.predicted_variance(plant, tt.LQG.from_model(models[500.0], 1)).sum()
     resampled = tt.predicted_variance(plant, tt.LQG.from_model(models[FS].at_rate(500.0), 1)).sum()
     assert resampled / own < 1.02
+
+
+def test_cli_resample_writes_the_model_at_the_new_rate_and_refuses_what_it_cannot(tmp_path):
+    from click.testing import CliRunner
+
+    from ttlqg.cli import cli
+
+    source = _model("exposure").save(tmp_path / "model.json")
+    output = tmp_path / "half.json"
+    result = CliRunner().invoke(cli, ["resample", str(source), "--fs", "500", "-o", str(output)])
+    assert result.exit_code == 0, result.output
+    resampled = tt.DisturbanceModel.load(output)
+    assert resampled.fs == 500.0 and resampled.config["resampled_from"]["fs"] == FS
+    assert "model at 1000 Hz -> 500 Hz" in result.output and "exact" in result.output
+    same = CliRunner().invoke(cli, ["resample", str(source), "--fs", "500", "-o", str(source)])
+    assert same.exit_code == 2 and same.output.startswith("error: --output") and "never writes over" in same.output
+    residual = tt.AxisModel(None, (), 0.01, name="tip", residual=tt.Residual((0.5,), 0.01))
+    crowded = tt.DisturbanceModel((residual,), fs=FS).save(tmp_path / "crowded.json")
+    refused = CliRunner().invoke(cli, ["resample", str(crowded), "--fs", "500", "-o", str(tmp_path / "x.json")])
+    assert refused.exit_code == 2 and refused.output.count("\n") == 1
+    assert refused.output.startswith("error: axis tip has a residual")
+
+
+def test_cli_run_takes_a_model_made_at_another_rate_to_the_frame_rate(tmp_path, small_bench_json):
+    from click.testing import CliRunner
+
+    from ttlqg.cli import cli
+
+    axis = tt.AxisModel(tt.Atmosphere((0.95,), 0.002), (tt.Vibration(9.0, 0.02, 0.001),), 0.002)
+    made = tt.DisturbanceModel((axis, axis), fs=100.0).save(tmp_path / "model.json")  # the bench runs at 50 Hz
+    arguments = ["run", "--controller", "lqg", "--model", str(made), "--duration", "1", "--config", small_bench_json]
+    result = CliRunner().invoke(cli, [*arguments, "--offline", "-o", str(tmp_path / "run.h5")])
+    assert result.exit_code == 0, result.output
+    said = " ".join(result.output.split())  # the terminal's line breaks taken out
+    assert "made at 100 Hz, resampled to the frame rate 50 Hz through its continuous-time form" in said

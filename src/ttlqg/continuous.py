@@ -72,6 +72,7 @@ from numpy.typing import NDArray
 from . import _validation as check
 from .errors import ParameterError
 from .models import StateSpace, ar_component, vibration_coefficients
+from .sampling_laws import NOISE_LAWS, SAMPLING_LAWS
 
 if TYPE_CHECKING:
     from .disturbance import AxisModel, DisturbanceModel
@@ -87,11 +88,6 @@ __all__ = [
     "MAX_FIT_LAGS",
 ]
 
-SAMPLING_LAWS = ("exposure", "point")
-"""What a frame's measurement is of the continuous process: its average over the frame, or its value."""
-
-NOISE_LAWS = ("constant", "photon")
-"""How the measurement noise's variance per frame changes with the frame rate: not, or in proportion to it."""
 
 MAX_FIT_LAGS = 400
 """Most lags a component's autocovariance is matched over (fallback embedding, projection to a new rate)."""
@@ -403,9 +399,9 @@ class ContinuousModel:
                 kept, [f[0] for f in forms], self.noise_variance(index, period, law), period, self.sampling
             )
             atmosphere, vibrations = None, []
+            # Every component is kept, a zero sigma where the new frame sees nothing of it (a line
+            # at a null of the exposure's average): the model's components stay the source's.
             for (coefficients, line), variance in zip(forms, variances, strict=True):
-                if variance <= 0.0:
-                    continue
                 if line is not None:
                     vibrations.append(Vibration(line[0], line[1], math.sqrt(variance)))
                 else:

@@ -66,6 +66,7 @@ if TYPE_CHECKING:
     from .continuous import ContinuousModel
 from .models import StateSpace, ar_component, disturbance_model, vibration_coefficients, vibration_component
 from .persistence import Document, dumps
+from .sampling_laws import SAMPLING_LAWS
 from .spectra import ar_psd, vibration_psd
 
 __all__ = [
@@ -352,7 +353,7 @@ class DisturbanceModel(Document):
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "fs", check.positive(self.fs, "fs"))
-        if self.sampling not in ("exposure", "point"):
+        if self.sampling not in SAMPLING_LAWS:
             raise ParameterError(f"sampling must be 'exposure' or 'point', got {self.sampling!r:.40}")
         object.__setattr__(self, "axes", tuple(self.axes))
         if not self.axes:
@@ -611,7 +612,7 @@ class DisturbanceModel(Document):
         if not isinstance(units, str):
             raise ParameterError(f"model field 'units' must be a string, got {units!r:.40}")
         sampling = data.get("sampling", "exposure")  # version 1 has none: the sensors it was written for average
-        if sampling not in ("exposure", "point"):
+        if sampling not in SAMPLING_LAWS:
             raise ParameterError(f"model field 'sampling' must be 'exposure' or 'point', got {sampling!r:.40}")
         model = cls(axes=axes, fs=_number(data["fs"], "fs"), units=units, config=config, mixing=data.get("mixing"),
                     sampling=sampling)  # fmt: skip

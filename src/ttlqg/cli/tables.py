@@ -6,7 +6,7 @@ from typing import Any
 
 from rich.table import Table
 
-__all__ = ["floor_table", "linearity_table", "sweep_table", "demo_table", "run_summary"]
+__all__ = ["floor_table", "linearity_table", "sweep_table", "demo_table", "run_summary", "resampling_table"]
 
 
 def floor_table(
@@ -146,3 +146,35 @@ def run_summary(name: str, result: Any) -> list[str]:
         verdict = "switched to" if event["accepted"] else "kept"
         lines.append(f"re-tune at frame {event['frame']}: {verdict} {event['controller']}: {event['reason']}")
     return lines
+
+
+def resampling_table(continuous: Any, resampled: Any) -> Table:
+    """A model's components at its own rate and at another, with how exactly each was embedded.
+
+    Parameters
+    ----------
+    continuous : ttlqg.ContinuousModel
+        The source model's continuous-time form.
+    resampled : ttlqg.DisturbanceModel
+        ``continuous.at_rate(fs)``: its components in the same order (atmosphere, vibrations).
+    """
+    import math
+
+    table = Table(title=f"model at {continuous.fs:g} Hz -> {resampled.fs:g} Hz ({continuous.sampling} sampling)")
+    for column in ("axis", "component", f"at {continuous.fs:g} Hz", f"at {resampled.fs:g} Hz", "embedding"):
+        table.add_column(column)
+    for axis, source, target in zip(continuous.axes, continuous.source.axes, resampled.axes, strict=True):
+        kept = [c for c in axis.components if c.blocks]
+        targets = ([target.atmosphere] if target.atmosphere is not None else []) + list(target.vibrations)
+        originals = ([source.atmosphere] if source.atmosphere is not None else []) + list(source.vibrations)
+        originals = [o for o, c in zip(originals, axis.components, strict=True) if c.blocks]
+        for component, before, after in zip(kept, originals, targets, strict=True):
+            if component.kind == "vibration":
+                cells = [f"{v.frequency:.4g} Hz, damping {v.damping:.3g}, sigma {v.sigma:.3g}" for v in (before, after)]
+            else:
+                cells = [f"AR({len(a.coefficients)}), sigma {a.sigma:.3g}" for a in (before, after)]
+            embedding = "exact" if component.exact else f"closest valid, {100 * component.mismatch:.2g}% off"
+            table.add_row(axis.name, component.kind, *cells, embedding)
+        noise = [f"sigma {math.sqrt(max(v, 0.0)):.3g}" for v in (source.noise_sigma**2, target.noise_sigma**2)]
+        table.add_row(axis.name, "noise", *noise, "clipped at 0" if axis.noise_clipped else "")
+    return table

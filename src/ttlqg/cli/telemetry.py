@@ -1,4 +1,4 @@
-"""Commands on telemetry files: identify, replay, tune, sweep, pol, export-aot."""
+"""Commands on telemetry files and the models made from them: identify, resample, replay, tune, sweep, pol."""
 
 from __future__ import annotations
 
@@ -11,6 +11,7 @@ import click
 from ..errors import ParameterError
 from ..outputs import check_figure_path, check_outputs, save_figure, write_series
 from ..persistence import check_document_path
+from ..sampling_laws import NOISE_LAWS, SAMPLING_LAWS
 from .app import (
     IDENTIFY_OPTION,
     OUTPUT_FILE,
@@ -24,9 +25,9 @@ from .app import (
     stdout,
 )
 from .app import telemetry_options as telemetry
-from .tables import floor_table, sweep_table
+from .tables import floor_table, resampling_table, sweep_table
 
-__all__ = ["identify_command", "replay_command", "tune_command", "sweep_command", "pol_command"]
+__all__ = ["identify_command", "resample_command", "replay_command", "tune_command", "sweep_command", "pol_command"]
 
 
 @cli.command("identify")
@@ -62,6 +63,33 @@ def identify_command(file: Path, fs: float | None, dataset: str | None, loop_del
     if plot is not None:
         save_figure(found.plot(title=file.name), plot, dpi=120)
         stderr.print(f"figure written to {plot}")
+
+
+@cli.command("resample")
+@click.argument("model_file", type=click.Path(path_type=Path))
+@click.option("--fs", type=float, required=True, help="The new frame rate in Hz.")
+@click.option("--noise", type=click.Choice(NOISE_LAWS), default="constant", show_default=True,
+              help="The measurement noise per frame: kept, or in proportion to the rate (photon-limited).")
+@click.option("--sampling", type=click.Choice(SAMPLING_LAWS), default=None,
+              help="What a frame measured [default: the model's own; version-1 files: exposure].")
+@click.option("-o", "--output", type=OUTPUT_FILE, required=True, help="The model at the new rate (JSON).")
+@reports_errors
+def resample_command(model_file: Path, fs: float, noise: str, sampling: str | None, output: Path) -> None:
+    """Take a model made at one frame rate (ttlqg identify -o) to another, through its continuous-time form."""
+    from dataclasses import replace
+
+    from ..disturbance import DisturbanceModel
+
+    check_outputs({"--output": output}, {"MODEL_FILE": model_file})
+    check_document_path("--output", output)
+    model = DisturbanceModel.load(model_file)
+    if sampling is not None:
+        model = replace(model, sampling=sampling)
+    continuous = model.continuous()
+    resampled = continuous.at_rate(fs, noise=noise)
+    stdout.print(resampling_table(continuous, resampled))
+    resampled.save(output)
+    stderr.print(f"model at {fs:g} Hz written to {output}")
 
 
 @cli.command("replay")

@@ -76,15 +76,19 @@ class ControllerChoice:
         """The delay designs are made for: the one given, else 1 frame."""
         return 1 if self.delay is None else int(self.delay)
 
-    def build(self, fs: float, *, realtime: bool) -> Controller:
+    def build(self, fs: float, *, realtime: bool, say: Callable[[str], None] | None = None) -> Controller:
         """The controller, checked against the bench's frame rate ``fs`` (Hz).
 
         Parameters
         ----------
         fs : float
-            The bench's frame rate in Hz: a model or controller file must be for it.
+            The bench's frame rate in Hz: a controller file must be for it; a model made at
+            another rate is taken to it through its continuous-time form
+            (:meth:`ttlqg.DisturbanceModel.at_rate`), and ``say`` is told.
         realtime : bool
             Whether the loop runs in real time (a self-tuning loop then designs in a worker).
+        say : callable, optional
+            Called with a line of text about what was done to the inputs.
 
         Raises
         ------
@@ -107,7 +111,17 @@ class ControllerChoice:
                 self._check_delay("a controller designed from a model")
                 model = DisturbanceModel.load(self.model)
                 if not np.isclose(model.fs, fs):
-                    raise ParameterError(f"the model's fs={model.fs:g} Hz differs from the frame rate {fs:g} Hz")
+                    made = model.fs
+                    try:
+                        model = model.at_rate(fs)
+                    except ParameterError as error:
+                        raise ParameterError(
+                            f"the model's fs={made:g} Hz differs from the frame rate {fs:g} Hz and it cannot be "
+                            f"resampled: {error}"
+                        ) from error
+                    if say is not None:
+                        say(f"model {self.model.name}: made at {made:g} Hz, resampled to the frame rate {fs:g} Hz "
+                            "through its continuous-time form")  # fmt: skip
             inputs = DesignInputs(N_CORRECTED, self.design_delay, fs, model=model, gain=self.gain, leak=self.leak)
             controller = controller_class(self.kind).design(inputs)
             check_controller(controller, n_axes=N_CORRECTED, delay=self.design_delay, name=f"the {self.kind}")
@@ -171,7 +185,7 @@ def run_on_bench(
     config = config or BenchConfig()
     if frame_rate is not None:
         config = replace(config, frame_rate=frame_rate)
-    controller = choice.build(float(config.frame_rate), realtime=not offline)
+    controller = choice.build(float(config.frame_rate), realtime=not offline, say=say)
     experiment = Experiment(parse_schedule(schedule), duration, config=config, offline=offline,
                             scheduling=scheduling, pin_cpus=pin_cpus, fit_to_machine=fit_to_machine,
                             realtime_priority=realtime_priority)  # fmt: skip
