@@ -180,7 +180,8 @@ def test_a_file_of_another_schema_or_version_is_a_named_error(tmp_path, series):
     document = json.loads(path.read_text())
     document["version"] = 7
     path.write_text(json.dumps(document))
-    with pytest.raises(tt.ParameterError, match=r"model\.json: disturbance model version must be one of \[1, 2\], got 7"):
+    expected = r"model\.json: disturbance model version must be one of \[1, 2\], got 7"
+    with pytest.raises(tt.ParameterError, match=expected):
         tt.DisturbanceModel.load(path)
     path.write_text("[1, 2]")
     with pytest.raises(tt.ParameterError, match="is a JSON object, got list"):
