@@ -1,0 +1,796 @@
+r"""The real frame times: an LQG that steps by each frame's measured interval, and loops simulated with them.
+
+A real loop's frames are not on the grid a discrete model assumes: exposures start late
+when the host stalls, a frame is dropped now and then. With the continuous-time form of
+the disturbance (:mod:`ttlqg.continuous`) the plant over each frame is exact whatever its
+interval ``dt_k``:
+
+.. math::
+
+    x_k = \Phi(dt_k)\, x_{k-1} + w_k, \quad w_k \sim \mathcal N(0, Q(dt_k)), \qquad
+    y_k = C x_k + u_{k-d} + v_k,
+
+(with the frame's average as a state for an exposure-averaging sensor), and the command
+computed at frame ``k`` still acts on frame ``k + d``: delays are counted in frames.
+
+**The timing-aware LQG** (:class:`TimingAwareLQG`). Its estimate advances by the measured
+interval, :math:`\tilde x_k = \Phi(dt_k) \hat x_{k-1}`, and is updated with the gain for
+that interval, :math:`\hat x_k = \tilde x_k + K(dt_k)(y_k - u_{k-d} - C \tilde x_k)`; a
+dropped frame is the time update alone. Its command cancels the disturbance's prediction
+``d`` nominal frames ahead, :math:`u_k = -C\,\Phi(T)^d \hat x_k` (the next intervals are
+not known when the command is computed; the nominal one is their expectation to first
+order). Two gain laws:
+
+- ``gains="table"`` (default, for real time): :math:`K(dt)` is the gain of one step of
+  length ``dt`` from the steady posterior covariance :math:`P^+` of the nominal rate,
+  :math:`P^-(dt) = \Phi(dt) P^+ \Phi(dt)^T + Q(dt)`,
+  :math:`K = P^- C^T (C P^- C^T + V)^{-1}`; the whole step (estimate and command) is one
+  fused matrix per interval, tabulated on a grid of intervals (1% of the period apart,
+  up to :data:`TABLE_SPAN` periods) and interpolated linearly: a frame costs two small
+  matrix-vector products, not a Riccati step. Intervals off the table are computed
+  exactly when they occur.
+- ``gains="exact"``: the Kalman filter's own time-varying Riccati recursion, frame by
+  frame: the optimal estimator for the intervals that occurred, and the reference the
+  table is measured against (:func:`timed_variance`).
+
+At the nominal interval the table's gain is the steady-state gain, so on a regular grid
+the controller is the fixed-rate LQG (in other coordinates) to rounding.
+
+**Analytic variance** (:func:`timed_variance`): the closed loop along a given timing
+sequence is a linear time-varying system; its state covariance is propagated frame by
+frame, exactly, for the timing-aware LQG and for the fixed-rate :class:`ttlqg.LQG`
+(which steps by its own period whatever the timestamps say, and takes its time update on
+a drop). :func:`simulate_timed` is the Monte Carlo of the same loop.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.linalg
+from numpy.typing import ArrayLike, NDArray
+
+from . import _validation as check
+from .continuous import ContinuousModel, van_loan
+from .controllers import LQG, Controller, ControllerStateSpace
+from .disturbance import DisturbanceModel
+from .errors import ParameterError, ShapeError
+from .simulate import SimulationResult
+
+__all__ = [
+    "FrameTiming",
+    "TimedPlant",
+    "TimingAwareLQG",
+    "simulate_timed",
+    "timed_variance",
+    "TABLE_RESOLUTION",
+    "TABLE_SPAN",
+]
+
+TABLE_RESOLUTION = 0.01
+"""Spacing of the gain table's intervals, as a fraction of the nominal period."""
+
+TABLE_SPAN = 4.0
+"""Longest interval the gain table holds, in nominal periods (longer ones are computed when they occur)."""
+
+
+@dataclass(frozen=True)
+class FrameTiming:
+    """When each frame's exposure started, relative to the previous one, and whether the loop saw it.
+
+    Attributes
+    ----------
+    intervals : ndarray, shape (n_frames,)
+        Seconds from the previous frame's exposure start to this one's (the first is the
+        nominal period).
+    dropped : ndarray of bool, shape (n_frames,)
+        True for a frame that was exposed but whose measurement never reached the
+        controller (time passes, no update).
+    nominal : float
+        The nominal period in seconds.
+    """
+
+    intervals: NDArray
+    dropped: NDArray
+    nominal: float
+
+    def __post_init__(self) -> None:
+        intervals = check.as_finite(self.intervals, "intervals").reshape(-1)
+        if intervals.size < 1 or np.any(intervals <= 0):
+            raise ParameterError("intervals must be a non-empty array of positive seconds")
+        dropped = np.asarray(self.dropped, dtype=bool).reshape(-1)
+        if dropped.shape != intervals.shape:
+            raise ShapeError(f"dropped must have shape {intervals.shape}, got {dropped.shape}")
+        object.__setattr__(self, "intervals", check.freeze(intervals))
+        object.__setattr__(self, "dropped", check.freeze(dropped))
+        object.__setattr__(self, "nominal", check.positive(self.nominal, "nominal"))
+
+    @property
+    def n_frames(self) -> int:
+        """Number of frames."""
+        return int(self.intervals.size)
+
+    @classmethod
+    def regular(cls, n_frames: int, fs: float) -> FrameTiming:
+        """Every frame on the grid of ``fs`` Hz, none dropped."""
+        n = check.frame_count(n_frames, "n_frames", minimum=1)
+        period = 1.0 / check.positive(fs, "fs")
+        return cls(np.full(n, period), np.zeros(n, dtype=bool), period)
+
+    @classmethod
+    def jittered(
+        cls,
+        n_frames: int,
+        fs: float,
+        jitter: float,
+        drop_rate: float = 0.0,
+        seed: int | np.random.Generator | None = None,
+    ) -> FrameTiming:
+        """Independent intervals, Gaussian with a standard deviation of ``jitter`` periods, and random drops.
+
+        Parameters
+        ----------
+        n_frames : int
+            Number of frames.
+        fs : float
+            Nominal frame rate in Hz.
+        jitter : float
+            Standard deviation of each interval, as a fraction of the period (0.2: 20%);
+            intervals are kept above 5% of the period.
+        drop_rate : float, optional
+            Probability that a frame is dropped, independently. Default 0.
+        seed : int or numpy.random.Generator, optional
+            Source of the draws.
+        """
+        n = check.frame_count(n_frames, "n_frames", minimum=1)
+        period = 1.0 / check.positive(fs, "fs")
+        jitter = check.positive(jitter, "jitter", allow_zero=True)
+        drop_rate = check.real_scalar(drop_rate, "drop_rate")
+        if not 0.0 <= drop_rate < 1.0:
+            raise ParameterError(f"drop_rate must be in [0, 1), got {drop_rate:g}")
+        rng = np.random.default_rng(seed)
+        intervals = period * np.maximum(1.0 + jitter * rng.standard_normal(n), 0.05)
+        intervals[0] = period
+        dropped = rng.random(n) < drop_rate
+        dropped[0] = False
+        return cls(intervals, dropped, period)
+
+    @classmethod
+    def resampled(
+        cls,
+        measured: ArrayLike,
+        n_frames: int,
+        fs: float,
+        drop_rate: float = 0.0,
+        seed: int | np.random.Generator | None = None,
+    ) -> FrameTiming:
+        """Intervals drawn (with replacement) from measured ones: a real host's stall distribution.
+
+        Parameters
+        ----------
+        measured : array_like
+            Measured frame intervals in seconds (for example the differences of a run's
+            exposure start times).
+        n_frames, fs, drop_rate, seed
+            As :meth:`jittered`.
+        """
+        pool = check.as_finite(measured, "measured").reshape(-1)
+        if pool.size < 2 or np.any(pool <= 0):
+            raise ParameterError("measured must hold at least two positive intervals (seconds)")
+        n = check.frame_count(n_frames, "n_frames", minimum=1)
+        period = 1.0 / check.positive(fs, "fs")
+        drop_rate = check.real_scalar(drop_rate, "drop_rate")
+        if not 0.0 <= drop_rate < 1.0:
+            raise ParameterError(f"drop_rate must be in [0, 1), got {drop_rate:g}")
+        rng = np.random.default_rng(seed)
+        intervals = rng.choice(pool, size=n)
+        intervals[0] = period
+        dropped = rng.random(n) < drop_rate
+        dropped[0] = False
+        return cls(intervals, dropped, period)
+
+    @classmethod
+    def from_timestamps(cls, exposure_start_ns: ArrayLike, fs: float, dropped: ArrayLike | None = None) -> FrameTiming:
+        """The timing of a recorded run: its exposure start times (ns) and its dropped frames.
+
+        Parameters
+        ----------
+        exposure_start_ns : array_like of int
+            Exposure start of every frame, nanoseconds on one clock.
+        fs : float
+            Nominal frame rate in Hz.
+        dropped : array_like of bool, optional
+            Frames the controller did not see. Default none.
+        """
+        starts = np.asarray(exposure_start_ns, dtype=np.int64).reshape(-1)
+        period = 1.0 / check.positive(fs, "fs")
+        if starts.size < 1:
+            raise ParameterError("exposure_start_ns must hold at least one time")
+        intervals = np.concatenate([[period], np.diff(starts) * 1e-9])
+        if np.any(intervals <= 0):
+            raise ParameterError("exposure_start_ns must increase strictly")
+        flags = np.zeros(starts.size, dtype=bool) if dropped is None else np.asarray(dropped, dtype=bool)
+        return cls(intervals, flags, period)
+
+
+class _Discretiser:
+    """The exact discrete disturbance model of a continuous one over any interval, fast.
+
+    Per axis, the generator (augmented by the frame's average for an exposure-averaging
+    sensor) is diagonalised once; then :math:`\\Phi(dt) = V e^{\\Lambda dt} V^{-1}` and
+    :math:`Q(dt) = V [\\tilde Q_{ij} (e^{(\\lambda_i + \\bar\\lambda_j) dt} - 1) /
+    (\\lambda_i + \\bar\\lambda_j)] V^H` cost a few small products. Where the eigenvectors
+    are too ill-conditioned to reproduce Van Loan's result at the nominal interval to
+    1e-9, the axis uses Van Loan itself.
+    """
+
+    def __init__(self, continuous: ContinuousModel, nominal: float):
+        self.continuous = continuous
+        self.sampling = continuous.sampling
+        self.axes = []
+        for axis in continuous.axes:
+            F, G, h = _axis_generator(continuous, axis)
+            n = F.shape[0]
+            if self.sampling == "exposure" and n:
+                augmented = np.zeros((n + 1, n + 1))
+                augmented[:n, :n] = F
+                augmented[n, :n] = h
+                noise = np.zeros((n + 1, n + 1))
+                noise[:n, :n] = G @ G.T
+                F, Qc = augmented, noise
+            else:
+                Qc = G @ G.T if n else np.zeros((0, 0))
+            self.axes.append(self._prepare(F, Qc, h, nominal))
+        mixing = continuous.mixing
+        self.mixing = None if mixing is None else np.array(mixing)
+        self.C, self.n_states = self._output_matrix()
+
+    def _prepare(self, F: NDArray, Qc: NDArray, h: NDArray, nominal: float) -> dict:
+        entry = {"F": F, "Qc": Qc, "h": h, "eigen": None}
+        if F.size == 0:
+            return entry
+        values, vectors = np.linalg.eig(F)
+        try:
+            inverse = np.linalg.inv(vectors)
+        except np.linalg.LinAlgError:
+            return entry
+        transformed = inverse @ Qc @ inverse.conj().T
+        entry["eigen"] = (values, vectors, inverse, transformed)
+        Phi, Q = self._eigen(entry, nominal)
+        Phi_ref, Q_ref = van_loan(F, Qc, nominal)
+        scale = max(float(np.max(np.abs(Q_ref))), 1e-300)
+        if np.max(np.abs(Phi - Phi_ref)) > 1e-9 or np.max(np.abs(Q - Q_ref)) > 1e-9 * scale:
+            entry["eigen"] = None
+        return entry
+
+    @staticmethod
+    def _eigen(entry: dict, dt: float) -> tuple[NDArray, NDArray]:
+        values, vectors, inverse, transformed = entry["eigen"]
+        growth = np.exp(values * dt)
+        Phi = ((vectors * growth) @ inverse).real
+        rates = values[:, None] + values.conj()[None, :]
+        small = np.abs(rates * dt) < 1e-8
+        safe = np.where(small, 1.0, rates)
+        integral = np.where(small, dt * (1.0 + rates * dt / 2.0), np.expm1(safe * dt) / safe)
+        Q = (vectors @ (transformed * integral) @ vectors.conj().T).real
+        return Phi, 0.5 * (Q + Q.T)
+
+    def _output_matrix(self) -> tuple[NDArray, int]:
+        rows, sizes = [], []
+        for entry in self.axes:
+            n = entry["F"].shape[0]
+            if n == 0:
+                row = np.zeros(1)  # a pure-noise axis: one zero-variance placeholder state
+            elif self.sampling == "exposure":
+                row = np.zeros(n)
+                row[-1] = 1.0
+            else:
+                row = entry["h"]
+            rows.append(row)
+            sizes.append(row.size)
+        C = scipy.linalg.block_diag(*(row[None, :] for row in rows))
+        if self.mixing is not None:
+            C = self.mixing @ C
+        return C, int(sum(sizes))
+
+    def __call__(self, dt: float) -> tuple[NDArray, NDArray]:
+        """``(A, W)`` of the disturbance over an interval of ``dt`` seconds."""
+        blocks_A, blocks_W = [], []
+        for entry in self.axes:
+            F, Qc = entry["F"], entry["Qc"]
+            if F.size == 0:
+                blocks_A.append(np.zeros((1, 1)))
+                blocks_W.append(np.zeros((1, 1)))
+                continue
+            Phi, Q = self._eigen(entry, dt) if entry["eigen"] is not None else van_loan(F, Qc, dt)
+            if self.sampling == "exposure":
+                n = F.shape[0] - 1
+                A = np.zeros_like(Phi)
+                A[:n, :n] = Phi[:n, :n]
+                A[n, :n] = Phi[n, :n] / dt  # the frame's average depends on its starting state only
+                scale = np.ones(n + 1)
+                scale[n] = 1.0 / dt
+                Phi, Q = A, Q * np.outer(scale, scale)
+            blocks_A.append(Phi)
+            blocks_W.append(Q)
+        return scipy.linalg.block_diag(*blocks_A), scipy.linalg.block_diag(*blocks_W)
+
+    def noise(self, dt: float, law: str) -> NDArray:
+        """Measurement noise covariance for a frame of ``dt`` seconds (measured axes)."""
+        variances = [self.continuous.noise_variance(i, dt, law) for i in range(len(self.continuous.axes))]
+        V = np.diag(variances)
+        return V if self.mixing is None else self.mixing @ V @ self.mixing.T
+
+
+def _axis_generator(continuous: ContinuousModel, axis) -> tuple[NDArray, NDArray, NDArray]:
+    F_parts, G_parts, h_parts = [], [], []
+    for component in axis.components:
+        F, G, h = component.realisation(1.0 / continuous.fs)
+        if F.size:
+            F_parts.append(F)
+            G_parts.append(G)
+            h_parts.append(h)
+    if not F_parts:
+        return np.zeros((0, 0)), np.zeros((0, 0)), np.zeros(0)
+    return scipy.linalg.block_diag(*F_parts), scipy.linalg.block_diag(*G_parts), np.concatenate(h_parts)
+
+
+@dataclass(frozen=True, eq=False)
+class TimedPlant:
+    """A continuous disturbance seen frame by frame with a delay of whole frames (module docstring).
+
+    Parameters
+    ----------
+    continuous : ContinuousModel or DisturbanceModel
+        The disturbance (a discrete model is taken to its continuous form).
+    delay : int
+        Frames from a measurement to the frame its command first acts on, ``>= 1``.
+    nominal : float, optional
+        Nominal frame period in seconds; default the model's own.
+    noise : {"constant", "photon"}, optional
+        The measurement noise's law over intervals (:data:`ttlqg.sampling_laws.NOISE_LAWS`).
+    """
+
+    continuous: ContinuousModel
+    delay: int
+    nominal: float
+    noise: str = "constant"
+
+    def __init__(
+        self,
+        continuous: ContinuousModel | DisturbanceModel,
+        delay: int,
+        nominal: float | None = None,
+        noise: str = "constant",
+    ):
+        if isinstance(continuous, DisturbanceModel):
+            continuous = continuous.continuous()
+        if not isinstance(continuous, ContinuousModel):
+            raise ParameterError(f"continuous must be a ContinuousModel or DisturbanceModel, got {type(continuous)}")
+        object.__setattr__(self, "continuous", continuous)
+        object.__setattr__(self, "delay", check.frame_count(delay, "delay", minimum=1))
+        period = 1.0 / continuous.fs if nominal is None else check.positive(nominal, "nominal")
+        object.__setattr__(self, "nominal", period)
+        object.__setattr__(self, "noise", noise)
+        discretiser = _Discretiser(continuous, period)
+        discretiser.noise(period, noise)  # the law is checked here, once
+        object.__setattr__(self, "_discretiser", discretiser)
+
+    @property
+    def n_axes(self) -> int:
+        """Number of measured axes."""
+        return len(self.continuous.axes)
+
+    @property
+    def C(self) -> NDArray:
+        """The measurement matrix of the disturbance state."""
+        return self._discretiser.C  # type: ignore[attr-defined]
+
+    def matrices(self, dt: float) -> tuple[NDArray, NDArray, NDArray]:
+        """``(A, W, V)`` of the disturbance and the noise over a frame of ``dt`` seconds."""
+        A, W = self._discretiser(dt)  # type: ignore[attr-defined]
+        return A, W, self._discretiser.noise(dt, self.noise)  # type: ignore[attr-defined]
+
+
+class TimingAwareLQG:
+    """The LQG that advances by each frame's measured interval (module docstring).
+
+    Parameters
+    ----------
+    plant : TimedPlant
+        The disturbance, its delay and nominal period.
+    gains : {"table", "exact"}, optional
+        The gain law (module docstring). Default ``"table"``.
+    name : str, optional
+        Label used in results.
+
+    Notes
+    -----
+    :meth:`step` takes the nominal interval (a loop that does not know its timing);
+    :meth:`step_timed` the measured one; :meth:`predict_timed` is a dropped frame.
+    """
+
+    KIND = "lqg-timed"
+
+    def __init__(self, plant: TimedPlant, *, gains: str = "table", name: str = "LQG (timed)"):
+        if not isinstance(plant, TimedPlant):
+            raise ParameterError(f"plant must be a ttlqg.TimedPlant, got {type(plant).__name__}")
+        if gains not in ("table", "exact"):
+            raise ParameterError(f"gains must be 'table' or 'exact', got {gains!r}")
+        self.plant, self.gains, self.name = plant, gains, name
+        T, d = plant.nominal, plant.delay
+        A, W, V = plant.matrices(T)
+        C = plant.C
+        self._C, self._V = C, V
+        self._n, self._p = A.shape[0], C.shape[0]
+        # The steady posterior at the nominal rate: P- from the filter Riccati equation, then its update.
+        prior = scipy.linalg.solve_discrete_are(A.T, C.T, W, V)
+        prior = 0.5 * (prior + prior.T)
+        gain = prior @ C.T @ np.linalg.inv(C @ prior @ C.T + V)
+        self._posterior = (np.eye(self._n) - gain @ C) @ prior
+        self._posterior = 0.5 * (self._posterior + self._posterior.T)
+        self._ahead = -C @ np.linalg.matrix_power(A, d)  # u_k = -C Phi(T)^d x_hat_k
+        self._step_T = T * TABLE_RESOLUTION
+        grid = np.arange(1, round(TABLE_SPAN / TABLE_RESOLUTION) + 1) * self._step_T
+        self._grid = grid
+        self._update_table = np.stack([self._fused(dt)[0] for dt in grid])
+        self._predict_table = np.stack([self._fused(dt)[1] for dt in grid])
+        self._extra: dict[float, tuple[NDArray, NDArray]] = {}
+        n, p = self._n, self._p
+        self._input = np.zeros(n + p)
+        self._output = np.zeros(n + p)
+        self._other = np.zeros(n + p)
+        self._ring = np.zeros((d, p))  # the last d commands: row 0 the oldest, u_{k-d}
+        self._covariance = self._posterior.copy()  # the exact law's running P+
+
+    # -- what every controller provides
+    @property
+    def n_inputs(self) -> int:
+        """Number of commands."""
+        return self._p
+
+    @property
+    def n_measurements(self) -> int:
+        """Number of measurements."""
+        return self._p
+
+    def reset(self) -> None:
+        """Forget the estimate and the commands in flight."""
+        self._input[:] = 0.0
+        self._ring[:] = 0.0
+        self._covariance = self._posterior.copy()
+
+    def state_space(self) -> ControllerStateSpace:
+        """The controller on the regular grid (nominal intervals), with its command ring."""
+        n, p, d = self._n, self._p, self.plant.delay
+        fused = self._update_table[self._nominal_index()]
+        F, K = fused[:n, :n], fused[:n, n:]
+        size = n + d * p
+        Ac = np.zeros((size, size))
+        Bc = np.zeros((size, p))
+        Cc = np.zeros((p, size))
+        Dc = np.zeros((p, p))
+        # x_hat' = F x_hat + K (y - u_{k-d}); the ring's rows hold u_{k-1} ... u_{k-d}.
+        Ac[:n, :n] = F
+        Ac[:n, n + (d - 1) * p :] = -K
+        Bc[:n] = K
+        G = self._ahead
+        Ac[n : n + p, :n] = G @ F
+        Ac[n : n + p, n + (d - 1) * p :] = -G @ K
+        Bc[n : n + p] = G @ K
+        for i in range(1, d):
+            Ac[n + i * p : n + (i + 1) * p, n + (i - 1) * p : n + i * p] = np.eye(p)
+        Cc[:, :n] = G @ F
+        Cc[:, n + (d - 1) * p :] = -G @ K
+        Dc[:] = G @ K
+        return ControllerStateSpace(Ac, Bc, Cc, Dc)
+
+    def step(self, y: NDArray) -> NDArray:
+        """``u_k`` for ``y_k`` at the nominal interval."""
+        return self.step_timed(y, self.plant.nominal)
+
+    __call__ = step
+
+    def predict(self) -> NDArray:
+        """A dropped frame at the nominal interval."""
+        return self.predict_timed(self.plant.nominal)
+
+    def step_timed(self, y: NDArray, dt: float) -> NDArray:
+        """``u_k`` for ``y_k``, measured ``dt`` seconds after the previous frame's exposure start."""
+        n = self._n
+        vector = self._input
+        vector[n:] = y
+        vector[n:] -= self._ring[0]  # what the disturbance alone gave: y_k - u_{k-d}
+        if self.gains == "exact":
+            self._exact_update(dt, measured=True)
+        else:
+            self._apply(self._update_table, dt, measured=True)
+        return self._command()
+
+    def predict_timed(self, dt: float) -> NDArray:
+        """A dropped frame ``dt`` seconds after the previous one: the time update alone; its command."""
+        self._input[self._n :] = 0.0
+        if self.gains == "exact":
+            self._exact_update(dt, measured=False)
+        else:
+            self._apply(self._predict_table, dt, measured=False)
+        return self._command()
+
+    # -- internals
+    def _command(self) -> NDArray:
+        n = self._n
+        u = self._output[n:]
+        self._input[:n] = self._output[:n]
+        self._ring[:-1] = self._ring[1:]
+        self._ring[-1] = u
+        return u
+
+    def _nominal_index(self) -> int:
+        return round(self.plant.nominal / self._step_T) - 1
+
+    def _apply(self, table: NDArray, dt: float, *, measured: bool) -> None:
+        position = dt / self._step_T - 1.0
+        index = int(position)
+        if 0 <= index < self._grid.size - 1:
+            weight = position - index
+            np.dot(table[index], self._input, out=self._output)
+            if weight > 0.0:
+                np.dot(table[index + 1], self._input, out=self._other)
+                self._other *= weight
+                self._output *= 1.0 - weight
+                self._output += self._other
+            return
+        key = round(dt, 9)
+        if key not in self._extra:  # off the table (a stall, or an interval under 1% of the period): exact
+            if len(self._extra) >= 1024:  # a bounded cache: stalls of every length would fill memory
+                self._extra.clear()
+            self._extra[key] = self._fused(dt)
+        np.dot(self._extra[key][0 if measured else 1], self._input, out=self._output)
+
+    def _fused(self, dt: float) -> tuple[NDArray, NDArray]:
+        """``[x_hat'; u] = M [x_hat; z]`` for a measured frame and for a dropped one, interval ``dt``."""
+        A, W, V = self.plant.matrices(dt)
+        C, n, p = self._C, self._n, self._p
+        prior = A @ self._posterior @ A.T + W
+        K = prior @ C.T @ np.linalg.inv(C @ prior @ C.T + V)
+        F = (np.eye(n) - K @ C) @ A
+        update = np.zeros((n + p, n + p))
+        update[:n, :n], update[:n, n:] = F, K
+        update[n:, :n], update[n:, n:] = self._ahead @ F, self._ahead @ K
+        predict = np.zeros((n + p, n + p))
+        predict[:n, :n] = A
+        predict[n:, :n] = self._ahead @ A
+        return update, predict
+
+    def _exact_update(self, dt: float, *, measured: bool) -> None:
+        A, W, V = self.plant.matrices(dt)
+        C, n = self._C, self._n
+        prior = A @ self._covariance @ A.T + W
+        x = A @ self._input[:n]
+        if measured:
+            K = prior @ C.T @ np.linalg.inv(C @ prior @ C.T + V)
+            x = x + K @ (self._input[n:] - C @ x)
+            posterior = (np.eye(n) - K @ C) @ prior
+            self._covariance = 0.5 * (posterior + posterior.T)
+        else:
+            self._covariance = prior
+        self._output[:n] = x
+        self._output[n:] = self._ahead @ x
+
+    def frame_map(self, dt: float, measured: bool, covariance: NDArray | None = None) -> tuple[NDArray, NDArray]:
+        """The linear map of one frame on ``[x_hat; y - u_{k-d}]`` and, for the exact law, the next ``P+``.
+
+        Used by :func:`timed_variance`; the table law's map is the interpolated fused matrix.
+        """
+        n, p = self._n, self._p
+        if self.gains == "table":
+            table = self._update_table if measured else self._predict_table
+            position = dt / self._step_T - 1.0
+            index = int(position)
+            if 0 <= index < self._grid.size - 1:
+                weight = position - index
+                return (1.0 - weight) * table[index] + weight * table[index + 1], self._posterior
+            return self._fused(dt)[0 if measured else 1], self._posterior
+        A, W, V = self.plant.matrices(dt)
+        P = self._posterior if covariance is None else covariance
+        prior = A @ P @ A.T + W
+        M = np.zeros((n + p, n + p))
+        if measured:
+            C = self._C
+            K = prior @ C.T @ np.linalg.inv(C @ prior @ C.T + V)
+            F = (np.eye(n) - K @ C) @ A
+            M[:n, :n], M[:n, n:] = F, K
+            M[n:, :n], M[n:, n:] = self._ahead @ F, self._ahead @ K
+            posterior = (np.eye(n) - K @ C) @ prior
+            return M, 0.5 * (posterior + posterior.T)
+        M[:n, :n], M[n:, :n] = A, self._ahead @ A
+        return M, prior
+
+
+def _drive(controller: Controller, y: NDArray, dt: float, dropped: bool) -> NDArray:
+    """One frame of any controller: timed where it can be, its time update (or its last command) on a drop."""
+    if isinstance(controller, TimingAwareLQG):
+        return controller.predict_timed(dt) if dropped else controller.step_timed(y, dt)
+    if dropped:
+        predict = getattr(controller, "predict", None)
+        return predict() if predict is not None else None  # type: ignore[return-value]
+    return controller.step(y)
+
+
+def simulate_timed(
+    plant: TimedPlant,
+    controllers: Mapping[str, Controller],
+    timing: FrameTiming,
+    seed: int | np.random.Generator | None = None,
+) -> dict[str, SimulationResult]:
+    """Every controller in closed loop on the same continuous disturbance, frames at ``timing``'s times.
+
+    The disturbance over each frame is the exact discretisation for that frame's interval;
+    the command computed at frame ``k`` acts on frame ``k + plant.delay``. A dropped frame
+    is exposed (its residual is recorded) but its measurement does not reach the
+    controller: a :class:`TimingAwareLQG` takes its timed time update, an
+    :class:`ttlqg.LQG` its own (``predict``), any other controller holds its last command.
+
+    Parameters
+    ----------
+    plant : TimedPlant
+        The disturbance and the delay.
+    controllers : mapping of str to Controller
+        Controllers by name (their measurements and commands: one per axis).
+    timing : FrameTiming
+        The frames' intervals and drops.
+    seed : int or numpy.random.Generator, optional
+        Source of the noise (the same draws for every controller).
+
+    Returns
+    -------
+    dict of str to SimulationResult
+    """
+    if not isinstance(plant, TimedPlant):
+        raise ParameterError(f"plant must be a ttlqg.TimedPlant, got {type(plant).__name__}")
+    if not isinstance(timing, FrameTiming):
+        raise ParameterError(f"timing must be a ttlqg.FrameTiming, got {type(timing).__name__}")
+    if not isinstance(controllers, Mapping) or not controllers:
+        raise ParameterError("controllers must be a non-empty mapping from name to controller")
+    p = plant.n_axes
+    for name, controller in controllers.items():
+        if controller.n_inputs != p or controller.n_measurements != p:
+            raise ShapeError(f"controller {name!r} must take and return {p} values (one per axis)")
+    rng = np.random.default_rng(seed)
+    n_frames = timing.n_frames
+    cache: dict[float, tuple[NDArray, NDArray, NDArray, NDArray]] = {}
+    frames = []
+    for dt in timing.intervals:
+        key = float(dt)
+        if key not in cache:
+            A, W, V = plant.matrices(key)
+            cache[key] = (A, _factor(W), V, _factor(V))
+        frames.append(cache[key])
+    n = frames[0][0].shape[0]
+    A0, W0, _ = plant.matrices(plant.nominal)
+    x0 = _factor(scipy.linalg.solve_discrete_lyapunov(A0, W0)) @ rng.standard_normal(n)
+    process = [f[1] @ rng.standard_normal(f[1].shape[1]) for f in frames]
+    noise = [f[3] @ rng.standard_normal(f[3].shape[1]) for f in frames]
+    C, d = plant.C, plant.delay
+    results = {}
+    for name, controller in controllers.items():
+        controller.reset()
+        residuals = np.empty((n_frames, p))
+        clean = np.empty((n_frames, p))
+        commands = np.zeros((n_frames, p))
+        x = x0.copy()
+        last = np.zeros(p)
+        for k in range(n_frames):
+            A = frames[k][0]
+            x = A @ x + process[k] if k else x
+            applied = commands[k - d] if k >= d else 0.0
+            clean[k] = C @ x + applied
+            residuals[k] = clean[k] + noise[k]
+            u = _drive(controller, residuals[k], float(timing.intervals[k]), bool(timing.dropped[k]))
+            last = last if u is None else np.array(u, dtype=float)
+            commands[k] = last
+        results[name] = SimulationResult(name, residuals, commands, clean)
+    return results
+
+
+def _factor(covariance: NDArray) -> NDArray:
+    """A factor ``F`` with ``F F^T = covariance`` (eigen-based: covariances here may be singular)."""
+    values, vectors = np.linalg.eigh(0.5 * (covariance + covariance.T))
+    return vectors * np.sqrt(np.clip(values, 0.0, None))
+
+
+def timed_variance(plant: TimedPlant, controller: Controller, timing: FrameTiming, *, burn_in: int = 200) -> NDArray:
+    """The expected residual variance per axis along a timing sequence, exactly (module docstring).
+
+    The covariance of the loop's joint state (the disturbance, the controller's state and
+    the commands in flight) is propagated frame by frame with that frame's interval; the
+    variance of each frame's residual is averaged over the frames after ``burn_in``.
+
+    Parameters
+    ----------
+    plant : TimedPlant
+        The disturbance and the delay.
+    controller : TimingAwareLQG or LQG
+        The controller (its frame maps are what is propagated).
+    timing : FrameTiming
+        The frames' intervals and drops.
+    burn_in : int, optional
+        Frames left out at the start. Default 200.
+
+    Returns
+    -------
+    ndarray, shape (n_axes,)
+        Units squared (measurement noise included).
+    """
+    if timing.n_frames <= burn_in:
+        raise ParameterError(f"timing must hold more than burn_in={burn_in} frames, got {timing.n_frames}")
+    C, d, p = plant.C, plant.delay, plant.n_axes
+    A0, W0, _ = plant.matrices(plant.nominal)
+    n = A0.shape[0]
+    if isinstance(controller, TimingAwareLQG):
+        m = controller._n
+        covariance = controller._posterior
+    elif isinstance(controller, LQG):
+        m = controller.plant.n_states
+        covariance = None
+    else:
+        raise ParameterError(f"controller must be a TimingAwareLQG or an LQG, got {type(controller).__name__}")
+    size = n + m + d * p  # [x; controller state; u_{k-1} ... u_{k-d}] (the ring's last rows are the oldest)
+    sigma = np.zeros((size, size))
+    sigma[:n, :n] = scipy.linalg.solve_discrete_lyapunov(A0, W0)
+    total = np.zeros(p)
+    counted = 0
+    old = slice(n + m + (d - 1) * p, size)
+    for k in range(timing.n_frames):
+        dt, dropped = float(timing.intervals[k]), bool(timing.dropped[k])
+        A, W, V = plant.matrices(dt)
+        # The residual y_k = C x_k + u_{k-d} + v_k, x_k = A x_{k-1} + w_k.
+        mean = np.zeros((p, size))  # y_k's part from the previous joint state
+        mean[:, :n] = C @ A
+        mean[:, old] = np.eye(p)
+        residual_variance = np.diag(mean @ sigma @ mean.T + C @ W @ C.T + V)
+        if k >= burn_in:
+            total += residual_variance
+            counted += 1
+        # The controller's input: for the timed LQG y_k - u_{k-d}, for the LQG y_k itself.
+        entry = np.zeros((p, size))
+        entry[:, :n] = C @ A
+        if isinstance(controller, LQG):
+            entry[:, old] = np.eye(p)
+            M = controller._predictor if dropped else controller._fused
+            full = np.zeros((m + p, m + p))
+            if dropped:
+                full[:, :m] = M
+            else:
+                full[:, :] = M[: m + p, : m + p]
+        else:
+            full, covariance = controller.frame_map(dt, not dropped, covariance)
+        transition = np.zeros((size, size))
+        transition[:n, :n] = A
+        noise_in = np.zeros((size, n + p))  # on [w_k; v_k]
+        noise_in[:n, :n] = np.eye(n)
+        controller_in = np.zeros((m + p, size))
+        controller_in[:m, n : n + m] = np.eye(m)
+        controller_in[m:] = entry
+        controller_noise = np.zeros((m + p, n + p))
+        controller_noise[m:, :n] = C
+        controller_noise[m:, n:] = np.eye(p)
+        if dropped:
+            controller_noise[m:] = 0.0
+            controller_in[m:] = 0.0
+        out = full @ controller_in
+        out_noise = full @ controller_noise
+        transition[n : n + m] = out[:m]
+        noise_in[n : n + m] = out_noise[:m]
+        # The ring: the new command first, then the previous ones moved down one row.
+        transition[n + m : n + m + p] = out[m:]
+        noise_in[n + m : n + m + p] = out_noise[m:]
+        for i in range(1, d):
+            rows = slice(n + m + i * p, n + m + (i + 1) * p)
+            transition[rows, n + m + (i - 1) * p : n + m + i * p] = np.eye(p)
+        drive = scipy.linalg.block_diag(W, V)
+        sigma = transition @ sigma @ transition.T + noise_in @ drive @ noise_in.T
+        sigma = 0.5 * (sigma + sigma.T)
+    return total / counted
