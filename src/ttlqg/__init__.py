@@ -83,6 +83,7 @@ if TYPE_CHECKING:  # the same names, eagerly, for type checkers and IDEs
     )
     from .telemetry.pol import pseudo_open_loop
     from .telemetry.readers import read_telemetry, read_telemetry_and_rate
+    from .timing import FrameTiming, TimedPlant, TimingAwareLQG, simulate_timed, timed_variance
     from .tuning.closed_loop_design import TuningEvent, design_from_closed_loop
     from .tuning.evaluation import replay_experiment, tune_controllers
     from .tuning.self_tuning import SelfTuning
@@ -104,6 +105,11 @@ _LAZY: dict[str, str] = {
     "LQG": "controllers",
     "OpenLoop": "controllers",
     "ContinuousModel": "continuous",
+    "FrameTiming": "timing",
+    "TimedPlant": "timing",
+    "TimingAwareLQG": "timing",
+    "simulate_timed": "timing",
+    "timed_variance": "timing",
     "van_loan": "continuous",
     "Atmosphere": "disturbance",
     "AxisModel": "disturbance",
@@ -278,6 +284,11 @@ __all__ = [
     "DisturbanceModel",
     "ContinuousModel",
     "van_loan",
+    "FrameTiming",
+    "TimedPlant",
+    "TimingAwareLQG",
+    "simulate_timed",
+    "timed_variance",
     "AxisModel",
     "Atmosphere",
     "Vibration",

@@ -85,6 +85,7 @@ def simulate(
     seed: int | np.random.Generator | None = None,
     *,
     initial_state: str | ArrayLike = "stationary",
+    timing: Any = None,
 ) -> dict[str, SimulationResult]:
     r"""Run every controller in closed loop on the same process and measurement noise.
 
@@ -106,6 +107,11 @@ def simulate(
     initial_state : {"stationary", "zero"} or array_like, optional
         ``"stationary"`` (default) draws ``x_0`` from the open-loop stationary
         distribution when ``A`` is stable (zero otherwise), so no burn-in is needed.
+    timing : FrameTiming, optional
+        The frames' measured intervals and drops (:class:`ttlqg.FrameTiming`); then
+        ``plant`` is a :class:`ttlqg.TimedPlant` (a continuous disturbance, exact over each
+        interval) and the run is :func:`ttlqg.timing.simulate_timed`'s, ``n_steps`` its
+        frames.
 
     Returns
     -------
@@ -113,6 +119,17 @@ def simulate(
         In the order of ``controllers``.
     """
     n_steps = check.frame_count(n_steps, "n_steps", minimum=1)
+    from .timing import TimedPlant, simulate_timed  # the continuous-time machinery loads only when asked for
+
+    if timing is not None or isinstance(plant, TimedPlant):
+        if timing is None or not isinstance(plant, TimedPlant):
+            raise ParameterError(
+                "a timing needs a ttlqg.TimedPlant (a continuous disturbance with its delay), and a TimedPlant a "
+                "timing (ttlqg.FrameTiming): give both"
+            )
+        if timing.n_frames != n_steps:
+            raise ParameterError(f"n_steps={n_steps} must equal the timing's {timing.n_frames} frames")
+        return simulate_timed(plant, controllers, timing, seed)
     if not isinstance(controllers, Mapping) or not controllers:
         raise ParameterError("controllers must be a non-empty mapping from name to controller")
     for name, controller in controllers.items():

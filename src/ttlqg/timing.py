@@ -17,9 +17,11 @@ computed at frame ``k`` still acts on frame ``k + d``: delays are counted in fra
 interval, :math:`\tilde x_k = \Phi(dt_k) \hat x_{k-1}`, and is updated with the gain for
 that interval, :math:`\hat x_k = \tilde x_k + K(dt_k)(y_k - u_{k-d} - C \tilde x_k)`; a
 dropped frame is the time update alone. Its command cancels the disturbance's prediction
-``d`` nominal frames ahead, :math:`u_k = -C\,\Phi(T)^d \hat x_k` (the next intervals are
-not known when the command is computed; the nominal one is their expectation to first
-order). Two gain laws:
+``d`` frames ahead, :math:`u_k = -C\,\Phi(T)^d \hat x_k` (the next intervals are not
+known when the command is computed; the nominal one is their expectation to first
+order; ``interval_law`` gives their distribution, and then the prediction averages the
+transition over it, :math:`E[\Phi(dt)]^d`, the optimal prediction for independent
+intervals). Two gain laws:
 
 - ``gains="table"`` (default, for real time): :math:`K(dt)` is the gain of one step of
   length ``dt`` from the steady posterior covariance :math:`P^+` of the nominal rate,
@@ -74,6 +76,9 @@ TABLE_RESOLUTION = 0.01
 
 TABLE_SPAN = 4.0
 """Longest interval the gain table holds, in nominal periods (longer ones are computed when they occur)."""
+
+LAW_POINTS = 256
+"""Quantiles of an interval law that stand for it in the command's averaged prediction."""
 
 
 @dataclass(frozen=True)
@@ -395,7 +400,7 @@ class TimedPlant:
 
 
 class TimingAwareLQG:
-    """The LQG that advances by each frame's measured interval (module docstring).
+    r"""The LQG that advances by each frame's measured interval (module docstring).
 
     Parameters
     ----------
@@ -403,6 +408,11 @@ class TimingAwareLQG:
         The disturbance, its delay and nominal period.
     gains : {"table", "exact"}, optional
         The gain law (module docstring). Default ``"table"``.
+    interval_law : array_like, optional
+        Intervals (seconds) the loop's frames are drawn from (measured ones, or a sample of
+        the expected law): the command's prediction averages the transition over them,
+        :math:`E[\Phi(dt)]^d`, which is the optimal prediction when the next intervals are
+        independent of the past. Default: the nominal interval, :math:`\Phi(T)^d`.
     name : str, optional
         Label used in results.
 
@@ -414,7 +424,14 @@ class TimingAwareLQG:
 
     KIND = "lqg-timed"
 
-    def __init__(self, plant: TimedPlant, *, gains: str = "table", name: str = "LQG (timed)"):
+    def __init__(
+        self,
+        plant: TimedPlant,
+        *,
+        gains: str = "table",
+        interval_law: ArrayLike | None = None,
+        name: str = "LQG (timed)",
+    ):
         if not isinstance(plant, TimedPlant):
             raise ParameterError(f"plant must be a ttlqg.TimedPlant, got {type(plant).__name__}")
         if gains not in ("table", "exact"):
@@ -431,18 +448,37 @@ class TimingAwareLQG:
         gain = prior @ C.T @ np.linalg.inv(C @ prior @ C.T + V)
         self._posterior = (np.eye(self._n) - gain @ C) @ prior
         self._posterior = 0.5 * (self._posterior + self._posterior.T)
-        self._ahead = -C @ np.linalg.matrix_power(A, d)  # u_k = -C Phi(T)^d x_hat_k
+        # u_k = -C E[Phi]^d x_hat_k: the next intervals are independent of the past, so the
+        # prediction averages the transition over their law (the nominal one when none is given).
+        ahead = A
+        if interval_law is not None:
+            law = check.as_finite(interval_law, "interval_law").reshape(-1)
+            if law.size < 1 or np.any(law <= 0):
+                raise ParameterError("interval_law must hold positive intervals (seconds)")
+            # The law's 256 quantile midpoints stand for it (a long measured record costs no more).
+            points = np.quantile(law, (np.arange(LAW_POINTS) + 0.5) / LAW_POINTS) if law.size > LAW_POINTS else law
+            ahead = sum(plant.matrices(float(v))[0] for v in points) / points.size
+        self._ahead = -C @ np.linalg.matrix_power(ahead, d)
         self._step_T = T * TABLE_RESOLUTION
         grid = np.arange(1, round(TABLE_SPAN / TABLE_RESOLUTION) + 1) * self._step_T
         self._grid = grid
-        self._update_table = np.stack([self._fused(dt)[0] for dt in grid])
-        self._predict_table = np.stack([self._fused(dt)[1] for dt in grid])
+        fused = [self._fused(dt) for dt in grid]
+        self._update_table = np.stack([f[0] for f in fused])
+        self._predict_table = np.stack([f[1] for f in fused])
+        # For the step: each grid interval's matrix stacked over its difference to the next, so
+        # that one product gives both and the interpolation is two vector operations.
+        self._pairs = tuple(
+            np.ascontiguousarray(np.concatenate([table[:-1], table[1:] - table[:-1]], axis=1))
+            for table in (self._update_table, self._predict_table)
+        )
+        self._inverse_step = 1.0 / self._step_T
         self._extra: dict[float, tuple[NDArray, NDArray]] = {}
         n, p = self._n, self._p
-        self._input = np.zeros(n + p)
-        self._output = np.zeros(n + p)
-        self._other = np.zeros(n + p)
-        self._ring = np.zeros((d, p))  # the last d commands: row 0 the oldest, u_{k-d}
+        self._buffers = (np.zeros(n + p), np.zeros(n + p))  # [x_hat; z] in, [x_hat'; u] out, taking turns
+        self._phase = 0
+        self._both = np.zeros(2 * (n + p))
+        self._ring = np.zeros((d, p))  # the last d commands, u_{k-d} at self._oldest
+        self._oldest = 0
         self._covariance = self._posterior.copy()  # the exact law's running P+
 
     # -- what every controller provides
@@ -458,8 +494,11 @@ class TimingAwareLQG:
 
     def reset(self) -> None:
         """Forget the estimate and the commands in flight."""
-        self._input[:] = 0.0
+        for buffer in self._buffers:
+            buffer[:] = 0.0
+        self._phase = 0
         self._ring[:] = 0.0
+        self._oldest = 0
         self._covariance = self._posterior.copy()
 
     def state_space(self) -> ControllerStateSpace:
@@ -498,56 +537,55 @@ class TimingAwareLQG:
         return self.predict_timed(self.plant.nominal)
 
     def step_timed(self, y: NDArray, dt: float) -> NDArray:
-        """``u_k`` for ``y_k``, measured ``dt`` seconds after the previous frame's exposure start."""
-        n = self._n
-        vector = self._input
-        vector[n:] = y
-        vector[n:] -= self._ring[0]  # what the disturbance alone gave: y_k - u_{k-d}
-        if self.gains == "exact":
-            self._exact_update(dt, measured=True)
-        else:
-            self._apply(self._update_table, dt, measured=True)
-        return self._command()
+        """``u_k`` for ``y_k``, measured ``dt`` seconds after the previous frame's exposure start.
+
+        The result is a read-only view into an internal buffer, valid until the next call.
+        """
+        source = self._buffers[self._phase]
+        z = source[self._n :]
+        z[...] = y
+        np.subtract(z, self._ring[self._oldest], out=z)  # what the disturbance alone gave: y_k - u_{k-d}
+        return self._advance(dt, measured=True)
 
     def predict_timed(self, dt: float) -> NDArray:
         """A dropped frame ``dt`` seconds after the previous one: the time update alone; its command."""
-        self._input[self._n :] = 0.0
-        if self.gains == "exact":
-            self._exact_update(dt, measured=False)
-        else:
-            self._apply(self._predict_table, dt, measured=False)
-        return self._command()
+        self._buffers[self._phase][self._n :] = 0.0
+        return self._advance(dt, measured=False)
 
     # -- internals
-    def _command(self) -> NDArray:
+    def _advance(self, dt: float, *, measured: bool) -> NDArray:
         n = self._n
-        u = self._output[n:]
-        self._input[:n] = self._output[:n]
-        self._ring[:-1] = self._ring[1:]
-        self._ring[-1] = u
-        return u
+        source, target = self._buffers[self._phase], self._buffers[1 - self._phase]
+        if self.gains == "exact":
+            self._exact_update(source, target, dt, measured=measured)
+        else:
+            position = dt * self._inverse_step - 1.0
+            index = int(position)
+            if 0 <= index < self._grid.size - 1:
+                both = self._both
+                np.dot(self._pairs[0 if measured else 1][index], source, out=both)
+                half = both[n + self._p :]
+                np.multiply(half, position - index, out=half)
+                np.add(both[: n + self._p], half, out=target)
+            else:
+                np.dot(self._off_table(dt)[0 if measured else 1], source, out=target)
+        self._phase ^= 1
+        command = target[n:]
+        self._ring[self._oldest] = command  # u_k takes the slot of u_{k-d}, which it replaces
+        self._oldest = (self._oldest + 1) % self._ring.shape[0]
+        return command
 
-    def _nominal_index(self) -> int:
-        return round(self.plant.nominal / self._step_T) - 1
-
-    def _apply(self, table: NDArray, dt: float, *, measured: bool) -> None:
-        position = dt / self._step_T - 1.0
-        index = int(position)
-        if 0 <= index < self._grid.size - 1:
-            weight = position - index
-            np.dot(table[index], self._input, out=self._output)
-            if weight > 0.0:
-                np.dot(table[index + 1], self._input, out=self._other)
-                self._other *= weight
-                self._output *= 1.0 - weight
-                self._output += self._other
-            return
+    def _off_table(self, dt: float) -> tuple[NDArray, NDArray]:
+        """The fused matrices of an interval the table does not hold (a stall, or under 1% of the period)."""
         key = round(dt, 9)
-        if key not in self._extra:  # off the table (a stall, or an interval under 1% of the period): exact
+        if key not in self._extra:
             if len(self._extra) >= 1024:  # a bounded cache: stalls of every length would fill memory
                 self._extra.clear()
             self._extra[key] = self._fused(dt)
-        np.dot(self._extra[key][0 if measured else 1], self._input, out=self._output)
+        return self._extra[key]
+
+    def _nominal_index(self) -> int:
+        return round(self.plant.nominal / self._step_T) - 1
 
     def _fused(self, dt: float) -> tuple[NDArray, NDArray]:
         """``[x_hat'; u] = M [x_hat; z]`` for a measured frame and for a dropped one, interval ``dt``."""
@@ -564,20 +602,20 @@ class TimingAwareLQG:
         predict[n:, :n] = self._ahead @ A
         return update, predict
 
-    def _exact_update(self, dt: float, *, measured: bool) -> None:
+    def _exact_update(self, source: NDArray, target: NDArray, dt: float, *, measured: bool) -> None:
         A, W, V = self.plant.matrices(dt)
         C, n = self._C, self._n
         prior = A @ self._covariance @ A.T + W
-        x = A @ self._input[:n]
+        x = A @ source[:n]
         if measured:
             K = prior @ C.T @ np.linalg.inv(C @ prior @ C.T + V)
-            x = x + K @ (self._input[n:] - C @ x)
+            x = x + K @ (source[n:] - C @ x)
             posterior = (np.eye(n) - K @ C) @ prior
             self._covariance = 0.5 * (posterior + posterior.T)
         else:
             self._covariance = prior
-        self._output[:n] = x
-        self._output[n:] = self._ahead @ x
+        target[:n] = x
+        target[n:] = self._ahead @ x
 
     def frame_map(self, dt: float, measured: bool, covariance: NDArray | None = None) -> tuple[NDArray, NDArray]:
         """The linear map of one frame on ``[x_hat; y - u_{k-d}]`` and, for the exact law, the next ``P+``.
@@ -592,7 +630,7 @@ class TimingAwareLQG:
             if 0 <= index < self._grid.size - 1:
                 weight = position - index
                 return (1.0 - weight) * table[index] + weight * table[index + 1], self._posterior
-            return self._fused(dt)[0 if measured else 1], self._posterior
+            return self._off_table(dt)[0 if measured else 1], self._posterior
         A, W, V = self.plant.matrices(dt)
         P = self._posterior if covariance is None else covariance
         prior = A @ P @ A.T + W
@@ -701,7 +739,13 @@ def _factor(covariance: NDArray) -> NDArray:
     return vectors * np.sqrt(np.clip(values, 0.0, None))
 
 
-def timed_variance(plant: TimedPlant, controller: Controller, timing: FrameTiming, *, burn_in: int = 200) -> NDArray:
+def timed_variance(
+    plant: TimedPlant,
+    controllers: Controller | Mapping[str, Controller],
+    timing: FrameTiming,
+    *,
+    burn_in: int = 200,
+) -> NDArray | dict[str, NDArray]:
     """The expected residual variance per axis along a timing sequence, exactly (module docstring).
 
     The covariance of the loop's joint state (the disturbance, the controller's state and
@@ -712,8 +756,9 @@ def timed_variance(plant: TimedPlant, controller: Controller, timing: FrameTimin
     ----------
     plant : TimedPlant
         The disturbance and the delay.
-    controller : TimingAwareLQG or LQG
-        The controller (its frame maps are what is propagated).
+    controllers : TimingAwareLQG or LQG, or a mapping of name to them
+        The controller(s) (their frame maps are what is propagated); several share the
+        plant's matrices, computed once per frame.
     timing : FrameTiming
         The frames' intervals and drops.
     burn_in : int, optional
@@ -721,76 +766,90 @@ def timed_variance(plant: TimedPlant, controller: Controller, timing: FrameTimin
 
     Returns
     -------
-    ndarray, shape (n_axes,)
-        Units squared (measurement noise included).
+    ndarray, shape (n_axes,), or dict of str to it
+        Units squared (measurement noise included), as ``controllers`` was given.
     """
     if timing.n_frames <= burn_in:
         raise ParameterError(f"timing must hold more than burn_in={burn_in} frames, got {timing.n_frames}")
-    C, d, p = plant.C, plant.delay, plant.n_axes
-    A0, W0, _ = plant.matrices(plant.nominal)
-    n = A0.shape[0]
-    if isinstance(controller, TimingAwareLQG):
-        m = controller._n
-        covariance = controller._posterior
-    elif isinstance(controller, LQG):
-        m = controller.plant.n_states
-        covariance = None
-    else:
-        raise ParameterError(f"controller must be a TimingAwareLQG or an LQG, got {type(controller).__name__}")
-    size = n + m + d * p  # [x; controller state; u_{k-1} ... u_{k-d}] (the ring's last rows are the oldest)
-    sigma = np.zeros((size, size))
-    sigma[:n, :n] = scipy.linalg.solve_discrete_lyapunov(A0, W0)
-    total = np.zeros(p)
-    counted = 0
-    old = slice(n + m + (d - 1) * p, size)
+    single = not isinstance(controllers, Mapping)
+    named = {"controller": controllers} if single else dict(controllers)
+    loops = {name: _VarianceLoop(plant, controller) for name, controller in named.items()}
+    totals = {name: np.zeros(plant.n_axes) for name in named}
     for k in range(timing.n_frames):
         dt, dropped = float(timing.intervals[k]), bool(timing.dropped[k])
-        A, W, V = plant.matrices(dt)
-        # The residual y_k = C x_k + u_{k-d} + v_k, x_k = A x_{k-1} + w_k.
-        mean = np.zeros((p, size))  # y_k's part from the previous joint state
+        matrices = plant.matrices(dt)
+        for name, loop in loops.items():
+            variance = loop.advance(matrices, dt, dropped)
+            if k >= burn_in:
+                totals[name] += variance
+    counted = timing.n_frames - burn_in
+    out = {name: total / counted for name, total in totals.items()}
+    return out["controller"] if single else out
+
+
+class _VarianceLoop:
+    """One controller's closed loop for :func:`timed_variance`: its joint covariance, frame by frame.
+
+    The joint state is ``[x; controller state; u_k ... u_{k-d+1}]`` (the ring's last block
+    the oldest command, the one the next frame sees).
+    """
+
+    def __init__(self, plant: TimedPlant, controller: Controller):
+        if isinstance(controller, TimingAwareLQG):
+            self.m, self.covariance = controller._n, controller._posterior
+        elif isinstance(controller, LQG):
+            self.m, self.covariance = controller.plant.n_states, None
+        else:
+            raise ParameterError(f"controller must be a TimingAwareLQG or an LQG, got {type(controller).__name__}")
+        self.plant, self.controller = plant, controller
+        A0, W0, _ = plant.matrices(plant.nominal)
+        self.n = A0.shape[0]
+        p, d = plant.n_axes, plant.delay
+        self.size = self.n + self.m + d * p
+        self.sigma = np.zeros((self.size, self.size))
+        self.sigma[: self.n, : self.n] = scipy.linalg.solve_discrete_lyapunov(A0, W0)
+        self.old = slice(self.n + self.m + (d - 1) * p, self.size)
+
+    def advance(self, matrices: tuple[NDArray, NDArray, NDArray], dt: float, dropped: bool) -> NDArray:
+        """The variance of this frame's residual; the joint covariance moved on by the frame."""
+        A, W, V = matrices
+        n, m, size, old = self.n, self.m, self.size, self.old
+        C, d, p = self.plant.C, self.plant.delay, self.plant.n_axes
+        controller = self.controller
+        # The residual y_k = C x_k + u_{k-d} + v_k, with x_k = A x_{k-1} + w_k.
+        mean = np.zeros((p, size))
         mean[:, :n] = C @ A
         mean[:, old] = np.eye(p)
-        residual_variance = np.diag(mean @ sigma @ mean.T + C @ W @ C.T + V)
-        if k >= burn_in:
-            total += residual_variance
-            counted += 1
-        # The controller's input: for the timed LQG y_k - u_{k-d}, for the LQG y_k itself.
+        variance = np.diag(mean @ self.sigma @ mean.T + C @ W @ C.T + V)
+        # What the controller reads: the LQG y_k itself (it models the delay), the timed LQG y_k - u_{k-d}.
         entry = np.zeros((p, size))
         entry[:, :n] = C @ A
         if isinstance(controller, LQG):
             entry[:, old] = np.eye(p)
-            M = controller._predictor if dropped else controller._fused
             full = np.zeros((m + p, m + p))
             if dropped:
-                full[:, :m] = M
+                full[:, :m] = controller._predictor
             else:
-                full[:, :] = M[: m + p, : m + p]
+                full[:, :] = controller._fused[: m + p, : m + p]
         else:
-            full, covariance = controller.frame_map(dt, not dropped, covariance)
+            full, self.covariance = controller.frame_map(dt, not dropped, self.covariance)
+        reads = np.zeros((m + p, size))  # [controller state; its input] from the joint state
+        reads[:m, n : n + m] = np.eye(m)
+        reads_noise = np.zeros((m + p, n + p))  # ... and from [w_k; v_k]
+        if not dropped:
+            reads[m:] = entry
+            reads_noise[m:, :n] = C
+            reads_noise[m:, n:] = np.eye(p)
+        out, out_noise = full @ reads, full @ reads_noise
         transition = np.zeros((size, size))
+        noise_in = np.zeros((size, n + p))
         transition[:n, :n] = A
-        noise_in = np.zeros((size, n + p))  # on [w_k; v_k]
         noise_in[:n, :n] = np.eye(n)
-        controller_in = np.zeros((m + p, size))
-        controller_in[:m, n : n + m] = np.eye(m)
-        controller_in[m:] = entry
-        controller_noise = np.zeros((m + p, n + p))
-        controller_noise[m:, :n] = C
-        controller_noise[m:, n:] = np.eye(p)
-        if dropped:
-            controller_noise[m:] = 0.0
-            controller_in[m:] = 0.0
-        out = full @ controller_in
-        out_noise = full @ controller_noise
-        transition[n : n + m] = out[:m]
-        noise_in[n : n + m] = out_noise[:m]
-        # The ring: the new command first, then the previous ones moved down one row.
-        transition[n + m : n + m + p] = out[m:]
-        noise_in[n + m : n + m + p] = out_noise[m:]
-        for i in range(1, d):
+        transition[n : n + m + p] = out  # the controller's new state, then the new command
+        noise_in[n : n + m + p] = out_noise
+        for i in range(1, d):  # the commands in flight move down one block
             rows = slice(n + m + i * p, n + m + (i + 1) * p)
             transition[rows, n + m + (i - 1) * p : n + m + i * p] = np.eye(p)
-        drive = scipy.linalg.block_diag(W, V)
-        sigma = transition @ sigma @ transition.T + noise_in @ drive @ noise_in.T
-        sigma = 0.5 * (sigma + sigma.T)
-    return total / counted
+        sigma = transition @ self.sigma @ transition.T + noise_in @ scipy.linalg.block_diag(W, V) @ noise_in.T
+        self.sigma = 0.5 * (sigma + sigma.T)
+        return variance
