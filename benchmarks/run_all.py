@@ -9,6 +9,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from benchmarks import (
     bench_cli_start,
+    bench_continuous,
     bench_crowded,
     bench_dare,
     bench_fast,
@@ -38,6 +39,8 @@ if __name__ == "__main__":
     bench_crowded.main([])
     print("\n== the shared telemetry against the honest floor and the old one (issue 26) ==")
     bench_floor_shipped.main()
+    print("\n== the continuous-time model: rate transfer, frame timing, the timed step (issue 27) ==")
+    bench_continuous.main([])
     print("\n== ttlqg sweep on Dask ==")
     bench_sweep.main()
     print("\n== self-tuning from closed loop ==")

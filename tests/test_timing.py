@@ -146,3 +146,29 @@ def test_what_a_timed_loop_refuses():
         tt.timed_variance(plant, tt.Integrator(0.3, n_inputs=2), timing)
     with pytest.raises(tt.ParameterError, match="noise must be one of"):
         tt.TimedPlant(model, 1, noise="shot")
+
+
+def test_ttlqg_run_with_measured_frame_times_closes_the_loop_with_the_timed_lqg(tmp_path, small_bench_json):
+    from click.testing import CliRunner
+
+    import ttlqg.realtime as rt
+    from ttlqg.cli import cli
+
+    axis = tt.AxisModel(tt.Atmosphere((0.95,), 0.002), (tt.Vibration(9.0, 0.02, 0.001),), 0.002)
+    made = tt.DisturbanceModel((axis, axis), fs=50.0).save(tmp_path / "model.json")  # the bench's rate
+    arguments = ["run", "--controller", "lqg", "--model", str(made), "--frame-times", "measured"]
+    arguments += ["--duration", "1", "--config", small_bench_json, "--offline", "-o", str(tmp_path / "run.h5")]
+    result = CliRunner().invoke(cli, arguments)
+    assert result.exit_code == 0, result.output
+    loaded = rt.ExperimentResult.load(tmp_path / "run.h5")
+    assert loaded.metadata["controller"]["name"] == "LQG (timed)"
+    assert loaded.reason == "completed" and np.all(np.isfinite(loaded.residuals))
+    # Offline the frames are on the grid: the same loop as the fixed-rate LQG's, command for command.
+    nominal = [a if a != "measured" else "nominal" for a in arguments[:-1]] + [str(tmp_path / "fixed.h5")]
+    assert CliRunner().invoke(cli, nominal).exit_code == 0
+    fixed = rt.ExperimentResult.load(tmp_path / "fixed.h5")
+    scale = np.max(np.abs(fixed.arrays["command"]))
+    np.testing.assert_allclose(loaded.arrays["command"], fixed.arrays["command"], atol=1e-6 * scale)
+    refused = CliRunner().invoke(cli, ["run", "--controller", "integrator", "--frame-times", "measured",
+                                       "--duration", "1", "--config", small_bench_json, "--offline"])  # fmt: skip
+    assert refused.exit_code == 2 and refused.output.startswith("error: measured frame times are for an LQG")

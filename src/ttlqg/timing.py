@@ -465,20 +465,33 @@ class TimingAwareLQG:
         fused = [self._fused(dt) for dt in grid]
         self._update_table = np.stack([f[0] for f in fused])
         self._predict_table = np.stack([f[1] for f in fused])
-        # For the step: each grid interval's matrix stacked over its difference to the next, so
-        # that one product gives both and the interpolation is two vector operations.
+        # For the step, in the layout v = [x_hat; u_{k-1} ... u_{k-d}; y_k]: each grid interval's
+        # matrix (rows: the new x_hat and commands) stacked over its difference to the next, so
+        # that one product gives both and a second, by [1, w], interpolates them.
         self._pairs = tuple(
             np.ascontiguousarray(np.concatenate([table[:-1], table[1:] - table[:-1]], axis=1))
-            for table in (self._update_table, self._predict_table)
+            for table in (
+                np.stack([self._expand(U, True) for U in self._update_table]),
+                np.stack([self._expand(P, False) for P in self._predict_table]),
+            )
         )
         self._inverse_step = 1.0 / self._step_T
         self._extra: dict[float, tuple[NDArray, NDArray]] = {}
         n, p = self._n, self._p
-        self._buffers = (np.zeros(n + p), np.zeros(n + p))  # [x_hat; z] in, [x_hat'; u] out, taking turns
+        self._rows = n + d * p
+        self._buffers = (np.zeros(self._rows + p), np.zeros(self._rows + p))  # taking turns as v and v'
         self._phase = 0
-        self._both = np.zeros(2 * (n + p))
-        self._ring = np.zeros((d, p))  # the last d commands, u_{k-d} at self._oldest
-        self._oldest = 0
+        self._both = np.zeros((2, self._rows))
+        self._both_flat = self._both.reshape(-1)
+        self._blend = np.array([1.0, 0.0])
+        # Views made once, so that a step creates none: each grid interval's matrix, and per
+        # phase the measurement's slot, the rows written and the command read.
+        self._matrices = tuple(list(pairs) for pairs in self._pairs)
+        self._views = tuple(
+            (source[self._rows :], target[: self._rows], target[n : n + p], source, target)
+            for source, target in (self._buffers, self._buffers[::-1])
+        )
+        self._last_index = self._grid.size - 1
         self._covariance = self._posterior.copy()  # the exact law's running P+
 
     # -- what every controller provides
@@ -497,8 +510,6 @@ class TimingAwareLQG:
         for buffer in self._buffers:
             buffer[:] = 0.0
         self._phase = 0
-        self._ring[:] = 0.0
-        self._oldest = 0
         self._covariance = self._posterior.copy()
 
     def state_space(self) -> ControllerStateSpace:
@@ -541,39 +552,44 @@ class TimingAwareLQG:
 
         The result is a read-only view into an internal buffer, valid until the next call.
         """
-        source = self._buffers[self._phase]
-        z = source[self._n :]
-        z[...] = y
-        np.subtract(z, self._ring[self._oldest], out=z)  # what the disturbance alone gave: y_k - u_{k-d}
-        return self._advance(dt, measured=True)
+        self._views[self._phase][0][...] = y
+        return self._advance(dt, 0)
 
     def predict_timed(self, dt: float) -> NDArray:
         """A dropped frame ``dt`` seconds after the previous one: the time update alone; its command."""
-        self._buffers[self._phase][self._n :] = 0.0
-        return self._advance(dt, measured=False)
+        return self._advance(dt, 1)
 
     # -- internals
-    def _advance(self, dt: float, *, measured: bool) -> NDArray:
-        n = self._n
-        source, target = self._buffers[self._phase], self._buffers[1 - self._phase]
-        if self.gains == "exact":
-            self._exact_update(source, target, dt, measured=measured)
-        else:
-            position = dt * self._inverse_step - 1.0
-            index = int(position)
-            if 0 <= index < self._grid.size - 1:
-                both = self._both
-                np.dot(self._pairs[0 if measured else 1][index], source, out=both)
-                half = both[n + self._p :]
-                np.multiply(half, position - index, out=half)
-                np.add(both[: n + self._p], half, out=target)
-            else:
-                np.dot(self._off_table(dt)[0 if measured else 1], source, out=target)
+    def _advance(self, dt: float, which: int) -> NDArray:
+        """One frame: ``which`` 0 measured, 1 dropped."""
+        _, written, command, source, target = self._views[self._phase]
         self._phase ^= 1
-        command = target[n:]
-        self._ring[self._oldest] = command  # u_k takes the slot of u_{k-d}, which it replaces
-        self._oldest = (self._oldest + 1) % self._ring.shape[0]
+        if self.gains == "exact":
+            self._exact_update(source, target, dt, measured=which == 0)
+            return command
+        position = dt * self._inverse_step - 1.0
+        index = int(position)
+        if 0 <= index < self._last_index:
+            np.dot(self._matrices[which][index], source, out=self._both_flat)
+            self._blend[1] = position - index
+            np.dot(self._blend, self._both, out=written)
+        else:
+            np.dot(self._off_table(dt)[which], source, out=written)
         return command
+
+    def _expand(self, fused: NDArray, measured: bool) -> NDArray:
+        """A fused matrix on ``[x_hat; y - u_{k-d}]`` in the step's layout (the commands in flight in the vector)."""
+        n, p, d = self._n, self._p, self.plant.delay
+        rows = n + d * p
+        M = np.zeros((rows, rows + p))
+        oldest = slice(n + (d - 1) * p, rows)
+        M[: n + p, :n] = fused[:, :n]
+        if measured:  # z = y_k - u_{k-d}
+            M[: n + p, rows:] = fused[:, n:]
+            M[: n + p, oldest] = -fused[:, n:]
+        for i in range(1, d):  # the commands in flight move down one block
+            M[n + i * p : n + (i + 1) * p, n + (i - 1) * p : n + i * p] = np.eye(p)
+        return M
 
     def _off_table(self, dt: float) -> tuple[NDArray, NDArray]:
         """The fused matrices of an interval the table does not hold (a stall, or under 1% of the period)."""
@@ -581,7 +597,8 @@ class TimingAwareLQG:
         if key not in self._extra:
             if len(self._extra) >= 1024:  # a bounded cache: stalls of every length would fill memory
                 self._extra.clear()
-            self._extra[key] = self._fused(dt)
+            update, predict = self._fused(dt)
+            self._extra[key] = (self._expand(update, True), self._expand(predict, False))
         return self._extra[key]
 
     def _nominal_index(self) -> int:
@@ -604,18 +621,20 @@ class TimingAwareLQG:
 
     def _exact_update(self, source: NDArray, target: NDArray, dt: float, *, measured: bool) -> None:
         A, W, V = self.plant.matrices(dt)
-        C, n = self._C, self._n
+        C, n, p, d, rows = self._C, self._n, self._p, self.plant.delay, self._rows
         prior = A @ self._covariance @ A.T + W
         x = A @ source[:n]
         if measured:
             K = prior @ C.T @ np.linalg.inv(C @ prior @ C.T + V)
-            x = x + K @ (source[n:] - C @ x)
+            z = source[rows:] - source[n + (d - 1) * p : rows]  # y_k - u_{k-d}
+            x = x + K @ (z - C @ x)
             posterior = (np.eye(n) - K @ C) @ prior
             self._covariance = 0.5 * (posterior + posterior.T)
         else:
             self._covariance = prior
+        target[n + p : rows] = source[n : rows - p]  # the commands in flight move down one block
         target[:n] = x
-        target[n:] = self._ahead @ x
+        target[n : n + p] = self._ahead @ x
 
     def frame_map(self, dt: float, measured: bool, covariance: NDArray | None = None) -> tuple[NDArray, NDArray]:
         """The linear map of one frame on ``[x_hat; y - u_{k-d}]`` and, for the exact law, the next ``P+``.
@@ -630,7 +649,7 @@ class TimingAwareLQG:
             if 0 <= index < self._grid.size - 1:
                 weight = position - index
                 return (1.0 - weight) * table[index] + weight * table[index + 1], self._posterior
-            return self._off_table(dt)[0 if measured else 1], self._posterior
+            return self._fused(dt)[0 if measured else 1], self._posterior
         A, W, V = self.plant.matrices(dt)
         P = self._posterior if covariance is None else covariance
         prior = A @ P @ A.T + W

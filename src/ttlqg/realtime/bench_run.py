@@ -60,6 +60,10 @@ class ControllerChoice:
         (:class:`ttlqg.SelfTuning`).
     tune_interval : float
         Seconds between re-tunes.
+    frame_times : {"nominal", "measured"}
+        ``"measured"``: the LQG advances by each frame's measured interval and takes the
+        gain for it (:class:`ttlqg.TimingAwareLQG`, from the model's continuous-time form);
+        ``"nominal"`` (default): it steps by the frame period.
     """
 
     kind: str = "integrator"
@@ -70,6 +74,7 @@ class ControllerChoice:
     delay: int | None = None
     self_tune: bool = False
     tune_interval: float = 20.0
+    frame_times: str = "nominal"
 
     @property
     def design_delay(self) -> int:
@@ -122,14 +127,24 @@ class ControllerChoice:
                     if say is not None:
                         say(f"model {self.model.name}: made at {made:g} Hz, resampled to the frame rate {fs:g} Hz "
                             "through its continuous-time form")  # fmt: skip
+            if self.frame_times not in ("nominal", "measured"):
+                raise ParameterError(f"frame_times must be 'nominal' or 'measured', got {self.frame_times!r}")
+            if self.frame_times == "measured":
+                if self.kind != "lqg" or model is None:
+                    raise ParameterError("measured frame times are for an LQG designed from a model (--model)")
+                from ..timing import TimedPlant, TimingAwareLQG
+
+                controller = TimingAwareLQG(TimedPlant(model, self.design_delay, nominal=1.0 / fs))
+                check_controller(controller, n_axes=N_CORRECTED, delay=self.design_delay, name="the timed LQG")
+                return controller if not self.self_tune else self._self_tuning(controller, fs, realtime)
             inputs = DesignInputs(N_CORRECTED, self.design_delay, fs, model=model, gain=self.gain, leak=self.leak)
             controller = controller_class(self.kind).design(inputs)
             check_controller(controller, n_axes=N_CORRECTED, delay=self.design_delay, name=f"the {self.kind}")
-        if self.self_tune:
-            self._check_delay("a self-tuning loop")
-            controller = SelfTuning(fs, self.design_delay, initial=controller, interval=self.tune_interval,
-                                    asynchronous=realtime)  # fmt: skip
-        return controller
+        return self._self_tuning(controller, fs, realtime) if self.self_tune else controller
+
+    def _self_tuning(self, controller: Controller, fs: float, realtime: bool) -> Controller:
+        self._check_delay("a self-tuning loop")
+        return SelfTuning(fs, self.design_delay, initial=controller, interval=self.tune_interval, asynchronous=realtime)
 
     def _check_delay(self, what: str) -> None:
         if self.design_delay > MAX_DESIGN_DELAY:

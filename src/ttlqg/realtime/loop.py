@@ -138,6 +138,11 @@ def control_loop(
     _flat(optics, calibration)
     controller.reset()
     predict = getattr(controller, "predict", None)  # optional: a frame without measurement
+    # Optional too: a controller that advances by each frame's measured interval (ttlqg.TimingAwareLQG).
+    step_timed = getattr(controller, "step_timed", None)
+    predict_timed = getattr(controller, "predict_timed", None)
+    nominal = period * 1e-9
+    stands_at: list[int | None] = [None]  # the exposure start (ns) the controller's estimate has reached
     reason = "completed"
     next_frame = 0  # the frame the controller's next step is for
     base = realtime.first_counter if realtime is not None else None  # offline: this run's first frame
@@ -149,8 +154,22 @@ def control_loop(
         writer = realtime.disturbance_process
 
     def advance(row: int) -> str | None:
-        """Frame ``row`` gets no measurement: the controller predicts over it (or holds)."""
-        if predict is not None:
+        """Frame ``row`` gets no measurement: the controller predicts over it (or holds).
+
+        A timed controller predicts over the nominal interval (the frame's own exposure start
+        never reached the loop); its clock moves on by that much.
+        """
+        if predict_timed is not None:
+            try:
+                command = predict_timed(nominal)
+            except Exception as error:
+                return f"controller raised {type(error).__name__} at frame {row}: {error}"
+            if stands_at[0] is not None:
+                stands_at[0] += period
+            if not np.all(np.isfinite(command)):
+                return f"non-finite command at frame {row}"
+            correction[:2] = np.clip(command, -limit, limit)
+        elif predict is not None:
             try:
                 command = predict()
             except Exception as error:
@@ -215,7 +234,13 @@ def control_loop(
                 _record(experiment, telemetry, k, frame, coefficients, correction, realtime, wall, measured, measured)
                 return f"non-finite measurement at frame {k}"
             try:
-                command = controller.step(coefficients[:2].astype(np.float64))
+                if step_timed is not None:  # the interval since the exposure its estimate stands at
+                    start = frame.exposure_start_ns
+                    elapsed = nominal if stands_at[0] is None else (start - stands_at[0]) * 1e-9
+                    stands_at[0] = start
+                    command = step_timed(coefficients[:2].astype(np.float64), max(elapsed, 1e-9))
+                else:
+                    command = controller.step(coefficients[:2].astype(np.float64))
             except Exception as error:
                 return f"controller raised {type(error).__name__} at frame {k}: {error}"
             if not np.all(np.isfinite(command)):
