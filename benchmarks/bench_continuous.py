@@ -1,6 +1,6 @@
 """The continuous-time model (issue 27): a model at any rate, and an LQG that steps by the real frame times.
 
-Run: python benchmarks/bench_continuous.py [--frames 10000] [--quick]   (or `make bench`)
+Run: python benchmarks/bench_continuous.py [--frames 20000] [--seconds 30]   (or `make bench`)
 
 1. **Rate transfer.** One continuous disturbance (an AR(2) atmosphere and lines at 18, 63
    and 145 Hz on tip, 27 and 95 Hz on tilt) seen by exposure-averaging sensors at 1 kHz,
@@ -19,7 +19,8 @@ Run: python benchmarks/bench_continuous.py [--frames 10000] [--quick]   (or `mak
    exact time-varying Riccati gains and the prediction averaged over the interval law),
    the timing-aware LQG with its gain table (the real-time one), and the fixed-rate
    ``tt.LQG`` (steps by its period whatever the timestamps say); then a Monte Carlo run of
-   the optimum on the same timing (target: within 2% of its analytic value). Targets: the
+   the optimum on the same timing (target: within 2% of its analytic value; its batch-means
+   sampling error printed beside). Targets: the
    timing-aware LQG never worse than the fixed-rate one, and at least 10% lower variance at
    20% jitter.
 3. **Step cost.** ``TimingAwareLQG.step_timed`` against ``LQG.step`` on the same model, in
@@ -81,8 +82,13 @@ def rate_transfer(seconds: float) -> None:
         print(f"  {fs:6.0f} Hz | {moved / own:15.4f} {own / optimum:14.4f} {moved / optimum:20.4f} | {verdict} 1.02")
 
 
-def measured_intervals(seconds: float = 3.0) -> np.ndarray | None:
-    """Frame intervals of a real-time 1 kHz run of the simulated bench here, a busy process beside it."""
+def measured_intervals(seconds: float = 3.0) -> tuple[np.ndarray, str] | None:
+    """Frame intervals a real-time run of the simulated bench measured here, a busy process beside it.
+
+    At 1 kHz where a bench keeps up here; else at 100 Hz on the demo's bench, the host's
+    lateness (each interval's excess over the period, in seconds) added to the 1 kHz
+    period: a stall costs the same milliseconds whatever the rate.
+    """
     import subprocess
     import sys
 
@@ -90,28 +96,33 @@ def measured_intervals(seconds: float = 3.0) -> np.ndarray | None:
     from ttlqg.optics import BenchConfig
     from ttlqg.optics.budget import BenchTooSlowError
 
-    config = BenchConfig(
+    fast = BenchConfig(
         pupil_pixels=16, detector_pixels=64, frame_rate=FS, exposure=0.0004, readout_time=0.0002,
         dm_time_constant=0.0001, source_flux=2e10, fidelity="quadratic",
     )  # fmt: skip
+    slow = BenchConfig(pupil_pixels=30, detector_pixels=160)  # the demo's, at 100 Hz
     busy = subprocess.Popen([sys.executable, "-c", "while True: pass"])
     try:
-        # The largest bench of the ladder that keeps up at 1 kHz here (a slow machine refuses the 64 x 64 one).
-        experiment = rt.Experiment(rt.Sine(0.02, 3.0), seconds, config=config, offline=False, fit_to_machine=True)
-        experiment.prepare()
-        result = experiment.run(tt.Integrator(0.3))
-    except BenchTooSlowError as error:
-        print(f"  (no measured timing: the 1 kHz bench does not fit this machine: {error})")
+        for config, how in ((fast, "1 kHz run"), (slow, "100 Hz run's lateness at 1 kHz")):
+            try:
+                experiment = rt.Experiment(rt.Sine(0.02, 3.0), seconds, config=config, offline=False,
+                                           fit_to_machine=config is fast)  # fmt: skip
+                experiment.prepare()
+                result = experiment.run(tt.Integrator(0.3))
+            except BenchTooSlowError:
+                continue
+            starts = result.arrays["exposure_start_ns"]
+            intervals = np.diff(starts[starts > 0]) * 1e-9
+            intervals = intervals[intervals > 0]
+            if config is slow:
+                intervals = np.maximum(1.0 / FS + (intervals - 1.0 / config.frame_rate), 0.05 / FS)
+            return intervals, how
         return None
     finally:
         busy.kill()
-    starts = result.arrays["exposure_start_ns"]
-    starts = starts[starts > 0]
-    intervals = np.diff(starts) * 1e-9
-    return intervals[intervals > 0]
 
 
-def timing_table(n_frames: int, mc_frames: int) -> None:
+def timing_table(n_frames: int) -> None:
     model = timing_model()
     plant = tt.TimedPlant(model, 1)
     fixed = tt.LQG.from_model(model, 1)
@@ -121,8 +132,10 @@ def timing_table(n_frames: int, mc_frames: int) -> None:
         for drops in (0.005, 0.02):
             laws.append((f"jitter {jitter:.0%}, drops {drops:.1%}",
                          lambda n, rng, j=jitter, r=drops: tt.FrameTiming.jittered(n, FS, j, r, seed=rng)))  # fmt: skip
-    measured = measured_intervals()
-    if measured is not None and measured.size > 10:
+    found = measured_intervals()
+    if found is not None and found[0].size > 10:
+        measured, how = found
+        print(f"  measured intervals: {how}, {measured.size} frames")
         label = f"measured here (sd {np.std(measured) * FS:.0%}, max {measured.max() * 1e3:.1f} ms), drops 1%"
         laws.append((label, lambda n, rng: tt.FrameTiming.resampled(measured, n, FS, 0.01, seed=rng)))
     rng = np.random.default_rng(0)
@@ -135,22 +148,19 @@ def timing_table(n_frames: int, mc_frames: int) -> None:
         best = tt.TimingAwareLQG(plant, gains="exact", interval_law=timing.intervals)
         variance = tt.timed_variance(plant, {"best": best, "table": table, "fixed": fixed}, timing)
         opt, timed, held = (variance[k].sum() for k in ("best", "table", "fixed"))
-        # The Monte Carlo of the optimum on a longer draw of the same law, against its own analytic value.
-        long = law(mc_frames, rng)
-        long_best = tt.TimingAwareLQG(plant, gains="exact", interval_law=long.intervals)
-        analytic = tt.timed_variance(plant, long_best, long).sum()
-        run = tt.simulate_timed(plant, {"best": long_best}, long, seed=rng)["best"]
+        # The Monte Carlo of the optimum on the same timing, against its analytic value, with its sampling error.
+        run = tt.simulate_timed(plant, {"best": best}, timing, seed=rng)["best"]
         squares = (run.residuals[200:] ** 2).sum(axis=1)
-        ratio = float(squares.mean()) / analytic
+        ratio = float(squares.mean()) / opt
         batches = squares[: squares.size // 500 * 500].reshape(-1, 500).mean(axis=1)
-        error = float(batches.std(ddof=1) / np.sqrt(batches.size)) / analytic  # batch means: the sampling error
+        error = float(batches.std(ddof=1) / np.sqrt(batches.size)) / opt  # batch means: the sampling error
         ok = timed <= held * (1 + 1e-9) and abs(ratio - 1) <= 0.02
         if label.startswith("jitter 20%"):
             ok = ok and timed <= 0.9 * held
         print(
             f"  {label:<44} | {held / opt:11.4f} {timed / opt:11.4f} {timed / held:13.4f} | "
-            f"{ratio:10.4f} +- {error:.4f} | "
-            f"{'meets' if ok else 'MISSES'}"
+            f"{ratio:10.4f} +- {error:.4f} | {'meets' if ok else 'MISSES'}",
+            flush=True,
         )
 
 
@@ -178,15 +188,14 @@ def step_cost(frames: int = 20000) -> None:
 
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--frames", type=int, default=6000, help="frames of each analytic timing case")
-    parser.add_argument("--mc-frames", type=int, default=30000, help="frames of each Monte Carlo run")
+    parser.add_argument("--frames", type=int, default=20000, help="frames of each timing case")
     parser.add_argument("--seconds", type=float, default=30.0, help="seconds identified at each rate")
     arguments = parser.parse_args(argv)
     logging.getLogger("ttlqg").setLevel(logging.ERROR)
     print("1. rate transfer: the LQG from a model made at 1 kHz, taken to each rate (variance on the exact plant)")
     rate_transfer(arguments.seconds)
     print("2. frame timing: residual variance along the same timing (analytic), delay 1, 150 Hz line, damping 0.002")
-    timing_table(arguments.frames, arguments.mc_frames)
+    timing_table(arguments.frames)
     print("3. step cost")
     step_cost()
 

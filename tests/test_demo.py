@@ -305,3 +305,18 @@ def test_report_has_the_self_tuning_run(demo):
         settle = summary["settle_frames"]
         after = np.mean(saved.interpolated_residuals()[switch + settle :] ** 2, axis=0)
         np.testing.assert_allclose(np.sqrt(after), tuning["rms_after"], rtol=1e-12)
+
+
+def test_report_shows_the_model_in_continuous_time_agreeing_with_its_discrete_form(demo):
+    summary = json.loads((demo.telemetry_folder / "summary.json").read_text())
+    form = summary["continuous_form"]
+    text = (demo.telemetry_folder / "report.html").read_text(encoding="utf-8")
+    assert "The model in continuous time" in text
+    if not form["available"]:  # a model with a residual: the report says why there is no continuous form
+        assert "residual" in form["reason"] and "No continuous-time form" in text
+        return
+    if form["exact"]:  # at the demo's rate the two forms are one process
+        assert max(axis["autocovariance_error"] for axis in form["axes"]) < 1e-6
+        assert form["lqg_variance_ratio"] == pytest.approx(1.0, abs=1e-6)
+    else:  # a line the embedding could only approach: the report states by how much
+        assert "closest valid" in text and form["lqg_variance_ratio"] < 1.05

@@ -22,7 +22,7 @@ PACKAGE = Path(ttlqg.__file__).parent
 
 BASE = (
     "errors", "_validation", "_version", "_memory", "_lifetime", "_lazy", "_deadline", "_priority",
-    "outputs", "persistence",
+    "outputs", "persistence", "sampling_laws",
 )  # fmt: skip
 CORE = (
     "models",
@@ -30,9 +30,11 @@ CORE = (
     "riccati",
     "spectra",
     "disturbance",
+    "continuous",
     "controllers",
     "analysis",
     "simulate",
+    "timing",
     "prediction",
     "predictive",
     "controller_file",

@@ -138,7 +138,7 @@ def test_what_a_timed_loop_refuses():
         tt.TimingAwareLQG(plant, gains="fast")
     with pytest.raises(tt.ParameterError, match="delay must be"):
         tt.TimedPlant(model, 0)
-    with pytest.raises(tt.ParameterError, match="a timing needs a ttlqg.TimedPlant"):
+    with pytest.raises(tt.ParameterError, match=r"a timing needs a ttlqg\.TimedPlant"):
         tt.simulate(model.to_statespace(1), {"lqg": tt.LQG.from_model(model, 1)}, 300, timing=timing)
     with pytest.raises(tt.ParameterError, match="n_steps=200 must equal the timing's 300 frames"):
         tt.simulate(plant, {"lqg": tt.LQG.from_model(model, 1)}, 200, timing=timing)

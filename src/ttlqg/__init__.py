@@ -71,7 +71,7 @@ if TYPE_CHECKING:  # the same names, eagerly, for type checkers and IDEs
     )
     from .predictive import AdaptivePredictive, Predictive
     from .riccati import DARE_METHODS, DareSolution, dare_residual, solve_dare, solve_filter_dare
-    from .simulate import SimulationResult, integrator_replay_variance, replay, simulate
+    from .simulate import SimulationResult, integrator_replay_variance, replay, simulate, simulate_timed
     from .spectra import (
         ar_psd,
         empirical_rejection_transfer,
@@ -83,7 +83,7 @@ if TYPE_CHECKING:  # the same names, eagerly, for type checkers and IDEs
     )
     from .telemetry.pol import pseudo_open_loop
     from .telemetry.readers import read_telemetry, read_telemetry_and_rate
-    from .timing import FrameTiming, TimedPlant, TimingAwareLQG, simulate_timed, timed_variance
+    from .timing import FrameTiming, TimedPlant, TimingAwareLQG, timed_variance
     from .tuning.closed_loop_design import TuningEvent, design_from_closed_loop
     from .tuning.evaluation import replay_experiment, tune_controllers
     from .tuning.self_tuning import SelfTuning
@@ -108,7 +108,7 @@ _LAZY: dict[str, str] = {
     "FrameTiming": "timing",
     "TimedPlant": "timing",
     "TimingAwareLQG": "timing",
-    "simulate_timed": "timing",
+    "simulate_timed": "simulate",
     "timed_variance": "timing",
     "van_loan": "continuous",
     "Atmosphere": "disturbance",

@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import warnings
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import scipy.integrate
@@ -36,6 +36,9 @@ from .models import StateSpace, spectral_radius, split_delay
 from .prediction import fit_ar_predictor
 from .spectra import _sampling_frequency, noise_driven_psd, statespace_psd
 
+if TYPE_CHECKING:
+    from .disturbance import DisturbanceModel
+
 __all__ = [
     "ClosedLoop",
     "best_integrator",
@@ -47,6 +50,7 @@ __all__ = [
     "rejection_transfer",
     "INTEGRATOR_GAINS",
     "check_controller",
+    "continuous_form_agreement",
     "delay_loop_radius",
 ]
 
@@ -530,3 +534,70 @@ def best_integrator(
     gains = np.array([gain for gain, _ in table])[np.argmin(variances, axis=0)]
     chosen = Integrator(gains, leak)
     return chosen, predicted_variance(plant, chosen)
+
+
+def continuous_form_agreement(model: DisturbanceModel, n_lags: int = 200) -> dict[str, Any]:
+    """How a model's discrete and continuous-time forms (:mod:`ttlqg.continuous`) agree at its own rate.
+
+    Parameters
+    ----------
+    model : DisturbanceModel
+        The discrete model.
+    n_lags : int, optional
+        Lags of the autocovariances compared. Default 200.
+
+    Returns
+    -------
+    dict
+        ``available`` (False with a ``reason`` where the model has no continuous form);
+        ``exact``; per model axis ``autocovariance_error`` (the largest difference, lags
+        ``0 .. n_lags - 1``, of the continuous form's discretisation at ``1 / fs`` from the
+        discrete model's, relative to its variance) and ``components`` (kind, exact,
+        mismatch); ``lqg_variance_ratio``: the LQG designed on the discretised continuous
+        form over the LQG designed on the model, both on the model at delay 1.
+    """
+    from dataclasses import replace
+
+    from .continuous import ContinuousModel
+    from .controllers import LQG
+
+    try:
+        continuous = model.continuous()
+    except ParameterError as error:
+        return {"available": False, "reason": str(error)}
+    own = replace(model, mixing=None)
+    discrete = _state_space_autocovariance(own.to_statespace(), n_lags)
+    unmixed = ContinuousModel(continuous.axes, continuous.fs, continuous.sampling, None, model.units, own)
+    discretised = unmixed.discretise(1.0 / model.fs)
+    again = _state_space_autocovariance(discretised, n_lags)
+    errors = (np.max(np.abs(again - discrete), axis=0) / discrete[0]).tolist()
+    plant = own.to_statespace(1)
+    ratio = (
+        predicted_variance(plant, LQG(discretised.with_delay(1))).sum() / predicted_variance(plant, LQG(plant)).sum()
+    )
+    return {
+        "available": True,
+        "exact": continuous.exact,
+        "sampling": continuous.sampling,
+        "axes": [
+            {
+                "name": axis.name,
+                "autocovariance_error": error,
+                "components": [{"kind": c.kind, "exact": c.exact, "mismatch": c.mismatch} for c in axis.components],
+            }
+            for axis, error in zip(continuous.axes, errors, strict=True)
+        ],
+        "lqg_variance_ratio": float(ratio),
+    }
+
+
+def _state_space_autocovariance(plant: StateSpace, n_lags: int) -> NDArray:
+    """Autocovariance of each output of an undelayed disturbance model, noise in lag 0."""
+    P = plant.stationary_covariance()
+    out = np.zeros((n_lags, plant.n_outputs))
+    moved = P
+    for k in range(n_lags):
+        out[k] = np.diag(plant.C @ moved @ plant.C.T)
+        moved = plant.A @ moved
+    out[0] += np.diag(plant.V)
+    return out

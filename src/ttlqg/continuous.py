@@ -61,7 +61,7 @@ half the photons).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -377,8 +377,6 @@ class ContinuousModel:
             the data the source was fitted to), and ``config["resampled_from"]`` saying
             where it came from.
         """
-        from .disturbance import Atmosphere, AxisModel, Vibration
-
         fs = check.positive(fs, "fs")
         law = _check_noise(noise)
         if math.isclose(fs, self.fs, rel_tol=1e-12) and law == "constant":
@@ -386,9 +384,13 @@ class ContinuousModel:
         period = 1.0 / fs
         axes = []
         for index, (axis, original) in enumerate(zip(self.axes, self.source.axes, strict=True)):
-            forms = []  # per component: its kind, its AR coefficients at the new rate, (frequency, damping)
-            kept = [c for c in axis.components if c.blocks]
-            for component in kept:
+            # Each continuous component stands for the source component of the same place
+            # (atmosphere first, then the vibrations in order): the new values replace its
+            # fields, so the model keeps its own types (no fit statistics, no standard errors).
+            sources = ([original.atmosphere] if original.atmosphere is not None else []) + list(original.vibrations)
+            pairs = [(c, o) for c, o in zip(axis.components, sources, strict=True) if c.blocks]
+            forms = []  # per component: its AR coefficients at the new rate, and (frequency, damping) for a line
+            for component, _ in pairs:
                 roots = np.exp(np.array(component.poles) * period)
                 if component.kind == "vibration":
                     frequency, damping = _oscillator(roots, fs)
@@ -396,24 +398,37 @@ class ContinuousModel:
                 else:
                     forms.append((-np.real(np.poly(roots))[1:], None))
             variances, white = _project_axis(
-                kept, [f[0] for f in forms], self.noise_variance(index, period, law), period, self.sampling
-            )
+                [c for c, _ in pairs], [f[0] for f in forms], self.noise_variance(index, period, law), period,
+                self.sampling,
+            )  # fmt: skip
             atmosphere, vibrations = None, []
             # Every component is kept, a zero sigma where the new frame sees nothing of it (a line
             # at a null of the exposure's average): the model's components stay the source's.
-            for (coefficients, line), variance in zip(forms, variances, strict=True):
+            for (_, before), (coefficients, line), variance in zip(pairs, forms, variances, strict=True):
+                sigma = math.sqrt(max(float(variance), 0.0))
                 if line is not None:
-                    vibrations.append(Vibration(line[0], line[1], math.sqrt(variance)))
+                    vibrations.append(replace(before, frequency=line[0], damping=line[1], sigma=sigma,
+                                              frequency_stderr=None, damping_stderr=None, sigma_stderr=None,
+                                              damping_determined=True))  # fmt: skip
                 else:
-                    atmosphere = Atmosphere(tuple(float(a) for a in coefficients), math.sqrt(variance))
-            axes.append(AxisModel(atmosphere, tuple(vibrations), math.sqrt(white), name=original.name))
+                    atmosphere = replace(before, coefficients=tuple(float(a) for a in coefficients), sigma=sigma,
+                                         coefficients_stderr=None, sigma_stderr=None)  # fmt: skip
+            axes.append(
+                replace(
+                    original,
+                    atmosphere=atmosphere,
+                    vibrations=tuple(vibrations),
+                    noise_sigma=math.sqrt(white),
+                    noise_sigma_stderr=None,
+                    fit=None,
+                    residual=None,
+                )
+            )
         config = {
             **self.source.config,
             "resampled_from": {"fs": self.fs, "sampling": self.sampling, "noise": law},
         }
-        return type(self.source)(
-            axes=tuple(axes), fs=fs, units=self.units, config=config, mixing=self.mixing, sampling=self.sampling
-        )
+        return replace(self.source, axes=tuple(axes), fs=fs, config=config)
 
 
 def van_loan(F: NDArray, Qc: NDArray, dt: float) -> tuple[NDArray, NDArray]:

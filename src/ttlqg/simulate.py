@@ -13,6 +13,7 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+import scipy.linalg
 from numpy.typing import ArrayLike, NDArray
 
 from . import _validation as check
@@ -22,7 +23,7 @@ from .errors import ParameterError, ShapeError
 from .models import StateSpace, covariance_factor, split_delay
 from .persistence import Document, as_array
 
-__all__ = ["SimulationResult", "replay", "simulate", "MIN_ACTING_SAMPLES"]
+__all__ = ["SimulationResult", "replay", "simulate", "simulate_timed", "MIN_ACTING_SAMPLES"]
 
 MIN_ACTING_SAMPLES = 16
 """Fewest samples a replay's commands must act on (after the delay): fewer hold no statistics worth a number."""
@@ -110,7 +111,7 @@ def simulate(
     timing : FrameTiming, optional
         The frames' measured intervals and drops (:class:`ttlqg.FrameTiming`); then
         ``plant`` is a :class:`ttlqg.TimedPlant` (a continuous disturbance, exact over each
-        interval) and the run is :func:`ttlqg.timing.simulate_timed`'s, ``n_steps`` its
+        interval) and the run is :func:`simulate_timed`'s, ``n_steps`` its
         frames.
 
     Returns
@@ -119,7 +120,7 @@ def simulate(
         In the order of ``controllers``.
     """
     n_steps = check.frame_count(n_steps, "n_steps", minimum=1)
-    from .timing import TimedPlant, simulate_timed  # the continuous-time machinery loads only when asked for
+    from .timing import TimedPlant  # the continuous-time machinery loads only when asked for
 
     if timing is not None or isinstance(plant, TimedPlant):
         if timing is None or not isinstance(plant, TimedPlant):
@@ -312,3 +313,98 @@ def _initial_state(plant: StateSpace, initial_state: str | ArrayLike, rng: np.ra
     if x0.size != plant.n_states:
         raise ShapeError(f"initial_state must have shape ({plant.n_states},), got {np.shape(initial_state)}")
     return x0
+
+
+def _drive(controller: Controller, y: NDArray, dt: float, dropped: bool) -> NDArray:
+    """One frame of any controller: timed where it can be, its time update (or its last command) on a drop."""
+    step_timed = getattr(controller, "step_timed", None)
+    if step_timed is not None:  # a timing-aware controller (ttlqg.TimingAwareLQG)
+        return controller.predict_timed(dt) if dropped else step_timed(y, dt)  # type: ignore[attr-defined]
+    if dropped:
+        predict = getattr(controller, "predict", None)
+        return predict() if predict is not None else None  # type: ignore[return-value]
+    return controller.step(y)
+
+
+def simulate_timed(
+    plant: Any,
+    controllers: Mapping[str, Controller],
+    timing: Any,
+    seed: int | np.random.Generator | None = None,
+) -> dict[str, SimulationResult]:
+    """Every controller in closed loop on the same continuous disturbance, frames at ``timing``'s times.
+
+    The disturbance over each frame is the exact discretisation for that frame's interval;
+    the command computed at frame ``k`` acts on frame ``k + plant.delay``. A dropped frame
+    is exposed (its residual is recorded) but its measurement does not reach the
+    controller: a :class:`ttlqg.TimingAwareLQG` takes its timed time update, an
+    :class:`ttlqg.LQG` its own (``predict``), any other controller holds its last command.
+
+    Parameters
+    ----------
+    plant : ttlqg.TimedPlant
+        The disturbance and the delay.
+    controllers : mapping of str to Controller
+        Controllers by name (their measurements and commands: one per axis).
+    timing : ttlqg.FrameTiming
+        The frames' intervals and drops.
+    seed : int or numpy.random.Generator, optional
+        Source of the noise (the same draws for every controller).
+
+    Returns
+    -------
+    dict of str to SimulationResult
+    """
+    from .timing import FrameTiming, TimedPlant  # the continuous-time machinery, loaded only when asked for
+
+    if not isinstance(plant, TimedPlant):
+        raise ParameterError(f"plant must be a ttlqg.TimedPlant, got {type(plant).__name__}")
+    if not isinstance(timing, FrameTiming):
+        raise ParameterError(f"timing must be a ttlqg.FrameTiming, got {type(timing).__name__}")
+    if not isinstance(controllers, Mapping) or not controllers:
+        raise ParameterError("controllers must be a non-empty mapping from name to controller")
+    p = plant.n_axes
+    for name, controller in controllers.items():
+        if controller.n_inputs != p or controller.n_measurements != p:
+            raise ShapeError(f"controller {name!r} must take and return {p} values (one per axis)")
+    rng = np.random.default_rng(seed)
+    n_frames = timing.n_frames
+    cache: dict[float, tuple[NDArray, NDArray, NDArray, NDArray]] = {}
+    frames = []
+    for dt in timing.intervals:
+        key = float(dt)
+        if key not in cache:
+            A, W, V = plant.matrices(key)
+            cache[key] = (A, _factor(W), V, _factor(V))
+        frames.append(cache[key])
+    n = frames[0][0].shape[0]
+    A0, W0, _ = plant.matrices(plant.nominal)
+    x0 = _factor(scipy.linalg.solve_discrete_lyapunov(A0, W0)) @ rng.standard_normal(n)
+    process = [f[1] @ rng.standard_normal(f[1].shape[1]) for f in frames]
+    noise = [f[3] @ rng.standard_normal(f[3].shape[1]) for f in frames]
+    C, d = plant.C, plant.delay
+    results = {}
+    for name, controller in controllers.items():
+        controller.reset()
+        residuals = np.empty((n_frames, p))
+        clean = np.empty((n_frames, p))
+        commands = np.zeros((n_frames, p))
+        x = x0.copy()
+        last = np.zeros(p)
+        for k in range(n_frames):
+            A = frames[k][0]
+            x = A @ x + process[k] if k else x
+            applied = commands[k - d] if k >= d else 0.0
+            clean[k] = C @ x + applied
+            residuals[k] = clean[k] + noise[k]
+            u = _drive(controller, residuals[k], float(timing.intervals[k]), bool(timing.dropped[k]))
+            last = last if u is None else np.array(u, dtype=float)
+            commands[k] = last
+        results[name] = SimulationResult(name, residuals, commands, clean)
+    return results
+
+
+def _factor(covariance: NDArray) -> NDArray:
+    """A factor ``F`` with ``F F^T = covariance`` (eigen-based: covariances here may be singular)."""
+    values, vectors = np.linalg.eigh(0.5 * (covariance + covariance.T))
+    return vectors * np.sqrt(np.clip(values, 0.0, None))

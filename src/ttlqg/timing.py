@@ -42,7 +42,7 @@ the controller is the fixed-rate LQG (in other coordinates) to rounding.
 sequence is a linear time-varying system; its state covariance is propagated frame by
 frame, exactly, for the timing-aware LQG and for the fixed-rate :class:`ttlqg.LQG`
 (which steps by its own period whatever the timestamps say, and takes its time update on
-a drop). :func:`simulate_timed` is the Monte Carlo of the same loop.
+a drop). :func:`ttlqg.simulate_timed` (:mod:`ttlqg.simulate`) is the Monte Carlo of the same loop.
 """
 
 from __future__ import annotations
@@ -59,13 +59,11 @@ from .continuous import ContinuousModel, van_loan
 from .controllers import LQG, Controller, ControllerStateSpace
 from .disturbance import DisturbanceModel
 from .errors import ParameterError, ShapeError
-from .simulate import SimulationResult
 
 __all__ = [
     "FrameTiming",
     "TimedPlant",
     "TimingAwareLQG",
-    "simulate_timed",
     "timed_variance",
     "TABLE_RESOLUTION",
     "TABLE_SPAN",
@@ -76,6 +74,9 @@ TABLE_RESOLUTION = 0.01
 
 TABLE_SPAN = 4.0
 """Longest interval the gain table holds, in nominal periods (longer ones are computed when they occur)."""
+
+CACHE_BYTES = 64 * 2**20
+"""Most memory a TimedPlant's cache of per-interval matrices holds (bytes)."""
 
 LAW_POINTS = 256
 """Quantiles of an interval law that stand for it in the command's averaged prediction."""
@@ -382,6 +383,11 @@ class TimedPlant:
         discretiser = _Discretiser(continuous, period)
         discretiser.noise(period, noise)  # the law is checked here, once
         object.__setattr__(self, "_discretiser", discretiser)
+        # The matrices of the intervals met so far, for the passes that meet them again (the
+        # analytic variance, a Monte Carlo run and an exact-gain controller along one timing).
+        object.__setattr__(self, "_cache", {})
+        n = discretiser.n_states + len(continuous.axes)
+        object.__setattr__(self, "_cache_entries", max(16, CACHE_BYTES // (8 * (2 * n * n + 4))))
 
     @property
     def n_axes(self) -> int:
@@ -394,9 +400,17 @@ class TimedPlant:
         return self._discretiser.C  # type: ignore[attr-defined]
 
     def matrices(self, dt: float) -> tuple[NDArray, NDArray, NDArray]:
-        """``(A, W, V)`` of the disturbance and the noise over a frame of ``dt`` seconds."""
+        """``(A, W, V)`` of the disturbance and the noise over a frame of ``dt`` seconds (read-only arrays)."""
+        cache = self._cache  # type: ignore[attr-defined]
+        found = cache.get(dt)
+        if found is not None:
+            return found
         A, W = self._discretiser(dt)  # type: ignore[attr-defined]
-        return A, W, self._discretiser.noise(dt, self.noise)  # type: ignore[attr-defined]
+        found = tuple(check.freeze(m) for m in (A, W, self._discretiser.noise(dt, self.noise)))  # type: ignore[attr-defined]
+        if len(cache) >= self._cache_entries:  # type: ignore[attr-defined]
+            cache.clear()  # bounded: a long timing of distinct intervals would fill memory
+        cache[dt] = found
+        return found  # type: ignore[return-value]
 
 
 class TimingAwareLQG:
@@ -664,98 +678,6 @@ class TimingAwareLQG:
             return M, 0.5 * (posterior + posterior.T)
         M[:n, :n], M[n:, :n] = A, self._ahead @ A
         return M, prior
-
-
-def _drive(controller: Controller, y: NDArray, dt: float, dropped: bool) -> NDArray:
-    """One frame of any controller: timed where it can be, its time update (or its last command) on a drop."""
-    if isinstance(controller, TimingAwareLQG):
-        return controller.predict_timed(dt) if dropped else controller.step_timed(y, dt)
-    if dropped:
-        predict = getattr(controller, "predict", None)
-        return predict() if predict is not None else None  # type: ignore[return-value]
-    return controller.step(y)
-
-
-def simulate_timed(
-    plant: TimedPlant,
-    controllers: Mapping[str, Controller],
-    timing: FrameTiming,
-    seed: int | np.random.Generator | None = None,
-) -> dict[str, SimulationResult]:
-    """Every controller in closed loop on the same continuous disturbance, frames at ``timing``'s times.
-
-    The disturbance over each frame is the exact discretisation for that frame's interval;
-    the command computed at frame ``k`` acts on frame ``k + plant.delay``. A dropped frame
-    is exposed (its residual is recorded) but its measurement does not reach the
-    controller: a :class:`TimingAwareLQG` takes its timed time update, an
-    :class:`ttlqg.LQG` its own (``predict``), any other controller holds its last command.
-
-    Parameters
-    ----------
-    plant : TimedPlant
-        The disturbance and the delay.
-    controllers : mapping of str to Controller
-        Controllers by name (their measurements and commands: one per axis).
-    timing : FrameTiming
-        The frames' intervals and drops.
-    seed : int or numpy.random.Generator, optional
-        Source of the noise (the same draws for every controller).
-
-    Returns
-    -------
-    dict of str to SimulationResult
-    """
-    if not isinstance(plant, TimedPlant):
-        raise ParameterError(f"plant must be a ttlqg.TimedPlant, got {type(plant).__name__}")
-    if not isinstance(timing, FrameTiming):
-        raise ParameterError(f"timing must be a ttlqg.FrameTiming, got {type(timing).__name__}")
-    if not isinstance(controllers, Mapping) or not controllers:
-        raise ParameterError("controllers must be a non-empty mapping from name to controller")
-    p = plant.n_axes
-    for name, controller in controllers.items():
-        if controller.n_inputs != p or controller.n_measurements != p:
-            raise ShapeError(f"controller {name!r} must take and return {p} values (one per axis)")
-    rng = np.random.default_rng(seed)
-    n_frames = timing.n_frames
-    cache: dict[float, tuple[NDArray, NDArray, NDArray, NDArray]] = {}
-    frames = []
-    for dt in timing.intervals:
-        key = float(dt)
-        if key not in cache:
-            A, W, V = plant.matrices(key)
-            cache[key] = (A, _factor(W), V, _factor(V))
-        frames.append(cache[key])
-    n = frames[0][0].shape[0]
-    A0, W0, _ = plant.matrices(plant.nominal)
-    x0 = _factor(scipy.linalg.solve_discrete_lyapunov(A0, W0)) @ rng.standard_normal(n)
-    process = [f[1] @ rng.standard_normal(f[1].shape[1]) for f in frames]
-    noise = [f[3] @ rng.standard_normal(f[3].shape[1]) for f in frames]
-    C, d = plant.C, plant.delay
-    results = {}
-    for name, controller in controllers.items():
-        controller.reset()
-        residuals = np.empty((n_frames, p))
-        clean = np.empty((n_frames, p))
-        commands = np.zeros((n_frames, p))
-        x = x0.copy()
-        last = np.zeros(p)
-        for k in range(n_frames):
-            A = frames[k][0]
-            x = A @ x + process[k] if k else x
-            applied = commands[k - d] if k >= d else 0.0
-            clean[k] = C @ x + applied
-            residuals[k] = clean[k] + noise[k]
-            u = _drive(controller, residuals[k], float(timing.intervals[k]), bool(timing.dropped[k]))
-            last = last if u is None else np.array(u, dtype=float)
-            commands[k] = last
-        results[name] = SimulationResult(name, residuals, commands, clean)
-    return results
-
-
-def _factor(covariance: NDArray) -> NDArray:
-    """A factor ``F`` with ``F F^T = covariance`` (eigen-based: covariances here may be singular)."""
-    values, vectors = np.linalg.eigh(0.5 * (covariance + covariance.T))
-    return vectors * np.sqrt(np.clip(values, 0.0, None))
 
 
 def timed_variance(

@@ -69,6 +69,7 @@ def write_report(
         _self_tuning_section(summary),
         _figures_section(figures or {}),
         _model_section(demo),
+        _continuous_section(summary),
         _delay_section(summary),
         _configuration_section(demo, summary),
         _files_section(path.parent),
@@ -352,6 +353,37 @@ def _model_section(demo: DemoResult) -> str:
             f"sigma {plus_minus(axis.noise_sigma, axis.noise_sigma_stderr)} rad.{fit}</p>"
         )
     return "\n".join(blocks)
+
+
+def _continuous_section(summary: dict[str, Any]) -> str:
+    form = summary.get("continuous_form")
+    head = "<h2 id='continuous'>The model in continuous time</h2>"
+    if not form:
+        return ""
+    if not form["available"]:
+        return head + f"<p class='small'>No continuous-time form: {html.escape(form['reason'])}.</p>"
+    rows = []
+    for axis in form["axes"]:
+        parts = ", ".join(
+            f"{c['kind']} " + ("exact" if c["exact"] else f"closest valid ({100 * c['mismatch']:.2g}% off)")
+            for c in axis["components"]
+        )
+        rows.append(
+            f"<tr><td class='name'>{html.escape(axis['name'])}</td><td>{axis['autocovariance_error']:.2e}</td>"
+            f"<td class='name'>{html.escape(parts) or 'noise only'}</td></tr>"
+        )
+    return head + (
+        "<p class='small'>Each component of the identified model read as the sampling of a continuous-time process "
+        f"({form['sampling']} sampling; <code>ttlqg.continuous</code>), then discretised again at the demo's rate "
+        "by the matrix exponential and Van Loan's method: the largest difference of the two forms' "
+        "autocovariances over 200 lags, relative to the variance, and how each component embedded. The LQG "
+        "designed on the continuous form's discretisation has "
+        f"{form['lqg_variance_ratio']:.6f} times the variance of the one designed on the model (both on the "
+        "model). This form is what takes the model to another frame rate (<code>ttlqg resample</code>) and what "
+        "the timing-aware LQG steps by (<code>ttlqg run --frame-times measured</code>).</p>"
+        "<table><thead><tr><th class='name'>axis</th><th>autocovariance difference</th>"
+        "<th class='name'>components</th></tr></thead><tbody>" + "".join(rows) + "</tbody></table>"
+    )
 
 
 def _delay_section(summary: dict[str, Any]) -> str:

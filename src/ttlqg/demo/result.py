@@ -11,6 +11,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from .._version import __version__
+from ..analysis import continuous_form_agreement
 from ..controllers import Controller, DesignInputs, controller_class
 from ..disturbance import AXIS_NAMES, DisturbanceModel
 from ..identification import IdentificationResult
@@ -451,4 +452,5 @@ class DemoResult(Document):
             "bench_description": self.bench_description(),
             "bench_choice": None if self.bench_choice is None else self.bench_choice.to_dict(),
             "self_tuning": None if self.self_tuning is None else self.self_tuning.summary(self.runs["lqg"]),
+            "continuous_form": continuous_form_agreement(self.model),
         }
