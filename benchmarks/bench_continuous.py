@@ -25,6 +25,12 @@ Run: python benchmarks/bench_continuous.py [--frames 20000] [--seconds 30]   (or
    20% jitter.
 3. **Step cost.** ``TimingAwareLQG.step_timed`` against ``LQG.step`` on the same model, in
    the same run (microseconds per frame, median of blocks).
+4. **Real time on the simulated bench**, paired runs (the same disturbance, interleaved):
+   the fixed-rate and the timing-aware LQG at 100 Hz on the demo's bench, a vibration at
+   15 Hz injected. The simulated camera exposes on its grid (frame ``k`` at ``start + k T``)
+   and the disturbance is written per frame, so here the measured intervals are whole
+   periods and the two controllers should agree: what this shows is that the timed path
+   runs in the real-time loop at no cost in drops, not a gain.
 """
 
 from __future__ import annotations
@@ -82,12 +88,16 @@ def rate_transfer(seconds: float) -> None:
         print(f"  {fs:6.0f} Hz | {moved / own:15.4f} {own / optimum:14.4f} {moved / optimum:20.4f} | {verdict} 1.02")
 
 
-def measured_intervals(seconds: float = 3.0) -> tuple[np.ndarray, str] | None:
-    """Frame intervals a real-time run of the simulated bench measured here, a busy process beside it.
+def measured_intervals(seconds: float = 5.0) -> tuple[np.ndarray, str] | None:
+    """Frame intervals with this host's stalls: a camera triggered by a loop that wakes when the host lets it.
 
-    At 1 kHz where a bench keeps up here; else at 100 Hz on the demo's bench, the host's
-    lateness (each interval's excess over the period, in seconds) added to the 1 kHz
-    period: a stall costs the same milliseconds whatever the rate.
+    The simulated camera exposes on its grid, so its exposure times show no stall; the loop's
+    own wake lateness does (telemetry column ``wake_late_ns``: how late each wait returned).
+    Measured in a real-time run of the demo's bench at 100 Hz with a busy process beside it, at
+    normal scheduling priority (at real-time priority the loop wakes within microseconds here),
+    and applied at 1 kHz as a software-triggered camera would see it: exposure ``k`` starts
+    at ``k T + late_k``, so an interval is ``T + late_k - late_{k-1}`` (kept above 5% of the
+    period). A stall costs the same milliseconds whatever the rate.
     """
     import subprocess
     import sys
@@ -96,30 +106,21 @@ def measured_intervals(seconds: float = 3.0) -> tuple[np.ndarray, str] | None:
     from ttlqg.optics import BenchConfig
     from ttlqg.optics.budget import BenchTooSlowError
 
-    fast = BenchConfig(
-        pupil_pixels=16, detector_pixels=64, frame_rate=FS, exposure=0.0004, readout_time=0.0002,
-        dm_time_constant=0.0001, source_flux=2e10, fidelity="quadratic",
-    )  # fmt: skip
-    slow = BenchConfig(pupil_pixels=30, detector_pixels=160)  # the demo's, at 100 Hz
+    config = BenchConfig(pupil_pixels=30, detector_pixels=160)  # the demo's, at 100 Hz
     busy = subprocess.Popen([sys.executable, "-c", "while True: pass"])
     try:
-        for config, how in ((fast, "1 kHz run"), (slow, "100 Hz run's lateness at 1 kHz")):
-            try:
-                experiment = rt.Experiment(rt.Sine(0.02, 3.0), seconds, config=config, offline=False,
-                                           fit_to_machine=config is fast)  # fmt: skip
-                experiment.prepare()
-                result = experiment.run(tt.Integrator(0.3))
-            except BenchTooSlowError:
-                continue
-            starts = result.arrays["exposure_start_ns"]
-            intervals = np.diff(starts[starts > 0]) * 1e-9
-            intervals = intervals[intervals > 0]
-            if config is slow:
-                intervals = np.maximum(1.0 / FS + (intervals - 1.0 / config.frame_rate), 0.05 / FS)
-            return intervals, how
+        # At normal priority: with real-time priority the loop wakes within microseconds here.
+        experiment = rt.Experiment(rt.Sine(0.02, 3.0), seconds, config=config, offline=False, realtime_priority=None)
+        experiment.prepare()
+        result = experiment.run(tt.Integrator(0.3))
+    except BenchTooSlowError:
         return None
     finally:
         busy.kill()
+    kept = (result.arrays["flags"] & rt.DROPPED) == 0
+    late = result.arrays["wake_late_ns"][kept] * 1e-9
+    intervals = np.maximum(1.0 / FS + np.diff(late), 0.05 / FS)
+    return intervals, f"the loop's wake lateness, 100 Hz, normal priority, a busy process beside ({late.size} frames)"
 
 
 def timing_table(n_frames: int) -> None:
@@ -186,6 +187,36 @@ def step_cost(frames: int = 20000) -> None:
           f"{f:6.2f} us;  ratio {t / f:.2f}")  # fmt: skip
 
 
+def realtime_pairs(seconds: float = 10.0, pairs: int = 2) -> None:
+    from ttlqg import realtime as rt
+    from ttlqg.optics import BenchConfig
+    from ttlqg.optics.budget import BenchTooSlowError
+
+    config = BenchConfig(pupil_pixels=30, detector_pixels=160)
+    axis = tt.AxisModel(tt.Atmosphere((0.9,), 0.001), (tt.Vibration(15.0, 0.02, 0.004),), 0.003)
+    model = tt.DisturbanceModel((axis, axis), fs=config.frame_rate)
+    schedule = rt.parse_schedule("sine:amplitude=0.03,frequency=15+noise:tip=0.003,tilt=0.003")
+    experiment = rt.Experiment(schedule, seconds, config=config, offline=False)
+    experiment.prepare()
+    rows = {"fixed": [], "timed": []}
+    for _ in range(pairs):
+        for name, controller in (
+            ("fixed", tt.LQG.from_model(model, 1)),
+            ("timed", tt.TimingAwareLQG(tt.TimedPlant(model, 1))),
+        ):
+            try:
+                result = experiment.run(controller)
+            except BenchTooSlowError as error:
+                print(f"  refused: {error}")
+                return
+            rows[name].append((float(np.mean(result.rms**2)), result.n_dropped, result.arrays["frame"].size))
+    for name, runs in rows.items():
+        text = ", ".join(f"{v:.3e} ({d}/{n} dropped)" for v, d, n in runs)
+        print(f"  {name:<6} mean square residual per run: {text}")
+    ratio = np.mean([t[0] / f[0] for t, f in zip(rows["timed"], rows["fixed"], strict=True)])
+    print(f"  timed / fixed over the pairs: {ratio:.4f}")
+
+
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--frames", type=int, default=20000, help="frames of each timing case")
@@ -198,6 +229,8 @@ def main(argv: list[str] | None = None) -> None:
     timing_table(arguments.frames)
     print("3. step cost")
     step_cost()
+    print("4. real time on the simulated bench, paired runs at 100 Hz")
+    realtime_pairs()
 
 
 if __name__ == "__main__":

@@ -172,3 +172,54 @@ def test_ttlqg_run_with_measured_frame_times_closes_the_loop_with_the_timed_lqg(
     refused = CliRunner().invoke(cli, ["run", "--controller", "integrator", "--frame-times", "measured",
                                        "--duration", "1", "--config", small_bench_json, "--offline"])  # fmt: skip
     assert refused.exit_code == 2 and refused.output.startswith("error: measured frame times are for an LQG")
+
+
+class _Recording(tt.TimingAwareLQG):
+    """The timed LQG, recording the intervals the loop gives it."""
+
+    def reset(self):
+        super().reset()
+        self.intervals = []
+
+    def step_timed(self, y, dt):
+        self.intervals.append(("measured", dt))
+        return super().step_timed(y, dt)
+
+    def predict_timed(self, dt):
+        self.intervals.append(("dropped", dt))
+        return super().predict_timed(dt)
+
+
+def test_in_real_time_the_loop_gives_the_timed_lqg_each_frames_measured_interval():
+    import ttlqg.realtime as rt
+    from ttlqg.optics import BenchConfig
+    from ttlqg.optics.budget import BenchTooSlowError
+
+    config = BenchConfig(seed=12, pupil_pixels=24, detector_pixels=128, frame_rate=50.0, exposure=0.01,
+                         readout_time=0.005)  # fmt: skip
+    axis = tt.AxisModel(tt.Atmosphere((0.95,), 0.002), (tt.Vibration(9.0, 0.02, 0.001),), 0.002)
+    controller = _Recording(tt.TimedPlant(tt.DisturbanceModel((axis, axis), fs=50.0), 1))
+    experiment = rt.Experiment(rt.Sine(0.02, 2.0), 2.0, config=config, offline=False)
+    experiment.prepare()
+    for attempt in range(3):  # a busy machine may refuse to start the bench: its budget is measured
+        try:
+            result = experiment.run(controller)
+            break
+        except BenchTooSlowError:
+            if attempt == 2:
+                pytest.skip("the bench process could not keep up on this machine three times in a row")
+    assert result.completed
+    kept = (result.arrays["flags"] & rt.DROPPED) == 0
+    kinds = [kind for kind, _ in controller.intervals]
+    intervals = np.array([dt for _, dt in controller.intervals])
+    assert kinds.count("measured") == int(kept.sum())  # one timed step per measured frame
+    # This bench exposes on its grid: every interval is a whole number of periods, the nominal one
+    # for a frame the loop never saw.
+    assert np.all(intervals > 0)
+    np.testing.assert_allclose(intervals / 0.02, np.round(intervals / 0.02), atol=1e-4)
+    assert all(dt == pytest.approx(0.02) for kind, dt in controller.intervals if kind == "dropped")
+    # The intervals add up to the time the estimate moved on: from the first measured exposure to the
+    # last, and a period for each frame predicted after it.
+    starts = result.arrays["exposure_start_ns"][kept]
+    trailing = len(kinds) - 1 - max(i for i, kind in enumerate(kinds) if kind == "measured")
+    assert intervals[1:].sum() == pytest.approx((starts[-1] - starts[0]) * 1e-9 + 0.02 * trailing, abs=1e-6)
