@@ -177,6 +177,10 @@ def test_ttlqg_run_with_measured_frame_times_closes_the_loop_with_the_timed_lqg(
 class _Recording(tt.TimingAwareLQG):
     """The timed LQG, recording the intervals the loop gives it."""
 
+    def __init__(self, plant):
+        super().__init__(plant)
+        self.intervals = []
+
     def reset(self):
         super().reset()
         self.intervals = []
