@@ -113,7 +113,8 @@ def measured_intervals(seconds: float = 5.0) -> tuple[np.ndarray, str] | None:
         experiment = rt.Experiment(rt.Sine(0.02, 3.0), seconds, config=config, offline=False, realtime_priority=None)
         experiment.prepare()
         result = experiment.run(tt.Integrator(0.3))
-    except BenchTooSlowError:
+    except BenchTooSlowError as error:
+        print(f"  (no measured stalls: the 100 Hz bench does not fit this machine now: {error})")
         return None
     finally:
         busy.kill()
