@@ -1,6 +1,6 @@
 """The continuous-time model (issue 27): a model at any rate, and an LQG that steps by the real frame times.
 
-Run: python benchmarks/bench_continuous.py [--frames 20000] [--seconds 30]   (or `make bench`)
+Run: python benchmarks/bench_continuous.py [--frames 12000] [--seeds 3] [--seconds 30]   (or `make bench`)
 
 1. **Rate transfer.** One continuous disturbance (an AR(2) atmosphere and lines at 18, 63
    and 145 Hz on tip, 27 and 95 Hz on tilt) seen by exposure-averaging sensors at 1 kHz,
@@ -19,8 +19,8 @@ Run: python benchmarks/bench_continuous.py [--frames 20000] [--seconds 30]   (or
    exact time-varying Riccati gains and the prediction averaged over the interval law),
    the timing-aware LQG with its gain table (the real-time one), and the fixed-rate
    ``tt.LQG`` (steps by its period whatever the timestamps say); then a Monte Carlo run of
-   the optimum on the same timing (target: within 2% of its analytic value; its batch-means
-   sampling error printed beside). Targets: the
+   the optimum on the same timing, several noise draws (target: their mean within 2% of the
+   analytic value; the standard error of that mean printed beside). Targets: the
    timing-aware LQG never worse than the fixed-rate one, and at least 10% lower variance at
    20% jitter.
 3. **Step cost.** ``TimingAwareLQG.step_timed`` against ``LQG.step`` on the same model, in
@@ -124,7 +124,7 @@ def measured_intervals(seconds: float = 5.0) -> tuple[np.ndarray, str] | None:
     return intervals, f"the loop's wake lateness, 100 Hz, normal priority, a busy process beside ({late.size} frames)"
 
 
-def timing_table(n_frames: int) -> None:
+def timing_table(n_frames: int, seeds: int) -> None:
     model = timing_model()
     plant = tt.TimedPlant(model, 1)
     fixed = tt.LQG.from_model(model, 1)
@@ -150,12 +150,15 @@ def timing_table(n_frames: int) -> None:
         best = tt.TimingAwareLQG(plant, gains="exact", interval_law=timing.intervals)
         variance = tt.timed_variance(plant, {"best": best, "table": table, "fixed": fixed}, timing)
         opt, timed, held = (variance[k].sum() for k in ("best", "table", "fixed"))
-        # The Monte Carlo of the optimum on the same timing, against its analytic value, with its sampling error.
-        run = tt.simulate_timed(plant, {"best": best}, timing, seed=rng)["best"]
-        squares = (run.residuals[200:] ** 2).sum(axis=1)
-        ratio = float(squares.mean()) / opt
-        batches = squares[: squares.size // 500 * 500].reshape(-1, 500).mean(axis=1)
-        error = float(batches.std(ddof=1) / np.sqrt(batches.size)) / opt  # batch means: the sampling error
+        # The Monte Carlo of the optimum on the same timing, against its analytic value: independent noise
+        # draws, their spread the sampling error (a lightly damped line's residual stays correlated long).
+        draws = [
+            float((tt.simulate_timed(plant, {"best": best}, timing, seed=rng)["best"].residuals[200:] ** 2)
+                  .sum(axis=1).mean()) / opt
+            for _ in range(seeds)
+        ]  # fmt: skip
+        ratio = float(np.mean(draws))
+        error = float(np.std(draws, ddof=1) / np.sqrt(seeds)) if seeds > 1 else float("nan")
         ok = timed <= held * (1 + 1e-9) and abs(ratio - 1) <= 0.02
         if label.startswith("jitter 20%"):
             ok = ok and timed <= 0.9 * held
@@ -220,14 +223,15 @@ def realtime_pairs(seconds: float = 10.0, pairs: int = 2) -> None:
 
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--frames", type=int, default=20000, help="frames of each timing case")
+    parser.add_argument("--frames", type=int, default=12000, help="frames of each timing case")
+    parser.add_argument("--seeds", type=int, default=3, help="Monte Carlo noise draws per timing case")
     parser.add_argument("--seconds", type=float, default=30.0, help="seconds identified at each rate")
     arguments = parser.parse_args(argv)
     logging.getLogger("ttlqg").setLevel(logging.ERROR)
     print("1. rate transfer: the LQG from a model made at 1 kHz, taken to each rate (variance on the exact plant)")
     rate_transfer(arguments.seconds)
     print("2. frame timing: residual variance along the same timing (analytic), delay 1, 150 Hz line, damping 0.002")
-    timing_table(arguments.frames)
+    timing_table(arguments.frames, arguments.seeds)
     print("3. step cost")
     step_cost()
     print("4. real time on the simulated bench, paired runs at 100 Hz")
