@@ -179,7 +179,7 @@ def test_json_round_trip_and_statespace(tmp_path, rng):
     np.testing.assert_allclose(model.psd(freqs), tt.statespace_psd(model.to_statespace(), freqs), rtol=1e-7)
     data = model.to_dict()
     data["version"] = 99
-    with pytest.raises(tt.ParameterError, match=r"version must be one of \[1\]"):
+    with pytest.raises(tt.ParameterError, match=r"version must be one of \[1, 2\]"):
         tt.DisturbanceModel.from_dict(data)
 
 
