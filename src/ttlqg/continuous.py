@@ -324,6 +324,32 @@ class ContinuousModel:
         return StateSpace(A, np.zeros((A.shape[0], n_axes)), C, np.eye(n_axes), W, V, fs=1.0 / dt)
 
     def _discretise_axis(self, axis: ContinuousAxis, dt: float) -> tuple[NDArray, NDArray, NDArray]:
+        generator = self.generator(axis)
+        if generator is None:  # pure noise: one zero-variance placeholder state keeps the shapes valid
+            return np.zeros((1, 1)), np.zeros((1, 1)), np.zeros(1)
+        F, Qc, row = generator
+        A, W = self.frame_matrices(*van_loan(F, Qc, dt), dt)
+        return A, W, row
+
+    def generator(self, axis: ContinuousAxis) -> tuple[NDArray, NDArray, NDArray] | None:
+        """An axis's generator, noise intensity and measurement row, as its frames see it; None for noise alone.
+
+        For ``sampling="point"`` the components' realisations side by side. For
+        ``"exposure"`` one more state, ``z' = h x`` (the output's integral over the frame,
+        zero at its start), whose average ``z / dt`` the measurement reads:
+        :meth:`frame_matrices` turns the interval's transition into the frame's.
+
+        Parameters
+        ----------
+        axis : ContinuousAxis
+            One of :attr:`axes`.
+
+        Returns
+        -------
+        tuple of ndarray or None
+            ``(F, Qc, row)``: 1/s, state units squared per second, and the row ``C`` of the
+            frame's state.
+        """
         F_parts, G_parts, h_parts = [], [], []
         for component in axis.components:
             F, G, h = component.realisation(1.0 / self.fs)
@@ -331,32 +357,38 @@ class ContinuousModel:
                 F_parts.append(F)
                 G_parts.append(G)
                 h_parts.append(h)
-        if not F_parts:  # pure noise: one zero-variance placeholder state keeps the shapes valid
-            return np.zeros((1, 1)), np.zeros((1, 1)), np.zeros(1)
+        if not F_parts:
+            return None
         F = scipy.linalg.block_diag(*F_parts)
         G = scipy.linalg.block_diag(*G_parts)
         h = np.concatenate(h_parts)
-        n = F.shape[0]
         if self.sampling == "point":
-            Phi, Q = van_loan(F, G @ G.T, dt)
-            return Phi, Q, h
-        # Exposure: [x; z] with z' = h x over the frame (z starts each frame at zero), then
-        # the frame's average z / dt is the state the measurement reads: C = [0, 1].
+            return F, G @ G.T, h
+        n = F.shape[0]
         augmented = np.zeros((n + 1, n + 1))
         augmented[:n, :n] = F
         augmented[n, :n] = h
         noise = np.zeros((n + 1, n + 1))
         noise[:n, :n] = G @ G.T
-        Phi, Q = van_loan(augmented, noise, dt)
-        A = np.zeros((n + 1, n + 1))
-        A[:n, :n] = Phi[:n, :n]
-        A[n, :n] = Phi[n, :n] / dt  # the average depends on the state at the frame's start only
-        scale = np.ones(n + 1)
-        scale[n] = 1.0 / dt
-        W = Q * np.outer(scale, scale)
         row = np.zeros(n + 1)
         row[n] = 1.0
-        return A, W, row
+        return augmented, noise, row
+
+    def frame_matrices(self, Phi: NDArray, Q: NDArray, dt: float) -> tuple[NDArray, NDArray]:
+        """The frame's ``(A, W)`` from the generator's transition and noise over ``dt`` (:meth:`generator`).
+
+        With exposure averaging the integral state becomes the frame's average, which depends
+        on the state at the frame's start only; with point sampling they are returned as given.
+        """
+        if self.sampling == "point":
+            return Phi, Q
+        n = Phi.shape[0] - 1
+        A = np.zeros_like(Phi)
+        A[:n, :n] = Phi[:n, :n]
+        A[n, :n] = Phi[n, :n] / dt
+        scale = np.ones(n + 1)
+        scale[n] = 1.0 / dt
+        return A, Q * np.outer(scale, scale)
 
     def at_rate(self, fs: float, *, noise: str = "constant") -> DisturbanceModel:
         """The paper's discrete model at another frame rate (module docstring).
@@ -544,15 +576,19 @@ def _gains(u: NDArray) -> tuple[NDArray, NDArray]:
     return g, g0
 
 
+def _sampled_weights(u: NDArray, coefficients: NDArray, sampling: str) -> tuple[NDArray, NDArray]:
+    """What multiplies ``e^{u k}`` in the sampled autocovariance for ``k >= 1``, and what makes lag 0."""
+    if sampling == "point":
+        return coefficients, coefficients
+    g, g0 = _gains(u)
+    return coefficients * g, coefficients * g0
+
+
 def _sampled(poles: NDArray, coefficients: NDArray, period: float, n_lags: int, sampling: str) -> NDArray:
     """Autocovariance at lags ``0 .. n_lags - 1`` of ``sum c_i exp(s_i |tau|)`` as sampled (module docstring)."""
     k = np.arange(n_lags)
     u = poles * period
-    if sampling == "point":
-        weights, zero = coefficients, coefficients
-    else:
-        g, g0 = _gains(u)
-        weights, zero = coefficients * g, coefficients * g0
+    weights, zero = _sampled_weights(u, coefficients, sampling)
     values = (weights[None, :] * np.exp(np.outer(k, u))).sum(axis=1).real
     values[0] = float(np.sum(zero).real)
     return values
@@ -771,11 +807,7 @@ def _sampled_spectrum(component: ContinuousComponent, period: float, sampling: s
     for block in component.blocks:
         poles, c = np.array(block.poles), np.array(block.coefficients)
         u = poles * period
-        if sampling == "point":
-            weights, zero = c, c
-        else:
-            g, g0 = _gains(u)
-            weights, zero = c * g, c * g0
+        weights, zero = _sampled_weights(u, c, sampling)
         q = np.exp(u)
         tail = (weights[None, :] * q[None, :] * z[:, None] / (1.0 - q[None, :] * z[:, None])).sum(axis=1)
         total += float(np.sum(zero).real) + 2.0 * tail.real

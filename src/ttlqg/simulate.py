@@ -375,11 +375,11 @@ def simulate_timed(
         key = float(dt)
         if key not in cache:
             A, W, V = plant.matrices(key)
-            cache[key] = (A, _factor(W), V, _factor(V))
+            cache[key] = (A, covariance_factor(W, drop_null=False), V, covariance_factor(V, drop_null=False))
         frames.append(cache[key])
     n = frames[0][0].shape[0]
     A0, W0, _ = plant.matrices(plant.nominal)
-    x0 = _factor(scipy.linalg.solve_discrete_lyapunov(A0, W0)) @ rng.standard_normal(n)
+    x0 = covariance_factor(scipy.linalg.solve_discrete_lyapunov(A0, W0), drop_null=False) @ rng.standard_normal(n)
     process = [f[1] @ rng.standard_normal(f[1].shape[1]) for f in frames]
     noise = [f[3] @ rng.standard_normal(f[3].shape[1]) for f in frames]
     C, d = plant.C, plant.delay
@@ -402,9 +402,3 @@ def simulate_timed(
             commands[k] = last
         results[name] = SimulationResult(name, residuals, commands, clean)
     return results
-
-
-def _factor(covariance: NDArray) -> NDArray:
-    """A factor ``F`` with ``F F^T = covariance`` (eigen-based: covariances here may be singular)."""
-    values, vectors = np.linalg.eigh(0.5 * (covariance + covariance.T))
-    return vectors * np.sqrt(np.clip(values, 0.0, None))

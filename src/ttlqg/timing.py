@@ -153,15 +153,10 @@ class FrameTiming:
         n = check.frame_count(n_frames, "n_frames", minimum=1)
         period = 1.0 / check.positive(fs, "fs")
         jitter = check.positive(jitter, "jitter", allow_zero=True)
-        drop_rate = check.real_scalar(drop_rate, "drop_rate")
-        if not 0.0 <= drop_rate < 1.0:
-            raise ParameterError(f"drop_rate must be in [0, 1), got {drop_rate:g}")
+        drop_rate = _drop_rate(drop_rate)
         rng = np.random.default_rng(seed)
         intervals = period * np.maximum(1.0 + jitter * rng.standard_normal(n), 0.05)
-        intervals[0] = period
-        dropped = rng.random(n) < drop_rate
-        dropped[0] = False
-        return cls(intervals, dropped, period)
+        return cls._drawn(intervals, drop_rate, rng, period)
 
     @classmethod
     def resampled(
@@ -187,13 +182,15 @@ class FrameTiming:
             raise ParameterError("measured must hold at least two positive intervals (seconds)")
         n = check.frame_count(n_frames, "n_frames", minimum=1)
         period = 1.0 / check.positive(fs, "fs")
-        drop_rate = check.real_scalar(drop_rate, "drop_rate")
-        if not 0.0 <= drop_rate < 1.0:
-            raise ParameterError(f"drop_rate must be in [0, 1), got {drop_rate:g}")
+        drop_rate = _drop_rate(drop_rate)
         rng = np.random.default_rng(seed)
-        intervals = rng.choice(pool, size=n)
+        return cls._drawn(rng.choice(pool, size=n), drop_rate, rng, period)
+
+    @classmethod
+    def _drawn(cls, intervals: NDArray, drop_rate: float, rng: np.random.Generator, period: float) -> FrameTiming:
+        """Drawn intervals with independent drops; the first frame nominal and seen."""
         intervals[0] = period
-        dropped = rng.random(n) < drop_rate
+        dropped = rng.random(intervals.size) < drop_rate
         dropped[0] = False
         return cls(intervals, dropped, period)
 
@@ -221,6 +218,13 @@ class FrameTiming:
         return cls(intervals, flags, period)
 
 
+def _drop_rate(drop_rate: float) -> float:
+    drop_rate = check.real_scalar(drop_rate, "drop_rate")
+    if not 0.0 <= drop_rate < 1.0:
+        raise ParameterError(f"drop_rate must be in [0, 1), got {drop_rate:g}")
+    return drop_rate
+
+
 class _Discretiser:
     """The exact discrete disturbance model of a continuous one over any interval, fast.
 
@@ -235,28 +239,16 @@ class _Discretiser:
     def __init__(self, continuous: ContinuousModel, nominal: float):
         self.continuous = continuous
         self.sampling = continuous.sampling
-        self.axes = []
-        for axis in continuous.axes:
-            F, G, h = _axis_generator(continuous, axis)
-            n = F.shape[0]
-            if self.sampling == "exposure" and n:
-                augmented = np.zeros((n + 1, n + 1))
-                augmented[:n, :n] = F
-                augmented[n, :n] = h
-                noise = np.zeros((n + 1, n + 1))
-                noise[:n, :n] = G @ G.T
-                F, Qc = augmented, noise
-            else:
-                Qc = G @ G.T if n else np.zeros((0, 0))
-            self.axes.append(self._prepare(F, Qc, h, nominal))
+        self.axes = [self._prepare(continuous.generator(axis), nominal) for axis in continuous.axes]
         mixing = continuous.mixing
         self.mixing = None if mixing is None else np.array(mixing)
         self.C, self.n_states = self._output_matrix()
 
-    def _prepare(self, F: NDArray, Qc: NDArray, h: NDArray, nominal: float) -> dict:
-        entry = {"F": F, "Qc": Qc, "h": h, "eigen": None}
-        if F.size == 0:
-            return entry
+    def _prepare(self, generator: tuple[NDArray, NDArray, NDArray] | None, nominal: float) -> dict | None:
+        if generator is None:  # noise alone
+            return None
+        F, Qc, row = generator
+        entry = {"F": F, "Qc": Qc, "row": row, "eigen": None}
         values, vectors = np.linalg.eig(F)
         try:
             inverse = np.linalg.inv(vectors)
@@ -284,43 +276,28 @@ class _Discretiser:
         return Phi, 0.5 * (Q + Q.T)
 
     def _output_matrix(self) -> tuple[NDArray, int]:
-        rows, sizes = [], []
-        for entry in self.axes:
-            n = entry["F"].shape[0]
-            if n == 0:
-                row = np.zeros(1)  # a pure-noise axis: one zero-variance placeholder state
-            elif self.sampling == "exposure":
-                row = np.zeros(n)
-                row[-1] = 1.0
-            else:
-                row = entry["h"]
-            rows.append(row)
-            sizes.append(row.size)
+        # A pure-noise axis has one zero-variance placeholder state.
+        rows = [np.zeros(1) if entry is None else entry["row"] for entry in self.axes]
         C = scipy.linalg.block_diag(*(row[None, :] for row in rows))
         if self.mixing is not None:
             C = self.mixing @ C
-        return C, int(sum(sizes))
+        return C, int(sum(row.size for row in rows))
 
     def __call__(self, dt: float) -> tuple[NDArray, NDArray]:
         """``(A, W)`` of the disturbance over an interval of ``dt`` seconds."""
         blocks_A, blocks_W = [], []
         for entry in self.axes:
-            F, Qc = entry["F"], entry["Qc"]
-            if F.size == 0:
+            if entry is None:
                 blocks_A.append(np.zeros((1, 1)))
                 blocks_W.append(np.zeros((1, 1)))
                 continue
-            Phi, Q = self._eigen(entry, dt) if entry["eigen"] is not None else van_loan(F, Qc, dt)
-            if self.sampling == "exposure":
-                n = F.shape[0] - 1
-                A = np.zeros_like(Phi)
-                A[:n, :n] = Phi[:n, :n]
-                A[n, :n] = Phi[n, :n] / dt  # the frame's average depends on its starting state only
-                scale = np.ones(n + 1)
-                scale[n] = 1.0 / dt
-                Phi, Q = A, Q * np.outer(scale, scale)
-            blocks_A.append(Phi)
-            blocks_W.append(Q)
+            if entry["eigen"] is not None:
+                Phi, Q = self._eigen(entry, dt)
+            else:
+                Phi, Q = van_loan(entry["F"], entry["Qc"], dt)
+            A, W = self.continuous.frame_matrices(Phi, Q, dt)
+            blocks_A.append(A)
+            blocks_W.append(W)
         return scipy.linalg.block_diag(*blocks_A), scipy.linalg.block_diag(*blocks_W)
 
     def noise(self, dt: float, law: str) -> NDArray:
@@ -328,19 +305,6 @@ class _Discretiser:
         variances = [self.continuous.noise_variance(i, dt, law) for i in range(len(self.continuous.axes))]
         V = np.diag(variances)
         return V if self.mixing is None else self.mixing @ V @ self.mixing.T
-
-
-def _axis_generator(continuous: ContinuousModel, axis) -> tuple[NDArray, NDArray, NDArray]:
-    F_parts, G_parts, h_parts = [], [], []
-    for component in axis.components:
-        F, G, h = component.realisation(1.0 / continuous.fs)
-        if F.size:
-            F_parts.append(F)
-            G_parts.append(G)
-            h_parts.append(h)
-    if not F_parts:
-        return np.zeros((0, 0)), np.zeros((0, 0)), np.zeros(0)
-    return scipy.linalg.block_diag(*F_parts), scipy.linalg.block_diag(*G_parts), np.concatenate(h_parts)
 
 
 @dataclass(frozen=True, eq=False)
@@ -435,8 +399,6 @@ class TimingAwareLQG:
     :meth:`step` takes the nominal interval (a loop that does not know its timing);
     :meth:`step_timed` the measured one; :meth:`predict_timed` is a dropped frame.
     """
-
-    KIND = "lqg-timed"
 
     def __init__(
         self,

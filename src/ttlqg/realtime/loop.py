@@ -142,7 +142,7 @@ def control_loop(
     step_timed = getattr(controller, "step_timed", None)
     predict_timed = getattr(controller, "predict_timed", None)
     nominal = period * 1e-9
-    stands_at: list[int | None] = [None]  # the exposure start (ns) the controller's estimate has reached
+    stands_at: int | None = None  # the exposure start (ns) the controller's estimate has reached
     reason = "completed"
     next_frame = 0  # the frame the controller's next step is for
     base = realtime.first_counter if realtime is not None else None  # offline: this run's first frame
@@ -159,13 +159,14 @@ def control_loop(
         A timed controller predicts over the nominal interval (the frame's own exposure start
         never reached the loop); its clock moves on by that much.
         """
+        nonlocal stands_at
         if predict_timed is not None:
             try:
                 command = predict_timed(nominal)
             except Exception as error:
                 return f"controller raised {type(error).__name__} at frame {row}: {error}"
-            if stands_at[0] is not None:
-                stands_at[0] += period
+            if stands_at is not None:
+                stands_at += period
             if not np.all(np.isfinite(command)):
                 return f"non-finite command at frame {row}"
             correction[:2] = np.clip(command, -limit, limit)
@@ -236,8 +237,8 @@ def control_loop(
             try:
                 if step_timed is not None:  # the interval since the exposure its estimate stands at
                     start = frame.exposure_start_ns
-                    elapsed = nominal if stands_at[0] is None else (start - stands_at[0]) * 1e-9
-                    stands_at[0] = start
+                    elapsed = nominal if stands_at is None else (start - stands_at) * 1e-9
+                    stands_at = start
                     command = step_timed(coefficients[:2].astype(np.float64), max(elapsed, 1e-9))
                 else:
                     command = controller.step(coefficients[:2].astype(np.float64))
