@@ -35,6 +35,7 @@ CORE = (
     "analysis",
     "simulate",
     "timing",
+    "markov_delay",
     "prediction",
     "predictive",
     "controller_file",

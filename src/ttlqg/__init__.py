@@ -83,6 +83,16 @@ if TYPE_CHECKING:  # the same names, eagerly, for type checkers and IDEs
     )
     from .telemetry.pol import pseudo_open_loop
     from .telemetry.readers import read_telemetry, read_telemetry_and_rate
+    from .markov_delay import (
+        JumpPlant,
+        MarkovDelay,
+        ModeDependentLQG,
+        compare_markov_delay,
+        jump_variance,
+        mode_independent_lqg,
+        simulate_markov_delay,
+        solve_coupled_riccati,
+    )
     from .timing import FrameTiming, TimedPlant, TimingAwareLQG, timed_variance
     from .tuning.closed_loop_design import TuningEvent, design_from_closed_loop
     from .tuning.evaluation import replay_experiment, tune_controllers
@@ -111,6 +121,14 @@ _LAZY: dict[str, str] = {
     "simulate_timed": "simulate",
     "timed_variance": "timing",
     "van_loan": "continuous",
+    "JumpPlant": "markov_delay",
+    "MarkovDelay": "markov_delay",
+    "ModeDependentLQG": "markov_delay",
+    "compare_markov_delay": "markov_delay",
+    "jump_variance": "markov_delay",
+    "mode_independent_lqg": "markov_delay",
+    "simulate_markov_delay": "markov_delay",
+    "solve_coupled_riccati": "markov_delay",
     "Atmosphere": "disturbance",
     "AxisModel": "disturbance",
     "DisturbanceModel": "disturbance",
@@ -289,6 +307,15 @@ __all__ = [
     "TimingAwareLQG",
     "simulate_timed",
     "timed_variance",
+    # a delay that jumps
+    "MarkovDelay",
+    "JumpPlant",
+    "ModeDependentLQG",
+    "mode_independent_lqg",
+    "jump_variance",
+    "simulate_markov_delay",
+    "compare_markov_delay",
+    "solve_coupled_riccati",
     "AxisModel",
     "Atmosphere",
     "Vibration",
