@@ -8,7 +8,7 @@ from __future__ import annotations
 from .._priority import DEFAULT_PRIORITY, PriorityGrant
 from .bench_run import ControllerChoice, run_on_bench
 from .clock import SCHEDULING_MODES, wait_until
-from .delay import DelayEstimate, StepSequence, estimate_delay
+from .delay import DelayEstimate, StepSequence, estimate_delay, estimate_delay_modes, transport_delays
 from .experiment import Experiment
 from .schedules import (
     ImpulseTrain,
@@ -31,6 +31,8 @@ __all__ = [
     "DelayEstimate",
     "StepSequence",
     "estimate_delay",
+    "estimate_delay_modes",
+    "transport_delays",
     "ExperimentResult",
     "Telemetry",
     "Schedule",

@@ -22,16 +22,17 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from numpy.typing import NDArray
+from numpy.typing import ArrayLike, NDArray
 
 from .. import _validation as check
 from ..controllers import ControllerStateSpace
 from ..errors import ParameterError, ShapeError
+from ..markov_delay import MarkovDelay
 from ..models import split_delay
 from ..persistence import Document, as_array
 from .telemetry import ExperimentResult
 
-__all__ = ["DelayEstimate", "StepSequence", "estimate_delay"]
+__all__ = ["DelayEstimate", "StepSequence", "estimate_delay", "estimate_delay_modes", "transport_delays"]
 
 
 class StepSequence:
@@ -226,3 +227,112 @@ def estimate_delay(result: ExperimentResult, *, n_lags: int = 4) -> DelayEstimat
         response_stderr=response_stderr,
         n_frames=int(rows.size),
     )
+
+
+def transport_delays(exposure_start_ns: ArrayLike, command_ns: ArrayLike, *, max_frames: int = 8) -> NDArray:
+    """For each exposure, how many frames old the newest command that had landed when it started was.
+
+    Exposure ``k`` sees :math:`u_j` for the newest ``j`` whose command was written before
+    the exposure began (``0 < command_ns[j] <= exposure_start_ns[k]``): its transport
+    delay is ``k - j`` frames (1 when every command lands before the next exposure; 2 for
+    an exposure whose frame before had no command in time, late or dropped).
+
+    Parameters
+    ----------
+    exposure_start_ns, command_ns : array_like of int, shape (n_frames,)
+        The telemetry's columns (``command_ns`` 0 where a frame had no command).
+    max_frames : int, optional
+        Older than this, or before any command: no delay (``-1``, a stall or the start).
+
+    Returns
+    -------
+    ndarray of int, shape (n_frames,)
+    """
+    starts = np.asarray(exposure_start_ns, dtype=np.int64)
+    commands = np.asarray(command_ns, dtype=np.int64)
+    if starts.ndim != 1 or commands.shape != starts.shape:
+        raise ShapeError(f"exposure_start_ns and command_ns must be 1-D of one length, got {starts.shape} and "
+                         f"{commands.shape}")  # fmt: skip
+    limit = check.count(max_frames, "max_frames", minimum=1)
+    written = np.flatnonzero(commands > 0)
+    # Commands are written in frame order (one loop), so their times are sorted: the newest
+    # landed before exposure k is the last one at or before its start.
+    landed = np.maximum.accumulate(commands[written]) if written.size else commands[written]
+    newest = np.searchsorted(landed, starts, side="right") - 1
+    delays = np.full(starts.shape, -1, dtype=np.int64)
+    valid = newest >= 0
+    frames = np.arange(starts.size)
+    delays[valid] = frames[valid] - written[newest[valid]]
+    delays[(delays < 1) | (delays > limit) | (starts <= 0)] = -1
+    return delays
+
+
+def estimate_delay_modes(
+    result: ExperimentResult,
+    *,
+    base_delay: float | None = None,
+    min_share: float = 0.001,
+    max_frames: int = 8,
+) -> MarkovDelay:
+    """The loop's delay modes and their Markov chain, from a run's timestamps (:func:`transport_delays`).
+
+    Each distinct transport delay seen in at least ``min_share`` of the frames is a mode;
+    rarer ones join the nearest mode (their count is in ``config["merged_frames"]``). The
+    chain is the maximum-likelihood estimate from the frame-to-frame transitions, with
+    their counts (``standard_errors``).
+
+    Parameters
+    ----------
+    result : ExperimentResult
+        Any run (its ``exposure_start_ns`` and ``command_ns``).
+    base_delay : float, optional
+        The delay of the most frequent mode, frames (for example the fractional delay
+        :func:`estimate_delay` measured, which includes the mirror's lag); the others are
+        offset from it by their whole frames. Default: the transport delays themselves.
+    min_share : float, optional
+        Smallest share of the frames a mode must hold. Default 0.001.
+    max_frames : int, optional
+        Transport delays above this are not a mode (stalls): those frames count as
+        without a mode.
+
+    Returns
+    -------
+    MarkovDelay
+        With ``fs`` the run's rate and ``config`` saying how it was estimated.
+
+    Raises
+    ------
+    ParameterError
+        If fewer than two consecutive frames have a delay, or a mode is never left.
+    """
+    share = check.positive(min_share, "min_share")
+    if share >= 0.5:
+        raise ParameterError(f"min_share must be below 0.5, got {share}")
+    arrays = result.arrays
+    transport = transport_delays(arrays["exposure_start_ns"], arrays["command_ns"], max_frames=max_frames)
+    seen = transport[transport > 0]
+    if seen.size < 2:
+        raise ParameterError("the run has fewer than two frames whose command timing is known")
+    values, counts = np.unique(seen, return_counts=True)
+    levels = values[counts >= share * seen.size]
+    if levels.size == 0:
+        levels = values[[int(np.argmax(counts))]]
+    nearest = np.abs(transport[:, None] - levels[None, :]).argmin(axis=1)
+    modes = np.where(transport > 0, nearest, -1)
+    merged = int(np.count_nonzero((transport > 0) & ~np.isin(transport, levels)))
+    dominant = int(levels[np.argmax([np.count_nonzero(seen == level) for level in levels])])
+    offset = 0.0 if base_delay is None else check.positive(base_delay, "base_delay") - dominant
+    delays = tuple(float(level) + offset for level in levels)
+    config = {
+        "from": "telemetry timestamps",
+        "transport_delays": [int(v) for v in levels],
+        "base_delay": base_delay,
+        "frames_with_mode": int(np.count_nonzero(modes >= 0)),
+        "frames_without_mode": int(np.count_nonzero(modes < 0)),
+        "merged_frames": merged,
+        "min_share": share,
+    }
+    if len(delays) == 1:
+        stays = int(np.count_nonzero((modes[:-1] >= 0) & (modes[1:] >= 0)))
+        return MarkovDelay(delays, np.ones((1, 1)), counts=[[stays]], fs=result.fs, config=config)
+    return MarkovDelay.from_modes(modes, delays, fs=result.fs, config=config)
