@@ -719,16 +719,20 @@ def solve_coupled_riccati(
         if iteration > slots + 1 and change < 1e-13:
             break
     if change >= 1e-13:
-        raise RiccatiError("the coupled Riccati equations have no verified solution",
-                           [("value iteration", f"the gains did not settle in {max_iterations} iterations")])
+        raise RiccatiError(
+            "the coupled Riccati equations have no verified solution",
+            [("value iteration", f"the gains did not settle in {max_iterations} iterations")],
+        )
     # The exact cost of these gains, X_i = Q_i + L_i' R L_i + (A + B L_i)' E_i (A + B L_i), and the
     # regulated system's mean-square radius, from the adjoint coupled Lyapunov equations.
     closed = [A + B @ g for g in gains]
     try:
         X = coupled_lyapunov(P, closed, [Q[i] + gains[i].T @ R @ gains[i] for i in range(N)], adjoint=True)
     except UnstableClosedLoopError as error:
-        raise RiccatiError("the coupled Riccati equations have no verified solution",
-                           [("value iteration", f"its gains do not regulate the jump plant ({error})")]) from error
+        raise RiccatiError(
+            "the coupled Riccati equations have no verified solution",
+            [("value iteration", f"its gains do not regulate the jump plant ({error})")],
+        ) from error
     residual = 0.0
     for i in range(N):
         mapped, _ = _riccati_step(A, B, Q[i], R, sum(P[i, j] * X[j] for j in range(N)))
@@ -736,11 +740,15 @@ def solve_coupled_riccati(
         residual = max(residual, float(np.linalg.norm(mapped - X[i]) / scale))
     lowest = min(float(np.linalg.eigvalsh(x).min()) for x in X)
     if lowest < -1e-8 * max(np.linalg.norm(x) for x in X):
-        raise RiccatiError("the coupled Riccati equations have no verified solution",
-                           [("value iteration", f"X is not positive semi-definite (eigenvalue {lowest:.3g})")])
+        raise RiccatiError(
+            "the coupled Riccati equations have no verified solution",
+            [("value iteration", f"X is not positive semi-definite (eigenvalue {lowest:.3g})")],
+        )
     if not residual <= rtol:
-        raise RiccatiError("the coupled Riccati equations have no verified solution",
-                           [("value iteration", f"relative residual {residual:.3g} exceeds rtol={rtol:.3g}")])
+        raise RiccatiError(
+            "the coupled Riccati equations have no verified solution",
+            [("value iteration", f"relative residual {residual:.3g} exceeds rtol={rtol:.3g}")],
+        )
     return CoupledRiccatiSolution(tuple(check.freeze(x) for x in X), tuple(check.freeze(g) for g in gains),
                                   residual, iteration)  # fmt: skip
 
