@@ -53,6 +53,16 @@ if TYPE_CHECKING:  # the same names, eagerly, for type checkers and IDEs
         refine_axis,
     )
     from .innovations_model import InnovationsForm, innovations_form
+    from .markov_delay import (
+        JumpPlant,
+        MarkovDelay,
+        ModeDependentLQG,
+        compare_markov_delay,
+        jump_variance,
+        mode_independent_lqg,
+        simulate_markov_delay,
+        solve_coupled_riccati,
+    )
     from .models import (
         StateSpace,
         ar_component,
@@ -83,16 +93,6 @@ if TYPE_CHECKING:  # the same names, eagerly, for type checkers and IDEs
     )
     from .telemetry.pol import pseudo_open_loop
     from .telemetry.readers import read_telemetry, read_telemetry_and_rate
-    from .markov_delay import (
-        JumpPlant,
-        MarkovDelay,
-        ModeDependentLQG,
-        compare_markov_delay,
-        jump_variance,
-        mode_independent_lqg,
-        simulate_markov_delay,
-        solve_coupled_riccati,
-    )
     from .timing import FrameTiming, TimedPlant, TimingAwareLQG, timed_variance
     from .tuning.closed_loop_design import TuningEvent, design_from_closed_loop
     from .tuning.evaluation import replay_experiment, tune_controllers
