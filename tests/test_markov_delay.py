@@ -307,6 +307,10 @@ def test_comparison_table_and_its_file(tmp_path):
     finite = [row for row in range(len(table.names)) if np.all(np.isfinite(table.analytic[row]))]
     assert all(table.analytic[dependent].sum() <= table.analytic[row].sum() * (1 + 1e-9) for row in finite)
     assert table.gain("mode-dependent") >= 0.0
+    # No controller beats the bound, and the bound is the fixed-delay optimum's where the delay is fixed.
+    assert np.all(table.analytic >= table.bound * (1 - 1e-9))
+    one = compare_markov_delay(model, MarkovDelay.fixed(2.0))
+    np.testing.assert_allclose(one.bound, one.analytic[one.names.index("mode-dependent")], rtol=1e-7)
     again = MarkovDelayComparison.load(table.save(tmp_path / "table.h5"))
     np.testing.assert_allclose(again.analytic, table.analytic)
     assert again.names == table.names and again.chain.delays == chain.delays

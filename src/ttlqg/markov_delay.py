@@ -80,7 +80,7 @@ import scipy.sparse.csgraph
 from numpy.typing import ArrayLike, NDArray
 
 from . import _validation as check
-from .analysis import closed_loop
+from .analysis import closed_loop, predicted_variance
 from .controllers import LQG, Controller, ControllerStateSpace, Integrator
 from .disturbance import DisturbanceModel
 from .errors import ParameterError, RiccatiError, ShapeError, UnstableClosedLoopError
@@ -101,6 +101,7 @@ __all__ = [
     "ModeIndependentDesign",
     "design_noise_model",
     "mode_independent_lqg",
+    "prediction_error",
     "simulate_markov_delay",
     "solve_coupled_riccati",
 ]
@@ -1118,7 +1119,7 @@ def simulate_markov_delay(
 
 @dataclass(frozen=True, eq=False)
 class MarkovDelayComparison(Document):
-    """Fixed-delay and jump-aware LQGs on one jumping delay: analytic (and simulated) variances.
+    r"""Fixed-delay and jump-aware LQGs on one jumping delay: analytic (and simulated) variances.
 
     Attributes
     ----------
@@ -1133,6 +1134,13 @@ class MarkovDelayComparison(Document):
         Each controller's added design noise (:func:`design_noise_model`; NaN where none applies).
     analytic : ndarray, shape (n_controllers, n_axes)
         :func:`jump_variance` per axis, units squared (true residual, no noise).
+    bound : ndarray, shape (n_axes,)
+        A lower bound on the variance of any causal controller, even one told every future
+        mode: :math:`\sum_i \pi_i e(\lfloor d_i \rfloor)`, with :math:`e(h)` the
+        ``h``-frame prediction error of the disturbance from its noisy measurements (the
+        LQG's variance at whole delay ``h``). The exposure in mode ``i`` sees no command
+        newer than :math:`u_{k - \lfloor d_i \rfloor}`, and the mode does not depend on the
+        disturbance.
     simulated : ndarray or None, shape (n_controllers, n_axes)
         The same from one run of :func:`simulate_markov_delay` on shared noise and modes.
     simulated_stderr : ndarray or None
@@ -1149,6 +1157,7 @@ class MarkovDelayComparison(Document):
     design_delays: tuple[float, ...]
     design_noise: tuple[float, ...]
     analytic: NDArray
+    bound: NDArray
     simulated: NDArray | None = None
     simulated_stderr: NDArray | None = None
     n_steps: int = 0
@@ -1168,7 +1177,7 @@ class MarkovDelayComparison(Document):
         """Header and every field."""
         return {**self.header(), "chain": self.chain.to_dict(), "names": list(self.names),
                 "design_delays": list(self.design_delays), "design_noise": list(self.design_noise),
-                "analytic": self.analytic,
+                "analytic": self.analytic, "bound": self.bound,
                 "simulated": self.simulated, "simulated_stderr": self.simulated_stderr,
                 "n_steps": self.n_steps}  # fmt: skip
 
@@ -1180,7 +1189,7 @@ class MarkovDelayComparison(Document):
                     for key in ("simulated", "simulated_stderr")}  # fmt: skip
         return cls(MarkovDelay.from_dict(data["chain"]), tuple(str(n) for n in data["names"]),
                    tuple(float(d) for d in data["design_delays"]), tuple(float(d) for d in data["design_noise"]),
-                   as_array(data["analytic"], "analytic", ndim=2),
+                   as_array(data["analytic"], "analytic", ndim=2), as_array(data["bound"], "bound", ndim=1),
                    optional["simulated"], optional["simulated_stderr"], int(data.get("n_steps", 0)))  # fmt: skip
 
 
@@ -1229,6 +1238,8 @@ def compare_markov_delay(
             analytic.append(jump_variance(plant, controller, include_noise=False))
         except UnstableClosedLoopError:
             analytic.append(np.full(plant.n_outputs, np.inf))
+    horizon = {h: prediction_error(model, h) for h in {split_delay(d)[0] for d in chain.delays}}
+    bound = sum(p * horizon[split_delay(d)[0]] for p, d in zip(chain.stationary, chain.delays, strict=True))
     simulated = stderr = None
     n_steps = check.frame_count(n_steps, "n_steps")
     if n_steps:
@@ -1243,9 +1254,20 @@ def compare_markov_delay(
                 squares = runs[name].noiseless_residuals ** 2
                 simulated[row] = squares.mean(axis=0)
                 stderr[row] = _batch_stderr(squares, batch)
-    return MarkovDelayComparison(chain, tuple(designs), tuple(d for _, d, _ in designs.values()),
-                                 tuple(s for _, _, s in designs.values()), np.array(analytic), simulated, stderr,
-                                 n_steps)  # fmt: skip
+    delays = tuple(d for _, d, _ in designs.values())
+    noise = tuple(s for _, _, s in designs.values())
+    return MarkovDelayComparison(chain, tuple(designs), delays, noise, np.array(analytic), np.asarray(bound),
+                                 simulated, stderr, n_steps)  # fmt: skip
+
+
+def prediction_error(model: DisturbanceModel, horizon: int) -> NDArray:
+    """Each axis's ``horizon``-frame prediction error variance from the noisy measurements, units squared.
+
+    The LQG's true-residual variance at whole delay ``horizon``: its regulator is deadbeat,
+    so the command that lands is the conditional mean ``horizon`` frames ahead.
+    """
+    plant = model.to_statespace(horizon)
+    return predicted_variance(plant, LQG(plant), include_noise=False)
 
 
 def _best_jump_integrator(plant: JumpPlant) -> Integrator:
