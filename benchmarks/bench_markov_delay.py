@@ -115,8 +115,10 @@ def variance_table() -> None:
                     # What any controller could gain at most: down to the bound.
                     bimodal_gains.append((dependent_gain, 1 - bound / reference, f"{model_name}, {chain_name}"))
             else:
-                print("       every fixed design is mean-square unstable on this chain: the jump-aware ones are the "
-                      f"only LQGs that hold (mode-dependent {dependent:.3e}, mode-independent {independent:.3e})")
+                print(
+                    "       every fixed design is mean-square unstable on this chain: the jump-aware ones are the "
+                    f"only LQGs that hold (mode-dependent {dependent:.3e}, mode-independent {independent:.3e})"
+                )
                 if high and "rare" not in chain_name:
                     bimodal_gains.append((1.0, 1.0, f"{model_name}, {chain_name}"))
     print(f"   worst gain over the best fixed design: mode-dependent {100 * worst_dependent:.1f}% (target >= 0), "

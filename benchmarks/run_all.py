@@ -16,6 +16,7 @@ from benchmarks import (
     bench_floor_shipped,
     bench_identify,
     bench_lqg_step,
+    bench_markov_delay,
     bench_predictive_step,
     bench_pyrtc,
     bench_realtime,
@@ -41,6 +42,8 @@ if __name__ == "__main__":
     bench_floor_shipped.main()
     print("\n== the continuous-time model: rate transfer, frame timing, the timed step (issue 27) ==")
     bench_continuous.main([])
+    print("\n== a delay that jumps: fixed-delay and jump-aware LQGs, against the bound (issue 28) ==")
+    bench_markov_delay.main([])
     print("\n== ttlqg sweep on Dask ==")
     bench_sweep.main()
     print("\n== self-tuning from closed loop ==")
