@@ -338,3 +338,58 @@ def test_transport_delays_and_the_chain_from_timestamps():
     single = ExperimentResult({"exposure_start_ns": starts, "command_ns": starts + period // 3}, "completed", {}, 100.0)
     fixed = estimate_delay_modes(single)
     assert fixed.delays == (1.0,) and fixed.n_modes == 1
+
+
+def test_controller_file_of_the_mode_dependent_lqg_reads_back(tmp_path):
+    model = _small_model()
+    chain = MarkovDelay.two_modes((1.0, 2.0), 0.3, 0.5, fs=FS)
+    jump = ModeDependentLQG.from_model(model, chain)
+    path = tt.save_controller(tmp_path / "jump.json", jump, delay=1, fs=FS)
+    loaded, document = tt.load_controller(path)
+    assert document["kind"] == "markov-lqg" and type(loaded) is ModeDependentLQG
+    rng = np.random.default_rng(2)
+    for y, mode in zip(rng.standard_normal((100, 2)) * 0.01, chain.sample(100, 3), strict=True):
+        np.testing.assert_allclose(loaded.step_mode(y, mode), jump.step_mode(y, mode), rtol=1e-12, atol=1e-15)
+    with pytest.raises(ParameterError, match="plant alone"):
+        ModeDependentLQG(JumpPlant.from_model(model, chain)).parameters()
+    # The loop's transport delay maps to the nearest mode.
+    assert [jump.mode_for(t) for t in (0, 1, 2, 3, 7)] == [0, 0, 1, 1, 1]
+
+
+def test_cli_delay_modes_and_a_run_told_each_frames_mode(tmp_path, small_bench_json):
+    from click.testing import CliRunner
+
+    from ttlqg.cli import cli
+
+    axis = tt.AxisModel(tt.Atmosphere((0.9,), 0.01), (tt.Vibration(8.0, 0.05, 0.004),), 0.005)
+    model = tt.DisturbanceModel((axis, axis), fs=50.0).save(tmp_path / "m.json")
+    chain = MarkovDelay.two_modes((1.0, 2.0), 0.2, 0.5, fs=50.0).save(tmp_path / "chain.json")
+    run = tmp_path / "run.h5"
+    arguments = ["run", "--controller", "markov-lqg", "--model", str(model), "--delay-model", str(chain),
+                 "--duration", "1", "--config", small_bench_json, "--offline", "-o", str(run)]  # fmt: skip
+    result = CliRunner().invoke(cli, arguments)
+    assert result.exit_code == 0, result.output
+    assert "the loop tells the LQG each frame's mode" in " ".join(result.output.split())
+    found = CliRunner().invoke(cli, ["delay-modes", str(run), "--model", str(model), "-o", str(tmp_path / "c.json")])
+    assert found.exit_code == 0, found.output
+    estimate = MarkovDelay.load(tmp_path / "c.json")
+    assert estimate.fs == 50.0 and estimate.delays[0] == 1.0
+    # Each refusal is one error line.
+    for bad in (["run", "--controller", "markov-lqg", "--model", str(model), "--duration", "1", "--offline",
+                 "--config", small_bench_json],
+                ["run", "--controller", "lqg", "--model", str(model), "--delay-model", str(chain), "--duration", "1",
+                 "--offline", "--config", small_bench_json],
+                ["delay-modes", str(run), "-o", str(run)]):  # fmt: skip
+        refused = CliRunner().invoke(cli, bad)
+        assert refused.exit_code == 2 and refused.output.startswith("error:") and refused.output.count("\n") == 1
+
+
+def test_the_loop_reads_each_frames_transport_delay_from_the_write_times():
+    from ttlqg.realtime.loop import _transport
+
+    written = np.array([5, 15, 0, 38, 0, 0], dtype=np.int64)  # frame 2 had no command, 4 and 5 not yet
+    assert _transport(written, 1, 10) == 1  # command 0 landed at 5, before exposure 1 at 10
+    assert _transport(written, 2, 14) == 2  # command 1 lands at 15, after exposure 2 began: it sees command 0
+    assert _transport(written, 3, 30) == 2  # frame 2 had none: exposure 3 sees command 1
+    assert _transport(written, 4, 40) == 1
+    assert _transport(written, 1, 4) == 0  # nothing landed yet

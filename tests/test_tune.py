@@ -18,10 +18,13 @@ TUNED = controller_kinds(tuned=True)
 
 
 def test_the_registry_lists_each_kind_once_with_the_workflows_it_joins():
-    assert controller_kinds() == ("openloop", "integrator", "lqg", "predictive", "adaptive-predictive")
-    assert controller_kinds(replayed=True) == ("openloop", "integrator", "lqg", "predictive")
-    assert TUNED == ("integrator", "lqg", "predictive")
-    assert controller_kinds(trained=False) == ("openloop", "integrator", "lqg")  # what `ttlqg run` builds by name
+    # Sets: the modules that hold kinds register them when first imported, in whatever order that is.
+    kinds = {"openloop", "integrator", "lqg", "markov-lqg", "predictive", "adaptive-predictive"}
+    assert len(controller_kinds()) == len(kinds) and set(controller_kinds()) == kinds
+    assert set(controller_kinds(replayed=True)) == {"openloop", "integrator", "lqg", "predictive"}
+    assert set(TUNED) == {"integrator", "lqg", "predictive"}
+    # What `ttlqg run` builds by name.
+    assert set(controller_kinds(trained=False)) == {"openloop", "integrator", "lqg", "markov-lqg"}
     for kind in controller_kinds():
         assert controller_class(kind).KIND == kind
     with pytest.raises(tt.ParameterError, match="kind must be one of"):
@@ -61,7 +64,8 @@ def test_replay_hands_its_controllers_on_instead_of_designing_them_again(broad_h
 def test_every_kind_of_controller_file_reads_back_to_the_same_commands(broad_humps, tmp_path, kind, rng):
     data, fs = broad_humps
     model = tt.identify(data[: data.shape[0] // 2], fs, refine=False).model
-    inputs = DesignInputs(2, 2, fs, model=model, gain=[0.3, 0.4], leak=0.99, training=data)
+    chain = tt.MarkovDelay.two_modes((2.0, 3.0), 0.2, 0.5)
+    inputs = DesignInputs(2, 2, fs, model=model, gain=[0.3, 0.4], leak=0.99, training=data, delay_chain=chain)
     controller = controller_class(kind).design(inputs)
     path = save_controller(tmp_path / f"{kind}.json", controller, delay=2, fs=fs)  # an LQG keeps its model
     loaded, document = load_controller(path)

@@ -16,6 +16,9 @@ Schema ``ttlqg.controller``, version 1::
 - ``adaptive-predictive``: the same, with ``training_variance``, ``forgetting`` and
   ``initial_gain``
 - ``openloop``: ``{"n_inputs": 2}``
+- ``markov-lqg``: ``{"model": <disturbance model>, "chain": <a ttlqg.markov_delay document>}``;
+  the mode-dependent LQG for a delay that jumps, designed when read (``delay`` is the
+  chain's shortest whole delay, for information)
 
 Each kind's class writes and reads its own ``parameters`` (``parameters()`` and
 ``from_parameters``: the registry of :mod:`ttlqg.controllers`); this module writes the
@@ -35,7 +38,7 @@ from typing import Any
 import numpy as np
 
 from . import _validation as check
-from . import predictive  # noqa: F401  (its kinds register on import: the registry is complete here)
+from . import markov_delay, predictive  # noqa: F401  (their kinds register on import: the registry is complete here)
 from .controllers import LQG, controller_class, controller_kinds, kind_of
 from .errors import ParameterError, TtlqgError
 from .outputs import write_text

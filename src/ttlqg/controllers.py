@@ -123,6 +123,9 @@ class DesignInputs:
     training : ndarray, shape (n_samples, n_axes), optional
         An open-loop (or pseudo-open-loop) series, as the loop will see it, for the kinds
         that learn from data (:attr:`TRAINED` kinds).
+    delay_chain : MarkovDelay, optional
+        The loop's delay modes and their chain, for the kinds designed for a delay that
+        jumps (:class:`ttlqg.ModeDependentLQG`).
     """
 
     n_axes: int
@@ -133,6 +136,7 @@ class DesignInputs:
     gain: float | ArrayLike | None = None
     leak: float = 1.0
     training: NDArray | None = None
+    delay_chain: Any = None
 
     def require(self, field: str, kind: str) -> Any:
         """The value of ``field``, or a :class:`ParameterError` saying that ``kind`` needs it."""
@@ -142,6 +146,7 @@ class DesignInputs:
                 "model": "a disturbance model (a model file from `ttlqg identify`, or DisturbanceModel.load)",
                 "gain": "a gain",
                 "training": "an open-loop training series (or a controller file from `ttlqg tune`)",
+                "delay_chain": "the loop's delay modes (a file from `ttlqg delay-modes`, or MarkovDelay.load)",
             }
             raise ParameterError(f"the {kind} controller needs {needs.get(field, field)}")
         return value

@@ -81,7 +81,15 @@ from numpy.typing import ArrayLike, NDArray
 
 from . import _validation as check
 from .analysis import closed_loop, predicted_variance
-from .controllers import LQG, Controller, ControllerStateSpace, Integrator
+from .controllers import (
+    LQG,
+    Controller,
+    ControllerStateSpace,
+    DesignInputs,
+    Integrator,
+    check_parameters,
+    register_controller,
+)
 from .disturbance import DisturbanceModel
 from .errors import ParameterError, RiccatiError, ShapeError, UnstableClosedLoopError
 from .models import StateSpace, covariance_factor, split_delay
@@ -754,6 +762,7 @@ def solve_coupled_riccati(
                                   residual, iteration)  # fmt: skip
 
 
+@register_controller
 class ModeDependentLQG:
     r"""The LQG for a delay that jumps, when each frame's mode is known (module docstring).
 
@@ -786,6 +795,9 @@ class ModeDependentLQG:
     """
 
     KIND: ClassVar[str] = "markov-lqg"
+    REPLAYED: ClassVar[bool] = False  # a replay has no delay modes
+    TUNED: ClassVar[bool] = False
+    TRAINED: ClassVar[bool] = False
 
     def __init__(self, plant: JumpPlant, *, name: str = "jump LQG", model: DisturbanceModel | None = None):
         if not isinstance(plant, JumpPlant):
@@ -804,6 +816,13 @@ class ModeDependentLQG:
         self.L = self.regulator.gains
         self.n_modes = plant.chain.n_modes
         self.mode = int(np.argmax(plant.chain.stationary))
+        # Transport delay (whole frames, the index) -> mode: the nearest level.
+        chain = plant.chain
+        levels = chain.config.get("transport_delays")
+        if not (isinstance(levels, list) and len(levels) == chain.n_modes):
+            levels = [int(np.floor(d + 1e-9)) for d in chain.delays]
+        levels = np.asarray(levels, dtype=float)
+        self._transport_modes = np.abs(np.arange(int(levels.max()) + 2)[:, None] - levels[None, :]).argmin(axis=1)
         self._build()
 
     def _build(self) -> None:
@@ -837,6 +856,43 @@ class ModeDependentLQG:
     def from_model(cls, model: DisturbanceModel, chain: MarkovDelay, **options: Any) -> ModeDependentLQG:
         """The controller on ``JumpPlant.from_model(model, chain)``, keeping the model."""
         return cls(JumpPlant.from_model(model, chain), model=model, **options)
+
+    @classmethod
+    def design(cls, inputs: DesignInputs) -> ModeDependentLQG:
+        """On the inputs' model and delay chain (both required)."""
+        return cls.from_model(inputs.require("model", cls.KIND), inputs.require("delay_chain", cls.KIND))
+
+    def parameters(self) -> dict[str, Any]:
+        """The controller file's parameters: the model and the chain (the gains follow from them).
+
+        Raises
+        ------
+        ParameterError
+            Built from a plant alone (no model to write).
+        """
+        if self.model is None:
+            raise ParameterError(
+                "this mode-dependent LQG was built from a plant alone: a controller file holds the model and the "
+                "chain (build it with ModeDependentLQG.from_model(model, chain))"
+            )
+        return {"model": self.model.to_dict(), "chain": self.plant.chain.to_dict()}
+
+    @classmethod
+    def from_parameters(cls, parameters: Mapping[str, Any], *, delay: int, fs: float) -> ModeDependentLQG:
+        """Design on the file's model and chain; the model must be for ``fs``."""
+        check_parameters(parameters, cls.KIND, ("model", "chain"))
+        model = DisturbanceModel.from_dict(parameters["model"])
+        if not np.isclose(model.fs, fs):
+            raise ParameterError(f"the model's fs {model.fs:g} Hz differs from the file's {fs:g} Hz")
+        return cls.from_model(model, MarkovDelay.from_dict(parameters["chain"]))
+
+    def mode_for(self, transport: int) -> int:
+        """The mode of an exposure whose newest landed command is ``transport`` frames old (the nearest level).
+
+        The chain's delays are its transport delays (whole frames) offset by one constant
+        (``config["base_delay"]`` of an estimate): the levels are ``round(delay - offset)``.
+        """
+        return int(self._transport_modes[min(max(int(transport), 0), self._transport_modes.size - 1)])
 
     @property
     def n_inputs(self) -> int:

@@ -146,25 +146,29 @@ def bench_linearity(config_path: Path | None, out: Path, amplitude: float) -> No
 @click.option("--frame-times", type=click.Choice(("nominal", "measured")), default="nominal", show_default=True,
               help="measured: the LQG advances by each frame's measured interval, with the gain for it "
               "(ttlqg.TimingAwareLQG, from the model's continuous-time form).")
+@click.option("--delay-model", type=click.Path(path_type=Path), default=None,
+              help="With --controller markov-lqg and --model: the loop's delay modes (ttlqg delay-modes -o); the "
+              "LQG is told each frame's mode from the timestamps (ttlqg.ModeDependentLQG).")
 @reports_errors
 def run_command(controller_name: str | None, controller_file: Path | None, gain: float, leak: float,
                 model_path: Path | None, delay: int | None, schedule_spec: str, duration: float, fs: float | None,
                 config_path: Path | None, output: Path | None, offline: bool, scheduling: str, pin_cpus: bool,
                 fit_to_machine: bool, realtime_priority: int, no_realtime_priority: bool, plot_timing: Path | None,
-                self_tune: bool, tune_interval: float, frame_times: str) -> None:
+                self_tune: bool, tune_interval: float, frame_times: str, delay_model: Path | None) -> None:
     """Run one closed-loop experiment on the FAST bench (simulated by default)."""
     from ..optics import BenchConfig
     from ..realtime.bench_run import ControllerChoice, run_on_bench
 
     check_outputs({"--output": output},
-                  {"--config": config_path, "--model": model_path, "--controller-file": controller_file},
+                  {"--config": config_path, "--model": model_path, "--controller-file": controller_file,
+                   "--delay-model": delay_model},
                   folders={"--plot-timing": (plot_timing, TIMING_FIGURES)})  # fmt: skip
     if controller_name is not None and controller_file is not None:
         raise ParameterError("give one of --controller or --controller-file, not both")
     if controller_name is None and controller_file is None and not self_tune:
         raise ParameterError("give one of --controller or --controller-file")
     choice = ControllerChoice(controller_name or "integrator", controller_file, gain, leak, model_path, delay,
-                              self_tune, tune_interval, frame_times)
+                              self_tune, tune_interval, frame_times, delay_model)
     config = BenchConfig() if config_path is None else BenchConfig.load(config_path)
     # Plain lines, no spinner: its refresh thread would take the GIL from the real-time loop.
     result = run_on_bench(choice, duration, schedule=schedule_spec, config=config, frame_rate=fs, offline=offline,

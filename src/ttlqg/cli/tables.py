@@ -6,7 +6,16 @@ from typing import Any
 
 from rich.table import Table
 
-__all__ = ["floor_table", "linearity_table", "sweep_table", "demo_table", "run_summary", "resampling_table"]
+__all__ = [
+    "floor_table",
+    "linearity_table",
+    "sweep_table",
+    "demo_table",
+    "run_summary",
+    "resampling_table",
+    "delay_modes_table",
+    "markov_comparison_table",
+]
 
 
 def floor_table(
@@ -177,4 +186,50 @@ def resampling_table(continuous: Any, resampled: Any) -> Table:
             table.add_row(axis.name, component.kind, *cells, embedding)
         noise = [f"sigma {math.sqrt(max(v, 0.0)):.3g}" for v in (source.noise_sigma**2, target.noise_sigma**2)]
         table.add_row(axis.name, "noise", *noise, "clipped at 0" if axis.noise_clipped else "")
+    return table
+
+
+def delay_modes_table(chain: Any) -> Table:
+    """A delay chain's modes: delay, stationary share, mean run length, and its transitions with their errors.
+
+    Parameters
+    ----------
+    chain : ttlqg.MarkovDelay
+        The chain (from :func:`ttlqg.realtime.estimate_delay_modes` or a file).
+    """
+    errors = chain.standard_errors
+    table = Table(title=f"delay modes (mean {chain.mean_delay:.3f} frames)")
+    for column in ("mode", "delay (frames)", "share", "mean run (frames)",
+                   *(f"-> {d:g}" for d in chain.delays)):  # fmt: skip
+        table.add_column(column)
+    for i, delay in enumerate(chain.delays):
+        cells = [f"{p:.4f}" + ("" if errors is None else f" +- {e:.4f}")
+                 for p, e in zip(chain.transition[i], [None] * chain.n_modes if errors is None else errors[i],
+                                 strict=True)]  # fmt: skip
+        table.add_row(str(i), f"{delay:g}", f"{chain.stationary[i]:.4f}", f"{chain.dwell_frames[i]:.3g}", *cells)
+    return table
+
+
+def markov_comparison_table(comparison: Any) -> Table:
+    """Fixed-delay and jump-aware controllers on one delay chain: variance and ratio to the bound.
+
+    Parameters
+    ----------
+    comparison : ttlqg.markov_delay.MarkovDelayComparison
+        From :func:`ttlqg.compare_markov_delay`.
+    """
+    import math
+
+    bound = float(comparison.bound.sum())
+    table = Table(title=f"on this delay chain (bound {bound:.4g}: no causal controller does better)")
+    for column in ("controller", "design", "variance (sum of axes)", "/ bound"):
+        table.add_column(column)
+    for name, delay, noise, row in zip(comparison.names, comparison.design_delays, comparison.design_noise,
+                                       comparison.analytic, strict=True):  # fmt: skip
+        total = float(row.sum())
+        design = "" if math.isnan(delay) else f"delay {delay:.3g}" + (f", design noise {noise:.2g}" if noise else "")
+        if math.isfinite(total):
+            table.add_row(name, design, f"{total:.4g}", f"{total / bound:.3f}")
+        else:
+            table.add_row(name, design, "not mean-square stable", "")
     return table

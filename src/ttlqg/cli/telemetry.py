@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import logging
+import math
 from pathlib import Path
 from typing import Any
 
@@ -25,9 +26,17 @@ from .app import (
     stdout,
 )
 from .app import telemetry_options as telemetry
-from .tables import floor_table, resampling_table, sweep_table
+from .tables import delay_modes_table, floor_table, markov_comparison_table, resampling_table, sweep_table
 
-__all__ = ["identify_command", "resample_command", "replay_command", "tune_command", "sweep_command", "pol_command"]
+__all__ = [
+    "identify_command",
+    "resample_command",
+    "replay_command",
+    "tune_command",
+    "sweep_command",
+    "pol_command",
+    "delay_modes_command",
+]
 
 
 @cli.command("identify")
@@ -273,3 +282,41 @@ def export_aot_command(run: Path, output: Path) -> None:
     except ImportError as error:
         raise click.ClickException(str(error)) from error
     stderr.print(f"AOT file written to {output}")
+
+
+@cli.command("delay-modes")
+@click.argument("run", type=click.Path(path_type=Path))
+@click.option("--base-delay", type=float, default=None,
+              help="Delay of the most frequent mode, frames (e.g. the fractional delay a step run measured, mirror "
+              "lag included) [default: the whole transport delays].")
+@click.option("--min-share", type=float, default=0.001, show_default=True,
+              help="Smallest share of the frames a mode must hold (rarer delays join the nearest mode).")
+@click.option("--model", "model_path", type=click.Path(path_type=Path), default=None,
+              help="A model (ttlqg identify -o): also compare fixed-delay and jump-aware LQGs on these modes.")
+@click.option("-o", "--output", type=OUTPUT_FILE, default=None, help="The delay chain (JSON), for ttlqg run "
+              "--delay-model.")
+@reports_errors
+def delay_modes_command(run: Path, base_delay: float | None, min_share: float, model_path: Path | None,
+                        output: Path | None) -> None:
+    """The loop's delay modes and their Markov chain, from a run's timestamps (ttlqg run -o)."""
+    from ..disturbance import DisturbanceModel
+    from ..markov_delay import compare_markov_delay
+    from ..realtime import ExperimentResult, estimate_delay_modes
+
+    check_outputs({"--output": output}, {"RUN": run, "--model": model_path})
+    if output is not None:
+        check_document_path("--output", output)
+    chain = estimate_delay_modes(ExperimentResult.load(run), base_delay=base_delay, min_share=min_share)
+    stdout.print(delay_modes_table(chain))
+    counted = chain.config
+    stderr.print(f"{counted['frames_with_mode']} frames with a delay, {counted['frames_without_mode']} without "
+                 f"(start, stalls), {counted['merged_frames']} merged into a neighbouring mode")  # fmt: skip
+    if model_path is not None:
+        model = DisturbanceModel.load(model_path)
+        if not math.isclose(model.fs, chain.fs):
+            raise ParameterError(f"--model is for {model.fs:g} Hz, the run for {chain.fs:g} Hz: resample it first "
+                                 "(ttlqg resample)")  # fmt: skip
+        stdout.print(markov_comparison_table(compare_markov_delay(model, chain)))
+    if output is not None:
+        chain.save(output)
+        stderr.print(f"delay chain written to {output}")

@@ -19,6 +19,7 @@ from ..controller_file import check_controller_file, controller_kinds, load_cont
 from ..controllers import Controller, DesignInputs, controller_class
 from ..disturbance import DisturbanceModel
 from ..errors import NotCausalError, ParameterError
+from ..markov_delay import MarkovDelay, ModeDependentLQG, jump_variance
 from ..models import MAX_DESIGN_DELAY
 from ..optics import BenchConfig
 from ..tuning.self_tuning import SelfTuning
@@ -64,6 +65,9 @@ class ControllerChoice:
         ``"measured"``: the LQG advances by each frame's measured interval and takes the
         gain for it (:class:`ttlqg.TimingAwareLQG`, from the model's continuous-time form);
         ``"nominal"`` (default): it steps by the frame period.
+    delay_model : Path, optional
+        A delay chain (``ttlqg delay-modes -o``, :class:`ttlqg.MarkovDelay`) for the
+        ``markov-lqg`` kind: the mode-dependent LQG, told each frame's delay mode by the loop.
     """
 
     kind: str = "integrator"
@@ -75,6 +79,7 @@ class ControllerChoice:
     self_tune: bool = False
     tune_interval: float = 20.0
     frame_times: str = "nominal"
+    delay_model: Path | None = None
 
     @property
     def design_delay(self) -> int:
@@ -107,7 +112,10 @@ class ControllerChoice:
             controller, document = load_controller(self.file)
             # A delay given beside a file must be the file's: never ignored silently.
             check_controller_file(document, fs=fs, delay=self.delay, source=self.file.name)
-            check_controller(controller, n_axes=N_CORRECTED, delay=document["delay"], name=self.file.name)
+            if isinstance(controller, ModeDependentLQG):
+                jump_variance(controller.plant, controller)  # mean-square stable on its chain, or refused
+            else:
+                check_controller(controller, n_axes=N_CORRECTED, delay=document["delay"], name=self.file.name)
         else:
             if self.kind not in bench_kinds():
                 raise ParameterError(f"kind must be one of {list(bench_kinds())}, got {self.kind!r}")
@@ -137,10 +145,35 @@ class ControllerChoice:
                 controller = TimingAwareLQG(TimedPlant(model, self.design_delay, nominal=1.0 / fs))
                 check_controller(controller, n_axes=N_CORRECTED, delay=self.design_delay, name="the timed LQG")
                 return controller if not self.self_tune else self._self_tuning(controller, fs, realtime)
-            inputs = DesignInputs(N_CORRECTED, self.design_delay, fs, model=model, gain=self.gain, leak=self.leak)
+            chain = self._delay_chain(fs)
+            inputs = DesignInputs(N_CORRECTED, self.design_delay, fs, model=model, gain=self.gain, leak=self.leak,
+                                  delay_chain=chain)  # fmt: skip
             controller = controller_class(self.kind).design(inputs)
-            check_controller(controller, n_axes=N_CORRECTED, delay=self.design_delay, name=f"the {self.kind}")
+            if chain is not None:
+                # Its loop is the jumping delay: mean-square stable there, or refused (UnstableClosedLoopError).
+                jump_variance(controller.plant, controller)
+                if say is not None:
+                    say(f"delay modes {list(chain.delays)} frames, shares "
+                        f"{[round(float(p), 4) for p in chain.stationary]}: the loop tells the LQG each frame's mode")
+            else:
+                check_controller(controller, n_axes=N_CORRECTED, delay=self.design_delay, name=f"the {self.kind}")
         return self._self_tuning(controller, fs, realtime) if self.self_tune else controller
+
+    def _delay_chain(self, fs: float) -> MarkovDelay | None:
+        """The delay chain of a ``markov-lqg`` choice (required there, refused elsewhere)."""
+        if self.kind != ModeDependentLQG.KIND:
+            if self.delay_model is not None:
+                raise ParameterError(f"a delay model is for the {ModeDependentLQG.KIND} controller, not {self.kind}")
+            return None
+        if self.delay_model is None:
+            raise ParameterError(f"the {ModeDependentLQG.KIND} controller needs the loop's delay modes (--delay-model "
+                                 "FILE, from `ttlqg delay-modes`)")  # fmt: skip
+        if self.self_tune:
+            raise ParameterError(f"a self-tuning loop re-designs an ordinary LQG, not the {ModeDependentLQG.KIND}")
+        chain = MarkovDelay.load(self.delay_model)
+        if chain.fs is not None and not np.isclose(chain.fs, fs):
+            raise ParameterError(f"the delay model was measured at {chain.fs:g} Hz, the loop runs at {fs:g} Hz")
+        return chain
 
     def _self_tuning(self, controller: Controller, fs: float, realtime: bool) -> Controller:
         self._check_delay("a self-tuning loop")

@@ -143,6 +143,14 @@ def control_loop(
     predict_timed = getattr(controller, "predict_timed", None)
     nominal = period * 1e-9
     stands_at: int | None = None  # the exposure start (ns) the controller's estimate has reached
+    # Optional too: a controller told each frame's delay mode (ttlqg.ModeDependentLQG): the mode is
+    # how old the newest command was when the exposure began, from when each command was written
+    # (a prediction written after a late command counts for the frame it was made for).
+    step_mode = getattr(controller, "step_mode", None)
+    mode_for = getattr(controller, "mode_for", None)
+    if step_mode is None or mode_for is None:
+        step_mode = None
+    written = np.zeros(experiment.n_frames + 1, dtype=np.int64)
     reason = "completed"
     next_frame = 0  # the frame the controller's next step is for
     base = realtime.first_counter if realtime is not None else None  # offline: this run's first frame
@@ -240,6 +248,9 @@ def control_loop(
                     elapsed = nominal if stands_at is None else (start - stands_at) * 1e-9
                     stands_at = start
                     command = step_timed(coefficients[:2].astype(np.float64), max(elapsed, 1e-9))
+                elif step_mode is not None:
+                    mode = mode_for(_transport(written, k, frame.exposure_start_ns))
+                    command = step_mode(coefficients[:2].astype(np.float64), mode)
                 else:
                     command = controller.step(coefficients[:2].astype(np.float64))
             except Exception as error:
@@ -255,6 +266,7 @@ def control_loop(
             optics.set_dm("correction", correction)
             commanded = time.monotonic_ns()
             _record(experiment, telemetry, k, frame, coefficients, correction, realtime, wall, measured, commanded)
+            written[k] = telemetry.command_ns[k]
             next_frame = k + 1
             if realtime is not None and commanded > frame.exposure_start_ns + period:
                 # The command missed frame k + 1: drop that frame (paper, 3.4), and give
@@ -284,6 +296,7 @@ def control_loop(
                 if failure:
                     return failure
                 optics.set_dm("correction", correction)
+                written[k + 1] = time.monotonic_ns()
                 next_frame = k + 2
     except Exception as error:
         reason = f"{type(error).__name__}: {error}"
@@ -293,6 +306,14 @@ def control_loop(
             _stop_process(realtime.disturbance_process)
         _flat(optics, calibration)
     return reason
+
+def _transport(written: NDArray, k: int, exposure_start_ns: int, oldest: int = 8) -> int:
+    """How many frames old the newest command written before exposure ``k`` began is (0: none in ``oldest``)."""
+    for j in range(k - 1, max(k - 1 - oldest, -1), -1):
+        if 0 < written[j] <= exposure_start_ns:
+            return k - j
+    return 0
+
 
 def _missed(
     experiment: Experiment, telemetry: Telemetry, k: int, frame: Any, loop: int, woke_late: int, stalled: int
