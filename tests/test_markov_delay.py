@@ -393,3 +393,34 @@ def test_the_loop_reads_each_frames_transport_delay_from_the_write_times():
     assert _transport(written, 3, 30) == 2  # frame 2 had none: exposure 3 sees command 1
     assert _transport(written, 4, 40) == 1
     assert _transport(written, 1, 4) == 0  # nothing landed yet
+
+
+def test_simulate_takes_a_jump_plant_and_the_replay_with_one_mode_is_the_replay():
+    from ttlqg.markov_delay import replay_markov_delay
+
+    model = _small_model()
+    chain = MarkovDelay.two_modes((1.0, 2.0), 0.3, 0.5)
+    plant = JumpPlant.from_model(model, chain)
+    jump = ModeDependentLQG(plant)
+    direct, modes = simulate_markov_delay(plant, {"jump": jump}, 500, 3)
+    via = tt.simulate(plant, {"jump": jump}, 500, 3)
+    np.testing.assert_array_equal(via["jump"].residuals, direct["jump"].residuals)
+    given = tt.simulate(plant, {"jump": jump}, 500, 4, modes=modes)
+    assert not np.array_equal(given["jump"].residuals, direct["jump"].residuals)  # other noise, same modes
+    with pytest.raises(ParameterError, match="JumpPlant"):
+        tt.simulate(model.to_statespace(1), {"jump": tt.Integrator(0.3, n_inputs=2)}, 10, modes=modes[:10])
+    rng = np.random.default_rng(8)
+    open_loop = np.cumsum(rng.standard_normal((400, 2)), axis=0) * 1e-3
+    for delay in (1.0, 1.4, 2.0):
+        integrator = tt.Integrator(0.3, n_inputs=2)
+        once = tt.replay(open_loop, {"i": integrator}, delay)["i"].residuals
+        jumps, _ = replay_markov_delay(open_loop, {"i": integrator}, MarkovDelay.fixed(delay))
+        np.testing.assert_allclose(jumps["i"].residuals, once, rtol=1e-12, atol=1e-15)
+    # Two modes: frame k sees the command of its own mode's delay.
+    recorded = np.zeros(400, dtype=np.int64)
+    recorded[200:] = 1
+    runs, used = replay_markov_delay(open_loop, {"i": tt.Integrator(0.3, n_inputs=2)}, chain, recorded)
+    assert np.array_equal(used, recorded)
+    commands = runs["i"].commands
+    np.testing.assert_allclose(runs["i"].residuals[150], open_loop[150] + commands[149], rtol=1e-12)
+    np.testing.assert_allclose(runs["i"].residuals[250], open_loop[250] + commands[248], rtol=1e-12)

@@ -60,6 +60,7 @@ if TYPE_CHECKING:  # the same names, eagerly, for type checkers and IDEs
         compare_markov_delay,
         jump_variance,
         mode_independent_lqg,
+        replay_markov_delay,
         simulate_markov_delay,
         solve_coupled_riccati,
     )
@@ -128,6 +129,7 @@ _LAZY: dict[str, str] = {
     "jump_variance": "markov_delay",
     "mode_independent_lqg": "markov_delay",
     "simulate_markov_delay": "markov_delay",
+    "replay_markov_delay": "markov_delay",
     "solve_coupled_riccati": "markov_delay",
     "Atmosphere": "disturbance",
     "AxisModel": "disturbance",
@@ -314,6 +316,7 @@ __all__ = [
     "mode_independent_lqg",
     "jump_variance",
     "simulate_markov_delay",
+    "replay_markov_delay",
     "compare_markov_delay",
     "solve_coupled_riccati",
     "AxisModel",

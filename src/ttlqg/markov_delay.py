@@ -95,6 +95,7 @@ from .errors import ParameterError, RiccatiError, ShapeError, UnstableClosedLoop
 from .models import StateSpace, covariance_factor, split_delay
 from .persistence import Document, as_array
 from .riccati import solve_filter_dare
+from .simulate import MIN_ACTING_SAMPLES, SimulationResult
 
 __all__ = [
     "CoupledRiccatiSolution",
@@ -109,6 +110,7 @@ __all__ = [
     "ModeIndependentDesign",
     "design_noise_model",
     "mode_independent_lqg",
+    "replay_markov_delay",
     "prediction_error",
     "simulate_markov_delay",
     "solve_coupled_riccati",
@@ -432,6 +434,17 @@ class JumpPlant:
     def n_outputs(self) -> int:
         """Measurements (residuals)."""
         return self.V.shape[0]
+
+    def simulate_jumps(
+        self,
+        controllers: Mapping[str, Controller],
+        n_steps: int,
+        seed: int | np.random.Generator | None = None,
+        *,
+        modes: ArrayLike | None = None,
+    ) -> tuple[dict[str, Any], NDArray]:
+        """:func:`simulate_markov_delay` on this plant (what :func:`ttlqg.simulate` calls for a jump plant)."""
+        return simulate_markov_delay(self, controllers, n_steps, seed, modes=modes)
 
     def mode_plant(self, mode: int) -> StateSpace:
         """The plant frozen in mode ``mode`` (a fixed-delay plant with the jump plant's state)."""
@@ -1120,8 +1133,6 @@ def simulate_markov_delay(
     modes : ndarray of int, shape (n_steps,)
         The modes of the run.
     """
-    from .simulate import SimulationResult
-
     if not isinstance(plant, JumpPlant):
         raise ParameterError(f"plant must be a ttlqg.JumpPlant, got {type(plant).__name__}")
     n_steps = check.frame_count(n_steps, "n_steps", minimum=1)
@@ -1170,6 +1181,80 @@ def simulate_markov_delay(
             buffer[m:] = buffer[:-m]
             buffer[:m] = u
         results[name] = SimulationResult(name, residuals, commands, residuals - noise)
+    return results, sequence
+
+
+def replay_markov_delay(
+    open_loop: ArrayLike,
+    controllers: Mapping[str, Controller],
+    chain: MarkovDelay,
+    modes: ArrayLike | None = None,
+    *,
+    seed: int | np.random.Generator | None = None,
+) -> tuple[dict[str, Any], NDArray]:
+    r"""Close the loop on a recorded open-loop series with a delay that jumps: :math:`y_k = ol_k + a_k`.
+
+    :math:`a_k` is the command frame ``k`` sees in its mode :math:`\theta_k`: for delay
+    ``d + alpha``, :math:`(1 - \alpha) u_{k-d} + \alpha u_{k-d-1}` (commands before the
+    first are zero), as :func:`ttlqg.replay` does for one delay. A mode-dependent
+    controller (one with ``step_mode``) is told :math:`\theta_k`.
+
+    Parameters
+    ----------
+    open_loop : array_like, shape (n_samples, n_axes)
+        Open-loop (or pseudo-open-loop) measurements, units.
+    controllers : mapping of str to Controller
+        Controllers by name; each is reset first.
+    chain : MarkovDelay
+        The delay modes.
+    modes : array_like of int, shape (n_samples,), optional
+        The mode of each frame (for example from the run's timestamps,
+        :func:`ttlqg.realtime.transport_delays`); default: drawn from ``chain``.
+    seed : int or numpy.random.Generator, optional
+        Source of the drawn modes.
+
+    Returns
+    -------
+    results : dict of str to SimulationResult
+        In the order of ``controllers``.
+    modes : ndarray of int, shape (n_samples,)
+    """
+    data = check.as_series(open_loop, "open_loop", min_length=1)
+    n_samples, n_axes = data.shape
+    if not isinstance(chain, MarkovDelay):
+        raise ParameterError(f"chain must be a ttlqg.MarkovDelay, got {type(chain).__name__}")
+    if not isinstance(controllers, Mapping) or not controllers:
+        raise ParameterError("controllers must be a non-empty mapping from name to controller")
+    deepest = max(split_delay(d)[0] + 1 for d in chain.delays)
+    if n_samples - deepest < MIN_ACTING_SAMPLES:
+        raise ShapeError(f"open_loop has {n_samples} samples: a replay needs at least {MIN_ACTING_SAMPLES} that a "
+                         "command acts on")  # fmt: skip
+    sequence = chain.sample(n_samples, seed) if modes is None else np.asarray(modes)
+    if sequence.shape != (n_samples,) or not np.issubdtype(sequence.dtype, np.integer):
+        raise ShapeError(f"modes must be {n_samples} mode indices, got shape {sequence.shape}")
+    if sequence.min() < 0 or sequence.max() >= chain.n_modes:
+        raise ParameterError(f"modes must be indices in 0..{chain.n_modes - 1}")
+    for name, controller in controllers.items():
+        if controller.n_inputs != n_axes or controller.n_measurements != n_axes:
+            raise ShapeError(f"controller {name!r} must take and return {n_axes} value(s) to match open_loop")
+    taps = [split_delay(d) for d in chain.delays]
+    results: dict[str, Any] = {}
+    for name, controller in controllers.items():
+        controller.reset()
+        modal = hasattr(controller, "step_mode")
+        residuals = np.empty((n_samples, n_axes))
+        commands = np.zeros((n_samples, n_axes))
+        for k in range(n_samples):
+            mode = sequence[k]
+            d, alpha = taps[mode]
+            y = residuals[k]
+            y[:] = data[k]
+            if k >= d:
+                y += (1.0 - alpha) * commands[k - d]
+            if alpha and k > d:
+                y += alpha * commands[k - d - 1]
+            commands[k] = controller.step_mode(y, mode) if modal else controller.step(y)
+        results[name] = SimulationResult(name, residuals, commands, None)
     return results, sequence
 
 

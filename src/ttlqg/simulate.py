@@ -87,6 +87,7 @@ def simulate(
     *,
     initial_state: str | ArrayLike = "stationary",
     timing: Any = None,
+    modes: ArrayLike | None = None,
 ) -> dict[str, SimulationResult]:
     r"""Run every controller in closed loop on the same process and measurement noise.
 
@@ -113,6 +114,10 @@ def simulate(
         ``plant`` is a :class:`ttlqg.TimedPlant` (a continuous disturbance, exact over each
         interval) and the run is :func:`simulate_timed`'s, ``n_steps`` its
         frames.
+    modes : array_like of int, optional
+        For a :class:`ttlqg.JumpPlant` (a delay that jumps between modes): each frame's
+        mode, instead of a sequence drawn from its chain. The run is then
+        :func:`ttlqg.simulate_markov_delay`'s (which also returns the modes).
 
     Returns
     -------
@@ -121,6 +126,15 @@ def simulate(
     """
     n_steps = check.frame_count(n_steps, "n_steps", minimum=1)
     from .timing import TimedPlant  # the continuous-time machinery loads only when asked for
+
+    # A ttlqg.JumpPlant (its module builds on this one, so it is recognised by what it does).
+    run_jumps = getattr(plant, "simulate_jumps", None)
+    if run_jumps is not None:
+        if timing is not None or not (isinstance(initial_state, str) and initial_state == "stationary"):
+            raise ParameterError("a JumpPlant runs from the stationary state on the nominal frames (no timing)")
+        return run_jumps(controllers, n_steps, seed, modes=modes)[0]
+    if modes is not None:
+        raise ParameterError("modes are for a ttlqg.JumpPlant (a delay that jumps between modes)")
 
     if timing is not None or isinstance(plant, TimedPlant):
         if timing is None or not isinstance(plant, TimedPlant):
