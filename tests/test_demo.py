@@ -320,3 +320,19 @@ def test_report_shows_the_model_in_continuous_time_agreeing_with_its_discrete_fo
         assert form["lqg_variance_ratio"] == pytest.approx(1.0, abs=1e-6)
     else:  # a line the embedding could only approach: the report states by how much
         assert "closest valid" in text and form["lqg_variance_ratio"] < 1.05
+
+
+def test_report_shows_the_delay_modes_of_the_step_run(demo):
+    from ttlqg.realtime import estimate_delay_modes
+
+    summary = json.loads((demo.telemetry_folder / "summary.json").read_text())
+    modes = summary["delay_modes"]
+    again = estimate_delay_modes(demo.delay_run, base_delay=summary["delay_used_frames"])
+    assert modes["delays"] == list(again.delays)
+    np.testing.assert_allclose(modes["shares"], again.stationary, rtol=1e-12)
+    text = (demo.telemetry_folder / "report.html").read_text(encoding="utf-8")
+    assert "which command each exposure saw" in text
+    if len(modes["delays"]) == 1:
+        assert modes["comparison"] is None and "the delay does not jump" in text
+    else:
+        assert "below the best fixed-delay design" in text and modes["comparison"]["mode_dependent_gain"] >= 0

@@ -424,3 +424,19 @@ def test_simulate_takes_a_jump_plant_and_the_replay_with_one_mode_is_the_replay(
     commands = runs["i"].commands
     np.testing.assert_allclose(runs["i"].residuals[150], open_loop[150] + commands[149], rtol=1e-12)
     np.testing.assert_allclose(runs["i"].residuals[250], open_loop[250] + commands[248], rtol=1e-12)
+
+
+def test_the_demo_report_paragraph_for_a_delay_that_jumps():
+    from dataclasses import replace
+
+    from ttlqg.demo.report import _delay_modes_paragraph
+    from ttlqg.demo.result import DemoResult
+
+    chain = MarkovDelay.two_modes((1.0, 2.0), 0.3, 0.5, fs=FS)
+    chain = replace(chain, config={**chain.config, "frames_with_mode": 100, "frames_without_mode": 1})
+    table = compare_markov_delay(_model(), chain)
+    holder = type("Holder", (), {"delay_modes": chain, "delay_modes_comparison": table})()
+    summary = DemoResult._delay_modes_summary(holder)
+    assert any(row["variance"] is None for row in summary["comparison"]["rows"])  # the unstable fixed designs
+    text = _delay_modes_paragraph(summary)
+    assert "not mean-square stable" in text and "markov-lqg" in text and "30.00%" in text

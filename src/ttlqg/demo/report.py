@@ -404,6 +404,49 @@ def _delay_section(summary: dict[str, Any]) -> str:
         "<table><thead><tr><th>lag (frames)</th><th>tip h</th><th>tilt h</th></tr></thead><tbody>"
         + rows
         + "</tbody></table>"
+        + _delay_modes_paragraph(summary.get("delay_modes"))
+    )
+
+
+def _delay_modes_paragraph(modes: dict[str, Any] | None) -> str:
+    """The delay modes of the step run's timestamps; with several, what each LQG would do on them."""
+    if modes is None:
+        return ""
+    cells = "".join(
+        f"<tr><td>{d:g}</td><td data-key='delay_modes.shares.{i}' data-value='{p!r}'>{100 * p:.2f}%</td></tr>"
+        for i, (d, p) in enumerate(zip(modes["delays"], modes["shares"], strict=True))
+    )
+    counted = modes["config"]
+    text = (
+        "<p>The same run's timestamps (which command each exposure saw: the newest written before it began) "
+        f"give the delay modes below ({counted['frames_with_mode']} frames with a delay, "
+        f"{counted['frames_without_mode']} without).</p>"
+        "<table><thead><tr><th>delay (frames)</th><th>share of frames</th></tr></thead><tbody>" + cells
+        + "</tbody></table>"
+    )
+    comparison = modes.get("comparison")
+    if comparison is None:
+        return text + "<p>One mode: the delay does not jump, and the fixed-delay LQG is the one to run.</p>"
+    rows = "".join(
+        f"<tr><td class='name'>{html.escape(row['name'])}</td>"
+        + (
+            "<td>not mean-square stable</td><td></td></tr>"
+            if row["variance"] is None
+            else f"<td>{row['variance']:.4g}</td><td>{row['ratio_to_bound']:.3f}</td></tr>"
+        )
+        for row in comparison["rows"]
+    )
+    return (
+        text
+        + "<p>The delay jumps between modes. Residual variance on these modes (true residual, both axes, exact: "
+        "the coupled Lyapunov equations), against a bound no causal controller beats even if told every future "
+        f"mode ({comparison['bound']:.4g}): the mode-dependent LQG (ttlqg run --controller markov-lqg "
+        f"--delay-model) is <b data-key='delay_modes.mode_dependent_gain' "
+        f"data-value='{comparison['mode_dependent_gain']!r}'>{100 * comparison['mode_dependent_gain']:.1f}%</b> "
+        f"below the best fixed-delay design ({html.escape(comparison['best_fixed'])}).</p>"
+        "<table><thead><tr><th class='name'>controller</th><th>variance</th><th>/ bound</th></tr></thead><tbody>"
+        + rows
+        + "</tbody></table>"
     )
 
 

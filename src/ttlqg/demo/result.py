@@ -15,6 +15,7 @@ from ..analysis import continuous_form_agreement
 from ..controllers import Controller, DesignInputs, controller_class
 from ..disturbance import AXIS_NAMES, DisturbanceModel
 from ..identification import IdentificationResult
+from ..markov_delay import MarkovDelay, MarkovDelayComparison
 from ..models import StateSpace
 from ..optics import BenchConfig, Calibration
 from ..optics.align import AlignmentResult
@@ -288,6 +289,8 @@ class DemoResult(Document):
     telemetry_folder: Path | None = None
     bench_choice: BenchChoice | None = None
     self_tuning: SelfTuningRun | None = None
+    delay_modes: MarkovDelay | None = None
+    delay_modes_comparison: MarkovDelayComparison | None = None
 
     @property
     def model(self) -> DisturbanceModel:
@@ -314,6 +317,10 @@ class DemoResult(Document):
             "telemetry_folder": None if self.telemetry_folder is None else str(self.telemetry_folder),
             "bench_choice": None if self.bench_choice is None else self.bench_choice.to_dict(),
             "self_tuning": None if self.self_tuning is None else self.self_tuning.to_dict(),
+            "delay_modes": None if self.delay_modes is None else self.delay_modes.to_dict(),
+            "delay_modes_comparison": (
+                None if self.delay_modes_comparison is None else self.delay_modes_comparison.to_dict()
+            ),
         }
 
     @classmethod
@@ -323,6 +330,7 @@ class DemoResult(Document):
         identification = IdentificationResult.from_dict(data["identification"])
         plant = identification.model.to_statespace(delay=float(data["plant_delay"]))
         choice, tuning, folder = data.get("bench_choice"), data.get("self_tuning"), data.get("telemetry_folder")
+        comparison = data.get("delay_modes_comparison")
         return cls(
             DemoSettings.from_dict(data["settings"]),
             AlignmentResult.from_dict(data["alignment"]),
@@ -340,7 +348,37 @@ class DemoResult(Document):
             None if folder is None else Path(folder),
             None if choice is None else BenchChoice.from_dict(choice),
             None if tuning is None else SelfTuningRun.from_dict(tuning),
+            None if data.get("delay_modes") is None else MarkovDelay.from_dict(data["delay_modes"]),
+            None if comparison is None else MarkovDelayComparison.from_dict(comparison),
         )
+
+    def _delay_modes_summary(self) -> dict[str, Any] | None:
+        """The delay modes the step run's timestamps showed and, where there are several, what each LQG would do."""
+        if self.delay_modes is None:
+            return None
+        chain = self.delay_modes
+        summary: dict[str, Any] = {
+            "delays": list(chain.delays),
+            "shares": chain.stationary.tolist(),
+            "transition": chain.transition.tolist(),
+            "standard_errors": None if chain.standard_errors is None else chain.standard_errors.tolist(),
+            "config": dict(chain.config),
+            "comparison": None,
+        }
+        table = self.delay_modes_comparison
+        if table is not None:
+            bound = float(table.bound.sum())
+            summary["comparison"] = {
+                "bound": bound,
+                # None: not mean-square stable on these modes (JSON has no infinity).
+                "rows": [
+                    {"name": name, "variance": _finite(row.sum()), "ratio_to_bound": _finite(row.sum() / bound)}
+                    for name, row in zip(table.names, table.analytic, strict=True)
+                ],
+                "best_fixed": table.names[table.best_fixed],
+                "mode_dependent_gain": table.gain("mode-dependent"),
+            }
+        return summary
 
     @property
     def bench(self) -> BenchConfig:
@@ -441,6 +479,7 @@ class DemoResult(Document):
             "integrator_gain": np.asarray(self.runs["integrator"].controller.gain).tolist(),
             "delay": self.delay.to_dict(),
             "delay_used_frames": float(self.plant.delay),
+            "delay_modes": self._delay_modes_summary(),
             "settle_frames": settle,
             "checks": checks,
             "notch_depth_db": notches,
@@ -454,3 +493,9 @@ class DemoResult(Document):
             "self_tuning": None if self.self_tuning is None else self.self_tuning.summary(self.runs["lqg"]),
             "continuous_form": continuous_form_agreement(self.model),
         }
+
+
+def _finite(value: float) -> float | None:
+    """``value`` as a float, or None where it is not finite (a file's JSON has no infinity)."""
+    value = float(value)
+    return value if np.isfinite(value) else None

@@ -15,10 +15,11 @@ from ..controllers import LQG, Controller, Integrator, OpenLoop
 from ..disturbance import DisturbanceModel
 from ..errors import TtlqgError
 from ..identification import identify
+from ..markov_delay import compare_markov_delay
 from ..optics import BenchConfig, Calibration, SimulatedBench, bring_up
 from ..optics.budget import fit_bench
 from ..optics.linearity import LinearityResult
-from ..realtime import Experiment, NoDisturbance, StepSequence, Stochastic, estimate_delay
+from ..realtime import Experiment, NoDisturbance, StepSequence, Stochastic, estimate_delay, estimate_delay_modes
 from ..realtime.telemetry import ExperimentResult
 from ..simulate import replay
 from ..tuning.self_tuning import SelfTuning
@@ -141,6 +142,15 @@ def run_demo(
     plant = model.to_statespace(delay=used)
     lap("delay measurement")
     say(f"measured delay {delay.frames:.3f} +- {delay.stderr:.3f} frames; LQG designed for {used:g}")
+    # The same run's timestamps: does every exposure see the command of the frame before it?
+    delay_modes = estimate_delay_modes(delay_run, base_delay=used)
+    modes_comparison = compare_markov_delay(model, delay_modes) if delay_modes.n_modes > 1 else None
+    shares = ", ".join(f"{d:g} frames {100 * p:.2f}%" for d, p in zip(delay_modes.delays, delay_modes.stationary,
+                                                                        strict=True))  # fmt: skip
+    say(f"delay modes from the timestamps: {shares}"
+        + ("" if modes_comparison is None else
+           f"; the mode-dependent LQG would be {100 * modes_comparison.gain('mode-dependent'):.1f}% below the best "
+           "fixed design"))  # fmt: skip
 
     # 4. Closed loop in real time, paired on one schedule.
     integrator, _ = best_integrator(plant, per_axis=True, gain_margin=2.0)
@@ -206,6 +216,8 @@ def run_demo(
         bench_choice=choice,
         self_tuning=self_tuning,
         telemetry_folder=folder,
+        delay_modes=delay_modes,
+        delay_modes_comparison=modes_comparison,
     )
 
 
