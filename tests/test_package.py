@@ -36,6 +36,7 @@ CORE = (
     "simulate",
     "timing",
     "markov_delay",
+    "multirate",
     "prediction",
     "predictive",
     "controller_file",

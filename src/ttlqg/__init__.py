@@ -73,6 +73,7 @@ if TYPE_CHECKING:  # the same names, eagerly, for type checkers and IDEs
         vibration_coefficients,
         vibration_component,
     )
+    from .multirate import MultiRateLaw, multirate_lqg, multirate_standard_error, multirate_variance
     from .prediction import (
         ARPredictor,
         decoupling_rotation,
@@ -81,6 +82,7 @@ if TYPE_CHECKING:  # the same names, eagerly, for type checkers and IDEs
         heldout_prediction_floor,
     )
     from .predictive import AdaptivePredictive, Predictive
+    from .realtime.asynchronous import Asynchronous
     from .riccati import DARE_METHODS, DareSolution, dare_residual, solve_dare, solve_filter_dare
     from .simulate import SimulationResult, integrator_replay_variance, replay, simulate, simulate_timed
     from .spectra import (
@@ -130,6 +132,11 @@ _LAZY: dict[str, str] = {
     "mode_independent_lqg": "markov_delay",
     "simulate_markov_delay": "markov_delay",
     "replay_markov_delay": "markov_delay",
+    "MultiRateLaw": "multirate",
+    "multirate_lqg": "multirate",
+    "multirate_variance": "multirate",
+    "multirate_standard_error": "multirate",
+    "Asynchronous": "realtime.asynchronous",
     "solve_coupled_riccati": "markov_delay",
     "Atmosphere": "disturbance",
     "AxisModel": "disturbance",
@@ -319,6 +326,12 @@ __all__ = [
     "replay_markov_delay",
     "compare_markov_delay",
     "solve_coupled_riccati",
+    # a control law slower than a frame
+    "MultiRateLaw",
+    "multirate_lqg",
+    "multirate_variance",
+    "multirate_standard_error",
+    "Asynchronous",
     "AxisModel",
     "Atmosphere",
     "Vibration",

@@ -6,6 +6,7 @@ Depends on the core and on :mod:`ttlqg.optics`; nothing below depends on it.
 from __future__ import annotations
 
 from .._priority import DEFAULT_PRIORITY, PriorityGrant
+from .asynchronous import Asynchronous, measure_compute
 from .bench_run import ControllerChoice, run_on_bench
 from .clock import SCHEDULING_MODES, wait_until
 from .delay import DelayEstimate, StepSequence, estimate_delay, estimate_delay_modes, transport_delays
@@ -25,6 +26,8 @@ from .schedules import (
 from .telemetry import CLIPPED, DROP_CRITERIA, DROPPED, NONFINITE, ExperimentResult, Telemetry
 
 __all__ = [
+    "Asynchronous",
+    "measure_compute",
     "Experiment",
     "ControllerChoice",
     "run_on_bench",
