@@ -126,7 +126,7 @@ def _paced(controller, ys, period: float) -> list[np.ndarray]:
 def test_asynchronous_writes_what_the_schedule_writes_when_the_law_is_in_time():
     model = _model()
     inline = multirate_lqg(model, 1.0, 3, 3)
-    worker = Asynchronous(multirate_lqg(model, 1.0, 3, 3).law, 3, 3)
+    worker = Asynchronous(multirate_lqg(model, 1.0, 3, 3).law, 3, 3, worker="thread")
     ys = np.random.default_rng(1).standard_normal((60, 2)) * 1e-2
     expected = [inline.step(y).copy() for y in (inline.reset() or ys)]
     got = _paced(worker, ys, 0.02)  # 20 ms frames: the microsecond law is always back in time
@@ -138,7 +138,8 @@ def test_asynchronous_writes_what_the_schedule_writes_when_the_law_is_in_time():
 def test_asynchronous_uses_a_late_command_late_and_counts_it():
     model = _model()
     design = multirate_lqg(model, 1.0, 2, 2)
-    worker = Asynchronous(_Slow(design.law, 0.03), 2, 2)  # 30 ms of compute for a 2-frame latency at 10 ms
+    # 30 ms of compute for a 2-frame latency at 10 ms frames.
+    worker = Asynchronous(_Slow(design.law, 0.03), 2, 2, worker="thread")
     ys = np.random.default_rng(2).standard_normal((40, 2)) * 1e-2
     got = np.array(_paced(worker, ys, 0.01))
     time.sleep(0.1)
@@ -149,6 +150,23 @@ def test_asynchronous_uses_a_late_command_late_and_counts_it():
     assert min(worker.compute_seconds) >= 0.03
 
 
+def test_a_dropped_frame_leaves_the_slow_mean_to_the_measured_frames():
+    model = _model()
+    law = multirate_lqg(model, 1.0, 3, 3)
+    twin = multirate_lqg(model, 1.0, 3, 3)
+    y1, y2 = np.array([0.01, -0.02]), np.array([0.03, 0.01])
+    law.reset(), twin.reset()
+    law.step(y1), law.predict(), law.step(y2)  # frame 1 of the slow frame dropped
+    twin.law.reset()
+    expected = twin.law.step((y1 + y2) / 2).copy()
+    np.testing.assert_allclose(law._pending, expected, rtol=1e-12)
+    # A slow frame with no measured frame is the law's own prediction.
+    law.reset(), twin.law.reset()
+    for _ in range(3):
+        law.predict()
+    np.testing.assert_allclose(law._pending, twin.law.predict(), rtol=1e-12, atol=1e-15)
+
+
 def test_measure_compute_and_the_design_for_it():
     model = _model()
     timing = measure_compute(_Slow(tt.LQG.from_model(model, 1), 0.002), n_steps=20)
@@ -157,6 +175,7 @@ def test_measure_compute_and_the_design_for_it():
     assert designed.frames_per_step == 3 and designed.latency_frames == 3
     assert designed.law.plant.delay == pytest.approx(slow_design_delay(3, 3, 1.0))
     assert designed.law.model.fs == pytest.approx(FS / 3)
+    designed.close()
     with pytest.raises(ParameterError, match="worker"):
         Asynchronous(designed.law, 3, 3, worker="fork")
 

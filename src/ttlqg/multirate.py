@@ -116,6 +116,7 @@ class MultiRateLaw:
         self._held = np.zeros(m)
         self._view = self._held.view()
         self._view.setflags(write=False)
+        self._count = 0
         self._phase = 0
 
     @property
@@ -133,32 +134,45 @@ class MultiRateLaw:
         self.law.reset()
         for buffer in (self._sum, self._pending, self._held):
             buffer[:] = 0.0
+        self._count = 0
         self._phase = 0
 
-    def _end_of_slow_frame(self) -> NDArray:
-        """The mean of the slow frame's measurements (the sum restarts)."""
-        mean = self._sum / self.frames_per_step
-        self._sum[:] = 0.0
-        return mean
-
-    def step(self, y: NDArray) -> NDArray:
-        """The held command after frame ``y``'s measurement (a read-only view, valid until the next call)."""
+    def _take(self, y: NDArray | None) -> None:
+        """A frame's measurement joins the slow frame's sum (None: a dropped frame, nothing joins)."""
+        if y is None:
+            return
         try:
             self._sum += y
         except ValueError as error:
             raise ShapeError(f"y must have {self.n_measurements} value(s), got shape {np.shape(y)}") from error
+        self._count += 1
+
+    def _end_of_slow_frame(self) -> NDArray | None:
+        """The mean of the slow frame's measured frames (None when none was measured); the sum restarts."""
+        mean = self._sum / self._count if self._count else None
+        self._sum[:] = 0.0
+        self._count = 0
+        return mean
+
+    def _advance(self, y: NDArray | None) -> NDArray:
+        self._take(y)
         if self._phase == self.apply_phase:
             self._held[:] = self._pending
         if self._phase == self.frames_per_step - 1:
-            self._pending[:] = self.law.step(self._end_of_slow_frame())
+            self._pending[:] = law_command(self.law, self._end_of_slow_frame())
         self._phase = (self._phase + 1) % self.frames_per_step
         return self._view
+
+    def step(self, y: NDArray) -> NDArray:
+        """The held command after frame ``y``'s measurement (a read-only view, valid until the next call)."""
+        return self._advance(y)
 
     __call__ = step
 
     def predict(self) -> NDArray:
-        """A dropped frame: no measurement joins the sum (the mean is of those measured); the schedule goes on."""
-        return self.step(np.zeros(self.n_measurements))
+        """A dropped frame: nothing joins the sum (the slow frame's mean is of its measured frames); the
+        schedule goes on, and a slow frame with no measured frame is the law's own ``predict``."""
+        return self._advance(None)
 
     def state_space(self) -> ControllerStateSpace:
         """Not one linear realisation: the controller is periodic (:meth:`phase_state_space`)."""
@@ -210,6 +224,14 @@ class MultiRateLaw:
 
     def __repr__(self) -> str:
         return f"MultiRateLaw({self.law!r}, frames_per_step={self.frames_per_step}, latency={self.latency_frames})"
+
+
+def law_command(law: Controller, mean: NDArray | None) -> NDArray:
+    """The law's command for a slow frame's mean; with no measured frame, its ``predict`` (else a zero measurement)."""
+    if mean is not None:
+        return law.step(mean)
+    predict = getattr(law, "predict", None)
+    return predict() if predict is not None else law.step(np.zeros(law.n_measurements))
 
 
 def multirate_lqg(

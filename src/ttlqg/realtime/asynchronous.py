@@ -8,12 +8,17 @@ is there. A command that is not there yet is *late*: the held command stays, and
 one is written at the first frame it is there (used late, not dropped), and counted
 (:attr:`Asynchronous.late`, :attr:`Asynchronous.lateness`).
 
-The worker is a thread (default) or a process. A thread shares the interpreter: a law
-whose compute holds the GIL (pure Python) takes it from the loop for up to the switch
-interval (5 ms) at a time; numpy, BLAS and sleeping release it. A process has its own
-interpreter, at the cost of a pipe per step (tens of microseconds) and of a core: on a
-2-core machine beside the bench it competes with both. ``benchmarks/bench_asynchronous.py``
-measures both; the measured choice is the thread.
+The worker is a process (default) or a thread. A thread shares the interpreter: a law
+whose compute holds the GIL (pure Python: a prototype) takes it from the loop for up to the
+switch interval (5 ms) at a time, and a worker thread preempted while it holds the GIL
+stalls a loop that has its CPU; numpy, BLAS and sleeping release it. A process has its own
+interpreter, at the cost of a pipe per step and of a core. Measured on the 2-core VM
+(``benchmarks/bench_asynchronous.py``, the simulated bench at 100 Hz in real time, a law of
+25 ms a step): with the law computing in pure Python, the thread worker's run dropped
+671 of 2000 frames (the loop's waits and pick-ups late: the GIL), the process worker's 3;
+with the law sleeping (releasing the GIL) both held (6 and 3 drops), the thread returning
+more commands on time (8 late against 149: the pipe and the process's wake-up on a loaded
+second core). The process is the default; the thread suits a law that releases the GIL.
 """
 
 from __future__ import annotations
@@ -33,7 +38,7 @@ from .. import _validation as check
 from ..controllers import Controller
 from ..disturbance import DisturbanceModel
 from ..errors import ParameterError
-from ..multirate import MultiRateLaw, multirate_lqg
+from ..multirate import MultiRateLaw, law_command, multirate_lqg
 
 __all__ = ["Asynchronous", "measure_compute"]
 
@@ -81,7 +86,7 @@ def _serve(law: Controller, inbox: Any, send: Any) -> None:
             continue
         index, mean = item
         started = time.perf_counter()
-        command = np.array(law.step(mean), dtype=float)
+        command = np.array(law_command(law, mean), dtype=float)
         send((index, command, time.perf_counter() - started))
 
 
@@ -101,7 +106,7 @@ class Asynchronous(MultiRateLaw):
     latency_frames : int
         ``q`` (``<= r``): the design's compute latency, frames.
     worker : {"thread", "process"}, optional
-        Where the law runs. Default ``"thread"``.
+        Where the law runs. Default ``"process"`` (measured: module docstring).
     name : str, optional
         Label.
 
@@ -118,7 +123,7 @@ class Asynchronous(MultiRateLaw):
     KIND = "asynchronous"
 
     def __init__(
-        self, law: Controller, frames_per_step: int, latency_frames: int, *, worker: str = "thread",
+        self, law: Controller, frames_per_step: int, latency_frames: int, *, worker: str = "process",
         name: str | None = None,
     ):  # fmt: skip
         super().__init__(law, frames_per_step, latency_frames, name=name)
@@ -150,7 +155,7 @@ class Asynchronous(MultiRateLaw):
         compute_seconds: float,
         *,
         slow_law: Any = None,
-        worker: str = "thread",
+        worker: str = "process",
     ) -> Asynchronous:
         """The LQG for a law needing ``compute_seconds`` per step: ``q = r = ceil(compute x fs)``, designed for it.
 
@@ -294,12 +299,12 @@ class Asynchronous(MultiRateLaw):
             self.law.reset()
             self._start()
 
-    def step(self, y: NDArray) -> NDArray:
-        """Frame ``y``: join the slow frame's sum, hand a finished slow frame over, write what is there. Never waits."""
-        try:
-            self._sum += y
-        except ValueError as error:
-            raise ParameterError(f"y must have {self.n_measurements} value(s), got shape {np.shape(y)}") from error
+    def _advance(self, y: NDArray | None) -> NDArray:
+        """Frame ``y`` (None: dropped): join the sum, hand a finished slow frame over, write what is there.
+
+        Never waits for the worker.
+        """
+        self._take(y)
         self._collect()
         r, q, k = self.frames_per_step, self.latency_frames, self._frame
         if self._phase == self.apply_phase:
@@ -319,12 +324,6 @@ class Asynchronous(MultiRateLaw):
         self._phase = (self._phase + 1) % r
         self._frame += 1
         return self._view
-
-    __call__ = step
-
-    def predict(self) -> NDArray:
-        """A dropped frame: the schedule goes on with no measurement in the sum."""
-        return self.step(np.zeros(self.n_measurements))
 
     def __repr__(self) -> str:
         return (f"Asynchronous({self.law!r}, frames_per_step={self.frames_per_step}, latency={self.latency_frames}, "
