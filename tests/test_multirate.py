@@ -190,3 +190,22 @@ def test_process_worker_gives_the_thread_workers_commands():
         results.append(np.array(_paced(controller, ys, 0.03)))
         controller.close(wait=True)
     np.testing.assert_allclose(results[0], results[1], rtol=1e-12, atol=1e-15)
+
+
+def test_an_offline_experiment_runs_the_asynchronous_law_inline():
+    from ttlqg import realtime as rt
+    from ttlqg.optics import BenchConfig
+
+    config = BenchConfig(seed=12, pupil_pixels=24, detector_pixels=128, frame_rate=50.0)
+    model = tt.DisturbanceModel((tt.AxisModel(tt.Atmosphere((0.9,), 0.002), (), 0.002),) * 2, fs=50.0)
+    experiment = rt.Experiment(rt.Sine(0.02, 2.0), 1.0, config=config)
+    asynchronous = Asynchronous(multirate_lqg(model, 1.0, 2, 2).law, 2, 2, worker="thread")
+    run = experiment.run(asynchronous)
+    asynchronous.close(wait=True)
+    assert run.completed and run.n_dropped == 0
+    # Every command is the inline schedule's on the run's own measurements.
+    inline = MultiRateLaw(multirate_lqg(model, 1.0, 2, 2).law, 2, 2)
+    inline.reset()
+    expected = np.array([inline.step(y).copy() for y in run.residuals])
+    np.testing.assert_allclose(run.arrays["command"], expected, rtol=1e-9, atol=1e-12)
+    assert np.any(expected != 0.0)

@@ -231,6 +231,10 @@ class Asynchronous(MultiRateLaw):
             time.sleep(0.005)
         return False
 
+    def inline(self) -> MultiRateLaw:
+        """The same law and schedule computed inline (what an offline run uses: there the law is always in time)."""
+        return MultiRateLaw(self.law, self.frames_per_step, self.latency_frames, name=f"{self.name} (inline)")
+
     @property
     def outstanding(self) -> int:
         """Commands due and not yet back from the worker."""

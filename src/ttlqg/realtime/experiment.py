@@ -67,6 +67,7 @@ from ..optics.shared import BenchProcessError, SharedMemoryOptics
 from ..optics.shared_bench import SharedBench
 from ..optics.shared_layout import DriverState, Word
 from ..tuning.self_tuning import SelfTuning
+from .asynchronous import Asynchronous
 from .clock import SCHEDULING_MODES
 from .loop import LoopTiming, _warm_loop, control_loop
 from .processes import WriterWord, _death, _disturbance_main, _signals_to_flag, _stop_process
@@ -259,6 +260,13 @@ class Experiment:
         calibration = self.prepare()
         if tuning is not None and not self.offline:
             tuning.start_worker(wait=True)  # its spawn and imports over before frame 0
+        if isinstance(controller, Asynchronous):
+            if self.offline:
+                # Offline, frames come as fast as they are computed: a worker would always be late.
+                # The same schedule inline is what the run would be with the law in time.
+                controller = controller.inline()
+            elif not controller.wait_ready():
+                raise ParameterError(f"the worker of {controller.name!r} did not start within 30 s")
         started = datetime.datetime.now(datetime.timezone.utc).isoformat()
         telemetry = Telemetry(self.n_frames, len(calibration.modes))
         self._realtime_metadata = {}
