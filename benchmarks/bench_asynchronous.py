@@ -1,6 +1,6 @@
 """A control law slower than a frame (issue 28): the worker's measured choice, and the slow law in real time.
 
-Run: python benchmarks/bench_asynchronous.py [--seconds 30]   (or `make bench`)
+Run: python benchmarks/bench_asynchronous.py [--seconds 20]   (or `make bench`)
 
 1. **Thread or process.** A loop paced at 100 Hz in this process (sleep to 0.5 ms before
    each frame, then spin) steps ``tt.Asynchronous`` whose law takes 25 ms a step (2.5
@@ -12,8 +12,10 @@ Run: python benchmarks/bench_asynchronous.py [--seconds 30]   (or `make bench`)
 2. **Real time on the simulated bench** (the demo's 160 x 160 bench at 100 Hz, its injected
    disturbance): a model identified from a 20 s open-loop acquisition and the delay from a
    real-time step run; then, on one disturbance realisation, in real time: the LQG every
-   3 frames with its law slowed to 25 ms a step (``Asynchronous.for_model``, 2.5 frames of
-   compute), in a process worker and in a thread worker, and the same schedule computed inline (``MultiRateLaw``, no
+   3 frames (``Asynchronous.for_model``: designed for 2.5 frames of compute) with its law slowed
+   to 25 ms a step, computing in pure Python or sleeping, in a process worker and in a thread
+   worker, and the same schedule computed inline before and after; and the process worker
+   with a frame of margin (the design for 4 frames a step) (``MultiRateLaw``, no
    slowness), each against its exact prediction (``tt.multirate_variance`` on the model at
    the measured delay) with the prediction's standard error (the run's, from
    ``tt.multirate_standard_error``, and the model's own, from the acquisition's length).
@@ -114,7 +116,7 @@ def worker_choice(seconds: float = 5.0) -> None:
             controller.close(wait=True)
 
 
-def realtime_bench(seconds: float, *, busy: bool = False) -> None:
+def realtime_bench(seconds: float) -> None:
     from ttlqg import realtime as rt
     from ttlqg.demo.settings import injected_disturbance
     from ttlqg.optics import BenchConfig
@@ -138,23 +140,25 @@ def realtime_bench(seconds: float, *, busy: bool = False) -> None:
     delay = max(1.0, round(rt.estimate_delay(delay_run).frames, 2))
     print(f"   model identified from 20 s of open loop; delay {delay:g} frames (real-time step run)")
     plant = model.to_statespace(delay)
-    workers = {
-        worker: tt.Asynchronous.for_model(model, delay, 0.025, worker=worker,
-                                          slow_law=lambda law: SlowedLaw(law, 0.025, busy=busy))
-        for worker in ("process", "thread")
-    }  # fmt: skip
-    first = workers["process"]
-    inline = tt.MultiRateLaw(first.law.law, first.frames_per_step, first.latency_frames, name="inline")
-    for controller in workers.values():
-        controller.wait_ready()
+    design = tt.Asynchronous.for_model(model, delay, 0.025, worker="thread")
+    inline = tt.MultiRateLaw(design.law, design.frames_per_step, design.latency_frames, name="inline")
+    design.close()
     closed = rt.Experiment(rt.Stochastic(injected, seed=2), seconds, config=config, calibration=calibration,
                            offline=False, verify_alignment=False)  # fmt: skip
     settle = int(2.0 * fs)
-    cases = [(f"slowed law, {worker} worker", controller) for worker, controller in workers.items()]
-    # The inline schedule first and last: the same loop without a worker, before and after.
-    runs = [("the same schedule inline", inline), *cases, ("the same schedule inline, again", inline)]
+    runs = [("the same schedule inline (no worker)", inline)]
+    for busy in (True, False):
+        for worker in ("process", "thread"):
+            label = f"law {'computing in Python' if busy else 'sleeping'} 25 ms, {worker} worker"
+            slow = tt.Asynchronous(SlowedLaw(design.law, 0.025, busy=busy), design.frames_per_step,
+                                   design.latency_frames, worker=worker)  # fmt: skip
+            runs.append((label, slow))
+    # The same law, with a frame of margin in the design (4 frames a step for 2.5 of compute).
+    roomy = tt.Asynchronous.for_model(model, delay, 0.035, slow_law=lambda law: SlowedLaw(law, 0.025, busy=True))
+    runs.append(("law computing in Python 25 ms, process worker, designed for 4 frames", roomy))
+    runs.append(("the same schedule inline, again", inline))
     for label, controller in runs:
-        result = closed.run(controller)
+        result = closed.run(controller)  # a real-time run waits for the worker to answer before frame 0
         kept = result.kept[settle:]
         achieved = np.mean(result.residuals[settle:][kept] ** 2, axis=0)
         predicted = multirate_variance(plant, controller)
@@ -166,17 +170,17 @@ def realtime_bench(seconds: float, *, busy: bool = False) -> None:
         print(f"   {label}: achieved / predicted tip {achieved[0] / predicted[0]:.3f}, tilt "
               f"{achieved[1] / predicted[1]:.3f} ({z[0]:+.1f}, {z[1]:+.1f} standard errors); dropped "
               f"{result.n_dropped}/{result.arrays['frame'].size} ({causes}); late commands {late}")  # fmt: skip
-        if hasattr(controller, "compute_seconds") and controller.compute_seconds:
-            compute = 1e3 * np.array(controller.compute_seconds)
-            print(f"     the law's step in the worker: p50 {np.median(compute):.1f} ms, max {compute.max():.1f} ms "
-                  f"({compute.max() / (1e3 / fs):.2f} frames)")  # fmt: skip
-    for controller in workers.values():
-        controller.close(wait=True)
+        if isinstance(controller, tt.Asynchronous):
+            if controller.compute_seconds:
+                compute = 1e3 * np.array(controller.compute_seconds)
+                print(f"     the law's step in the worker: p50 {np.median(compute):.1f} ms, max {compute.max():.1f} ms "
+                      f"({compute.max() / (1e3 / fs):.2f} frames)")  # fmt: skip
+            controller.close(wait=True)
 
 
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--seconds", type=float, default=30.0, help="seconds of each real-time closed-loop run")
+    parser.add_argument("--seconds", type=float, default=20.0, help="seconds of each real-time closed-loop run")
     parser.add_argument("--pacing-seconds", type=float, default=5.0, help="seconds of each paced-loop case")
     arguments = parser.parse_args(argv)
     logging.getLogger("ttlqg").setLevel(logging.ERROR)

@@ -8,6 +8,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from benchmarks import (
+    bench_asynchronous,
     bench_cli_start,
     bench_continuous,
     bench_crowded,
@@ -44,6 +45,8 @@ if __name__ == "__main__":
     bench_continuous.main([])
     print("\n== a delay that jumps: fixed-delay and jump-aware LQGs, against the bound (issue 28) ==")
     bench_markov_delay.main([])
+    print("\n== a control law slower than a frame: the worker, and the slow law in real time (issue 28) ==")
+    bench_asynchronous.main([])
     print("\n== ttlqg sweep on Dask ==")
     bench_sweep.main()
     print("\n== self-tuning from closed loop ==")
