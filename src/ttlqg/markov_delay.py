@@ -621,6 +621,13 @@ def mean_square_radius(transition: ArrayLike, systems: Sequence[NDArray]) -> flo
     r"""Spectral radius of :math:`\Sigma_j \mapsto \sum_i p_{ij} A_i \Sigma_i A_i^T`: below one, mean-square stable.
 
     A dense eigenvalue computation (``N n^2`` unknowns): for checks and small systems.
+
+    Parameters
+    ----------
+    transition : array_like, shape (N, N)
+        ``p_ij``.
+    systems : sequence of ndarray, shape (n, n)
+        :math:`A_i`.
     """
     P = np.asarray(transition, dtype=float)
     N, n = P.shape[0], systems[0].shape[0]
@@ -711,6 +718,19 @@ def solve_coupled_riccati(
     only on the blocks the commands reach, which settle at the loop's own rate, not the
     disturbance's); then the gains' exact cost from the coupled Lyapunov equations, at
     which the coupled Riccati residual must be below ``rtol``.
+
+    Parameters
+    ----------
+    plant : JumpPlant
+        The plant.
+    rtol : float, optional
+        Largest relative residual accepted. Default 1e-8.
+    max_iterations : int, optional
+        Value iterations allowed for the gains to settle. Default 20000.
+
+    Returns
+    -------
+    CoupledRiccatiSolution
 
     Raises
     ------
@@ -996,8 +1016,16 @@ def design_noise_model(model: DisturbanceModel, share: float, *, signal: NDArray
     """``model`` with ``share`` of each axis's disturbance variance added to its measurement noise variance.
 
     The design knob of :func:`mode_independent_lqg`: more design noise, a slower and
-    more delay-tolerant estimator. ``share = 0`` returns ``model``. ``signal`` (each
-    axis's disturbance variance, units squared) saves computing it again in a search.
+    more delay-tolerant estimator. ``share = 0`` returns ``model``.
+
+    Parameters
+    ----------
+    model : DisturbanceModel
+        The model.
+    share : float
+        Added noise variance as a share of each axis's disturbance variance, ``>= 0``.
+    signal : ndarray, shape (n_axes,), optional
+        Each axis's disturbance variance, units squared (saves computing it again in a search).
 
     Raises
     ------
@@ -1406,6 +1434,13 @@ def prediction_error(model: DisturbanceModel, horizon: int) -> NDArray:
 
     The LQG's true-residual variance at whole delay ``horizon``: its regulator is deadbeat,
     so the command that lands is the conditional mean ``horizon`` frames ahead.
+
+    Parameters
+    ----------
+    model : DisturbanceModel
+        The disturbance model.
+    horizon : int
+        Frames ahead, ``>= 1``.
     """
     plant = model.to_statespace(horizon)
     return predicted_variance(plant, LQG(plant), include_noise=False)

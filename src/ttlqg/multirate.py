@@ -373,6 +373,22 @@ def multirate_standard_error(
     :math:`\frac{2}{N} \frac1r \sum_\phi [R_\phi(0)^2 + 2 \sum_{\ell \ge 1} R_\phi(\ell)^2]`, with
     :math:`R_\phi(\ell)` the covariance between a frame at phase :math:`\phi` and the one
     :math:`\ell` frames later, summed until it has decayed below :math:`10^{-9}` of its start.
+
+    Parameters
+    ----------
+    plant : StateSpace
+        The fast plant, with the loop's own delay.
+    controller : MultiRateLaw
+        The multi-rate law.
+    n_samples : int
+        Frames the mean square is taken over.
+    max_lag : int, optional
+        Longest lag summed, frames. Default 200000.
+
+    Returns
+    -------
+    ndarray, shape (n_outputs,)
+        Units squared.
     """
     n = check.frame_count(n_samples, "n_samples", minimum=1)
     loop = _periodic_loop(plant, controller)
