@@ -440,3 +440,35 @@ def test_the_demo_report_paragraph_for_a_delay_that_jumps():
     assert any(row["variance"] is None for row in summary["comparison"]["rows"])  # the unstable fixed designs
     text = _delay_modes_paragraph(summary)
     assert "not mean-square stable" in text and "markov-lqg" in text and "30.00%" in text
+
+
+def test_tune_for_delay_modes_replays_every_candidate_on_the_same_modes(tmp_path):
+    from click.testing import CliRunner
+
+    from ttlqg.cli import cli
+    from ttlqg.tuning.delay_modes import DelayModesTuning, tune_for_delay_modes
+
+    model = tt.DisturbanceModel((tt.AxisModel(tt.Atmosphere((0.95,), 0.003), (tt.Vibration(12.0, 0.02, 0.004),),
+                                              0.003),) * 2, fs=100.0)  # fmt: skip
+    plant = model.to_statespace(0)
+    runs = tt.simulate(plant.with_delay(1), {"open": tt.OpenLoop(2)}, 6000, 3)
+    data = runs["open"].residuals
+    chain = MarkovDelay.two_modes((1.0, 2.0), 0.3, 0.5, fs=100.0)
+    tuned = tune_for_delay_modes(data, 100.0, chain, options={"refine": False})
+    rms, predicted = tuned.scores["rms"], tuned.scores["predicted"]
+    assert tuned.winner in rms and set(rms) <= set(predicted)
+    total = {name: sum(v**2 for v in values) for name, values in rms.items()}
+    assert total[tuned.winner] == min(total.values())
+    again = DelayModesTuning.load(tuned.save(tmp_path / "tuned.json"))
+    assert again.winner == tuned.winner and type(again.controller) is type(tuned.controller)
+    # The CLI: one of --delay or --delay-model, and the controller file written.
+    np.save(tmp_path / "ol.npy", data)
+    path = chain.save(tmp_path / "chain.json")
+    out = tmp_path / "c.json"
+    result = CliRunner().invoke(cli, ["tune", str(tmp_path / "ol.npy"), "--fs", "100", "--delay-model", str(path),
+                                      "--no-refine", "-o", str(out)])  # fmt: skip
+    assert result.exit_code == 0, result.output
+    _, document = tt.load_controller(out)
+    assert document["scores"]["rms"]
+    refused = CliRunner().invoke(cli, ["tune", str(tmp_path / "ol.npy"), "--fs", "100", "-o", str(out)])
+    assert refused.exit_code == 2 and refused.output.startswith("error: give one of --delay or --delay-model")

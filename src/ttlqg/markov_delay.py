@@ -105,6 +105,7 @@ __all__ = [
     "MarkovDelayComparison",
     "compare_markov_delay",
     "coupled_lyapunov",
+    "best_jump_integrator",
     "jump_variance",
     "mean_square_radius",
     "ModeIndependentDesign",
@@ -1400,7 +1401,7 @@ def compare_markov_delay(
     except UnstableClosedLoopError:
         pass  # no design of the family is mean-square stable: the row is left out (and said, by its absence)
     designs["mode-dependent"] = (ModeDependentLQG(plant, model=model), nan, nan)
-    designs["integrator"] = (_best_jump_integrator(plant), nan, nan)
+    designs["integrator"] = (best_jump_integrator(plant), nan, nan)
     analytic = []
     for controller, _, _ in designs.values():
         try:
@@ -1446,8 +1447,14 @@ def prediction_error(model: DisturbanceModel, horizon: int) -> NDArray:
     return predicted_variance(plant, LQG(plant), include_noise=False)
 
 
-def _best_jump_integrator(plant: JumpPlant) -> Integrator:
-    """The integrator whose gain (one for all axes) gives the lowest jump variance: a reference row."""
+def best_jump_integrator(plant: JumpPlant) -> Integrator:
+    """The integrator whose gain (one for all axes) gives the lowest jump variance: a reference row.
+
+    Parameters
+    ----------
+    plant : JumpPlant
+        The plant.
+    """
 
     def cost(gain: float) -> float:
         try:

@@ -161,21 +161,28 @@ def replay_command(file: Path, fs: float | None, dataset: str | None, loop_delay
 @cli.command("tune")
 @click.argument("file", type=click.Path(path_type=Path))
 @apply(telemetry + model_options())
-@click.option("--delay", type=int, required=True, help="Loop delay in frames (>= 1).")
+@click.option("--delay", type=int, default=None, help="Loop delay in frames (>= 1), or --delay-model.")
+@click.option("--delay-model", type=click.Path(path_type=Path), default=None,
+              help="The loop's delay modes (ttlqg delay-modes -o): tune the LQGs for a delay that jumps instead.")
 @click.option("--train-fraction", type=float, default=0.5, show_default=True, help="Share used to train.")
 @click.option("-o", "--output", type=OUTPUT_FILE, required=True, help="Controller file (JSON).")
 @reports_errors
 def tune_command(file: Path, fs: float | None, dataset: str | None, loop_delay: int | None, drop_nonfinite: bool,
                  modes: str | None, reconstructor: Path | None, n_vibrations: str, ar_order: str, refine: bool,
-                 identify_options: tuple[str, ...], delay: int,
+                 identify_options: tuple[str, ...], delay: int | None, delay_model: Path | None,
                  train_fraction: float, output: Path) -> None:  # fmt: skip
     """Train integrator, LQG and predictive on the first part of FILE, score them on the rest, write the best."""
     from ..controller_file import controller_kinds, save_controller
     from ..tuning.evaluation import tune_controllers
 
-    check_outputs({"--output": output}, {"FILE": file, "--reconstructor": reconstructor})
+    check_outputs({"--output": output}, {"FILE": file, "--reconstructor": reconstructor, "--delay-model": delay_model})
+    if (delay is None) == (delay_model is None):
+        raise ParameterError("give one of --delay or --delay-model")
     options = identification(n_vibrations, ar_order, refine, identify_options)
     data, fs = read_with_rate(file, fs, dataset, drop_nonfinite, loop_delay, modes, reconstructor)
+    if delay_model is not None:
+        _tune_for_delay_modes(file, data, fs, delay_model, train_fraction, options, output)
+        return
     with stderr.status("training on the first part, scoring on the rest"):
         tuned = tune_controllers(data, fs, delay, train_fraction=train_fraction, options=options)
     scores = tuned.scores()
@@ -185,6 +192,35 @@ def tune_command(file: Path, fs: float | None, dataset: str | None, loop_delay: 
     stdout.print(floor_table(title, scores["axis_names"], rows, scores["floor"]))
     save_controller(output, tuned.controller, delay=delay, fs=fs, model=tuned.model, scores=scores)
     stderr.print(f"{tuned.winner} controller written to {output} (ttlqg run --controller-file, ttlqg replay)")
+
+
+def _tune_for_delay_modes(file: Path, data: Any, fs: float, delay_model: Path, train_fraction: float,
+                          options: dict[str, Any], output: Path) -> None:  # fmt: skip
+    """``ttlqg tune --delay-model``: every LQG for a jumping delay replayed on the held-back part."""
+    from rich.table import Table
+
+    from ..controller_file import save_controller
+    from ..markov_delay import MarkovDelay
+    from ..tuning.delay_modes import tune_for_delay_modes
+
+    chain = MarkovDelay.load(delay_model)
+    with stderr.status("training on the first part, replaying on the rest with the delay modes"):
+        tuned = tune_for_delay_modes(data, fs, chain, train_fraction=train_fraction, options=options)
+    scores = tuned.scores
+    table = Table(title=f"{file.name}: held-back part, delay modes {list(chain.delays)} (RMS; predicted)")
+    for column in ("controller", *scores["axis_names"]):
+        table.add_column(column)
+    for name, predicted in scores["predicted"].items():
+        rms = scores["rms"].get(name)
+        cells = (["not mean-square stable"] * len(scores["axis_names"]) if rms is None else
+                 [f"{r:.4g} ({math.sqrt(p):.4g})" for r, p in zip(rms, predicted, strict=True)])  # fmt: skip
+        table.add_row(name + (" (chosen)" if name == tuned.winner else ""), *cells)
+    stdout.print(table)
+    delay = max(1, math.floor(chain.delays[0] + 1e-9))
+    save_controller(output, tuned.controller, delay=delay, fs=fs, model=tuned.model, scores=scores)
+    run = ("ttlqg run --controller-file (the loop tells it each frame's mode)" if tuned.winner == "mode-dependent"
+           else "ttlqg run --controller-file")  # fmt: skip
+    stderr.print(f"{tuned.winner} controller written to {output} ({run})")
 
 
 @cli.command("sweep")

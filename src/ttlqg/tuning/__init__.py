@@ -11,6 +11,8 @@ The layer above identification and below the real-time runner:
   identification, the switch rule).
 - :mod:`.self_tuning`: :class:`SelfTuning`, a controller that re-designs itself from its
   own closed loop in a worker process.
+- :mod:`.delay_modes`: tuning for a delay that jumps between modes
+  (:func:`tune_for_delay_modes`, ``ttlqg tune --delay-model``).
 - :mod:`.figures`: the self-tuning figure.
 """
 
@@ -20,6 +22,7 @@ from .._lazy import lazy_names
 
 if TYPE_CHECKING:  # the same names, eagerly, for type checkers and IDEs
     from .closed_loop_design import TuningDesign, TuningEvent, design_from_closed_loop
+    from .delay_modes import DelayModesTuning, tune_for_delay_modes
     from .evaluation import ReplayResult, TuneResult, replay_experiment, tune_controllers
     from .self_tuning import SelfTuning
     from .sweep import SweepCell, SweepResult, plan_sweep, run_sweep
@@ -35,6 +38,8 @@ _LAZY = {
     "replay_experiment": "evaluation",
     "tune_controllers": "evaluation",
     "SelfTuning": "self_tuning",
+    "DelayModesTuning": "delay_modes",
+    "tune_for_delay_modes": "delay_modes",
     "SweepCell": "sweep",
     "SweepResult": "sweep",
     "plan_sweep": "sweep",
@@ -57,4 +62,6 @@ __all__ = [
     "TuningDesign",
     "TuningEvent",
     "SelfTuning",
+    "DelayModesTuning",
+    "tune_for_delay_modes",
 ]
