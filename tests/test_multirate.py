@@ -209,3 +209,18 @@ def test_an_offline_experiment_runs_the_asynchronous_law_inline():
     expected = np.array([inline.step(y).copy() for y in run.residuals])
     np.testing.assert_allclose(run.arrays["command"], expected, rtol=1e-9, atol=1e-12)
     assert np.any(expected != 0.0)
+
+
+def test_a_dead_process_worker_is_a_clear_error():
+    from ttlqg.realtime.asynchronous import WorkerError
+
+    model = _model()
+    controller = Asynchronous(multirate_lqg(model, 1.0, 2, 2).law, 2, 2, worker="process")
+    assert controller.wait_ready(60.0)
+    controller._process.terminate()
+    controller._process.join(5.0)
+    assert not controller.wait_ready(1.0)
+    with pytest.raises(WorkerError, match="ended"):
+        for y in np.zeros((4, 2)):
+            controller.step(y)
+    controller.close()

@@ -37,12 +37,16 @@ from numpy.typing import NDArray
 from .. import _validation as check
 from ..controllers import Controller
 from ..disturbance import DisturbanceModel
-from ..errors import ParameterError
+from ..errors import ParameterError, TtlqgError
 from ..multirate import MultiRateLaw, law_command, multirate_lqg
 
-__all__ = ["Asynchronous", "measure_compute"]
+__all__ = ["Asynchronous", "WorkerError", "measure_compute"]
 
 WORKERS = ("thread", "process")
+
+
+class WorkerError(TtlqgError, RuntimeError):
+    """The worker of an :class:`Asynchronous` law ended (a process that died, a pipe closed)."""
 
 
 def measure_compute(law: Controller, *, n_steps: int = 200, seed: int = 0) -> dict[str, float]:
@@ -203,14 +207,22 @@ class Asynchronous(MultiRateLaw):
             return
         if self.worker == "thread":
             self._inbox.put(item)
-        else:
+            return
+        try:
             self._connection.send(item)
+        except (BrokenPipeError, OSError) as error:
+            code = self._process.exitcode if self._process is not None else None
+            raise WorkerError(f"the worker process of {self.name!r} ended (exit code {code}): {error}") from None
 
     def _collect(self) -> None:
         """Take every result the worker has finished (never waits)."""
         if self.worker == "process" and self._started:
-            while self._connection.poll(0):
-                self._results.append(self._connection.recv())
+            try:
+                while self._connection.poll(0):
+                    self._results.append(self._connection.recv())
+            except (EOFError, OSError) as error:
+                code = self._process.exitcode if self._process is not None else None
+                raise WorkerError(f"the worker process of {self.name!r} ended (exit code {code}): {error}") from None
         while self._results:
             index, command, seconds = self._results.popleft()
             if index == "pong":
@@ -222,12 +234,20 @@ class Asynchronous(MultiRateLaw):
     def wait_ready(self, timeout: float = 30.0) -> bool:
         """Wait until the worker answers (a process imports ttlqg first); True when it did within ``timeout`` s."""
         self._answered = False
-        self._submit("ping")
+        try:
+            self._submit("ping")
+        except WorkerError:
+            return False
         deadline = time.monotonic() + check.positive(timeout, "timeout")
         while time.monotonic() < deadline:
-            self._collect()
+            try:
+                self._collect()
+            except WorkerError:
+                return False
             if self._answered:
                 return True
+            if self._process is not None and not self._process.is_alive():
+                return False
             time.sleep(0.005)
         return False
 
@@ -250,7 +270,7 @@ class Asynchronous(MultiRateLaw):
             return
         try:
             self._submit(None)
-        except (OSError, ValueError):
+        except (OSError, ValueError, WorkerError):
             pass
         if self._thread is not None and wait:
             self._thread.join(timeout=10.0)
