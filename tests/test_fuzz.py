@@ -171,3 +171,12 @@ def test_any_series_is_refused_or_identified(data):
     np.testing.assert_array_equal(series, frozen)
 
 
+
+
+def test_a_bench_configuration_with_a_null_list_is_refused_by_name():
+    """Found by the fuzz above: ``modes`` or ``misalignment`` set to null was a TypeError."""
+    for key in ("modes", "misalignment"):
+        document = BenchConfig().to_dict()
+        document[key] = None
+        with pytest.raises(tt.ParameterError, match=key):
+            BenchConfig.from_dict(document)

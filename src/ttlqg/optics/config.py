@@ -225,10 +225,9 @@ class BenchConfig(Document):
         unknown = sorted(set(values) - names)
         if unknown:
             raise ParameterError(f"unknown bench configuration keys {unknown}; known: {sorted(names)}")
-        if isinstance(values.get("modes"), str):
-            raise ParameterError(f"modes must be a list of mode names, got {values['modes']!r:.60}")
-        if "modes" in values:
-            values["modes"] = tuple(values["modes"])
-        if "misalignment" in values:
-            values["misalignment"] = tuple(values["misalignment"])
+        for key, what in (("modes", "a list of mode names"), ("misalignment", "a list of numbers")):
+            if key in values:
+                if not isinstance(values[key], list | tuple):
+                    raise ParameterError(f"{key} must be {what}, got {values[key]!r:.60}")
+                values[key] = tuple(values[key])
         return cls(**values)
