@@ -27,6 +27,7 @@ import collections
 import math
 import multiprocessing
 import queue
+import select
 import threading
 import time
 from typing import Any
@@ -146,6 +147,7 @@ class Asynchronous(MultiRateLaw):
         self._inbox: queue.SimpleQueue | None = None
         self._process: Any = None
         self._connection: Any = None
+        self._poller: Any = None
         self._answered = False
         # Started now: a spawned interpreter takes a second or two to import ttlqg, better
         # spent while the bench comes up than in the loop's first frames.
@@ -200,6 +202,12 @@ class Asynchronous(MultiRateLaw):
                                             name="ttlqg-asynchronous-law")  # fmt: skip
             self._process.start()
             there.close()
+            # One poll object on the pipe, made once: Connection.poll builds a selector per call
+            # (about 150 us each here), a registered select.poll answers in microseconds.
+            self._poller = None
+            if hasattr(select, "poll"):
+                self._poller = select.poll()
+                self._poller.register(here.fileno(), select.POLLIN)
         self._started = True
 
     def _submit(self, item: Any) -> None:
@@ -218,7 +226,7 @@ class Asynchronous(MultiRateLaw):
         """Take every result the worker has finished (never waits)."""
         if self.worker == "process" and self._started:
             try:
-                while self._connection.poll(0):
+                while self._pipe_ready():
                     self._results.append(self._connection.recv())
             except (EOFError, OSError) as error:
                 code = self._process.exitcode if self._process is not None else None
@@ -260,6 +268,12 @@ class Asynchronous(MultiRateLaw):
         """Commands due and not yet back from the worker."""
         return len(self._due)
 
+    def _pipe_ready(self) -> bool:
+        """Whether the worker process has sent something (never waits)."""
+        if self._poller is not None:
+            return bool(self._poller.poll(0))
+        return self._connection.poll(0)
+
     def close(self, *, wait: bool = False) -> None:
         """Stop the worker (also when the object is collected).
 
@@ -280,7 +294,7 @@ class Asynchronous(MultiRateLaw):
                 self._process.terminate()
             self._connection.close()
         self._started = False
-        self._thread = self._process = self._connection = self._inbox = None
+        self._thread = self._process = self._connection = self._inbox = self._poller = None
 
     def __del__(self) -> None:
         try:
@@ -291,7 +305,7 @@ class Asynchronous(MultiRateLaw):
     def __getstate__(self) -> dict:
         """The schedule and the law, not the worker (a copy starts its own at its :meth:`reset`)."""
         state = self.__dict__.copy()
-        for key in ("_thread", "_inbox", "_process", "_connection"):
+        for key in ("_thread", "_inbox", "_process", "_connection", "_poller"):
             state[key] = None
         state["_started"] = False
         state["_results"] = collections.deque()
