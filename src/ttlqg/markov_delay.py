@@ -106,6 +106,7 @@ __all__ = [
     "compare_markov_delay",
     "coupled_lyapunov",
     "best_jump_integrator",
+    "jump_designs",
     "jump_variance",
     "mean_square_radius",
     "ModeIndependentDesign",
@@ -923,8 +924,8 @@ class ModeDependentLQG:
     def mode_for(self, transport: int) -> int:
         """The mode of an exposure whose newest landed command is ``transport`` frames old (the nearest level).
 
-        The chain's delays are its transport delays (whole frames) offset by one constant
-        (``config["base_delay"]`` of an estimate): the levels are ``round(delay - offset)``.
+        The levels are the chain's ``config["transport_delays"]`` where it was estimated from
+        timestamps (its delays may be offset by a base delay), else each delay's whole frames.
         """
         return int(self._transport_modes[min(max(int(transport), 0), self._transport_modes.size - 1)])
 
@@ -1363,6 +1364,37 @@ class MarkovDelayComparison(Document):
                    optional["simulated"], optional["simulated_stderr"], int(data.get("n_steps", 0)))  # fmt: skip
 
 
+def jump_designs(model: DisturbanceModel, plant: JumpPlant) -> dict[str, tuple[Any, float, float]]:
+    """The designs compared on a jumping delay, by name: ``(controller, design delay, design noise)``.
+
+    The LQG for each mode's delay and for the mean delay (``"fixed d=..."``), the
+    mode-independent LQG (left out when no design of its family is mean-square stable),
+    the mode-dependent LQG and the best integrator on the chain (NaN delay and noise:
+    neither applies). :func:`compare_markov_delay` and ``ttlqg tune --delay-model`` use the
+    same set.
+
+    Parameters
+    ----------
+    model : DisturbanceModel
+        The disturbance model.
+    plant : JumpPlant
+        ``JumpPlant.from_model(model, chain)``.
+    """
+    chain = plant.chain
+    nan = float("nan")
+    designs: dict[str, tuple[Any, float, float]] = {}
+    for delay in dict.fromkeys((*chain.delays, round(chain.mean_delay, 6))):
+        designs[f"fixed d={delay:g}"] = (LQG.from_model(model, delay), float(delay), 0.0)
+    try:
+        independent = mode_independent_lqg(model, chain)
+        designs["mode-independent"] = (independent.controller, independent.delay, independent.noise_share)
+    except UnstableClosedLoopError:
+        pass  # no design of the family is mean-square stable: the row is left out (and said, by its absence)
+    designs["mode-dependent"] = (ModeDependentLQG(plant, model=model), nan, nan)
+    designs["integrator"] = (best_jump_integrator(plant), nan, nan)
+    return designs
+
+
 def compare_markov_delay(
     model: DisturbanceModel,
     chain: MarkovDelay,
@@ -1391,17 +1423,7 @@ def compare_markov_delay(
     MarkovDelayComparison
     """
     plant = JumpPlant.from_model(model, chain)
-    nan = float("nan")
-    designs: dict[str, tuple[Any, float, float]] = {}
-    for delay in dict.fromkeys((*chain.delays, round(chain.mean_delay, 6))):
-        designs[f"fixed d={delay:g}"] = (LQG.from_model(model, delay), float(delay), 0.0)
-    try:
-        independent = mode_independent_lqg(model, chain)
-        designs["mode-independent"] = (independent.controller, independent.delay, independent.noise_share)
-    except UnstableClosedLoopError:
-        pass  # no design of the family is mean-square stable: the row is left out (and said, by its absence)
-    designs["mode-dependent"] = (ModeDependentLQG(plant, model=model), nan, nan)
-    designs["integrator"] = (best_jump_integrator(plant), nan, nan)
+    designs = jump_designs(model, plant)
     analytic = []
     for controller, _, _ in designs.values():
         try:

@@ -320,7 +320,7 @@ def estimate_delay_modes(
     nearest = np.abs(transport[:, None] - levels[None, :]).argmin(axis=1)
     modes = np.where(transport > 0, nearest, -1)
     merged = int(np.count_nonzero((transport > 0) & ~np.isin(transport, levels)))
-    dominant = int(levels[np.argmax([np.count_nonzero(seen == level) for level in levels])])
+    dominant = int(levels[np.argmax(counts[np.isin(values, levels)])])
     offset = 0.0 if base_delay is None else check.positive(base_delay, "base_delay") - dominant
     delays = tuple(float(level) + offset for level in levels)
     config = {

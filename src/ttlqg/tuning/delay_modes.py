@@ -20,19 +20,11 @@ from numpy.typing import ArrayLike, NDArray
 
 from .. import _validation as check
 from ..controller_file import controller_document, controller_from_document
-from ..controllers import LQG, Controller
+from ..controllers import Controller
 from ..disturbance import DisturbanceModel
 from ..errors import ParameterError, UnstableClosedLoopError
 from ..identification import IdentifyOptions, identify
-from ..markov_delay import (
-    JumpPlant,
-    MarkovDelay,
-    ModeDependentLQG,
-    best_jump_integrator,
-    jump_variance,
-    mode_independent_lqg,
-    replay_markov_delay,
-)
+from ..markov_delay import JumpPlant, MarkovDelay, jump_designs, jump_variance, replay_markov_delay
 from ..persistence import Document
 
 __all__ = ["DelayModesTuning", "tune_for_delay_modes"]
@@ -142,15 +134,7 @@ def tune_for_delay_modes(
     keywords = options.kwargs() if isinstance(options, IdentifyOptions) else dict(options or {})
     model = identify(train - train.mean(axis=0), fs, **keywords).model
     plant = JumpPlant.from_model(model, chain)
-    candidates: dict[str, Controller] = {}
-    for delay in dict.fromkeys((*chain.delays, round(chain.mean_delay, 6))):
-        candidates[f"fixed d={delay:g}"] = LQG.from_model(model, delay)
-    try:
-        candidates["mode-independent"] = mode_independent_lqg(model, chain).controller
-    except UnstableClosedLoopError:
-        pass  # no stable design of that family: not a candidate
-    candidates["mode-dependent"] = ModeDependentLQG(plant, model=model)
-    candidates["integrator"] = best_jump_integrator(plant)
+    candidates = {name: controller for name, (controller, _, _) in jump_designs(model, plant).items()}
     predicted: dict[str, NDArray | None] = {}
     for name, controller in candidates.items():
         try:
