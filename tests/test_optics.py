@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import time
+
 import numpy as np
 import pytest
 import scipy.fft
@@ -473,3 +475,41 @@ def test_a_version_1_calibration_file_still_loads(tmp_path, bench, calibration):
     assert again.n_kept == calibration.n_kept and again.modes == calibration.modes
 
 
+
+
+class _BackloggedCamera:
+    """A free-running camera a busy client reads late: when the mirror moves, two frames
+    exposed under the old shape (one published, one in flight) are still to come."""
+
+    modes = ("tip", "tilt")
+    frame_shape = (4, 4)
+    max_command = 1.0
+    exposure = 1e-3
+    monotonic_clock = True
+
+    def __init__(self):
+        self._shape = np.zeros(2)
+        self._queue: list[tuple[float, int]] = []
+        self._counter = 0
+
+    def set_dm(self, channel, command):
+        exposed = time.monotonic_ns() - 1_000_000
+        self._queue = [(float(self._shape[0]), exposed - 1_000_000), (float(self._shape[0]), exposed)]
+        self._shape = np.asarray(command, dtype=float)
+
+    def get_frame(self):
+        self._counter += 1
+        value, start = self._queue.pop(0) if self._queue else (float(self._shape[0]), time.monotonic_ns())
+        return op.Frame(np.full(self.frame_shape, 100.0 + value), self._counter, start, start + 1)
+
+
+def test_averaging_drops_every_frame_exposed_before_the_command():
+    """A camera on the host's clock: frames exposed under the previous command never enter
+    the mean, however many wait; without the clock only ``settle`` guards (and here fails)."""
+    camera = _BackloggedCamera()
+    camera.set_dm("flat", [0.5, 0.0])
+    np.testing.assert_array_equal(op.calibration.average_frames(camera, 3), 100.5)
+    camera.monotonic_clock = False
+    camera.set_dm("flat", [0.7, 0.0])
+    stale = op.calibration.average_frames(camera, 3)  # one stale frame past the settle frame
+    np.testing.assert_allclose(stale, 100.0 + (0.5 + 0.7 + 0.7) / 3)

@@ -15,6 +15,7 @@ reference term): a measurement becomes one matrix-vector product.
 from __future__ import annotations
 
 import logging
+import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -189,6 +190,13 @@ class Calibration(Document):
 def average_frames(optics: Optics, n_frames: int, *, settle: int = 1) -> NDArray:
     """Mean of ``n_frames`` frames after dropping ``settle`` frames (mirror still moving).
 
+    Call it after the mirror command it is to see. On an optics whose frames carry the
+    host's ``time.monotonic_ns()`` (``optics.monotonic_clock`` true, as every
+    shared-memory bench), frames whose exposure began before this call are dropped as
+    well, however many there are: a free-running camera has one frame in flight and
+    may hold one more, published but not yet read, that a busy client reaches late.
+    Without the clock only the ``settle`` frames guard against them.
+
     Parameters
     ----------
     optics : Optics
@@ -196,13 +204,18 @@ def average_frames(optics: Optics, n_frames: int, *, settle: int = 1) -> NDArray
     n_frames : int
         Frames averaged.
     settle : int, optional
-        Frames read and dropped first. Default 1.
+        Frames read and dropped first, after any exposed before the call. Default 1.
     """
     n_frames = check.frame_count(n_frames, "n_frames", minimum=1)
+    called = time.monotonic_ns()
+    frame = optics.get_frame()
+    if getattr(optics, "monotonic_clock", False):
+        while frame.exposure_start_ns < called:  # exposed under the previous command
+            frame = optics.get_frame()
     for _ in range(settle):
-        optics.get_frame()
-    total = np.zeros(optics.frame_shape)
-    for _ in range(n_frames):
+        frame = optics.get_frame()
+    total = validate_frame(frame.image, optics.frame_shape).astype(float)
+    for _ in range(n_frames - 1):
         total += validate_frame(optics.get_frame().image, optics.frame_shape)
     return total / n_frames
 

@@ -8,6 +8,12 @@ bench's command units (radians RMS of wavefront phase for the simulated bench).
 Several *channels* (``"flat"``, ``"disturbance"``, ``"correction"``, ...) are summed
 into the mirror's shape, so independent writers never read-modify-write each other's
 values.
+
+An implementation whose frame times are the host's ``time.monotonic_ns()`` may say so
+with a class attribute ``monotonic_clock = True`` (optional, so not part of the
+protocol's checked members): averaging then drops every frame exposed before the
+mirror command it follows, however late the caller reads
+(:func:`~ttlqg.optics.average_frames`).
 """
 
 from __future__ import annotations

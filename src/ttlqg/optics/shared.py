@@ -32,7 +32,6 @@ __all__ = ["SharedMemoryOptics", "BenchProcessError", "MAGIC", "LAYOUT_VERSION"]
 logger = logging.getLogger(__name__)
 
 
-
 class BenchProcessError(TtlqgError, RuntimeError):
     """The bench process died, or no frame arrived in time."""
 
@@ -78,7 +77,13 @@ class SharedMemoryOptics:
     poll_interval : float
         Seconds slept between polls after the spin window, when not spinning (default
         0.2 ms; a real-time run sets it from the frame rate).
+    monotonic_clock : bool
+        True: the frames' times are ``time.monotonic_ns()`` (the layout says so), so a
+        client can tell a frame exposed before its last mirror command from one after
+        (:func:`~ttlqg.optics.average_frames` does).
     """
+
+    monotonic_clock = True
 
     def __init__(
         self, name: str, modes: tuple[str, ...], max_command: float, *, timeout: float = 2.0, spin: bool = False
