@@ -21,7 +21,7 @@ import ttlqg
 PACKAGE = Path(ttlqg.__file__).parent
 
 BASE = (
-    "errors", "_validation", "_version", "_memory", "_lifetime", "_lazy", "_deadline", "_priority",
+    "errors", "_validation", "_version", "_memory", "_lifetime", "_lazy", "_deadline", "_priority", "_threads",
     "outputs", "persistence", "sampling_laws",
 )  # fmt: skip
 CORE = (

@@ -59,6 +59,7 @@ commands the opposite of a prediction, :class:`ttlqg.Predictive`, is in
 from __future__ import annotations
 
 import itertools
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import numpy as np
@@ -66,6 +67,7 @@ import scipy.linalg
 from numpy.typing import ArrayLike, NDArray
 
 from . import _validation as check
+from ._threads import own_threads
 from .errors import ParameterError, ShapeError
 from .models import split_delay
 
@@ -98,6 +100,9 @@ The validation, not this bound, decides how long a history the data supports."""
 
 MIN_HELD_ROWS = 20
 """Fewest held-back rows a validated fit is scored on."""
+
+_PARALLEL_UNKNOWNS = 96
+"""Unknowns from which a validated fit's solves are spread over threads (smaller ones cost less than a hand-off)."""
 
 PATIENCE = 3
 """Orders of the grid in a row (a factor of about 3.4 in length) that must bring no
@@ -312,7 +317,28 @@ def _validated_fit(
     ridges: list[float],
     validation: float,
 ) -> list[ARPredictor]:
-    """Per axis and delay, the order, ridge and coupling that predict held-back blocks best (module docstring)."""
+    """Per axis and delay, the order, ridge and coupling that predict held-back blocks best (module docstring).
+
+    The ridge grid's factorisations run on BLAS's one thread each, several at a time in
+    threads of our own (:mod:`ttlqg._threads`: on a machine shared with other work,
+    OpenBLAS's own threads cost several times what they save).
+    """
+    with own_threads() as width:
+        if width == 1:
+            return _validated_fit_with(None, data, delays, fraction, orders, ridges, validation)
+        with ThreadPoolExecutor(max_workers=width) as pool:
+            return _validated_fit_with(pool, data, delays, fraction, orders, ridges, validation)
+
+
+def _validated_fit_with(
+    pool: ThreadPoolExecutor | None,
+    data: NDArray,
+    delays: list[int],
+    fraction: float,
+    orders: list[int],
+    ridges: list[float],
+    validation: float,
+) -> list[ARPredictor]:
     n_samples, n_axes = data.shape
     lead = max(delays)
     extra = 1 if fraction else 0
@@ -334,7 +360,6 @@ def _validated_fit(
     mean = data.mean(axis=0)
     centred = data - mean
     targets = [(lead - d) * n_axes + a for d in delays for a in range(n_axes)]  # [delay-major, axis]
-
 
     # Blocks of rows, the same for every order; the first starts where the shortest order can,
     # so that each order fits on every row it can use (order p's first row is p + extra - 1).
@@ -404,13 +429,18 @@ def _validated_fit(
             improved = False
             systems = [system(fit, _Candidate(p, 0.0, axis), columns)[:2] for fit in fits]
             scored = [system(h, _Candidate(p, 0.0, axis), columns) for h in held]
-            for ridge in ridges:
+            # Every (ridge, fold) solve is independent: spread over our own threads when large.
+            tasks = [(block, right, ridge) for ridge in ridges for block, right in systems]
+            if pool is not None and systems[0][0].shape[0] >= _PARALLEL_UNKNOWNS:
+                solutions = list(pool.map(lambda task: solve(*task), tasks))
+            else:
+                solutions = [solve(*task) for task in tasks]
+            for r, ridge in enumerate(ridges):
                 candidate = _Candidate(p, ridge, axis)
                 error = np.zeros(len(which))
-                for fold, ((block, right), (held_block, held_right, held_energy)) in enumerate(
-                    zip(systems, scored, strict=True)
+                for fold, (theta, (held_block, held_right, held_energy)) in enumerate(
+                    zip(solutions[r * n_folds : (r + 1) * n_folds], scored, strict=True)
                 ):
-                    theta = solve(block, right, ridge)
                     if theta is None:
                         error[:] = np.inf
                         break

@@ -1,0 +1,68 @@
+"""ttlqg._threads: BLAS on one thread while ttlqg runs its own, and the fits that use it."""
+
+from __future__ import annotations
+
+import threading
+
+import numpy as np
+import scipy.linalg  # noqa: F401  (loads the BLAS the limits act on)
+from threadpoolctl import threadpool_info, threadpool_limits
+
+import ttlqg as tt
+from ttlqg._threads import own_threads
+
+
+def _blas_threads() -> list[int]:
+    return [library["num_threads"] for library in threadpool_info() if library["user_api"] == "blas"]
+
+
+def test_blocks_nest_and_restore_the_callers_limit():
+    before = _blas_threads()
+    with own_threads() as width:
+        assert width >= 1 and all(n == 1 for n in _blas_threads())
+        with own_threads() as inner:
+            assert inner == width  # the outer block's width, not the limit it set
+        assert all(n == 1 for n in _blas_threads())
+    assert _blas_threads() == before
+
+
+def test_a_caller_that_limited_blas_keeps_its_one_core():
+    with threadpool_limits(1), own_threads() as width:
+        assert width == 1
+
+
+def test_blocks_in_several_threads_restore_once_the_last_ends():
+    before = _blas_threads()
+    entered, release = threading.Barrier(3), threading.Event()
+    seen: list[list[int]] = []
+
+    def hold() -> None:
+        with own_threads():
+            entered.wait()
+            release.wait()
+            seen.append(_blas_threads())
+
+    workers = [threading.Thread(target=hold) for _ in range(2)]
+    for worker in workers:
+        worker.start()
+    entered.wait()
+    release.set()
+    for worker in workers:
+        worker.join()
+    assert all(all(n == 1 for n in counts) for counts in seen)
+    assert _blas_threads() == before
+
+
+def test_a_validated_fit_in_threads_equals_the_sequential_one():
+    """The ridge grid's solves spread over threads give the predictor solved one after another, bit for bit."""
+    rng = np.random.default_rng(4)
+    t = np.arange(6000)
+    data = np.column_stack([np.sin(0.3 * t) + 0.1 * rng.standard_normal(t.size), rng.standard_normal(t.size)])
+    data[:, 1] += 0.5 * np.roll(data[:, 0], 3)
+    with threadpool_limits(1):  # width 1: sequential
+        sequential = tt.prediction.fit_ar_predictors(data, (1, 2))
+    threaded = tt.prediction.fit_ar_predictors(data, (1, 2))
+    for a, b in zip(sequential, threaded, strict=True):
+        assert a.order == b.order
+        np.testing.assert_array_equal(a.coefficients, b.coefficients)
+        np.testing.assert_array_equal(a.training_variance, b.training_variance)
