@@ -14,7 +14,7 @@ from ..models import _reflection_to_ar, vibration_coefficients
 from ..spectra import ar_psd, vibration_psd
 from .fitting import _minimize, _propagate
 from .refine import MAX_DAMPING, MIN_DAMPING
-from .spectrum import WelchSpectrum, expected_welch_vibration
+from .spectrum import WelchSpectrum, _expected_welch_vibration
 
 logger = logging.getLogger(__name__)
 
@@ -150,7 +150,7 @@ def _vibration_model(
 ) -> NDArray:
     """The vibration's PSD as the estimate sees it, at ``bins`` (all bins when None)."""
     if expected:
-        return expected_welch_vibration(frequency, damping, sigma, spectrum, bins)
+        return _expected_welch_vibration(frequency, damping, sigma, spectrum, bins)
     freqs = spectrum.freqs if bins is None else spectrum.freqs[bins]
     return vibration_psd(frequency, damping, sigma, freqs, spectrum.fs)
 

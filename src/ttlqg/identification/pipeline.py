@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import logging
-import os
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import replace
 
@@ -11,6 +10,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from .. import _validation as check
+from .._threads import in_own_threads, own_threads
 from ..disturbance import Atmosphere, AxisModel, DisturbanceModel, Residual, default_axis_names
 from ..errors import ParameterError, ShapeError
 from ..models import _reflection_to_ar
@@ -44,6 +44,7 @@ Below 1% a controller's variance changes by less than the verdict resolves, and 
 model keeps the sensor's own axes (easier to read against the data)."""
 
 
+@in_own_threads
 def identify(
     data: ArrayLike,
     fs: float,
@@ -305,7 +306,8 @@ def _refine_axes(
     """:func:`ttlqg.identification.refine.refine_axis` on every axis, the axes in parallel threads.
 
     The filter passes (scipy's ``sosfilt``, LAPACK) release the GIL, so two axes take
-    about the time of one on two cores.
+    about the time of one on two cores; BLAS runs one thread in each
+    (:func:`ttlqg._threads.own_threads`), so the two do not oversubscribe the cores.
     """
 
     def one(index: int) -> RefinedAxis:
@@ -313,11 +315,12 @@ def _refine_axes(
             axes[index], series[:, index], fs, delay=delay, multi_start=multi_start, max_iterations=max_iterations
         )
 
-    workers = min(len(axes), os.cpu_count() or 1)
-    if workers <= 1:
-        return [one(i) for i in range(len(axes))]
-    with ThreadPoolExecutor(max_workers=workers) as pool:
-        return list(pool.map(one, range(len(axes))))
+    with own_threads() as width:  # BLAS on one thread in each of ours
+        workers = min(len(axes), width)
+        if workers <= 1:
+            return [one(i) for i in range(len(axes))]
+        with ThreadPoolExecutor(max_workers=workers) as pool:
+            return list(pool.map(one, range(len(axes))))
 
 
 def _choose_ar_order(axis: AxisModel, series: NDArray, fs: float, max_order: int) -> AxisModel:
@@ -346,27 +349,36 @@ def _extend_ar_order(axis: AxisModel, series: NDArray, fs: float, max_order: int
     coefficients appended (the same model, so no worse) and from a Yule-Walker fit of
     the series (a different optimum, often the better one for a coloured floor), and is
     refined over the atmosphere and the noise: two starts instead of the pole grid of
-    :func:`_choose_ar_order`, a fraction of its cost.
+    :func:`_choose_ar_order`, a fraction of its cost. The starts are independent fits,
+    run in threads of our own (their filter passes release the GIL).
     """
     y = series - series.mean()
     current = 0 if axis.atmosphere is None else len(axis.atmosphere.coefficients)
     if current == 0 or current >= max_order:
         return axis
+    assert axis.atmosphere is not None
     base = replace(axis, fit=None)
+    starts: list[tuple[int, Atmosphere]] = []
+    for order in range(current + 1, max_order + 1):
+        padded = (*axis.atmosphere.coefficients, *([0.0] * (order - current)))
+        starts.append((order, replace(axis.atmosphere, coefficients=padded)))  # the axis's own model: never worse
+        starts.append((order, _yule_walker_atmosphere(y, order)))  # the series' own AR, its own sigma
+
+    def fit(start: tuple[int, Atmosphere]) -> tuple[float, int, AxisModel]:
+        order, atmosphere = start
+        fitted = refine_axis(
+            replace(axis, atmosphere=atmosphere), y, fs, multi_start=False, free="atmosphere", max_iterations=20
+        )
+        return _bic(fitted, order, axis, y.size), order, fitted.axis
+
     start = refine_axis(base, y, fs, multi_start=False, free="atmosphere", max_iterations=1)
     results = [(_bic(start, current, axis, y.size), current, axis)]
-    for order in range(current + 1, max_order + 1):
-        assert axis.atmosphere is not None
-        padded = (*axis.atmosphere.coefficients, *([0.0] * (order - current)))
-        starts = (
-            replace(axis.atmosphere, coefficients=padded),  # the axis's own model: never worse
-            _yule_walker_atmosphere(y, order),  # the series' own AR, its own sigma
-        )
-        for atmosphere in starts:
-            fitted = refine_axis(
-                replace(axis, atmosphere=atmosphere), y, fs, multi_start=False, free="atmosphere", max_iterations=20
-            )
-            results.append((_bic(fitted, order, axis, y.size), order, fitted.axis))
+    with own_threads() as width:
+        if width <= 1:
+            results += [fit(candidate) for candidate in starts]
+        else:
+            with ThreadPoolExecutor(max_workers=width) as pool:
+                results += list(pool.map(fit, starts))
     _, order, chosen = min(results, key=lambda item: item[0])
     logger.info("axis %s: BIC chose an AR(%d) atmosphere", axis.name, order)
     return chosen

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -127,6 +128,15 @@ def expected_welch_vibration(
     ndarray
         Units squared per Hz, one value per frequency (or bin).
     """
+    vibration_coefficients(frequency, damping, spectrum.fs)  # refuses a line outside (0, fs/2) or damping >= 1
+    return _expected_welch_vibration(frequency, damping, sigma, spectrum, bins)
+
+
+def _expected_welch_vibration(
+    frequency: float, damping: float, sigma: float, spectrum: WelchSpectrum, bins: NDArray | None = None
+) -> NDArray:
+    """:func:`expected_welch_vibration` without its checks: the PSD fit calls it thousands of times
+    with parameters its bounds keep valid."""
     fs, M = spectrum.fs, spectrum.nperseg
     if bins is None or len(bins) > M // 64:
         values = _expected_welch_vibration_fft(frequency, damping, sigma, spectrum)
@@ -136,12 +146,13 @@ def expected_welch_vibration(
     alpha = 2 * np.pi / M
     omega = 2 * np.pi * freqs / fs
     sine_weight = (1 / np.tan(alpha / 2) - 0.5 / np.tan(alpha)) / 2j
-    total = np.zeros(freqs.shape, dtype=complex)
-    for gamma, pole_angle in ((amplitude, angle), (amplitude.conjugate(), -angle)):
-        direct = _lag_sums(log_radius, pole_angle - omega, M)
-        up = _lag_sums(log_radius, pole_angle + alpha - omega, M)
-        down = _lag_sums(log_radius, pole_angle - alpha - omega, M)
-        total += gamma * (direct[1] + 0.25 * (up[1] + down[1]) + sine_weight * (up[0] - down[0]))
+    # The six lag sums (the pole and its conjugate; the window's three cosine terms, at
+    # shifts 0, +alpha and -alpha) in one call: each is a few operations on a few dozen
+    # bins, so the calls, not the arithmetic, are the cost.
+    phases = np.array([angle, -angle])[:, None, None] + np.array([0.0, alpha, -alpha])[None, :, None] - omega
+    plain, weighted = _lag_sums(log_radius, phases, M)  # [pole, shift, bin]
+    terms = weighted[:, 0] + 0.25 * (weighted[:, 1] + weighted[:, 2]) + sine_weight * (plain[:, 1] - plain[:, 2])
+    total = amplitude * terms[0] + amplitude.conjugate() * terms[1]
     # sum_tau rho r e^{-i w tau} = total / (2 * 1.5 M) (r is half of c p^tau + conj).
     window_sum = total / (3.0 * M)
     return (2.0 / fs) * (r0 + 2.0 * window_sum.real)
@@ -150,15 +161,21 @@ def expected_welch_vibration(
 def _oscillator_autocovariance(
     frequency: float, damping: float, sigma: float, fs: float
 ) -> tuple[float, float, float, complex]:
-    """Autocovariance of a vibration as ``r(t) = Re(c p^t)``: returns ``r(0)``, ``ln|p|``, ``arg p``, ``c``."""
-    a1, a2 = vibration_coefficients(frequency, damping, fs)
-    log_radius = -2 * np.pi * damping * frequency / fs
-    angle = 2 * np.pi * np.sqrt(1 - damping**2) * frequency / fs
-    radius = np.exp(log_radius)
+    """Autocovariance of a vibration as ``r(t) = Re(c p^t)``: returns ``r(0)``, ``ln|p|``, ``arg p``, ``c``.
+
+    The AR(2) coefficients are :func:`ttlqg.vibration_coefficients`' formula, unchecked
+    (the callers check, or fit within bounds).
+    """
+    x = 2 * math.pi * frequency / fs
+    a1 = 2 * math.exp(-damping * x) * math.cos(math.sqrt(1 - damping**2) * x)
+    a2 = -math.exp(-2 * damping * x)
+    log_radius = -damping * x
+    angle = math.sqrt(1 - damping**2) * x
+    radius = math.exp(log_radius)
     r0 = sigma**2 * (1 - a2) / ((1 + a2) * ((1 - a2) ** 2 - a1**2))
     r1 = a1 * r0 / (1 - a2)  # Yule-Walker: r(1) = a1 r(0) + a2 r(1)
     # r(0) = Re c and r(1) = Re(c p) fix c.
-    amplitude = complex(r0, (r0 * radius * np.cos(angle) - r1) / (radius * np.sin(angle)))
+    amplitude = complex(r0, (r0 * radius * math.cos(angle) - r1) / (radius * math.sin(angle)))
     return float(r0), float(log_radius), float(angle), amplitude
 
 
