@@ -30,6 +30,7 @@ arcsec or DM units); covariances are in those units squared; ``fs`` is in Hz.
 from __future__ import annotations
 
 import logging
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
@@ -415,10 +416,13 @@ def vibration_coefficients(frequency: float, damping: float, fs: float) -> tuple
         raise ParameterError(f"frequency must be below the Nyquist frequency fs/2={fs / 2:g} Hz, got {frequency:g}")
     if damping >= 1:
         raise ParameterError(f"damping must be < 1 (an underdamped oscillator), got {damping:g}")
-    x = 2 * np.pi * frequency / fs
-    a1 = 2 * np.exp(-damping * x) * np.cos(np.sqrt(1 - damping**2) * x)
-    a2 = -np.exp(-2 * damping * x)
-    return float(a1), float(a2)
+    return _vibration_ar2(frequency, damping, fs)
+
+
+def _vibration_ar2(frequency: float, damping: float, fs: float) -> tuple[float, float]:
+    """:func:`vibration_coefficients` unchecked, for fits whose bounds keep the parameters valid."""
+    x = 2 * math.pi * frequency / fs
+    return 2 * math.exp(-damping * x) * math.cos(math.sqrt(1 - damping**2) * x), -math.exp(-2 * damping * x)
 
 
 def vibration_component(frequency: float, damping: float, sigma: float, fs: float) -> StateSpace:

@@ -107,14 +107,25 @@ def ar_psd(coefficients: ArrayLike, sigma: float, freqs: ArrayLike, fs: float) -
     sigma = check.positive(sigma, "sigma", allow_zero=True)
     fs = check.positive(fs, "fs")
     f = check.as_finite(freqs, "freqs")
+    return _ar_psd_on(_ar_psd_cosines(f, fs, a.size), a, sigma, fs)
+
+
+def _ar_psd_cosines(freqs: NDArray, fs: float, order: int) -> NDArray:
+    """``cos(m w)`` for ``m = 1 .. order`` at ``w = 2 pi freqs / fs``: :func:`ar_psd`'s only
+    transcendental work, made once for a fit that evaluates many AR models on one grid."""
+    omega = 2 * np.pi * np.asarray(freqs, dtype=float) / fs
+    return np.cos(np.arange(1, order + 1)[:, None] * omega.reshape(1, -1)).reshape(order, *omega.shape)
+
+
+def _ar_psd_on(cosines: NDArray, a: NDArray, sigma: float, fs: float) -> NDArray:
+    """:func:`ar_psd` from its cosine table (:func:`_ar_psd_cosines` of ``a.size`` lags), unchecked."""
     # |1 - sum_j a_j e^{-i w j}|^2 = r(0) + 2 sum_m r(m) cos(m w), with r the
     # autocorrelation of the polynomial's coefficients [1, -a_1, ..., -a_p]: real cosines only.
     polynomial = np.concatenate([[1.0], -a])
     autocorrelation = np.correlate(polynomial, polynomial, mode="full")[a.size :]
-    omega = 2 * np.pi * f / fs
-    denominator = np.full(f.shape, autocorrelation[0])
+    denominator = np.full(cosines.shape[1:], autocorrelation[0])
     for lag in range(1, a.size + 1):
-        denominator += 2.0 * autocorrelation[lag] * np.cos(lag * omega)
+        denominator += 2.0 * autocorrelation[lag] * cosines[lag - 1]
     # The cosine sum of a root on (or a rounding away from) the unit circle can reach zero or just
     # below it; |.|^2 is never below the sum's rounding, so the PSD there is large but finite.
     np.maximum(denominator, 4.0 * np.finfo(float).eps * float(np.sum(np.abs(autocorrelation))), out=denominator)

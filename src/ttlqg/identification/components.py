@@ -10,8 +10,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from ..disturbance import Atmosphere, Vibration
-from ..models import _reflection_to_ar, vibration_coefficients
-from ..spectra import ar_psd, vibration_psd
+from ..models import _reflection_to_ar, _vibration_ar2, vibration_coefficients
+from ..spectra import _ar_psd_cosines, _ar_psd_on, ar_psd, vibration_psd
 from .fitting import _minimize, _propagate
 from .refine import MAX_DAMPING, MIN_DAMPING
 from .spectrum import WelchSpectrum, _expected_welch_vibration
@@ -113,10 +113,12 @@ def _fit_atmosphere(
     # atmosphere holds most of the variance, would otherwise be outvoted by thousands
     # of noise-dominated ones.
     weight = np.sqrt(spectrum.bin_width / f)
+    cosines = _ar_psd_cosines(f, spectrum.fs, order)  # the grid's, once: each evaluation is then a product
 
     def residual(p: lmfit.Parameters) -> NDArray:
         kappas = np.array([p[f"kappa{i + 1}"].value for i in range(order)])
-        model = ar_psd(_reflection_to_ar(kappas), float(np.exp(p["log_sigma"].value)), f, spectrum.fs) + floor
+        model = _ar_psd_on(cosines, _reflection_to_ar(kappas), float(np.exp(p["log_sigma"].value)), spectrum.fs)
+        model += floor
         return weight * (target - np.log(model))
 
     result = _minimize(residual, params, weight)
@@ -146,11 +148,25 @@ class _FittedVibration:
 
 
 def _vibration_model(
-    frequency: float, damping: float, sigma: float, spectrum: WelchSpectrum, expected: bool, bins: NDArray | None = None
+    frequency: float,
+    damping: float,
+    sigma: float,
+    spectrum: WelchSpectrum,
+    expected: bool,
+    bins: NDArray | None = None,
+    cosines: NDArray | None = None,
 ) -> NDArray:
-    """The vibration's PSD as the estimate sees it, at ``bins`` (all bins when None)."""
+    """The vibration's PSD as the estimate sees it, at ``bins`` (all bins when None).
+
+    ``cosines``: the AR(2) cosine table of those bins (``spectra._ar_psd_cosines``), which
+    a fit that evaluates the plain PSD many times on one window makes once.
+    """
     if expected:
         return _expected_welch_vibration(frequency, damping, sigma, spectrum, bins)
+    if cosines is None and bins is None:
+        cosines = spectrum._ar2_cosines
+    if cosines is not None:
+        return _ar_psd_on(cosines, np.array(_vibration_ar2(frequency, damping, spectrum.fs)), sigma, spectrum.fs)
     freqs = spectrum.freqs if bins is None else spectrum.freqs[bins]
     return vibration_psd(frequency, damping, sigma, freqs, spectrum.fs)
 
@@ -252,6 +268,7 @@ def _fit_oscillator(
     params.add("log_sigma", value=log_sigma, min=log_sigma - 12.0, max=log_sigma + 12.0)
     target = log_psd[window] - spectrum.log_bias
     background = known[window]
+    cosines = None if expected else _ar_psd_cosines(spectrum.freqs[window], fs, 2)
 
     def residual(p: lmfit.Parameters) -> NDArray:
         with np.errstate(all="ignore"):
@@ -262,6 +279,7 @@ def _fit_oscillator(
                 spectrum,
                 expected,
                 window,
+                cosines,
             )
             values = target - np.log(background + np.clip(model, 0.0, None))
         # A trial step at extreme parameters can overflow: make it a bad step, not a crash.

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
@@ -12,8 +13,8 @@ from numpy.typing import ArrayLike, NDArray
 from .. import _validation as check
 from ..disturbance import AxisModel, DisturbanceModel
 from ..errors import ParameterError
-from ..models import vibration_coefficients
-from ..spectra import ar_psd, welch_psd, welch_window_length
+from ..models import _vibration_ar2, vibration_coefficients
+from ..spectra import _ar_psd_cosines, ar_psd, welch_psd, welch_window_length
 from ..telemetry.checks import MIN_SAMPLES
 
 __all__ = ["WelchSpectrum", "welch_spectrum", "expected_welch_vibration", "expected_welch_psd", "MIN_SAMPLES"]
@@ -55,6 +56,11 @@ class WelchSpectrum:
     def bin_width(self) -> float:
         """Frequency resolution ``fs / nperseg`` in Hz."""
         return self.fs / self.nperseg
+
+    @functools.cached_property
+    def _ar2_cosines(self) -> NDArray:
+        """``cos(w)``, ``cos(2 w)`` at every bin: the AR(2) PSD's table, made once per spectrum."""
+        return _ar_psd_cosines(self.freqs, self.fs, 2)
 
     @property
     def log_bias(self) -> float:
@@ -163,12 +169,10 @@ def _oscillator_autocovariance(
 ) -> tuple[float, float, float, complex]:
     """Autocovariance of a vibration as ``r(t) = Re(c p^t)``: returns ``r(0)``, ``ln|p|``, ``arg p``, ``c``.
 
-    The AR(2) coefficients are :func:`ttlqg.vibration_coefficients`' formula, unchecked
-    (the callers check, or fit within bounds).
+    Unchecked (the callers check, or fit within bounds).
     """
+    a1, a2 = _vibration_ar2(frequency, damping, fs)
     x = 2 * math.pi * frequency / fs
-    a1 = 2 * math.exp(-damping * x) * math.cos(math.sqrt(1 - damping**2) * x)
-    a2 = -math.exp(-2 * damping * x)
     log_radius = -damping * x
     angle = math.sqrt(1 - damping**2) * x
     radius = math.exp(log_radius)
