@@ -9,7 +9,8 @@ axis the verdict finds wanting; here the tip axis, one of whose ten vibrations t
 PSD fit misses) under 5 s. The verdict's yardstick, the validated floor predictor
 (:mod:`ttlqg.prediction`: up to 512 lags, ridge and coupling by blocked
 cross-validation), is timed on its own on the same 80 s head the verdict fits it on,
-beside the AIC-chosen predictor of at most 64 lags it replaced.
+beside the AIC-chosen predictor of at most 64 lags it replaced, and beside itself with its
+solves in sequence on OpenBLAS's own threads (how it ran before :mod:`ttlqg._threads`).
 """
 
 from __future__ import annotations
@@ -42,6 +43,15 @@ def series_with_ten_vibrations(seed: int = 0) -> np.ndarray:
     return tt.simulate(model.with_delay(1), {"ol": tt.OpenLoop()}, N_SAMPLES, seed=seed)["ol"].residuals
 
 
+def floor_on_blas_threads(head: np.ndarray) -> list:
+    """The validated floor as it ran before :mod:`ttlqg._threads`: the ridge grid's solves one
+    after another, each on OpenBLAS's own threads (the comparison that module's docstring cites)."""
+    prediction = tt.prediction
+    grid = tuple(p for p in prediction.RIDGE_ORDERS if p <= prediction.MAX_AR_ORDER)
+    candidates = prediction._grid(grid, prediction.RIDGE_STRENGTHS, 0.25)
+    return prediction._validated_fit_with(None, head, [1, 2], 0.0, *candidates)
+
+
 def best_of(function, repeats: int) -> float:
     times = []
     for _ in range(repeats):
@@ -66,6 +76,7 @@ def main() -> None:
     head = data[: int(0.8 * N_SAMPLES)]
     floor = best_of(lambda: tt.prediction.fit_ar_predictors(head, (1, 2)), 3)
     old_floor = best_of(lambda: tt.prediction.fit_ar_predictors(head, (1, 2), order="aic", max_order=64), 3)
+    blas_floor = best_of(lambda: floor_on_blas_threads(head), 1)
     chosen = [p.order for p in tt.prediction.fit_ar_predictors(head, (1, 2))]
     found = [len(axis.vibrations) for axis in tt.identify(data, FS, n_vibrations=10, refine=False).model.axes]
     print(f"scipy.signal.welch (2 axes, {N_SAMPLES} samples): {welch * 1e3:8.2f} ms")
@@ -83,6 +94,10 @@ def main() -> None:
     print(
         f"floor predictor, validated (d = 1, 2; 80 s): {floor:6.3f} s  (orders {chosen}; "
         f"AIC up to 64 lags: {old_floor:.3f} s)"
+    )
+    print(
+        f"  the same floor, its solves in sequence on OpenBLAS's own threads: {blas_floor:6.3f} s "
+        f"({blas_floor / floor:4.2f} x; ttlqg._threads)"
     )
     verdict = "meets" if max(fixed, auto) < TARGET_SECONDS else "MISSES"
     print(f"PSD fit: {verdict} the aim of {TARGET_SECONDS:.0f} s")
