@@ -41,10 +41,13 @@ equations are blocks of one Gram matrix of the lagged series per block, built wi
 the lagged matrix (:func:`_lag_gram`: one FFT cross-correlation per axis pair, then
 the Toeplitz-like recursion down the diagonals), and the held-back errors come from
 the held block's Gram matrix as quadratic forms (recomputed in the time domain
-where they cancel to rounding). ``make bench`` times it (``bench_identify.py``): on the
-verdict's 80 s head at 1 kHz, delays 1 and 2, 2.7 s on a slow 2-core VM where the PSD
-fit of the same series took 5.9 s, against 0.06 s for the AIC-chosen order of at most
-64 lags it replaced.
+where they cancel to rounding). The ridge grid's solves of one order are independent:
+they run on one BLAS thread each, several at a time in threads of ttlqg's own
+(:mod:`ttlqg._threads`). ``make bench`` times it (``bench_identify.py``): on the verdict's
+80 s head at 1 kHz, delays 1 and 2, 2.4-2.6 s on a slow 2-core VM (3.4 s with the solves
+in sequence on OpenBLAS's threads; 4.9 s against 21.8 s with two other processes running),
+where the PSD fit of the same series took 5.8 s, against 0.06 s for the AIC-chosen order
+of at most 64 lags it replaced.
 
 ``order="aic"`` (Akaike's criterion on the training residuals,
 :math:`N \ln\det\hat\Sigma_p + 2 p m^2`, over the same grid with ten rows per
