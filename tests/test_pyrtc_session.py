@@ -108,6 +108,7 @@ def test_an_open_loop_session_is_its_modes(tmp_path):
         ("no_im", TelemetryFormatError, "give reconstructor="),
         ("no_delay", ParameterError, "needs the loop's delay"),
         ("hole", TelemetryFormatError, "missed frames"),
+        ("command_hole", TelemetryFormatError, "stream 'wfc' missed frames inside the residual's span: 1 residual"),
         ("bad_modes", ParameterError, r"modes must be distinct indices in \[0, 4\)"),
         ("no_signal", TelemetryFormatError, "no 'signal' stream"),
         ("bad_manifest", TelemetryFormatError, "not a readable pyRTC session manifest"),
@@ -129,6 +130,10 @@ def test_a_session_without_what_is_needed_is_a_named_error(closed_loop, tmp_path
         ids = np.load(folder / "signal" / "frame_ids.npy")
         ids[700:] += 1
         np.save(folder / "signal" / "frame_ids.npy", ids)
+    elif change == "command_hole":  # pyRTC's capture thread missed one command publication
+        ids = np.load(folder / "wfc" / "frame_ids.npy")
+        ids[700:] += 1
+        np.save(folder / "wfc" / "frame_ids.npy", ids)
     elif change == "bad_modes":
         options["modes"] = (0, 4)
     elif change == "no_signal":

@@ -359,7 +359,12 @@ def read_pyrtc_session(
             )
         first, last = have.index(True), len(have) - 1 - have[::-1].index(True)
         if not all(have[first : last + 1]):
-            raise TelemetryFormatError(f"{folder.name}: the command stream misses frames inside the residual's span")
+            missing = [int(ids[k]) for k in range(first, last + 1) if not have[k]]
+            raise TelemetryFormatError(
+                f"{folder.name}: the session's stream {command_name!r} missed frames inside the residual's "
+                f"span: {len(missing)} residual frame(s) have no command at delay {delay}, first id {missing[0]}; "
+                "a pseudo-open loop cannot be rebuilt across a hole"
+            )
         picked = applied[[rows[k] for k in range(first, last + 1)]]
         open_loop = residual_modes[first : last + 1, chosen] - picked
     else:
