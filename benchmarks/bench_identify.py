@@ -49,7 +49,7 @@ def floor_on_blas_threads(head: np.ndarray) -> list:
     prediction = tt.prediction
     grid = tuple(p for p in prediction.RIDGE_ORDERS if p <= prediction.MAX_AR_ORDER)
     candidates = prediction._grid(grid, prediction.RIDGE_STRENGTHS, 0.25)
-    return prediction._validated_fit_with(None, head, [1, 2], 0.0, *candidates)
+    return prediction._validated_fit(head, [1, 2], 0.0, *candidates, in_threads=False)
 
 
 def best_of(function, repeats: int) -> float:

@@ -5,11 +5,12 @@ from __future__ import annotations
 import threading
 
 import numpy as np
+import pytest
 import scipy.linalg  # noqa: F401  (loads the BLAS the limits act on)
 from threadpoolctl import threadpool_info, threadpool_limits
 
 import ttlqg as tt
-from ttlqg._threads import own_threads
+from ttlqg._threads import map_in_own_threads, own_threads
 
 
 def _blas_threads() -> list[int]:
@@ -66,3 +67,23 @@ def test_a_validated_fit_in_threads_equals_the_sequential_one():
         assert a.order == b.order
         np.testing.assert_array_equal(a.coefficients, b.coefficients)
         np.testing.assert_array_equal(a.training_variance, b.training_variance)
+
+
+def test_map_in_own_threads_keeps_the_order_and_raises_what_a_call_raises():
+    items = list(range(40))
+    assert _map_squares(items) == [i * i for i in items]
+    with threadpool_limits(1):  # width 1: every call in the caller's thread
+        callers = map_in_own_threads(lambda _: threading.get_ident(), items)
+    assert set(callers) == {threading.get_ident()}
+
+    def fails_on_seven(i: int) -> int:
+        if i == 7:
+            raise ValueError("seven")
+        return i
+
+    with pytest.raises(ValueError, match="seven"):
+        map_in_own_threads(fails_on_seven, items)
+
+
+def _map_squares(items: list[int]) -> list[int]:
+    return map_in_own_threads(lambda i: i * i, items)

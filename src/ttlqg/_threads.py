@@ -16,6 +16,9 @@ stays on one core), at most the CPUs the process may run on. Blocks nest, in one
 thread or several: the inner ones inherit the outer one's width. The BLAS limit is process-wide (that is how
 OpenBLAS is built): another thread of the caller's that uses BLAS meanwhile runs on
 one thread too.
+
+:func:`map_in_own_threads` runs independent calls on it, as many at once as the width
+allows (the one pattern every caller uses).
 """
 
 from __future__ import annotations
@@ -23,14 +26,16 @@ from __future__ import annotations
 import functools
 import os
 import threading
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterable, Iterator
+from concurrent.futures import ThreadPoolExecutor
 from contextlib import contextmanager
 from typing import Any, ParamSpec, TypeVar
 
-__all__ = ["own_threads", "in_own_threads"]
+__all__ = ["own_threads", "in_own_threads", "map_in_own_threads"]
 
 _P = ParamSpec("_P")
 _R = TypeVar("_R")
+_T = TypeVar("_T")
 
 # The limit is process-wide, so the blocks are counted process-wide: the first sets it,
 # the last restores it, whichever threads they run in (two identifications in two threads
@@ -84,3 +89,20 @@ def in_own_threads(function: Callable[_P, _R]) -> Callable[_P, _R]:
             return function(*args, **kwargs)
 
     return wrapper
+
+
+def map_in_own_threads(function: Callable[[_T], _R], items: Iterable[_T]) -> list[_R]:
+    """``[function(item) for item in items]``, as many at once as :func:`own_threads` allows.
+
+    In order; one after another in the caller's thread when the width is 1 (or there is
+    one item). Worth it where ``function`` spends its time outside the GIL (LAPACK,
+    scipy's filters). An exception in any call is raised here.
+    """
+    items = list(items)
+    with own_threads() as width:
+        workers = min(len(items), width)
+        if workers <= 1:
+            return [function(item) for item in items]
+        with ThreadPoolExecutor(max_workers=workers) as pool:
+            return list(pool.map(function, items))
+

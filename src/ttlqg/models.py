@@ -409,6 +409,15 @@ def vibration_coefficients(frequency: float, damping: float, fs: float) -> tuple
     tuple of float
         ``(a1, a2)``.
     """
+    return _vibration_ar2(*_check_vibration(frequency, damping, fs))
+
+
+def _check_vibration(frequency: float, damping: float, fs: float) -> tuple[float, float, float]:
+    """``(frequency, damping, fs)`` as floats, or the error naming the first out of range.
+
+    A vibration is a line below the Nyquist frequency with a damping ratio in (0, 1): what
+    :func:`vibration_coefficients` and every other public function of a vibration accept.
+    """
     fs = check.positive(fs, "fs")
     frequency = check.positive(frequency, "frequency")
     damping = check.positive(damping, "damping")
@@ -416,7 +425,7 @@ def vibration_coefficients(frequency: float, damping: float, fs: float) -> tuple
         raise ParameterError(f"frequency must be below the Nyquist frequency fs/2={fs / 2:g} Hz, got {frequency:g}")
     if damping >= 1:
         raise ParameterError(f"damping must be < 1 (an underdamped oscillator), got {damping:g}")
-    return _vibration_ar2(frequency, damping, fs)
+    return frequency, damping, fs
 
 
 def _vibration_ar2(frequency: float, damping: float, fs: float) -> tuple[float, float]:

@@ -61,8 +61,8 @@ commands the opposite of a prediction, :class:`ttlqg.Predictive`, is in
 
 from __future__ import annotations
 
+import contextlib
 import itertools
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import numpy as np
@@ -70,7 +70,7 @@ import scipy.linalg
 from numpy.typing import ArrayLike, NDArray
 
 from . import _validation as check
-from ._threads import own_threads
+from ._threads import map_in_own_threads, own_threads
 from .errors import ParameterError, ShapeError
 from .models import split_delay
 
@@ -319,28 +319,29 @@ def _validated_fit(
     orders: list[int],
     ridges: list[float],
     validation: float,
+    *,
+    in_threads: bool = True,
 ) -> list[ARPredictor]:
     """Per axis and delay, the order, ridge and coupling that predict held-back blocks best (module docstring).
 
     The ridge grid's factorisations run on BLAS's one thread each, several at a time in
     threads of our own (:mod:`ttlqg._threads`: on a machine shared with other work,
-    OpenBLAS's own threads cost several times what they save).
+    OpenBLAS's own threads cost several times what they save). ``in_threads=False``:
+    one after another on BLAS's own threads, as before that module (what
+    ``benchmarks/bench_identify.py`` compares); the predictors are the same.
     """
-    with own_threads() as width:
-        if width == 1:
-            return _validated_fit_with(None, data, delays, fraction, orders, ridges, validation)
-        with ThreadPoolExecutor(max_workers=width) as pool:
-            return _validated_fit_with(pool, data, delays, fraction, orders, ridges, validation)
+    with own_threads() if in_threads else contextlib.nullcontext():
+        return _validated_fit_in(data, delays, fraction, orders, ridges, validation, in_threads)
 
 
-def _validated_fit_with(
-    pool: ThreadPoolExecutor | None,
+def _validated_fit_in(
     data: NDArray,
     delays: list[int],
     fraction: float,
     orders: list[int],
     ridges: list[float],
     validation: float,
+    in_threads: bool,
 ) -> list[ARPredictor]:
     n_samples, n_axes = data.shape
     lead = max(delays)
@@ -434,8 +435,8 @@ def _validated_fit_with(
             scored = [system(h, _Candidate(p, 0.0, axis), columns) for h in held]
             # Every (ridge, fold) solve is independent: spread over our own threads when large.
             tasks = [(block, right, ridge) for ridge in ridges for block, right in systems]
-            if pool is not None and systems[0][0].shape[0] >= _PARALLEL_UNKNOWNS:
-                solutions = list(pool.map(lambda task: solve(*task), tasks))
+            if in_threads and systems[0][0].shape[0] >= _PARALLEL_UNKNOWNS:
+                solutions = map_in_own_threads(lambda task: solve(*task), tasks)
             else:
                 solutions = [solve(*task) for task in tasks]
             for r, ridge in enumerate(ridges):

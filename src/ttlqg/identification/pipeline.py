@@ -3,14 +3,13 @@
 from __future__ import annotations
 
 import logging
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import replace
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from .. import _validation as check
-from .._threads import in_own_threads, own_threads
+from .._threads import in_own_threads, map_in_own_threads
 from ..disturbance import Atmosphere, AxisModel, DisturbanceModel, Residual, default_axis_names
 from ..errors import ParameterError, ShapeError
 from ..models import _reflection_to_ar
@@ -315,12 +314,7 @@ def _refine_axes(
             axes[index], series[:, index], fs, delay=delay, multi_start=multi_start, max_iterations=max_iterations
         )
 
-    with own_threads() as width:  # BLAS on one thread in each of ours
-        workers = min(len(axes), width)
-        if workers <= 1:
-            return [one(i) for i in range(len(axes))]
-        with ThreadPoolExecutor(max_workers=workers) as pool:
-            return list(pool.map(one, range(len(axes))))
+    return map_in_own_threads(one, range(len(axes)))
 
 
 def _choose_ar_order(axis: AxisModel, series: NDArray, fs: float, max_order: int) -> AxisModel:
@@ -372,13 +366,7 @@ def _extend_ar_order(axis: AxisModel, series: NDArray, fs: float, max_order: int
         return _bic(fitted, order, axis, y.size), order, fitted.axis
 
     start = refine_axis(base, y, fs, multi_start=False, free="atmosphere", max_iterations=1)
-    results = [(_bic(start, current, axis, y.size), current, axis)]
-    with own_threads() as width:
-        if width <= 1:
-            results += [fit(candidate) for candidate in starts]
-        else:
-            with ThreadPoolExecutor(max_workers=width) as pool:
-                results += list(pool.map(fit, starts))
+    results = [(_bic(start, current, axis, y.size), current, axis), *map_in_own_threads(fit, starts)]
     _, order, chosen = min(results, key=lambda item: item[0])
     logger.info("axis %s: BIC chose an AR(%d) atmosphere", axis.name, order)
     return chosen

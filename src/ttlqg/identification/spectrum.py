@@ -13,7 +13,7 @@ from numpy.typing import ArrayLike, NDArray
 from .. import _validation as check
 from ..disturbance import AxisModel, DisturbanceModel
 from ..errors import ParameterError
-from ..models import _vibration_ar2, vibration_coefficients
+from ..models import _check_vibration, _vibration_ar2
 from ..spectra import _ar_psd_cosines, ar_psd, welch_psd, welch_window_length
 from ..telemetry.checks import MIN_SAMPLES
 
@@ -134,7 +134,7 @@ def expected_welch_vibration(
     ndarray
         Units squared per Hz, one value per frequency (or bin).
     """
-    vibration_coefficients(frequency, damping, spectrum.fs)  # refuses a line outside (0, fs/2) or damping >= 1
+    frequency, damping, _ = _check_vibration(frequency, damping, spectrum.fs)
     return _expected_welch_vibration(frequency, damping, sigma, spectrum, bins)
 
 
