@@ -90,9 +90,16 @@ def filter_riccati(A: NDArray, C: NDArray, W: NDArray, v: float, *, polish: bool
     G = np.outer(C, C) / v
     H = W.copy()
     previous = np.inf
+    # LAPACK's solver called directly, on one right-hand-side buffer: numpy's solve and hstack
+    # cost more than the n = 20 arithmetic, and a refinement evaluates this thousands of times.
+    (gesv,) = scipy.linalg.get_lapack_funcs(("gesv",), (A,))
+    both = np.empty((n, 2 * n), order="F")
     for _ in range(64):
         M = identity + G @ H
-        solved = np.linalg.solve(M, np.hstack([Ak, G]))
+        both[:, :n], both[:, n:] = Ak, G
+        _, _, solved, info = gesv(M, both)
+        if info > 0:  # a singular step: numpy's LinAlgError, as before
+            raise np.linalg.LinAlgError("Singular matrix")
         MA, MG = solved[:, :n], solved[:, n:]
         H_next = H + Ak.T @ H @ MA
         G = G + Ak @ MG @ Ak.T
