@@ -556,7 +556,7 @@ def test_a_missing_file_is_reported_before_the_fitting_libraries_load(tmp_path):
         from click.testing import CliRunner
         from ttlqg.cli import cli
         result = CliRunner().invoke(cli, ["identify", {str(tmp_path / "missing.npy")!r}, "--fs", "100"])
-        print(result.exit_code, "lmfit" in sys.modules, result.output.strip().splitlines()[-1])
+        print(result.exit_code, "scipy.optimize" in sys.modules, result.output.strip().splitlines()[-1])
         """
     )
     run = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)

@@ -391,8 +391,8 @@ def test_help_still_prints_in_full():
 
 
 def test_the_cli_answers_help_without_importing_the_numerical_stack():
-    """Lazy imports (what makes `ttlqg --help` fast): importing the CLI loads no scipy, lmfit or matplotlib."""
-    code = "import sys, ttlqg.cli; print(sorted(m for m in ('scipy', 'lmfit', 'matplotlib') if m in sys.modules))"
+    """Lazy imports (what makes `ttlqg --help` fast): importing the CLI loads no scipy or matplotlib."""
+    code = "import sys, ttlqg.cli; print(sorted(m for m in ('scipy', 'matplotlib') if m in sys.modules))"
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60, check=True)
     assert done.stdout.strip() == "[]"
 

@@ -102,7 +102,7 @@ if TYPE_CHECKING:  # the same names, eagerly, for type checkers and IDEs
     from .tuning.self_tuning import SelfTuning
 
 # Names resolve on first use (PEP 562), so `ttlqg --help` and argument errors need not
-# import scipy, lmfit and matplotlib: each name below loads its module when asked for.
+# import scipy and matplotlib: each name below loads its module when asked for.
 _LAZY: dict[str, str] = {
     "ClosedLoop": "analysis",
     "best_integrator": "analysis",

@@ -1,6 +1,6 @@
 """Names of a package that load their module on first use (PEP 562), for packages whose imports are costly.
 
-``ttlqg --help`` must not import scipy, and the real-time processes must not import lmfit:
+``ttlqg --help`` must not import scipy, and the real-time processes must not import the fitting code:
 a package lists which module holds each of its names, and :func:`lazy_names` gives it the
 module-level ``__getattr__`` and ``__dir__`` that import that module when a name is asked for.
 """

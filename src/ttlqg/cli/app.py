@@ -26,7 +26,7 @@ from ..errors import ParameterError, TtlqgError
 if TYPE_CHECKING:
     from ..identification import IdentifyOptions
 
-# The numerical modules (scipy, lmfit, matplotlib behind them) are imported where a
+# The numerical modules (scipy and matplotlib behind them) are imported where a
 # command uses them, so that `ttlqg --help` and argument errors answer at once.
 
 __all__ = ["cli", "main", "reports_errors", "apply", "stdout", "stderr"]

@@ -12,9 +12,9 @@ Per axis, on the one-sided Welch PSD with the paper's window (:func:`ttlqg.welch
 3. **Atmosphere**: AR(p) fitted to the log PSD with the peaks masked, plus the noise
    floor; stationarity is enforced by fitting reflection coefficients in (-1, 1), so
    :math:`a_1` of an AR(2) ranges over (-2, 2).
-4. **Vibrations**, largest first (height above the power law), each fitted with lmfit
-   (bounded least squares on the log PSD) in a window around its peak, over the
-   background of everything fitted so far and with the other peaks masked: frequency
+4. **Vibrations**, largest first (height above the power law), each fitted by bounded
+   least squares on the log PSD (scipy's trust-region reflective) in a window around
+   its peak, over the background of everything fitted so far and with the other peaks masked: frequency
    bounded to one PSD bin around the detected peak, damping fitted as ``log k``,
    ``log sigma``. A peak a few bins wide is fitted through the *expected Welch
    estimate* of the oscillator (its autocovariance times the Hann window's lag
@@ -65,7 +65,7 @@ if TYPE_CHECKING:  # the same names, eagerly, for type checkers and IDEs
     from .spectrum import MIN_SAMPLES, WelchSpectrum, expected_welch_psd, expected_welch_vibration, welch_spectrum
 
 # Names resolve on first use (PEP 562): IdentifyOptions, which the command line builds
-# before it reads a file, must not load the fitting libraries (lmfit, scipy.signal).
+# before it reads a file, must not load the fitting libraries (scipy.optimize, scipy.signal).
 _LAZY = {
     "InnovationFilter": "innovations",
     "axis_innovation_filter": "innovations",

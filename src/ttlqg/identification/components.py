@@ -5,14 +5,13 @@ from __future__ import annotations
 import logging
 from dataclasses import dataclass
 
-import lmfit
 import numpy as np
 from numpy.typing import NDArray
 
 from ..disturbance import Atmosphere, Vibration
 from ..models import _reflection_to_ar, _vibration_ar2, vibration_coefficients
 from ..spectra import _ar_psd_cosines, _ar_psd_on, ar_psd, vibration_psd
-from .fitting import _minimize, _propagate
+from .fitting import _BoundedFit, _minimize, _propagate
 from .refine import MAX_DAMPING, MIN_DAMPING
 from .spectrum import WelchSpectrum, _expected_welch_vibration
 
@@ -102,10 +101,10 @@ def _fit_atmosphere(
         sigma0 = _initial_sigma(psd[bins] - noise - fixed[bins], psd[bins], level)
     else:
         reflection, sigma0 = previous.reflection, previous.sigma
-    params = lmfit.Parameters()
-    for i, kappa in enumerate(reflection):
-        params.add(f"kappa{i + 1}", value=float(np.clip(kappa, -0.995, 0.995)), min=-0.99999, max=0.99999)
-    params.add("log_sigma", value=np.log(max(sigma0, 1e-30)))
+    names = (*(f"kappa{i + 1}" for i in range(order)), "log_sigma")
+    start = np.array([*np.clip(reflection, -0.995, 0.995), np.log(max(sigma0, 1e-30))], dtype=float)
+    lower = np.array([-0.99999] * order + [-np.inf])
+    upper = np.array([0.99999] * order + [np.inf])
     target = log_psd[bins] - spectrum.log_bias
     floor = noise + fixed[bins]
     # Each bin weighted by the log-frequency interval it covers, so that every decade
@@ -115,20 +114,17 @@ def _fit_atmosphere(
     weight = np.sqrt(spectrum.bin_width / f)
     cosines = _ar_psd_cosines(f, spectrum.fs, order)  # the grid's, once: each evaluation is then a product
 
-    def residual(p: lmfit.Parameters) -> NDArray:
-        kappas = np.array([p[f"kappa{i + 1}"].value for i in range(order)])
-        model = _ar_psd_on(cosines, _reflection_to_ar(kappas), float(np.exp(p["log_sigma"].value)), spectrum.fs)
+    def residual(theta: NDArray) -> NDArray:
+        model = _ar_psd_on(cosines, _reflection_to_ar(theta[:order]), float(np.exp(theta[order])), spectrum.fs)
         model += floor
         return weight * (target - np.log(model))
 
-    result = _minimize(residual, params, weight)
-    kappas = np.array([result.params[f"kappa{i + 1}"].value for i in range(order)])
+    result = _minimize(residual, names, start, lower, upper, weight)
+    kappas = result.values[:order].copy()
     coefficients = _reflection_to_ar(kappas)
-    sigma = float(np.exp(result.params["log_sigma"].value))
-    coefficient_stderr = _propagate(
-        lambda k: _reflection_to_ar(k), kappas, result, [f"kappa{i + 1}" for i in range(order)]
-    )
-    log_sigma_stderr = result.params["log_sigma"].stderr
+    sigma = float(np.exp(result.value("log_sigma")))
+    coefficient_stderr = _propagate(lambda k: _reflection_to_ar(k), kappas, result, list(names[:order]))
+    log_sigma_stderr = result.error("log_sigma")
     atmosphere = Atmosphere(
         coefficients=tuple(float(c) for c in coefficients),
         sigma=sigma,
@@ -205,22 +201,22 @@ def _fit_vibration(
         # the fit, not the noisiest bin, is the better centre.
         center = f0 if attempt == 0 else frequency
         result = _fit_oscillator(spectrum, log_psd, known, window, center, (frequency, damping, sigma), expected)
-        frequency = float(result.params["frequency"].value)
-        damping = float(np.exp(result.params["log_damping"].value))
-        sigma = float(np.exp(result.params["log_sigma"].value))
+        frequency = result.value("frequency")
+        damping = float(np.exp(result.value("log_damping")))
+        sigma = float(np.exp(result.value("log_sigma")))
         needed = int(np.ceil(3 * 2 * damping * frequency / df))
         if needed <= half or half >= freqs.size // 8:
             break
         half = min(needed, freqs.size // 8)
-    log_damping_stderr = result.params["log_damping"].stderr
-    log_sigma_stderr = result.params["log_sigma"].stderr
+    log_damping_stderr = result.error("log_damping")
+    log_sigma_stderr = result.error("log_sigma")
     # Narrower than a bin, or a damping the fit cannot pin down within a factor e: undetermined.
     determined = 2 * damping * frequency >= df and log_damping_stderr is not None and log_damping_stderr < 1.0
     vibration = Vibration(
         frequency=frequency,
         damping=damping,
         sigma=sigma,
-        frequency_stderr=result.params["frequency"].stderr,
+        frequency_stderr=result.error("frequency"),
         damping_stderr=None if log_damping_stderr is None else damping * log_damping_stderr,
         sigma_stderr=None if log_sigma_stderr is None else sigma * log_sigma_stderr,
         damping_determined=bool(determined),
@@ -248,34 +244,35 @@ def _fit_oscillator(
     detected: float,
     start: tuple[float, float, float],
     expected: bool,
-) -> lmfit.minimizer.MinimizerResult:
+) -> _BoundedFit:
     """Bounded least squares of the log PSD in ``window``: frequency within one bin of ``detected``."""
     df, fs = spectrum.bin_width, spectrum.fs
     frequency, damping, sigma = start
-    params = lmfit.Parameters()
     # One bin around the detected peak (the paper's bound); for a peak broader than a
     # few bins the highest bin of a noisy estimate strays by up to its half-power width.
     reach = max(df, 2 * damping * frequency)
     low, high = max(detected - reach, df / 4), min(detected + reach, fs / 2 - df / 4)
-    params.add("frequency", value=float(np.clip(frequency, low, high)), min=low, max=high)
-    params.add(
-        "log_damping",
-        value=float(np.log(np.clip(damping, 2 * MIN_DAMPING, 0.9 * MAX_DAMPING))),
-        min=np.log(MIN_DAMPING),
-        max=np.log(MAX_DAMPING),
-    )
     log_sigma = float(np.log(max(sigma, 1e-30)))
-    params.add("log_sigma", value=log_sigma, min=log_sigma - 12.0, max=log_sigma + 12.0)
+    names = ("frequency", "log_damping", "log_sigma")
+    initial = np.array(
+        [
+            float(np.clip(frequency, low, high)),
+            float(np.log(np.clip(damping, 2 * MIN_DAMPING, 0.9 * MAX_DAMPING))),
+            log_sigma,
+        ]
+    )
+    lower = np.array([low, np.log(MIN_DAMPING), log_sigma - 12.0])
+    upper = np.array([high, np.log(MAX_DAMPING), log_sigma + 12.0])
     target = log_psd[window] - spectrum.log_bias
     background = known[window]
     cosines = None if expected else _ar_psd_cosines(spectrum.freqs[window], fs, 2)
 
-    def residual(p: lmfit.Parameters) -> NDArray:
+    def residual(theta: NDArray) -> NDArray:
         with np.errstate(all="ignore"):
             model = _vibration_model(
-                p["frequency"].value,
-                float(np.exp(p["log_damping"].value)),
-                float(np.exp(p["log_sigma"].value)),
+                float(theta[0]),
+                float(np.exp(theta[1])),
+                float(np.exp(theta[2])),
                 spectrum,
                 expected,
                 window,
@@ -285,7 +282,7 @@ def _fit_oscillator(
         # A trial step at extreme parameters can overflow: make it a bad step, not a crash.
         return np.nan_to_num(values, nan=1e3, posinf=1e3, neginf=-1e3)
 
-    return _minimize(residual, params)
+    return _minimize(residual, names, initial, lower, upper)
 
 
 def _atmosphere_psd(spectrum: WelchSpectrum, atmosphere: _FittedAtmosphere | None) -> NDArray:

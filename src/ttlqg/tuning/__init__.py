@@ -28,7 +28,7 @@ if TYPE_CHECKING:  # the same names, eagerly, for type checkers and IDEs
     from .sweep import SweepCell, SweepResult, plan_sweep, run_sweep
 
 # Names resolve on first use (PEP 562): the real-time processes import .self_tuning and
-# must not load the identification (lmfit) that .evaluation needs when they start.
+# must not load the identification (scipy.optimize) that .evaluation needs when they start.
 _LAZY = {
     "TuningDesign": "closed_loop_design",
     "TuningEvent": "closed_loop_design",

@@ -291,7 +291,7 @@ def design_from_closed_loop(
         with its reason.
     """
     # Deferred, not for a cycle: the real-time processes import this module (through
-    # SelfTuning) and must not load lmfit when they start; the design worker loads it.
+    # SelfTuning) and must not load the identification when they start; the design worker loads it.
     from ..identification import ADEQUACY_LIMIT, IdentifyOptions, identify
 
     started = time.perf_counter()
