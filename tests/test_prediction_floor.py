@@ -27,7 +27,8 @@ def _explicit_gram(centred: np.ndarray, n_columns: int, lead: int, first: int, s
 
 
 @pytest.mark.parametrize(
-    ("n_axes", "n_columns", "lead", "first", "stop"), [(1, 7, 1, 6, 300), (2, 12, 2, 20, 517), (3, 5, 0, 4, 90)]
+    ("n_axes", "n_columns", "lead", "first", "stop"),
+    [(1, 7, 1, 6, 300), (2, 12, 2, 20, 517), (3, 5, 0, 4, 90), (2, 40, 2, 45, 47)],  # the last: rows built
 )
 def test_the_gram_matrix_without_the_lagged_matrix_equals_the_products(rng, n_axes, n_columns, lead, first, stop):
     centred = rng.standard_normal((stop + lead + 3, n_axes)) @ rng.standard_normal((n_axes, n_axes))

@@ -284,6 +284,9 @@ def _lag_gram(centred: NDArray, n_columns: int, lead: int, first: int, stop: int
     if first + lead - (n_columns - 1) < 0 or stop - 1 + lead > centred.shape[0] - 1 or stop <= first:
         raise ShapeError(f"rows {first}..{stop - 1} with {n_columns} columns need samples outside the series")
     k = n_columns * n_axes
+    if stop - first <= n_columns:  # a few rows (a fold's edge): the lagged rows themselves cost less
+        rows = centred[np.arange(first + lead, stop + lead)[:, None] - np.arange(n_columns)[None, :]].reshape(-1, k)
+        return rows.T @ rows
     gram = np.empty((k, k))
     newest = centred[first + lead : stop + lead]
     window = centred[first + lead - (n_columns - 1) : stop + lead]
@@ -407,7 +410,8 @@ def _validated_fit_in(
         scale = float(np.trace(block)) / block.shape[0]
         system_matrix = block + ridge * scale * np.eye(block.shape[0]) if ridge > 0 else block
         try:
-            theta = scipy.linalg.cho_solve(scipy.linalg.cho_factor(system_matrix, check_finite=False), right)
+            factor = np.linalg.cholesky(system_matrix)
+            theta = scipy.linalg.cho_solve((factor, True), right, check_finite=False)
         except np.linalg.LinAlgError:
             return None
         return theta if np.all(np.isfinite(theta)) else None
