@@ -37,7 +37,7 @@ from numpy.typing import ArrayLike, NDArray
 from .. import _validation as check
 from ..disturbance import Atmosphere, AxisModel
 from ..errors import ParameterError, ShapeError
-from ..models import _ar_to_reflection, _reflection_to_ar, vibration_coefficients
+from ..models import _ar_to_reflection, _reflection_to_ar, _vibration_ar2
 from ..spectra import ar_psd, welch_window_length
 from .innovations import innovation_filter
 
@@ -153,7 +153,8 @@ def _unpack(theta: NDArray, layout: _Layout, fs: float) -> tuple[list[tuple[NDAr
         position = layout.ar_order + 1
     for _ in range(layout.n_vibrations):
         frequency, log_damping, log_sigma = theta[position : position + 3]
-        a1, a2 = vibration_coefficients(float(frequency), float(np.exp(log_damping)), fs)
+        # Unchecked: the layout's bounds keep the line below 0.499 fs and its damping in (0, 0.5].
+        a1, a2 = _vibration_ar2(float(frequency), float(np.exp(log_damping)), fs)
         components.append((np.array([a1, a2]), float(np.exp(log_sigma))))
         position += 3
     return components, float(np.exp(theta[position]))
