@@ -49,6 +49,17 @@ def test_client_without_bench_times_out():
             optics.get_frame()
         with pytest.raises(tt.ShapeError, match=r"command must have shape \(5,\)"):
             optics.set_dm("flat", [0.0, 0.0])
+        # The control loop's fast path (a float64 vector of the right length) refuses
+        # what the full check refuses, and leaves the channel as it was.
+        optics.set_dm("correction", np.array([0.1, 0.0, 0.0, 0.0, 0.0]))
+        for bad in (np.nan, np.inf, -np.inf):
+            with pytest.raises(tt.NonFiniteError, match="command must be finite"):
+                optics.set_dm("correction", np.array([0.0, 0.0, bad, 0.0, 0.0]))
+        with pytest.raises(tt.ShapeError, match=r"command must have shape \(5,\)"):
+            optics.set_dm("correction", np.zeros(6))
+        with pytest.raises(tt.ParameterError, match="must be real"):
+            optics.set_dm("correction", np.zeros(5, dtype=complex) + 1j)
+        np.testing.assert_array_equal(optics.dm_channel("correction"), [0.1, 0.0, 0.0, 0.0, 0.0])
 
 
 def test_bench_folds_the_disturbance_into_its_frames():

@@ -118,6 +118,16 @@ class _NonFinite(tt.Integrator):
         return np.array([np.nan, 0.0]) if self.count > self.frame else super().step(y)
 
 
+class _WrongLength(tt.Integrator):
+    def __init__(self, frame: int):
+        super().__init__(0.3)
+        self.count, self.frame = 0, frame
+
+    def step(self, y):
+        self.count += 1
+        return np.zeros(3) if self.count > self.frame else super().step(y)
+
+
 class _Interrupting(tt.Integrator):
     def __init__(self, frame: int, signal_number: int = signal.SIGINT):
         super().__init__(0.3)
@@ -135,6 +145,7 @@ class _Interrupting(tt.Integrator):
     [
         (_Exploding(30), "controller raised RuntimeError at frame 30: boom"),
         (_NonFinite(30), "non-finite command at frame 30"),
+        (_WrongLength(30), "controller returned a command of shape (3,) at frame 30, expected (2,)"),
         (_Interrupting(30), "interrupted by SIGINT"),
         (_Interrupting(30, signal.SIGTERM), "interrupted by SIGTERM"),
     ],

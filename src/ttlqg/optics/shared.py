@@ -16,6 +16,7 @@ The layout, its header words and the driver's states are named in
 from __future__ import annotations
 
 import logging
+import math
 import time
 from multiprocessing import shared_memory
 
@@ -97,6 +98,7 @@ class SharedMemoryOptics:
             raise ShapeError(f"modes must have {n_modes} entries to match the block, got {len(modes)}")
         self._views = _Views(self._block, ny, nx, n_modes, n_channels)
         self._modes = tuple(modes)
+        self._shape = (len(self._modes),)  # a command's
         self._max_command = float(max_command)
         self._timeout = check.positive(timeout, "timeout")
         self._last_counter = int(self._views.header[Word.FRAME_COUNTER])
@@ -132,9 +134,20 @@ class SharedMemoryOptics:
     def set_dm(self, channel: str, command: ArrayLike) -> None:
         """Write one channel under its sequence number."""
         index = self._channel_index(channel)
-        values = check.as_finite(command, "command").reshape(-1)
-        if values.size != len(self._modes):
-            raise ShapeError(f"command must have shape ({len(self._modes)},), got {np.shape(command)}")
+        values = command
+        # The control loop's case, checked cheaply (it writes every frame): a float64
+        # vector of the right length whose sum, in Python floats, is finite (a NaN or an
+        # infinity makes it NaN or infinite; so may an overflow, which the full check then
+        # passes). Anything else takes the full check.
+        if not (
+            type(values) is np.ndarray
+            and values.dtype == np.float64
+            and values.shape == self._shape
+            and math.isfinite(sum(values.tolist()))
+        ):
+            values = check.as_finite(command, "command").reshape(-1)
+            if values.size != len(self._modes):
+                raise ShapeError(f"command must have shape ({len(self._modes)},), got {np.shape(command)}")
         sequence = self._views.channel_seq
         # Odd while writing. Taking over from a writer that died mid-write (its number
         # left odd) stays odd here and ends even, so readers recover.

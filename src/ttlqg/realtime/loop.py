@@ -8,6 +8,7 @@ holds the real-time clock it keeps to; the mirror goes flat however the loop end
 from __future__ import annotations
 
 import copy
+import math
 import time
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
@@ -238,7 +239,10 @@ def control_loop(
             measure(image, out=coefficients)
             measured = time.monotonic_ns()
             last_image = image
-            if not np.all(np.isfinite(coefficients)):
+            # Finite when their sum in Python floats is (float32 values cannot overflow it):
+            # cheaper than isfinite and all, two numpy calls (the loop's own time is the
+            # latency it publishes, and a numpy call here costs 3-4x its warm time).
+            if not math.isfinite(sum(coefficients.tolist())):
                 telemetry.flags[k] |= NONFINITE
                 _record(experiment, telemetry, k, frame, coefficients, correction, realtime, wall, measured, measured)
                 return f"non-finite measurement at frame {k}"
@@ -255,14 +259,21 @@ def control_loop(
                     command = controller.step(coefficients[:2].astype(np.float64))
             except Exception as error:
                 return f"controller raised {type(error).__name__} at frame {k}: {error}"
-            if not np.all(np.isfinite(command)):
+            # Tip and tilt as floats: checked and clipped in Python, cheaper than the
+            # numpy calls on two numbers.
+            try:
+                tip, tilt = np.asarray(command, dtype=np.float64).tolist()
+            except (TypeError, ValueError):
+                _record(experiment, telemetry, k, frame, coefficients, correction, realtime, wall, measured, measured)
+                return f"controller returned a command of shape {np.shape(command)} at frame {k}, expected (2,)"
+            if not (math.isfinite(tip) and math.isfinite(tilt)):
                 telemetry.flags[k] |= NONFINITE
                 _record(experiment, telemetry, k, frame, coefficients, correction, realtime, wall, measured, measured)
                 return f"non-finite command at frame {k}"
-            clipped = np.clip(command, -limit, limit)
-            if np.any(clipped != command):
+            clipped_tip, clipped_tilt = min(max(tip, -limit), limit), min(max(tilt, -limit), limit)
+            if clipped_tip != tip or clipped_tilt != tilt:
                 telemetry.flags[k] |= CLIPPED
-            correction[:2] = clipped
+            correction[0], correction[1] = clipped_tip, clipped_tilt
             optics.set_dm("correction", correction)
             commanded = time.monotonic_ns()
             _record(experiment, telemetry, k, frame, coefficients, correction, realtime, wall, measured, commanded)
