@@ -33,24 +33,56 @@ def test_a_caller_that_limited_blas_keeps_its_one_core():
 
 
 def test_blocks_in_several_threads_restore_once_the_last_ends():
+    """The first block begins in one thread and the last ends in another, the first still alive.
+
+    threadpoolctl lets only the thread that set the limit change it while that thread
+    lives: without taking control, the restore in the second thread did nothing.
+    """
     before = _blas_threads()
-    entered, release = threading.Barrier(3), threading.Event()
-    seen: list[list[int]] = []
+    first_in, second_in, first_out, second_out = (threading.Event() for _ in range(4))
+    seen: dict[str, list[int]] = {}
 
-    def hold() -> None:
+    def first() -> None:
         with own_threads():
-            entered.wait()
-            release.wait()
-            seen.append(_blas_threads())
+            first_in.set()
+            second_in.wait()
+            seen["first"] = _blas_threads()
+        first_out.set()
+        second_out.wait()  # alive while the other thread ends the last block
 
-    workers = [threading.Thread(target=hold) for _ in range(2)]
+    def second() -> None:
+        first_in.wait()
+        with own_threads():
+            second_in.set()
+            first_out.wait()
+            seen["second, alone"] = _blas_threads()
+        seen["after"] = _blas_threads()
+        second_out.set()
+
+    workers = [threading.Thread(target=first), threading.Thread(target=second)]
     for worker in workers:
         worker.start()
-    entered.wait()
-    release.set()
     for worker in workers:
         worker.join()
-    assert all(all(n == 1 for n in counts) for counts in seen)
+    assert seen["first"] == seen["second, alone"] == [1] * len(before)
+    assert seen["after"] == before
+    assert _blas_threads() == before
+
+
+def test_a_block_in_a_worker_limits_blas_after_the_main_thread_set_a_limit():
+    before = _blas_threads()
+    with own_threads():  # the main thread sets (and restores) a limit first, and stays alive
+        pass
+    seen: list[list[int]] = []
+
+    def work() -> None:
+        with own_threads():
+            seen.append(_blas_threads())
+
+    worker = threading.Thread(target=work)
+    worker.start()
+    worker.join()
+    assert seen == [[1] * len(before)]
     assert _blas_threads() == before
 
 

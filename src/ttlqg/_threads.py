@@ -67,6 +67,7 @@ def own_threads() -> Iterator[int]:
                 cpus = os.cpu_count() or 1
             allowed = [library["num_threads"] for library in threadpool_info() if library.get("user_api") == "blas"]
             _width = max(1, min([cpus, *allowed]))
+            _take_blas_control()
             _limiter = threadpool_limits(limits=1, user_api="blas")
         _depth += 1
         width = _width
@@ -76,8 +77,29 @@ def own_threads() -> Iterator[int]:
         with _LOCK:
             _depth -= 1
             if _depth == 0:
+                _take_blas_control()  # the last block may end in another thread than the first began
                 _limiter.restore_original_limits()
                 _limiter = None
+                _take_blas_control()  # and leave it to whoever sets a limit next
+
+
+def _take_blas_control() -> None:
+    """Let the calling thread change OpenBLAS's limit, whichever thread changed it last.
+
+    Recent threadpoolctl (3.8 here) lets one thread at a time change OpenBLAS's process-wide limit:
+    the first to set it, while it lives; the others' calls do nothing, silently. So a
+    block restored in another thread than the one that began it left BLAS on one thread
+    for good, and a block begun in a worker after the main thread had set a limit ran
+    BLAS on every core. Between our blocks no thread of ours holds the limit, so taking
+    control (and giving it up after the restore) is safe; older threadpoolctl has no
+    such rule and nothing to take.
+    """
+    import threadpoolctl
+
+    controller = getattr(threadpoolctl, "OpenBLASController", None)
+    clear = getattr(controller, "clear_controlling_thread", None)
+    if clear is not None:
+        clear(force=True)
 
 
 def in_own_threads(function: Callable[_P, _R]) -> Callable[_P, _R]:
