@@ -84,10 +84,13 @@ def main() -> None:
     print(f"identify, PSD fit only, n_vibrations=auto: {auto:8.3f} s  ({auto / welch:7.0f} x welch)")
     print(f"identify, PSD fit + verdict, no refining: {verdict_only:8.3f} s  ({verdict_only / fixed:5.2f} x PSD fit)")
     print(f"identify, refined (default):               {refined:8.3f} s  ({refined / fixed:5.2f} x the PSD fit)")
-    print(
-        f"  of which the escalation of {escalated or 'no axis'} to a higher atmosphere order: "
-        f"{refined - plain:6.3f} s (escalate=False: {plain:.3f} s)"
-    )
+    if escalated:
+        print(
+            f"  of which the escalation of {escalated} to a higher atmosphere order: "
+            f"{refined - plain:6.3f} s (escalate=False: {plain:.3f} s)"
+        )
+    else:  # the two runs do the same work: their difference is only the machine's noise
+        print(f"  no axis escalated to a higher atmosphere order (escalate=False: {plain:.3f} s)")
     print(
         f"identify, refined, ar_order=auto:          {refined_auto:8.3f} s  ({refined_auto / fixed:5.2f} x the PSD fit)"
     )

@@ -103,7 +103,7 @@ def test_a_validated_fit_in_threads_equals_the_sequential_one():
 
 def test_map_in_own_threads_keeps_the_order_and_raises_what_a_call_raises():
     items = list(range(40))
-    assert _map_squares(items) == [i * i for i in items]
+    assert map_in_own_threads(lambda i: i * i, items) == [i * i for i in items]
     with threadpool_limits(1):  # width 1: every call in the caller's thread
         callers = map_in_own_threads(lambda _: threading.get_ident(), items)
     assert set(callers) == {threading.get_ident()}
@@ -116,6 +116,3 @@ def test_map_in_own_threads_keeps_the_order_and_raises_what_a_call_raises():
     with pytest.raises(ValueError, match="seven"):
         map_in_own_threads(fails_on_seven, items)
 
-
-def _map_squares(items: list[int]) -> list[int]:
-    return map_in_own_threads(lambda i: i * i, items)

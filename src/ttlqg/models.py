@@ -416,7 +416,9 @@ def _check_vibration(frequency: float, damping: float, fs: float) -> tuple[float
     """``(frequency, damping, fs)`` as floats, or the error naming the first out of range.
 
     A vibration is a line below the Nyquist frequency with a damping ratio in (0, 1): what
-    :func:`vibration_coefficients` and every other public function of a vibration accept.
+    :func:`vibration_coefficients` and
+    :func:`ttlqg.identification.spectrum.expected_welch_vibration` accept, the two that
+    share these checks.
     """
     fs = check.positive(fs, "fs")
     frequency = check.positive(frequency, "frequency")
