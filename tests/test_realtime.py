@@ -118,14 +118,14 @@ class _NonFinite(tt.Integrator):
         return np.array([np.nan, 0.0]) if self.count > self.frame else super().step(y)
 
 
-class _WrongLength(tt.Integrator):
-    def __init__(self, frame: int):
+class _WrongShape(tt.Integrator):
+    def __init__(self, frame: int, shape: tuple[int, ...]):
         super().__init__(0.3)
-        self.count, self.frame = 0, frame
+        self.count, self.frame, self.shape = 0, frame, shape
 
     def step(self, y):
         self.count += 1
-        return np.zeros(3) if self.count > self.frame else super().step(y)
+        return np.zeros(self.shape) if self.count > self.frame else super().step(y)
 
 
 class _Interrupting(tt.Integrator):
@@ -145,7 +145,8 @@ class _Interrupting(tt.Integrator):
     [
         (_Exploding(30), "controller raised RuntimeError at frame 30: boom"),
         (_NonFinite(30), "non-finite command at frame 30"),
-        (_WrongLength(30), "controller returned a command of shape (3,) at frame 30, expected (2,)"),
+        (_WrongShape(30, (3,)), "controller returned a command of shape (3,) at frame 30, expected (2,)"),
+        (_WrongShape(30, (2, 1)), "controller returned a command of shape (2, 1) at frame 30, expected (2,)"),
         (_Interrupting(30), "interrupted by SIGINT"),
         (_Interrupting(30, signal.SIGTERM), "interrupted by SIGTERM"),
     ],

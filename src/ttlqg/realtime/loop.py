@@ -261,11 +261,11 @@ def control_loop(
                 return f"controller raised {type(error).__name__} at frame {k}: {error}"
             # Tip and tilt as floats: checked and clipped in Python, cheaper than the
             # numpy calls on two numbers.
-            try:
-                tip, tilt = np.asarray(command, dtype=np.float64).tolist()
-            except (TypeError, ValueError):
+            values = np.asarray(command, dtype=np.float64)
+            if values.shape != (2,):
                 _record(experiment, telemetry, k, frame, coefficients, correction, realtime, wall, measured, measured)
-                return f"controller returned a command of shape {np.shape(command)} at frame {k}, expected (2,)"
+                return f"controller returned a command of shape {values.shape} at frame {k}, expected (2,)"
+            tip, tilt = values.tolist()
             if not (math.isfinite(tip) and math.isfinite(tilt)):
                 telemetry.flags[k] |= NONFINITE
                 _record(experiment, telemetry, k, frame, coefficients, correction, realtime, wall, measured, measured)
