@@ -117,3 +117,17 @@ def test_the_layout_names_every_header_word_once_and_the_block_is_what_a_client_
     finally:
         block.close()
         block.unlink()
+
+
+def test_the_real_time_finiteness_check_refuses_every_non_finite_entry():
+    """``sum_is_finite`` (the loop's and the shared mirror's check) is False for any NaN or infinity."""
+    from ttlqg._validation import sum_is_finite
+
+    for dtype in (np.float32, np.float64):
+        assert sum_is_finite(np.zeros(5, dtype=dtype))
+        assert sum_is_finite(np.full(20, np.finfo(np.float32).max, dtype=dtype))  # float32 cannot overflow it
+        for bad in ([np.nan], [np.inf], [-np.inf], [np.inf, -np.inf]):
+            values = np.zeros(5, dtype=dtype)
+            values[1 : 1 + len(bad)] = bad
+            assert not sum_is_finite(values)
+    assert not sum_is_finite(np.array([1e308, 1e308]))  # an overflow: the callers then take the full check

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import numbers
 from collections.abc import Sequence
 
@@ -44,6 +45,18 @@ def as_finite(value: ArrayLike, name: str) -> NDArray:
         where = np.argwhere(bad)[:3].tolist()
         raise NonFiniteError(f"{name} must be finite, found {int(bad.sum())} non-finite value(s), first at {where}")
     return array
+
+
+def sum_is_finite(values: NDArray) -> bool:
+    """Whether the sum of ``values`` in Python floats is finite: then every entry is.
+
+    The real-time path's check (one ``tolist`` and a sum, against numpy's ``isfinite`` and
+    ``all``, each of which costs 3-4x its warm time in a loop that sleeps between frames).
+    A NaN or an infinity makes the sum NaN or infinite; so may an overflow of finite
+    float64 entries, where a caller that must tell the two apart takes :func:`as_finite`.
+    Float32 entries cannot overflow it.
+    """
+    return math.isfinite(sum(values.tolist()))
 
 
 def as_series(value: ArrayLike, name: str, *, min_length: int = 2) -> NDArray:

@@ -16,7 +16,6 @@ The layout, its header words and the driver's states are named in
 from __future__ import annotations
 
 import logging
-import math
 import time
 from multiprocessing import shared_memory
 
@@ -136,14 +135,13 @@ class SharedMemoryOptics:
         index = self._channel_index(channel)
         values = command
         # The control loop's case, checked cheaply (it writes every frame): a float64
-        # vector of the right length whose sum, in Python floats, is finite (a NaN or an
-        # infinity makes it NaN or infinite; so may an overflow, which the full check then
-        # passes). Anything else takes the full check.
+        # vector of the right length whose sum is finite. Anything else (an overflowing
+        # sum included) takes the full check.
         if not (
             type(values) is np.ndarray
             and values.dtype == np.float64
             and values.shape == self._shape
-            and math.isfinite(sum(values.tolist()))
+            and check.sum_is_finite(values)
         ):
             values = check.as_finite(command, "command").reshape(-1)
             if values.size != len(self._modes):

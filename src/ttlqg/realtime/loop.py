@@ -16,6 +16,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 from numpy.typing import NDArray
 
+from .. import _validation as check
 from ..controllers import Controller
 from ..optics import Calibration
 from ..optics.protocol import NOTE_HOST_STALL, Optics
@@ -239,10 +240,8 @@ def control_loop(
             measure(image, out=coefficients)
             measured = time.monotonic_ns()
             last_image = image
-            # Finite when their sum in Python floats is (float32 values cannot overflow it):
-            # cheaper than isfinite and all, two numpy calls (the loop's own time is the
-            # latency it publishes, and a numpy call here costs 3-4x its warm time).
-            if not math.isfinite(sum(coefficients.tolist())):
+            # The loop's own time is the latency it publishes: the cheap check (float32).
+            if not check.sum_is_finite(coefficients):
                 telemetry.flags[k] |= NONFINITE
                 _record(experiment, telemetry, k, frame, coefficients, correction, realtime, wall, measured, measured)
                 return f"non-finite measurement at frame {k}"
