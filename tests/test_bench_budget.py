@@ -13,6 +13,8 @@ from ttlqg.optics.budget import (
     budget_shortfall,
     fit_bench,
     measure_frame_cost,
+    resized,
+    steady_p99,
 )
 from ttlqg.optics.quadratic import QuadraticImage, expansion_error
 
@@ -85,6 +87,71 @@ def test_frame_cost_is_measured_and_the_clock_restarted():
     cost = measure_frame_cost(bench, n_frames=10)
     assert 0 < cost.frame_p50 <= cost.frame_p99 <= cost.frame_max and cost.noise_p99 > 0 and cost.n_frames == 10
     assert bench.get_frame().counter == 0  # the frames that count start at 0
+
+
+def test_steady_p99_ignores_a_transient_and_sees_a_steady_cost():
+    """One stall lifts one block's p99; a cost paid in every block lifts the median of them."""
+    rng = np.random.default_rng(3)
+    frames = rng.uniform(0.9e-3, 1.1e-3, 500)
+    with_stall = frames.copy()
+    with_stall[120:126] = 9e-3  # six frames of one moment: beyond the plain p99's 1%
+    assert np.percentile(with_stall, 99) > 8e-3
+    assert steady_p99(with_stall) <= 1.1e-3
+    slower = frames.copy()
+    slower[::50] = 9e-3  # 2% of the frames, spread over every block: a cost the bench pays
+    assert steady_p99(slower) > 8e-3
+    assert steady_p99(frames[:20]) == pytest.approx(np.percentile(frames[:20], 99))  # too few for blocks
+
+
+def test_the_budget_is_judged_on_the_steady_cost_when_there_is_one():
+    config = BenchConfig()  # 5 ms exposure + 3 ms read-out, 10 ms period
+    transient = FrameCost(0.004, 0.009, 0.020, 0.001, 100, "", frame_steady=0.005, noise_steady=0.001)
+    assert budget_shortfall(config, transient) is None
+    steady = FrameCost(0.004, 0.009, 0.020, 0.001, 100, "", frame_steady=0.0065, noise_steady=0.001)
+    assert budget_shortfall(config, steady).startswith("a frame takes 6.50 ms (steady p99, median 4.00 ms)")
+    assert FrameCost.from_dict(steady.to_dict()) == steady
+
+
+def test_a_paced_measurement_runs_on_the_frame_grid():
+    """Paced, the frames are one a period: the measurement lasts at least its frames' periods."""
+    import time
+
+    config = BenchConfig(pupil_pixels=16, detector_pixels=64, frame_rate=500.0, exposure=1e-3, readout_time=5e-4)
+    bench = SimulatedBench(config)
+    started = time.perf_counter()
+    cost = measure_frame_cost(bench, n_frames=60, paced=True, where="here")
+    assert time.perf_counter() - started >= 59 / config.frame_rate
+    assert cost.n_frames == 60 and cost.where == "here" and 0 < cost.frame_steady <= cost.frame_max
+    assert bench.get_frame().counter == 0
+
+
+def test_fit_bench_takes_each_candidate_where_it_is_measured():
+    """A measurement that refuses the large benches steps down, and the choice lists every step."""
+    requested = BenchConfig(pupil_pixels=30, detector_pixels=160)
+    measured = []
+
+    def measure(candidate):
+        measured.append((candidate.detector_pixels, candidate.fidelity))
+        slow = candidate.fidelity == "fourier" and candidate.detector_pixels > 64
+        return FrameCost(0.001, 0.009 if slow else 0.001, 0.01, 1e-4, 100, "", 0.009 if slow else 0.001, 1e-4, "probe")
+
+    choice = fit_bench(requested, measure=measure)
+    assert measured == [(160, "fourier"), (128, "fourier"), (64, "fourier")]
+    assert (choice.config.detector_pixels, choice.config.fidelity) == (64, "fourier") and choice.changed
+    assert [t["shortfall"] is None for t in choice.tried] == [False, False, True]
+    assert "probe" in choice.describe() and "160 x 160 fourier bench does not keep up" in choice.describe()
+    with pytest.raises(BenchTooSlowError, match="lower the frame rate"):
+        fit_bench(requested, measure=lambda c: FrameCost(0.02, 0.02, 0.02, 0.0, 10))
+
+
+def test_resized_keeps_the_sampling_in_lambda_over_d():
+    assert (resized(BenchConfig(), 160).pupil_pixels, resized(BenchConfig(), 160).detector_pixels) == (30, 160)
+    odd = resized(BenchConfig(), 96)
+    assert odd.pupil_pixels == 18 and odd.n_fft >= 96
+    from ttlqg.errors import ParameterError
+
+    with pytest.raises(ParameterError, match="detector_pixels must be an integer >= 32"):
+        resized(BenchConfig(), 8)
 
 
 def test_budget_shortfall_names_the_cost_and_the_budget():

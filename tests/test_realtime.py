@@ -454,13 +454,19 @@ def test_real_time_loop_through_an_external_shared_memory_driver(tmp_path):
         process.wait(timeout=10)
 
 
-def test_a_fitted_bench_refused_by_its_own_process_says_why(slow_calibration, monkeypatch):
-    """fit_to_machine measured the bench in the caller; a busier bench CPU refuses it with that explanation."""
-    from ttlqg.optics.budget import BenchChoice, FrameCost
+def test_a_bench_accepted_once_is_recorded_not_refused_when_its_process_measures_it_slower(slow_calibration,
+                                                                                        monkeypatch):
+    """The first run judges the bench; a later run of the same experiment records a slow measurement and runs."""
     from ttlqg.realtime import experiment as module
 
     experiment = rt.Experiment(rt.NoDisturbance(), 0.2, config=SLOW, calibration=slow_calibration, offline=False)
-    experiment.bench_choice = BenchChoice(SLOW, SLOW, FrameCost(1e-3, 2e-3, 2e-3, 1e-4, 40))
     monkeypatch.setattr(module, "budget_shortfall", lambda *_: "a frame takes 99.00 ms (p99)")
-    with pytest.raises(BenchTooSlowError, match=r"99\.00 ms.*fit_to_machine chose it at 2\.00 ms .*CPU is busier"):
+    with pytest.raises(BenchTooSlowError, match=r"99\.00 ms.*settings that should fit.*--fit-to-machine"):
         experiment.run(tt.Integrator(0.3))
+    monkeypatch.setattr(module, "budget_shortfall", lambda *_: None)
+    assert experiment.run(tt.Integrator(0.3)).completed  # accepted: its first run started
+    monkeypatch.setattr(module, "budget_shortfall", lambda *_: "a frame takes 99.00 ms (p99)")
+    result = experiment.run(tt.Integrator(0.3))
+    assert result.completed
+    assert "99.00 ms" in result.metadata["realtime"]["budget_warning"]
+    assert "goes on" in result.metadata["realtime"]["budget_warning"]

@@ -15,7 +15,7 @@ from .linearity import LinearityResult, measure_linearity
 from .protocol import DM_CHANNELS, Frame, Optics
 from .setup import BenchSetup, bring_up
 from .shared import BenchProcessError, SharedMemoryOptics
-from .shared_bench import SharedBench
+from .shared_bench import CostProbe, SharedBench
 from .simulated import SimulatedBench
 from .zernike import MODE_NAMES, zernike_basis
 
@@ -26,6 +26,7 @@ __all__ = [
     "Frame",
     "DM_CHANNELS",
     "SharedBench",
+    "CostProbe",
     "SharedMemoryOptics",
     "BenchProcessError",
     "FastSensor",

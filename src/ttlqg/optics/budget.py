@@ -12,6 +12,17 @@ at the 99th percentile. ``headroom`` (default 0.75) is what the host's jitter ne
 shared 2-core VM a frame computed right after the process lost its core takes 20-80% longer
 than a warm one.
 
+Where and how a cost is measured decides whether it says anything about the run. A bench
+process runs its frames at a real-time priority, one frame a period, sleeping between
+them; measured at normal priority with CPU-bound work beside it, the same frames took
+up to 50 times their median (p99 4.1 ms against 0.08 ms at 1 kHz, a scheduler slice of
+the competitor's), and the run was refused although at its priority it kept up. So the
+budget is judged on a measurement made as the bench runs (:func:`measure_frame_cost`
+with ``paced=True`` after the process has its priority and CPU; :func:`fit_bench` with
+``own_process=True``) and on its *steady* 99th percentile: the median of the 99th
+percentiles of :data:`STEADY_BLOCKS` consecutive blocks of frames, which one transient
+stall lifts in one block only, while a cost the bench pays every frame lifts them all.
+
 :func:`fit_bench` walks a small ladder of configurations (:func:`bench_ladder`: the
 requested bench, then smaller detectors with the same optics in units of lambda/D, then
 the same sizes with the quadratic image model) and returns the largest that fits, with
@@ -21,10 +32,12 @@ every measurement it made, so the choice can be recorded and reported.
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
+from numpy.typing import NDArray
 
 from ..errors import TtlqgError
 from .config import BenchConfig
@@ -35,13 +48,20 @@ __all__ = [
     "BenchChoice",
     "DEFAULT_HEADROOM",
     "measure_frame_cost",
+    "warm_up",
     "budget_shortfall",
     "bench_ladder",
     "fit_bench",
+    "resized",
+    "steady_p99",
     "suggest",
 ]
 
 DEFAULT_HEADROOM = 0.75
+STEADY_BLOCKS = 5
+"""Consecutive blocks of timed frames whose 99th percentiles' median is the steady cost."""
+MEASURE_SECONDS = 1.0
+"""Seconds of frames a paced measurement times by default (50 to 1000 frames)."""
 LADDER_SIZES = ((60, 320), (45, 240), (30, 160), (24, 128), (16, 64))
 """(pupil pixels, detector pixels) of the validated benches, largest first (5.4 px per lambda/D)."""
 
@@ -65,6 +85,12 @@ class FrameCost:
     sampler : str
         The bench's shot-noise sampler (``"compiled"`` or ``"numpy"``,
         :mod:`ttlqg.optics.photons`); empty when not known.
+    frame_steady, noise_steady : float
+        The steady 99th percentiles (module docstring): what the budget is judged on;
+        0 when not measured (a cost from before they were), and the plain 99th
+        percentiles then stand in.
+    where : str
+        How it was measured (process, scheduling, pacing); empty when not said.
     """
 
     frame_p50: float
@@ -73,12 +99,27 @@ class FrameCost:
     noise_p99: float
     n_frames: int
     sampler: str = ""
+    frame_steady: float = 0.0
+    noise_steady: float = 0.0
+    where: str = ""
+
+    @property
+    def budget_frame(self) -> float:
+        """The frame cost the budget is judged on (s): the steady p99, or the p99 where it was not measured."""
+        return self.frame_steady if self.frame_steady > 0 else self.frame_p99
+
+    @property
+    def budget_noise(self) -> float:
+        """The noise draw's cost the budget is judged on (s), as :attr:`budget_frame`."""
+        return self.noise_steady if self.noise_steady > 0 else self.noise_p99
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> FrameCost:
         """Build from :meth:`to_dict` output."""
         return cls(float(data["frame_p50"]), float(data["frame_p99"]), float(data["frame_max"]),
-                   float(data["noise_p99"]), int(data["n_frames"]), str(data.get("sampler", "")))  # fmt: skip
+                   float(data["noise_p99"]), int(data["n_frames"]), str(data.get("sampler", "")),
+                   float(data.get("frame_steady", 0.0)), float(data.get("noise_steady", 0.0)),
+                   str(data.get("where", "")))  # fmt: skip
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready."""
@@ -89,10 +130,39 @@ class FrameCost:
             "noise_p99": self.noise_p99,
             "n_frames": self.n_frames,
             "sampler": self.sampler,
+            "frame_steady": self.frame_steady,
+            "noise_steady": self.noise_steady,
+            "where": self.where,
         }
 
 
-def measure_frame_cost(bench: Any, n_frames: int | None = None, warm_frames: int = 5) -> FrameCost:
+def steady_p99(values: NDArray, blocks: int = STEADY_BLOCKS) -> float:
+    """The median of the 99th percentiles of ``blocks`` consecutive blocks of ``values`` (module docstring).
+
+    Parameters
+    ----------
+    values : ndarray
+        Per-frame costs in time order.
+    blocks : int, optional
+        Blocks; fewer than 5 values a block make it the plain 99th percentile.
+    """
+    values = np.asarray(values, dtype=float)
+    if values.size < 5 * blocks:
+        return float(np.percentile(values, 99))
+    return float(np.median([np.percentile(block, 99) for block in np.array_split(values, blocks)]))
+
+
+def warm_up(bench: Any, frames: int = 5) -> None:
+    """Compute ``frames`` untimed frames (FFT plans, compiled kernels, caches), then restart the bench's clock."""
+    for _ in range(frames):
+        bench.prepare_noise()
+        bench.get_frame()
+    bench.restart()
+
+
+def measure_frame_cost(
+    bench: Any, n_frames: int | None = None, warm_frames: int = 5, *, paced: bool = False, where: str = ""
+) -> FrameCost:
     """Time ``n_frames`` frames of a :class:`~ttlqg.optics.SimulatedBench`, then restart its clock.
 
     Parameters
@@ -101,10 +171,19 @@ def measure_frame_cost(bench: Any, n_frames: int | None = None, warm_frames: int
         The bench (its mirror as it is; its clock and mirror lag are restarted after).
     n_frames : int, optional
         Frames timed, after ``warm_frames`` untimed ones (FFT plans, caches). Default:
-        half a second of frames at the bench's rate, 40 to 400, so that the 99th
-        percentile is a percentile and not one host stall among a few dozen frames.
+        half a second of frames at the bench's rate, 40 to 400 (``paced``:
+        :data:`MEASURE_SECONDS` of them, 50 to 1000), so that the 99th percentile is a
+        percentile and not one host stall among a few dozen frames.
     warm_frames : int, optional
         Untimed frames first.
+    paced : bool, optional
+        Start each timed frame on the frame grid, sleeping between frames as a bench
+        process does (its caches as cold as in a run, and no stretch without a sleep that
+        a real-time priority's runaway guard, :mod:`ttlqg._priority`, would end). A frame
+        longer than a period starts on the next boundary a sleep away. Default False:
+        back to back, as fast as the machine goes.
+    where : str, optional
+        How the measurement was made, kept in :attr:`FrameCost.where`.
 
     Returns
     -------
@@ -117,28 +196,47 @@ def measure_frame_cost(bench: Any, n_frames: int | None = None, warm_frames: int
     """
     from threadpoolctl import threadpool_limits
 
+    from .._deadline import sleep_then_spin
+
+    rate = float(bench.config.frame_rate)
     if n_frames is None:
-        n_frames = int(np.clip(round(0.5 * bench.config.frame_rate), 40, 400))
+        seconds, fewest, most = (MEASURE_SECONDS, 50, 1000) if paced else (0.5, 40, 400)
+        n_frames = int(np.clip(round(seconds * rate), fewest, most))
+    period = round(1e9 / rate)
+    margin = min(period // 10, 1_000_000)  # the bench process's spin before each deadline
     frames, noise = [], []
     with threadpool_limits(1):  # as in the bench process, which has one core
-        for index in range(warm_frames + n_frames):
+        warm_up(bench, warm_frames)
+        boundary = time.monotonic_ns() + period
+        for _ in range(n_frames):
+            if paced:
+                # The next grid boundary at least a sleep away: a process at a real-time
+                # priority must block once in a while.
+                now = time.monotonic_ns()
+                if boundary - now <= margin:
+                    boundary += (now + margin - boundary) // period * period + period
+                sleep_then_spin(boundary, margin)
+                boundary += period
             started = time.perf_counter_ns()
             bench.prepare_noise()
             drawn = time.perf_counter_ns()
             bench.get_frame()
             done = time.perf_counter_ns()
-            if index >= warm_frames:
-                noise.append(drawn - started)
-                frames.append(done - drawn)
+            noise.append(drawn - started)
+            frames.append(done - drawn)
     bench.restart()
     frame = np.array(frames) / 1e9
+    drawn_s = np.array(noise) / 1e9
     return FrameCost(
         float(np.percentile(frame, 50)),
         float(np.percentile(frame, 99)),
         float(frame.max()),
-        float(np.percentile(np.array(noise) / 1e9, 99)),
+        float(np.percentile(drawn_s, 99)),
         n_frames,
         str(getattr(bench, "shot_noise_sampler", "")),
+        steady_p99(frame),
+        steady_p99(drawn_s),
+        where or ("paced at the frame rate" if paced else "back to back"),
     )
 
 
@@ -156,14 +254,16 @@ def budget_shortfall(config: BenchConfig, cost: FrameCost, headroom: float = DEF
     """
     period = 1.0 / config.frame_rate
     critical = config.exposure + config.readout_time
-    if cost.frame_p99 > headroom * critical:
+    frame, noise = cost.budget_frame, cost.budget_noise
+    which = "steady p99" if cost.frame_steady > 0 else "p99"
+    if frame > headroom * critical:
         return (
-            f"a frame takes {1e3 * cost.frame_p99:.2f} ms (p99, median {1e3 * cost.frame_p50:.2f} ms) against "
+            f"a frame takes {1e3 * frame:.2f} ms ({which}, median {1e3 * cost.frame_p50:.2f} ms) against "
             f"{1e3 * headroom * critical:.2f} ms ({headroom:g} x exposure + read-out)"
         )
-    if cost.frame_p99 + cost.noise_p99 > headroom * period:
+    if frame + noise > headroom * period:
         return (
-            f"a frame and its noise take {1e3 * (cost.frame_p99 + cost.noise_p99):.2f} ms (p99) against "
+            f"a frame and its noise take {1e3 * (frame + noise):.2f} ms ({which}) against "
             f"{1e3 * headroom * period:.2f} ms ({headroom:g} x the {1e3 * period:g} ms period)"
         )
     return None
@@ -225,7 +325,9 @@ class BenchChoice:
         c = self.config
         what = f"{c.detector_pixels} x {c.detector_pixels} {c.fidelity} bench at {c.frame_rate:g} Hz"
         sampler = f", {self.cost.sampler} shot noise" if self.cost.sampler else ""
-        measured = f"{1e3 * self.cost.frame_p99:.2f} ms a frame (p99{sampler})"
+        which = "steady p99" if self.cost.frame_steady > 0 else "p99"
+        where = f", {self.cost.where}" if self.cost.where else ""
+        measured = f"{1e3 * self.cost.budget_frame:.2f} ms a frame ({which}{sampler}{where})"
         if not self.changed:
             return f"the requested {what}: {measured} on this machine, within its budget"
         r = self.requested
@@ -255,11 +357,14 @@ class BenchChoice:
         }
 
 
-def fit_bench(config: BenchConfig, *, headroom: float = DEFAULT_HEADROOM, n_frames: int | None = None) -> BenchChoice:
-    """The largest bench of :func:`bench_ladder` whose measured frame cost fits its budget here.
-
-    Each candidate is built and timed warm in this process (a real-time bench process
-    measures itself again before frame 0: :class:`~ttlqg.optics.SharedBench`).
+def fit_bench(
+    config: BenchConfig,
+    *,
+    headroom: float = DEFAULT_HEADROOM,
+    n_frames: int | None = None,
+    measure: Callable[[BenchConfig], FrameCost] | None = None,
+) -> BenchChoice:
+    """The largest bench of :func:`bench_ladder` whose measured frame cost fits its budget.
 
     Parameters
     ----------
@@ -268,7 +373,13 @@ def fit_bench(config: BenchConfig, *, headroom: float = DEFAULT_HEADROOM, n_fram
     headroom : float, optional
         Fraction of each budget a frame may use (module docstring).
     n_frames : int, optional
-        Frames timed per candidate (default: :func:`measure_frame_cost`'s).
+        Frames timed per candidate in this process (default: :func:`measure_frame_cost`'s).
+    measure : callable, optional
+        ``measure(candidate) -> FrameCost``: where and how each candidate is timed. Default:
+        built and timed back to back in this process, a quick estimate. A real-time run
+        times them where its bench will run, in a process of its own at its priority and
+        on its CPU, paced at the frame rate (:class:`~ttlqg.optics.CostProbe`: the module
+        docstring says why).
 
     Returns
     -------
@@ -279,11 +390,15 @@ def fit_bench(config: BenchConfig, *, headroom: float = DEFAULT_HEADROOM, n_fram
     BenchTooSlowError
         When not even the smallest quadratic bench fits (the message lists every measurement).
     """
-    from .simulated import SimulatedBench  # deferred: only fit_bench builds benches (the client never does)
+    if measure is None:
+        from .simulated import SimulatedBench  # deferred: only fit_bench builds benches (the client never does)
+
+        def measure(candidate: BenchConfig) -> FrameCost:
+            return measure_frame_cost(SimulatedBench(candidate), n_frames)
 
     tried: list[dict[str, Any]] = []
     for candidate in bench_ladder(config):
-        cost = measure_frame_cost(SimulatedBench(candidate), n_frames)
+        cost = measure(candidate)
         shortfall = budget_shortfall(candidate, cost, headroom)
         tried.append(
             {
@@ -297,7 +412,30 @@ def fit_bench(config: BenchConfig, *, headroom: float = DEFAULT_HEADROOM, n_fram
         if shortfall is None:
             return BenchChoice(candidate, config, cost, tried, headroom)
     lines = "; ".join(f"{t['detector_pixels']} px {t['fidelity']}: {t['shortfall']}" for t in tried)
-    raise BenchTooSlowError(f"no simulated bench keeps up at {config.frame_rate:g} Hz on this machine ({lines})")
+    raise BenchTooSlowError(
+        f"no simulated bench keeps up at {config.frame_rate:g} Hz on this machine ({lines}): lower the frame rate"
+    )
+
+
+def resized(config: BenchConfig, detector_pixels: int) -> BenchConfig:
+    """``config`` on a ``detector_pixels`` detector, its pupil scaled to keep the sampling in lambda/D.
+
+    The validated sizes of :data:`LADDER_SIZES` take their own pupil; any other size the
+    pupil in the same proportion as ``config``'s (at least the 16 pixels a bench needs).
+
+    Parameters
+    ----------
+    config : BenchConfig
+        The bench.
+    detector_pixels : int
+        Side of the detector, pixels.
+    """
+    from .. import _validation as check
+
+    detector = check.count(detector_pixels, "detector_pixels", minimum=32)
+    pupils = {d: p for p, d in LADDER_SIZES}
+    pupil = pupils.get(detector, max(16, round(detector * config.pupil_pixels / config.detector_pixels)))
+    return replace(config, pupil_pixels=pupil, detector_pixels=detector)
 
 
 def suggest(config: BenchConfig, cost: FrameCost, headroom: float = DEFAULT_HEADROOM) -> str:
@@ -328,12 +466,17 @@ def suggest(config: BenchConfig, cost: FrameCost, headroom: float = DEFAULT_HEAD
                 cost.noise_p99 * scale,
                 cost.n_frames,
                 cost.sampler,
+                cost.frame_steady * scale,
+                cost.noise_steady * scale,
             )
             if budget_shortfall(candidate, estimate, headroom) is None:
                 fits.append(
-                    f"detector_pixels={detector}, pupil_pixels={pupil} (about {1e3 * estimate.frame_p99:.1f} ms)"
+                    f"detector_pixels={detector} (ttlqg --detector-pixels {detector}; about "
+                    f"{1e3 * estimate.budget_frame:.1f} ms)"
                 )
     options = "; ".join(fits[:2]) if fits else "a lower frame_rate"
+    quadratic = "" if config.fidelity == "quadratic" else "; or fidelity='quadratic' (--fidelity quadratic)"
     return (
-        f"settings that should fit: {options}; or fidelity='quadratic'; or fit_to_machine=True to choose by measurement"
+        f"settings that should fit: {options}{quadratic}; or let the run choose by measurement "
+        "(fit_to_machine=True, ttlqg --fit-to-machine)"
     )

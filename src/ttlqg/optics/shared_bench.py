@@ -1,12 +1,17 @@
 """The simulated bench in its own process, behind the shared-memory layout of :mod:`ttlqg.optics.shared_layout`.
 
 :class:`SharedBench` starts the process (spawned: it imports ttlqg afresh), which warms
-up, measures its frame cost, reports ready and then publishes one frame per period on
-the common clock; :class:`~ttlqg.optics.SharedMemoryOptics` is how a client reads it.
+up, takes its real-time priority, measures its frame cost as it will run its frames
+(paced at the frame rate, :func:`~ttlqg.optics.budget.measure_frame_cost`), reports ready
+and then publishes one frame per period on the common clock;
+:class:`~ttlqg.optics.SharedMemoryOptics` is how a client reads it. :class:`CostProbe`
+is a process placed and scheduled the same way that only times benches, so that a bench
+can be chosen by what it costs where it will run (:func:`~ttlqg.optics.budget.fit_bench`).
 """
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import multiprocessing
 import os
@@ -31,12 +36,13 @@ from .shared_layout import (
     HEADER_WORDS,
     LAYOUT_VERSION,
     MAGIC,
+    STEADY_WORDS,
     DriverState,
     Word,
     layout,
 )
 
-__all__ = ["SharedBench"]
+__all__ = ["SharedBench", "CostProbe"]
 
 logger = logging.getLogger(__name__)
 
@@ -48,12 +54,13 @@ def _bench_main(
 
     ``priority``: the ``SCHED_FIFO`` priority to run the frames at where permitted
     (:func:`ttlqg._priority.request_realtime`; None: normal scheduling), asked for after
-    the warm-up (which runs for seconds without sleeping) and said in :attr:`Word.PRIORITY`.
+    the warm-up (which runs for seconds without sleeping) and before the frame cost is
+    measured, so that the cost is the one the frames will have; said in :attr:`Word.PRIORITY`.
     """
     from threadpoolctl import threadpool_limits
 
     # The bench process alone builds the bench: the client that starts it need not import it.
-    from .budget import measure_frame_cost
+    from .budget import measure_frame_cost, warm_up
     from .simulated import SimulatedBench
 
     die_with_parent()  # a bench that spins must not outlive its client
@@ -68,13 +75,17 @@ def _bench_main(
         ny, nx = bench.frame_shape
         views = _Views(block, ny, nx, len(config.modes), len(DM_CHANNELS))
         header = views.header
-        # Warm: FFT plans, buffers and caches exist and the frame cost on this machine is
-        # known before anyone waits for a frame (the first frame computed cold came
-        # 2-5 ms late and was dropped).
-        cost = measure_frame_cost(bench)
-        header[COST_WORDS] = [round(1e9 * v) for v in (cost.frame_p50, cost.frame_p99, cost.frame_max, cost.noise_p99)]
-        header[Word.COST_FRAMES] = cost.n_frames
+        # Warm: FFT plans, buffers and caches exist before anyone waits for a frame (the
+        # first frame computed cold came 2-5 ms late and was dropped). Then the priority,
+        # then the cost, timed as the frames will run: at that priority, on this CPU, one
+        # a period (measured at normal priority beside CPU-bound work, the p99 was 50x the
+        # median, a competitor's scheduler slice, and a bench that keeps up was refused).
+        warm_up(bench)
         grant, _ = request_realtime(priority)  # the process ends with its frames: nothing to restore
+        cost = measure_frame_cost(bench, warm_frames=0, paced=True, where=_where(cpu, grant))
+        header[COST_WORDS] = [round(1e9 * v) for v in (cost.frame_p50, cost.frame_p99, cost.frame_max, cost.noise_p99)]
+        header[STEADY_WORDS] = [round(1e9 * cost.frame_steady), round(1e9 * cost.noise_steady)]
+        header[Word.COST_FRAMES] = cost.n_frames
         header[Word.PRIORITY] = grant.priority if grant.granted else 0
         header[Word.MEMORY_LOCKED] = int(grant.memory_locked)
         header[Word.STATE] = DriverState.READY
@@ -191,6 +202,123 @@ def _run_frames(
             k = resume
 
 
+def _where(cpu: int | None, grant: Any) -> str:
+    """How a bench process measured its cost: its CPU, its scheduling, paced."""
+    placement = "any CPU" if cpu is None else f"CPU {cpu}"
+    return f"in its own process on {placement}, {grant.describe()}, paced at the frame rate"
+
+
+def _probe_main(connection: Any, cpu: int | None, priority: int | None) -> None:
+    """Body of a :class:`CostProbe`: time each configuration sent, as a bench process would run it."""
+    from threadpoolctl import threadpool_limits
+
+    from .budget import measure_frame_cost, warm_up
+    from .simulated import SimulatedBench
+
+    die_with_parent()
+    _pin(cpu)
+    threadpool_limits(1)
+    while True:
+        message = connection.recv()
+        if message is None:
+            return
+        try:
+            bench = SimulatedBench(BenchConfig.from_dict(message))
+            warm_up(bench)  # at normal priority: compiling and planning run long without a sleep
+            grant, restore = request_realtime(priority)
+            try:
+                cost = measure_frame_cost(bench, warm_frames=0, paced=True, where=_where(cpu, grant))
+            finally:
+                restore()
+            connection.send(("cost", cost.to_dict()))
+        except Exception as error:  # said to the client, which raises it; the probe serves the next
+            connection.send(("error", f"{type(error).__name__}: {error}"))
+
+
+class CostProbe:
+    """A process that times simulated benches where and as a real-time bench process runs them (a context manager).
+
+    It is placed on ``cpu`` and asks for ``priority`` as :class:`SharedBench` does, warms
+    each bench at normal priority, then times its frames at that priority, one a period
+    (:func:`~ttlqg.optics.budget.measure_frame_cost` with ``paced=True``). Its
+    :meth:`measure` is what :func:`~ttlqg.optics.budget.fit_bench` takes to choose a bench
+    by the cost it will have in the run.
+
+    Parameters
+    ----------
+    cpu : int, optional
+        Pin the probe to this CPU (Linux), as the run will pin its bench.
+    priority : int, optional
+        The ``SCHED_FIFO`` priority the timed frames run at where permitted (None: normal).
+    timeout : float, optional
+        Seconds one measurement may take before :meth:`measure` gives up.
+
+    Examples
+    --------
+    >>> from ttlqg.optics import BenchConfig, CostProbe, fit_bench
+    >>> with CostProbe(priority=50) as probe:          # doctest: +SKIP
+    ...     choice = fit_bench(BenchConfig(), measure=probe.measure)
+    """
+
+    def __init__(self, *, cpu: int | None = None, priority: int | None = None, timeout: float = 120.0):
+        self.cpu = cpu
+        self.priority = priority
+        self.timeout = check.positive(timeout, "timeout")
+        self._process: multiprocessing.process.BaseProcess | None = None
+        self._connection: Any = None
+
+    def __enter__(self) -> CostProbe:
+        context = multiprocessing.get_context("spawn")
+        mine, theirs = context.Pipe()
+        self._process = context.Process(
+            target=_probe_main, args=(theirs, self.cpu, self.priority), name="ttlqg-cost-probe", daemon=True
+        )
+        self._process.start()
+        theirs.close()
+        self._connection = mine
+        return self
+
+    def measure(self, config: BenchConfig) -> Any:
+        """``config``'s :class:`~ttlqg.optics.budget.FrameCost`, timed in the probe process.
+
+        Raises
+        ------
+        BenchProcessError
+            The probe is not running, died, failed to build the bench, or took longer than ``timeout``.
+        """
+        from .budget import FrameCost
+
+        if self._connection is None or self._process is None:
+            raise BenchProcessError("the cost probe is not running: use it as a context manager")
+        try:
+            self._connection.send(config.to_dict())
+            if not self._connection.poll(self.timeout):
+                raise BenchProcessError(f"the cost probe did not time the bench within {self.timeout:g} s")
+            kind, value = self._connection.recv()
+        except (EOFError, OSError) as error:
+            raise BenchProcessError(f"the cost probe ended (exit code {self._process.exitcode}): {error}") from error
+        if kind == "error":
+            raise BenchProcessError(f"the cost probe could not time the bench: {value}")
+        return FrameCost.from_dict(value)
+
+    def __exit__(self, *exc_info: object) -> None:
+        self.close()
+
+    def close(self) -> None:
+        """Stop the probe process."""
+        if self._connection is not None:
+            with contextlib.suppress(OSError, BrokenPipeError):
+                self._connection.send(None)
+            self._connection.close()
+            self._connection = None
+        if self._process is not None and self._process.pid is not None:
+            self._process.join(timeout=5.0)
+            if self._process.is_alive():
+                self._process.terminate()
+                self._process.join(timeout=2.0)
+        self._process = None
+
+
 def _pin(cpu: int | None) -> None:
     """Pin the calling process to one CPU where the OS allows (Linux); a no-op otherwise."""
     if cpu is not None and hasattr(os, "sched_setaffinity"):
@@ -304,7 +432,9 @@ class SharedBench:
                 raise BenchProcessError(f"the bench process was not ready within {timeout:g} s")
             time.sleep(0.002)
         p50, p99, worst, noise = (int(v) / 1e9 for v in header[COST_WORDS])
-        return FrameCost(p50, p99, worst, noise, int(header[Word.COST_FRAMES]))
+        steady, noise_steady = (int(v) / 1e9 for v in header[STEADY_WORDS])
+        where = f"in the bench process{'' if self.cpu is None else f' on CPU {self.cpu}'}, paced at the frame rate"
+        return FrameCost(p50, p99, worst, noise, int(header[Word.COST_FRAMES]), "", steady, noise_steady, where)
 
     def scheduling(self) -> dict[str, int]:
         """What the bench process runs its frames with, once ready: ``priority`` (0: normal) and ``memory_locked``."""

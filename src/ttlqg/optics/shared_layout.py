@@ -103,6 +103,12 @@ class Word(IntEnum):
     NOISE = 25
     """The driver's latest noise draw's time when the latest frame was published (ns; 0 not
     said), beside :attr:`COMPUTE`, under the frame's sequence: the bench's own costs, per frame."""
+    COST_STEADY = 26
+    """The frame cost's steady 99th percentile (ns; 0 not said): the median of the 99th
+    percentiles of consecutive blocks of the timed frames, which a transient stall in one
+    block does not lift (:class:`ttlqg.optics.budget.FrameCost`)."""
+    NOISE_STEADY = 27
+    """... the noise draw's (ns; 0 not said)."""
 
 
 class DriverState(IntEnum):
@@ -116,6 +122,8 @@ class DriverState(IntEnum):
 
 COST_WORDS = slice(Word.COST_P50, Word.NOISE_P99 + 1)
 """The four frame-cost words, p50, p99, max and noise p99, as one slice."""
+STEADY_WORDS = slice(Word.COST_STEADY, Word.NOISE_STEADY + 1)
+"""The two steady-cost words, frame and noise, as one slice."""
 
 DESCRIPTION_WORDS = slice(Word.MAGIC, Word.N_CHANNELS + 1)
 """Magic, version, ny, nx, n_modes, n_channels: what a client needs to attach."""

@@ -64,7 +64,7 @@ from ..optics.budget import (
 )
 from ..optics.protocol import Optics
 from ..optics.shared import BenchProcessError, SharedMemoryOptics
-from ..optics.shared_bench import SharedBench
+from ..optics.shared_bench import CostProbe, SharedBench
 from ..optics.shared_layout import DriverState, Word
 from ..tuning.self_tuning import SelfTuning
 from .asynchronous import Asynchronous
@@ -113,11 +113,22 @@ class Experiment:
     verify_alignment : bool, optional
         Run the alignment check before each run (default True).
     fit_to_machine : bool, optional
-        Real time on the simulated bench: measure the frame cost here and run the largest
-        bench of :func:`~ttlqg.optics.budget.bench_ladder` that keeps up
-        (:attr:`bench_choice`, in the metadata). Needs no ``calibration`` (the chosen
-        bench is calibrated). Default False: the requested bench, refused with
-        :class:`~ttlqg.optics.budget.BenchTooSlowError` when it cannot keep up.
+        Real time on the simulated bench: run the largest bench of
+        :func:`~ttlqg.optics.budget.bench_ladder` that keeps up where it will run, each
+        candidate timed in a process placed and scheduled as the bench process will be
+        (:class:`~ttlqg.optics.CostProbe`), stepping down (detector size, then fidelity)
+        until one fits (:attr:`bench_choice`, with every step in the metadata). Needs no
+        ``calibration`` (the chosen bench is calibrated); its runs never refuse it. Default
+        False: the requested bench, refused before frame 0 with
+        :class:`~ttlqg.optics.budget.BenchTooSlowError` when its process measures a cost
+        over its budget (unless ``refuse_slow_bench=False``).
+    refuse_slow_bench : bool, optional
+        Real time on the simulated bench without ``fit_to_machine``: refuse the bench, before
+        frame 0, when its process's own measurement does not fit the budget (default True).
+        False, or once one run of this experiment has started on the bench (the later runs
+        of a paired comparison), the cost is only recorded
+        (``metadata["realtime"]["budget_warning"]``) and a slow moment is a dropped frame
+        with its cause, never an abort.
     headroom : float, optional
         Fraction of the frame budgets the bench may use (:mod:`ttlqg.optics.budget`).
     disturbance_in_bench : bool, optional
@@ -178,6 +189,7 @@ class Experiment:
         frame_rate: float | None = None,
         ready_timeout: float = 60.0,
         realtime_priority: int | None = DEFAULT_PRIORITY,
+        refuse_slow_bench: bool = True,
     ):
         if not isinstance(schedule, Schedule):
             raise ParameterError(f"schedule must be a ttlqg.realtime Schedule, got {type(schedule).__name__}")
@@ -191,7 +203,11 @@ class Experiment:
         self.schedule = schedule
         self.config = config or BenchConfig()
         self.offline = bool(offline) and optics is None
+        self.scheduling = scheduling
+        self.pin_cpus = bool(pin_cpus)
         self.bench_choice: BenchChoice | None = None
+        # Whether a bench process whose own cost misses the budget is refused (module docstring).
+        self._refuse_slow_bench = bool(refuse_slow_bench)
         # Cheap checks before the costly ones (timing the bench): the run must fit in memory.
         rate = check.positive(frame_rate if frame_rate is not None else self.config.frame_rate, "frame_rate")
         frames = check.positive(duration, "duration") * rate
@@ -207,22 +223,38 @@ class Experiment:
                     "fit_to_machine chooses and calibrates the bench itself: give no calibration "
                     "(or choose the bench first with ttlqg.optics.fit_bench and calibrate that)"
                 )
-            self.bench_choice = fit_bench(self.config, headroom=self.headroom)
+            with CostProbe(cpu=self._bench_cpu(), priority=self._priority()) as probe:
+                self.bench_choice = fit_bench(self.config, headroom=self.headroom, measure=probe.measure)
             self.config = self.bench_choice.config
+            self._refuse_slow_bench = False  # chosen where it runs: a later slow moment is a recorded drop
             if self.bench_choice.changed:
                 logger.warning("bench changed to fit this machine: %s", self.bench_choice.describe())
         self.fs = check.positive(frame_rate if frame_rate is not None else self.config.frame_rate, "frame_rate")
         self.duration = check.positive(duration, "duration")
         self.n_frames = max(1, round(self.duration * self.fs))
-        self.scheduling = scheduling
         self.verify_alignment = verify_alignment
-        self.pin_cpus = bool(pin_cpus)
         self.disturbance_in_bench = bool(disturbance_in_bench)
         self._external = optics
         self._bench = SimulatedBench(self.config) if optics is None else None
         self.calibration = calibration
         self.disturbance = schedule.values(self.n_frames, self.fs)
         self._realtime_metadata: dict[str, Any] = {}
+
+    def _priority(self) -> int | None:
+        """The ``SCHED_FIFO`` priority the real-time processes ask for: none for the "spin" wait.
+
+        The "spin" wait never sleeps: at a real-time priority it would hold its CPU against
+        everything else until the runaway guard demoted it.
+        """
+        return self.realtime_priority if self.scheduling == "sleep-spin" else None
+
+    def _cpus(self) -> list[int]:
+        return sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else []
+
+    def _bench_cpu(self) -> int | None:
+        """The CPU the bench process is pinned to (the last), or None when the run is not pinned."""
+        cpus = self._cpus()
+        return cpus[-1] if self.pin_cpus and len(cpus) >= 2 else None
 
     def prepare(self) -> Calibration:
         """Align and calibrate on the simulated bench (once), or run the alignment check."""
@@ -299,19 +331,17 @@ class Experiment:
         os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")  # inherited by the spawned processes
         os.environ.setdefault("OMP_NUM_THREADS", "1")
         period_ns = round(1e9 / self.fs)
-        cpus = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else []
-        pin = self.pin_cpus and len(cpus) >= 2
+        cpus = self._cpus()
+        pin = self._bench_cpu() is not None
         fold = self._external is None and self.disturbance_in_bench
-        # The "spin" wait never sleeps: at a real-time priority it would hold its CPU
-        # against everything else until the runaway guard demoted it.
-        priority = self.realtime_priority if self.scheduling == "sleep-spin" else None
+        priority = self._priority()
         with contextlib.ExitStack() as stack:
             shared = None
             if self._external is None:
                 shared = stack.enter_context(
                     SharedBench(
                         self.config,
-                        cpu=cpus[-1] if pin else None,
+                        cpu=self._bench_cpu(),
                         disturbance=self.disturbance if fold else None,
                         priority=priority,
                     )
@@ -355,7 +385,7 @@ class Experiment:
             loop_cost = _warm_loop(calibration, controller, optics.frame_shape)
             telemetry.touch()
             try:
-                cost = self._wait_ready(shared, optics, writer, control)
+                cost, budget_warning = self._wait_ready(shared, optics, writer, control)
             except BenchProcessError as error:  # a process that never became ready: the run ends before frame 0
                 if shared is not None and not shared.alive():
                     return _death("bench", shared.exitcode, 0)
@@ -381,8 +411,10 @@ class Experiment:
             start_ns, first, ready_after = self._start(shared, optics, period_ns)
             if control is not None:
                 control[WriterWord.START] = start_ns
+            self._refuse_slow_bench = False  # this bench has started a run: the later runs record, never refuse
             self._realtime_metadata = {
                 "frame_cost": None if cost is None else cost.to_dict(),
+                "budget_warning": budget_warning,
                 "loop_cost_s": loop_cost,
                 "start_ns": start_ns,
                 "first_counter": first,
@@ -420,26 +452,32 @@ class Experiment:
             del arrival, control, realtime
         return reason
 
-    def _wait_ready(self, shared: Any, optics: Any, writer: Any, control: NDArray | None) -> FrameCost | None:
-        """The ready barrier: every process warm, or a clear error naming the one that is not."""
+    def _wait_ready(
+        self, shared: Any, optics: Any, writer: Any, control: NDArray | None
+    ) -> tuple[FrameCost | None, str | None]:
+        """The ready barrier: every process warm, or a clear error naming the one that is not.
+
+        Returns the bench process's own frame cost and, when that misses the budget on a
+        bench that is not refused (``refuse_slow_bench``), the warning the run records.
+        """
         deadline = time.monotonic() + self.ready_timeout
-        cost = None
+        cost, warning = None, None
         if shared is not None:
             cost = shared.wait_ready(self.ready_timeout)
             shortfall = budget_shortfall(self.config, cost, self.headroom)
-            if shortfall is not None:
-                if self.bench_choice is None:
-                    advice = suggest(self.config, cost, self.headroom)
-                else:  # fit_to_machine measured it in this process; its own CPU is busier
-                    advice = (
-                        f"fit_to_machine chose it at {1e3 * self.bench_choice.cost.frame_p99:.2f} ms (p99) measured in "
-                        "the calling process, so the bench process's CPU is busier: free that CPU, run unpinned, "
-                        "or choose a smaller bench"
-                    )
+            what = f"the {self.config.detector_pixels} x {self.config.detector_pixels} {self.config.fidelity} bench"
+            if shortfall is not None and self._refuse_slow_bench:
                 raise BenchTooSlowError(
-                    f"the {self.config.detector_pixels} x {self.config.detector_pixels} {self.config.fidelity} bench "
-                    f"cannot keep up at {self.fs:g} Hz on this machine: {shortfall}; {advice}"
+                    f"{what} cannot keep up at {self.fs:g} Hz on this machine: {shortfall}; "
+                    f"{suggest(self.config, cost, self.headroom)}"
                 )
+            if shortfall is not None:
+                warning = (
+                    f"{what}'s process measured {shortfall} before this run; the bench was accepted "
+                    f"({'by fit_to_machine' if self.bench_choice is not None else 'for this experiment'}), so "
+                    "the run goes on and any frame it delivers late is a dropped frame with its cause"
+                )
+                logger.warning(warning)
         else:
             while int(optics.header[Word.STATE]) not in (DriverState.READY, DriverState.RUNNING):
                 if time.monotonic() > deadline:
@@ -457,7 +495,7 @@ class Experiment:
                 if time.monotonic() > deadline:
                     raise BenchProcessError(f"the disturbance process was not ready within {self.ready_timeout:g} s")
                 time.sleep(0.002)
-        return cost
+        return cost, warning
 
     def _start(self, shared: Any, optics: Any, period_ns: int) -> tuple[int, int, int]:
         """Frame 0 of the run: its exposure start, its camera counter and the read-out delay (ns).
