@@ -186,7 +186,7 @@ def test_demo_fitted_to_the_machine_records_its_choice(monkeypatch, tmp_path):
     def fake_fit(config, **_):
         return BenchChoice(chosen, config, FrameCost(1e-3, 2e-3, 2e-3, 1e-4, 40), [*tried, {"shortfall": None}])
 
-    monkeypatch.setattr(demo_module, "fit_bench", fake_fit)
+    monkeypatch.setattr(demo_module, "choose_bench", fake_fit)
     settings = DemoSettings.quick_settings()  # stopped before the acquisition, below
     captured = {}
 
@@ -336,3 +336,93 @@ def test_report_shows_the_delay_modes_of_the_step_run(demo):
         assert modes["comparison"] is None and "the delay does not jump" in text
     else:
         assert "below the best fixed-delay design" in text and modes["comparison"]["mode_dependent_gain"] >= 0
+
+
+class _FailingLQG(tt.Integrator):
+    """Stands in for the demo's LQG and fails at its first step: a run that ends part-way."""
+
+    def __init__(self, plant):
+        super().__init__(0.3)
+        self.name = "failing LQG"
+
+    def step(self, y):
+        raise RuntimeError("a fault injected at the first step")
+
+
+@pytest.fixture(scope="module")
+def stopped_demo(tmp_path_factory):
+    """An offline demo whose LQG run fails: the error, its progress and the folder they were written to."""
+    from ttlqg.demo import DemoError, write_incomplete_demo
+    from ttlqg.demo import run as demo_module
+
+    folder = tmp_path_factory.mktemp("stopped")
+    (folder / "demo.h5").write_bytes(b"an earlier complete demo's result")
+    settings = DemoSettings.quick_settings(realtime=False, self_tune=False, open_loop_seconds=10.0,
+                                           closed_loop_seconds=2.0)  # fmt: skip
+    patch = pytest.MonkeyPatch()
+    patch.setattr(demo_module, "LQG", _FailingLQG)
+    try:
+        with pytest.raises(DemoError) as caught:
+            run_demo(settings, telemetry_folder=folder)
+    finally:
+        patch.undo()
+    write_incomplete_demo(caught.value.progress, folder)
+    return caught.value, folder
+
+
+def test_a_demo_that_stops_part_way_says_what_completed_and_why(stopped_demo):
+    error, folder = stopped_demo
+    assert "closed-loop runs stage" in str(error) and "a fault injected at the first step" in str(error)
+    summary = json.loads((folder / "summary.json").read_text())
+    assert summary["complete"] is False and summary["failed_stage"] == "closed-loop runs"
+    statuses = {name: stage["status"] for name, stage in summary["stages"].items()}
+    assert statuses == {"bench start-up": "completed", "acquisition and identification": "completed",
+                        "delay measurement": "completed", "closed-loop runs": "failed"}  # fmt: skip
+    assert list(summary["runs"]) == ["acquisition", "delay", "openloop", "integrator"]  # the LQG's never completed
+    for key in ("openloop", "integrator"):
+        run = summary["runs"][key]
+        saved = ExperimentResult.load(folder / run["file"])  # its telemetry, kept
+        assert run["frames"] == saved.arrays["frame"].size and run["dropped"] == saved.n_dropped
+        kept = saved.residuals[saved.kept]
+        np.testing.assert_allclose(run["rms"], np.sqrt(np.mean(kept**2, axis=0)), rtol=1e-12)
+        assert set(run["dropped_by_cause"]) == {"startup", "bench", "loop", "host"}
+    assert not (folder / "demo.h5").exists()  # an earlier complete result is not left beside this one
+    report = (folder / "report.html").read_text(encoding="utf-8")
+    assert "INCOMPLETE" in report.split("</title>")[0]
+    cells = _parse(folder / "report.html").cells
+    assert cells["runs.integrator.rms.tip"][0] == summary["runs"]["integrator"]["rms"][0]
+    assert "runs.lqg.rms.tip" not in cells
+
+
+def test_the_incomplete_report_renders_in_headless_chromium(stopped_demo, tmp_path):
+    browser = _browser()
+    if browser is None:
+        pytest.skip("no Chromium found (.ci/run installs Debian's chromium package where it can)")
+    _, folder = stopped_demo
+    flags = [browser, "--headless", "--no-sandbox", "--disable-gpu", f"--user-data-dir={tmp_path}"]
+    dom = subprocess.run([*flags, "--dump-dom", (folder / "report.html").resolve().as_uri()],
+                         capture_output=True, text=True, timeout=120)  # fmt: skip
+    assert dom.returncode == 0, dom.stderr[-2000:]
+    assert 'data-complete="false"' in dom.stdout and 'data-failed-stage="closed-loop runs"' in dom.stdout
+    assert 'data-status="failed"' in dom.stdout and "did not finish" in dom.stdout
+
+
+def test_the_demo_command_writes_the_incomplete_report_and_fails(stopped_demo, monkeypatch, tmp_path):
+    """`ttlqg demo` that stops: one error line, exit 2, and the incomplete summary and report in --out."""
+    from click.testing import CliRunner
+
+    import ttlqg.demo
+    from ttlqg.cli import cli
+
+    error, _ = stopped_demo
+
+    def stops(*args, **kwargs):
+        raise error
+
+    monkeypatch.setattr(ttlqg.demo, "run_demo", stops)
+    result = CliRunner().invoke(cli, ["demo", "--quick", "--out", str(tmp_path / "out")])
+    assert result.exit_code == 2
+    errors = [line for line in result.output.splitlines() if line.startswith("error:")]
+    assert len(errors) == 1 and "closed-loop runs stage" in errors[0]
+    assert json.loads((tmp_path / "out" / "summary.json").read_text())["complete"] is False
+    assert (tmp_path / "out" / "report.html").exists()

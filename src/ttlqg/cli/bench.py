@@ -29,7 +29,34 @@ from .tables import demo_table, linearity_table, run_summary
 
 __all__ = ["bench_group", "run_command", "demo_command"]
 
-_FIT_HELP = "Real time: run the largest bench whose measured frame cost keeps up on this machine."
+_FIT_HELP = ("Real time: run the largest bench that keeps up where it will run (each candidate timed in a process "
+             "at the bench's priority and placement), stepping down by detector size, then fidelity.")
+_BENCH_FILE_HELP = ("Bench configuration JSON: any BenchConfig fields, the rest default "
+                    "(docs: the bench configuration file; example: examples/bench_config.json).")
+_bench_size_options = [
+    click.option("--bench-config", "--config", "config_path", type=click.Path(path_type=Path), default=None,
+                 help=_BENCH_FILE_HELP),
+    click.option("--detector-pixels", type=click.IntRange(min=32), default=None,
+                 help="Detector side in pixels (the pupil scaled with it, the sampling in lambda/D kept)."),
+    click.option("--fidelity", type=click.Choice(["fourier", "quadratic"]), default=None,
+                 help="Image model: full Fourier optics, or its quadratic expansion (one matrix product a frame)."),
+]  # fmt: skip
+
+
+def _bench_config(base: Any, config_path: Path | None, detector_pixels: int | None, fidelity: str | None) -> Any:
+    """The bench the options describe: ``base`` or the file's, resized and with the fidelity given."""
+    from dataclasses import replace
+
+    from ..optics import BenchConfig
+    from ..optics.budget import resized
+
+    config = base if config_path is None else BenchConfig.load(config_path)
+    if detector_pixels is not None:
+        config = resized(config, detector_pixels)
+    if fidelity is not None:
+        config = replace(config, fidelity=fidelity)
+    return config
+
 _bench_options = [
     click.option("--config", "config_path", type=click.Path(path_type=Path), default=None,
                  help="Bench configuration JSON (default: the simulated SEAL-like bench)."),
@@ -134,7 +161,7 @@ def bench_linearity(config_path: Path | None, out: Path, amplitude: float) -> No
               help="Disturbance, e.g. 'sine:amplitude=0.05,frequency=2+noise:tip=0.005'.")
 @click.option("--duration", type=float, required=True, help="Seconds of closed loop.")
 @click.option("--fs", type=float, default=None, help="Frame rate in Hz (default: the bench's).")
-@click.option("--config", "config_path", type=click.Path(path_type=Path), default=None, help="Bench configuration.")
+@apply(_bench_size_options)
 @click.option("-o", "--output", type=OUTPUT_FILE, default=None, help="Telemetry HDF5 file.")
 @click.option("--offline", is_flag=True, help="Run offline (one process, simulated clock) instead of real time.")
 @apply(_loop_options)
@@ -152,7 +179,8 @@ def bench_linearity(config_path: Path | None, out: Path, amplitude: float) -> No
 @reports_errors
 def run_command(controller_name: str | None, controller_file: Path | None, gain: float, leak: float,
                 model_path: Path | None, delay: int | None, schedule_spec: str, duration: float, fs: float | None,
-                config_path: Path | None, output: Path | None, offline: bool, scheduling: str, pin_cpus: bool,
+                config_path: Path | None, detector_pixels: int | None, fidelity: str | None, output: Path | None,
+                offline: bool, scheduling: str, pin_cpus: bool,
                 fit_to_machine: bool, realtime_priority: int, no_realtime_priority: bool, plot_timing: Path | None,
                 self_tune: bool, tune_interval: float, frame_times: str, delay_model: Path | None) -> None:
     """Run one closed-loop experiment on the FAST bench (simulated by default)."""
@@ -160,7 +188,7 @@ def run_command(controller_name: str | None, controller_file: Path | None, gain:
     from ..realtime.bench_run import ControllerChoice, run_on_bench
 
     check_outputs({"--output": output},
-                  {"--config": config_path, "--model": model_path, "--controller-file": controller_file,
+                  {"--bench-config": config_path, "--model": model_path, "--controller-file": controller_file,
                    "--delay-model": delay_model},
                   folders={"--plot-timing": (plot_timing, TIMING_FIGURES)})  # fmt: skip
     if controller_name is not None and controller_file is not None:
@@ -169,7 +197,7 @@ def run_command(controller_name: str | None, controller_file: Path | None, gain:
         raise ParameterError("give one of --controller or --controller-file")
     choice = ControllerChoice(controller_name or "integrator", controller_file, gain, leak, model_path, delay,
                               self_tune, tune_interval, frame_times, delay_model)
-    config = BenchConfig() if config_path is None else BenchConfig.load(config_path)
+    config = _bench_config(BenchConfig(), config_path, detector_pixels, fidelity)
     # Plain lines, no spinner: its refresh thread would take the GIL from the real-time loop.
     result = run_on_bench(choice, duration, schedule=schedule_spec, config=config, frame_rate=fs, offline=offline,
                           scheduling=scheduling, pin_cpus=pin_cpus, fit_to_machine=fit_to_machine,
@@ -197,14 +225,20 @@ def run_command(controller_name: str | None, controller_file: Path | None, gain:
 @apply(model_options("auto"))
 @click.option("--seed", type=int, default=1, show_default=True, help="Seed of the injected disturbance.")
 @click.option("--closed-loop-seconds", type=float, default=None, help="Seconds per closed-loop run.")
+@apply(_bench_size_options)
 @apply(_loop_options)
 @reports_errors
 def demo_command(out: Path, quick: bool, n_vibrations: str, ar_order: str, refine: bool,
                  identify_options: tuple[str, ...], seed: int,
-                 closed_loop_seconds: float | None, scheduling: str, pin_cpus: bool, fit_to_machine: bool,
+                 closed_loop_seconds: float | None, config_path: Path | None, detector_pixels: int | None,
+                 fidelity: str | None, scheduling: str, pin_cpus: bool, fit_to_machine: bool,
                  realtime_priority: int, no_realtime_priority: bool) -> None:
-    """The paper's experiment on the simulated FAST bench, end to end, with an HTML report."""
-    from ..demo import DemoSettings, run_demo, write_demo
+    """The paper's experiment on the simulated FAST bench, end to end, with an HTML report.
+
+    A demo that stops part-way still writes OUT/summary.json ("complete": false) and an
+    OUT/report.html that says what completed, what did not and why, then fails (exit 2).
+    """
+    from ..demo import DemoError, DemoSettings, run_demo, write_demo, write_incomplete_demo
 
     identify = identification(n_vibrations, ar_order, refine, ("units=rad rms", *identify_options))
     options: dict[str, Any] = dict(identify=identify, seed=seed, scheduling=scheduling, pin_cpus=pin_cpus,
@@ -212,13 +246,23 @@ def demo_command(out: Path, quick: bool, n_vibrations: str, ar_order: str, refin
                                    realtime_priority=None if no_realtime_priority else realtime_priority)  # fmt: skip
     if closed_loop_seconds is not None:
         options["closed_loop_seconds"] = closed_loop_seconds
+    if config_path is not None or detector_pixels is not None or fidelity is not None:
+        check_outputs({}, {"--bench-config": config_path})
+        default = (DemoSettings.quick_settings() if quick else DemoSettings()).bench
+        options["bench"] = _bench_config(default, config_path, detector_pixels, fidelity)
     settings = DemoSettings.quick_settings(**options) if quick else DemoSettings(**options)
     start = time.perf_counter()
     # Plain lines, no spinner: a refresh thread would take the GIL from the real-time loop.
     def progress(line: str) -> None:
         stderr.print(f"[{time.perf_counter() - start:5.1f} s] {line}")
 
-    demo = run_demo(settings, telemetry_folder=out, progress=progress)
+    try:
+        demo = run_demo(settings, telemetry_folder=out, progress=progress)
+    except DemoError as error:  # what completed is written, marked incomplete; the command fails
+        if error.progress is not None:
+            report = write_incomplete_demo(error.progress, out)
+            stderr.print(f"incomplete report: {report} (what completed, what did not, and why)")
+        raise
     write_demo(demo, out, progress=progress)
     summary = demo.summary()
     stdout.print(demo_table(summary, demo.fs))

@@ -17,16 +17,23 @@ as it runs (so a run that fails leaves it). :func:`write_demo` writes the rest i
 folder: figures, the model and its identification, the calibration, ``summary.json``
 and ``report.html``.
 
-The modules: :mod:`.settings` (what runs), :mod:`.run` (:func:`run_demo`), :mod:`.result`
-(what it measured, and the report's numbers), :mod:`ttlqg.demo.figures`, :mod:`.report` (the HTML)
-and :mod:`.files` (:func:`write_demo`). Each depends only on those before it.
+A demo that stops part-way raises :class:`DemoError`, whose ``progress``
+(:class:`DemoProgress`) says what completed, what did not run and why it stopped;
+:func:`write_incomplete_demo` writes its ``summary.json`` (``"complete": false``) and a
+``report.html`` that says so in its title.
+
+The modules: :mod:`.settings` (what runs), :mod:`.progress` (what has run so far),
+:mod:`.run` (:func:`run_demo`), :mod:`.result` (what it measured, and the report's
+numbers), :mod:`ttlqg.demo.figures`, :mod:`.report` (the HTML) and :mod:`.files`
+(:func:`write_demo`). Each depends only on those before it.
 """
 
 from __future__ import annotations
 
 from .figures import FIGURES, write_figures
-from .files import write_demo
-from .report import write_report
+from .files import write_demo, write_incomplete_demo
+from .progress import DemoProgress
+from .report import write_incomplete_report, write_report
 from .result import ControllerRun, DemoResult, SelfTuningRun, measured_mean_square
 from .run import run_demo
 from .settings import ACQUISITION_FILE, DELAY_FILE, DEMO_FILE, DemoError, DemoSettings, injected_disturbance
@@ -42,6 +49,9 @@ __all__ = [
     "run_demo",
     "write_demo",
     "write_report",
+    "write_incomplete_demo",
+    "write_incomplete_report",
+    "DemoProgress",
     "write_figures",
     "FIGURES",
     "ACQUISITION_FILE",

@@ -10,13 +10,14 @@ from typing import TYPE_CHECKING
 
 from ..outputs import write_text
 from .figures import write_figures
-from .report import write_report
+from .report import write_incomplete_report, write_report
 from .settings import ACQUISITION_FILE, DELAY_FILE, DEMO_FILE
 
 if TYPE_CHECKING:
+    from .progress import DemoProgress
     from .result import DemoResult
 
-__all__ = ["write_demo"]
+__all__ = ["write_demo", "write_incomplete_demo"]
 
 
 def write_demo(demo: DemoResult, folder: str | Path, *, progress: Callable[[str], None] | None = None) -> Path:
@@ -61,3 +62,29 @@ def write_demo(demo: DemoResult, folder: str | Path, *, progress: Callable[[str]
     report = write_report(demo, folder / "report.html", summary, figures=figures)
     say(f"report written to {report}")
     return report
+
+
+def write_incomplete_demo(progress: DemoProgress, folder: str | Path) -> Path:
+    """Write ``summary.json`` and ``report.html`` of a demo that stopped part-way (:mod:`ttlqg.demo.progress`).
+
+    Both replace any earlier demo's in ``folder``, so that a complete result from before is
+    never read beside this one; the telemetry the completed runs wrote is kept, and an
+    earlier demo's ``demo.h5`` (the whole result of a complete run) is removed.
+
+    Parameters
+    ----------
+    progress : DemoProgress
+        :attr:`ttlqg.demo.DemoError.progress`.
+    folder : str or Path
+        The demo's output folder (created).
+
+    Returns
+    -------
+    Path
+        The report.
+    """
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    (folder / DEMO_FILE).unlink(missing_ok=True)
+    write_text(folder / "summary.json", json.dumps(progress.to_dict(), indent=1) + "\n")
+    return write_incomplete_report(progress, folder / "report.html")

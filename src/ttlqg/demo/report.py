@@ -30,9 +30,10 @@ from .figures import FIGURES
 from .result import CHECK_ALPHA, CHECK_SIGMAS
 
 if TYPE_CHECKING:
+    from .progress import DemoProgress
     from .result import DemoResult
 
-__all__ = ["write_report"]
+__all__ = ["write_report", "write_incomplete_report"]
 
 
 def write_report(
@@ -477,3 +478,90 @@ def _files_section(folder: Path) -> str:
         "the spectrum and the fits), the calibration, <code>summary.json</code> with every "
         "number above, and PNG copies of the figures.</p><ul>" + items + "</ul>"
     )
+
+
+def write_incomplete_report(progress: DemoProgress, path: str | Path) -> Path:
+    """Write the report of a demo that stopped part-way: what completed, what did not, and why.
+
+    The title and the first paragraph say that the demo is incomplete; ``<body>`` carries
+    ``data-complete="false"`` and the failed stage (``data-failed-stage``). Each completed
+    run's numbers are ``<td>`` cells with ``data-key`` (``runs.lqg.rms.tip``, for example),
+    as in the full report.
+
+    Parameters
+    ----------
+    progress : DemoProgress
+        What the demo had done (:attr:`ttlqg.demo.DemoError.progress`).
+    path : str or Path
+        The HTML file.
+
+    Returns
+    -------
+    Path
+    """
+    path = Path(path)
+    classes = {"completed": "pass", "failed": "fail"}
+    stage_rows = "".join(
+        f"<tr data-stage='{html.escape(name)}' data-status='{html.escape(stage['status'])}'>"
+        f"<td class='name'>{html.escape(name)}</td>"
+        f"<td class='{classes.get(stage['status'], '')}'>{html.escape(stage['status'])}</td>"
+        f"<td>{'' if stage['seconds'] is None else format(stage['seconds'], '.1f')}</td></tr>"
+        for name, stage in progress.stages.items()
+    )
+    said = "\n".join(f"[{name}] {line}" for name, stage in progress.stages.items() for line in stage["lines"])
+    run_rows = []
+    for key, run in progress.runs.items():
+        causes = ", ".join(f"{name} {count}" for name, count in run["dropped_by_cause"].items() if count)
+        rms = [
+            f"<td data-key='runs.{key}.rms.{axis}' data-value='{value!r}'>"
+            + ("n/a" if value is None else f"{value:.4g}")
+            + "</td>"
+            for axis, value in zip(AXIS_NAMES, run["rms"], strict=True)
+        ]
+        warning = run.get("budget_warning")
+        run_rows.append(
+            f"<tr><td class='name'>{html.escape(run['name'])}</td>{''.join(rms)}"
+            f"<td data-key='runs.{key}.dropped' data-value='{run['dropped']}'>{run['dropped']}/{run['frames']}"
+            f"{f' ({html.escape(causes)})' if causes else ''}</td>"
+            f"<td class='name small'>{html.escape(warning) if warning else ''}</td></tr>"
+        )
+    runs_table = (
+        "<table><thead><tr><th class='name'>run</th><th>rms tip</th><th>rms tilt</th><th>dropped (by cause)</th>"
+        "<th class='name'>bench budget</th></tr></thead><tbody>" + "".join(run_rows) + "</tbody></table>"
+        if run_rows
+        else "<p>No run completed.</p>"
+    )
+    choice = progress.bench_choice
+    bench = progress.bench
+    described = choice["description"] if choice else (
+        f"the requested {bench['detector_pixels']} x {bench['detector_pixels']} {bench['fidelity']} bench"
+    )
+    files = sorted({run["file"] for run in progress.runs.values() if run.get("file")} | {"summary.json"})
+    items = "".join(f"<li><a href='{html.escape(n)}'>{html.escape(n)}</a></li>" for n in files)
+    failed = progress.failed_stage or ""
+    parts = [
+        "<!DOCTYPE html>\n<html lang='en'><head><meta charset='utf-8'>"
+        "<title>ttlqg demo: INCOMPLETE, stopped part-way</title>"
+        f"<style>{_STYLE} .banner {{ background: #fde8e8; border: 1px solid #a31515; padding: 0.8em; }}</style>"
+        f"</head>\n<body data-complete='false' data-failed-stage='{html.escape(failed)}'><main>",
+        "<h1>ttlqg demo: incomplete</h1>",
+        f"<p class='banner' id='incomplete'><b>This demo did not finish.</b> It stopped in its "
+        f"<b>{html.escape(failed)}</b> stage: <span id='error'>{html.escape(progress.error or '')}</span>. "
+        "Only what is listed as completed below ran to its end; nothing here is a result of the full "
+        "experiment, and no comparison of the controllers is drawn from it.</p>",
+        f"<p class='lead'>ttlqg {html.escape(__version__)}, started {html.escape(progress.started_utc)} on "
+        f"{html.escape(platform.node())}. Bench: {html.escape(described)}.</p>",
+        "<h2 id='stages'>Stages</h2><table><thead><tr><th class='name'>stage</th><th>status</th><th>seconds</th>"
+        "</tr></thead><tbody>" + stage_rows + "</tbody></table>",
+        "<h2 id='runs'>Completed runs</h2>" + runs_table,
+        "<details><summary>what the demo said, by stage</summary><pre>"
+        + html.escape(said)
+        + "</pre></details>",
+        "<h2 id='files'>Files</h2><p class='small'>Written by this demo before it stopped (telemetry: "
+        "<code>ttlqg.realtime.ExperimentResult.load</code>).</p><ul>" + items + "</ul>",
+        "<details><summary>demo settings</summary><pre>"
+        + html.escape(json.dumps(progress.settings.to_dict(), indent=1))
+        + "</pre></details></main></body></html>\n",
+    ]
+    write_text(path, "\n".join(parts))
+    return path

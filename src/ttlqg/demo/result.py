@@ -469,6 +469,7 @@ class DemoResult(Document):
         notches = self.notch_depths()
         checks["vibrations_notched_by_lqg"] = bool(all(row["lqg"] <= -10.0 for row in notches))
         return {
+            "complete": True,  # a demo that stopped part-way writes DemoProgress.to_dict(): False
             "software_version": __version__,
             "started_utc": self.started_utc,
             "fs": self.fs,

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import datetime
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -17,12 +16,13 @@ from ..errors import TtlqgError
 from ..identification import identify
 from ..markov_delay import compare_markov_delay
 from ..optics import BenchConfig, Calibration, SimulatedBench, bring_up
-from ..optics.budget import fit_bench
 from ..optics.linearity import LinearityResult
 from ..realtime import Experiment, NoDisturbance, StepSequence, Stochastic, estimate_delay, estimate_delay_modes
+from ..realtime.experiment import choose_bench
 from ..realtime.telemetry import ExperimentResult
 from ..simulate import replay
 from ..tuning.self_tuning import SelfTuning
+from .progress import DemoProgress
 from .result import ControllerRun, DemoResult, SelfTuningRun
 from .settings import ACQUISITION_FILE, DELAY_FILE, DemoError, DemoSettings, injected_disturbance
 
@@ -71,22 +71,33 @@ def run_demo(
     >>> write_demo(demo, "demo_output")  # doctest: +SKIP
     """
     settings = settings or DemoSettings()
-    say = progress or (lambda line: None)
+    record = DemoProgress(settings)
+    told = progress or (lambda line: None)
+
+    def say(line: str) -> None:
+        record.note(line)
+        told(line)
+
     folder = None if telemetry_folder is None else Path(telemetry_folder)
     if folder is not None:
         folder.mkdir(parents=True, exist_ok=True)
+    try:
+        return _run_stages(settings, folder, say, record)
+    except Exception as error:  # every failure says where the demo stopped, and keeps what it did
+        message = record.fail(error)
+        say(f"stopped: {message}")
+        raise DemoError(message, progress=record) from error
+
+
+def _run_stages(
+    settings: DemoSettings, folder: Path | None, say: Callable[[str], None], record: DemoProgress
+) -> DemoResult:
+    """The demo's stages in order (:func:`run_demo`), each begun and completed in ``record``."""
 
     def output(name: str) -> Path | None:
         return None if folder is None else folder / name
-    choice = None
-    config = settings.bench
-    if settings.realtime and settings.fit_to_machine:
-        say(f"bench: measuring the frame cost of the {config.detector_pixels} x {config.detector_pixels} bench here")
-        choice = fit_bench(config)
-        config = choice.config
-        say(f"bench: {choice.describe()}")
-    fs = float(config.frame_rate)
-    started = datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")
+
+    started = record.started_utc
     timings: dict[str, float] = {}
     clock = time.perf_counter()
 
@@ -94,9 +105,22 @@ def run_demo(
         nonlocal clock
         now = time.perf_counter()
         timings[stage] = round(now - clock, 2)
+        record.complete_stage(stage, now - clock)
         clock = now
 
-    # 1. Bench start-up.
+    # 1. Bench start-up: the bench chosen where it will run, then aligned and calibrated.
+    record.begin("bench start-up")
+    choice = None
+    config = settings.bench
+    if settings.realtime and settings.fit_to_machine:
+        say(f"bench: timing the {config.detector_pixels} x {config.detector_pixels} {config.fidelity} bench in a "
+            "process placed and scheduled as its run's will be")  # fmt: skip
+        choice = choose_bench(config, scheduling=settings.scheduling, pin_cpus=settings.pin_cpus,
+                              realtime_priority=settings.realtime_priority)  # fmt: skip
+        config = choice.config
+        record.bench, record.bench_choice = config.to_dict(), choice.to_dict()
+        say(f"bench: {choice.describe()}")
+    fs = float(config.frame_rate)
     say(f"bench: {config.detector_pixels} x {config.detector_pixels} detector at {fs:g} Hz; aligning")
     bench = SimulatedBench(config)
     try:
@@ -113,6 +137,7 @@ def run_demo(
     )
 
     # 2. Open-loop acquisition and identification.
+    record.begin("acquisition and identification")
     say(f"open loop: {settings.open_loop_seconds:g} s offline acquisition")
     acquisition = Experiment(
         Stochastic(injected, seed=settings.seed),
@@ -122,6 +147,7 @@ def run_demo(
         verify_alignment=False,
     )
     open_loop = _completed(acquisition.run(OpenLoop(2), output=output(ACQUISITION_FILE)), "acquisition")
+    record.record_run("acquisition", "open loop", open_loop, ACQUISITION_FILE)
     data = open_loop.residuals - open_loop.residuals.mean(axis=0)
     identification = identify(data, fs, **settings.identify.kwargs())
     model = identification.model
@@ -132,11 +158,16 @@ def run_demo(
     )
     say(f"identified vibrations {found}")
 
-    # 3. The loop delay, measured in real time.
+    # 3. The loop delay, measured in real time. The first real-time run judges a bench that was
+    # not fitted to the machine; once it has run, every later run records slow moments as
+    # dropped frames instead of refusing the bench part-way through the demo.
+    record.begin("delay measurement")
     say(f"delay: {settings.delay_seconds:g} s random step sequence in real time")
-    delay_experiment = _realtime(settings, config, NoDisturbance(), settings.delay_seconds, calibration)
+    delay_experiment = _realtime(settings, config, NoDisturbance(), settings.delay_seconds, calibration,
+                                 refuse_slow_bench=choice is None)  # fmt: skip
     steps = StepSequence(delay_experiment.n_frames, amplitude=0.03, seed=settings.seed)
     delay_run = _completed(delay_experiment.run(steps, output=output(DELAY_FILE)), "delay measurement")
+    record.record_run("delay", "step sequence", delay_run, DELAY_FILE)
     delay = estimate_delay(delay_run)
     used = max(1.0, round(delay.frames, 2))
     plant = model.to_statespace(delay=used)
@@ -153,10 +184,12 @@ def run_demo(
            "fixed design"))  # fmt: skip
 
     # 4. Closed loop in real time, paired on one schedule.
+    record.begin("closed-loop runs")
     integrator, _ = best_integrator(plant, per_axis=True, gain_margin=2.0)
     controllers: dict[str, Controller] = {"openloop": OpenLoop(2), "integrator": integrator, "lqg": LQG(plant)}
     closed = _realtime(
-        settings, config, Stochastic(injected, seed=settings.seed + 1), settings.closed_loop_seconds, calibration
+        settings, config, Stochastic(injected, seed=settings.seed + 1), settings.closed_loop_seconds, calibration,
+        refuse_slow_bench=False,
     )
     runs = {}
     settle = round(settings.settle_seconds * fs)
@@ -165,6 +198,7 @@ def run_demo(
         say(f"closed loop: {controller.name}, {settings.closed_loop_seconds:g} s {mode}")
         file = f"closed_loop_{key}.h5"
         result = _completed(closed.run(controller, output=output(file)), f"the {controller.name} run")
+        record.record_run(key, controller.name, result, file)
         run = ControllerRun(key, controller, result, predicted_variance(plant, controller), file, settle)
         n_kept = int(np.count_nonzero(result.kept[settle:]))
         run.predicted_stderr = variance_standard_error(plant, controller, max(n_kept, 1))
@@ -187,6 +221,7 @@ def run_demo(
     # 5. Self-tuning from closed loop, as on sky: the same run, re-tuned from its own telemetry.
     self_tuning = None
     if settings.self_tune:
+        record.begin("self-tuning run")
         interval = settings.tune_interval_seconds
         say(f"self-tuning: from the integrator, re-tuned (LQG or predictive) every {interval:g} s "
             "from the loop's own telemetry")
@@ -194,6 +229,7 @@ def run_demo(
         tuning = SelfTuning(fs, used, initial=start, interval=interval, asynchronous=settings.realtime)
         file = "closed_loop_self_tuning.h5"
         result = _completed(closed.run(tuning, output=output(file)), "the self-tuning run")
+        record.record_run("self_tuning", tuning.name, result, file)
         self_tuning = SelfTuningRun(list(tuning.events), tuning.controller.name, result, file, settle)
         for event in tuning.events:
             say(f"  re-tune at {event.frame / fs:.2f} s: {'switched' if event.accepted else 'kept'}: {event.reason}")
@@ -222,7 +258,13 @@ def run_demo(
 
 
 def _realtime(
-    settings: DemoSettings, config: BenchConfig, schedule: Any, duration: float, calibration: Calibration
+    settings: DemoSettings,
+    config: BenchConfig,
+    schedule: Any,
+    duration: float,
+    calibration: Calibration,
+    *,
+    refuse_slow_bench: bool,
 ) -> Experiment:
     return Experiment(
         schedule,
@@ -234,6 +276,7 @@ def _realtime(
         verify_alignment=False,
         pin_cpus=settings.pin_cpus,
         realtime_priority=settings.realtime_priority,
+        refuse_slow_bench=refuse_slow_bench,
     )
 
 

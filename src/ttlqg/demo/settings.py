@@ -26,7 +26,18 @@ DEMO_FILE = "demo.h5"
 
 
 class DemoError(TtlqgError, RuntimeError):
-    """A stage of the demo failed; the message says which and why."""
+    """A stage of the demo failed; the message says which and why.
+
+    Attributes
+    ----------
+    progress : DemoProgress or None
+        What the demo had done when it failed (:mod:`ttlqg.demo.progress`), for
+        :func:`ttlqg.demo.write_incomplete_demo`; None when raised before it started.
+    """
+
+    def __init__(self, message: str, *, progress: Any = None):
+        super().__init__(message)
+        self.progress = progress
 
 
 @dataclass(frozen=True)

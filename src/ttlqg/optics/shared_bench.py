@@ -171,8 +171,16 @@ def _run_frames(
         drawn = done + 2 * noise_ns < exposure_start + readout
         if drawn:
             noise_ns = draw_noise()
-        sleep_then_spin(exposure_start + readout, margin)
-        stall = woke_late > slack // 2 or compute_ns > stalled_ns
+        published_late = sleep_then_spin(exposure_start + readout, margin)
+        # The host's when the process lost its CPU: it woke late for the exposure, its frame
+        # took far longer than warm, or it had the image in time and woke late to publish it
+        # (at SCHED_FIFO on a VM with CPU-bound work beside it, a sleep now and then came back
+        # 3-5 ms late: counted as the bench's own slowness before).
+        stall = (
+            woke_late > slack // 2
+            or compute_ns > stalled_ns
+            or (done < exposure_start + readout and published_late > slack // 2)
+        )
         header[sequence] += 1
         views.frame[:] = frame.image
         header[counter], header[start_word], header[ready] = k, exposure_start, time.monotonic_ns()

@@ -74,13 +74,62 @@ from .processes import WriterWord, _death, _disturbance_main, _signals_to_flag, 
 from .schedules import Schedule
 from .telemetry import ExperimentResult, Telemetry
 
-__all__ = ["Experiment"]
+__all__ = ["Experiment", "choose_bench", "bench_cpu", "process_priority"]
 
 logger = logging.getLogger(__name__)
 
 
 TELEMETRY_BYTES_PER_FRAME = 256
 """Memory a frame of telemetry takes, with room to spare (timestamps, measurement, command, disturbance)."""
+
+
+def process_priority(realtime_priority: int | None, scheduling: str) -> int | None:
+    """The ``SCHED_FIFO`` priority the real-time processes ask for: none for the ``"spin"`` wait.
+
+    The "spin" wait never sleeps: at a real-time priority it would hold its CPU against
+    everything else until the runaway guard demoted it.
+    """
+    return realtime_priority if scheduling == "sleep-spin" else None
+
+
+def bench_cpu(pin_cpus: bool) -> int | None:
+    """The CPU a pinned run puts its bench process on (the last allowed), or None when the run is not pinned.
+
+    A pinned run puts the control loop (and a disturbance writer) on the first allowed CPU.
+    """
+    cpus = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else []
+    return cpus[-1] if pin_cpus and len(cpus) >= 2 else None
+
+
+def choose_bench(
+    config: BenchConfig,
+    *,
+    headroom: float = DEFAULT_HEADROOM,
+    scheduling: str = "sleep-spin",
+    pin_cpus: bool = False,
+    realtime_priority: int | None = DEFAULT_PRIORITY,
+) -> BenchChoice:
+    """The largest bench of the ladder that keeps up, each candidate timed where a run's bench process runs.
+
+    A :class:`~ttlqg.optics.CostProbe` on the bench process's CPU (:func:`bench_cpu`) at its
+    priority (:func:`process_priority`) times each candidate of
+    :func:`~ttlqg.optics.budget.bench_ladder` paced at the frame rate, stepping down until
+    one fits (:func:`~ttlqg.optics.budget.fit_bench`: every step is in the choice).
+
+    Parameters
+    ----------
+    config : BenchConfig
+        The bench asked for.
+    headroom, scheduling, pin_cpus, realtime_priority
+        As :class:`Experiment`.
+
+    Raises
+    ------
+    BenchTooSlowError
+        Not even the smallest quadratic bench keeps up (every measurement in the message).
+    """
+    with CostProbe(cpu=bench_cpu(pin_cpus), priority=process_priority(realtime_priority, scheduling)) as probe:
+        return fit_bench(config, headroom=headroom, measure=probe.measure)
 
 
 class Experiment:
@@ -223,8 +272,13 @@ class Experiment:
                     "fit_to_machine chooses and calibrates the bench itself: give no calibration "
                     "(or choose the bench first with ttlqg.optics.fit_bench and calibrate that)"
                 )
-            with CostProbe(cpu=self._bench_cpu(), priority=self._priority()) as probe:
-                self.bench_choice = fit_bench(self.config, headroom=self.headroom, measure=probe.measure)
+            self.bench_choice = choose_bench(
+                self.config,
+                headroom=self.headroom,
+                scheduling=scheduling,
+                pin_cpus=self.pin_cpus,
+                realtime_priority=self.realtime_priority,
+            )
             self.config = self.bench_choice.config
             self._refuse_slow_bench = False  # chosen where it runs: a later slow moment is a recorded drop
             if self.bench_choice.changed:
@@ -239,22 +293,6 @@ class Experiment:
         self.calibration = calibration
         self.disturbance = schedule.values(self.n_frames, self.fs)
         self._realtime_metadata: dict[str, Any] = {}
-
-    def _priority(self) -> int | None:
-        """The ``SCHED_FIFO`` priority the real-time processes ask for: none for the "spin" wait.
-
-        The "spin" wait never sleeps: at a real-time priority it would hold its CPU against
-        everything else until the runaway guard demoted it.
-        """
-        return self.realtime_priority if self.scheduling == "sleep-spin" else None
-
-    def _cpus(self) -> list[int]:
-        return sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else []
-
-    def _bench_cpu(self) -> int | None:
-        """The CPU the bench process is pinned to (the last), or None when the run is not pinned."""
-        cpus = self._cpus()
-        return cpus[-1] if self.pin_cpus and len(cpus) >= 2 else None
 
     def prepare(self) -> Calibration:
         """Align and calibrate on the simulated bench (once), or run the alignment check."""
@@ -331,17 +369,17 @@ class Experiment:
         os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")  # inherited by the spawned processes
         os.environ.setdefault("OMP_NUM_THREADS", "1")
         period_ns = round(1e9 / self.fs)
-        cpus = self._cpus()
-        pin = self._bench_cpu() is not None
+        cpus = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else []
+        pin = bench_cpu(self.pin_cpus) is not None
         fold = self._external is None and self.disturbance_in_bench
-        priority = self._priority()
+        priority = process_priority(self.realtime_priority, self.scheduling)
         with contextlib.ExitStack() as stack:
             shared = None
             if self._external is None:
                 shared = stack.enter_context(
                     SharedBench(
                         self.config,
-                        cpu=self._bench_cpu(),
+                        cpu=bench_cpu(self.pin_cpus),
                         disturbance=self.disturbance if fold else None,
                         priority=priority,
                     )
