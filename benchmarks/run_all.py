@@ -10,6 +10,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 from benchmarks import (
     bench_asynchronous,
     bench_cli_start,
+    bench_contention,
     bench_continuous,
     bench_crowded,
     bench_dare,
@@ -59,3 +60,5 @@ if __name__ == "__main__":
     bench_pyrtc.main([])
     print("\n== real time on the shared simulated bench (short runs; see bench_realtime.py --help) ==")
     bench_realtime.main()
+    print("\n== real time on a shared machine: 0, 1 and 2 CPU-bound processes beside the run (issue 42) ==")
+    bench_contention.main(["--seconds", "5"])

@@ -119,6 +119,9 @@ def test_cli_bench_commands(tmp_path):
     assert setup.linearity is not None and setup.linearity.amplitudes.max() == pytest.approx(0.4)
     np.testing.assert_array_equal(op.AlignmentResult.load(tmp_path / "alignment.h5").best_flat,
                                   setup.alignment.best_flat)  # fmt: skip
+    result = CliRunner().invoke(cli, ["run", "--controller", "integrator", "--duration", "0.1", "--offline",
+                                      "--detector-pixels", "96"])  # fmt: skip
+    assert result.exit_code == 2 and "not one of the validated sizes [320, 240, 160, 128, 64]" in result.output
     bad = tmp_path / "bad.json"
     bad.write_text('{"pinhole_offset": 1.0}')
     result = runner.invoke(cli, ["bench", "align", "--config", str(bad), "--out", str(tmp_path)])
@@ -549,3 +552,30 @@ def test_a_bad_identification_option_is_refused_before_the_file_is_read(tmp_path
         assert result.exit_code == 2, (command, result.output)
         last = result.output.strip().splitlines()[-1]
         assert last.startswith("error: --identify-option") and re.search(message, last), last
+
+
+def test_cli_run_takes_the_bench_from_a_file_resized_and_with_another_fidelity(tmp_path):
+    """--bench-config, then --detector-pixels (the pupil scaled with it) and --fidelity, as the run's metadata says."""
+    example = Path(__file__).resolve().parents[1] / "examples" / "bench_config.json"
+    assert BenchConfig.load(example).frame_rate == 1000.0  # the documented example is a valid bench
+    output = tmp_path / "run.h5"
+    result = CliRunner().invoke(cli, ["run", "--controller", "integrator", "--duration", "0.1", "--offline",
+                                      "--bench-config", str(example), "--detector-pixels", "128",
+                                      "-o", str(output)])  # fmt: skip
+    assert result.exit_code == 0, result.output
+    config = rt.ExperimentResult.load(output).metadata["config"]
+    assert (config["frame_rate"], config["detector_pixels"], config["pupil_pixels"]) == (1000.0, 128, 24)
+    assert config["fidelity"] == "fourier"
+    from ttlqg.cli.bench import _bench_config
+
+    chosen = _bench_config(BenchConfig(), example, None, "quadratic")
+    assert (chosen.fidelity, chosen.detector_pixels, chosen.exposure) == ("quadratic", 64, 5e-4)
+    result = CliRunner().invoke(cli, ["run", "--controller", "integrator", "--duration", "0.1", "--offline",
+                                      "--detector-pixels", "96"])  # fmt: skip
+    assert result.exit_code == 2 and "not one of the validated sizes [320, 240, 160, 128, 64]" in result.output
+    bad = tmp_path / "bad.json"
+    bad.write_text('{"frame_rte": 1000}')
+    result = CliRunner().invoke(cli, ["run", "--controller", "integrator", "--duration", "0.1", "--offline",
+                                      "--bench-config", str(bad)])  # fmt: skip
+    assert result.exit_code == 2
+    assert "unknown bench configuration keys ['frame_rte']" in result.output

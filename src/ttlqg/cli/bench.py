@@ -36,11 +36,24 @@ _BENCH_FILE_HELP = ("Bench configuration JSON: any BenchConfig fields, the rest 
 _bench_size_options = [
     click.option("--bench-config", "--config", "config_path", type=click.Path(path_type=Path), default=None,
                  help=_BENCH_FILE_HELP),
-    click.option("--detector-pixels", type=click.IntRange(min=32), default=None,
-                 help="Detector side in pixels (the pupil scaled with it, the sampling in lambda/D kept)."),
+    click.option("--detector-pixels", type=int, default=None, callback=lambda _c, _p, v: _validated_size(v),
+                 help="Detector side in pixels, one of the validated benches (the pupil with it, the sampling in "
+                      "lambda/D kept; another size through --bench-config)."),
     click.option("--fidelity", type=click.Choice(["fourier", "quadratic"]), default=None,
                  help="Image model: full Fourier optics, or its quadratic expansion (one matrix product a frame)."),
 ]  # fmt: skip
+
+
+def _validated_size(pixels: int | None) -> int | None:
+    """``--detector-pixels``: one of the validated benches' sizes (imported only when given: the CLI starts fast)."""
+    if pixels is None:
+        return None
+    from ..optics.budget import LADDER_SIZES
+
+    sizes = [detector for _, detector in LADDER_SIZES]
+    if pixels not in sizes:
+        raise click.BadParameter(f"{pixels} is not one of the validated sizes {sizes} (another through --bench-config)")
+    return pixels
 
 
 def _bench_config(base: Any, config_path: Path | None, detector_pixels: int | None, fidelity: str | None) -> Any:

@@ -75,8 +75,12 @@ class DemoSettings:
         The ``SCHED_FIFO`` priority the real-time processes ask for (as
         :class:`~ttlqg.realtime.Experiment`); None: normal priority.
     fit_to_machine : bool
-        Measure the bench's frame cost here first and run the largest bench that keeps
-        up in real time (:func:`ttlqg.optics.budget.fit_bench`; the choice is in the report).
+        Time the bench first where its process will run (its CPU, its priority, one frame
+        a period: :func:`ttlqg.realtime.experiment.choose_bench`) and run the largest bench
+        of the ladder that keeps up, stepping down by size, then fidelity (the choice and
+        every step are in the report and ``summary.json``). Without it, the first real-time
+        run judges the requested bench and may refuse it before its frame 0; either way no
+        later run refuses it part-way.
     realtime : bool
         Run the delay measurement and the closed loops in real time (the demo's point);
         False runs them offline on the bench's simulated clock (deterministic: for tests

@@ -153,7 +153,15 @@ def steady_p99(values: NDArray, blocks: int = STEADY_BLOCKS) -> float:
 
 
 def warm_up(bench: Any, frames: int = 5) -> None:
-    """Compute ``frames`` untimed frames (FFT plans, compiled kernels, caches), then restart the bench's clock."""
+    """Compute ``frames`` untimed frames (FFT plans, compiled kernels, caches), then restart the bench's clock.
+
+    Parameters
+    ----------
+    bench : SimulatedBench
+        The bench.
+    frames : int, optional
+        Frames computed (and their noise drawn).
+    """
     for _ in range(frames):
         bench.prepare_noise()
         bench.get_frame()

@@ -88,6 +88,13 @@ def process_priority(realtime_priority: int | None, scheduling: str) -> int | No
 
     The "spin" wait never sleeps: at a real-time priority it would hold its CPU against
     everything else until the runaway guard demoted it.
+
+    Parameters
+    ----------
+    realtime_priority : int or None
+        The priority asked for (:class:`Experiment`'s ``realtime_priority``).
+    scheduling : {"sleep-spin", "spin"}
+        How the processes wait for their deadlines.
     """
     return realtime_priority if scheduling == "sleep-spin" else None
 
@@ -96,6 +103,11 @@ def bench_cpu(pin_cpus: bool) -> int | None:
     """The CPU a pinned run puts its bench process on (the last allowed), or None when the run is not pinned.
 
     A pinned run puts the control loop (and a disturbance writer) on the first allowed CPU.
+
+    Parameters
+    ----------
+    pin_cpus : bool
+        Whether the run is pinned (:class:`Experiment`'s ``pin_cpus``).
     """
     cpus = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else []
     return cpus[-1] if pin_cpus and len(cpus) >= 2 else None
