@@ -15,6 +15,9 @@ def test_shared_bench_publishes_frames_and_sums_channels():
     with SharedBench(op.BenchConfig(seed=3)) as shared:
         cost = shared.wait_ready()
         assert 0 < cost.frame_p50 <= cost.frame_p99 <= cost.frame_max  # measured warm in the bench process
+        # ... as it runs its frames: one a period for a second (100 at 100 Hz), with a steady p99.
+        assert cost.n_frames == 100 and "paced at the frame rate" in cost.where
+        assert 0 < cost.frame_steady <= cost.frame_max and 0 < cost.noise_steady
         start = shared.start()
         optics = shared.optics()
         assert isinstance(optics, op.Optics)
@@ -131,3 +134,19 @@ def test_the_real_time_finiteness_check_refuses_every_non_finite_entry():
             values[1 : 1 + len(bad)] = bad
             assert not sum_is_finite(values)
     assert not sum_is_finite(np.array([1e308, 1e308]))  # an overflow: the callers then take the full check
+
+
+def test_a_cost_probe_times_benches_as_the_bench_process_runs_them():
+    """The probe's costs are paced measurements in its own process, for as many benches as asked."""
+    from ttlqg.optics import CostProbe
+    from ttlqg.optics.budget import fit_bench
+
+    config = op.BenchConfig(pupil_pixels=16, detector_pixels=64, frame_rate=200.0, exposure=0.002, readout_time=0.001)
+    with CostProbe(priority=None) as probe:
+        cost = probe.measure(config)
+        assert cost.n_frames == 200 and "own process" in cost.where and "normal scheduling" in cost.where
+        assert 0 < cost.frame_steady <= cost.frame_max
+        choice = fit_bench(config, measure=probe.measure)
+        assert choice.config == config and "own process" in choice.describe()
+    with pytest.raises(BenchProcessError, match="not running"):
+        probe.measure(config)

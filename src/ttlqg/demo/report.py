@@ -111,6 +111,13 @@ window.addEventListener("load", function () {
 def _head(demo: DemoResult) -> str:
     s = demo.settings
     mode = "quick demo" if s.quick else "demo"
+    # A bench process that measured itself over budget before a run: recorded there, said here.
+    warnings = "".join(
+        f"<span class='budget-warning'>Before the {html.escape(run.controller.name)} run: "
+        f"{html.escape(warning)}.</span> "
+        for run in demo.runs.values()
+        if (warning := (run.result.metadata.get("realtime") or {}).get("budget_warning"))
+    )
     return (
         "<!DOCTYPE html>\n<html lang='en'><head><meta charset='utf-8'>"
         f"<title>ttlqg {mode}: LQG tip-tilt control on the simulated FAST bench</title>"
@@ -120,6 +127,7 @@ def _head(demo: DemoResult) -> str:
         f"{html.escape(platform.node())}: the experiment of the SEAL paper (section 4) on a "
         f"{demo.bench.detector_pixels}&times;{demo.bench.detector_pixels} simulated bench at {demo.fs:g} Hz. "
         f"<span id='bench-choice'>Bench: {html.escape(demo.bench_description())}.</span> "
+        f"{warnings}"
         f"Open loop {s.open_loop_seconds:g} s (offline) for identification, then "
         f"{s.closed_loop_seconds:g} s per controller {'in real time' if s.realtime else 'offline'} "
         "on the same disturbance, a realisation "

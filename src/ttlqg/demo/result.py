@@ -442,6 +442,8 @@ class DemoResult(Document):
                 "exposure_to_measurement_frames": latency["exposure_to_measurement"],
                 "file": run.file,
                 "reason": run.result.reason,
+                # The bench process's own cost over budget before this run (recorded, not refused).
+                "budget_warning": (run.result.metadata.get("realtime") or {}).get("budget_warning"),
             }
         rms = {key: np.array(value["rms"]) for key, value in controllers.items()}
         settle = next(iter(self.runs.values())).settle
