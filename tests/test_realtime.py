@@ -470,3 +470,4 @@ def test_a_bench_accepted_once_is_recorded_not_refused_when_its_process_measures
     assert result.completed
     assert "99.00 ms" in result.metadata["realtime"]["budget_warning"]
     assert "goes on" in result.metadata["realtime"]["budget_warning"]
+    assert result.metadata["realtime"]["placement"] == {"pinned": False, "loop_cpu": None, "bench_cpu": None}

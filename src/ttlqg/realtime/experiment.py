@@ -465,6 +465,13 @@ class Experiment:
             self._realtime_metadata = {
                 "frame_cost": None if cost is None else cost.to_dict(),
                 "budget_warning": budget_warning,
+                # Where the processes ran: pinned, the loop (and a writer) on the first CPU and
+                # the bench on the last; unpinned (None), wherever the kernel places them.
+                "placement": {
+                    "pinned": pin,
+                    "loop_cpu": cpus[0] if pin else None,
+                    "bench_cpu": bench_cpu(self.pin_cpus),
+                },
                 "loop_cost_s": loop_cost,
                 "start_ns": start_ns,
                 "first_counter": first,
