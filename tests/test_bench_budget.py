@@ -211,3 +211,20 @@ def test_a_quadratic_bench_aligns_on_its_fourier_twin_and_closes_the_loop():
     result = experiment.run(tt.Integrator(0.5))
     assert result.completed and abs(result.residuals[40:].mean(axis=0)).max() < 0.005
     assert result.metadata["config"]["fidelity"] == "quadratic"
+
+
+def test_a_bench_whose_mirror_lags_a_frame_or_more_calibrates_after_it_settles():
+    """At 1 kHz the default 1.5 ms mirror needs 8 frames (5 time constants): dropped, a poke is measured, not its way there.
+
+    With one frame dropped the still-moving mirror read as frame noise four times the
+    real one, and the quadratic bench's calibration refused its tilt mode.
+    """
+    from ttlqg.optics import bring_up
+
+    assert SimulatedBench(BenchConfig()).settle_frames == 1  # 100 Hz: as before
+    config = BenchConfig(pupil_pixels=16, detector_pixels=64, frame_rate=1000.0, exposure=5e-4, readout_time=3e-4,
+                         fidelity="quadratic")  # fmt: skip
+    bench = SimulatedBench(config)
+    assert bench.settle_frames == 8
+    calibration = bring_up(bench, config, through="calibrate").calibration
+    assert calibration.n_kept >= 2 and np.all(calibration.validation_error[:2] < 0.1)

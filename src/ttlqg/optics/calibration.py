@@ -187,7 +187,7 @@ class Calibration(Document):
         }
 
 
-def average_frames(optics: Optics, n_frames: int, *, settle: int = 1) -> NDArray:
+def average_frames(optics: Optics, n_frames: int, *, settle: int | None = None) -> NDArray:
     """Mean of ``n_frames`` frames after dropping ``settle`` frames (mirror still moving).
 
     Call it after the mirror command it is to see. On an optics whose frames carry the
@@ -204,9 +204,16 @@ def average_frames(optics: Optics, n_frames: int, *, settle: int = 1) -> NDArray
     n_frames : int
         Frames averaged.
     settle : int, optional
-        Frames read and dropped first, after any exposed before the call. Default 1.
+        Frames read and dropped first, after any exposed before the call. Default: as many
+        as the optics say their mirror needs (``optics.settle_frames`` where they have it,
+        as the simulated bench does: five time constants of its lag), at least 1. (At
+        1 kHz a 1.5 ms mirror is a third of the way to a new command after one frame: a
+        calibration that dropped one frame measured a mirror still moving to its flat as
+        frame noise, four times the real one, and refused a mode that responds.)
     """
     n_frames = check.frame_count(n_frames, "n_frames", minimum=1)
+    if settle is None:
+        settle = max(1, int(getattr(optics, "settle_frames", 1)))
     called = time.monotonic_ns()
     frame = optics.get_frame()
     if getattr(optics, "monotonic_clock", False):

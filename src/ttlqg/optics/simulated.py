@@ -160,6 +160,16 @@ class SimulatedBench:
         self._time = 0.0
         self._position[:] = 0.0
 
+    @property
+    def settle_frames(self) -> int:
+        """Frames the mirror needs to settle after a command: five time constants of its lag, at least one.
+
+        Read by :func:`~ttlqg.optics.calibration.average_frames` (alignment, calibration,
+        linearity): a lag of a frame or more (1.5 ms at 1 kHz) still moves the mirror
+        through the next few exposures.
+        """
+        return max(1, math.ceil(5.0 * self.config.dm_time_constant * self.config.frame_rate))
+
     # ------------------------------------------------------------------ Optics protocol
 
     @property
