@@ -214,7 +214,7 @@ def test_a_quadratic_bench_aligns_on_its_fourier_twin_and_closes_the_loop():
 
 
 def test_a_bench_whose_mirror_lags_a_frame_or_more_calibrates_after_it_settles():
-    """At 1 kHz the default 1.5 ms mirror needs 8 frames (5 time constants): dropped, a poke is measured, not its way there.
+    """At 1 kHz the default 1.5 ms mirror needs 8 frames (5 time constants): dropped, a poke is measured settled.
 
     With one frame dropped the still-moving mirror read as frame noise four times the
     real one, and the quadratic bench's calibration refused its tilt mode.

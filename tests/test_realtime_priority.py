@@ -192,3 +192,15 @@ def test_ttlqg_run_says_what_its_processes_ran_with(tmp_path, small_bench_json):
     assert line in " ".join(result.output.split())  # the console wraps long lines at its width
     said = rt.ExperimentResult.load(output).metadata["realtime"]["priority"]
     assert said["loop"]["requested"] is None and said["bench"]["priority"] == 0
+
+
+def test_the_spin_before_a_deadline_is_a_tenth_of_the_period_and_outlasts_a_wake_up_above_1_khz():
+    """100 Hz and 1 kHz keep their tenth (1 ms, 100 us); faster, a sleep's own lateness is not a tenth."""
+    from ttlqg._deadline import WAKE_ALLOWANCE_NS, spin_margin_ns
+
+    assert spin_margin_ns(10_000_000) == 1_000_000 and spin_margin_ns(1_000_000) == 100_000
+    assert spin_margin_ns(100_000_000) == 1_000_000  # at most 1 ms however slow the loop
+    assert spin_margin_ns(500_000) == WAKE_ALLOWANCE_NS  # 2 kHz: 100 us, not 50
+    assert spin_margin_ns(250_000) == 250_000 // 3  # 4 kHz: a third of the period, not 25 us; the rest sleeps
+    for period in (62_500, 125_000, 250_000, 500_000, 1_000_000, 10_000_000):
+        assert period // 10 <= spin_margin_ns(period) < period // 2

@@ -204,14 +204,14 @@ def measure_frame_cost(
     """
     from threadpoolctl import threadpool_limits
 
-    from .._deadline import sleep_then_spin
+    from .._deadline import sleep_then_spin, spin_margin_ns
 
     rate = float(bench.config.frame_rate)
     if n_frames is None:
         seconds, fewest, most = (MEASURE_SECONDS, 50, 1000) if paced else (0.5, 40, 400)
         n_frames = int(np.clip(round(seconds * rate), fewest, most))
     period = round(1e9 / rate)
-    margin = min(period // 10, 1_000_000)  # the bench process's spin before each deadline
+    margin = spin_margin_ns(period)  # the bench process's spin before each deadline
     frames, noise = [], []
     with threadpool_limits(1):  # as in the bench process, which has one core
         warm_up(bench, warm_frames)

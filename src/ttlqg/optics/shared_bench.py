@@ -23,7 +23,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from .. import _validation as check
-from .._deadline import sleep_then_spin
+from .._deadline import sleep_then_spin, spin_margin_ns
 from .._lifetime import die_with_parent
 from .._priority import demoted, request_realtime
 from ..errors import ShapeError
@@ -130,8 +130,9 @@ def _run_frames(
     # to keep its core (on this kind of VM a frame computed right after a sleep takes
     # 20-80% longer than one computed on a busy core). At a real-time priority its core is
     # its own whenever it wants it, and a process that spun its whole period would reach
-    # the kernel's real-time throttling: it sleeps, and spins only the period's last tenth.
-    margin = min(period // 10, 1_000_000) if realtime else period
+    # the kernel's real-time throttling: it sleeps, and spins only before each deadline
+    # (the period's last tenth, longer above 1 kHz: ttlqg._deadline.spin_margin_ns).
+    margin = spin_margin_ns(period) if realtime else period
     n_modes = len(config.modes)
     injected = np.zeros(n_modes)
     own = DM_CHANNELS.index("disturbance") if disturbance is not None else -1

@@ -47,6 +47,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from .. import _validation as check
+from .._deadline import WAKE_ALLOWANCE_NS, spin_margin_ns
 from .._memory import available_memory
 from .._priority import DEFAULT_PRIORITY, PriorityGrant, check_priority, demoted, request_realtime
 from .._version import __version__
@@ -488,14 +489,18 @@ class Experiment:
                 start_ns=start_ns,
                 first_counter=first,
                 ready_after_ns=ready_after,
-                lead_ns=min(300_000, period_ns // 20),
-                margin_ns=min(1_000_000, period_ns // 10),
+                # Woken this long before the image is due (a twentieth of the period, at most
+                # 300 us; above 1 kHz at least 50 us or a quarter period: a twentieth of 250 us
+                # is within a wake-up's own lateness) and spinning from spin_margin_ns before.
+                lead_ns=max(min(300_000, period_ns // 20), min(50_000, period_ns // 4)),
+                margin_ns=spin_margin_ns(period_ns),
                 loop_stall_ns=round(3e9 * loop_cost) + 100_000,
             )
             optics.poll_interval = min(0.0002, 0.02 / self.fs)
             # The loop wakes lead_ns before each frame is due: poll without sleeping
-            # through that lead and as long again, so a frame on time is caught at once.
-            optics.spin_window = 2 * realtime.lead_ns / 1e9
+            # through that lead and as long again (at least WAKE_ALLOWANCE_NS: a camera's
+            # publication is as late as its own wake-up), so a frame on time is caught at once.
+            optics.spin_window = max(2 * realtime.lead_ns, WAKE_ALLOWANCE_NS) / 1e9
             reason = control_loop(self, optics, controller, calibration, telemetry, stop, realtime)
             # The runaway guard's word, if it had to act (module docstring of ttlqg._priority).
             said = self._realtime_metadata["priority"]
