@@ -25,6 +25,7 @@ from benchmarks import (
     bench_self_tuning,
     bench_self_tuning_floor,
     bench_sweep,
+    loop_rates,
 )
 
 if __name__ == "__main__":
@@ -62,3 +63,5 @@ if __name__ == "__main__":
     bench_realtime.main()
     print("\n== real time on a shared machine: 0, 1 and 2 CPU-bound processes beside the run (issue 42) ==")
     bench_contention.main(["--seconds", "5"])
+    print("\n== the loop's rate ladder, 0.5-16 kHz, on the bench and behind an external driver (issue 44) ==")
+    loop_rates.main(["--seconds", "3"])

@@ -1,0 +1,179 @@
+"""The loop's rate ladder: 0.5 to 16 kHz, on the simulated bench and behind an external camera driver.
+
+Run: python benchmarks/loop_rates.py [--seconds 10] [--rates 500,1000,2000,4000,8000,16000]
+(``make bench`` runs it with 3 s runs).
+
+For each rate, two real-time runs of an integrator at ``SCHED_FIFO`` 50 (where permitted),
+unpinned, on an otherwise idle machine:
+
+* **bench**: the 32 x 32 quadratic simulated bench in its own process (exposure 0.8 of the
+  frame, read-out 0.05, a mirror lag of a tenth of the frame), judged by its own paced
+  cost before frame 0: a bench that cannot keep up is printed as refused, with why;
+* **driver**: no bench at all. A free-running camera driver in its own process, at the
+  same priority, publishes a fixed 32 x 32 image through the shared-memory layout at each
+  read-out time (the path a lab's own camera takes), so the row measures the loop and the
+  layout alone; the disturbance goes on the driver's channel from a writer process.
+
+Printed per run: dropped frames (percent, and by cause), image ready to command written
+(p50, p99, p99.9, us) and, per path, the highest rate sustained (at most 0.1% of the frames
+dropped, issue 44's criterion). pyRTC publishes 281-349 us p99 hard real time and 560 us
+soft at 1 kHz, sensor to corrector. Figures are this machine's in this run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import multiprocessing
+import sys
+import time
+import uuid
+
+import numpy as np
+
+import ttlqg as tt
+from ttlqg import realtime as rt
+from ttlqg.optics import BenchConfig, SharedMemoryOptics, SimulatedBench, bring_up
+from ttlqg.optics.budget import BenchTooSlowError
+from ttlqg.optics.shared_layout import Word
+
+SUSTAINED = 0.001
+"""Largest dropped fraction at which a rate counts as sustained."""
+
+
+def bench_at(rate: float) -> BenchConfig:
+    """The ladder's bench at ``rate`` Hz: 32 x 32 quadratic, exposure 0.8 and read-out 0.05 of the frame."""
+    period = 1.0 / rate
+    return BenchConfig(pupil_pixels=16, detector_pixels=32, fidelity="quadratic", frame_rate=rate,
+                       exposure=0.8 * period, readout_time=0.05 * period, dm_time_constant=0.1 * period,
+                       source_flux=1e10)  # fmt: skip
+
+
+def _driver_main(name: str, image: np.ndarray, config_dict: dict, ready: object) -> None:
+    """A free-running camera driver that publishes ``image`` each period through the layout (module docstring)."""
+    from multiprocessing import shared_memory
+
+    from ttlqg._deadline import sleep_then_spin, spin_margin_ns
+    from ttlqg._lifetime import die_with_parent
+    from ttlqg._priority import request_realtime
+    from ttlqg.optics.shared_layout import HEADER_WORDS, LAYOUT_VERSION, MAGIC, DriverState, layout
+
+    die_with_parent()
+    config = BenchConfig.from_dict(config_dict)
+    ny, nx = image.shape
+    _, frame_at, size = layout(ny, nx, len(config.modes), 4)
+    block = shared_memory.SharedMemory(name=name, create=True, size=size)
+    header = np.ndarray((HEADER_WORDS,), dtype="<i8", buffer=block.buf)
+    frame = np.ndarray((ny, nx), dtype="<f4", buffer=block.buf, offset=frame_at)
+    header[:] = 0
+    header[Word.NY], header[Word.NX], header[Word.N_MODES], header[Word.N_CHANNELS] = ny, nx, len(config.modes), 4
+    header[Word.FRAME_COUNTER] = -1
+    header[Word.VERSION] = LAYOUT_VERSION
+    header[Word.MAGIC] = MAGIC
+    period = round(1e9 / config.frame_rate)
+    readout = round(1e9 * (config.exposure + config.readout_time))
+    margin = spin_margin_ns(period)
+    request_realtime(50)
+    start = time.monotonic_ns() + 10 * period
+    header[Word.STATE] = DriverState.READY
+    ready.set()
+    k = 0
+    try:
+        while not header[Word.STOP]:
+            exposure_start = start + k * period
+            sleep_then_spin(exposure_start + readout, margin)
+            header[Word.FRAME_SEQUENCE] += 1
+            frame[:] = image
+            header[Word.FRAME_COUNTER], header[Word.EXPOSURE_START] = k, exposure_start
+            header[Word.FRAME_READY] = time.monotonic_ns()
+            header[Word.FRAME_SEQUENCE] += 1
+            header[Word.HEARTBEAT] = header[Word.FRAME_READY]
+            header[Word.STATE] = DriverState.RUNNING
+            k += 1
+            now = time.monotonic_ns()
+            if now > start + k * period + readout:  # a late camera skips to its next frame
+                k = (now - start) // period + 1
+    finally:
+        del header, frame
+        block.close()
+        block.unlink()
+
+
+def run_bench(rate: float, seconds: float) -> rt.ExperimentResult | str:
+    """One run on the simulated bench at ``rate``; the result, or why the bench was refused."""
+    config = bench_at(rate)
+    calibration = rt.Experiment(rt.NoDisturbance(), 0.1, config=config).prepare()
+    experiment = rt.Experiment(rt.Sine(0.02, 3.0), seconds, config=config, calibration=calibration, offline=False,
+                               verify_alignment=False)  # fmt: skip
+    try:
+        return experiment.run(tt.Integrator(0.3))
+    except BenchTooSlowError as error:
+        return "refused: " + " ".join(str(error).split())[:110]
+
+
+def run_driver(rate: float, seconds: float) -> rt.ExperimentResult | str:
+    """One run behind the external driver at ``rate``; the result, or why it did not run."""
+    config = bench_at(rate)
+    bench = SimulatedBench(config)
+    calibration = bring_up(bench, config, through="calibrate").calibration
+    bench.set_dm("flat", calibration.best_flat)
+    image = bench.get_frame().image.astype(np.float32)
+    name = f"ttlqg_rates_{uuid.uuid4().hex[:8]}"
+    context = multiprocessing.get_context("spawn")
+    ready = context.Event()
+    driver = context.Process(target=_driver_main, args=(name, image, config.to_dict(), ready), daemon=True)
+    driver.start()
+    try:
+        if not ready.wait(60.0):
+            return "the driver did not start"
+        optics = SharedMemoryOptics(name, config.modes, config.max_command, timeout=5.0)
+        experiment = rt.Experiment(rt.Sine(0.02, 3.0), seconds, config=config, optics=optics,
+                                   calibration=calibration, offline=False, verify_alignment=False)  # fmt: skip
+        result = experiment.run(tt.Integrator(0.3))
+        optics.header[Word.STOP] = 1  # the driver's stop request
+        optics.close()
+        return result
+    finally:
+        driver.join(timeout=5.0)
+        if driver.is_alive():
+            driver.terminate()
+
+
+def row(label: str, result: rt.ExperimentResult | str) -> tuple[str, float | None]:
+    """A printed line and the dropped fraction (None: the run did not happen)."""
+    if isinstance(result, str):
+        return f"{label:<22} {result}", None
+    a = result.arrays
+    n = a["frame"].size
+    fraction = result.n_dropped / max(n, 1)
+    kept = result.kept & (a["command_ns"] > 0)
+    ready = (a["command_ns"] - a["image_ready_ns"])[kept] / 1e3
+    latency = " ".join(f"{v:6.1f}" for v in np.percentile(ready, (50, 99, 99.9))) if ready.size else "n/a"
+    causes = " ".join(f"{k} {v}" for k, v in result.drops_by_cause().items())
+    ended = "" if result.completed else f"  ENDED: {result.reason[:60]}"
+    return (
+        f"{label:<22} dropped {100 * fraction:6.3f}% ({result.n_dropped:5d}/{n:6d}: {causes})  "
+        f"ready->command p50/p99/p99.9 {latency} us{ended}",
+        fraction if result.completed else None,
+    )
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--seconds", type=float, default=10.0, help="Seconds per run (default 10).")
+    parser.add_argument("--rates", default="500,1000,2000,4000,8000,16000", help="Frame rates in Hz.")
+    args = parser.parse_args(argv)
+    rates = [float(r) for r in args.rates.split(",")]
+    sustained: dict[str, float | None] = {"bench": None, "driver": None}
+    for rate in rates:
+        for path, runner in (("bench", run_bench), ("driver", run_driver)):
+            line, fraction = row(f"{rate / 1000:g} kHz {path}", runner(rate, args.seconds))
+            print(line, flush=True)
+            if fraction is not None and fraction <= SUSTAINED:
+                sustained[path] = max(sustained[path] or 0.0, rate)
+    for path, rate in sustained.items():
+        shown = "none" if rate is None else f"{rate / 1000:g} kHz"
+        print(f"highest rate sustained ({path}, <= {100 * SUSTAINED:g}% dropped): {shown}")
+
+
+if __name__ == "__main__":
+    main(sys.argv[1:])
