@@ -230,6 +230,28 @@ def test_the_compiled_sampler_gives_numpys_counts(rng):
             assert np.array_equal(first, second)
 
 
+def test_the_compiled_sampler_compiles_once_and_later_processes_load_it(tmp_path):
+    """numba's disk cache serves a new process: the second one adds no cache file (a closure's never hit)."""
+    import os
+    import subprocess
+    import sys
+
+    pytest.importorskip("numba")
+    code = ("import numpy as np; from ttlqg.optics import photons; "
+            "s = photons.ShotNoise(4096, np.random.default_rng(0), 3000.0, 100.0, compiled=True); "
+            "s.sample(np.linspace(0, 600, 4096, dtype=np.float32), np.empty(4096, np.float32))")  # fmt: skip
+    env = {**os.environ, "NUMBA_CACHE_DIR": str(tmp_path)}
+
+    def cache_files():
+        return sorted(p.name for p in tmp_path.rglob("*") if p.is_file())
+
+    for _ in range(2):
+        subprocess.run([sys.executable, "-c", code], env=env, check=True, timeout=120)
+        if _ == 0:
+            first = cache_files()
+    assert first and cache_files() == first
+
+
 def test_compiled_sampler_without_numba_is_refused(monkeypatch):
     monkeypatch.setattr(photons, "_compiled_kernel", lambda: None)
     with pytest.raises(ParameterError, match="numba"):

@@ -195,85 +195,96 @@ def poisson_tables() -> tuple[PoissonTable, PoissonTable]:
     return fine, coarse
 
 
+# The loops of the compiled sampler, at module level: numba caches a function on disk by its
+# module and name, and a function defined inside another (a closure, as these were) is new in
+# every process, so its cache never hit: each bench process compiled them again (0.5 s before
+# its first frame) and left one more cache file (270 of them, 24 MB).
+_compiled_search: Any = None
+"""``_search`` compiled, once numba is known to be there (:func:`_compiled_kernel`); ``_invert`` calls it."""
+
+
+def _lit_count(mean, first, limit, coarse_limit):  # pragma: no cover - compiled
+    """How many pixels see a photon, and how many of them need the coarse table."""
+    lit = 0
+    coarse = 0
+    for i in range(mean.size):
+        if first[i] < mean[i]:
+            lit += 1
+            remainder = mean[i] - first[i]
+            coarse += (remainder >= limit) and (remainder < coarse_limit)
+    return lit, coarse
+
+
+def _search(cdf, guide, support, levels, row, u):  # pragma: no cover - compiled
+    """The count whose cumulative probability in table ``row`` first reaches ``u`` (from its guide)."""
+    start = row * support
+    k = np.int64(guide[row * levels + int(u * levels)])
+    while cdf[start + k] < u:
+        k += 1
+    return k
+
+
+def _invert(mean, first, uniform, second, coarse_uniform, fine, coarse, limits,
+           counts, bright, bright_mean, extra, extra_mean, lit):  # fmt: skip  # pragma: no cover - compiled
+    # The numpy implementation's sums, pixel by pixel, in its order (ShotNoise._sample_numpy),
+    # with the pools as they are: at the first lit pixel a pool cannot serve it stops and
+    # returns that pixel's index (mean.size when it went through), so the caller tops the
+    # pools up and starts again. The pools are then read in the same order from the start.
+    fine_cdf, fine_guide, fine_support, fine_levels = fine
+    coarse_cdf, coarse_guide, coarse_support, coarse_levels, coarse_offset = coarse
+    limit, coarse_limit, scale, coarse_scale, step, coarse_step = limits
+    n_bright = 0
+    n_extra = 0
+    j = 0  # the lit pixel's index into the pools
+    c = 0  # the coarse pixel's index into its pool
+    # The lit pixels first, without a branch: which pixels see a photon is random, and a
+    # mispredicted branch per lit pixel cost a third of the loop.
+    n_lit = 0
+    for i in range(mean.size):
+        counts[i] = 0.0
+        lit[n_lit] = i
+        n_lit += first[i] < mean[i]
+    for index in range(n_lit):
+        i = lit[index]
+        if j >= uniform.size:
+            return n_bright, n_extra, i
+        remainder = mean[i] - first[i]  # float32, as numpy's
+        if remainder >= coarse_limit:
+            bright[n_bright] = i
+            bright_mean[n_bright] = remainder
+            n_bright += 1
+            j += 1
+            continue
+        base = 1
+        if remainder >= limit:
+            if c >= coarse_uniform.size:
+                return n_bright, n_extra, i
+            q = int(remainder * coarse_scale)
+            base += coarse_offset[q - 1] + _compiled_search(coarse_cdf, coarse_guide, coarse_support, coarse_levels,
+                                                  q - 1, coarse_uniform[c])  # fmt: skip
+            c += 1
+            remainder = remainder - np.float32(q * coarse_step)
+        row = int(remainder * scale)
+        k = _compiled_search(fine_cdf, fine_guide, fine_support, fine_levels, row, uniform[j])
+        small = np.float64(remainder) - row * np.float64(step)
+        if second[j] < small:
+            extra[n_extra] = i
+            extra_mean[n_extra] = small - np.float64(second[j])
+            n_extra += 1
+        counts[i] = base + k
+        j += 1
+    return n_bright, n_extra, mean.size
+
+
 @cache
 def _compiled_kernel() -> Any:
     """The numba loops of :meth:`ShotNoise.sample`, or None without numba (:func:`ttlqg.optics._compiled.jit`)."""
+    global _compiled_search
     jit = compiled_jit()
     if jit is None:
         return None
-
-    @jit
-    def lit_count(mean, first, limit, coarse_limit):  # pragma: no cover - compiled
-        lit = 0
-        coarse = 0
-        for i in range(mean.size):
-            if first[i] < mean[i]:
-                lit += 1
-                remainder = mean[i] - first[i]
-                coarse += (remainder >= limit) and (remainder < coarse_limit)
-        return lit, coarse
-
-    @jit
-    def search(cdf, guide, support, levels, row, u):  # pragma: no cover - compiled
-        start = row * support
-        k = np.int64(guide[row * levels + int(u * levels)])
-        while cdf[start + k] < u:
-            k += 1
-        return k
-
-    @jit
-    def invert(mean, first, uniform, second, coarse_uniform, fine, coarse, limits,
-               counts, bright, bright_mean, extra, extra_mean, lit):  # fmt: skip  # pragma: no cover - compiled
-        # The numpy implementation's sums, pixel by pixel, in its order (ShotNoise._sample_numpy),
-        # with the pools as they are: at the first lit pixel a pool cannot serve it stops and
-        # returns that pixel's index (mean.size when it went through), so the caller tops the
-        # pools up and starts again. The pools are then read in the same order from the start.
-        fine_cdf, fine_guide, fine_support, fine_levels = fine
-        coarse_cdf, coarse_guide, coarse_support, coarse_levels, coarse_offset = coarse
-        limit, coarse_limit, scale, coarse_scale, step, coarse_step = limits
-        n_bright = 0
-        n_extra = 0
-        j = 0  # the lit pixel's index into the pools
-        c = 0  # the coarse pixel's index into its pool
-        # The lit pixels first, without a branch: which pixels see a photon is random, and a
-        # mispredicted branch per lit pixel cost a third of the loop.
-        n_lit = 0
-        for i in range(mean.size):
-            counts[i] = 0.0
-            lit[n_lit] = i
-            n_lit += first[i] < mean[i]
-        for index in range(n_lit):
-            i = lit[index]
-            if j >= uniform.size:
-                return n_bright, n_extra, i
-            remainder = mean[i] - first[i]  # float32, as numpy's
-            if remainder >= coarse_limit:
-                bright[n_bright] = i
-                bright_mean[n_bright] = remainder
-                n_bright += 1
-                j += 1
-                continue
-            base = 1
-            if remainder >= limit:
-                if c >= coarse_uniform.size:
-                    return n_bright, n_extra, i
-                q = int(remainder * coarse_scale)
-                base += coarse_offset[q - 1] + search(coarse_cdf, coarse_guide, coarse_support, coarse_levels,
-                                                      q - 1, coarse_uniform[c])  # fmt: skip
-                c += 1
-                remainder = remainder - np.float32(q * coarse_step)
-            row = int(remainder * scale)
-            k = search(fine_cdf, fine_guide, fine_support, fine_levels, row, uniform[j])
-            small = np.float64(remainder) - row * np.float64(step)
-            if second[j] < small:
-                extra[n_extra] = i
-                extra_mean[n_extra] = small - np.float64(second[j])
-                n_extra += 1
-            counts[i] = base + k
-            j += 1
-        return n_bright, n_extra, mean.size
-
-    return lit_count, invert
+    _compiled_search = jit(_search)  # resolved by _invert when it compiles (a global, as numba needs)
+    return jit(_lit_count), jit(_invert)
 
 
 def compiled_available() -> bool:
