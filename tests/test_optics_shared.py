@@ -150,3 +150,19 @@ def test_a_cost_probe_times_benches_as_the_bench_process_runs_them():
         assert choice.config == config and "own process" in choice.describe()
     with pytest.raises(BenchProcessError, match="not running"):
         probe.measure(config)
+
+
+def test_a_ctrl_c_that_reaches_the_bench_process_leaves_it_to_its_client():
+    """SIGINT goes to the whole process group: the bench ignores it and delivers until its client stops it."""
+    import os
+    import signal
+
+    with SharedBench(op.BenchConfig(pupil_pixels=16, detector_pixels=64, seed=3)) as shared:
+        shared.wait_ready()
+        shared.start()
+        optics = shared.optics()
+        first = optics.get_frame().counter
+        os.kill(shared._process.pid, signal.SIGINT)
+        later = [optics.get_frame().counter for _ in range(5)]
+        assert shared.alive() and later[-1] > first
+    assert shared.exitcode == 0  # stopped by its stop word, not by the signal

@@ -15,6 +15,7 @@ import contextlib
 import logging
 import multiprocessing
 import os
+import signal
 import time
 from multiprocessing import shared_memory
 from typing import Any
@@ -64,6 +65,9 @@ def _bench_main(
     from .simulated import SimulatedBench
 
     die_with_parent()  # a bench that spins must not outlive its client
+    # Ctrl-C reaches the whole process group: the client decides when the bench stops (its
+    # stop word), so an interrupted run ends as interrupted, not as "the bench process died".
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     block = shared_memory.SharedMemory(name=name)
     views: _Views | None = None
     try:
@@ -225,6 +229,7 @@ def _probe_main(connection: Any, cpu: int | None, priority: int | None) -> None:
     from .simulated import SimulatedBench
 
     die_with_parent()
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # its client stops it, as it stops a bench process
     _pin(cpu)
     threadpool_limits(1)
     while True:
