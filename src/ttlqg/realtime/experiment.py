@@ -15,8 +15,12 @@ Two modes:
   exposure start (or a writer process does, through the shared disturbance channel: the
   path of a lab's own optics behind the shared-memory layout); the control loop runs in
   the calling process. A ready barrier starts the run: each process imports, warms up
-  and reports ready, the bench with its measured frame cost, which must fit the frame
-  (:mod:`ttlqg.optics.budget`), and only then is frame 0 scheduled, a few periods ahead.
+  and reports ready, the bench with its frame cost measured as it will run (at its
+  priority, on its CPU, a frame a period: :mod:`ttlqg.optics.budget`), and only then is
+  frame 0 scheduled, a few periods ahead. The cost must fit the frame on the first run of
+  a bench that was not chosen to fit the machine; a bench chosen so (``fit_to_machine``),
+  or one that has started a run here, is never refused: a cost over budget is recorded
+  and a late frame is a dropped frame with its cause.
   Every dropped frame is attributed (telemetry ``drop_cause``). An iteration whose
   command lands after the next exposure has begun drops the next frame, so the loop
   stays on the discrete-time grid (paper, 3.4). The controller steps over every frame it
@@ -268,7 +272,8 @@ class Experiment:
         self.scheduling = scheduling
         self.pin_cpus = bool(pin_cpus)
         self.bench_choice: BenchChoice | None = None
-        # Whether a bench process whose own cost misses the budget is refused (module docstring).
+        # Whether a bench process whose own cost misses the budget is refused (module docstring):
+        # until the bench is accepted, by fit_to_machine or by a run that started on it.
         self._refuse_slow_bench = bool(refuse_slow_bench)
         # Cheap checks before the costly ones (timing the bench): the run must fit in memory.
         rate = check.positive(frame_rate if frame_rate is not None else self.config.frame_rate, "frame_rate")
