@@ -45,10 +45,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import os
-import subprocess
-import sys
 import time
-from collections.abc import Iterator
 from dataclasses import replace
 
 import numpy as np
@@ -57,6 +54,11 @@ import ttlqg as tt
 from ttlqg import realtime as rt
 from ttlqg.optics import BenchConfig
 from ttlqg.optics.budget import BenchTooSlowError
+
+try:
+    from benchmarks.bench_contention import competitors
+except ImportError:  # run as a script from benchmarks/
+    from bench_contention import competitors
 
 LIGHT_1KHZ = dict(
     pupil_pixels=16,
@@ -122,19 +124,9 @@ def _empty() -> dict:
     return arrays
 
 
-@contextlib.contextmanager
-def busy_process(cpu: int | None) -> Iterator[None]:
+def busy_process(cpu: int | None) -> contextlib.AbstractContextManager[None]:
     """One process spinning at normal priority, pinned to ``cpu`` (None: no process)."""
-    if cpu is None:
-        yield
-        return
-    process = subprocess.Popen([sys.executable, "-c", "while True: pass"])
-    try:
-        os.sched_setaffinity(process.pid, {cpu})
-        yield
-    finally:
-        process.kill()
-        process.wait()
+    return competitors(0 if cpu is None else 1, cpu=cpu)
 
 
 def latency_row(label: str, result: rt.ExperimentResult) -> str:

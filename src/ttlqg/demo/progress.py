@@ -87,7 +87,7 @@ class DemoProgress:
         return all(stage["status"] == COMPLETED for stage in self.stages.values())
 
     def begin(self, stage: str) -> None:
-        """``stage`` starts (the one before it, if still running, completed)."""
+        """``stage`` starts."""
         if stage not in self.stages:
             raise KeyError(f"unknown demo stage {stage!r}; the stages are {list(self.stages)}")
         self.stages[stage]["status"] = RUNNING
@@ -102,21 +102,22 @@ class DemoProgress:
         """``stage`` ended well after ``seconds``."""
         self.stages[stage].update(status=COMPLETED, seconds=round(float(seconds), 2))
 
+    def timings(self) -> dict[str, float]:
+        """Seconds each completed stage took, in stage order (:attr:`ttlqg.demo.DemoResult.timings`)."""
+        return {name: stage["seconds"] for name, stage in self.stages.items() if stage["status"] == COMPLETED}
+
     def record_run(self, key: str, name: str, result: ExperimentResult, file: str | None) -> None:
         """A run that completed: its numbers, kept whatever happens after."""
-        import numpy as np
-
-        residuals = result.residuals[np.asarray(result.kept, dtype=bool)]
-        rms = np.sqrt(np.mean(residuals**2, axis=0)) if residuals.size else np.full(2, np.nan)
+        rms = result.rms.tolist() if result.kept.any() else [None, None]  # JSON has no NaN
         self.runs[key] = {
             "name": name,
             "file": file,
             "offline": bool(result.metadata.get("offline", True)),
-            "rms": [None if not np.isfinite(v) else float(v) for v in rms],
+            "rms": rms,
             "frames": int(result.arrays["frame"].size),
             "dropped": int(result.n_dropped),
             "dropped_by_cause": result.drops_by_cause(),
-            "budget_warning": (result.metadata.get("realtime") or {}).get("budget_warning"),
+            "budget_warning": result.budget_warning,
             "reason": result.reason,
         }
 

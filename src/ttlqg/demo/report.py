@@ -116,7 +116,7 @@ def _head(demo: DemoResult) -> str:
         f"<span class='budget-warning'>Before the {html.escape(run.controller.name)} run: "
         f"{html.escape(warning)}.</span> "
         for run in demo.runs.values()
-        if (warning := (run.result.metadata.get("realtime") or {}).get("budget_warning"))
+        if (warning := run.result.budget_warning)
     )
     return (
         "<!DOCTYPE html>\n<html lang='en'><head><meta charset='utf-8'>"
@@ -140,6 +140,13 @@ def _cell(key: str, value: float, text: str | None = None) -> str:
     return f"<td data-key='{key}' data-value='{value!r}'>{shown}</td>"
 
 
+def _dropped_cell(key: str, run: dict[str, Any]) -> str:
+    """A run's dropped frames out of its frames, with the causes that dropped any (``data-key``: ``key.dropped``)."""
+    causes = ", ".join(f"{name} {count}" for name, count in run["dropped_by_cause"].items() if count)
+    shown = f"{run['dropped']}/{run['frames']}" + (f" ({html.escape(causes)})" if causes else "")
+    return _cell(f"{key}.dropped", run["dropped"], shown)
+
+
 def _summary_section(summary: dict[str, Any]) -> str:
     rows = []
     for key, run in summary["controllers"].items():
@@ -158,9 +165,7 @@ def _summary_section(summary: dict[str, Any]) -> str:
                 continue
             ratio = run["achieved_over_replayed"][a]
             cells.append(_cell(f"{key}.achieved_over_replayed.{axis}", ratio, f"{ratio:.3f}"))
-        causes = ", ".join(f"{name} {count}" for name, count in run["dropped_by_cause"].items() if count)
-        shown = f"{run['dropped']}/{run['frames']}" + (f" ({html.escape(causes)})" if causes else "")
-        cells.append(_cell(f"{key}.dropped", run["dropped"], shown))
+        cells.append(_dropped_cell(key, run))
         latency = run["exposure_to_command_frames"]
         for name, value in zip(("p50", "p99", "max"), latency, strict=True):
             cells.append(_cell(f"{key}.latency.{name}", value, f"{value:.2f}"))
@@ -519,18 +524,13 @@ def write_incomplete_report(progress: DemoProgress, path: str | Path) -> Path:
     said = "\n".join(f"[{name}] {line}" for name, stage in progress.stages.items() for line in stage["lines"])
     run_rows = []
     for key, run in progress.runs.items():
-        causes = ", ".join(f"{name} {count}" for name, count in run["dropped_by_cause"].items() if count)
         rms = [
-            f"<td data-key='runs.{key}.rms.{axis}' data-value='{value!r}'>"
-            + ("n/a" if value is None else f"{value:.4g}")
-            + "</td>"
+            _cell(f"runs.{key}.rms.{axis}", value, "n/a" if value is None else None)
             for axis, value in zip(AXIS_NAMES, run["rms"], strict=True)
         ]
         warning = run.get("budget_warning")
         run_rows.append(
-            f"<tr><td class='name'>{html.escape(run['name'])}</td>{''.join(rms)}"
-            f"<td data-key='runs.{key}.dropped' data-value='{run['dropped']}'>{run['dropped']}/{run['frames']}"
-            f"{f' ({html.escape(causes)})' if causes else ''}</td>"
+            f"<tr><td class='name'>{html.escape(run['name'])}</td>{''.join(rms)}{_dropped_cell(f'runs.{key}', run)}"
             f"<td class='name small'>{html.escape(warning) if warning else ''}</td></tr>"
         )
     runs_table = (

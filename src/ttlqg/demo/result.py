@@ -443,7 +443,7 @@ class DemoResult(Document):
                 "file": run.file,
                 "reason": run.result.reason,
                 # The bench process's own cost over budget before this run (recorded, not refused).
-                "budget_warning": (run.result.metadata.get("realtime") or {}).get("budget_warning"),
+                "budget_warning": run.result.budget_warning,
             }
         rms = {key: np.array(value["rms"]) for key, value in controllers.items()}
         settle = next(iter(self.runs.values())).settle

@@ -98,13 +98,11 @@ def _run_stages(
         return None if folder is None else folder / name
 
     started = record.started_utc
-    timings: dict[str, float] = {}
     clock = time.perf_counter()
 
     def lap(stage: str) -> None:
         nonlocal clock
         now = time.perf_counter()
-        timings[stage] = round(now - clock, 2)
         record.complete_stage(stage, now - clock)
         clock = now
 
@@ -147,7 +145,7 @@ def _run_stages(
         verify_alignment=False,
     )
     open_loop = _completed(acquisition.run(OpenLoop(2), output=output(ACQUISITION_FILE)), "acquisition")
-    record.record_run("acquisition", "open loop", open_loop, ACQUISITION_FILE)
+    record.record_run("acquisition", "open-loop acquisition (offline)", open_loop, ACQUISITION_FILE)
     data = open_loop.residuals - open_loop.residuals.mean(axis=0)
     identification = identify(data, fs, **settings.identify.kwargs())
     model = identification.model
@@ -167,7 +165,7 @@ def _run_stages(
                                  refuse_slow_bench=choice is None)  # fmt: skip
     steps = StepSequence(delay_experiment.n_frames, amplitude=0.03, seed=settings.seed)
     delay_run = _completed(delay_experiment.run(steps, output=output(DELAY_FILE)), "delay measurement")
-    record.record_run("delay", "step sequence", delay_run, DELAY_FILE)
+    record.record_run("delay", "delay step sequence", delay_run, DELAY_FILE)
     delay = estimate_delay(delay_run)
     used = max(1.0, round(delay.frames, 2))
     plant = model.to_statespace(delay=used)
@@ -247,7 +245,7 @@ def _run_stages(
         delay_run,
         plant,
         runs,
-        timings,
+        record.timings(),
         started,
         bench_choice=choice,
         self_tuning=self_tuning,

@@ -19,9 +19,10 @@ up to 50 times their median (p99 4.1 ms against 0.08 ms at 1 kHz, a scheduler sl
 the competitor's), and the run was refused although at its priority it kept up. So the
 budget is judged on a measurement made as the bench runs (:func:`measure_frame_cost`
 with ``paced=True`` after the process has its priority and CPU; :func:`fit_bench` with
-``own_process=True``) and on its *steady* 99th percentile: the median of the 99th
-percentiles of :data:`STEADY_BLOCKS` consecutive blocks of frames, which one transient
-stall lifts in one block only, while a cost the bench pays every frame lifts them all.
+the ``measure`` of a :class:`~ttlqg.optics.CostProbe`) and on its *steady* 99th
+percentile: the median of the 99th percentiles of :data:`STEADY_BLOCKS` consecutive
+blocks of frames, which one transient stall lifts in one block only, while a cost the
+bench pays every frame lifts them all.
 
 :func:`fit_bench` walks a small ladder of configurations (:func:`bench_ladder`: the
 requested bench, then smaller detectors with the same optics in units of lambda/D, then
@@ -107,6 +108,11 @@ class FrameCost:
     def budget_frame(self) -> float:
         """The frame cost the budget is judged on (s): the steady p99, or the p99 where it was not measured."""
         return self.frame_steady if self.frame_steady > 0 else self.frame_p99
+
+    @property
+    def budget_statistic(self) -> str:
+        """Which statistic :attr:`budget_frame` is, for messages: ``"steady p99"`` or ``"p99"``."""
+        return "steady p99" if self.frame_steady > 0 else "p99"
 
     @property
     def budget_noise(self) -> float:
@@ -262,8 +268,7 @@ def budget_shortfall(config: BenchConfig, cost: FrameCost, headroom: float = DEF
     """
     period = 1.0 / config.frame_rate
     critical = config.exposure + config.readout_time
-    frame, noise = cost.budget_frame, cost.budget_noise
-    which = "steady p99" if cost.frame_steady > 0 else "p99"
+    frame, noise, which = cost.budget_frame, cost.budget_noise, cost.budget_statistic
     if frame > headroom * critical:
         return (
             f"a frame takes {1e3 * frame:.2f} ms ({which}, median {1e3 * cost.frame_p50:.2f} ms) against "
@@ -333,9 +338,8 @@ class BenchChoice:
         c = self.config
         what = f"{c.detector_pixels} x {c.detector_pixels} {c.fidelity} bench at {c.frame_rate:g} Hz"
         sampler = f", {self.cost.sampler} shot noise" if self.cost.sampler else ""
-        which = "steady p99" if self.cost.frame_steady > 0 else "p99"
         where = f", {self.cost.where}" if self.cost.where else ""
-        measured = f"{1e3 * self.cost.budget_frame:.2f} ms a frame ({which}{sampler}{where})"
+        measured = f"{1e3 * self.cost.budget_frame:.2f} ms a frame ({self.cost.budget_statistic}{sampler}{where})"
         if not self.changed:
             return f"the requested {what}: {measured} on this machine, within its budget"
         r = self.requested

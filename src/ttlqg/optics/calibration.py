@@ -207,7 +207,7 @@ def average_frames(optics: Optics, n_frames: int, *, settle: int | None = None) 
         Frames read and dropped first, after any exposed before the call. Default: as many
         as the optics say their mirror needs (``optics.settle_frames`` where they have it,
         as the simulated bench does: five time constants of its lag), at least 1. (At
-        1 kHz a 1.5 ms mirror is a third of the way to a new command after one frame: a
+        1 kHz a 1.5 ms mirror is still half its way from a new command after one frame: a
         calibration that dropped one frame measured a mirror still moving to its flat as
         frame noise, four times the real one, and refused a mode that responds.)
     """

@@ -288,7 +288,7 @@ class Experiment:
             if calibration is not None:
                 raise ParameterError(
                     "fit_to_machine chooses and calibrates the bench itself: give no calibration "
-                    "(or choose the bench first with ttlqg.optics.fit_bench and calibrate that)"
+                    "(or choose the bench first with ttlqg.realtime.experiment.choose_bench and calibrate that)"
                 )
             self.bench_choice = choose_bench(
                 self.config,
@@ -388,7 +388,8 @@ class Experiment:
         os.environ.setdefault("OMP_NUM_THREADS", "1")
         period_ns = round(1e9 / self.fs)
         cpus = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else []
-        pin = bench_cpu(self.pin_cpus) is not None
+        bench_on = bench_cpu(self.pin_cpus)
+        pin = bench_on is not None
         fold = self._external is None and self.disturbance_in_bench
         priority = process_priority(self.realtime_priority, self.scheduling)
         with contextlib.ExitStack() as stack:
@@ -397,7 +398,7 @@ class Experiment:
                 shared = stack.enter_context(
                     SharedBench(
                         self.config,
-                        cpu=bench_cpu(self.pin_cpus),
+                        cpu=bench_on,
                         disturbance=self.disturbance if fold else None,
                         priority=priority,
                     )
@@ -476,7 +477,7 @@ class Experiment:
                 "placement": {
                     "pinned": pin,
                     "loop_cpu": cpus[0] if pin else None,
-                    "bench_cpu": bench_cpu(self.pin_cpus),
+                    "bench_cpu": bench_on,
                 },
                 "loop_cost_s": loop_cost,
                 "start_ns": start_ns,

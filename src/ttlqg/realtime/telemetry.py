@@ -226,6 +226,11 @@ class ExperimentResult:
         """Frames flagged as dropped."""
         return int(np.count_nonzero(~self.kept))
 
+    @property
+    def budget_warning(self) -> str | None:
+        """What a real-time run recorded when its bench process measured itself over budget (None: it did not)."""
+        return (self.metadata.get("realtime") or {}).get("budget_warning")
+
     def drops_by_cause(self) -> dict[str, int]:
         """Dropped frames per cause (module docstring); every name present, zeros included.
 
