@@ -98,19 +98,19 @@ def _driver_main(name: str, image: np.ndarray, config_dict: dict, ready: object)
         block.unlink()
 
 
-def run_bench(rate: float, seconds: float) -> rt.ExperimentResult | str:
+def run_bench(rate: float, seconds: float, loop_path: str = "auto") -> rt.ExperimentResult | str:
     """One run on the simulated bench at ``rate``; the result, or why the bench was refused."""
     config = bench_at(rate)
     calibration = rt.Experiment(rt.NoDisturbance(), 0.1, config=config).prepare()
     experiment = rt.Experiment(rt.Sine(0.02, 3.0), seconds, config=config, calibration=calibration, offline=False,
-                               verify_alignment=False)  # fmt: skip
+                               verify_alignment=False, loop_path=loop_path)  # fmt: skip
     try:
         return experiment.run(tt.Integrator(0.3))
     except BenchTooSlowError as error:
         return "refused: " + " ".join(str(error).split())[:110]
 
 
-def run_driver(rate: float, seconds: float) -> rt.ExperimentResult | str:
+def run_driver(rate: float, seconds: float, loop_path: str = "auto") -> rt.ExperimentResult | str:
     """One run behind the external driver at ``rate``; the result, or why it did not run."""
     config = bench_at(rate)
     bench = SimulatedBench(config)
@@ -127,7 +127,8 @@ def run_driver(rate: float, seconds: float) -> rt.ExperimentResult | str:
             return "the driver did not start"
         optics = SharedMemoryOptics(name, config.modes, config.max_command, timeout=5.0)
         experiment = rt.Experiment(rt.Sine(0.02, 3.0), seconds, config=config, optics=optics,
-                                   calibration=calibration, offline=False, verify_alignment=False)  # fmt: skip
+                                   calibration=calibration, offline=False, verify_alignment=False,
+                                   loop_path=loop_path)  # fmt: skip
         result = experiment.run(tt.Integrator(0.3))
         optics.header[Word.STOP] = 1  # the driver's stop request
         optics.close()

@@ -74,6 +74,7 @@ from ..optics.shared_layout import DriverState, Word
 from ..tuning.self_tuning import SelfTuning
 from .asynchronous import Asynchronous
 from .clock import SCHEDULING_MODES
+from .compiled import LOOP_PATHS, loop_path, warm_kernels
 from .loop import LoopTiming, _warm_loop, control_loop
 from .processes import WriterWord, _death, _disturbance_main, _signals_to_flag, _stop_process
 from .schedules import Schedule
@@ -214,6 +215,12 @@ class Experiment:
         What each process got, and why not, is in the run's metadata
         (``metadata["realtime"]["priority"]``). The ``"spin"`` wait never sleeps, so it
         runs at normal priority.
+    loop_path : {"auto", "compiled", "python"}, optional
+        Real time: run the frames on the compiled path (:mod:`ttlqg.realtime.compiled`:
+        numba, no Python object per frame) where the controller has a compiled form and
+        the bench is in shared memory (``"auto"``, the default), always (``"compiled"``,
+        refused where it cannot be had), or on the Python reference (``"python"``). The
+        path taken and why is ``metadata["realtime"]["loop_path"]``.
 
     See Also
     --------
@@ -256,6 +263,7 @@ class Experiment:
         ready_timeout: float = 60.0,
         realtime_priority: int | None = DEFAULT_PRIORITY,
         refuse_slow_bench: bool = True,
+        loop_path: str = "auto",
     ):
         if not isinstance(schedule, Schedule):
             raise ParameterError(f"schedule must be a ttlqg.realtime Schedule, got {type(schedule).__name__}")
@@ -266,6 +274,9 @@ class Experiment:
             raise ParameterError(f"headroom must be in (0, 1], got {headroom!r}")
         self.ready_timeout = check.positive(ready_timeout, "ready_timeout")
         self.realtime_priority = check_priority(realtime_priority, "realtime_priority")
+        if loop_path not in LOOP_PATHS:
+            raise ParameterError(f"loop_path must be one of {LOOP_PATHS}, got {loop_path!r}")
+        self.loop_path = loop_path
         self.schedule = schedule
         self.config = config or BenchConfig()
         self.offline = bool(offline) and optics is None
@@ -440,6 +451,11 @@ class Experiment:
             # The loop's own warm-up while the other processes start: the measurement
             # matrix, the controller on a copy, the telemetry pages.
             loop_cost = _warm_loop(calibration, controller, optics.frame_shape)
+            # The compiled path where the run can take it, its kernels loaded (or compiled) now.
+            controller.reset()
+            compiled, path_reason = loop_path(self.loop_path, optics, controller)
+            if compiled is not None:
+                warm_kernels(compiled, calibration, optics.frame_shape)
             telemetry.touch()
             try:
                 cost, budget_warning = self._wait_ready(shared, optics, writer, control)
@@ -480,6 +496,7 @@ class Experiment:
                     "bench_cpu": bench_on,
                 },
                 "loop_cost_s": loop_cost,
+                "loop_path": {"path": "python" if compiled is None else "compiled", "reason": path_reason},
                 "start_ns": start_ns,
                 "first_counter": first,
                 "disturbance_writer": "bench process" if fold else "writer process",
@@ -507,7 +524,7 @@ class Experiment:
             # through that lead and as long again (at least WAKE_ALLOWANCE_NS: a camera's
             # publication is as late as its own wake-up), so a frame on time is caught at once.
             optics.spin_window = max(2 * realtime.lead_ns, WAKE_ALLOWANCE_NS) / 1e9
-            reason = control_loop(self, optics, controller, calibration, telemetry, stop, realtime)
+            reason = control_loop(self, optics, controller, calibration, telemetry, stop, realtime, compiled)
             # The runaway guard's word, if it had to act (module docstring of ttlqg._priority).
             said = self._realtime_metadata["priority"]
             said["loop_demoted"] = grant.granted and demoted()

@@ -21,6 +21,7 @@ from ..controllers import Controller
 from ..optics import Calibration
 from ..optics.protocol import NOTE_HOST_STALL, Optics
 from .clock import wait_until
+from .compiled import CompiledController, compiled_loop
 from .processes import _death, _stop_process
 from .telemetry import (
     CLIPPED,
@@ -97,6 +98,7 @@ def control_loop(
     telemetry: Telemetry,
     stop: dict,
     realtime: LoopTiming | None,
+    compiled: CompiledController | None = None,
 ) -> str:
     """Run an experiment's frames through ``controller``: measure, control, clip, command, timestamp.
 
@@ -121,6 +123,10 @@ def control_loop(
         Set by the signal handlers (``stop["signal"]``): the loop ends at the next frame.
     realtime : LoopTiming or None
         The real-time clock and partner processes; None runs offline.
+    compiled : CompiledController, optional
+        In real time on a shared-memory bench: the controller's compiled form, whose frames
+        then run on the compiled path (:func:`ttlqg.realtime.compiled.compiled_loop`, the
+        same frames, drops and attribution as this function's); None, this function's.
 
     Returns
     -------
@@ -193,6 +199,8 @@ def control_loop(
         return None
 
     try:
+        if compiled is not None and realtime is not None:
+            return compiled_loop(experiment, optics, compiled, calibration, telemetry, stop, realtime)
         while telemetry.n_done < experiment.n_frames:
             if stop["signal"]:
                 return f"interrupted by {stop['signal']}"

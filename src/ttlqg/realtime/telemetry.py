@@ -115,6 +115,10 @@ DROP_CRITERIA = {
 SCHEMA = "ttlqg.experiment"
 _TIMES = ("exposure_start_ns", "image_ready_ns", "received_ns", "measured_ns", "command_ns", "disturbance_ns")
 _AUDIT = ("drop_value_ns", "drop_threshold_ns", "wake_late_ns", "bench_compute_ns", "bench_noise_ns")
+INT_COLUMNS = (*_TIMES, *_AUDIT)
+"""The int64 columns, in the order of the rows of :attr:`Telemetry.int_block`."""
+MARK_COLUMNS = ("flags", "drop_cause", "drop_criterion")
+"""The uint8 columns, in the order of the rows of :attr:`Telemetry.mark_block`."""
 _COLUMNS = ("frame", *_TIMES, "measurement", "command", "disturbance", "flags", "drop_cause", "drop_criterion", *_AUDIT)
 
 
@@ -123,14 +127,17 @@ class Telemetry:
 
     def __init__(self, n_frames: int, n_modes: int):
         self.frame = np.full(n_frames, -1, dtype=np.int64)
-        for name in (*_TIMES, *_AUDIT):
-            setattr(self, name, np.zeros(n_frames, dtype=np.int64))
+        # The int64 and the uint8 columns are the rows of two blocks (INT_COLUMNS, MARK_COLUMNS):
+        # the compiled loop (ttlqg.realtime.compiled) takes each block as one array.
+        self.int_block = np.zeros((len(INT_COLUMNS), n_frames), dtype=np.int64)
+        self.mark_block = np.zeros((len(MARK_COLUMNS), n_frames), dtype=np.uint8)
+        for row, name in enumerate(INT_COLUMNS):
+            setattr(self, name, self.int_block[row])
+        for row, name in enumerate(MARK_COLUMNS):
+            setattr(self, name, self.mark_block[row])
         self.measurement = np.zeros((n_frames, n_modes))
         self.command = np.zeros((n_frames, 2))
         self.disturbance = np.zeros((n_frames, 2))
-        self.flags = np.zeros(n_frames, dtype=np.uint8)
-        self.drop_cause = np.zeros(n_frames, dtype=np.uint8)
-        self.drop_criterion = np.zeros(n_frames, dtype=np.uint8)
         self.n_done = 0
 
     def touch(self) -> None:
