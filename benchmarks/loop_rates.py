@@ -28,13 +28,16 @@ import sys
 import time
 import uuid
 
+import numba
 import numpy as np
 
 import ttlqg as tt
 from ttlqg import realtime as rt
+from ttlqg._native import compiler_barrier, monotonic_ns
 from ttlqg.optics import BenchConfig, SharedMemoryOptics, SimulatedBench, bring_up
 from ttlqg.optics.budget import BenchTooSlowError
-from ttlqg.optics.shared_layout import Word
+from ttlqg.optics.shared_layout import DriverState, Word
+from ttlqg.realtime._kernels import _wait_until
 
 SUSTAINED = 0.001
 """Largest dropped fraction at which a rate counts as sustained."""
@@ -49,13 +52,19 @@ def bench_at(rate: float) -> BenchConfig:
 
 
 def _driver_main(name: str, image: np.ndarray, config_dict: dict, ready: object) -> None:
-    """A free-running camera driver that publishes ``image`` each period through the layout (module docstring)."""
+    """A free-running camera driver that publishes ``image`` each period through the layout (module docstring).
+
+    It stands for a camera's hardware clock: compiled (numba), at ``SCHED_FIFO`` 50, and
+    spinning the last 60% of each period (at least ``spin_margin_ns``) so that a sleep's
+    late wake-up on a VM (90-100 us at its p99.9) does not make the camera late: the row
+    measures the loop, not a Python camera.
+    """
     from multiprocessing import shared_memory
 
-    from ttlqg._deadline import sleep_then_spin, spin_margin_ns
+    from ttlqg._deadline import spin_margin_ns
     from ttlqg._lifetime import die_with_parent
     from ttlqg._priority import request_realtime
-    from ttlqg.optics.shared_layout import HEADER_WORDS, LAYOUT_VERSION, MAGIC, DriverState, layout
+    from ttlqg.optics.shared_layout import HEADER_WORDS, LAYOUT_VERSION, MAGIC, layout
 
     die_with_parent()
     config = BenchConfig.from_dict(config_dict)
@@ -63,7 +72,7 @@ def _driver_main(name: str, image: np.ndarray, config_dict: dict, ready: object)
     _, frame_at, size = layout(ny, nx, len(config.modes), 4)
     block = shared_memory.SharedMemory(name=name, create=True, size=size)
     header = np.ndarray((HEADER_WORDS,), dtype="<i8", buffer=block.buf)
-    frame = np.ndarray((ny, nx), dtype="<f4", buffer=block.buf, offset=frame_at)
+    frame = np.ndarray((ny * nx,), dtype="<f4", buffer=block.buf, offset=frame_at)
     header[:] = 0
     header[Word.NY], header[Word.NX], header[Word.N_MODES], header[Word.N_CHANNELS] = ny, nx, len(config.modes), 4
     header[Word.FRAME_COUNTER] = -1
@@ -71,31 +80,52 @@ def _driver_main(name: str, image: np.ndarray, config_dict: dict, ready: object)
     header[Word.MAGIC] = MAGIC
     period = round(1e9 / config.frame_rate)
     readout = round(1e9 * (config.exposure + config.readout_time))
-    margin = spin_margin_ns(period)
+    margin = max(spin_margin_ns(period), round(0.6 * period))
+    flat = np.ascontiguousarray(image, dtype=np.float32).reshape(-1)
+    publish = _publish
+    publish(header, frame, flat, 0, period, readout, margin, 0, 0)  # compiled (or loaded) before READY
     request_realtime(50)
     start = time.monotonic_ns() + 10 * period
     header[Word.STATE] = DriverState.READY
     ready.set()
     k = 0
     try:
-        while not header[Word.STOP]:
-            exposure_start = start + k * period
-            sleep_then_spin(exposure_start + readout, margin)
-            header[Word.FRAME_SEQUENCE] += 1
-            frame[:] = image
-            header[Word.FRAME_COUNTER], header[Word.EXPOSURE_START] = k, exposure_start
-            header[Word.FRAME_READY] = time.monotonic_ns()
-            header[Word.FRAME_SEQUENCE] += 1
-            header[Word.HEARTBEAT] = header[Word.FRAME_READY]
-            header[Word.STATE] = DriverState.RUNNING
-            k += 1
-            now = time.monotonic_ns()
-            if now > start + k * period + readout:  # a late camera skips to its next frame
-                k = (now - start) // period + 1
+        while k >= 0:  # back to Python every 20 ms (a heartbeat), until the stop request
+            k = publish(header, frame, flat, start, period, readout, margin, k, time.monotonic_ns() + 20_000_000)
+            header[Word.HEARTBEAT] = time.monotonic_ns()
     finally:
         del header, frame
         block.close()
         block.unlink()
+
+
+_STOP, _SEQUENCE, _COUNTER, _STARTED = int(Word.STOP), int(Word.FRAME_SEQUENCE), int(Word.FRAME_COUNTER), \
+    int(Word.EXPOSURE_START)  # fmt: skip
+_READY, _STATE, _RUNNING = int(Word.FRAME_READY), int(Word.STATE), int(DriverState.RUNNING)
+
+
+@numba.njit(cache=True)
+def _publish(header, frame, image, start, period, readout, margin, k, until):  # pragma: no cover - compiled
+    """The driver's compiled frame loop: frame ``k`` on, until the stop word (returns -1) or ``until`` (returns k)."""
+    while header[_STOP] == 0:
+        if monotonic_ns() > until:
+            return k
+        exposure = start + k * period
+        _wait_until(exposure + readout, False, margin)
+        header[_SEQUENCE] += 1
+        compiler_barrier()
+        for i in range(image.size):
+            frame[i] = image[i]
+        header[_COUNTER], header[_STARTED] = k, exposure
+        header[_READY] = monotonic_ns()
+        compiler_barrier()
+        header[_SEQUENCE] += 1
+        header[_STATE] = _RUNNING
+        k += 1
+        now = monotonic_ns()
+        if now > start + k * period + readout:  # a late camera skips to its next frame
+            k = (now - start) // period + 1
+    return -1
 
 
 def run_bench(rate: float, seconds: float, loop_path: str = "auto") -> rt.ExperimentResult | str:

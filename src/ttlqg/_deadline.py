@@ -6,21 +6,30 @@ the real-time loops share it without the optics depending on the real-time layer
 
 from __future__ import annotations
 
+import ctypes
+import sys
 import time
 
-WAKE_ALLOWANCE_NS = 100_000
-"""The spin a real-time wait keeps before a deadline at high rates (ns): a ``SCHED_FIFO``
-sleep on a 2-core VM came back 10-20 us late at its p99 and up to 100 us now and then, so
-a spin shorter than this turns a wake-up's lateness into a missed deadline."""
+WAKE_ALLOWANCE_NS = 120_000
+"""The spin a real-time wait keeps before a deadline at high rates (ns). A ``SCHED_FIFO``
+sleep (or one with a 1 ns timer slack, :func:`fine_timer_slack`) on a 2-core VM came back
+20 us late at its median, 38 us at its p99 and 90-100 us at its p99.9 (20 000 sleeps,
+``clock_nanosleep``); a spin shorter than that turns one wake-up in a few hundred into a
+missed deadline (at 4 kHz an 83 us spin dropped 0.12% of a driver's frames)."""
+
+_PR_SET_TIMERSLACK, _PR_GET_TIMERSLACK = 29, 30
 
 
 def spin_margin_ns(period_ns: int) -> int:
     """How long before each deadline a real-time process stops sleeping and spins (ns).
 
     The period's last tenth, at most 1 ms (a loop on time takes a fraction of its CPU), and
-    at least :data:`WAKE_ALLOWANCE_NS` or a third of the period where the tenth is shorter:
-    above 1 kHz a tenth of the period (25 us at 4 kHz) is within a sleep's own lateness.
-    At 100 Hz and 1 kHz the margin is the tenth (1 ms, 100 us).
+    at least :data:`WAKE_ALLOWANCE_NS` or half the period where the tenth is shorter:
+    above 1 kHz a tenth of the period (25 us at 4 kHz) is within a sleep's own lateness,
+    and half the period leaves the other half asleep, far from the kernel's real-time
+    throttling (950 ms of each second). At 100 Hz and 1 kHz the margin is the tenth (1 ms,
+    100 us); at 4 kHz 120 us, at 8 kHz 62 us (under a sleep's p99.9: its frames are
+    dropped now and then).
 
     Parameters
     ----------
@@ -28,7 +37,38 @@ def spin_margin_ns(period_ns: int) -> int:
         The frame period, ns.
     """
     tenth = min(period_ns // 10, 1_000_000)
-    return max(tenth, min(WAKE_ALLOWANCE_NS, period_ns // 3))
+    return max(tenth, min(WAKE_ALLOWANCE_NS, period_ns // 2))
+
+
+def fine_timer_slack() -> int | None:
+    """Give the calling thread a 1 ns timer slack (Linux ``PR_SET_TIMERSLACK``); return the one it had (ns).
+
+    A thread at normal scheduling sleeps 50 us longer than asked by default (the kernel
+    gathers its wake-ups): at 4 kHz its sleeps came back 71 us late at their median, 20 us
+    with the slack at 1 ns. ``SCHED_FIFO`` threads have none already. None where the call
+    is not had (not Linux); restore with :func:`set_timer_slack`.
+    """
+    previous = _prctl(_PR_GET_TIMERSLACK, 0)
+    if previous is None or previous < 0:
+        return None
+    _prctl(_PR_SET_TIMERSLACK, 1)
+    return previous
+
+
+def set_timer_slack(slack_ns: int | None) -> None:
+    """Set the calling thread's timer slack back (:func:`fine_timer_slack`'s return; None does nothing)."""
+    if slack_ns is not None:
+        _prctl(_PR_SET_TIMERSLACK, max(int(slack_ns), 1))
+
+
+def _prctl(option: int, value: int) -> int | None:
+    if not sys.platform.startswith("linux"):
+        return None
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        return int(libc.prctl(option, ctypes.c_ulong(value), 0, 0, 0))
+    except (OSError, AttributeError):  # pragma: no cover - a libc without prctl
+        return None
 
 
 def sleep_then_spin(deadline_ns: int, margin_ns: int) -> int:

@@ -38,6 +38,7 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
+from ._deadline import fine_timer_slack, set_timer_slack
 from .errors import ParameterError
 
 __all__ = ["PriorityGrant", "request_realtime", "demoted", "check_priority", "DEFAULT_PRIORITY", "RUNAWAY_S"]
@@ -183,6 +184,10 @@ def request_realtime(
 ) -> tuple[PriorityGrant, Callable[[], None]]:
     """Run the calling thread at ``SCHED_FIFO`` ``priority`` and lock memory, where permitted.
 
+    Whatever the priority (None included), the thread's timer slack goes to 1 ns
+    (:func:`ttlqg._deadline.fine_timer_slack`: a thread at normal scheduling would sleep
+    50 us past each deadline), and back with the rest on ``restore``.
+
     Parameters
     ----------
     priority : int or None
@@ -206,6 +211,20 @@ def request_realtime(
     ParameterError
         ``priority`` outside 1-99 or ``runaway_s`` not positive.
     """
+    grant, restore = _request_fifo(priority, lock_memory=lock_memory, runaway_s=runaway_s)
+    slack = fine_timer_slack()
+
+    def restore_all() -> None:
+        restore()
+        set_timer_slack(slack)
+
+    return grant, restore_all
+
+
+def _request_fifo(
+    priority: int | None, *, lock_memory: bool, runaway_s: float
+) -> tuple[PriorityGrant, Callable[[], None]]:
+    """:func:`request_realtime` but for the timer slack."""
     guard = (
         f"waits sleep all but the end of each period; {runaway_s:g} s without a sleep puts a process back to "
         "normal scheduling (RLIMIT_RTTIME, SIGXCPU)"

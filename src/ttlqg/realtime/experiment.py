@@ -442,7 +442,10 @@ class Experiment:
                         self.fs,
                         times.name,
                         self._disturbance_lead_ns(),
-                        priority,
+                        # One below the loop and the camera: a helper that sleeps to its write
+                        # never holds a CPU one of them wakes up for (above 2 kHz a camera
+                        # delayed a few tens of us by it is a dropped frame).
+                        None if priority is None else max(1, priority - 1),
                     ),
                     name="ttlqg-disturbance",
                     daemon=True,
