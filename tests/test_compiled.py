@@ -8,15 +8,22 @@ compiled steps left it.
 
 from __future__ import annotations
 
+import os
+import signal
+import threading
+import time
+
 import numpy as np
 import pytest
 
 import ttlqg as tt
+from ttlqg import realtime as rt
 from ttlqg.errors import ParameterError
 from ttlqg.markov_delay import MarkovDelay
+from ttlqg.optics import BenchConfig
 
 pytest.importorskip("numba")
-from ttlqg.realtime.compiled import compiled_form, loop_path
+from ttlqg.realtime.compiled import CHUNK_NS, compiled_form, loop_path
 
 FS = 1000.0
 FRAMES = 20_000
@@ -134,3 +141,86 @@ def test_controllers_without_a_compiled_form_say_why():
         loop_path("compiled", object(), tt.Integrator(0.5))
     with pytest.raises(ParameterError, match="loop_path must be one of"):
         loop_path("numba", object(), tt.Integrator(0.5))
+
+
+# ---------------------------------------------------------------------------- real time on the compiled path
+
+# A small bench at 50 Hz, as tests/test_realtime.py's SLOW: inside its budget on a loaded 2-core machine.
+SLOW = BenchConfig(seed=12, pupil_pixels=24, detector_pixels=128, frame_rate=50.0, exposure=0.01, readout_time=0.005)
+
+
+@pytest.fixture(scope="module")
+def slow_calibration():
+    return rt.Experiment(rt.NoDisturbance(), duration=0.1, config=SLOW).prepare()
+
+
+def _invariants(result: rt.ExperimentResult, n_frames: int) -> None:
+    """What holds on either path whatever the host does (tests/test_realtime.py's run on the shared bench)."""
+    assert result.completed, result.reason
+    a = result.arrays
+    np.testing.assert_array_equal(a["frame"], np.arange(n_frames))
+    dropped = (a["flags"] & rt.DROPPED) != 0
+    assert np.all(a["drop_cause"][dropped] > 0) and np.all(a["drop_cause"][~dropped] == 0)
+    kept = ~dropped
+    starts = a["exposure_start_ns"][kept]
+    np.testing.assert_array_equal(starts - result.metadata["realtime"]["start_ns"], 20_000_000 * np.flatnonzero(kept))
+    for earlier, later in (("image_ready_ns", "received_ns"), ("received_ns", "measured_ns"),
+                           ("measured_ns", "command_ns")):  # fmt: skip
+        assert np.all(a[later][kept] >= a[earlier][kept]), (earlier, later)
+    assert np.all(np.isfinite(a["measurement"])) and np.all(np.isfinite(a["command"]))
+
+
+@pytest.mark.parametrize("path", ["compiled", "python"])
+def test_a_real_time_run_on_either_path_corrects_a_step_and_says_which_path_ran(slow_calibration, path):
+    experiment = rt.Experiment(rt.Step((0.05, 0.0), start=25), 2.0, config=SLOW, calibration=slow_calibration,
+                               offline=False, loop_path=path)  # fmt: skip
+    controller = tt.Integrator(0.5)
+    result = experiment.run(controller)
+    _invariants(result, experiment.n_frames)
+    assert result.metadata["realtime"]["loop_path"]["path"] == path
+    kept = result.kept
+    late = result.residuals[60:][kept[60:]]
+    assert late.size and np.abs(late.mean(axis=0)).max() < 0.005  # gain 0.5: 1/1000 of the step after 10 frames
+    # The integrator's state is the last command applied: the compiled steps wrote the object's own buffer.
+    last = np.flatnonzero(kept)[-1]
+    np.testing.assert_allclose(controller._u, result.arrays["command"][last], atol=1e-12)
+
+
+def test_the_timed_and_mode_dependent_lqg_run_in_real_time_on_the_compiled_path(slow_calibration):
+    axis = tt.AxisModel(tt.Atmosphere((0.95,), 0.003), (), 0.002)
+    model = tt.DisturbanceModel((axis, tt.AxisModel(tt.Atmosphere((0.9,), 0.003), (), 0.002, name="tilt")),
+                                fs=SLOW.frame_rate)  # fmt: skip
+    chain = MarkovDelay.two_modes((1.0, 2.0), 0.2, 0.5)
+    for controller in (tt.TimingAwareLQG(tt.TimedPlant(model, 1)), tt.ModeDependentLQG.from_model(model, chain)):
+        experiment = rt.Experiment(rt.Sine(0.02, 2.0), 1.0, config=SLOW, calibration=slow_calibration,
+                                   offline=False, loop_path="compiled")  # fmt: skip
+        result = experiment.run(controller)
+        _invariants(result, experiment.n_frames)
+        assert result.metadata["realtime"]["loop_path"]["path"] == "compiled"
+        # A loop with its delay and a slow sine: the residual is well below the disturbance.
+        kept = result.kept
+        assert np.std(result.residuals[10:, 0][kept[10:]]) < 0.5 * np.std(result.arrays["disturbance"][10:, 0])
+
+
+def test_a_signal_ends_a_run_on_the_compiled_path_within_a_chunk(slow_calibration):
+    experiment = rt.Experiment(rt.Sine(0.02, 2.0), 10.0, config=SLOW, calibration=slow_calibration, offline=False,
+                               loop_path="compiled")  # fmt: skip
+    sent = []
+
+    def interrupt() -> None:
+        sent.append(time.monotonic_ns())
+        os.kill(os.getpid(), signal.SIGINT)
+
+    timer = threading.Timer(4.0, interrupt)
+    timer.start()
+    try:
+        result = experiment.run(tt.Integrator(0.3))
+    finally:
+        timer.cancel()
+    assert result.reason == "interrupted by SIGINT"
+    frames = result.arrays["frame"]
+    assert frames.size < experiment.n_frames
+    np.testing.assert_array_equal(frames, np.arange(frames.size))
+    if frames.size:  # (none when the bench's start-up took the 4 s)
+        # The compiled loop returns to Python every CHUNK_NS: no frame commanded a chunk and a frame after the signal.
+        assert result.arrays["command_ns"].max() <= sent[0] + CHUNK_NS + 20_000_000
