@@ -122,7 +122,7 @@ def _bench_scheduling(bench: dict) -> str:
 
 
 def run_summary(name: str, result: Any) -> list[str]:
-    """A bench run in lines: RMS, drops by cause, latency, then each re-tune of a self-tuning loop.
+    """A bench run in lines: RMS, drops by cause, latency, scheduling, the loop's path, then each re-tune.
 
     Parameters
     ----------
@@ -151,6 +151,9 @@ def run_summary(name: str, result: Any) -> list[str]:
             + ("; the runaway guard demoted the loop" if said.get("loop_demoted") else "")
             + ("; the runaway guard demoted the bench" if said.get("bench_demoted") else "")
         )
+    path = result.metadata.get("realtime", {}).get("loop_path")
+    if path:  # which loop ran the frames (ttlqg.realtime.compiled), and why
+        lines.append(f"loop path: {path['path']} ({path['reason']})")
     for event in result.metadata["controller"].get("self_tuning", []):
         verdict = "switched to" if event["accepted"] else "kept"
         lines.append(f"re-tune at frame {event['frame']}: {verdict} {event['controller']}: {event['reason']}")
