@@ -1,10 +1,11 @@
 """The loop's rate ladder: 0.5 to 16 kHz, on the simulated bench and behind an external camera driver.
 
 Run: python benchmarks/loop_rates.py [--seconds 10] [--rates 500,1000,2000,4000,8000,16000]
-(``make bench`` runs it with 3 s runs).
+[--paths compiled,python] (``make bench`` runs it with 3 s runs).
 
-For each rate, two real-time runs of an integrator at ``SCHED_FIFO`` 50 (where permitted),
-unpinned, on an otherwise idle machine:
+For each rate and each loop path (the compiled one, :mod:`ttlqg.realtime.compiled`, and the
+Python reference as the baseline measured in the same run), two real-time runs of an
+integrator at ``SCHED_FIFO`` 50 (where permitted), unpinned, on an otherwise idle machine:
 
 * **bench**: the 32 x 32 quadratic simulated bench in its own process (exposure 0.8 of the
   frame, read-out 0.05, a mirror lag of a tenth of the frame), judged by its own paced
@@ -12,12 +13,16 @@ unpinned, on an otherwise idle machine:
 * **driver**: no bench at all. A free-running camera driver in its own process, at the
   same priority, publishes a fixed 32 x 32 image through the shared-memory layout at each
   read-out time (the path a lab's own camera takes), so the row measures the loop and the
-  layout alone; the disturbance goes on the driver's channel from a writer process.
+  layout alone; the disturbance goes on the driver's channel from a writer process. The
+  driver stands for a camera's hardware clock: compiled, and spinning the last 60% of each
+  period, so that its own wake-ups do not make the camera late.
 
 Printed per run: dropped frames (percent, and by cause), image ready to command written
-(p50, p99, p99.9, us) and, per path, the highest rate sustained (at most 0.1% of the frames
-dropped, issue 44's criterion). pyRTC publishes 281-349 us p99 hard real time and 560 us
-soft at 1 kHz, sensor to corrector. Figures are this machine's in this run.
+(p50, p99, p99.9, us); per path, the highest rate sustained (at most 0.1% of the frames
+dropped, issue 44's criterion); and whether the compiled loop meets issue 44's targets
+(4 kHz: at most 0.1% dropped, p99 at most 30 us; 1 kHz: p99 at most 20 us). pyRTC
+publishes 281-349 us p99 hard real time and 560 us soft at 1 kHz, sensor to corrector.
+Figures are this machine's in this run.
 """
 
 from __future__ import annotations
@@ -169,22 +174,24 @@ def run_driver(rate: float, seconds: float, loop_path: str = "auto") -> rt.Exper
             driver.terminate()
 
 
-def row(label: str, result: rt.ExperimentResult | str) -> tuple[str, float | None]:
-    """A printed line and the dropped fraction (None: the run did not happen)."""
+def row(label: str, result: rt.ExperimentResult | str) -> tuple[str, float | None, float | None]:
+    """A printed line, the dropped fraction and the ready -> command p99 in us (None: the run did not happen)."""
     if isinstance(result, str):
-        return f"{label:<22} {result}", None
+        return f"{label:<24} {result}", None, None
     a = result.arrays
     n = a["frame"].size
     fraction = result.n_dropped / max(n, 1)
     kept = result.kept & (a["command_ns"] > 0)
     ready = (a["command_ns"] - a["image_ready_ns"])[kept] / 1e3
-    latency = " ".join(f"{v:6.1f}" for v in np.percentile(ready, (50, 99, 99.9))) if ready.size else "n/a"
+    percentiles = np.percentile(ready, (50, 99, 99.9)) if ready.size else None
+    latency = "n/a" if percentiles is None else " ".join(f"{v:6.1f}" for v in percentiles)
     causes = " ".join(f"{k} {v}" for k, v in result.drops_by_cause().items())
     ended = "" if result.completed else f"  ENDED: {result.reason[:60]}"
     return (
-        f"{label:<22} dropped {100 * fraction:6.3f}% ({result.n_dropped:5d}/{n:6d}: {causes})  "
+        f"{label:<24} dropped {100 * fraction:6.3f}% ({result.n_dropped:5d}/{n:6d}: {causes})  "
         f"ready->command p50/p99/p99.9 {latency} us{ended}",
         fraction if result.completed else None,
+        None if percentiles is None else float(percentiles[1]),
     )
 
 
@@ -192,18 +199,35 @@ def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seconds", type=float, default=10.0, help="Seconds per run (default 10).")
     parser.add_argument("--rates", default="500,1000,2000,4000,8000,16000", help="Frame rates in Hz.")
+    parser.add_argument("--paths", default="compiled,python",
+                        help="Loop paths (Experiment(loop_path=...)); default both, Python's the baseline.")
     args = parser.parse_args(argv)
     rates = [float(r) for r in args.rates.split(",")]
-    sustained: dict[str, float | None] = {"bench": None, "driver": None}
+    paths = args.paths.split(",")
+    sustained: dict[tuple[str, str], float | None] = {}
+    figures: dict[tuple[str, str, float], tuple[float | None, float | None]] = {}
     for rate in rates:
-        for path, runner in (("bench", run_bench), ("driver", run_driver)):
-            line, fraction = row(f"{rate / 1000:g} kHz {path}", runner(rate, args.seconds))
-            print(line, flush=True)
-            if fraction is not None and fraction <= SUSTAINED:
-                sustained[path] = max(sustained[path] or 0.0, rate)
-    for path, rate in sustained.items():
+        for where, runner in (("bench", run_bench), ("driver", run_driver)):
+            for path in paths:
+                line, fraction, p99 = row(f"{rate / 1000:g} kHz {where} {path}", runner(rate, args.seconds, path))
+                print(line, flush=True)
+                figures[(where, path, rate)] = (fraction, p99)
+                sustained.setdefault((where, path), None)
+                if fraction is not None and fraction <= SUSTAINED:
+                    sustained[(where, path)] = max(sustained[(where, path)] or 0.0, rate)
+    for (where, path), rate in sustained.items():
         shown = "none" if rate is None else f"{rate / 1000:g} kHz"
-        print(f"highest rate sustained ({path}, <= {100 * SUSTAINED:g}% dropped): {shown}")
+        print(f"highest rate sustained ({where}, {path} loop, <= {100 * SUSTAINED:g}% dropped): {shown}")
+    # Issue 44's targets on this machine: 4 kHz <= 0.1% dropped with p99 <= 30 us, 1 kHz p99 <= 20 us.
+    for where in ("bench", "driver"):
+        for rate, most_dropped, most_p99 in ((4000.0, SUSTAINED, 30.0), (1000.0, None, 20.0)):
+            fraction, p99 = figures.get((where, "compiled", rate), (None, None))
+            if p99 is None:
+                continue
+            met = p99 <= most_p99 and (most_dropped is None or (fraction is not None and fraction <= most_dropped))
+            print(f"{rate / 1000:g} kHz {where}, compiled loop: p99 {p99:.1f} us"
+                  + ("" if fraction is None else f", {100 * fraction:.3f}% dropped")
+                  + f" -> {'meets' if met else 'misses'} the target")  # fmt: skip
 
 
 if __name__ == "__main__":

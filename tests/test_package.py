@@ -21,8 +21,8 @@ import ttlqg
 PACKAGE = Path(ttlqg.__file__).parent
 
 BASE = (
-    "errors", "_validation", "_version", "_memory", "_lifetime", "_lazy", "_deadline", "_priority", "_threads",
-    "outputs", "persistence", "sampling_laws",
+    "errors", "_validation", "_version", "_memory", "_lifetime", "_lazy", "_deadline", "_native", "_priority",
+    "_threads", "outputs", "persistence", "sampling_laws",
 )  # fmt: skip
 CORE = (
     "models",

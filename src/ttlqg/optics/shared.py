@@ -198,6 +198,37 @@ class SharedMemoryOptics:
         return self._block.name
 
     @property
+    def timeout(self) -> float:
+        """Seconds :meth:`get_frame` waits for a new frame before raising."""
+        return self._timeout
+
+    @property
+    def spins(self) -> bool:
+        """True: frames are waited for by pure spinning (``spin=True``)."""
+        return self._spin
+
+    @property
+    def last_counter(self) -> int:
+        """The counter of the last frame returned (a newer one is the next :meth:`get_frame`'s)."""
+        return self._last_counter
+
+    @last_counter.setter
+    def last_counter(self, counter: int) -> None:
+        self._last_counter = int(counter)
+
+    def layout_arrays(self) -> tuple[NDArray, NDArray, NDArray, NDArray]:
+        """The block's live arrays, for a compiled reader (:mod:`ttlqg.realtime.compiled`).
+
+        Returns
+        -------
+        tuple of ndarray
+            The header words (int64), the channel sequences (int64), the mirror channels
+            (float64, ``(n_channels, n_modes)``) and the frame (float32, flattened).
+        """
+        views = self._views
+        return views.header, views.channel_seq, views.channels, views.frame.reshape(-1)
+
+    @property
     def header(self) -> NDArray:
         """The block's int64 header words (:class:`~ttlqg.optics.shared_layout.Word`), a live view."""
         return self._views.header

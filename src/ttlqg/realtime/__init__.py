@@ -1,5 +1,12 @@
 """Real-time experiments on the FAST bench: schedules, the runner, telemetry, the measured delay.
 
+In the order a run meets them: :mod:`~ttlqg.realtime.schedules` (the disturbance),
+:mod:`~ttlqg.realtime.experiment` (the runner: processes, priority, the ready barrier),
+:mod:`~ttlqg.realtime.loop` (the frames, in Python: the reference) and
+:mod:`~ttlqg.realtime.compiled` (the same frames compiled, where the controller and the
+bench allow), :mod:`~ttlqg.realtime.telemetry` (what every frame recorded, every drop's
+cause), :mod:`~ttlqg.realtime.delay` (the delay measured from it).
+
 Depends on the core and on :mod:`ttlqg.optics`; nothing below depends on it.
 """
 

@@ -275,26 +275,25 @@ def compiled_loop(
     period = round(1e9 / experiment.fs)
     limits = realtime.thresholds(period)
     measure = calibration.linear_measurement(np.float32)
-    views = optics._views
     params = np.zeros(k.N_PARAMS, dtype=np.int64)
     params[k.P_N_FRAMES], params[k.P_PERIOD], params[k.P_START] = experiment.n_frames, period, realtime.start_ns
     params[k.P_READY_AFTER], params[k.P_LEAD], params[k.P_MARGIN] = (realtime.ready_after_ns, realtime.lead_ns,
                                                                      realtime.margin_ns)  # fmt: skip
     params[k.P_STALLED], params[k.P_IMAGE_LATE] = limits["stalled"], limits["image_late"]
     params[k.P_COMPUTED_STALL] = limits["computed_long"]
-    params[k.P_TIMEOUT] = round(1e9 * optics._timeout)
+    params[k.P_TIMEOUT] = round(1e9 * optics.timeout)
     params[k.P_SPIN_WINDOW], params[k.P_POLL] = round(1e9 * optics.spin_window), round(1e9 * optics.poll_interval)
-    params[k.P_POLL_SPIN] = int(optics._spin)
+    params[k.P_POLL_SPIN] = int(optics.spins)
     params[k.P_WAIT_SPIN] = int(experiment.scheduling == "spin")
     params[k.P_CHUNK], params[k.P_CHANNEL] = CHUNK_NS, DM_CHANNELS.index("correction")
     arrival = realtime.disturbance_times
     params[k.P_HAS_TIMES] = int(arrival is not None)
     params[k.P_BASE] = realtime.first_counter
     state = np.zeros(k.N_STATE, dtype=np.int64)
-    state[k.S_LAST_COUNTER] = optics._last_counter
+    state[k.S_LAST_COUNTER] = optics.last_counter
     disturbance = np.ascontiguousarray(experiment.disturbance, dtype=np.float64)
     times = np.zeros(1, dtype=np.int64) if arrival is None else arrival
-    shared = (views.header, views.channel_seq, views.channels, views.frame.reshape(-1))
+    shared = optics.layout_arrays()
     arguments, y, out = _arguments(params, state, shared, measure, compiled, telemetry, disturbance, times,
                                    float(optics.max_command))  # fmt: skip
     writer = realtime.disturbance_process
@@ -313,7 +312,7 @@ def compiled_loop(
             if status == k.RETURN_COMPLETED:
                 return "completed"
             if status == k.RETURN_TIMEOUT:
-                return f"BenchProcessError: no new frame within {optics._timeout:g} s: is the bench process running?"
+                return f"BenchProcessError: no new frame within {optics.timeout:g} s: is the bench process running?"
             if status == k.RETURN_MEASUREMENT:
                 return f"non-finite measurement at frame {row}"
             if status in (k.RETURN_COMMAND, k.RETURN_PREDICTION):
@@ -334,7 +333,7 @@ def compiled_loop(
             return f"the compiled loop stopped at frame {row} (status {status})"  # pragma: no cover
     finally:
         compiled.store_phase()
-        optics._last_counter = int(state[k.S_LAST_COUNTER])
+        optics.last_counter = int(state[k.S_LAST_COUNTER])
 
 
 def _arguments(
