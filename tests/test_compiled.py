@@ -224,3 +224,22 @@ def test_a_signal_ends_a_run_on_the_compiled_path_within_a_chunk(slow_calibratio
     if frames.size:  # (none when the bench's start-up took the 4 s)
         # The compiled loop returns to Python every CHUNK_NS: no frame commanded a chunk and a frame after the signal.
         assert result.arrays["command_ns"].max() <= sent[0] + CHUNK_NS + 20_000_000
+
+
+def test_without_numba_every_controller_takes_the_python_path_and_says_why(monkeypatch):
+    from ttlqg.realtime import compiled
+
+    monkeypatch.setattr(compiled, "kernels", lambda: "numba is not installed (pip install 'ttlqg[fast]')")
+    assert compiled_form(tt.Integrator(0.5)).startswith("numba is not installed")
+
+
+def test_the_telemetry_columns_are_rows_of_the_blocks_the_compiled_loop_writes():
+    from ttlqg.realtime.telemetry import INT_COLUMNS, MARK_COLUMNS
+
+    telemetry = rt.Telemetry(5, 3)
+    for row, name in enumerate(INT_COLUMNS):
+        telemetry.int_block[row, 2] = row + 7
+        assert getattr(telemetry, name)[2] == row + 7
+    for row, name in enumerate(MARK_COLUMNS):
+        telemetry.mark_block[row, 4] = row + 1
+        assert getattr(telemetry, name)[4] == row + 1
