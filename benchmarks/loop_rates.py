@@ -187,6 +187,10 @@ def row(label: str, result: rt.ExperimentResult | str) -> tuple[str, float | Non
     latency = "n/a" if percentiles is None else " ".join(f"{v:6.1f}" for v in percentiles)
     causes = " ".join(f"{k} {v}" for k, v in result.drops_by_cause().items())
     ended = "" if result.completed else f"  ENDED: {result.reason[:60]}"
+    said = result.metadata["realtime"].get("priority", {})
+    demoted = [who for who in ("loop", "bench") if said.get(f"{who}_demoted")]
+    if demoted:  # the runaway guard put it back to normal scheduling: it ran without a sleep for 0.2 s
+        ended += f"  (the runaway guard demoted the {' and the '.join(demoted)})"
     return (
         f"{label:<24} dropped {100 * fraction:6.3f}% ({result.n_dropped:5d}/{n:6d}: {causes})  "
         f"ready->command p50/p99/p99.9 {latency} us{ended}",

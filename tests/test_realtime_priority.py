@@ -200,7 +200,9 @@ def test_the_spin_before_a_deadline_is_a_tenth_of_the_period_and_outlasts_a_wake
 
     assert spin_margin_ns(10_000_000) == 1_000_000 and spin_margin_ns(1_000_000) == 100_000
     assert spin_margin_ns(100_000_000) == 1_000_000  # at most 1 ms however slow the loop
-    assert spin_margin_ns(500_000) == WAKE_ALLOWANCE_NS  # 2 kHz: 100 us, not 50
-    assert spin_margin_ns(250_000) == 250_000 // 3  # 4 kHz: a third of the period, not 25 us; the rest sleeps
+    assert spin_margin_ns(500_000) == WAKE_ALLOWANCE_NS  # 2 kHz: 120 us, not 50
+    assert spin_margin_ns(250_000) == WAKE_ALLOWANCE_NS  # 4 kHz: a sleep's p99.9 lateness and more, not 25 us
+    assert spin_margin_ns(125_000) == 125_000 // 2  # 8 kHz: half the period; the other half sleeps
+    assert WAKE_ALLOWANCE_NS >= 100_000  # a SCHED_FIFO sleep's p99.9 lateness on a 2-core VM (_deadline)
     for period in (62_500, 125_000, 250_000, 500_000, 1_000_000, 10_000_000):
-        assert period // 10 <= spin_margin_ns(period) < period // 2
+        assert period // 10 <= spin_margin_ns(period) <= period // 2

@@ -37,6 +37,8 @@ def spin_margin_ns(period_ns: int) -> int:
         The frame period, ns.
     """
     tenth = min(period_ns // 10, 1_000_000)
+    if period_ns >= 1_000_000:  # 1 kHz and slower: the tenth, as before the faster rates were run
+        return tenth
     return max(tenth, min(WAKE_ALLOWANCE_NS, period_ns // 2))
 
 

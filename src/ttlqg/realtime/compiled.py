@@ -269,7 +269,29 @@ def compiled_loop(
     """The real-time branch of :func:`ttlqg.realtime.loop.control_loop` on the compiled path (module docstring).
 
     The caller resets the controller, flattens the mirror and flattens it again however
-    this ends; the return value is the same reason string the Python loop gives.
+    this ends.
+
+    Parameters
+    ----------
+    experiment : Experiment
+        The run: its frames, rate, schedule and scheduling.
+    optics : SharedMemoryOptics
+        The shared-memory bench the frames come from and the mirror goes to.
+    compiled : CompiledController
+        The controller's compiled form (:func:`compiled_form`).
+    calibration : Calibration
+        The bench's linear measurement.
+    telemetry : Telemetry
+        Where every frame is recorded.
+    stop : dict
+        Set by the signal handlers; checked every :data:`CHUNK_NS`.
+    realtime : LoopTiming
+        The real-time clock and partner processes.
+
+    Returns
+    -------
+    str
+        The same reason string the Python loop gives (``"completed"``, or why it stopped).
     """
     k = kernels()
     period = round(1e9 / experiment.fs)
@@ -369,6 +391,15 @@ def warm_kernels(compiled: CompiledController, calibration: Calibration, frame_s
     A first call compiles for the types it meets (seconds); numba's disk cache serves every
     later process. A run of no frames on arrays of the run's types does it, and touches no
     state of the controller.
+
+    Parameters
+    ----------
+    compiled : CompiledController
+        The run's controller, packed.
+    calibration : Calibration
+        The run's calibration (the measurement's shape).
+    frame_shape : tuple of int
+        The camera's image shape.
     """
     k = kernels()
     n_modes = len(calibration.modes)
