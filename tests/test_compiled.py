@@ -203,8 +203,9 @@ def test_the_timed_and_mode_dependent_lqg_run_in_real_time_on_the_compiled_path(
 
 
 def test_a_signal_ends_a_run_on_the_compiled_path_within_a_chunk(slow_calibration):
+    # No alignment check: the signal must find the run's own handlers in place (they are, from before the bench starts).
     experiment = rt.Experiment(rt.Sine(0.02, 2.0), 10.0, config=SLOW, calibration=slow_calibration, offline=False,
-                               loop_path="compiled")  # fmt: skip
+                               loop_path="compiled", verify_alignment=False)  # fmt: skip
     sent = []
 
     def interrupt() -> None:
