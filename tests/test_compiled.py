@@ -244,3 +244,23 @@ def test_the_telemetry_columns_are_rows_of_the_blocks_the_compiled_loop_writes()
     for row, name in enumerate(MARK_COLUMNS):
         telemetry.mark_block[row, 4] = row + 1
         assert getattr(telemetry, name)[4] == row + 1
+
+
+def test_ttlqg_run_takes_the_loop_path_asked_for_and_says_so(tmp_path, small_bench_json):
+    from click.testing import CliRunner
+
+    from ttlqg.cli import cli
+    from ttlqg.realtime.compiled import LOOP_PATHS
+
+    run = cli.commands["run"]
+    option = next(p for p in run.params if p.name == "loop_path")
+    assert tuple(option.type.choices) == LOOP_PATHS  # the CLI's choices are the library's
+    output = tmp_path / "run.h5"
+    arguments = ["run", "--controller", "integrator", "--duration", "1", "--config", small_bench_json,
+                 "--no-fit-to-machine", "--loop-path", "python", "-o", str(output)]  # fmt: skip
+    result = CliRunner().invoke(cli, arguments)
+    assert result.exit_code == 0, result.output
+    assert "loop path: python (the Python loop was asked for" in " ".join(result.output.split())
+    assert rt.ExperimentResult.load(output).metadata["realtime"]["loop_path"]["path"] == "python"
+    refused = CliRunner().invoke(cli, ["run", "--controller", "integrator", "--loop-path", "numba"])
+    assert refused.exit_code == 2 and "'numba' is not one of" in refused.output

@@ -189,13 +189,17 @@ def bench_linearity(config_path: Path | None, out: Path, amplitude: float) -> No
 @click.option("--delay-model", type=click.Path(path_type=Path), default=None,
               help="With --controller markov-lqg and --model: the loop's delay modes (ttlqg delay-modes -o); the "
               "LQG is told each frame's mode from the timestamps (ttlqg.ModeDependentLQG).")
+@click.option("--loop-path", type=click.Choice(("auto", "compiled", "python")), default="auto", show_default=True,
+              help="Real time: the frames on the compiled loop (numba) where the controller and the bench allow "
+              "it (auto), always (compiled: an error where it cannot be had), or on the Python reference loop.")
 @reports_errors
 def run_command(controller_name: str | None, controller_file: Path | None, gain: float, leak: float,
                 model_path: Path | None, delay: int | None, schedule_spec: str, duration: float, fs: float | None,
                 config_path: Path | None, detector_pixels: int | None, fidelity: str | None, output: Path | None,
                 offline: bool, scheduling: str, pin_cpus: bool,
                 fit_to_machine: bool, realtime_priority: int, no_realtime_priority: bool, plot_timing: Path | None,
-                self_tune: bool, tune_interval: float, frame_times: str, delay_model: Path | None) -> None:
+                self_tune: bool, tune_interval: float, frame_times: str, delay_model: Path | None,
+                loop_path: str) -> None:
     """Run one closed-loop experiment on the FAST bench (simulated by default)."""
     from ..optics import BenchConfig
     from ..realtime.bench_run import ControllerChoice, run_on_bench
@@ -215,7 +219,7 @@ def run_command(controller_name: str | None, controller_file: Path | None, gain:
     result = run_on_bench(choice, duration, schedule=schedule_spec, config=config, frame_rate=fs, offline=offline,
                           scheduling=scheduling, pin_cpus=pin_cpus, fit_to_machine=fit_to_machine,
                           realtime_priority=None if no_realtime_priority else realtime_priority, output=output,
-                          progress=stderr.print)
+                          progress=stderr.print, loop_path=loop_path)
     for line in run_summary(result.metadata["controller"]["name"], result):
         stdout.print(line)
     if output is not None:

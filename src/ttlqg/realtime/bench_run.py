@@ -203,6 +203,7 @@ def run_on_bench(
     realtime_priority: int | None = DEFAULT_PRIORITY,
     output: str | Path | None = None,
     progress: Callable[[str], None] | None = None,
+    loop_path: str = "auto",
 ) -> ExperimentResult:
     """Bring the bench up (align, calibrate) and run one closed loop on it.
 
@@ -218,7 +219,7 @@ def run_on_bench(
         The bench (default: the simulated SEAL-like bench).
     frame_rate : float, optional
         Frame rate in Hz, replacing the configuration's.
-    offline, scheduling, pin_cpus, fit_to_machine, realtime_priority
+    offline, scheduling, pin_cpus, fit_to_machine, realtime_priority, loop_path
         As :class:`~ttlqg.realtime.Experiment`.
     output : path, optional
         Telemetry HDF5 file (written even when the run ends early).
@@ -236,7 +237,7 @@ def run_on_bench(
     controller = choice.build(float(config.frame_rate), realtime=not offline, say=say)
     experiment = Experiment(parse_schedule(schedule), duration, config=config, offline=offline,
                             scheduling=scheduling, pin_cpus=pin_cpus, fit_to_machine=fit_to_machine,
-                            realtime_priority=realtime_priority)  # fmt: skip
+                            realtime_priority=realtime_priority, loop_path=loop_path)  # fmt: skip
     if experiment.bench_choice is not None:
         say(f"bench: {experiment.bench_choice.describe()}")
     say("aligning and calibrating the bench")
