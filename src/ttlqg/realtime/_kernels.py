@@ -36,9 +36,8 @@ STEP_DONE, STEP_OFF_TABLE = 0, 1
 N_PARAMS = 18
 # The loop's state between calls (int64 words): where it stands, and a frame held for Python.
 (S_N_DONE, S_NEXT, S_STANDS_AT, S_HAS_STANDS, S_LAST_COUNTER, S_ROW, S_RESUME, S_WOKE_LATE, S_WALL, S_MEASURED,
- S_COUNTER, S_START, S_READY, S_SKIPPED, S_NOTE, S_COMPUTE, S_NOISE, S_PREVIOUS,
- S_HAD_PREVIOUS) = range(19)  # fmt: skip
-N_STATE = 19
+ S_COUNTER, S_START, S_READY, S_SKIPPED, S_NOTE, S_COMPUTE, S_NOISE) = range(17)  # fmt: skip
+N_STATE = 17
 # Why the frame loop returned.
 (RETURN_CHUNK, RETURN_COMPLETED, RETURN_TIMEOUT, RETURN_MEASUREMENT, RETURN_COMMAND, RETURN_PREDICTION,
  RETURN_OFF_TABLE) = range(7)  # fmt: skip
@@ -91,7 +90,7 @@ def controller_step(kind, ints, floats, gain, matrices, predictors, first, secon
             first[i] = first[i] * leak - gain[i] * y[i]
             out[i] = first[i]
         return STEP_DONE
-    n, p, m = ints[I_N], ints[I_P], ints[I_M]
+    n, p = ints[I_N], ints[I_P]
     phase = ints[I_PHASE]
     source = first if phase == 0 else second
     target = second if phase == 0 else first
@@ -99,21 +98,33 @@ def controller_step(kind, ints, floats, gain, matrices, predictors, first, secon
         for i in range(p):
             source[n + i] = y[i]
         _product(matrices[mode], source, target, target.size)
-        ints[I_PHASE] = phase ^ 1
-        for i in range(m):
-            out[i] = target[n + i]
-        return STEP_DONE
+        return _flip_and_read(ints, phase, target, n, out)
     # KIND_TIMED: the table's two neighbours of dt, interpolated (TimingAwareLQG._advance)
-    position = dt * floats[F_INVERSE_STEP] - 1.0
-    index = int(position)
-    if not (0 <= index < ints[I_LAST]):
+    index, weight = _table_position(ints, floats, dt)
+    if index < 0:
         return STEP_OFF_TABLE
     rows = ints[I_ROWS]
     for i in range(p):
         source[rows + i] = y[i]
-    _timed_rows(matrices[index], source, target, rows, position - index)
+    _timed_rows(matrices[index], source, target, rows, weight)
+    return _flip_and_read(ints, phase, target, n, out)
+
+
+@_jit
+def _table_position(ints, floats, dt):  # pragma: no cover - compiled
+    """The timed table's entry below ``dt`` and the weight of the one above (TimingAwareLQG._advance); -1 off it."""
+    position = dt * floats[F_INVERSE_STEP] - 1.0
+    index = int(position)
+    if not (0 <= index < ints[I_LAST]):
+        return -1, 0.0
+    return index, position - index
+
+
+@_jit
+def _flip_and_read(ints, phase, target, n, out):  # pragma: no cover - compiled
+    """After a step into ``target``: the buffers change roles, and the command is ``target[n : n + out.size]``."""
     ints[I_PHASE] = phase ^ 1
-    for i in range(p):
+    for i in range(out.size):
         out[i] = target[n + i]
     return STEP_DONE
 
@@ -147,26 +158,14 @@ def controller_predict(kind, ints, floats, gain, matrices, predictors, first, se
     phase = ints[I_PHASE]
     source = first if phase == 0 else second
     target = second if phase == 0 else first
-    if kind == KIND_FUSED:  # [x_hat, u] = predictor x_hat, in the current mode
-        predictor = predictors[ints[I_MODE]]
-        for i in range(n + m):
-            total = 0.0
-            for j in range(n):
-                total += predictor[i, j] * source[j]
-            target[i] = total
-        ints[I_PHASE] = phase ^ 1
-        for i in range(m):
-            out[i] = target[n + i]
-        return STEP_DONE
-    position = dt * floats[F_INVERSE_STEP] - 1.0
-    index = int(position)
-    if not (0 <= index < ints[I_LAST]):
+    if kind == KIND_FUSED:  # [x_hat, u] = predictor x_hat (its n columns), in the current mode
+        _product(predictors[ints[I_MODE]], source, target, n + m)
+        return _flip_and_read(ints, phase, target, n, out)
+    index, weight = _table_position(ints, floats, dt)
+    if index < 0:
         return STEP_OFF_TABLE
-    _timed_rows(predictors[index], source, target, ints[I_ROWS], position - index)
-    ints[I_PHASE] = phase ^ 1
-    for i in range(ints[I_P]):
-        out[i] = target[n + i]
-    return STEP_DONE
+    _timed_rows(predictors[index], source, target, ints[I_ROWS], weight)
+    return _flip_and_read(ints, phase, target, n, out)
 
 
 @_jit
@@ -346,7 +345,8 @@ def _transport(written, k, exposure_start, oldest):  # pragma: no cover - compil
 def run_frames(params, state, header, sequence, channels, frame, matrix, constant,
                kind, ints, floats, gain, matrices, predictors, first, second, mode_table,
                times, marks, frames, measurements, commands, disturbances, disturbance, arrival, written,
-               image, coefficients, correction, y, out, limit, nominal):  # fmt: skip  # pragma: no cover - compiled
+               image, coefficients, correction, y, out, held, limit,
+               nominal):  # fmt: skip  # pragma: no cover - compiled
     """The real-time loop on a shared-memory bench, frame after frame, until done or a reason to return.
 
     The Python reference is :func:`ttlqg.realtime.loop.control_loop` (its real-time
@@ -354,7 +354,8 @@ def run_frames(params, state, header, sequence, channels, frame, matrix, constan
     :data:`RETURN_COMPLETED` or a reason to stop, and checks signals and its partner
     processes in between (:data:`RETURN_CHUNK`, every ``P_CHUNK`` ns, right after a
     command: in the frame's slack). :data:`RETURN_OFF_TABLE` holds a measured frame for the
-    Python controller (``S_RESUME``): the call after resumes it with ``out`` filled in.
+    Python controller (``S_RESUME``, its measurement in ``y`` and its interval in
+    ``held[0]``): the call after resumes it with ``out`` filled in.
     """
     n_frames, period = params[P_N_FRAMES], params[P_PERIOD]
     channel, base = params[P_CHANNEL], params[P_BASE]
@@ -414,7 +415,6 @@ def run_frames(params, state, header, sequence, channels, frame, matrix, constan
             if kind == KIND_TIMED:  # the interval since the exposure its estimate stands at
                 start = state[S_START]
                 elapsed = nominal if state[S_HAS_STANDS] == 0 else (start - state[S_STANDS_AT]) * 1e-9
-                state[S_PREVIOUS], state[S_HAD_PREVIOUS] = state[S_STANDS_AT], state[S_HAS_STANDS]
                 state[S_STANDS_AT], state[S_HAS_STANDS] = start, 1
                 dt = max(elapsed, 1e-9)
             elif mode_table.size > 0:  # the mode-dependent LQG: the frame's delay mode
@@ -422,6 +422,7 @@ def run_frames(params, state, header, sequence, channels, frame, matrix, constan
                 mode = mode_table[min(max(transport, 0), mode_table.size - 1)]
             status = controller_step(kind, ints, floats, gain, matrices, predictors, first, second, y, dt, mode, out)
             if status != STEP_DONE:  # held for Python's controller, which has the interval's matrices
+                held[0] = dt
                 state[S_ROW], state[S_RESUME] = k, 1
                 state[S_WOKE_LATE], state[S_WALL], state[S_MEASURED] = woke_late, wall, measured
                 return RETURN_OFF_TABLE

@@ -50,8 +50,8 @@ if TYPE_CHECKING:
     from .experiment import Experiment
     from .loop import LoopTiming
 
-__all__ = ["CompiledController", "compiled_form", "kernels", "loop_path", "compiled_loop", "warm_kernels", "LOOP_PATHS",
-           "CHUNK_NS"]
+__all__ = ["CompiledController", "compiled_form", "kernels", "loop_path", "check_loop_path", "compiled_loop",
+           "warm_kernels", "LOOP_PATHS", "CHUNK_NS"]
 
 LOOP_PATHS = ("auto", "compiled", "python")
 """``Experiment(loop_path=...)``: the compiled path where a run can take it, or the one named."""
@@ -225,6 +225,19 @@ def compiled_form(controller: Controller) -> CompiledController | str:
     return f"{type(controller).__name__} has no compiled form (it runs in Python)"
 
 
+def check_loop_path(requested: Any) -> str:
+    """``requested`` if it is one of :data:`LOOP_PATHS`; otherwise a :class:`ParameterError` naming them.
+
+    Parameters
+    ----------
+    requested : object
+        ``Experiment(loop_path=...)``'s value.
+    """
+    if requested not in LOOP_PATHS:
+        raise ParameterError(f"loop_path must be one of {LOOP_PATHS}, got {requested!r}")
+    return requested
+
+
 def loop_path(requested: str, optics: Any, controller: Controller) -> tuple[CompiledController | None, str]:
     """The compiled form a real-time run takes, or None for the Python path, and why.
 
@@ -242,9 +255,7 @@ def loop_path(requested: str, optics: Any, controller: Controller) -> tuple[Comp
     ParameterError
         ``"compiled"`` asked for where the run cannot take it (the message says why).
     """
-    if requested not in LOOP_PATHS:
-        raise ParameterError(f"loop_path must be one of {LOOP_PATHS}, got {requested!r}")
-    if requested == "python":
+    if check_loop_path(requested) == "python":
         return None, "the Python loop was asked for (loop_path='python')"
     if not isinstance(optics, SharedMemoryOptics):
         form: CompiledController | str = "the optics are not the shared-memory layout (the frame is a Python object)"
@@ -316,7 +327,7 @@ def compiled_loop(
     disturbance = np.ascontiguousarray(experiment.disturbance, dtype=np.float64)
     times = np.zeros(1, dtype=np.int64) if arrival is None else arrival
     shared = optics.layout_arrays()
-    arguments, y, out = _arguments(params, state, shared, measure, compiled, telemetry, disturbance, times,
+    arguments, y, out, held = _arguments(params, state, shared, measure, compiled, telemetry, disturbance, times,
                                    float(optics.max_command))  # fmt: skip
     writer = realtime.disturbance_process
     compiled.load_phase()
@@ -342,10 +353,7 @@ def compiled_loop(
             if status == k.RETURN_OFF_TABLE and state[k.S_RESUME]:
                 # A measured frame whose interval only the Python controller has matrices for.
                 compiled.store_phase()
-                start = int(state[k.S_START])
-                # The interval as the kernel took it, from where the estimate stood before this frame.
-                previous = int(state[k.S_PREVIOUS])
-                dt = max((start - previous) * 1e-9 if state[k.S_HAD_PREVIOUS] else compiled.nominal, 1e-9)
+                dt = float(held[0])  # the interval as the kernel took it
                 try:
                     out[:] = compiled.controller.step_timed(y.copy(), dt)
                 except Exception as error:
@@ -368,21 +376,21 @@ def _arguments(
     disturbance: NDArray,
     times: NDArray,
     limit: float,
-) -> tuple[tuple, NDArray, NDArray]:
-    """:func:`~ttlqg.realtime._kernels.run_frames`'s arguments, and its measurement and command buffers."""
+) -> tuple[tuple, NDArray, NDArray, NDArray]:
+    """:func:`~ttlqg.realtime._kernels.run_frames`'s arguments, and its measurement, command and interval buffers."""
     n_frames, n_modes = telemetry.measurement.shape
     image = np.zeros(shared[3].size, dtype=np.float32)
     coefficients = np.zeros(n_modes, dtype=np.float32)
     correction = np.zeros(n_modes)
-    y, out = np.zeros(2), np.zeros(2)
+    y, out, held = np.zeros(2), np.zeros(2), np.zeros(1)
     written = np.zeros(n_frames + 1, dtype=np.int64)
     arguments = (
         params, state, *shared, measure.matrix, measure.constant, *compiled.arrays(), compiled.mode_table,
         telemetry.int_block, telemetry.mark_block, telemetry.frame, telemetry.measurement, telemetry.command,
-        telemetry.disturbance, disturbance, times, written, image, coefficients, correction, y, out, limit,
-        compiled.nominal,
+        telemetry.disturbance, disturbance, times, written, image, coefficients, correction, y, out, held,
+        limit, compiled.nominal,
     )  # fmt: skip
-    return arguments, y, out
+    return arguments, y, out, held
 
 
 def warm_kernels(compiled: CompiledController, calibration: Calibration, frame_shape: tuple[int, int]) -> None:
@@ -409,6 +417,6 @@ def warm_kernels(compiled: CompiledController, calibration: Calibration, frame_s
     shared = (np.zeros(32, dtype=np.int64), np.zeros(4, dtype=np.int64), channels,
               np.zeros(frame_shape[0] * frame_shape[1], dtype=np.float32))  # fmt: skip
     measure = calibration.linear_measurement(np.float32)
-    arguments, _, _ = _arguments(params, state, shared, measure, compiled, Telemetry(1, n_modes),
+    arguments, _, _, _ = _arguments(params, state, shared, measure, compiled, Telemetry(1, n_modes),
                                  np.zeros((1, 2)), np.zeros(1, dtype=np.int64), 1.0)  # fmt: skip
     k.run_frames(*arguments)

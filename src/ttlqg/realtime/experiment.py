@@ -74,7 +74,7 @@ from ..optics.shared_layout import DriverState, Word
 from ..tuning.self_tuning import SelfTuning
 from .asynchronous import Asynchronous
 from .clock import SCHEDULING_MODES
-from .compiled import LOOP_PATHS, loop_path, warm_kernels
+from .compiled import check_loop_path, loop_path, warm_kernels
 from .loop import LoopTiming, _warm_loop, control_loop
 from .processes import WriterWord, _death, _disturbance_main, _signals_to_flag, _stop_process
 from .schedules import Schedule
@@ -274,9 +274,7 @@ class Experiment:
             raise ParameterError(f"headroom must be in (0, 1], got {headroom!r}")
         self.ready_timeout = check.positive(ready_timeout, "ready_timeout")
         self.realtime_priority = check_priority(realtime_priority, "realtime_priority")
-        if loop_path not in LOOP_PATHS:
-            raise ParameterError(f"loop_path must be one of {LOOP_PATHS}, got {loop_path!r}")
-        self.loop_path = loop_path
+        self.loop_path = check_loop_path(loop_path)
         self.schedule = schedule
         self.config = config or BenchConfig()
         self.offline = bool(offline) and optics is None
@@ -455,7 +453,6 @@ class Experiment:
             # matrix, the controller on a copy, the telemetry pages.
             loop_cost = _warm_loop(calibration, controller, optics.frame_shape)
             # The compiled path where the run can take it, its kernels loaded (or compiled) now.
-            controller.reset()
             compiled, path_reason = loop_path(self.loop_path, optics, controller)
             if compiled is not None:
                 warm_kernels(compiled, calibration, optics.frame_shape)
