@@ -1,11 +1,12 @@
 """The loop's rate ladder: 0.5 to 16 kHz, on the simulated bench and behind an external camera driver.
 
 Run: python benchmarks/loop_rates.py [--seconds 10] [--rates 500,1000,2000,4000,8000,16000]
-[--paths compiled,python] (``make bench`` runs it with 3 s runs).
+[--paths compiled,python] [--busy 0,1,2] (``make bench`` runs it with 3 s runs, idle).
 
 For each rate and each loop path (the compiled one, :mod:`ttlqg.realtime.compiled`, and the
 Python reference as the baseline measured in the same run), two real-time runs of an
-integrator at ``SCHED_FIFO`` 50 (where permitted), unpinned, on an otherwise idle machine:
+integrator at ``SCHED_FIFO`` 50 (where permitted), unpinned, on an otherwise idle machine
+(or with ``--busy`` CPU-bound processes at normal priority beside it):
 
 * **bench**: the 32 x 32 quadratic simulated bench in its own process (exposure 0.8 of the
   frame, read-out 0.05, a mirror lag of a tenth of the frame), judged by its own paced
@@ -43,6 +44,11 @@ from ttlqg.optics import BenchConfig, SharedMemoryOptics, SimulatedBench, bring_
 from ttlqg.optics.budget import BenchTooSlowError
 from ttlqg.optics.shared_layout import DriverState, Word
 from ttlqg.realtime._kernels import _wait_until
+
+try:
+    from benchmarks.bench_contention import competitors
+except ImportError:  # run as a script from benchmarks/
+    from bench_contention import competitors
 
 SUSTAINED = 0.001
 """Largest dropped fraction at which a rate counts as sustained."""
@@ -87,8 +93,7 @@ def _driver_main(name: str, image: np.ndarray, config_dict: dict, ready: object)
     readout = round(1e9 * (config.exposure + config.readout_time))
     margin = max(spin_margin_ns(period), round(0.6 * period))
     flat = np.ascontiguousarray(image, dtype=np.float32).reshape(-1)
-    publish = _publish
-    publish(header, frame, flat, 0, period, readout, margin, 0, 0)  # compiled (or loaded) before READY
+    _publish(header, frame, flat, 0, period, readout, margin, 0, 0)  # compiled (or loaded) before READY
     request_realtime(50)
     start = time.monotonic_ns() + 10 * period
     header[Word.STATE] = DriverState.READY
@@ -96,7 +101,7 @@ def _driver_main(name: str, image: np.ndarray, config_dict: dict, ready: object)
     k = 0
     try:
         while k >= 0:  # back to Python every 20 ms (a heartbeat), until the stop request
-            k = publish(header, frame, flat, start, period, readout, margin, k, time.monotonic_ns() + 20_000_000)
+            k = _publish(header, frame, flat, start, period, readout, margin, k, time.monotonic_ns() + 20_000_000)
             header[Word.HEARTBEAT] = time.monotonic_ns()
     finally:
         del header, frame
@@ -203,26 +208,34 @@ def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seconds", type=float, default=10.0, help="Seconds per run (default 10).")
     parser.add_argument("--rates", default="500,1000,2000,4000,8000,16000", help="Frame rates in Hz.")
+    parser.add_argument("--busy", default="0",
+                        help="CPU-bound processes beside each run, a list (bench_contention.competitors); default 0.")
     parser.add_argument("--paths", default="compiled,python",
                         help="Loop paths (Experiment(loop_path=...)); default both, Python's the baseline.")
     args = parser.parse_args(argv)
     rates = [float(r) for r in args.rates.split(",")]
     paths = args.paths.split(",")
+    loads = [int(n) for n in args.busy.split(",")]
     sustained: dict[tuple[str, str], float | None] = {}
     figures: dict[tuple[str, str, float], tuple[float | None, float | None]] = {}
-    for rate in rates:
-        for where, runner in (("bench", run_bench), ("driver", run_driver)):
-            for path in paths:
-                line, fraction, p99 = row(f"{rate / 1000:g} kHz {where} {path}", runner(rate, args.seconds, path))
-                print(line, flush=True)
-                figures[(where, path, rate)] = (fraction, p99)
-                sustained.setdefault((where, path), None)
-                if fraction is not None and fraction <= SUSTAINED:
-                    sustained[(where, path)] = max(sustained[(where, path)] or 0.0, rate)
+    for busy in loads:
+        beside = "" if busy == 0 else f" +{busy} busy"
+        for rate in rates:
+            for where, runner in (("bench", run_bench), ("driver", run_driver)):
+                for path in paths:
+                    with competitors(busy):
+                        result = runner(rate, args.seconds, path)
+                    line, fraction, p99 = row(f"{rate / 1000:g} kHz {where} {path}{beside}", result)
+                    print(line, flush=True)
+                    key = (where + beside, path)
+                    figures[(*key, rate)] = (fraction, p99)
+                    sustained.setdefault(key, None)
+                    if fraction is not None and fraction <= SUSTAINED:
+                        sustained[key] = max(sustained[key] or 0.0, rate)
     for (where, path), rate in sustained.items():
         shown = "none" if rate is None else f"{rate / 1000:g} kHz"
         print(f"highest rate sustained ({where}, {path} loop, <= {100 * SUSTAINED:g}% dropped): {shown}")
-    # Issue 44's targets on this machine: 4 kHz <= 0.1% dropped with p99 <= 30 us, 1 kHz p99 <= 20 us.
+    # Issue 44's targets on this machine (idle): 4 kHz <= 0.1% dropped with p99 <= 30 us, 1 kHz p99 <= 20 us.
     for where in ("bench", "driver"):
         for rate, most_dropped, most_p99 in ((4000.0, SUSTAINED, 30.0), (1000.0, None, 20.0)):
             fraction, p99 = figures.get((where, "compiled", rate), (None, None))
