@@ -6,7 +6,8 @@ All timed in the same run. Targets: the float32 single matrix at least 30x faste
 the FFT chain on the 320 x 320 frame and under 100 microseconds; the simulated 320 x 320
 frame at least 2x faster than today's (the bench of commit 8dcfdba, kept in
 benchmarks/frame_baseline.py and timed in alternating blocks with this one); a 160 x 160
-quadratic frame at 1 kHz under 0.3 ms. Frames are timed with one BLAS thread, as the
+quadratic frame at 1 kHz under 0.3 ms; the quadratic frame's compiled call against its
+numpy path (32 x 32 at 8 kHz, 64 x 64 and 160 x 160 at 1 kHz). Frames are timed with one BLAS thread, as the
 bench process runs, with the shot-noise sampler the package picks (compiled when numba
 is installed; both samplers are timed against each other first).
 """
@@ -75,6 +76,41 @@ def main() -> None:
         compare_samplers()
         compare_with_baseline()
         compare_fidelities()
+        compare_frame_paths()
+
+
+def compare_frame_paths() -> None:
+    """The quadratic frame in one compiled call against its numpy path (the same frames, tested), interleaved."""
+    from ttlqg.optics.frame_kernel import frame_kernel_reason
+
+    print("quadratic frame, numpy path against the compiled frame (noise drawn ahead), interleaved:")
+    light_8khz = dict(frame_rate=8000.0, exposure=1e-4, readout_time=6.25e-6, dm_time_constant=1.25e-5,
+                      source_flux=1e10)  # fmt: skip  # the loop ladder's 8 kHz bench (loop_rates.py)
+    for pupil, detector, timing in ((16, 32, light_8khz), (16, 64, LIGHT_1KHZ), (30, 160, LIGHT_1KHZ)):
+        config = op.BenchConfig(pupil_pixels=pupil, detector_pixels=detector, fidelity="quadratic", **timing)
+        compiled = op.SimulatedBench(config)
+        reason = frame_kernel_reason(compiled)
+        if reason is not None:
+            print(f"  {detector} x {detector}: no compiled frame ({reason})")
+            return
+        numpy_path = op.SimulatedBench(config, compiled_frame=False)
+
+        def critical(bench):
+            def frame():
+                bench.prepare_noise()
+                started = timeit.default_timer()
+                bench.get_frame()
+                return timeit.default_timer() - started
+
+            return frame
+
+        for bench in (compiled, numpy_path):
+            for _ in range(50):
+                critical(bench)()
+        t_numpy, t_compiled, ratio = interleaved(critical(numpy_path), critical(compiled), rounds=21, frames=50)
+        size = f"{detector} x {detector} at {config.frame_rate:g} Hz"
+        print(f"  {size}: {t_numpy * 1e6:6.1f} -> {t_compiled * 1e6:6.1f} us ({ratio:4.2f}x)"
+              f" of a {1e6 / config.frame_rate:g} us period")  # fmt: skip
 
 
 def compare_samplers() -> None:

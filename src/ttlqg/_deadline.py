@@ -17,6 +17,26 @@ sleep (or one with a 1 ns timer slack, :func:`fine_timer_slack`) on a 2-core VM 
 ``clock_nanosleep``); a spin shorter than that turns one wake-up in a few hundred into a
 missed deadline (at 4 kHz an 83 us spin dropped 0.12% of a driver's frames)."""
 
+NAP_NS = 10_000
+"""The sleep a real-time wait shorter than its spin margin still takes (ns), so that it blocks.
+A shorter sleep has expired before the kernel would switch away, and does not block: at
+``SCHED_FIFO`` on a 2-core VM 13% of 8 us sleeps blocked, 98% of 10 us ones."""
+
+NAP_ALLOWANCE_NS = 60_000
+"""The shortest stretch before a deadline in which a real-time process naps (ns). A 10 us
+nap at ``SCHED_FIFO`` on the same VM took 23 us at its median, 33 us at its p99, 45 us at
+its p99.9 and 57 us at its p99.99 (40 000 naps). A process whose every wait is shorter than
+its spin margin (a bench at 8 kHz: two deadlines a period, each with 62 us of margin) would
+otherwise never block, and a real-time process must: 0.2 s without blocking and the
+runaway guard demotes it (``RLIMIT_RTTIME``), 950 ms of each second and the kernel
+throttles it for the rest (50 ms stalls, measured)."""
+
+
+def nap() -> None:
+    """Block once, for about :data:`NAP_NS` (more on a VM: :data:`NAP_ALLOWANCE_NS`)."""
+    time.sleep(NAP_NS / 1e9)
+
+
 _PR_SET_TIMERSLACK, _PR_GET_TIMERSLACK = 29, 30
 
 

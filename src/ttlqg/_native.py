@@ -23,7 +23,8 @@ from numba import types
 from numba.core import cgutils
 from numba.extending import intrinsic
 
-__all__ = ["monotonic_ns", "sleep_until_ns", "compiler_barrier", "CLOCK_MONOTONIC"]
+__all__ = ["monotonic_ns", "sleep_until_ns", "compiler_barrier", "generator_at", "generator_addresses",
+           "CLOCK_MONOTONIC"]  # fmt: skip
 
 CLOCK_MONOTONIC = 1
 """Linux's ``CLOCK_MONOTONIC`` (``time.monotonic_ns``)."""
@@ -93,3 +94,53 @@ def compiler_barrier(typingctx):  # type: ignore[no-untyped-def]  # pragma: no c
         return context.get_dummy_value()
 
     return types.none(), codegen
+
+
+@intrinsic
+def generator_at(typingctx, state, next_uint64, next_uint32, next_double, bit_generator):  # type: ignore[no-untyped-def]  # pragma: no cover - compiled
+    """A numpy ``Generator`` in compiled code from its bit generator's addresses (``bit_generator.ctypes``).
+
+    numba unboxes a ``Generator`` argument at every call through its Python attributes
+    and ctypes (5.4 us a call measured, a fifth of a compiled bench frame); the addresses
+    do not change while the generator lives, so a caller reads them once
+    (:func:`generator_addresses`) and passes five integers. The value is numba's own
+    ``Generator`` (its methods draw through the bit generator's functions, advancing the
+    Python generator's state as numpy's own draws do) without the Python object: it must not
+    be returned to Python, and the caller keeps the generator alive.
+    """
+    generator_type = types.NumPyRandomGeneratorType("NumPyRandomGeneratorType")
+    bit_generator_type = types.NumPyRandomBitGeneratorType("bit_generator")
+
+    def codegen(context, builder, signature, args):  # type: ignore[no-untyped-def]
+        state_value, uint64, uint32, double, bitgen = args
+        bits = cgutils.create_struct_proxy(bit_generator_type)(context, builder)
+        bits.parent = cgutils.get_null_value(bits.parent.type)
+        bits.state_address = state_value
+        bits.state = state_value
+        bits.fnptr_next_uint64 = uint64
+        bits.fnptr_next_uint32 = uint32
+        bits.fnptr_next_double = double
+        bits.bit_generator = bitgen
+        generator = cgutils.create_struct_proxy(generator_type)(context, builder)
+        generator.bit_generator = bits._getvalue()
+        generator.meminfo = cgutils.get_null_value(generator.meminfo.type)  # no Python object to keep alive
+        generator.parent = cgutils.get_null_value(generator.parent.type)
+        return generator._getvalue()
+
+    arguments = (state, next_uint64, next_uint32, next_double, bit_generator)
+    if not all(isinstance(argument, types.Integer) for argument in arguments):
+        return None
+    return generator_type(types.uintp, types.uintp, types.uintp, types.uintp, types.uintp), codegen
+
+
+def generator_addresses(generator: object) -> tuple[int, int, int, int, int]:
+    """The five addresses :func:`generator_at` takes, read from ``generator.bit_generator.ctypes``."""
+    import ctypes
+
+    bits = generator.bit_generator.ctypes  # type: ignore[attr-defined]
+
+    def address(pointer: object) -> int:
+        return int(ctypes.cast(pointer, ctypes.c_void_p).value or 0)
+
+    return (int(bits.state_address), address(bits.next_uint64), address(bits.next_uint32),
+            address(bits.next_double), address(bits.bit_generator))  # fmt: skip

@@ -6,6 +6,8 @@ from collections.abc import Callable
 from functools import cache
 from typing import Any
 
+import numpy as np
+
 __all__: list[str] = []  # helpers of ttlqg.optics.photons and ttlqg.optics.simulated
 
 
@@ -51,3 +53,30 @@ def power_kernel() -> Callable[..., Any] | None:
             result[i] = (v.real * v.real + v.imag * v.imag) * scale
 
     return power
+
+
+def _product(terms, basis, out):  # pragma: no cover - compiled
+    # Term by term over all pixels (the inner loop vectorises across pixels; each pixel's
+    # sum runs in the terms' order, float32 as numpy's product).
+    n_terms, n_pixels = basis.shape
+    first = terms[0]
+    for p in range(n_pixels):
+        out[p] = first * basis[0, p]
+    for t in range(1, n_terms):
+        weight = terms[t]
+        for p in range(n_pixels):
+            out[p] += weight * basis[t, p]
+    for p in range(n_pixels):
+        out[p] = max(out[p], np.float32(0.0))
+
+
+@cache
+def product_kernel() -> Callable[..., Any] | None:
+    """``product(terms, basis, out)``: ``out = max(terms @ basis, 0)`` in float32, or None without numba.
+
+    The quadratic image's product (:mod:`ttlqg.optics.quadratic`), summed in the terms'
+    order so that the compiled frame (:mod:`ttlqg.optics.frame_kernel`) and the numpy path
+    give the same image: both call this where numba is installed.
+    """
+    compile_function = jit()
+    return None if compile_function is None else compile_function(_product)

@@ -47,6 +47,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from .. import _validation as check
 from ..errors import ShapeError
+from ._compiled import product_kernel
 
 if TYPE_CHECKING:
     from .simulated import SimulatedBench
@@ -118,6 +119,7 @@ class QuadraticImage:
         self._reduced_for: tuple[float, ...] | None = None  # the held amplitudes it was built for
         self._last_held: tuple[float, ...] | None = None
         self._reduced_monomials = np.empty(len(self._reduced_factors), dtype=np.float32)
+        self._product = product_kernel()  # None without numba: numpy's matmul
 
     @property
     def n_terms(self) -> int:
@@ -156,8 +158,11 @@ class QuadraticImage:
         terms[0] = scale
         terms[1 : n + 1] = scale * a
         terms[n + 1 :] = scale * (a[pairs[0]] * a[pairs[1]])
-        np.matmul(terms, basis, out=self._pixels)
-        np.maximum(self._pixels, 0.0, out=self._pixels)
+        if self._product is not None:  # the compiled frame's own product: the same image (frame_kernel)
+            self._product(terms, basis, self._pixels)
+        else:
+            np.matmul(terms, basis, out=self._pixels)
+            np.maximum(self._pixels, 0.0, out=self._pixels)
         return self._pixels.reshape(self.frame_shape)
 
     def _reduce(self, held: tuple[float, ...]) -> None:

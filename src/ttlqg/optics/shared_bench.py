@@ -24,7 +24,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from .. import _validation as check
-from .._deadline import sleep_then_spin, spin_margin_ns
+from .._deadline import NAP_ALLOWANCE_NS, NAP_NS, nap, sleep_then_spin, spin_margin_ns
 from .._lifetime import die_with_parent
 from .._priority import demoted, request_realtime
 from ..errors import ShapeError
@@ -140,6 +140,9 @@ def _run_frames(
     n_modes = len(config.modes)
     injected = np.zeros(n_modes)
     own = DM_CHANNELS.index("disturbance") if disturbance is not None else -1
+    kernel = bench.frame_kernel  # None: the numpy path, channel by channel
+    if disturbance is not None:
+        disturbance = np.ascontiguousarray(disturbance, dtype=np.float64)
     bench.prepare_noise()
 
     def draw_noise() -> int:
@@ -160,20 +163,29 @@ def _run_frames(
     while not header[stop]:
         exposure_start = start_ns + k * period
         woke_late = sleep_then_spin(exposure_start, margin)
-        for index, channel in enumerate(DM_CHANNELS):
-            if index == own:
-                injected[:2] = disturbance[k] if k < disturbance.shape[0] else 0.0
-                bench.set_dm(channel, injected)
-            else:
-                bench.set_dm(channel, _read_channel(views, index))
         computing = time.monotonic_ns()
-        frame = bench.get_frame()  # its own clock runs in step: frame k at k / frame_rate
+        if kernel is not None:  # one compiled call from the channels to the image (frame_kernel)
+            frame = kernel.expose(views.channels, views.channel_seq, own, disturbance, k)
+        else:
+            for index, channel in enumerate(DM_CHANNELS):
+                if index == own:
+                    injected[:2] = disturbance[k] if k < disturbance.shape[0] else 0.0
+                    bench.set_dm(channel, injected)
+                else:
+                    bench.set_dm(channel, _read_channel(views, index))
+            frame = bench.get_frame()  # its own clock runs in step: frame k at k / frame_rate
         done = time.monotonic_ns()
         compute_ns = done - computing
         # The next frame's image-independent noise, while this one waits for its
         # read-out time, if it fits twice over; after publishing otherwise (there it
         # eats into the gap before the next exposure, which it can overrun).
-        drawn = done + 2 * noise_ns < exposure_start + readout
+        # Above 4 kHz the read-out's wait would sleep too little to block (NAP_NS), or not
+        # at all, and the process would never block (a real-time process must:
+        # NAP_ALLOWANCE_NS): it naps first, where a late wake-up only delays the noise draw.
+        left = exposure_start + readout - done
+        if realtime and left - noise_ns - margin < NAP_NS and left > NAP_ALLOWANCE_NS:
+            nap()
+        drawn = time.monotonic_ns() + 2 * noise_ns < exposure_start + readout
         if drawn:
             noise_ns = draw_noise()
         published_late = sleep_then_spin(exposure_start + readout, margin)
@@ -198,6 +210,7 @@ def _run_frames(
             noise_ns = draw_noise()
         if realtime and demoted():  # the runaway guard put it back to normal scheduling: say so
             header[priority_word], realtime = 0, False
+            margin = period
         k += 1
         # Late for the next exposure start: still read the mirror and deliver that frame
         # if, computed as long as the last one, it is ready within half the loop's slack

@@ -44,6 +44,7 @@ from .. import _validation as check
 from ..errors import ParameterError, ShapeError
 from ._compiled import power_kernel
 from .config import BenchConfig
+from .frame_kernel import FrameKernel, frame_kernel_reason
 from .photons import ShotNoise, standard_exponential
 from .propagation import MatrixPropagator
 from .protocol import DM_CHANNELS, Frame
@@ -65,9 +66,17 @@ class SimulatedBench:
     compiled_noise : bool, optional
         Draw the shot noise with the compiled sampler (:mod:`ttlqg.optics.photons`; the
         same counts as numpy's, faster). Default: when numba is installed.
+    compiled_frame : bool, optional
+        Compute each frame of the quadratic image in one compiled call
+        (:mod:`ttlqg.optics.frame_kernel`; the same frames as the numpy path's, in less
+        than half its time at 32 x 32). Default: where it can (quadratic fidelity, numba,
+        compiled shot noise). True where it cannot is an error that says why.
     """
 
-    def __init__(self, config: BenchConfig | None = None, *, compiled_noise: bool | None = None):
+    def __init__(
+        self, config: BenchConfig | None = None, *, compiled_noise: bool | None = None,
+        compiled_frame: bool | None = None,
+    ):  # fmt: skip
         self.config = config or BenchConfig()
         c = self.config
         n, pupil = c.n_fft, c.pupil_pixels
@@ -129,6 +138,9 @@ class SimulatedBench:
         flat_counts = self.exact_intensity(-self._offset) * (c.source_flux * c.exposure)
         self._shot_noise = ShotNoise.for_image(flat_counts, self._rng, compiled=compiled_noise)
         self._power_kernel = power_kernel() if self._shot_noise.sampler == "compiled" else None
+        self._frame_kernel: FrameKernel | None = None
+        if compiled_frame or (compiled_frame is None and frame_kernel_reason(self) is None):
+            self._frame_kernel = FrameKernel(self)  # compiled_frame=True where it cannot: its reason, raised
 
     @property
     def shot_noise_sampler(self) -> str:
@@ -222,8 +234,15 @@ class SimulatedBench:
         self.clipped = bool(np.abs(total).max() > limit)
         return np.clip(total, -limit, limit, out=total)
 
+    @property
+    def frame_kernel(self) -> FrameKernel | None:
+        """The compiled frame that :meth:`get_frame` runs (:mod:`~ttlqg.optics.frame_kernel`), or None: numpy's."""
+        return self._frame_kernel
+
     def get_frame(self) -> Frame:
         """Expose, read and return the next frame (advancing the simulated clock)."""
+        if self._frame_kernel is not None:
+            return self._frame_kernel.frame()
         c = self.config
         self._counter += 1
         start = self._counter / c.frame_rate
