@@ -9,8 +9,10 @@ integrator at ``SCHED_FIFO`` 50 (where permitted), unpinned, on an otherwise idl
 (or with ``--busy`` CPU-bound processes at normal priority beside it):
 
 * **bench**: the 32 x 32 quadratic simulated bench in its own process (exposure 0.8 of the
-  frame, read-out 0.05, a mirror lag of a tenth of the frame), judged by its own paced
-  cost before frame 0: a bench that cannot keep up is printed as refused, with why;
+  frame, read-out 0.05, a mirror lag of a tenth of the frame), its frame one compiled call
+  (:mod:`ttlqg.optics.frame_kernel`; ``benchmarks/bench_fast.py`` times it against its
+  numpy path), judged by its own paced cost before frame 0: a bench that cannot keep up is
+  printed as refused, with why;
 * **driver**: no bench at all. A free-running camera driver in its own process, at the
   same priority, publishes a fixed 32 x 32 image through the shared-memory layout at each
   read-out time (the path a lab's own camera takes), so the row measures the loop and the

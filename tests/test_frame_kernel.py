@@ -13,6 +13,8 @@ from __future__ import annotations
 
 import logging
 import resource
+import threading
+import time
 from dataclasses import replace
 
 import numpy as np
@@ -144,9 +146,34 @@ def test_a_channel_left_mid_write_is_read_as_it_stands(caplog):
     reference.set_dm("correction", [0.01, -0.02, 0.0, 0.0, 0.0])
     channels, sequence = shared_channels(reference)
     sequence[DM_CHANNELS.index("correction")] = 7  # odd: a writer that died mid-write
+    started = time.monotonic_ns()
     with caplog.at_level(logging.WARNING, logger="ttlqg.optics.frame_kernel"):
         first = compiled.frame_kernel.expose(channels, sequence)
+    assert time.monotonic_ns() - started >= frame_kernel._SEQLOCK_PATIENCE_NS  # it waited for the writer first
     assert "mid-write" in caplog.text
+    assert np.array_equal(first.image, reference.get_frame().image)
+
+
+def test_a_writer_that_finishes_while_the_bench_waits_is_read_whole(caplog):
+    """The kernel releases the GIL: a writer thread completes its write (odd, values, even) while it waits."""
+    compiled, reference = pair(CONFIG)
+    channels, sequence = shared_channels(reference)
+    index = DM_CHANNELS.index("correction")
+    sequence[index] = 1  # mid-write
+    channels[index] = np.nan  # half written: not finite, and never read
+
+    def finish():
+        time.sleep(0.002)
+        channels[index] = [0.01, -0.02, 0.0, 0.0, 0.0]
+        sequence[index] = 2
+
+    writer = threading.Thread(target=finish)
+    writer.start()
+    with caplog.at_level(logging.WARNING, logger="ttlqg.optics.frame_kernel"):
+        first = compiled.frame_kernel.expose(channels, sequence)
+    writer.join()
+    assert "mid-write" not in caplog.text
+    reference.set_dm("correction", [0.01, -0.02, 0.0, 0.0, 0.0])
     assert np.array_equal(first.image, reference.get_frame().image)
 
 

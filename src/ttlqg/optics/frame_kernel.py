@@ -64,14 +64,18 @@ NOT_FINITE = 3
 _HANDBACKS = 3
 """Calls of the kernel a frame may take: the first, then one after each hand-back (reduce, pools)."""
 
-_SEQLOCK_TRIES = 10_000
-"""Reads of a channel before one mid-write is taken as it stands (the Python bench's count)."""
+_SEQLOCK_PATIENCE_NS = 10_000_000
+"""How long a channel may stay mid-write before it is read as it stands (ns): about what the
+Python bench's 10 000 tries take. Counted in time, not tries: 10 000 compiled tries pass in
+tens of microseconds, less than a writer preempted mid-write (the Python loop, at a
+garbage collection) holds its channel, and a channel read so would be torn."""
 
 # Compiled helpers the kernel calls, resolved when it compiles (globals, as numba needs).
 _compiled_invert: Any = None
 _compiled_product: Any = None
 _compiled_barrier: Any = None
 _compiled_generator_at: Any = None
+_compiled_monotonic_ns: Any = None
 
 
 def _read_channels(source, sequence, read, rows, own, disturbance, k):  # pragma: no cover - compiled
@@ -93,17 +97,22 @@ def _read_channels(source, sequence, read, rows, own, disturbance, k):  # pragma
                 read[c, 1] = disturbance[k, 1]
             continue
         consistent = False
-        for _ in range(_SEQLOCK_TRIES):
+        give_up = 0
+        while True:
             _compiled_barrier()
             before = sequence[c]
-            if before % 2 != 0:
-                continue
-            _compiled_barrier()
-            for m in range(n_modes):
-                read[c, m] = source[c, m]
-            _compiled_barrier()
-            if sequence[c] == before:
-                consistent = True
+            if before % 2 == 0:
+                _compiled_barrier()
+                for m in range(n_modes):
+                    read[c, m] = source[c, m]
+                _compiled_barrier()
+                if sequence[c] == before:
+                    consistent = True
+                    break
+            now = _compiled_monotonic_ns()
+            if give_up == 0:
+                give_up = now + _SEQLOCK_PATIENCE_NS
+            elif now > give_up:
                 break
         if not consistent:
             torn = True
@@ -222,7 +231,7 @@ def _expose(source, sequence, read, rows, own, disturbance, k, scalars, position
 @cache
 def _compiled_expose() -> Any:
     """The kernel compiled (cached on disk), or None without numba."""
-    global _compiled_invert, _compiled_product, _compiled_barrier, _compiled_generator_at
+    global _compiled_invert, _compiled_product, _compiled_barrier, _compiled_generator_at, _compiled_monotonic_ns
     compile_function = jit()
     if compile_function is None or not compiled_available():
         return None
@@ -230,6 +239,7 @@ def _compiled_expose() -> Any:
 
     _compiled_barrier = _native.compiler_barrier
     _compiled_generator_at = _native.generator_at
+    _compiled_monotonic_ns = _native.monotonic_ns
     _compiled_invert = _compiled_kernel()[1]
     _compiled_product = product_kernel()
     for name in ("_read_channels", "_same"):
