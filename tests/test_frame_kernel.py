@@ -11,7 +11,9 @@ not finite).
 
 from __future__ import annotations
 
+import copy
 import logging
+import pickle
 import resource
 import threading
 import time
@@ -228,3 +230,17 @@ def test_a_nap_blocks():
     for _ in range(50):
         _deadline.nap()
     assert resource.getrusage(resource.RUSAGE_SELF).ru_nvcsw - before >= 25
+
+
+@pytest.mark.parametrize("duplicate", [copy.deepcopy, lambda bench: pickle.loads(pickle.dumps(bench))],
+                         ids=["deepcopy", "pickle"])  # fmt: skip
+def test_a_copied_bench_draws_from_its_own_generator(duplicate):
+    """The kernel holds the generator's addresses: a copy's must be its own generator's, not the original's."""
+    original = SimulatedBench(CONFIG)
+    for _ in range(10):
+        original.get_frame()
+    twin = duplicate(original)
+    assert twin.frame_kernel._bench is twin
+    theirs = [twin.get_frame().image for _ in range(5)]
+    ours = [original.get_frame().image for _ in range(5)]  # the original goes on as if no copy had drawn
+    assert all(np.array_equal(a, b) for a, b in zip(ours, theirs, strict=True))

@@ -319,6 +319,19 @@ class FrameKernel:
         # The generator by its addresses, read once (passing the Generator cost 5.4 us a call).
         self._generator = np.array(_native.generator_addresses(noise.rng), dtype=np.uint64)
 
+    def __getstate__(self) -> dict[str, Any]:
+        # A copy or a pickle has a generator of its own: the addresses are this one's.
+        state = self.__dict__.copy()
+        del state["_generator"], state["_kernel"]
+        return state
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        from .. import _native
+
+        self.__dict__.update(state)
+        self._kernel = _compiled_expose()
+        self._generator = np.array(_native.generator_addresses(self._noise.rng), dtype=np.uint64)
+
     def frame(self) -> Frame:
         """The next frame from the bench's own channels: :meth:`SimulatedBench.get_frame`'s, compiled."""
         bench = self._bench
