@@ -579,3 +579,19 @@ def test_cli_run_takes_the_bench_from_a_file_resized_and_with_another_fidelity(t
                                       "--bench-config", str(bad)])  # fmt: skip
     assert result.exit_code == 2
     assert "unknown bench configuration keys ['frame_rte']" in result.output
+
+
+def test_run_help_lists_every_schedule_kind_with_its_defaults():
+    """Each kind parse_schedule reads is in ``ttlqg run --help``, spelled as SCHEDULE_KINDS spells it, and parses."""
+    from ttlqg.cli import cli
+    from ttlqg.realtime.schedules import SCHEDULE_KINDS
+
+    shown = CliRunner().invoke(cli, ["run", "--help"], terminal_width=200)
+    assert shown.exit_code == 0
+    text = " ".join(shown.output.split())
+    for kind, spelled in SCHEDULE_KINDS.items():
+        assert spelled in text, kind
+        if kind != "file":  # the file's path is the user's
+            rt.parse_schedule(spelled)
+    with pytest.raises(tt.ParameterError, match="use one of none, step, impulse, sine, noise, file"):
+        rt.parse_schedule("chirp:amplitude=1")

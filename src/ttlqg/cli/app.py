@@ -241,7 +241,10 @@ def model_options(n_vibrations: str = "10") -> list[Callable[..., Any]]:
     """The identification options; ``n_vibrations`` is the default of ``--n-vibrations``."""
     return [
         click.option(
-            "--n-vibrations", default=n_vibrations, show_default=True, help="Vibrations per axis, or 'auto' (BIC)."
+            "--n-vibrations",
+            default=n_vibrations,
+            show_default=True,
+            help="Most vibrations per axis (fewer where fewer peaks stand out of the spectrum), or 'auto' (BIC).",
         ),
         click.option(
             "--ar-order", default="2", show_default=True, help="Order of the atmospheric AR model, or 'auto' (BIC)."

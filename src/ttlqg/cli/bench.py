@@ -171,7 +171,11 @@ def bench_linearity(config_path: Path | None, out: Path, amplitude: float) -> No
 @click.option("--delay", type=int, default=None,
               help="Loop delay (frames) for the LQG design [default: 1; with --controller-file, the file's].")
 @click.option("--schedule", "schedule_spec", default="none", show_default=True,
-              help="Disturbance, e.g. 'sine:amplitude=0.05,frequency=2+noise:tip=0.005'.")
+              help="Disturbance on the mirror: kinds joined by '+', each KIND:KEY=VALUE,... (defaults shown): "
+              "none; step:tip=0.05,tilt=0,start=10 (from frame start); impulse:tip=0.05,tilt=0,period=50,start=0 "
+              "(one frame every period); sine:amplitude=0.05,frequency=2,angle=0,phase=0 (Hz, rad); "
+              "noise:tip=0.01,tilt=0.01,seed=0 (white, rms); file:path=run.npy (replay telemetry). "
+              "E.g. 'sine:amplitude=0.05,frequency=2+noise:tip=0.005'.")
 @click.option("--duration", type=float, required=True, help="Seconds of closed loop.")
 @click.option("--fs", type=float, default=None, help="Frame rate in Hz (default: the bench's).")
 @apply(_bench_size_options)

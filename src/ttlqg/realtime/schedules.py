@@ -31,7 +31,19 @@ __all__ = [
     "Replay",
     "Sum",
     "parse_schedule",
+    "SCHEDULE_KINDS",
 ]
+
+SCHEDULE_KINDS = {
+    "none": "none",
+    "step": "step:tip=0.05,tilt=0,start=10",
+    "impulse": "impulse:tip=0.05,tilt=0,period=50,start=0",
+    "sine": "sine:amplitude=0.05,frequency=2,angle=0,phase=0",
+    "noise": "noise:tip=0.01,tilt=0.01,seed=0",
+    "file": "file:path=run.npy",
+}
+"""Each kind :func:`parse_schedule` reads, spelled with every option at its default (``file``:
+the telemetry file to replay, no default). ``ttlqg run --help`` lists them (tested)."""
 
 
 class Schedule(ABC):
@@ -215,9 +227,12 @@ class Sum(Schedule):
 def parse_schedule(spec: str) -> Schedule:
     """Build a schedule from a command-line spec: ``kind:key=value,...`` joined by ``+``.
 
-    Kinds: ``none``, ``step:tip=0.05,tilt=0,start=10``, ``impulse:tip=..,tilt=..,period=50``,
-    ``sine:amplitude=0.05,frequency=2,angle=0``, ``noise:tip=0.01,tilt=0.01,seed=0``,
-    ``file:path=run.npy`` (replay). Example: ``sine:amplitude=0.05,frequency=3+noise:tip=0.005``.
+    Kinds (:data:`SCHEDULE_KINDS`, each option at its default): ``none``;
+    ``step:tip=0.05,tilt=0,start=10`` (a step at frame ``start``);
+    ``impulse:tip=0.05,tilt=0,period=50,start=0`` (one-frame impulses every ``period``
+    frames); ``sine:amplitude=0.05,frequency=2,angle=0,phase=0`` (Hz, radians);
+    ``noise:tip=0.01,tilt=0.01,seed=0`` (white, rms per axis); ``file:path=run.npy``
+    (replay telemetry). Example: ``sine:amplitude=0.05,frequency=3+noise:tip=0.005``.
 
     Parameters
     ----------
@@ -271,7 +286,7 @@ def _parse_one(text: str) -> Schedule:
         path = options.pop("path", "")
         schedule = Replay(read_telemetry(path, min_samples=1), name=path)
     else:
-        raise ParameterError(f"unknown schedule kind {kind!r}: use none, step, impulse, sine, noise or file")
+        raise ParameterError(f"unknown schedule kind {kind!r}: use one of {', '.join(SCHEDULE_KINDS)}")
     if options:
         raise ParameterError(f"unknown option(s) {sorted(options)} for schedule {kind!r}")
     return schedule
