@@ -595,3 +595,58 @@ def test_run_help_lists_every_schedule_kind_with_its_defaults():
             rt.parse_schedule(spelled)
     with pytest.raises(tt.ParameterError, match="use one of none, step, impulse, sine, noise, file"):
         rt.parse_schedule("chirp:amplitude=1")
+
+
+def _commands() -> list[list[str]]:
+    import click
+
+    from ttlqg.cli import cli
+
+    names: list[list[str]] = []
+    for name, command in cli.commands.items():
+        names += [[name, sub] for sub in command.commands] if isinstance(command, click.Group) else [[name]]
+    return names
+
+
+def test_every_command_s_help_answers_without_the_numerical_stack():
+    """``--help`` imports neither scipy nor matplotlib, numba or h5py (``run --help`` imported scipy: 0.8 s)."""
+    code = textwrap.dedent("""
+        import json, sys
+        from ttlqg.cli import cli
+        for args in json.loads(sys.argv[1]):
+            try:
+                cli([*args, "--help"], prog_name="ttlqg", standalone_mode=False)
+            except SystemExit:
+                pass
+        print("imported:" + ",".join(m for m in ("scipy", "matplotlib", "numba", "h5py") if m in sys.modules))
+    """)
+    shown = subprocess.run([sys.executable, "-c", code, json.dumps(_commands())], capture_output=True, text=True,
+                           timeout=120, check=True)  # fmt: skip
+    assert shown.stdout.strip().splitlines()[-1] == "imported:"
+
+
+def test_run_help_lists_the_controllers_the_registry_offers():
+    from ttlqg.cli import cli
+    from ttlqg.cli.app import BENCH_CONTROLLER_KINDS
+    from ttlqg.realtime.bench_run import bench_kinds
+
+    assert BENCH_CONTROLLER_KINDS == bench_kinds()
+    shown = CliRunner().invoke(cli, ["run", "--help"], terminal_width=200)
+    assert "[" + "|".join(bench_kinds()) + "]" in shown.output
+
+
+def test_a_warning_is_printed_once(tmp_path):
+    """Logged by the identification and returned with the replay's result: one ``warning:`` line, not two."""
+    rng = np.random.default_rng(0)
+    t = np.arange(6000) / 100.0
+    line = 0.01 * np.sin(2 * np.pi * 19.94 * t) + 0.001 * rng.standard_normal(t.size)  # a line no PSD bin resolves
+    walk = 0.001 * rng.standard_normal(t.size) + np.cumsum(1e-4 * rng.standard_normal(t.size))
+    np.save(tmp_path / "line.npy", np.stack([line, walk], axis=1))
+    ran = subprocess.run([sys.executable, "-m", "ttlqg.cli", "replay", str(tmp_path / "line.npy"), "--fs", "100",
+                          "--delay", "1"], capture_output=True, text=True, timeout=300)  # fmt: skip
+    assert ran.returncode == 0, ran.stderr
+    warned = [text for text in ran.stderr.splitlines() if "warning" in text.lower()]
+    assert any("sharp line at 19.9" in text for text in warned), ran.stderr
+    assert all(text.startswith("warning: ") for text in warned)  # one style
+    starts = [text[:60] for text in warned]
+    assert len(starts) == len(set(starts))  # each once

@@ -29,10 +29,46 @@ if TYPE_CHECKING:
 # The numerical modules (scipy and matplotlib behind them) are imported where a
 # command uses them, so that `ttlqg --help` and argument errors answer at once.
 
-__all__ = ["cli", "main", "reports_errors", "apply", "stdout", "stderr"]
+__all__ = ["cli", "main", "reports_errors", "apply", "stdout", "stderr", "warn"]
 
 stdout = Console()
 stderr = Console(stderr=True)
+
+_warned: set[str] = set()
+"""The warnings this command printed: each is printed once, logged by the library or reported by a result."""
+
+
+def warn(message: str) -> None:
+    """Print ``warning: message`` on stderr, unless this command already printed it (logged or not)."""
+    if message not in _warned:
+        _warned.add(message)
+        stderr.print(f"warning: {message}")
+
+
+class _WarningOnce(logging.Filter):
+    """A library warning as the CLI prints its own (``warning: ...``), and only once per message.
+
+    The workflows both log their warnings and return them with their results (for a caller
+    without logging); the CLI printed each twice, in two styles.
+    """
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        if record.levelno != logging.WARNING:
+            return True
+        message = record.getMessage()
+        if message in _warned:
+            return False
+        _warned.add(message)
+        return True
+
+
+class _CliFormatter(logging.Formatter):
+    """``warning: message`` for warnings, the logger's level and name for the rest (``-v``, ``--debug``)."""
+
+    def format(self, record: logging.LogRecord) -> str:
+        if record.levelno == logging.WARNING:
+            return f"warning: {record.getMessage()}"
+        return super().format(record)
 
 
 def _one_line(text: str) -> str:
@@ -108,7 +144,14 @@ class _OneLineErrors(click.Group):
 def cli(debug: bool, verbose: bool) -> None:
     """Optimal (LQG) tip-tilt control: identification and replay of telemetry."""
     level = logging.DEBUG if debug else logging.INFO if verbose else logging.WARNING
+    _warned.clear()  # once per command (a test runs many in one process)
+    root = logging.getLogger()
+    before = list(root.handlers)
     logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s")
+    for handler in root.handlers:  # basicConfig's own, where it made one (not a host's, as pytest's)
+        if handler not in before:
+            handler.setFormatter(_CliFormatter("%(levelname)s %(name)s: %(message)s"))
+            handler.addFilter(_WarningOnce())
     # Library warnings (numpy's RuntimeWarnings on trial steps, astropy's header notes)
     # are for developers: logged with -v or --debug, not printed in a user's terminal.
     logging.captureWarnings(True)
@@ -176,13 +219,22 @@ class RegistryChoice(click.Choice):
     """A choice among names a registry lists, read when the option is used or shown, not at import.
 
     ``ttlqg --help`` and argument errors must not import scipy (the controllers do): the
-    names come from ``names()`` the first time click needs them.
+    names come from ``names()`` the first time click needs them. ``shown``, where given, is
+    what a command's ``--help`` lists without reading the registry (importing the
+    controllers took ``ttlqg run --help`` from 0.1 s to 0.8 s); a test holds it equal to
+    the registry's names.
     """
 
-    def __init__(self, names: Callable[[], tuple[str, ...]]) -> None:
+    def __init__(self, names: Callable[[], tuple[str, ...]], shown: tuple[str, ...] | None = None) -> None:
         self._names = names
+        self._shown = shown
         self._resolved: tuple[str, ...] | None = None
         super().__init__((), case_sensitive=True)
+
+    def get_metavar(self, param: click.Parameter, ctx: click.Context) -> str | None:
+        if self._shown is None or self._resolved is not None:
+            return super().get_metavar(param, ctx)
+        return "[" + "|".join(self._shown) + "]"
 
     @property  # type: ignore[override]
     def choices(self) -> tuple[str, ...]:
@@ -193,6 +245,10 @@ class RegistryChoice(click.Choice):
     @choices.setter
     def choices(self, value: Any) -> None:  # click's constructor sets it; the registry is the truth
         pass
+
+
+BENCH_CONTROLLER_KINDS = ("openloop", "integrator", "lqg", "markov-lqg")
+"""What ``ttlqg run --help`` lists for ``--controller``: :func:`bench_controller_kinds` (tested)."""
 
 
 def bench_controller_kinds() -> tuple[str, ...]:

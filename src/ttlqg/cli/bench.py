@@ -14,6 +14,7 @@ from .._priority import DEFAULT_PRIORITY
 from ..errors import ParameterError
 from ..outputs import check_outputs, save_figure
 from .app import (
+    BENCH_CONTROLLER_KINDS,
     OUTPUT_FILE,
     RegistryChoice,
     apply,
@@ -161,7 +162,8 @@ def bench_linearity(config_path: Path | None, out: Path, amplitude: float) -> No
 
 
 @cli.command("run")
-@click.option("--controller", "controller_name", type=RegistryChoice(bench_controller_kinds), default=None,
+@click.option("--controller", "controller_name", default=None,
+              type=RegistryChoice(bench_controller_kinds, BENCH_CONTROLLER_KINDS),
               help="Controller to run (or --controller-file).")
 @click.option("--controller-file", type=click.Path(path_type=Path), default=None,
               help="Run a controller written by `ttlqg tune` instead.")

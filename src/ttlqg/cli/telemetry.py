@@ -24,6 +24,7 @@ from .app import (
     reports_errors,
     stderr,
     stdout,
+    warn,
 )
 from .app import telemetry_options as telemetry
 from .tables import delay_modes_table, floor_table, markov_comparison_table, resampling_table, sweep_table
@@ -152,7 +153,7 @@ def replay_command(file: Path, fs: float | None, dataset: str | None, loop_delay
         replay.save(output)
         stderr.print(f"result written to {output}")
     for warning in replay.warnings:
-        stderr.print(f"warning: {warning}")
+        warn(warning)
     if plot is not None:
         save_figure(replay.plot(title=file.name), plot, dpi=120)
         stderr.print(f"figure written to {plot}")
@@ -271,7 +272,7 @@ def sweep_command(files: tuple[str, ...], delays: tuple[int, ...], fs: float | N
         bar.update(task, completed=len(cells), description="sweep")
     stdout.print(sweep_table(result, len(cells)))
     for _, row in result.table[result.table["error"].notna()].iterrows():
-        stderr.print(f"warning: cell {row['file']} delay {row['delay']} failed: {row['error']}")
+        warn(f"cell {row['file']} delay {row['delay']} failed: {row['error']}")
     stderr.print(f"table, summary and cells written to {out} ({result.seconds:.1f} s, {result.workers} workers)")
     if cells and result.failed == len(cells):  # a table of errors is no result: the command failed
         raise ParameterError(f"every cell of the sweep failed ({result.failed} of {len(cells)}; the errors above)")
