@@ -259,3 +259,27 @@ def test_a_peak_on_a_rising_excess_gets_a_width_without_a_warning():
     spectrum = types.SimpleNamespace(log_bias=0.0)
     peak = _largest_peak(spectrum, psd, known, np.ones(n, dtype=bool), 0.0, [])
     assert peak is not None and peak.index == 50 and peak.width_bins == 1.0
+
+
+def test_an_estimate_whose_standard_error_exceeds_it_is_flagged_in_the_report():
+    """``a = [0.999 ± 49, ...]`` went unflagged: a standard error larger than the value is marked, and said why."""
+    from dataclasses import replace
+
+    from ttlqg.identification.report import UNDETERMINED, identification_report, plus_minus, undetermined
+
+    assert undetermined(0.999, 49.0) and undetermined(-0.0057, 0.01) and not undetermined(0.9, 0.04)
+    assert not undetermined(0.5, None) and not undetermined(0.5, float("nan"))
+    assert plus_minus(0.999, 49.0).endswith(UNDETERMINED) and UNDETERMINED not in plus_minus(0.9, 0.04)
+    from pathlib import Path
+
+    data = np.load(Path(__file__).parents[1] / "examples" / "data" / "synthetic_openloop_100hz.npy")
+    result = tt.identify(data, 100.0, n_vibrations=1, refine=False)
+    report = identification_report(result)
+    axis = result.model.axes[0]
+    atmosphere = replace(axis.atmosphere, coefficients_stderr=(49.0,) * len(axis.atmosphere.coefficients))
+    loose = replace(result, model=replace(result.model, axes=(replace(axis, atmosphere=atmosphere),
+                                                              *result.model.axes[1:])))  # fmt: skip
+    flagged = identification_report(loose)
+    assert flagged.count("± 49" + UNDETERMINED) == len(axis.atmosphere.coefficients)
+    assert "the data do not determine this estimate" in flagged
+    assert ("the data do not determine" in report) == (UNDETERMINED in report)

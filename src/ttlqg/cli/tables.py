@@ -206,7 +206,7 @@ def delay_modes_table(chain: Any) -> Table:
                    *(f"-> {d:g}" for d in chain.delays)):  # fmt: skip
         table.add_column(column)
     for i, delay in enumerate(chain.delays):
-        cells = [f"{p:.4f}" + ("" if errors is None else f" +- {e:.4f}")
+        cells = [f"{p:.4f}" + ("" if errors is None else f" ± {e:.4f}")
                  for p, e in zip(chain.transition[i], [None] * chain.n_modes if errors is None else errors[i],
                                  strict=True)]  # fmt: skip
         table.add_row(str(i), f"{delay:g}", f"{chain.stationary[i]:.4f}", f"{chain.dwell_frames[i]:.3g}", *cells)

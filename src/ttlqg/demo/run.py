@@ -170,7 +170,7 @@ def _run_stages(
     used = max(1.0, round(delay.frames, 2))
     plant = model.to_statespace(delay=used)
     lap("delay measurement")
-    say(f"measured delay {delay.frames:.3f} +- {delay.stderr:.3f} frames; LQG designed for {used:g}")
+    say(f"measured delay {delay.frames:.3f} ± {delay.stderr:.3f} frames; LQG designed for {used:g}")
     # The same run's timestamps: does every exposure see the command of the frame before it?
     delay_modes = estimate_delay_modes(delay_run, base_delay=used)
     modes_comparison = compare_markov_delay(model, delay_modes) if delay_modes.n_modes > 1 else None

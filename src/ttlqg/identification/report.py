@@ -12,7 +12,10 @@ from .quality import ADEQUACY_LIMIT
 if TYPE_CHECKING:
     from .result import IdentificationResult
 
-__all__ = ["identification_report", "plus_minus"]
+__all__ = ["identification_report", "plus_minus", "undetermined"]
+
+UNDETERMINED = " (?)"
+"""Marks an estimate whose standard error is larger than its value (:func:`undetermined`)."""
 
 
 def plus_minus(value: float, error: float | None, digits: int = 4) -> str:
@@ -29,7 +32,25 @@ def plus_minus(value: float, error: float | None, digits: int = 4) -> str:
     """
     if error is None or not np.isfinite(error):
         return f"{value:.{digits}g}"
-    return f"{value:.{digits}g} ± {error:.2g}"
+    return f"{value:.{digits}g} ± {error:.2g}" + (UNDETERMINED if undetermined(value, error) else "")
+
+
+def undetermined(value: float, error: float | None) -> bool:
+    """Whether a standard error larger than the value leaves the estimate undetermined (even its sign).
+
+    Such an error (``a = [0.999 ± 49, -0.0057 ± 49]`` on a SEAL run) says the likelihood is
+    nearly flat along that parameter: others trade off with it, and the data cannot tell
+    their combinations apart. The model can still predict well (the adequacy says); the
+    number alone means little.
+
+    Parameters
+    ----------
+    value : float
+        The estimate.
+    error : float or None
+        Its standard error (None or not finite: not known, not flagged).
+    """
+    return error is not None and bool(np.isfinite(error)) and error > abs(value)
 
 
 def identification_report(result: IdentificationResult) -> str:
@@ -76,12 +97,30 @@ def identification_report(result: IdentificationResult) -> str:
                 f"  residual AR({axis.residual.order}) of {of}: sigma {axis.residual.sigma:.4g} {model.units}, "
                 "kept because it predicts the held-back tail better"
             )
+        if _any_undetermined(axis):
+            lines.append(
+                f"  {UNDETERMINED.strip()}: a standard error larger than its value: the data do not determine "
+                "this estimate (the likelihood is nearly flat along it, others trade off with it); judge the model "
+                "by its adequacy, not by that number"
+            )
         if axis.fit is not None:
             how = "refined by the time-domain likelihood" if axis.fit.refined else "PSD fit only"
             lines.append(f"  fit: log-PSD rms {axis.fit.log_psd_rms:.3f} over {axis.fit.n_bins} bins ({how})")
             lines += _adequacy_lines(axis)
             lines += [f"  flag: {flag}" for flag in axis.fit.flags]
     return "\n".join(lines)
+
+
+def _any_undetermined(axis: AxisModel) -> bool:
+    """Whether any estimate of the axis that the report prints has a standard error larger than its value."""
+    pairs = [(axis.noise_sigma, axis.noise_sigma_stderr)]
+    for v in axis.vibrations:
+        pairs += [(v.frequency, v.frequency_stderr), (v.damping, v.damping_stderr), (v.sigma, v.sigma_stderr)]
+    if axis.atmosphere is not None:
+        a = axis.atmosphere
+        pairs += list(zip(a.coefficients, a.coefficients_stderr or (None,) * len(a.coefficients), strict=True))
+        pairs.append((a.sigma, a.sigma_stderr))
+    return any(undetermined(value, error) for value, error in pairs)
 
 
 def _vibration_table(axis: AxisModel, units: str) -> list[str]:

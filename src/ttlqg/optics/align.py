@@ -152,7 +152,7 @@ def align(
     if i in (0, grid.shape[0] - 1) or j in (0, grid.shape[1] - 1):
         raise AlignmentError(
             f"alignment did not converge: the best point ({tips[i]:.3g}, {tilts[j]:.3g}) is on the edge of the "
-            f"coarse grid (+-{span:g}); start nearer the optimum or widen coarse_span"
+            f"coarse grid (±{span:g}); start nearer the optimum or widen coarse_span"
         )
     step = tips[1] - tips[0]
     # Across the pinhole direction the fringe power changes little near its peak: the

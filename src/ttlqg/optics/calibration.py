@@ -295,7 +295,7 @@ def calibrate(
         if np.linalg.norm(difference) < 1.5 * noise:
             optics.set_dm("calibration", np.zeros(n_modes))
             raise CalibrationError(
-                f"mode {optics.modes[mode]!r} shows no response to a +-{amplitude:g} poke (signal "
+                f"mode {optics.modes[mode]!r} shows no response to a ±{amplitude:g} poke (signal "
                 f"{np.linalg.norm(difference):.3g} vs frame noise {noise:.3g}): did the mirror move?"
             )
         interaction[:, mode] = difference / (2 * amplitude)

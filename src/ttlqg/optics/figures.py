@@ -43,7 +43,7 @@ def plot_linearity(result: LinearityResult, *, title: str = "FAST linearity") ->
         panel.plot(result.amplitudes, result.amplitudes, "k--", lw=0.8)
         if linear[i] > 0:
             panel.axvspan(-linear[i], linear[i], color="0.9", zorder=0)
-        panel.set_title(f"applied {mode} (linear to +-{linear[i]:.2g})")
+        panel.set_title(f"applied {mode} (linear to ±{linear[i]:.2g})")
         panel.set_xlabel("applied (rad rms)")
         panel.set_ylabel("measured (rad rms)")
     axes[0, 0].legend(fontsize=7)
