@@ -650,3 +650,27 @@ def test_a_warning_is_printed_once(tmp_path):
     assert all(text.startswith("warning: ") for text in warned)  # one style
     starts = [text[:60] for text in warned]
     assert len(starts) == len(set(starts))  # each once
+
+
+def test_the_delay_modes_table_leaves_a_mode_never_seen_empty_and_says_what_its_columns_are():
+    from rich.console import Console
+
+    from ttlqg.cli.tables import delay_modes_table
+    from ttlqg.markov_delay import MarkovDelay
+
+    chain = MarkovDelay((1.09, 2.09), np.array([[1.0, 0.0], [0.5, 0.5]]))  # mode 2 is never entered
+    assert chain.stationary[1] < 1e-12
+    console = Console(width=200, record=True)
+    console.print(delay_modes_table(chain))
+    text = console.export_text()
+    assert "0 (never seen)" in text and "never left" in text and "inf" not in text
+    assert "The loop's delay modes: mean delay 1.090 frames" in text and "mean run: frames a mode lasts" in text
+
+
+def test_the_demo_says_what_the_delay_modes_mean():
+    from ttlqg.demo.run import delay_modes_sentence
+
+    one = delay_modes_sentence((1.09, 2.09), (1.0, 0.0), None)
+    assert "2.09" not in one and "the mode-dependent LQG is the fixed design" in one
+    assert "no better than" in delay_modes_sentence((1.0, 2.0), (0.9, 0.1), -0.00002)  # never "-0.0% below"
+    assert "12.5% below" in delay_modes_sentence((1.0, 2.0), (0.9, 0.1), 0.125)

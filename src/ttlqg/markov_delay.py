@@ -99,6 +99,7 @@ from .simulate import MIN_ACTING_SAMPLES, SimulationResult
 
 __all__ = [
     "CoupledRiccatiSolution",
+    "NEVER_SEEN",
     "JumpPlant",
     "MarkovDelay",
     "ModeDependentLQG",
@@ -120,6 +121,9 @@ __all__ = [
 
 _MAX_BLOCK_UNKNOWNS = 12000
 """Largest coupled Lyapunov system solved directly (modes x symmetric unknowns of a block; about 1.2 GB)."""
+
+NEVER_SEEN = 1e-9
+"""A mode's stationary share at or below which the loop was never seen in it (rounding leaves 1e-16, not 0)."""
 
 _RIDGE = 1e-9
 """The regulator's command cost, relative to the command's unit cost in the residual."""

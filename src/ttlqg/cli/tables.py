@@ -200,16 +200,25 @@ def delay_modes_table(chain: Any) -> Table:
     chain : ttlqg.MarkovDelay
         The chain (from :func:`ttlqg.realtime.estimate_delay_modes` or a file).
     """
+    from ..markov_delay import NEVER_SEEN
+
     errors = chain.standard_errors
-    table = Table(title=f"delay modes (mean {chain.mean_delay:.3f} frames)")
+    caption = ("share: of the frames; mean run: frames a mode lasts once entered; -> d: probability of the next "
+               "frame's mode (± its standard error). A mode never seen has no run and no transitions.")
+    table = Table(title=f"The loop's delay modes: mean delay {chain.mean_delay:.3f} frames", caption=caption)
     for column in ("mode", "delay (frames)", "share", "mean run (frames)",
                    *(f"-> {d:g}" for d in chain.delays)):  # fmt: skip
         table.add_column(column)
     for i, delay in enumerate(chain.delays):
+        if not chain.stationary[i] > NEVER_SEEN:  # its row is the estimator's prior, not a measurement
+            table.add_row(str(i), f"{delay:g}", "0 (never seen)", "-", *("-" for _ in chain.delays))
+            continue
         cells = [f"{p:.4f}" + ("" if errors is None else f" ± {e:.4f}")
                  for p, e in zip(chain.transition[i], [None] * chain.n_modes if errors is None else errors[i],
                                  strict=True)]  # fmt: skip
-        table.add_row(str(i), f"{delay:g}", f"{chain.stationary[i]:.4f}", f"{chain.dwell_frames[i]:.3g}", *cells)
+        dwell = chain.dwell_frames[i]
+        run = f"{dwell:.3g}" if dwell < float("inf") else "never left"
+        table.add_row(str(i), f"{delay:g}", f"{chain.stationary[i]:.4f}", run, *cells)
     return table
 
 

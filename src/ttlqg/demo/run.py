@@ -14,7 +14,7 @@ from ..controllers import LQG, Controller, Integrator, OpenLoop
 from ..disturbance import DisturbanceModel
 from ..errors import TtlqgError
 from ..identification import identify
-from ..markov_delay import compare_markov_delay
+from ..markov_delay import NEVER_SEEN, compare_markov_delay
 from ..optics import BenchConfig, Calibration, SimulatedBench, bring_up
 from ..optics.linearity import LinearityResult
 from ..realtime import Experiment, NoDisturbance, StepSequence, Stochastic, estimate_delay, estimate_delay_modes
@@ -173,13 +173,10 @@ def _run_stages(
     say(f"measured delay {delay.frames:.3f} ± {delay.stderr:.3f} frames; LQG designed for {used:g}")
     # The same run's timestamps: does every exposure see the command of the frame before it?
     delay_modes = estimate_delay_modes(delay_run, base_delay=used)
-    modes_comparison = compare_markov_delay(model, delay_modes) if delay_modes.n_modes > 1 else None
-    shares = ", ".join(f"{d:g} frames {100 * p:.2f}%" for d, p in zip(delay_modes.delays, delay_modes.stationary,
-                                                                        strict=True))  # fmt: skip
-    say(f"delay modes from the timestamps: {shares}"
-        + ("" if modes_comparison is None else
-           f"; the mode-dependent LQG would be {100 * modes_comparison.gain('mode-dependent'):.1f}% below the best "
-           "fixed design"))  # fmt: skip
+    seen = int(np.count_nonzero(np.asarray(delay_modes.stationary) > NEVER_SEEN))
+    modes_comparison = compare_markov_delay(model, delay_modes) if seen > 1 else None
+    gain = None if modes_comparison is None else modes_comparison.gain("mode-dependent")
+    say(delay_modes_sentence(delay_modes.delays, delay_modes.stationary, gain))
 
     # 4. Closed loop in real time, paired on one schedule.
     record.begin("closed-loop runs")
@@ -253,6 +250,35 @@ def _run_stages(
         delay_modes=delay_modes,
         delay_modes_comparison=modes_comparison,
     )
+
+
+def delay_modes_sentence(delays: Any, shares: Any, gain: float | None) -> str:
+    """The demo's line on the delay modes: those seen and their shares, and what a jump-aware LQG would gain.
+
+    Parameters
+    ----------
+    delays, shares : sequence of float
+        Each mode's delay (frames) and stationary share.
+    gain : float or None
+        The mode-dependent LQG's fractional variance below the best fixed design
+        (:meth:`~ttlqg.markov_delay.MarkovDelayComparison.gain`); None where no comparison ran.
+
+    Returns
+    -------
+    str
+        Modes never seen are left out; one mode seen says the jump-aware LQG is the fixed
+        design; a gain under 0.05% (or below zero) says it would be no better.
+    """
+    seen = [(float(d), float(p)) for d, p in zip(delays, shares, strict=True) if p > NEVER_SEEN]
+    listed = ", ".join(f"{d:g} frames {100 * p:.2f}%" for d, p in seen)
+    line = f"delay modes from the timestamps: {listed}"
+    if len(seen) <= 1:
+        return line + " (every frame in one mode: the mode-dependent LQG is the fixed design)"
+    if gain is None:
+        return line
+    if gain < 0.0005:
+        return line + "; the mode-dependent LQG would be no better than the best fixed design"
+    return line + f"; the mode-dependent LQG would be {100 * gain:.1f}% below the best fixed design"
 
 
 def _realtime(
