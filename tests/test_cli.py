@@ -674,3 +674,15 @@ def test_the_demo_says_what_the_delay_modes_mean():
     assert "2.09" not in one and "the mode-dependent LQG is the fixed design" in one
     assert "no better than" in delay_modes_sentence((1.0, 2.0), (0.9, 0.1), -0.00002)  # never "-0.0% below"
     assert "12.5% below" in delay_modes_sentence((1.0, 2.0), (0.9, 0.1), 0.125)
+
+
+def test_the_readme_examples_write_only_under_out():
+    """The README's commands leave the repository's root clean: every output option points under ``out/``."""
+    readme = (Path(__file__).parents[1] / "README.md").read_text(encoding="utf-8")
+    blocks = re.findall(r"```bash\n(.*?)```", readme, flags=re.S)
+    targets = re.findall(r"(?:^|\s)(?:-o|--output|--plot|--plot-timing|--out)\s+(\S+)", "\n".join(blocks))
+    assert targets
+    bench_folders = {"DIR"}  # a placeholder the text explains
+    stray = [t for t in targets if not t.startswith("out/") and t not in bench_folders]
+    assert not stray, stray
+    assert "out/" in (Path(__file__).parents[1] / ".gitignore").read_text().split()

@@ -140,3 +140,21 @@ def test_drop_nonfinite(tmp_path, series, caplog):
     assert data.shape == (998, 2) and "dropped 2 sample(s)" in caplog.text
     result = CliRunner().invoke(cli, ["identify", str(path), "--fs", "1000", "--drop-nonfinite", "--n-vibrations", "0"])
     assert result.exit_code == 0, result.output
+
+
+def test_a_new_output_folder_ignores_itself_and_an_existing_one_is_left_alone(tmp_path):
+    """``make demo DEMO_OUT=elsewhere`` in a clone: the folder stays out of git status (a .gitignore of ``*``)."""
+    import subprocess
+
+    from ttlqg.outputs import output_folder
+
+    subprocess.run(["git", "init", "-q", str(tmp_path)], check=True)
+    made = output_folder(tmp_path / "elsewhere" / "demo")
+    (made / "report.html").write_text("<html></html>")
+    mine = tmp_path / "mine"
+    mine.mkdir()
+    (mine / "notes.txt").write_text("kept")
+    assert output_folder(mine) == mine and not (mine / ".gitignore").exists()
+    status = subprocess.run(["git", "-C", str(tmp_path), "status", "--porcelain", "--untracked-files=all"],
+                            capture_output=True, text=True, check=True).stdout  # fmt: skip
+    assert "elsewhere" not in status and "mine/notes.txt" in status

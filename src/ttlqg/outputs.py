@@ -50,6 +50,7 @@ __all__ = [
     "check_folder",
     "check_figure_path",
     "same_file",
+    "output_folder",
 ]
 
 SERIES_SUFFIXES = (".npy", ".csv", ".txt")
@@ -423,6 +424,29 @@ def check_folder(option: str, folder: str | os.PathLike[str], *, create: bool = 
             raise ParameterError(f"{option}: {existing} is a file, so folder {folder} cannot be made")
     if not os.access(existing, os.W_OK | os.X_OK):
         raise ParameterError(f"{option}: folder {existing} is not writable")
+
+
+def output_folder(folder: str | os.PathLike[str]) -> Path:
+    """Create a folder for a command's outputs; a new one gets a ``.gitignore`` that ignores it whole.
+
+    A demo's folder holds only what the demo wrote: made inside a clone under any name
+    (``make demo DEMO_OUT=elsewhere``), it stays out of ``git status``, as pytest's cache
+    does. A folder that already existed is the user's, and is left as it is.
+
+    Parameters
+    ----------
+    folder : str or path-like
+        The folder.
+
+    Returns
+    -------
+    Path
+    """
+    folder = Path(folder)
+    if not folder.exists():
+        folder.mkdir(parents=True)
+        write_text(folder / ".gitignore", "# written by ttlqg: everything here is its output\n*\n")
+    return folder
 
 
 def _umask() -> int:

@@ -8,7 +8,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from ..outputs import write_text
+from ..outputs import output_folder, write_text
 from .figures import write_figures
 from .report import write_incomplete_report, write_report
 from .settings import ACQUISITION_FILE, DELAY_FILE, DEMO_FILE
@@ -39,8 +39,7 @@ def write_demo(demo: DemoResult, folder: str | Path, *, progress: Callable[[str]
     """
 
     say = progress or (lambda line: None)
-    folder = Path(folder)
-    folder.mkdir(parents=True, exist_ok=True)
+    folder = output_folder(folder)
     telemetry = {ACQUISITION_FILE: demo.open_loop, DELAY_FILE: demo.delay_run}
     telemetry |= {run.file: run.result for run in demo.runs.values()}
     if demo.self_tuning is not None:
@@ -83,8 +82,7 @@ def write_incomplete_demo(progress: DemoProgress, folder: str | Path) -> Path:
     Path
         The report.
     """
-    folder = Path(folder)
-    folder.mkdir(parents=True, exist_ok=True)
+    folder = output_folder(folder)
     (folder / DEMO_FILE).unlink(missing_ok=True)
     write_text(folder / "summary.json", json.dumps(progress.to_dict(), indent=1) + "\n")
     return write_incomplete_report(progress, folder / "report.html")

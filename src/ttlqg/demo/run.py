@@ -17,6 +17,7 @@ from ..identification import identify
 from ..markov_delay import NEVER_SEEN, compare_markov_delay
 from ..optics import BenchConfig, Calibration, SimulatedBench, bring_up
 from ..optics.linearity import LinearityResult
+from ..outputs import output_folder
 from ..realtime import Experiment, NoDisturbance, StepSequence, Stochastic, estimate_delay, estimate_delay_modes
 from ..realtime.experiment import choose_bench
 from ..realtime.telemetry import ExperimentResult
@@ -78,9 +79,7 @@ def run_demo(
         record.note(line)
         told(line)
 
-    folder = None if telemetry_folder is None else Path(telemetry_folder)
-    if folder is not None:
-        folder.mkdir(parents=True, exist_ok=True)
+    folder = None if telemetry_folder is None else output_folder(telemetry_folder)
     try:
         return _run_stages(settings, folder, say, record)
     except Exception as error:  # every failure says where the demo stopped, and keeps what it did
