@@ -10,9 +10,10 @@ $(BIN)/activate:
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
 
-# The fast extra (numba: the bench's compiled shot-noise sampler) is what lets the demo's bench keep up.
+# The fast extra (numba: the bench's compiled frame and shot noise) is what lets the demo's bench keep up;
+# the aot extra (aotpy) lets the demo's telemetry be written as AOT files (ttlqg export-aot).
 $(VENV)/.installed: pyproject.toml $(BIN)/activate
-	$(BIN)/python -m pip install --quiet -e '.[fast]'
+	$(BIN)/python -m pip install --quiet -e '.[fast,aot]'
 	touch $@
 
 $(VENV)/.installed-test: pyproject.toml $(BIN)/activate

@@ -309,7 +309,10 @@ def pol_command(residuals: Path, commands: Path | None, delay: int | None, outpu
 @click.option("-o", "--output", type=OUTPUT_FILE, required=True, help="AOT FITS file to write.")
 @reports_errors
 def export_aot_command(run: Path, output: Path) -> None:
-    """Write a run's telemetry (HDF5) in the AO Telemetry standard (FITS, needs aotpy)."""
+    """Write a run's telemetry (HDF5) in the AO Telemetry standard (FITS).
+
+    Needs aotpy: pip install 'ttlqg[aot]' (make demo installs it).
+    """
     from ..realtime import ExperimentResult
     from ..telemetry.aot import export_aot
 
