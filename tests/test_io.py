@@ -158,3 +158,34 @@ def test_a_new_output_folder_ignores_itself_and_an_existing_one_is_left_alone(tm
     status = subprocess.run(["git", "-C", str(tmp_path), "status", "--porcelain", "--untracked-files=all"],
                             capture_output=True, text=True, check=True).stdout  # fmt: skip
     assert "elsewhere" not in status and "mine/notes.txt" in status
+
+
+def test_the_telemetry_fetcher_rebuilds_the_shared_files_from_the_originals(tmp_path):
+    """examples/fetch_telemetry.py --from DIR: the originals in clone layout become the project's files."""
+    import importlib.util
+    from pathlib import Path
+
+    spec = importlib.util.spec_from_file_location(
+        "fetch_telemetry", Path(__file__).parents[1] / "examples" / "fetch_telemetry.py"
+    )
+    fetcher = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(fetcher)
+    rng = np.random.default_rng(3)
+    originals = {}
+    for name, (repository, _, path) in fetcher.sources().items():
+        source = tmp_path / "clones" / repository.split("/")[1] / path
+        source.parent.mkdir(parents=True, exist_ok=True)
+        dtype = ">f4" if name.startswith("keck") else "<f8"  # as the originals are
+        originals[name] = rng.standard_normal((500, 2)).astype(dtype)
+        np.save(source, originals[name])
+    out = tmp_path / "data"
+    assert fetcher.main(["--out", str(out), "--from", str(tmp_path / "clones")]) == 0
+    for name, array in originals.items():
+        assert np.array_equal(np.load(out / name), array)
+    centroids = originals["keck_n0088_dtt_centroids_residual.npy"]
+    commands = originals["keck_n0088_dtt_commands.npy"]
+    pseudo = np.load(out / "keck_n0088_pseudo_open_loop.npy")
+    np.testing.assert_allclose(pseudo, centroids[1:] + commands[:-1], rtol=1e-6)
+    assert fetcher.main(["--out", str(out), "--from", str(tmp_path / "missing")]) == 0  # all there: nothing read
+    (out / "seal_lab_openloop_tt_13_07_2021_12.npy").unlink()
+    assert fetcher.main(["--out", str(out), "--from", str(tmp_path / "missing")]) == 2  # one error line, exit 2

@@ -39,7 +39,13 @@ _warned: set[str] = set()
 
 
 def warn(message: str) -> None:
-    """Print ``warning: message`` on stderr, unless this command already printed it (logged or not)."""
+    """Print ``warning: message`` on stderr, unless this command already printed it (logged or not).
+
+    Parameters
+    ----------
+    message : str
+        The warning, without its ``warning:`` prefix.
+    """
     if message not in _warned:
         _warned.add(message)
         stderr.print(f"warning: {message}")
