@@ -251,3 +251,31 @@ def test_figures_leave_the_users_backend_alone(tmp_path):
     out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, check=True).stdout.split()
     assert out == ["svg", "False"]
     assert (tmp_path / "f.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_a_controller_has_one_colour_in_every_figure():
+    """The rejection figure skips the open loop; a colour by position shifted every controller's (issue 47)."""
+    from ttlqg import plots
+
+    fs = 100.0
+    plant = tt.disturbance_model([[tt.ar_component([0.9], 0.1)]], [0.05], fs=fs).with_delay(1)
+    runs = tt.simulate(plant, {"openloop": tt.OpenLoop(1), "integrator": tt.Integrator(0.3, n_inputs=1),
+                               "lqg": tt.LQG(plant)}, 2000, seed=1)  # fmt: skip
+    figures = [
+        plots.plot_rejection(runs, "openloop", fs),
+        plots.plot_psds(runs, fs, units="rad"),
+        plots.plot_time_series(runs, fs),
+    ]
+    seen: dict[str, set[str]] = {}
+    for figure in figures:
+        for axis in figure.axes:
+            for line in axis.get_lines():
+                name = line.get_label().split(" (rms")[0]
+                if name in runs:
+                    seen.setdefault(name, set()).add(line.get_color())
+    assert set(seen) == set(runs)
+    for name, colours in seen.items():
+        assert colours == {plots.controller_colour(name)}, name
+    assert len({plots.controller_colour(name) for name in runs}) == len(runs)
+    assert plots.controller_colour("LQG (timed)") == plots.controller_colour("lqg")
+    assert "rad$^2$/Hz" in figures[1].axes[0].get_ylabel()

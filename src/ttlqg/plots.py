@@ -31,7 +31,46 @@ __all__ = [
     "plot_closed_loop_psds",
     "subplots",
     "axis_label",
+    "controller_colour",
+    "CONTROLLER_COLOURS",
 ]
+
+CONTROLLER_COLOURS = {
+    "open": "tab:gray",
+    "integrator": "tab:blue",
+    "lqg": "tab:green",
+    "predictive": "tab:purple",
+    "self-tuning": "tab:orange",
+    "file": "tab:red",
+}
+"""Each controller family's one colour in every figure, by the first word of its name (lower case)."""
+
+_OTHER_COLOURS = ("tab:brown", "tab:pink", "tab:olive", "tab:cyan", "black")
+"""Colours for other names, chosen by a hash of the name: the same name, the same colour, in every figure."""
+
+
+def controller_colour(name: str) -> str:
+    """The colour a controller's curves have in every figure (:data:`CONTROLLER_COLOURS`).
+
+    Parameters
+    ----------
+    name : str
+        The run's name: ``"lqg"``, ``"LQG (timed)"``, ``"integrator g=0.4"``, ``"open loop"``,
+        ``"openloop"``... Its first word (or the name itself) picks the family.
+
+    Returns
+    -------
+    str
+        A matplotlib colour.
+    """
+    import zlib
+
+    key = name.strip().lower()
+    first = key.replace("(", " ").replace(",", " ").split()[0] if key.split() else key
+    for family, colour in CONTROLLER_COLOURS.items():
+        if first == family or first.startswith(family) or key.startswith(family):
+            return colour
+    return _OTHER_COLOURS[zlib.crc32(key.encode()) % len(_OTHER_COLOURS)]
 
 
 def subplots(*grid: int, figsize: tuple[float, float] | None = None, **options: object) -> tuple[Figure, object]:
@@ -78,9 +117,8 @@ def plot_time_series(
         count = min(n_samples, result.residuals.shape[0])
         time = np.arange(count) / fs
         for index in range(n_axes):
-            axes[index, 0].plot(
-                time, result.residuals[:count, index], lw=0.8, label=f"{name} (rms {result.rms[index]:.3g})"
-            )
+            axes[index, 0].plot(time, result.residuals[:count, index], lw=0.8, color=controller_colour(name),
+                                label=f"{name} (rms {result.rms[index]:.3g})")  # fmt: skip
     for index in range(n_axes):
         axes[index, 0].set_ylabel(f"{axis_label(index, n_axes)} residual")
         axes[index, 0].legend(fontsize=8, loc="upper right")
@@ -90,7 +128,7 @@ def plot_time_series(
     return figure
 
 
-def plot_psds(results: Mapping[str, SimulationResult], fs: float, *, title: str = "") -> Figure:
+def plot_psds(results: Mapping[str, SimulationResult], fs: float, *, title: str = "", units: str = "units") -> Figure:
     """Welch PSDs (the paper's window) of each controller's residuals, one panel per axis.
 
     Parameters
@@ -101,12 +139,15 @@ def plot_psds(results: Mapping[str, SimulationResult], fs: float, *, title: str 
         Sampling frequency in Hz.
     title : str, optional
         Figure title.
+    units : str, optional
+        The residuals' units, for the axis label.
 
     Returns
     -------
     matplotlib.figure.Figure
     """
-    return plot_closed_loop_psds({name: result.residuals for name, result in results.items()}, fs, title=title)
+    residuals = {name: result.residuals for name, result in results.items()}
+    return plot_closed_loop_psds(residuals, fs, title=title, units=units)
 
 
 def plot_rejection(
@@ -150,7 +191,8 @@ def plot_rejection(
         if plant is not None and controllers is not None and name in controllers:
             analytic = rejection_transfer(plant, controllers[name], freqs, fs)
         for index in range(n_axes):
-            (line,) = axes[0, index].semilogx(freqs, 10 * np.log10(ratio[:, index]), lw=0.9, label=name)
+            (line,) = axes[0, index].semilogx(freqs, 10 * np.log10(ratio[:, index]), lw=0.9, label=name,
+                                              color=controller_colour(name))  # fmt: skip
             if analytic is not None:
                 axes[0, index].semilogx(
                     freqs, 10 * np.log10(analytic[:, index]), ls="--", color=line.get_color(), lw=0.9
@@ -187,6 +229,7 @@ def plot_closed_loop_psds(
     controllers: Mapping[str, Controller] | None = None,
     marks: Mapping[int, list[float]] | None = None,
     title: str = "",
+    units: str = "units",
 ) -> Figure:
     """Measured residual PSDs (the paper's Welch) of several runs, with the predicted ones dashed.
 
@@ -204,6 +247,8 @@ def plot_closed_loop_psds(
         Frequencies (Hz) to mark with dotted lines, per axis index (injected vibrations).
     title : str, optional
         Figure title.
+    units : str, optional
+        The residuals' units (the model's ``units``: "rad" on the bench), for the axis label.
 
     Returns
     -------
@@ -217,7 +262,7 @@ def plot_closed_loop_psds(
         if plant is not None and controllers is not None and name in controllers:
             predicted = closed_loop_psd(plant, controllers[name], freqs, fs)
         for index in range(n_axes):
-            (line,) = axes[0, index].loglog(freqs, psd[:, index], lw=0.9, label=name)
+            (line,) = axes[0, index].loglog(freqs, psd[:, index], lw=0.9, label=name, color=controller_colour(name))
             if predicted is not None:
                 axes[0, index].loglog(freqs, predicted[:, index], ls="--", lw=0.9, color=line.get_color())
     for index in range(n_axes):
@@ -226,7 +271,7 @@ def plot_closed_loop_psds(
         suffix = " (dashed: predicted)" if plant is not None and controllers is not None else ""
         axes[0, index].set_title(axis_label(index, n_axes) + suffix)
         axes[0, index].set_xlabel("frequency (Hz)")
-        axes[0, index].set_ylabel("PSD (units$^2$/Hz)")
+        axes[0, index].set_ylabel(f"PSD ({units}$^2$/Hz)")
         axes[0, index].legend(fontsize=8)
     figure.suptitle(title)
     figure.tight_layout()

@@ -132,6 +132,7 @@ def write_figures(demo: DemoResult, folder: Path) -> dict[str, Path]:
             controllers=controllers,
             marks=marks,
             title="closed loop on the simulated bench (real time)",
+            units=demo.model.units,
         ),
         "rejection": plots.plot_rejection(
             series, "openloop", fs, plant=demo.plant, controllers=controllers, title="rejection transfer functions"
