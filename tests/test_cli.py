@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import hashlib
 import importlib
+import io
 import json
 import os
 import re
@@ -686,3 +687,19 @@ def test_the_readme_examples_write_only_under_out():
     stray = [t for t in targets if not t.startswith("out/") and t not in bench_folders]
     assert not stray, stray
     assert "out/" in (Path(__file__).parents[1] / ".gitignore").read_text().split()
+
+
+def test_the_demo_table_folds_in_a_narrow_terminal_instead_of_cutting_and_says_its_latency_unit():
+    from rich.console import Console
+
+    from ttlqg.cli.tables import demo_table
+
+    run = {"name": "integrator", "rms": [0.00123, 0.00456], "achieved_over_predicted": [1.012, 0.987],
+           "dropped": 3, "frames": 3000, "exposure_to_command_frames": [0.81, 1.02]}  # fmt: skip
+    summary = {"delay_used_frames": 1.09, "controllers": {"integrator": run, "lqg": {**run, "name": "lqg"}}}
+    for width in (80, 60):  # at 60 rich's default cuts cells ("…"); these fold
+        console = Console(width=width, record=True, file=io.StringIO())
+        console.print(demo_table(summary, 100.0))
+        text = console.export_text()
+        assert "…" not in text and "(frames)" in text, width
+    assert "achieved" in text and "predicted" in text

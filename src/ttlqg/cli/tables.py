@@ -6,6 +6,19 @@ from typing import Any
 
 from rich.table import Table
 
+
+class FoldingTable(Table):
+    """A table whose columns wrap their text onto more lines where the terminal is narrow, never cut it.
+
+    rich cuts a cell that does not fit with an ellipsis by default: at 80 columns the demo's
+    "achieved/predicted" header read "achieved/pre…".
+    """
+
+    def add_column(self, *args: Any, **kwargs: Any) -> None:
+        kwargs.setdefault("overflow", "fold")
+        super().add_column(*args, **kwargs)
+
+
 __all__ = [
     "floor_table",
     "linearity_table",
@@ -37,7 +50,7 @@ def floor_table(
     floor : list of float
         The prediction floor's RMS per axis.
     """
-    table = Table(title=title)
+    table = FoldingTable(title=title)
     table.add_column("controller")
     for name in axis_names:
         table.add_column(f"{name} rms", justify="right")
@@ -60,7 +73,7 @@ def linearity_table(linearity: Any) -> Table:
         From :func:`ttlqg.optics.measure_linearity`.
     """
     ranges = linearity.linear_range()
-    table = Table(title="linearity (slopes fitted over the linear range)")
+    table = FoldingTable(title="linearity (slopes fitted over the linear range)")
     for column in ("mode", "linear range (rad rms)", "slope", "worst cross-talk"):
         table.add_column(column, justify="right")
     for i, mode in enumerate(linearity.modes):
@@ -80,7 +93,7 @@ def sweep_table(result: Any, n_cells: int) -> Table:
         Cells in the grid, for the title.
     """
     lqg = result.table[(result.table["controller"] == "lqg") & result.table["error"].isna()]
-    table = Table(title=f"LQG in {n_cells} cell(s): {result.computed} run, {result.skipped} already done")
+    table = FoldingTable(title=f"LQG in {n_cells} cell(s): {result.computed} run, {result.skipped} already done")
     for column in ("file", "axis", "delay", "LQG / integrator", "LQG / floor"):
         table.add_column(column, justify="right")
     for _, row in lqg.iterrows():
@@ -99,8 +112,10 @@ def demo_table(summary: dict[str, Any], fs: float) -> Table:
     fs : float
         The runs' frame rate in Hz.
     """
-    table = Table(title=f"closed loop on the simulated bench ({fs:g} Hz, delay {summary['delay_used_frames']:g})")
-    for column in ("controller", "rms tip", "rms tilt", "achieved/predicted", "dropped", "p50/p99 latency"):
+    title = f"closed loop on the simulated bench ({fs:g} Hz, delay {summary['delay_used_frames']:g})"
+    table = FoldingTable(title=title)
+    for column in ("controller", "rms tip", "rms tilt", "achieved / predicted", "dropped",
+                   "latency p50/p99 (frames)"):  # fmt: skip
         table.add_column(column, justify="right")
     for run in summary["controllers"].values():
         latency = run["exposure_to_command_frames"]
@@ -172,7 +187,7 @@ def resampling_table(continuous: Any, resampled: Any) -> Table:
     """
     import math
 
-    table = Table(title=f"model at {continuous.fs:g} Hz -> {resampled.fs:g} Hz ({continuous.sampling} sampling)")
+    table = FoldingTable(title=f"model at {continuous.fs:g} Hz -> {resampled.fs:g} Hz ({continuous.sampling} sampling)")
     for column in ("axis", "component", f"at {continuous.fs:g} Hz", f"at {resampled.fs:g} Hz", "embedding"):
         table.add_column(column)
     for axis, source, target in zip(continuous.axes, continuous.source.axes, resampled.axes, strict=True):
@@ -205,7 +220,7 @@ def delay_modes_table(chain: Any) -> Table:
     errors = chain.standard_errors
     caption = ("share: of the frames; mean run: frames a mode lasts once entered; -> d: probability of the next "
                "frame's mode (± its standard error). A mode never seen has no run and no transitions.")
-    table = Table(title=f"The loop's delay modes: mean delay {chain.mean_delay:.3f} frames", caption=caption)
+    table = FoldingTable(title=f"The loop's delay modes: mean delay {chain.mean_delay:.3f} frames", caption=caption)
     for column in ("mode", "delay (frames)", "share", "mean run (frames)",
                    *(f"-> {d:g}" for d in chain.delays)):  # fmt: skip
         table.add_column(column)
@@ -233,7 +248,7 @@ def markov_comparison_table(comparison: Any) -> Table:
     import math
 
     bound = float(comparison.bound.sum())
-    table = Table(title=f"on this delay chain (bound {bound:.4g}: no causal controller does better)")
+    table = FoldingTable(title=f"on this delay chain (bound {bound:.4g}: no causal controller does better)")
     for column in ("controller", "design", "variance (sum of axes)", "/ bound"):
         table.add_column(column)
     for name, delay, noise, row in zip(comparison.names, comparison.design_delays, comparison.design_noise,
