@@ -702,5 +702,4 @@ def test_the_demo_table_folds_in_a_narrow_terminal_instead_of_cutting_and_says_i
         console.print(demo_table(summary, 100.0))
         text = console.export_text()
         assert "…" not in text, width
-        assert width < 80 or "(frames)" in text
-    assert "achieved" in text and "predicted" in text
+        assert width < 80 or ("(frames)" in text and "achieved" in text and "predicted" in text)
