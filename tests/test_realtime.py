@@ -471,3 +471,24 @@ def test_a_bench_accepted_once_is_recorded_not_refused_when_its_process_measures
     assert "99.00 ms" in result.metadata["realtime"]["budget_warning"]
     assert "goes on" in result.metadata["realtime"]["budget_warning"]
     assert result.metadata["realtime"]["placement"] == {"pinned": False, "loop_cpu": None, "bench_cpu": None}
+
+
+def test_the_schedule_and_drops_figures_hide_nothing(calibration):
+    """The measurement shows round the command (they coincide at this scale), legends sit beside the
+    panels, and the timing panel's top clears its highest point (issue 47: each was hidden or cut)."""
+    from ttlqg.realtime.figures import plot_drops, plot_schedule
+
+    result = _experiment(rt.Step((0.02, 0.0), start=5), 0.3, calibration).run(tt.Integrator(0.5))
+    schedule = plot_schedule(result)
+    styles = {line.get_label(): line for line in schedule.axes[0].get_lines() if not line.get_label().startswith("_")}
+    ring, dot = styles["measurement (ring)"], styles["DM command (dot)"]
+    assert ring.get_markerfacecolor() == "none" and ring.get_markersize() > 2 * dot.get_markersize()
+    drops = plot_drops(result)
+    drops.canvas.draw()
+    for axis in drops.axes:
+        legend = axis.get_legend()
+        if legend is not None:  # entirely right of its panel
+            assert legend.get_window_extent().x0 >= axis.get_window_extent().x1
+    top = drops.axes[0]
+    highest = max(float(np.max(line.get_ydata())) for line in top.get_lines() if len(line.get_ydata()))
+    assert top.get_ylim()[1] >= 1.5 * highest

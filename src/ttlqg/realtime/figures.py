@@ -40,13 +40,16 @@ def plot_schedule(result: ExperimentResult, *, first: int = 0, n_frames: int = 2
     frames = arrays["frame"][rows][kept]
     for boundary in range(n_frames + 2):
         axis.axvline(boundary, color="0.8", lw=0.8)
-    for name, color, label in (
-        ("exposure_start_ns", "tab:blue", "exposure"),
-        ("measured_ns", "tab:orange", "measurement"),
-        ("command_ns", "tab:green", "DM command"),
+    # The command follows its measurement by microseconds: the same place at this scale. The
+    # measurement is an open ring round the command's dot, so that neither hides the other.
+    for name, color, label, style in (
+        ("exposure_start_ns", "tab:blue", "exposure", {"marker": "o", "ms": 4}),
+        ("measured_ns", "tab:orange", "measurement (ring)", {"marker": "o", "ms": 9, "mfc": "none", "mew": 1.4}),
+        ("command_ns", "tab:green", "DM command (dot)", {"marker": "o", "ms": 3.5}),
     ):
         times = (arrays[name][rows][kept] - origin) / period
-        axis.plot(times, frames - frames.min() if frames.size else frames, "o", color=color, ms=4, label=label)
+        axis.plot(times, frames - frames.min() if frames.size else frames, ls="none", color=color, label=label,
+                  **style)  # fmt: skip
     axis.set_xlabel("time (frames)")
     axis.set_ylabel("frame")
     axis.legend(fontsize=8, loc="upper left")
@@ -108,7 +111,7 @@ def plot_drops(result: ExperimentResult) -> Figure:
     arrays = result.arrays
     kept = result.kept & (arrays["command_ns"] > 0)
     frames = np.flatnonzero(kept)
-    figure, (top, bottom) = subplots(2, 1, figsize=(10, 5.6), sharex=True)
+    figure, (top, bottom) = subplots(2, 1, figsize=(11.5, 5.6), sharex=True)
     series = (
         ("wake lateness", arrays.get("wake_late_ns")),
         ("image pick-up", arrays["received_ns"] - arrays["image_ready_ns"]),
@@ -125,9 +128,15 @@ def plot_drops(result: ExperimentResult) -> Figure:
             label = f"threshold: {name.replace('_', ' ')}"
             top.axhline(thresholds[name] / 1e6, color="0.3", ls=style, lw=0.8, label=label)
     top.set_yscale("symlog", linthresh=0.01)
-    top.set_ylim(bottom=0)  # every timing is a duration
+    # Every timing is a duration; the top leaves room above the largest point and threshold
+    # (the slowest wake-ups sat on the edge, cut in half).
+    drawn = [float(np.max(v[kept])) / 1e6 for _, v in series if v is not None and np.any(v[kept])]
+    lines = [thresholds[n] / 1e6 for n in ("stalled", "computed_long") if n in thresholds]
+    highest = max([*drawn, *lines, 0.01])
+    top.set_ylim(0, 2.0 * highest)
     top.set_ylabel("ms")
-    top.legend(fontsize=7, loc="upper right", ncol=2)
+    # Beside the panels, not over them: a legend inside covered the frames it explains.
+    top.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0), borderaxespad=0.0)
     top.set_title(f"timing per frame; {result.n_dropped} of {arrays['frame'].size} frames dropped")
     dropped = np.flatnonzero(~result.kept)
     criteria = arrays.get("drop_criterion", np.zeros(arrays["frame"].size, dtype=np.uint8))
@@ -143,7 +152,7 @@ def plot_drops(result: ExperimentResult) -> Figure:
     bottom.set_xlabel("frame")
     bottom.set_title("dropped frames by the test that attributed them, coloured by cause")
     if dropped.size:
-        bottom.legend(fontsize=7, loc="upper right")
+        bottom.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0), borderaxespad=0.0)
     figure.tight_layout()
     return figure
 
