@@ -426,3 +426,12 @@ def test_the_demo_command_writes_the_incomplete_report_and_fails(stopped_demo, m
     assert len(errors) == 1 and "closed-loop runs stage" in errors[0]
     assert json.loads((tmp_path / "out" / "summary.json").read_text())["complete"] is False
     assert (tmp_path / "out" / "report.html").exists()
+
+
+def test_a_re_tune_without_an_adequacy_says_why_in_the_report():
+    """The self-tuning table showed "-, -" for a verdict not computed; it says what is missing, with a note."""
+    from ttlqg.demo.report import _adequacy_cell
+
+    assert _adequacy_cell([1.012, None]) == "1.012, n/a"
+    assert _adequacy_cell(None) == "no model" and _adequacy_cell([]) == "no model"
+    assert "-" not in _adequacy_cell([None, None])

@@ -279,7 +279,7 @@ def _self_tuning_section(summary: dict[str, Any]) -> str:
     rows = "".join(
         f"<tr><td>{e['frame'] / summary['fs']:.2f}</td><td>{'switched' if e['accepted'] else 'kept'}</td>"
         f"<td>{html.escape(e['controller'])}</td><td>{e['frames_used']}</td>"
-        f"<td>{', '.join('-' if a is None else f'{a:.3f}' for a in (e['adequacy'] or []))}</td>"
+        f"<td>{_adequacy_cell(e['adequacy'])}</td>"
         f"<td>{html.escape(e['reason'])}</td></tr>"
         for e in tuning["events"]
     )
@@ -304,8 +304,18 @@ def _self_tuning_section(summary: dict[str, Any]) -> str:
         "bumplessly (the new controller's state rebuilt from the recent frames). "
         f"{outcome} Dropped frames: {tuning['dropped']}.</p>"
         "<table><thead><tr><th>time (s)</th><th>decision</th><th>running after</th><th>frames identified</th>"
-        "<th>adequacy</th><th>reason</th></tr></thead><tbody>" + rows + "</tbody></table>"
+        "<th>adequacy per axis*</th><th>reason</th></tr></thead><tbody>" + rows + "</tbody></table>"
+        "<p class='note'>* The model's prediction error over a data-driven AR predictor's on held-back frames of "
+        "the window, at the loop's delay (1: as good as any linear predictor). n/a: the window was too short to "
+        "hold frames back for that axis; no model: the window gave none.</p>"
     )
+
+
+def _adequacy_cell(adequacy: list[float | None] | None) -> str:
+    """A re-tune's adequacy per axis, with what a missing one means (the column's note)."""
+    if not adequacy:
+        return "no model"
+    return ", ".join("n/a" if a is None else f"{a:.3f}" for a in adequacy)
 
 
 def _figures_section(figures: dict[str, Path]) -> str:
