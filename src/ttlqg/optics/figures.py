@@ -7,12 +7,13 @@ from __future__ import annotations
 
 import numpy as np
 from matplotlib.figure import Figure
+from numpy.typing import ArrayLike
 
 from ..plots import subplots
 from .align import AlignmentResult
 from .linearity import LinearityResult
 
-__all__ = ["plot_linearity", "plot_alignment"]
+__all__ = ["plot_linearity", "plot_alignment", "grid_extent"]
 
 
 def plot_linearity(result: LinearityResult, *, title: str = "FAST linearity") -> Figure:
@@ -54,6 +55,31 @@ def plot_linearity(result: LinearityResult, *, title: str = "FAST linearity") ->
     return figure
 
 
+def grid_extent(tips: ArrayLike, tilts: ArrayLike) -> tuple[float, float, float, float]:
+    """``imshow``'s extent for a grid at ``tips`` (rows) by ``tilts`` (columns), each pixel centred on its point.
+
+    The pixels' edges lie half a step beyond the first and last points; with the points
+    themselves as edges (as before) every pixel sat up to half a step off, and the best
+    flat's mark off the brightest pixel.
+
+    Parameters
+    ----------
+    tips, tilts : array_like
+        The grid's points, evenly spaced (rad rms).
+
+    Returns
+    -------
+    tuple of float
+        (left, right, bottom, top) for ``imshow`` with its default ``origin="upper"``.
+    """
+    tips, tilts = np.asarray(tips, dtype=float), np.asarray(tilts, dtype=float)
+
+    def half(points: np.ndarray) -> float:
+        return 0.5 * float(points[1] - points[0]) if points.size > 1 else 0.5
+
+    return (tilts[0] - half(tilts), tilts[-1] + half(tilts), tips[-1] + half(tips), tips[0] - half(tips))
+
+
 def plot_alignment(result: AlignmentResult, *, title: str = "FAST alignment") -> Figure:
     """Fringe-power maps of the coarse and the last fine grid search, best flat marked.
 
@@ -72,8 +98,7 @@ def plot_alignment(result: AlignmentResult, *, title: str = "FAST alignment") ->
     for panel, (name, (tips, tilts, grid)) in zip(
         axes, (("coarse", result.coarse), ("fine", result.fine)), strict=True
     ):
-        extent = (tilts[0], tilts[-1], tips[-1], tips[0])
-        image = panel.imshow(grid, extent=extent, aspect="auto", cmap="viridis")
+        image = panel.imshow(grid, extent=grid_extent(tips, tilts), aspect="auto", cmap="viridis")
         panel.plot(result.best_flat[1], result.best_flat[0], "r+", ms=14, mew=2)
         panel.set_xlabel("tilt (rad rms)")
         panel.set_ylabel("tip (rad rms)")
