@@ -143,6 +143,10 @@ def test_cli_run_prints_the_summary_of_its_telemetry_file(tmp_path, small_bench_
     assert loaded.reason == "completed" and loaded.arrays["frame"].size == 50
     assert f"rms tip {loaded.rms[0]:.4g}, tilt {loaded.rms[1]:.4g} rad" in result.output
     assert "dropped 0/50 frames" in result.output
+    # Offline, the latency is the simulated read-out plus this host's compute time: said so.
+    assert "offline: those times are the simulated read-out plus this machine's own compute" in " ".join(
+        result.output.split()
+    )
     # The step reaches the sensor whole, then is corrected: over the last 20 frames the
     # mean residual is within 4 standard errors of the sensor noise (~0.002 rad) of zero.
     assert loaded.residuals[5, 0] == pytest.approx(0.05, abs=0.01)

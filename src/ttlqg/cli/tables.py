@@ -155,6 +155,11 @@ def run_summary(name: str, result: Any) -> list[str]:
         + "/".join(f"{v:.2f}" for v in latency["exposure_to_command"])
         + " frames"
     ]
+    if result.metadata.get("offline"):  # the simulated clock carries this host's compute time: say what that means
+        lines.append(
+            "  offline: those times are the simulated read-out plus this machine's own compute time for each frame, "
+            "which no frame waits for (a slow moment of the host shows as a long one; the loop is never late offline)"
+        )
     said = result.metadata.get("realtime", {}).get("priority")
     if said:  # what the real-time processes ran with, and why not more
         from ..realtime import PriorityGrant
