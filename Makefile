@@ -40,6 +40,7 @@ $(VENV)/.installed-docs: pyproject.toml $(BIN)/activate
 # The documentation site in docs/_build/html; -W: a warning fails the build (as in CI).
 docs: $(VENV)/.installed-docs
 	$(BIN)/python -m sphinx -W --keep-going -b html docs docs/_build/html
+	$(BIN)/python docs/check_site.py docs/_build/html
 
 # The benchmarks compare against Dask and pyRTC too: their extras.
 $(VENV)/.installed-bench: pyproject.toml $(BIN)/activate

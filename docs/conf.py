@@ -48,7 +48,8 @@ exclude_patterns = ["_build", "_generated", "auto_examples/*.ipynb", "auto_examp
 
 html_theme = "pydata_sphinx_theme"
 html_title = "ttlqg"
-html_static_path: list[str] = []
+html_static_path = ["_static"]
+html_css_files = ["ttlqg.css"]  # the gallery's figures at the text's width
 html_theme_options = {
     "navigation_with_keys": False,
     "show_toc_level": 2,

@@ -1,4 +1,7 @@
-"""Fetch the real telemetry the README and the tests use, from the public repositories it comes from.
+"""Fetch the real telemetry
+=========================
+
+Fetch the real telemetry the README and the tests use, from the public repositories it comes from.
 
 Run: python examples/fetch_telemetry.py [--out ../shared/data] [--from DIR]
 
@@ -105,7 +108,7 @@ def fetch(out: Path, read: Callable[[str, str, str], np.ndarray]) -> list[Path]:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[3])
     parser.add_argument("--out", type=Path, default=Path("../shared/data"), help="Folder for the files.")
     parser.add_argument("--from", dest="clones", type=Path, default=None,
                         help="Folder with local clones of the two repositories, instead of downloading.")  # fmt: skip
