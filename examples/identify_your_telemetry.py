@@ -27,10 +27,10 @@ EXAMPLE_NAME = "synthetic_openloop_100hz.npy"
 """The example series, in ``examples/data`` beside this script."""
 
 
-def main(file: Path, fs: float, out: Path, delay: int = 1) -> None:
+def main(file: Path, fs: float, out: Path, delay: int = 1, units: str = "units") -> None:
     out.mkdir(parents=True, exist_ok=True)
     data = tt.read_telemetry(file)
-    result = tt.identify(data, fs)  # the model, the spectrum it was fitted to, each axis's fit
+    result = tt.identify(data, fs, units=units)  # the model, the spectrum it was fitted to, each axis's fit
     print(result.report())
     result.save(out / "identification.h5")  # tt.IdentificationResult.load reads it back
     result.plot(title=f"{file.name}: data and model").savefig(out / "identification.png", dpi=100)
@@ -47,5 +47,7 @@ if __name__ == "__main__":
     parser.add_argument("file", nargs="?", type=Path, default=None, help="default: the example series")
     parser.add_argument("--fs", type=float, default=100.0, help="sampling frequency, Hz")
     parser.add_argument("--out", type=Path, default=Path("identify_output"))
+    parser.add_argument("--units", default=None, help="the series' units (default: rad for the example, else units)")
     arguments = parser.parse_args()
-    main(arguments.file or Path(__file__).parent / "data" / EXAMPLE_NAME, arguments.fs, arguments.out)
+    units = arguments.units or ("units" if arguments.file else "rad")  # the example series is in radians
+    main(arguments.file or Path(__file__).parent / "data" / EXAMPLE_NAME, arguments.fs, arguments.out, units=units)

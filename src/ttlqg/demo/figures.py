@@ -151,7 +151,7 @@ def write_figures(demo: DemoResult, folder: Path) -> dict[str, Path]:
     if demo.self_tuning is not None:
         tuning = demo.self_tuning
         figures["self_tuning"] = plot_self_tuning(
-            tuning.result.interpolated_residuals(), fs, tuning.events, settle=tuning.settle
+            tuning.result.interpolated_residuals(), fs, tuning.events, settle=tuning.settle, units=demo.model.units
         )
     paths = {}
     for key, figure in figures.items():

@@ -21,6 +21,7 @@ def plot_self_tuning(
     *,
     settle: int = 0,
     title: str = "self-tuning from closed loop",
+    units: str = "units",
 ) -> Figure:
     """A self-tuning run: residuals with each re-tune marked, and the residual PSD before and after its first switch.
 
@@ -36,6 +37,8 @@ def plot_self_tuning(
         Frames left out after the start and after the switch in the PSDs.
     title : str, optional
         Figure title.
+    units : str, optional
+        The residuals' units (the model's ``units``), for the PSD's axis label.
 
     Returns
     -------
@@ -67,7 +70,7 @@ def plot_self_tuning(
         for index in range(n_axes):
             spectra.loglog(freqs, psd[:, index], lw=0.9, label=f"{axis_label(index, n_axes)}, {label}")
     spectra.set_xlabel("frequency (Hz)")
-    spectra.set_ylabel("residual PSD (units$^2$/Hz)")
+    spectra.set_ylabel(f"residual PSD ({units}$^2$/Hz)")
     spectra.legend(fontsize=7)
     figure.suptitle(title)
     figure.tight_layout()
