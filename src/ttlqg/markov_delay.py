@@ -68,6 +68,7 @@ from __future__ import annotations
 
 import dataclasses
 import itertools
+import numbers
 import warnings
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
@@ -166,6 +167,10 @@ class MarkovDelay(Document):
     config: dict[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
+        # Each delay a real number, not a flag or text that numpy would convert (True as 1 frame, "2" as 2).
+        for value in np.atleast_1d(np.asarray(self.delays, dtype=object)).reshape(-1):
+            if isinstance(value, bool | np.bool_) or not isinstance(value, numbers.Real):
+                raise ParameterError(f"delays must be numbers of frames, got {value!r} in {self.delays!r:.60}")
         try:
             delays = tuple(float(d) for d in np.atleast_1d(np.asarray(self.delays, dtype=float)))
         except (TypeError, ValueError) as error:
@@ -223,8 +228,11 @@ class MarkovDelay(Document):
         persistence : float, optional
             :math:`\rho` in [0, 1). Default 0.
         """
-        share = float(share)
-        persistence = float(persistence)
+        share = check.real_scalar(share, "share")
+        persistence = check.real_scalar(persistence, "persistence")
+        if len(tuple(delays)) != 2:
+            raise ParameterError(f"delays must be the two modes' delays (frames), got {len(tuple(delays))}: "
+                                 f"{tuple(delays)!r:.60}; MarkovDelay(delays, transition) takes any count")  # fmt: skip
         if not 0.0 < share < 1.0:
             raise ParameterError(f"share must be a probability in (0, 1), got {share}")
         if not 0.0 <= persistence < 1.0:
@@ -959,12 +967,26 @@ class ModeDependentLQG:
         return self.mode_state_space(self.mode)
 
     def step_mode(self, y: NDArray, mode: int) -> NDArray:
-        """Return ``u_k`` for ``y_k`` measured in delay mode ``mode`` (a read-only view, valid until the next call)."""
+        """Return ``u_k`` for ``y_k`` measured in delay mode ``mode`` (a read-only view, valid until the next call).
+
+        Raises
+        ------
+        ParameterError
+            ``mode`` not an integer in ``0 .. n_modes - 1`` (``-1``, "no mode" in a mode
+            sequence, is not a mode a measured frame can be stepped in).
+        ShapeError
+            ``y`` without one value per measured axis.
+        """
+        integer = isinstance(mode, int | np.integer) and not isinstance(mode, bool | np.bool_)
+        if not (integer and 0 <= mode < len(self._fused)):
+            none = integer and mode == -1
+            hint = " (-1 marks a frame without a mode: step() steps in the current mode)" if none else ""
+            last = len(self._fused) - 1
+            raise ParameterError(f"mode must be a delay mode 0..{last} of the chain, got {mode!r}{hint}")
+        if np.shape(y) != (self._p,):  # assigned into the state, a (1,) would be spread over every axis
+            raise ShapeError(f"y must have shape ({self._p},), one value per measured axis, got shape {np.shape(y)}")
         source, target = self._buffers[self._phase], self._buffers[1 - self._phase]
-        try:
-            source[self._n : self._n + self._p] = y
-        except ValueError as error:
-            raise ShapeError(f"y must have {self._p} value(s), got shape {np.shape(y)}") from error
+        source[self._n : self._n + self._p] = y
         np.dot(self._fused[mode], source, out=target)
         command = self._commands[self._phase]
         self._phase ^= 1

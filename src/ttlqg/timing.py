@@ -47,6 +47,7 @@ a drop). :func:`ttlqg.simulate_timed` (:mod:`ttlqg.simulate`) is the Monte Carlo
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping
 from dataclasses import dataclass
 
@@ -527,12 +528,29 @@ class TimingAwareLQG:
         """``u_k`` for ``y_k``, measured ``dt`` seconds after the previous frame's exposure start.
 
         The result is a read-only view into an internal buffer, valid until the next call.
+
+        Raises
+        ------
+        ParameterError
+            ``dt`` not a positive, finite number of seconds.
+        ShapeError
+            ``y`` without one value per measured axis.
         """
+        _interval(dt)
+        if np.shape(y) != (self._p,):  # assigned into the state, a (1,) would be spread over every axis
+            raise ShapeError(f"y must have shape ({self._p},), one value per measured axis, got shape {np.shape(y)}")
         self._views[self._phase][0][...] = y
         return self._advance(dt, 0)
 
     def predict_timed(self, dt: float) -> NDArray:
-        """A dropped frame ``dt`` seconds after the previous one: the time update alone; its command."""
+        """A dropped frame ``dt`` seconds after the previous one: the time update alone; its command.
+
+        Raises
+        ------
+        ParameterError
+            ``dt`` not a positive, finite number of seconds.
+        """
+        _interval(dt)
         return self._advance(dt, 1)
 
     # -- internals
@@ -756,3 +774,13 @@ class _VarianceLoop:
         sigma = transition @ self.sigma @ transition.T + noise_in @ scipy.linalg.block_diag(W, V) @ noise_in.T
         self.sigma = 0.5 * (sigma + sigma.T)
         return variance
+
+
+def _interval(dt: float) -> None:
+    """Refuse a frame interval that is not a positive, finite number of seconds (before any state moves)."""
+    try:
+        good = 0.0 < dt < math.inf and not isinstance(dt, bool)
+    except TypeError:
+        good = False
+    if not good:
+        raise ParameterError(f"dt must be the frame's interval, a positive finite number of seconds, got {dt!r}")

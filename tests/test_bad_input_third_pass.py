@@ -1,0 +1,69 @@
+"""The bad-input contract, third pass (issue 46): the newer classes' API misuse is a typed error naming the argument.
+
+Items 10-12 of the issue: each case refused before any state moves, so the next good call
+gives what it would have given.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+import ttlqg as tt
+from ttlqg.errors import ParameterError, ShapeError
+from ttlqg.markov_delay import MarkovDelay
+
+
+def _model() -> tt.DisturbanceModel:
+    axis = tt.AxisModel(tt.Atmosphere((0.95,), 0.003), (), 0.002)
+    return tt.DisturbanceModel((axis, tt.AxisModel(tt.Atmosphere((0.9,), 0.003), (), 0.002, name="tilt")), fs=100.0)
+
+
+@pytest.mark.parametrize("mode", [-1, 2, 5, 1.5, True, "1", None])
+def test_a_mode_dependent_step_in_a_mode_the_chain_has_not_is_refused(mode):
+    controller = tt.ModeDependentLQG.from_model(_model(), MarkovDelay.two_modes((1.0, 2.0), 0.2, 0.5))
+    twin = tt.ModeDependentLQG.from_model(_model(), MarkovDelay.two_modes((1.0, 2.0), 0.2, 0.5))
+    y = np.array([0.01, -0.02])
+    with pytest.raises(ParameterError, match=r"mode must be a delay mode 0\.\.1 of the chain") as refused:
+        controller.step_mode(y, mode)
+    assert ("step() steps in the current mode" in str(refused.value)) == (mode == -1)
+    np.testing.assert_array_equal(controller.step_mode(y, 1), twin.step_mode(y, 1))  # nothing moved
+    assert np.array_equal(controller.step_mode(y, np.int64(0)), twin.step_mode(y, 0))  # numpy integers are modes
+
+
+def test_a_measurement_of_the_wrong_shape_is_refused_not_spread_over_the_axes():
+    chain = MarkovDelay.two_modes((1.0, 2.0), 0.2, 0.5)
+    jump = tt.ModeDependentLQG.from_model(_model(), chain)
+    timed = tt.TimingAwareLQG(tt.TimedPlant(_model(), 1))
+    for bad in (np.array([0.01]), np.zeros(3), np.zeros((2, 1)), 0.01):
+        with pytest.raises(ShapeError, match=r"y must have shape \(2,\)"):
+            jump.step_mode(bad, 0)
+        with pytest.raises(ShapeError, match=r"y must have shape \(2,\)"):
+            timed.step_timed(bad, 0.01)
+
+
+@pytest.mark.parametrize("dt", [-0.01, 0.0, math.nan, math.inf, -math.inf, "0.01", None, True])
+def test_a_timed_step_over_an_interval_that_is_not_one_is_refused(dt):
+    controller, twin = (tt.TimingAwareLQG(tt.TimedPlant(_model(), 1)) for _ in range(2))
+    y = np.array([0.01, -0.02])
+    with pytest.raises(ParameterError, match=r"dt must be the frame's interval, a positive finite number of seconds"):
+        controller.step_timed(y, dt)
+    with pytest.raises(ParameterError, match=r"dt must be the frame's interval"):
+        controller.predict_timed(dt)
+    np.testing.assert_array_equal(controller.step_timed(y, 0.012), twin.step_timed(y, 0.012))  # nothing moved
+
+
+def test_a_delay_chain_of_flags_text_or_the_wrong_count_is_refused_with_its_argument():
+    with pytest.raises(ParameterError, match="share must be a real number"):
+        MarkovDelay.two_modes((1, 2), "0.3")
+    with pytest.raises(ParameterError, match="persistence must be a real number"):
+        MarkovDelay.two_modes((1, 2), 0.3, True)
+    with pytest.raises(ParameterError, match="delays must be the two modes' delays"):
+        MarkovDelay.two_modes((1, 2, 3), 0.3)
+    for delays in ((True, 2), ("1", 2), (1, None)):
+        with pytest.raises(ParameterError, match="delays must be numbers of frames"):
+            MarkovDelay(delays, np.eye(2))
+    chain = MarkovDelay((np.float64(1.0), 2), np.eye(2))  # numpy numbers are numbers
+    assert chain.delays == (1.0, 2.0)
