@@ -67,3 +67,48 @@ def test_a_delay_chain_of_flags_text_or_the_wrong_count_is_refused_with_its_argu
             MarkovDelay(delays, np.eye(2))
     chain = MarkovDelay((np.float64(1.0), 2), np.eye(2))  # numpy numbers are numbers
     assert chain.delays == (1.0, 2.0)
+
+
+def _duplicated(text: str, key: str, value: str) -> str:
+    """The JSON text with ``"key": value`` named a second time right after its first appearance."""
+    import re
+
+    match = re.search(rf'"{key}":\s*[^,}}\]]+', text)
+    assert match, key
+    return text[: match.end()] + f', "{key}": {value}' + text[match.end():]
+
+
+def test_a_file_that_names_a_key_twice_is_refused_naming_the_key(tmp_path):
+    """Issue 46 item 2: the last of two keys won silently ("fs": 100 then 1000 read a 1000 Hz model)."""
+    from ttlqg.controller_file import load_controller, save_controller
+
+    model = _model()
+    path = tmp_path / "model.json"
+    model.save(path)
+    path.write_text(_duplicated(path.read_text(), "fs", "1000.0"))
+    with pytest.raises(ParameterError, match=r"model.json: the key 'fs' appears twice in one object"):
+        tt.DisturbanceModel.load(path)
+    with pytest.raises(ParameterError, match=r"the key 'fs' appears twice"):
+        tt.DisturbanceModel.from_json(path.read_text())
+    chain = tmp_path / "chain.json"
+    MarkovDelay.two_modes((1.0, 2.0), 0.2, 0.5, fs=100.0).save(chain)
+    chain.write_text(_duplicated(chain.read_text(), "fs", "1000.0"))
+    with pytest.raises(ParameterError, match=r"the key 'fs' appears twice"):
+        MarkovDelay.load(chain)
+    controller = tmp_path / "controller.json"
+    save_controller(controller, tt.Integrator(0.4), delay=1, fs=100.0)
+    controller.write_text(_duplicated(controller.read_text(), "kind", '"integrator"'))
+    with pytest.raises(ParameterError, match=r"the key 'kind' appears twice"):
+        load_controller(controller)
+
+
+def test_every_json_reader_refuses_a_duplicated_key_at_any_depth():
+    import json
+
+    from ttlqg.persistence import DuplicateKeyError, loads
+
+    assert loads('{"a": 1, "b": {"c": [1, {"d": 2}]}}') == {"a": 1, "b": {"c": [1, {"d": 2}]}}
+    for text, key in (('{"a": 1, "a": 2}', "a"), ('{"b": {"c": 1, "c": 1}}', "c"), ('[{"d": 1, "d": 2}]', "d")):
+        with pytest.raises(DuplicateKeyError) as refused:
+            loads(text)
+        assert refused.value.key == key and json.loads(text)  # the standard reader kept the last, silently

@@ -42,7 +42,7 @@ from . import markov_delay, predictive  # noqa: F401  (their kinds register on i
 from .controllers import LQG, controller_class, controller_kinds, kind_of
 from .errors import ParameterError, TtlqgError
 from .outputs import write_text
-from .persistence import check_header, header
+from .persistence import DuplicateKeyError, check_header, header, loads
 
 __all__ = [
     "save_controller",
@@ -142,7 +142,9 @@ def load_controller(path: str | Path) -> tuple[Any, dict[str, Any]]:
     """
     path = Path(path)
     try:
-        document = json.loads(path.read_text(encoding="utf-8"))
+        document = loads(path.read_text(encoding="utf-8"))
+    except DuplicateKeyError as error:
+        raise ParameterError(f"{path}: {error}") from error
     except (json.JSONDecodeError, UnicodeDecodeError) as error:
         raise ParameterError(f"{path}: not a valid controller JSON file ({error})") from error
     try:

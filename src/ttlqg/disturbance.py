@@ -65,7 +65,7 @@ from .innovations_model import InnovationsForm, innovations_form
 if TYPE_CHECKING:
     from .continuous import ContinuousModel
 from .models import StateSpace, ar_component, disturbance_model, vibration_coefficients, vibration_component
-from .persistence import Document, dumps
+from .persistence import Document, DuplicateKeyError, dumps, loads
 from .sampling_laws import SAMPLING_LAWS
 from .spectra import ar_psd, vibration_psd
 
@@ -679,7 +679,9 @@ class DisturbanceModel(Document):
         DisturbanceModel
         """
         try:
-            data = json.loads(text)
+            data = loads(text)
+        except DuplicateKeyError as error:
+            raise ParameterError(f"model JSON text: {error}") from error
         except (json.JSONDecodeError, TypeError) as error:
             raise ParameterError(f"model JSON text: not valid JSON ({error})") from error
         return cls.from_dict(data)

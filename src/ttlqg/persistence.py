@@ -45,6 +45,8 @@ __all__ = [
     "as_array",
     "is_hdf5_path",
     "check_document_path",
+    "loads",
+    "DuplicateKeyError",
 ]
 
 _ARRAY_KEY = "__hdf5_dataset__"  # in an HDF5 file's document: where an array went
@@ -96,6 +98,45 @@ def to_jsonable(value: Any, *, lenient: bool = False) -> Any:
     if lenient:
         return str(value)
     raise TypeError(f"cannot write {type(value).__name__} to JSON")
+
+
+class DuplicateKeyError(ValueError):
+    """A JSON object that names one key twice (:func:`loads`); ``key`` is the key."""
+
+    def __init__(self, key: str):
+        super().__init__(f"the key {key!r} appears twice in one object: a file says each thing once")
+        self.key = key
+
+
+def _refuse_duplicates(pairs: list[tuple[str, Any]]) -> dict[str, Any]:
+    mapping: dict[str, Any] = {}
+    for key, value in pairs:
+        if key in mapping:
+            raise DuplicateKeyError(key)
+        mapping[key] = value
+    return mapping
+
+
+def loads(text: str | bytes) -> Any:
+    """``json.loads``, refusing an object with a duplicated key (:class:`DuplicateKeyError`).
+
+    The standard reader keeps the last of two: a hand-edited model with ``"fs": 100.0`` and
+    then ``"fs": 1000.0`` was read as a 1000 Hz model, silently. Every file ttlqg reads
+    (models, controllers, delay chains, sessions, documents) goes through this.
+
+    Parameters
+    ----------
+    text : str or bytes
+        The JSON.
+
+    Raises
+    ------
+    DuplicateKeyError
+        A key named twice in one object (a ``ValueError``).
+    json.JSONDecodeError
+        Not JSON.
+    """
+    return json.loads(text, object_pairs_hook=_refuse_duplicates)
 
 
 def dumps(document: Any, *, indent: int | None = 2, lenient: bool = False) -> str:
@@ -251,14 +292,16 @@ def read_document(path: str | os.PathLike[str], what: str = "document") -> dict[
             with h5py.File(source, "r") as handle:
                 if "document" not in handle.attrs:
                     raise ParameterError(f"{source.name}: not a ttlqg {what} file (no document attribute)")
-                tree = json.loads(handle.attrs["document"])
+                tree = loads(handle.attrs["document"])
                 return _arrays_in(tree, handle)
         except ParameterError:
             raise
         except (OSError, KeyError, ValueError, TypeError, RecursionError) as error:
             raise ParameterError(f"{source.name}: not a readable ttlqg {what} file (HDF5): {error}") from error
     try:
-        data = json.loads(source.read_text(encoding="utf-8"))
+        data = loads(source.read_text(encoding="utf-8"))
+    except DuplicateKeyError as error:
+        raise ParameterError(f"{source.name}: {error}") from error
     except UnicodeDecodeError as error:
         raise ParameterError(f"{source.name}: not a text (JSON) file ({error.reason})") from error
     except RecursionError as error:  # nested thousands deep: no document of ours is

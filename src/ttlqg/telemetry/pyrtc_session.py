@@ -40,6 +40,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from ..errors import MissingFileError, ParameterError, TelemetryFormatError
+from ..persistence import DuplicateKeyError, loads
 from .pol import pseudo_open_loop
 
 __all__ = ["PyrtcSession", "is_pyrtc_session", "read_pyrtc_session", "SESSION_FILE"]
@@ -109,7 +110,9 @@ def is_pyrtc_session(path: str | Path) -> bool:
 
 def _load_manifest(manifest: Path) -> dict[str, Any]:
     try:
-        payload = json.loads(manifest.read_text(encoding="utf-8"))
+        payload = loads(manifest.read_text(encoding="utf-8"))
+    except DuplicateKeyError as error:
+        raise TelemetryFormatError(f"{manifest}: {error}") from error
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as error:
         raise TelemetryFormatError(f"{manifest}: not a readable pyRTC session manifest ({error})") from error
     if not isinstance(payload, dict) or not isinstance(payload.get("streams"), list):
