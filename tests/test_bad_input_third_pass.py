@@ -112,3 +112,15 @@ def test_every_json_reader_refuses_a_duplicated_key_at_any_depth():
         with pytest.raises(DuplicateKeyError) as refused:
             loads(text)
         assert refused.value.key == key and json.loads(text)  # the standard reader kept the last, silently
+
+
+def test_a_self_tuning_loop_that_would_re_tune_every_frame_or_hold_gigabytes_is_refused_at_once():
+    """Issue 46 item 8: interval=1e-9 (0 frames) re-tuned every frame forever; window=1e9 s raised a raw MemoryError."""
+    from ttlqg.tuning.self_tuning import MAX_WINDOW_FRAMES
+
+    with pytest.raises(ParameterError, match=r"interval must be at least one frame \(0\.01 s at 100 Hz"):
+        tt.SelfTuning(100.0, 1.0, interval=1e-9, window=10.0)
+    for window in (1e9, 1e6, (MAX_WINDOW_FRAMES + 100) / 100.0):
+        with pytest.raises(ParameterError, match=rf"window must hold at most {MAX_WINDOW_FRAMES} frames"):
+            tt.SelfTuning(100.0, 1.0, interval=10.0, window=window)
+    assert tt.SelfTuning(100.0, 1.0, interval=0.01, window=10.0).interval == 0.01  # one frame: allowed

@@ -141,6 +141,11 @@ def _promote(pid: int) -> bool:
     return True
 
 
+MAX_WINDOW_FRAMES = 2_000_000
+"""Most frames a re-tune identifies from: 1.8 million samples took ``identify`` 3 min 38 s
+and 1.9 GB (issue 46), and the loop keeps the window twice (measurements and commands)."""
+
+
 class SelfTuning:
     """A controller that re-tunes itself from its own closed-loop telemetry (module docstring).
 
@@ -251,6 +256,15 @@ class SelfTuning:
         self._submitted = 0.0
         self.name = name
         self._interval_frames = round(interval * self.fs) if np.isfinite(interval) else None
+        if self._interval_frames is not None and self._interval_frames < 1:  # 0 frames: a re-tune every frame, forever
+            raise ParameterError(f"interval must be at least one frame ({1 / self.fs:.3g} s at {self.fs:g} Hz; inf for "
+                                 f"on demand only), got {interval:g} s")  # fmt: skip
+        if not self.window * self.fs <= MAX_WINDOW_FRAMES:  # before any allocation: 1e9 s asked for 1.46 TiB
+            raise ParameterError(
+                f"window must hold at most {MAX_WINDOW_FRAMES} frames ({MAX_WINDOW_FRAMES / self.fs:.4g} s at "
+                f"{self.fs:g} Hz: an identification of that many samples takes minutes and gigabytes), "
+                f"got {self.window:g} s"
+            )
         self._window_frames = round(self.window * self.fs)
         shortest = MIN_SAMPLES + int(np.ceil(self.delay))
         if self._window_frames < shortest:
