@@ -94,16 +94,6 @@ def compare_frame_paths() -> None:
             print(f"  {detector} x {detector}: no compiled frame ({reason})")
             return
         numpy_path = op.SimulatedBench(config, compiled_frame=False)
-
-        def critical(bench):
-            def frame():
-                bench.prepare_noise()
-                started = timeit.default_timer()
-                bench.get_frame()
-                return timeit.default_timer() - started
-
-            return frame
-
         for bench in (compiled, numpy_path):
             for _ in range(50):
                 critical(bench)()
@@ -185,21 +175,27 @@ def compare_with_baseline() -> None:
             f" ({ratio:4.2f}x){verdict}"
         )
 
-        def critical(bench):  # what the real-time bench computes between exposure start and read-out
-            def frame():
-                bench.prepare_noise()
-                started = timeit.default_timer()
-                bench.get_frame()
-                return timeit.default_timer() - started
-
-            return frame
-
         c_old, c_new, c_ratio = interleaved(critical(old), critical(new))
         o_old, o_new, o_ratio = interleaved(image(old), image(new))
         print(
             f"  {detector} x {detector}, critical path (noise drawn ahead): {c_old * 1e3:6.3f} -> {c_new * 1e3:6.3f} ms"
             f" ({c_ratio:4.2f}x); image alone {o_old * 1e3:6.3f} -> {o_new * 1e3:6.3f} ms ({o_ratio:4.2f}x)"
         )
+
+
+def critical(bench):
+    """A frame function timing what the real-time bench computes between exposure start and read-out.
+
+    The next frame's noise is drawn first, untimed, as the bench process draws it while idle.
+    """
+
+    def frame() -> float:
+        bench.prepare_noise()
+        started = timeit.default_timer()
+        bench.get_frame()
+        return timeit.default_timer() - started
+
+    return frame
 
 
 def image(bench):

@@ -83,20 +83,18 @@ def fetch(out: Path, read: Callable[[str, str, str], np.ndarray]) -> list[Path]:
     """
     out.mkdir(parents=True, exist_ok=True)
     written = []
-    arrays: dict[str, np.ndarray] = {}
     for name, (repository, revision, path) in sources().items():
         target = out / name
         if target.exists():
-            arrays[name] = np.load(target, allow_pickle=False)
             continue
         array = read(repository, revision, path)
         if array.ndim != 2 or 2 not in array.shape:
             raise ValueError(f"{repository}/{path}: expected a (N, 2) series, got shape {array.shape}")
-        arrays[name] = array
         write_series(target, array)
         written.append(target)
-    centroids = arrays["keck_n0088_dtt_centroids_residual.npy"]
-    commands = arrays["keck_n0088_dtt_commands.npy"]
+    # The pseudo-open loop from the two Keck files as saved (the SEAL runs need no more work).
+    centroids = np.load(out / "keck_n0088_dtt_centroids_residual.npy", allow_pickle=False)
+    commands = np.load(out / "keck_n0088_dtt_commands.npy", allow_pickle=False)
     if centroids.shape != commands.shape:
         raise ValueError(f"Keck centroids {centroids.shape} and commands {commands.shape} differ in shape")
     target = out / "keck_n0088_pseudo_open_loop.npy"

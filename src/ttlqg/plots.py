@@ -12,6 +12,7 @@ or a GUI's own backend is left as it is.
 
 from __future__ import annotations
 
+import zlib
 from collections.abc import Mapping
 
 import numpy as np
@@ -63,12 +64,10 @@ def controller_colour(name: str) -> str:
     str
         A matplotlib colour.
     """
-    import zlib
-
     key = name.strip().lower()
     first = key.replace("(", " ").replace(",", " ").split()[0] if key.split() else key
     for family, colour in CONTROLLER_COLOURS.items():
-        if first == family or first.startswith(family) or key.startswith(family):
+        if first.startswith(family) or key.startswith(family):
             return colour
     return _OTHER_COLOURS[zlib.crc32(key.encode()) % len(_OTHER_COLOURS)]
 
